@@ -1,0 +1,1 @@
+"""hcrl_ros: communicating hierarchical neural controllers for zero-shot task generalization, on ROS 2."""

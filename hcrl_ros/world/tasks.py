@@ -1,0 +1,165 @@
+"""Subtasks, instructions and the paper's task splits (Tables 6, 7 and 8) as data.
+
+A subtask is a pair (verb id, object id). An instruction is a pair (kind id, object id) whose text is, e.g.,
+"Pick up all milk". Instruction lists are sampled per split; `parse_instruction` turns text back into ids and
+names the offending word when it cannot.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .objects import NUM_OBJECTS, NUM_VERBS, OBJECT_ID, OBJECTS, PICK_UP, TRANSFORM, VERBS, VISIT
+
+# ---------------------------------------------------------------- instructions
+INSTRUCTION_KINDS: tuple[str, ...] = ("visit", "pick_up", "transform", "pick_up_all", "transform_all")
+KIND_ID: dict[str, int] = {name: i for i, name in enumerate(INSTRUCTION_KINDS)}
+NUM_KINDS = len(INSTRUCTION_KINDS)
+KIND_TEXT: tuple[str, ...] = ("Visit", "Pick up", "Transform", "Pick up all", "Transform all")
+# The subtask verb each instruction kind repeats ("Pick up all X" repeats [pick_up, X]).
+KIND_VERB = np.array([VISIT, PICK_UP, TRANSFORM, PICK_UP, TRANSFORM], dtype=np.int64)
+KIND_IS_ALL = np.array([False, False, False, True, True])
+
+
+@dataclass(frozen=True, order=True)
+class Instruction:
+    kind: int
+    obj: int
+
+    def __post_init__(self):
+        if not 0 <= self.kind < NUM_KINDS:
+            raise ValueError(f"instruction kind id {self.kind} out of range 0..{NUM_KINDS - 1}")
+        if not 0 <= self.obj < NUM_OBJECTS:
+            raise ValueError(f"object id {self.obj} out of range 0..{NUM_OBJECTS - 1}")
+
+    @property
+    def text(self) -> str:
+        return f"{KIND_TEXT[self.kind]} {OBJECTS[self.obj]}"
+
+    @property
+    def is_all(self) -> bool:
+        return bool(KIND_IS_ALL[self.kind])
+
+    @property
+    def subtask(self) -> tuple[int, int]:
+        return int(KIND_VERB[self.kind]), self.obj
+
+    def __str__(self) -> str:
+        return self.text
+
+
+def parse_instruction(text: str) -> Instruction:
+    """'Pick up all milk' -> Instruction(pick_up_all, milk). Case and extra spaces are ignored."""
+    words = text.lower().replace("_", " ").split()
+    if not words:
+        raise ValueError("empty instruction")
+    for kind in sorted(range(NUM_KINDS), key=lambda k: -len(KIND_TEXT[k].split())):
+        head = KIND_TEXT[kind].lower().split()
+        if words[: len(head)] == head:
+            rest = words[len(head):]
+            if len(rest) != 1:
+                raise ValueError(
+                    f"instruction {text!r}: expected one object after {KIND_TEXT[kind]!r}, got {' '.join(rest)!r}")
+            if rest[0] not in OBJECT_ID:
+                raise ValueError(f"instruction {text!r}: unknown object {rest[0]!r} (known: {', '.join(OBJECTS)})")
+            return Instruction(kind, OBJECT_ID[rest[0]])
+    raise ValueError(f"instruction {text!r}: unknown verb {words[0]!r} "
+                     f"(expected one of: {', '.join(KIND_TEXT)})")
+
+
+def parse_instruction_list(text: str) -> list[Instruction]:
+    """Instructions separated by ';' or newlines, e.g. 'Visit cow; Pick up all milk'."""
+    parts = [p.strip() for p in text.replace("\n", ";").split(";")]
+    parts = [p for p in parts if p]
+    if not parts:
+        raise ValueError("empty instruction list")
+    return [parse_instruction(p) for p in parts]
+
+
+# ---------------------------------------------------------------- Table 6: subtasks
+def _subtasks(table: dict[str, str], letters: str) -> frozenset[tuple[int, int]]:
+    verb_of = dict(zip(letters, range(len(letters))))
+    return frozenset((verb_of[c], OBJECT_ID[name]) for name, cols in table.items() for c in cols)
+
+
+# Letters: V = visit, P = pick up, T = transform.
+_SEEN_SUBTASKS = {
+    "cow": "VT", "enemy": "VT", "pig": "VT", "rock": "VT", "tree": "VT",
+    "candy": "VP", "diamond": "VP", "milk": "VP", "pork": "VP", "wood": "VP",
+    "box": "PT", "duck": "PT", "egg": "PT", "heart": "PT", "stone": "PT",
+}
+_VALIDATION_SUBTASKS = {"cow": "V", "pig": "T", "rock": "P", "candy": "P", "wood": "T", "box": "V"}
+
+ALL_SUBTASKS: tuple[tuple[int, int], ...] = tuple((v, o) for v in range(NUM_VERBS) for o in range(NUM_OBJECTS))
+SEEN_SUBTASKS: tuple[tuple[int, int], ...] = tuple(sorted(_subtasks(_SEEN_SUBTASKS, "VPT")))
+VALIDATION_SUBTASKS: tuple[tuple[int, int], ...] = tuple(sorted(_subtasks(_VALIDATION_SUBTASKS, "VPT")))
+UNSEEN_SUBTASKS: tuple[tuple[int, int], ...] = tuple(s for s in ALL_SUBTASKS if s not in set(SEEN_SUBTASKS))
+SUBTASK_SETS: dict[str, tuple[tuple[int, int], ...]] = {
+    "seen": SEEN_SUBTASKS, "validation": VALIDATION_SUBTASKS, "unseen": UNSEEN_SUBTASKS, "all": ALL_SUBTASKS,
+}
+
+
+def subtask_name(verb: int, obj: int) -> str:
+    return f"[{VERBS[verb]}, {OBJECTS[obj]}]"
+
+
+# ---------------------------------------------------------------- Table 7: instructions
+def _instructions(table: dict[str, str]) -> tuple[Instruction, ...]:
+    # Letters: V visit, P pick up, T transform, A pick up all, B transform all.
+    kind_of = {"V": 0, "P": 1, "T": 2, "A": 3, "B": 4}
+    return tuple(sorted(Instruction(kind_of[c], OBJECT_ID[name]) for name, cols in table.items() for c in cols))
+
+
+INSTRUCTION_OBJECTS: tuple[str, ...] = tuple(o for o in OBJECTS if o != "enemy")  # Table 7 has no enemy
+ALL_INSTRUCTIONS: tuple[Instruction, ...] = tuple(
+    sorted(Instruction(k, OBJECT_ID[o]) for k in range(NUM_KINDS) for o in INSTRUCTION_OBJECTS))
+SEEN_INSTRUCTIONS = _instructions({
+    "cow": "VTB", "pig": "VTB", "rock": "VTB", "tree": "VTB",
+    "candy": "VPA", "diamond": "VPA", "milk": "VPA", "pork": "VPA", "wood": "VPA",
+    "box": "PTAB", "duck": "PTAB", "egg": "PTAB", "heart": "PTAB", "stone": "PTAB",
+})
+VALIDATION_INSTRUCTIONS = _instructions({
+    "cow": "V", "pig": "T", "rock": "PA", "candy": "P", "diamond": "A", "milk": "B", "wood": "T", "box": "V",
+    "duck": "B",
+})
+UNSEEN_INSTRUCTIONS: tuple[Instruction, ...] = tuple(i for i in ALL_INSTRUCTIONS if i not in set(SEEN_INSTRUCTIONS))
+
+
+# ---------------------------------------------------------------- Table 8: splits
+@dataclass(frozen=True)
+class Split:
+    name: str
+    instructions: tuple[Instruction, ...]
+    max_instructions: int  # Table 8's "max num of instructions"; evaluation uses this many by default
+    max_steps: int
+
+    def sample_lists(self, rng: np.random.Generator, count: int, length: int | None = None) -> np.ndarray:
+        """[count, length, 2] int64 array of (kind, object) drawn uniformly with replacement."""
+        length = self.max_instructions if length is None else length
+        if not 1 <= length <= self.max_instructions:
+            raise ValueError(f"split {self.name!r}: length {length} outside 1..{self.max_instructions}")
+        table = np.array([(i.kind, i.obj) for i in self.instructions], dtype=np.int64)
+        return table[rng.integers(0, len(table), size=(count, length))]
+
+
+def _without_all(instructions):
+    return tuple(i for i in instructions if not i.is_all)
+
+
+SPLITS: dict[str, Split] = {s.name: s for s in (
+    Split("train", SEEN_INSTRUCTIONS, 4, 60),
+    Split("validation", VALIDATION_INSTRUCTIONS, 7, 90),
+    Split("test1", SEEN_INSTRUCTIONS, 20, 250),
+    Split("test2", UNSEEN_INSTRUCTIONS, 20, 250),
+    Split("test3", _without_all(SEEN_INSTRUCTIONS), 20, 200),
+    Split("test4", _without_all(UNSEEN_INSTRUCTIONS), 20, 200),
+)}
+MAX_INSTRUCTIONS = max(s.max_instructions for s in SPLITS.values())
+
+
+def get_split(name: str) -> Split:
+    try:
+        return SPLITS[name]
+    except KeyError:
+        raise ValueError(f"unknown split {name!r} (known: {', '.join(SPLITS)})") from None

@@ -1,0 +1,24 @@
+from setuptools import find_packages, setup
+
+package_name = "hcrl_ros"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="hcrl_ros maintainers",
+    maintainer_email="maintainers@hcrl-ros.dev",
+    description="Communicating hierarchical neural controllers for zero-shot task generalization on ROS 2",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "hcrl = hcrl_ros.cli:main",
+        ],
+    },
+)
