@@ -1,0 +1,41 @@
+# What the environment node publishes after every reset and step (one lock-step round starts here).
+
+uint8 NUM_CHANNELS=18  # agent, block, water, then the 15 objects (hcrl_ros/world/objects.py CHANNELS)
+uint8 GRID_SIZE=10     # observation grid side; smaller maps sit in the top-left corner, blocks around
+
+# Stamp (sim or wall time of the step) and frame_id "hcrl_grid".
+std_msgs/Header header
+# Episode number (counts resets of this environment, from 0).
+uint32 episode
+# Steps taken in this episode so far (0 right after reset).
+uint32 step
+# Number of observation channels C (NUM_CHANNELS).
+uint8 channels
+# Grid height H in cells.
+uint8 height
+# Grid width W in cells.
+uint8 width
+# Binary observation, C x H x W in row-major (C-contiguous) order: grid[(c * H + r) * W + col] is 0 or 1.
+uint8[] grid
+# Side of the actual map inside the grid (7..10); cells outside it are blocks.
+uint8 map_size
+# Row of the agent (0 = top/north).
+uint8 agent_row
+# Column of the agent (0 = left/west).
+uint8 agent_col
+# Reward of the step that led to this observation (0 after reset).
+float32 reward
+# Sum of rewards in this episode so far.
+float32 episode_return
+# True when the episode has ended (all instructions done or step limit reached).
+bool done
+# True when every instruction was done, in order, within the step limit.
+bool success
+# Number of instructions completed so far.
+uint8 instructions_completed
+# Length of the instruction list of this episode.
+uint8 num_instructions
+# Index of the current instruction; equals num_instructions when all are done.
+uint8 current_instruction
+# Text of the current instruction (e.g. "Pick up all milk"); empty when all are done.
+string current_instruction_text
