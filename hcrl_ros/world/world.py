@@ -1,0 +1,394 @@
+"""The batched instruction-execution grid world: B episodes stepped at once with NumPy array code.
+
+Rules (paper section 6.1 and appendix D; DESIGN.md section 3 fixes what the paper leaves open):
+- 13 actions: no-op, move N/S/W/E, pick up N/S/W/E, transform N/S/W/E (acting on the adjacent cell).
+- Blocks and the map edge stop movement; water does not but costs -0.3 on entering. The agent may stand on
+  an object; a cell holds at most one object.
+- -0.1 every step, +0.9 for transforming the enemy, +1 when the last instruction is done (the episode ends);
+  the episode also ends at the step limit.
+- The enemy: at most one; appears on a random empty cell with a fixed probability per step while absent,
+  moves to a random free neighbour (no block, object or agent) every step after the agent acts, unless the
+  agent stands on it, and vanishes after `enemy_lifetime` steps.
+- Instructions advance strictly in order. `Visit X` is done while the agent stands on an X; `Pick up X` /
+  `Transform X` when the agent picks up / transforms an X; `... all X` when no X is left. After an
+  instruction is done, the following ones that already hold by state (a visit of the cell the agent stands
+  on, an `all` whose target is gone) are done in the same step.
+- Forgiving world: whenever a remaining non-`all` instruction's target has no instance, one is placed on a
+  random empty cell.
+
+Finished episodes are reset inside `step` from a pool of pre-generated episodes (see generation.py), so a
+caller only ever calls `step`. The observation buffer is updated in place, cell by cell.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import generation
+from .objects import (
+    ACTIONS, AGENT_CHANNEL, BLOCK_CHANNEL, DIRECTION_OFFSETS, ENEMY, ENEMY_APPEAR_PROB, ENEMY_LIFETIME,
+    ENEMY_TRANSFORM_REWARD, FIRST_MOVE, FIRST_OBJECT_CHANNEL, FIRST_PICK_UP, FIRST_TRANSFORM, GRID_SIZE,
+    LIST_DONE_REWARD, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, PICK_UP, STEP_PENALTY, TRANSFORM,
+    TRANSFORM_RESULT, VISIT, WATER_CHANNEL, WATER_PENALTY,
+)
+from .tasks import KIND_IS_ALL, KIND_VERB, MAX_INSTRUCTIONS, SUBTASK_SETS, Instruction, get_split
+
+G = GRID_SIZE
+SUBTASK_MAX_STEPS = 50  # step limit of single-subtask episodes (Table 8 gives limits for lists only)
+_VISIT_KIND, _PICK_UP_KIND, _TRANSFORM_KIND = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """What episodes look like. Exactly one task source: `instructions` (a fixed list), `subtasks`
+    (single-subtask episodes drawn from these (verb, object) pairs or the name of a Table 6 set), or `split`."""
+    split: str = "train"
+    num_instructions: tuple[int, ...] | None = None  # lengths drawn uniformly; default: the split's maximum
+    subtasks: tuple[tuple[int, int], ...] | str | None = None
+    instructions: tuple[Instruction, ...] | None = None
+    max_steps: int | None = None  # default: the split's limit (Table 8), or SUBTASK_MAX_STEPS
+    map_sizes: tuple[int, ...] = (10,)
+    block_density: tuple[float, float] = (0.0, 0.1)
+    water_density: tuple[float, float] = (0.0, 0.1)
+    object_density: tuple[float, float] = (0.0, 0.3)  # the original world's density (appendix F)
+    forgiving: bool = False
+    enemy_appear_prob: float = ENEMY_APPEAR_PROB
+    enemy_lifetime: int = ENEMY_LIFETIME
+
+    def __post_init__(self):
+        split = get_split(self.split)
+        if self.num_instructions is not None:
+            for n in self.num_instructions:
+                if not 1 <= n <= split.max_instructions:
+                    raise ValueError(f"num_instructions {n} outside 1..{split.max_instructions} of split {self.split!r}")
+        if isinstance(self.subtasks, str) and self.subtasks not in SUBTASK_SETS:
+            raise ValueError(f"unknown subtask set {self.subtasks!r} (known: {', '.join(SUBTASK_SETS)})")
+        if self.instructions is not None and not 1 <= len(self.instructions) <= MAX_INSTRUCTIONS:
+            raise ValueError(f"an instruction list holds 1..{MAX_INSTRUCTIONS} instructions, got {len(self.instructions)}")
+        for size in self.map_sizes:
+            if not 3 <= size <= G:
+                raise ValueError(f"map size {size} outside 3..{G}")
+
+    @property
+    def step_limit(self) -> int:
+        if self.max_steps is not None:
+            return self.max_steps
+        return SUBTASK_MAX_STEPS if self.subtasks is not None else get_split(self.split).max_steps
+
+    @property
+    def lengths(self) -> tuple[int, ...]:
+        return self.num_instructions or (get_split(self.split).max_instructions,)
+
+    @property
+    def subtask_array(self) -> np.ndarray | None:
+        if self.subtasks is None:
+            return None
+        pairs = SUBTASK_SETS[self.subtasks] if isinstance(self.subtasks, str) else self.subtasks
+        return np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+
+
+@dataclass
+class StepInfo:
+    """Per-episode facts about the step just taken, before finished episodes were reset. Shapes [B]."""
+    success: np.ndarray                 # bool: every instruction done (the episode ended with +1)
+    timeout: np.ndarray                 # bool: the step limit ended it
+    steps: np.ndarray                   # int: steps taken in the episode so far (final for done rows)
+    episode_return: np.ndarray          # float: return so far (final for done rows)
+    instructions_completed: np.ndarray  # int
+    num_instructions: np.ndarray        # int
+    # What the agent did this step (-1 for nothing): the object it stands on after the step, the object
+    # it picked up, the object it transformed. `subtask_done` reads these.
+    visited: np.ndarray
+    picked: np.ndarray
+    transformed: np.ndarray
+    terminal_observation: np.ndarray | None = field(default=None, repr=False)  # [B, 18, G, G] for done rows
+
+    def subtask_done(self, verb: np.ndarray, obj: np.ndarray) -> np.ndarray:
+        return subtask_done(verb, obj, self.visited, self.picked, self.transformed)
+
+
+def subtask_done(verb, obj, visited, picked, transformed) -> np.ndarray:
+    """bool [B]: did the last step accomplish subtask (verb, obj)? This is the termination oracle."""
+    event = np.where(verb == VISIT, visited, np.where(verb == PICK_UP, picked, transformed))
+    return event == obj
+
+
+class BatchedWorld:
+    """B episodes of the grid world. `reset()` once, then `step(actions)` forever (auto-reset)."""
+
+    def __init__(self, num_envs: int, config: WorldConfig = WorldConfig(), seed: int | None = 0,
+                 pool_size: int | None = None):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.num_envs = B = num_envs
+        self.config = config
+        self.rng = np.random.default_rng(seed)
+        self.max_steps = config.step_limit
+        self._pool_size = pool_size or max(64, min(4 * B, 8192))
+        self._pool: generation.Episodes | None = None
+        self._pool_next = 0
+        self.obs = np.zeros((B, NUM_CHANNELS, G, G), dtype=np.uint8)
+        self.objects = np.full((B, G, G), -1, dtype=np.int8)
+        self.block = np.zeros((B, G, G), dtype=bool)
+        self.water = np.zeros((B, G, G), dtype=bool)
+        self.agent = np.zeros((B, 2), dtype=np.int64)
+        self.counts = np.zeros((B, NUM_OBJECTS), dtype=np.int64)  # instances of each object type
+        self.enemy_age = np.full(B, -1, dtype=np.int64)            # -1: no enemy
+        self.enemy_pos = np.zeros((B, 2), dtype=np.int64)
+        self.instructions = np.zeros((B, MAX_INSTRUCTIONS, 2), dtype=np.int64)
+        self.num_instructions = np.zeros(B, dtype=np.int64)
+        self.pointer = np.zeros(B, dtype=np.int64)  # index of the current instruction
+        self.map_size = np.zeros(B, dtype=np.int64)
+        self.steps = np.zeros(B, dtype=np.int64)
+        self.episode_return = np.zeros(B, dtype=np.float64)
+        self.episode_id = np.zeros(B, dtype=np.int64)  # increments on every reset of that row
+        self._rows = np.arange(B)
+
+    # ------------------------------------------------------------------ episodes
+    def _draw(self, k: int) -> generation.Episodes:
+        parts, need = [], k
+        while need:
+            if self._pool is None or self._pool_next >= len(self._pool):
+                c = self.config
+                split = None if (c.subtasks is not None or c.instructions is not None) else get_split(c.split)
+                self._pool = generation.generate(
+                    self.rng, self._pool_size, split=split, lengths=c.lengths, subtasks=c.subtask_array,
+                    fixed_list=c.instructions, map_sizes=c.map_sizes, block_density=c.block_density,
+                    water_density=c.water_density, object_density=c.object_density)
+                self._pool_next = 0
+            take = min(need, len(self._pool) - self._pool_next)
+            parts.append(self._pool.take(slice(self._pool_next, self._pool_next + take)))
+            self._pool_next += take
+            need -= take
+        if len(parts) == 1:
+            return parts[0]
+        return generation.Episodes(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in vars(parts[0])})
+
+    def reset(self) -> np.ndarray:
+        """Start a fresh episode in every row; returns the observation buffer [B, 18, G, G] uint8."""
+        self._reset_rows(self._rows)
+        return self.obs
+
+    def _reset_rows(self, rows: np.ndarray):
+        ep = self._draw(len(rows))
+        self.objects[rows] = ep.objects
+        self.block[rows] = ep.block
+        self.water[rows] = ep.water
+        self.agent[rows] = ep.agent
+        self.instructions[rows] = ep.instructions
+        self.num_instructions[rows] = ep.num_instructions
+        self.map_size[rows] = ep.map_size
+        self.pointer[rows] = 0
+        self.steps[rows] = 0
+        self.episode_return[rows] = 0.0
+        self.episode_id[rows] += 1
+        objects = ep.objects.astype(np.int64)
+        self.counts[rows] = (objects[:, None] == np.arange(NUM_OBJECTS)[None, :, None, None]).sum((2, 3))
+        enemy = np.argwhere(ep.objects == ENEMY)  # [k, 3] (row in ep, r, c); at most one per row
+        self.enemy_age[rows] = -1
+        self.enemy_age[rows[enemy[:, 0]]] = 0
+        self.enemy_pos[rows[enemy[:, 0]]] = enemy[:, 1:]
+        obs = np.zeros((len(rows), NUM_CHANNELS, G, G), dtype=np.uint8)
+        k = np.arange(len(rows))
+        obs[k, AGENT_CHANNEL, ep.agent[:, 0], ep.agent[:, 1]] = 1
+        obs[:, BLOCK_CHANNEL] = ep.block
+        obs[:, WATER_CHANNEL] = ep.water
+        obs[:, FIRST_OBJECT_CHANNEL:] = objects[:, None] == np.arange(NUM_OBJECTS)[None, :, None, None]
+        self.obs[rows] = obs
+        if self.config.forgiving:
+            self._regenerate_targets(rows)
+
+    # ------------------------------------------------------------------ cell updates (keep obs in sync)
+    def _set_object(self, rows, r, c, new):
+        """Replace the object at (r, c) of each row with `new` (-1: remove)."""
+        old = self.objects[rows, r, c].astype(np.int64)
+        had = old >= 0
+        self.obs[rows[had], FIRST_OBJECT_CHANNEL + old[had], r[had], c[had]] = 0
+        self.counts[rows[had], old[had]] -= 1  # rows are unique within a call
+        new = np.asarray(new, dtype=np.int64)
+        has = new >= 0
+        self.obs[rows[has], FIRST_OBJECT_CHANNEL + new[has], r[has], c[has]] = 1
+        self.counts[rows[has], new[has]] += 1
+        self.objects[rows, r, c] = new
+
+    def _random_empty_cells(self, rows) -> np.ndarray:
+        """A random cell per row with no block, water, object or agent; (-1, -1) where there is none."""
+        free = ~self.block[rows] & ~self.water[rows] & (self.objects[rows] < 0)
+        free[np.arange(len(rows)), self.agent[rows, 0], self.agent[rows, 1]] = False
+        return generation._pick_cells(self.rng, free)
+
+    # ------------------------------------------------------------------ step
+    def check_actions(self, actions) -> np.ndarray:
+        a = np.asarray(actions)
+        if a.shape != (self.num_envs,):
+            raise ValueError(f"expected an action batch of shape ({self.num_envs},), got shape {a.shape}")
+        if not np.issubdtype(a.dtype, np.integer):
+            raise ValueError(f"actions must be integers, got dtype {a.dtype}")
+        bad = (a < 0) | (a >= NUM_ACTIONS)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"action {int(a[i])} (episode {i}) out of range 0..{NUM_ACTIONS - 1}")
+        return a.astype(np.int64, copy=False)
+
+    def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, StepInfo]:
+        """Apply one action per episode. Returns (obs [B,18,G,G] uint8, reward [B] float32, done [B] bool,
+        info). The obs buffer is the world's own, updated in place: copy it to keep it. Rows that finished
+        were already reset: obs shows their next episode, info describes the one that ended."""
+        a = self.check_actions(actions)
+        rows = self._rows
+        reward = np.full(self.num_envs, STEP_PENALTY)
+
+        # Moves.
+        moving = (a >= FIRST_MOVE) & (a < FIRST_PICK_UP)
+        m = rows[moving]
+        if len(m):
+            target = self.agent[m] + DIRECTION_OFFSETS[a[m] - FIRST_MOVE]
+            ok = ((target >= 0) & (target < G)).all(1)
+            m, target = m[ok], target[ok]
+            ok = ~self.block[m, target[:, 0], target[:, 1]]
+            m, target = m[ok], target[ok]
+            self.obs[m, AGENT_CHANNEL, self.agent[m, 0], self.agent[m, 1]] = 0
+            self.obs[m, AGENT_CHANNEL, target[:, 0], target[:, 1]] = 1
+            self.agent[m] = target
+            reward[m] += WATER_PENALTY * self.water[m, target[:, 0], target[:, 1]]
+
+        # Pick up / transform the adjacent object.
+        picked = np.full(self.num_envs, -1, dtype=np.int64)
+        transformed = np.full(self.num_envs, -1, dtype=np.int64)
+        acting = a >= FIRST_PICK_UP
+        k = rows[acting]
+        if len(k):
+            act = a[k]
+            target = self.agent[k] + DIRECTION_OFFSETS[(act - FIRST_PICK_UP) % 4]
+            ok = ((target >= 0) & (target < G)).all(1)
+            k, act, target = k[ok], act[ok], target[ok]
+            obj = self.objects[k, target[:, 0], target[:, 1]].astype(np.int64)
+            ok = obj >= 0
+            k, act, target, obj = k[ok], act[ok], target[ok], obj[ok]
+            is_transform = act >= FIRST_TRANSFORM
+            picked[k[~is_transform]] = obj[~is_transform]
+            transformed[k[is_transform]] = obj[is_transform]
+            self._set_object(k, target[:, 0], target[:, 1], np.where(is_transform, TRANSFORM_RESULT[obj], -1))
+            gone_enemy = k[obj == ENEMY]
+            self.enemy_age[gone_enemy] = -1
+            reward[k[is_transform & (obj == ENEMY)]] += ENEMY_TRANSFORM_REWARD
+
+        self._step_enemy()
+        visited = self.objects[rows, self.agent[:, 0], self.agent[:, 1]].astype(np.int64)
+
+        # Instruction progress.
+        before = self.pointer.copy()
+        current = self.pointer < self.num_instructions
+        kind, obj = self.current_instruction()
+        verb = KIND_VERB[kind]
+        event = np.where(verb == VISIT, visited, np.where(verb == PICK_UP, picked, transformed))
+        done_now = current & np.where(KIND_IS_ALL[kind], self.counts[rows, obj] == 0, event == obj)
+        self.pointer += done_now
+        self._cascade(rows[done_now])
+        if self.config.forgiving:
+            self._regenerate_targets(rows[self.pointer < self.num_instructions])
+
+        self.steps += 1
+        success = (self.pointer >= self.num_instructions) & (before < self.num_instructions)
+        reward[success] += LIST_DONE_REWARD
+        timeout = ~success & (self.steps >= self.max_steps)
+        done = success | timeout
+        self.episode_return += reward
+        info = StepInfo(success=success, timeout=timeout, steps=self.steps.copy(),
+                        episode_return=self.episode_return.copy(), instructions_completed=self.pointer.copy(),
+                        num_instructions=self.num_instructions.copy(), visited=visited, picked=picked,
+                        transformed=transformed)
+        if done.any():
+            finished = rows[done]
+            info.terminal_observation = self.obs.copy()
+            self._reset_rows(finished)
+        return self.obs, reward.astype(np.float32), done, info
+
+    def current_instruction(self) -> tuple[np.ndarray, np.ndarray]:
+        """(kind [B], object [B]) of each episode's current instruction (the last one once all are done)."""
+        p = np.minimum(self.pointer, MAX_INSTRUCTIONS - 1)
+        cur = self.instructions[self._rows, p]
+        return cur[:, 0], cur[:, 1]
+
+    def _cascade(self, rows):
+        """After an instruction is done, the next ones that already hold by state are done too."""
+        while len(rows):
+            rows = rows[self.pointer[rows] < self.num_instructions[rows]]
+            cur = self.instructions[rows, self.pointer[rows]]
+            kind, obj = cur[:, 0], cur[:, 1]
+            standing = self.objects[rows, self.agent[rows, 0], self.agent[rows, 1]]
+            holds = np.where(KIND_IS_ALL[kind], self.counts[rows, obj] == 0,
+                             (kind == _VISIT_KIND) & (standing == obj))
+            rows = rows[holds]
+            self.pointer[rows] += 1
+
+    def _step_enemy(self):
+        c = self.config
+        alive = np.flatnonzero(self.enemy_age >= 0)
+        if len(alive):
+            self.enemy_age[alive] += 1
+            old = alive[self.enemy_age[alive] >= c.enemy_lifetime]
+            self._set_object(old, self.enemy_pos[old, 0], self.enemy_pos[old, 1], np.full(len(old), -1))
+            self.enemy_age[old] = -1
+            mover = alive[self.enemy_age[alive] >= 0]
+            if len(mover):
+                pos = self.enemy_pos[mover]
+                nbr = pos[:, None, :] + DIRECTION_OFFSETS[None]  # [k, 4, 2]
+                inside = ((nbr >= 0) & (nbr < G)).all(2)
+                nr, nc = np.clip(nbr[..., 0], 0, G - 1), np.clip(nbr[..., 1], 0, G - 1)
+                mr = mover[:, None]
+                free = (inside & ~self.block[mr, nr, nc] & (self.objects[mr, nr, nc] < 0)
+                        & ~((nr == self.agent[mr, 0]) & (nc == self.agent[mr, 1])))
+                # An enemy the agent stands on is caught: it stays until the agent leaves.
+                free &= ~((pos[:, 0] == self.agent[mover, 0]) & (pos[:, 1] == self.agent[mover, 1]))[:, None]
+                keys = np.where(free, self.rng.random(free.shape), -1.0)
+                choice = keys.argmax(1)
+                can = keys.max(1) >= 0
+                mover, choice = mover[can], choice[can]
+                dest = nbr[can, choice]
+                self._set_object(mover, self.enemy_pos[mover, 0], self.enemy_pos[mover, 1], np.full(len(mover), -1))
+                self._set_object(mover, dest[:, 0], dest[:, 1], np.full(len(mover), ENEMY))
+                self.enemy_pos[mover] = dest
+        if c.enemy_appear_prob > 0:
+            absent = np.flatnonzero((self.enemy_age < 0) & (self.rng.random(self.num_envs) < c.enemy_appear_prob))
+            if len(absent):
+                cells = self._random_empty_cells(absent)
+                ok = cells[:, 0] >= 0
+                absent, cells = absent[ok], cells[ok]
+                self._set_object(absent, cells[:, 0], cells[:, 1], np.full(len(absent), ENEMY))
+                self.enemy_pos[absent] = cells
+                self.enemy_age[absent] = 0
+
+    def _regenerate_targets(self, rows):
+        """Forgiving world: place a missing target of any remaining non-`all` instruction."""
+        if not len(rows):
+            return
+        need = np.zeros((len(rows), NUM_OBJECTS), dtype=bool)
+        k = np.arange(len(rows))
+        for i in range(int(self.num_instructions[rows].max())):
+            kind, obj = self.instructions[rows, i, 0], self.instructions[rows, i, 1]
+            remaining = (i >= self.pointer[rows]) & (i < self.num_instructions[rows]) & ~KIND_IS_ALL[kind]
+            need[k[remaining], obj[remaining]] = True
+        missing = need & (self.counts[rows] == 0)
+        for obj in np.flatnonzero(missing.any(0)):
+            sub = rows[missing[:, obj]]
+            cells = self._random_empty_cells(sub)
+            ok = cells[:, 0] >= 0
+            sub, cells = sub[ok], cells[ok]
+            self._set_object(sub, cells[:, 0], cells[:, 1], np.full(len(sub), obj))
+            if obj == ENEMY:
+                self.enemy_pos[sub] = cells
+                self.enemy_age[sub] = 0
+
+    # ------------------------------------------------------------------ views
+    def instruction_list(self, row: int) -> list[Instruction]:
+        return [Instruction(int(k), int(o)) for k, o in self.instructions[row, : self.num_instructions[row]]]
+
+    def current_subtask(self) -> tuple[np.ndarray, np.ndarray]:
+        """(verb [B], object [B]) of each episode's current instruction (the last one once all are done)."""
+        kind, obj = self.current_instruction()
+        return KIND_VERB[kind], obj
+
+
+__all__ = ["ACTIONS", "BatchedWorld", "StepInfo", "WorldConfig", "subtask_done", "TRANSFORM", "PICK_UP", "VISIT"]
