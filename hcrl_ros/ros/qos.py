@@ -1,0 +1,118 @@
+"""QoS profiles, topic names and discovery helpers shared by every hcrl_ros node (and the tests).
+
+QoS choices (all explicit, none left to the rmw's defaults):
+
+ROUND_QOS     reliable, volatile, keep_last 100 -- the lock-step round topics (observation, termination,
+              subtask, action). One message per topic is in flight per round, so the depth only absorbs
+              bursts (e.g. a replay running faster than real time) without blocking the publisher, which
+              KEEP_ALL would (DESIGN.md section 5). Volatile: a late joiner must not act on old rounds.
+LATCHED_QOS   reliable, transient_local, keep_last 1 -- the episode's instruction list: published once per
+              episode, and a controller that starts (or restarts) mid-episode still receives the current one.
+SUMMARY_QOS   reliable, transient_local, keep_last 100 -- episode summaries: a monitor or recorder that joins
+              late still gets the last 100 episodes; a volatile subscriber (e.g. `ros2 topic echo`) simply
+              gets new ones (transient_local publisher + volatile subscriber is compatible, the reverse not).
+
+A subscriber must ask for no more than the publisher offers: transient_local subscriptions only match
+transient_local publishers, so subscribe to /hcrl/instructions with LATCHED_QOS.
+
+Nothing here needs a running executor: DDS matches endpoints in its own threads, so waiting for matches
+works from a plain loop, before spinning starts.
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+from rclpy._rclpy_pybind11 import RCLError
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+ROUND_QOS = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=100,
+)
+LATCHED_QOS = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+)
+SUMMARY_QOS = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=100,
+)
+
+# Topic names (DESIGN.md section 1), their message types and QoS: one place for nodes, recorder and replay.
+OBSERVATION_TOPIC = "/hcrl/observation"
+INSTRUCTIONS_TOPIC = "/hcrl/instructions"
+TERMINATION_TOPIC = "/hcrl/termination"
+SUBTASK_TOPIC = "/hcrl/subtask"
+ACTION_TOPIC = "/hcrl/action"
+EPISODE_SUMMARY_TOPIC = "/hcrl/episode_summary"
+
+# topic -> (full message type name, QoS profile)
+TOPICS: dict[str, tuple[str, QoSProfile]] = {
+    OBSERVATION_TOPIC: ("hcrl_msgs/msg/Observation", ROUND_QOS),
+    INSTRUCTIONS_TOPIC: ("hcrl_msgs/msg/InstructionList", LATCHED_QOS),
+    TERMINATION_TOPIC: ("hcrl_msgs/msg/Termination", ROUND_QOS),
+    SUBTASK_TOPIC: ("hcrl_msgs/msg/SubtaskArguments", ROUND_QOS),
+    ACTION_TOPIC: ("hcrl_msgs/msg/Action", ROUND_QOS),
+    EPISODE_SUMMARY_TOPIC: ("hcrl_msgs/msg/EpisodeSummary", SUMMARY_QOS),
+}
+
+
+def wait_until(predicate: Callable[[], bool], timeout: float, poll: float = 0.005) -> bool:
+    """Poll `predicate` until it is true (returns True) or `timeout` seconds pass (returns False)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll)
+
+
+def wait_for_subscribers(publisher, count: int = 1, timeout: float = 10.0, poll: float = 0.005) -> bool:
+    """Wait until `publisher` has matched at least `count` subscriptions; False on timeout.
+
+    Messages published before a subscription has matched are lost (DESIGN.md section 5): call this before
+    the first message of a round. Discovery of a new node took ~2 s on a loaded machine; allow for it.
+    """
+    return wait_until(lambda: publisher.get_subscription_count() >= count, timeout, poll)
+
+
+def wait_for_publishers(subscription, count: int = 1, timeout: float = 10.0, poll: float = 0.005) -> bool:
+    """Wait until `subscription` has matched at least `count` publishers; False on timeout."""
+    return wait_until(lambda: subscription.get_publisher_count() >= count, timeout, poll)
+
+
+def publish_with_retry(publisher, msg, attempts: int = 5, backoff: float = 0.002) -> None:
+    """publisher.publish(msg), retrying a few times on RCLError ("Failed to publish" seen on an overloaded
+    machine, DESIGN.md section 5) with a growing pause; re-raises the last error."""
+    for attempt in range(attempts):
+        try:
+            publisher.publish(msg)
+            return
+        except RCLError:
+            if attempt == attempts - 1:
+                raise
+            time.sleep(backoff * (2 ** attempt))
+
+
+def qos_summary(profile: QoSProfile) -> str:
+    """'reliable/transient_local/keep_last(1)': a short human-readable form for logs."""
+    history = profile.history.name.lower()
+    if profile.history == HistoryPolicy.KEEP_LAST:
+        history += f"({profile.depth})"
+    return f"{profile.reliability.name.lower()}/{profile.durability.name.lower()}/{history}"
+
+
+__all__ = [
+    "ROUND_QOS", "LATCHED_QOS", "SUMMARY_QOS", "TOPICS",
+    "OBSERVATION_TOPIC", "INSTRUCTIONS_TOPIC", "TERMINATION_TOPIC", "SUBTASK_TOPIC", "ACTION_TOPIC",
+    "EPISODE_SUMMARY_TOPIC", "wait_until", "wait_for_subscribers", "wait_for_publishers",
+    "publish_with_retry", "qos_summary",
+]
