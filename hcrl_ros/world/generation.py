@@ -178,6 +178,7 @@ def generate(rng: np.random.Generator, n: int, *, split: Split | None, lengths: 
         open_cells = (~block[todo]).reshape(k, -1).sum(1)
         good = placed & (reach.reshape(k, -1).sum(1) * 4 >= open_cells * 3)
         block[todo[good]] |= ~reach[good]
+        water[todo[good]] &= reach[good]  # a filled pocket is a block, not block and water
         todo = todo[~good]
         if not len(todo):
             break
