@@ -23,8 +23,8 @@ from .tasks import KIND_VERB
 G = GRID_SIZE
 UNREACHABLE = np.iinfo(np.int32).max // 4
 WATER_COST = 1 + int(round(WATER_PENALTY / STEP_PENALTY))  # entering water costs 1 step + its penalty in steps
-NEAR_OPTIMAL_ENEMY_RADIUS = 5  # path cost within which Near-Optimal goes after the enemy (calibrated)
-NEAR_OPTIMAL_MIN_STEPS_LEFT = 20  # ... and only while this many steps of the episode's limit remain
+NEAR_OPTIMAL_ENEMY_RADIUS = 2  # path cost within which Near-Optimal goes after the enemy (calibrated)
+NEAR_OPTIMAL_MIN_STEPS_LEFT = 30  # ... and only while this many steps of the episode's limit remain
 
 
 def _shift(a: np.ndarray, d: int, fill) -> np.ndarray:
@@ -106,7 +106,17 @@ def subtask_expert(obs, verb, obj) -> tuple[np.ndarray, np.ndarray]:
     if chasing.any():
         er, ec = np.divmod(target[chasing].reshape(int(chasing.sum()), -1).argmax(1), G)
         even = (np.abs(er - ar[chasing]) + np.abs(ec - ac[chasing])) % 2 == 0
-        moving[np.flatnonzero(chasing)[even]] = False
+        # Waiting only helps if the enemy will move: not when the agent stands on it (caught) or blocks and
+        # objects hem it in (then the agent would wait for ever).
+        ch = np.flatnonzero(chasing)
+        occupied = block[ch] | obs[ch, FIRST_OBJECT_CHANNEL:].any(1)
+        can_move = np.zeros(len(ch), dtype=bool)
+        for dr, dc in DIRECTION_OFFSETS:
+            r, c = er + dr, ec + dc
+            inside = (r >= 0) & (r < G) & (c >= 0) & (c < G)
+            can_move |= inside & ~occupied[np.arange(len(ch)), np.clip(r, 0, G - 1), np.clip(c, 0, G - 1)]
+        caught = (er == ar[ch]) & (ec == ac[ch])
+        moving[ch[even & can_move & ~caught]] = False
     optimal[:, FIRST_MOVE:FIRST_PICK_UP] = moving[:, None] & (via == via.min(1, keepdims=True)) & (via < UNREACHABLE)
     optimal[~optimal.any(1), NO_OP] = True
     return optimal.argmax(1), optimal
@@ -192,3 +202,8 @@ class ExpertAgent:
 
 __all__ = ["AGENTS", "ExpertAgent", "cost_to_go", "events_from_observations", "scripted_subtasks",
            "subtask_expert", "PICK_UP", "VISIT"]
+
+# Calibration (seed 0, 1000 episodes per cell, original world; paper's Table 2 in brackets):
+# with ENEMY_APPEAR_PROB = 0.08, radius 2, 30 steps left, Near-Optimal minus Shortest-Path reward is
+# Train +0.27 [+0.28], Test #1 +1.53 [+1.64], Test #3 +1.38 [+1.10]. Larger radii cost more steps per
+# enemy than its +0.9 repays (the chase needs parity waits), so the gap *shrinks* as the radius grows.

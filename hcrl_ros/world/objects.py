@@ -63,4 +63,4 @@ LIST_DONE_REWARD = 1.0
 # Enemy life cycle (DESIGN.md section 3). The appearance probability is calibrated so that the gap between
 # the Near-Optimal and Shortest-Path experts matches the paper's Table 2 (see the foundation issue's note).
 ENEMY_LIFETIME = 10
-ENEMY_APPEAR_PROB = 0.05
+ENEMY_APPEAR_PROB = 0.08  # calibrated: see hcrl_ros/world/experts.py and the foundation issue note
