@@ -170,8 +170,22 @@ class BatchedWorld:
         self._reset_rows(self._rows)
         return self.obs
 
-    def _reset_rows(self, rows: np.ndarray):
-        ep = self._draw(len(rows))
+    def load_episodes(self, episodes: generation.Episodes, rows=None) -> np.ndarray:
+        """Start the given episodes (e.g. hand-made maps, see `ansi.parse_layout`) in `rows` (default: all,
+        one episode per row) instead of generated ones; later resets draw from the generator again.
+        Returns the observation buffer."""
+        rows = self._rows if rows is None else np.atleast_1d(np.asarray(rows, dtype=np.int64))
+        if len(episodes) != len(rows):
+            raise ValueError(f"{len(episodes)} episodes for {len(rows)} rows")
+        if len(np.unique(rows)) != len(rows) or ((rows < 0) | (rows >= self.num_envs)).any():
+            raise ValueError(f"rows must be distinct and in 0..{self.num_envs - 1}, got {rows.tolist()}")
+        if ((episodes.objects == ENEMY).reshape(len(episodes), -1).sum(1) > 1).any():
+            raise ValueError("at most one enemy per episode")
+        self._reset_rows(rows, episodes)
+        return self.obs
+
+    def _reset_rows(self, rows: np.ndarray, ep: generation.Episodes | None = None):
+        ep = self._draw(len(rows)) if ep is None else ep
         self.objects[rows] = ep.objects
         self.block[rows] = ep.block
         self.water[rows] = ep.water
