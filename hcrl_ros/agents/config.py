@@ -1,0 +1,150 @@
+"""Hyperparameters of the subtask controller, its teachers and its training, in one visible place.
+
+Numbers marked (paper) come from appendix F of the paper; the others are ours, with the reason beside them.
+Every config is a plain dataclass of primitives so that it round-trips through a checkpoint as a dict
+(`asdict` / `from_dict`) and can be printed or logged as JSON.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+
+from hcrl_ros.world.objects import GRID_SIZE, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS
+
+
+class _DictMixin:
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict):
+        """Build from a dict (e.g. a checkpoint's); unknown keys are an error, missing keys take defaults."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"{cls.__name__}: unknown field(s) {', '.join(unknown)}")
+        values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()}
+        return cls(**values)
+
+
+@dataclass(frozen=True)
+class SubtaskControllerConfig(_DictMixin):
+    """Shape of the subtask controller network (paper appendix F, Figure 9)."""
+
+    # "parameter_prediction" (the paper's architecture) or "concat" (the paper's 'Concat' baseline).
+    architecture: str = "parameter_prediction"
+    num_verbs: int = NUM_VERBS
+    num_objects: int = NUM_OBJECTS
+    obs_channels: int = NUM_CHANNELS     # channels of one observation; the input is two of them
+    grid_size: int = GRID_SIZE
+    num_actions: int = NUM_ACTIONS
+    # Size of the joint subtask embedding ReLU(W1 g1 * W2 g2). Not given by the paper; 128 is half of FC1
+    # and ample for 45 subtasks (an additive, analogy-exact embedding needs only 3 + 15 dimensions).
+    embedding_dim: int = 128
+    conv1_channels: int = 3              # Conv1(3x1x1), weight predicted from the embedding (paper)
+    conv2_channels: int = 64             # Conv2(64x1x1) (paper)
+    conv3_channels: int = 128            # Conv3(128x3x3, padding 1), after Pool(2) (paper)
+    pool: int = 2                        # (paper)
+    fc1_units: int = 256                 # FC1(256), factorized weight predicted from the embedding (paper)
+    # Factor dimension of FC1's factorization y = W' diag(phi(g)) W x + b. Not given by the paper; 256
+    # (= FC1's width) keeps FC1 close to a full 3200x256 layer in capacity at a third of the cost.
+    fc1_factors: int = 256
+    concat_channels: int = NUM_CHANNELS  # 'Concat': embedding -> 18 extra input channels (paper)
+    concat_fc_units: int = 256           # 'Concat': embedding -> 256-d vector concatenated at FC1 (paper)
+
+    def __post_init__(self):
+        if self.architecture not in ("parameter_prediction", "concat"):
+            raise ValueError(f"architecture {self.architecture!r}: expected 'parameter_prediction' or 'concat'")
+        if self.grid_size % self.pool:
+            raise ValueError(f"grid_size {self.grid_size} is not a multiple of pool {self.pool}")
+
+    @property
+    def in_channels(self) -> int:
+        return 2 * self.obs_channels
+
+
+@dataclass(frozen=True)
+class TeacherConfig(_DictMixin):
+    """Per-subtask teacher for policy distillation: Conv1(32x3x3-1)-Pool(2)-Conv2(64x3x3-1)-FC1(256),
+    with action and baseline heads (paper). The paper does not say what the teacher sees; we give it the
+    same input as the student (the last two observations), so one rollout pipeline serves both."""
+
+    obs_channels: int = NUM_CHANNELS
+    frames: int = 2
+    grid_size: int = GRID_SIZE
+    num_actions: int = NUM_ACTIONS
+    conv1_channels: int = 32
+    conv2_channels: int = 64
+    pool: int = 2
+    fc1_units: int = 256
+
+    @property
+    def in_channels(self) -> int:
+        return self.frames * self.obs_channels
+
+
+@dataclass(frozen=True)
+class AnalogyConfig(_DictMixin):
+    """The analogy-making regularizer L_AM = L_sim + rho1 L_dis + rho2 L_diff, added with weight xi (Eq. 1-6, 10)."""
+
+    tau_dis: float = 3.0                 # (paper)
+    tau_diff: float = 3.0                # (paper)
+    # rho1, rho2, xi are NOT given by the paper. rho1 = rho2 = 1: the hinge terms are bounded by tau^2 = 9
+    # each and only guard against collapse, so equal weight with L_sim is enough for them to hold.
+    rho1: float = 1.0
+    rho2: float = 1.0
+    # xi = 0.1: the regularizer touches only the embedding's parameters, and the RL/distillation losses are
+    # O(1); 0.1 lets it dominate the embedding early (L_sim is ~100 at initialisation) without swamping
+    # the policy's gradient on the embedding once analogies hold (L_AM -> ~0).
+    xi: float = 0.1
+    # Samples per loss evaluation of each kind (the paper's expectations are estimated by these means).
+    sim_samples: int = 128
+    dis_samples: int = 128
+    diff_samples: int = 128
+    # Share of G_dis drawn as "near misses": a valid analogy with one of its four subtasks replaced
+    # (the rest are uniformly random quadruples that are not analogies). Near misses are the informative
+    # negatives; uniform ones are almost always far apart already.
+    dis_near_miss_fraction: float = 0.5
+
+
+@dataclass(frozen=True)
+class SubtaskTrainingConfig(_DictMixin):
+    """Every subtask-controller training hyperparameter of appendix F (and E.1) in one place."""
+
+    # RMSProp (paper): learning rate 1e-3 for distillation and for the teachers' actor-critic,
+    # 1e-4 for the student's actor-critic fine-tuning; smoothing 0.97 (torch's `alpha`); epsilon 1e-6.
+    lr_distillation: float = 1e-3
+    lr_actor_critic: float = 1e-4
+    lr_teacher: float = 1e-3
+    rmsprop_alpha: float = 0.97
+    rmsprop_eps: float = 1e-6
+    termination_weight: float = 0.1      # alpha in Eq. 8-9 (paper)
+    gamma: float = 0.99                  # (paper)
+    gae_lambda: float = 0.96             # (paper)
+    threads: int = 16                    # (paper) 16 threads x batch 8 = 128 episodes per iteration
+    episodes_per_thread: int = 8         # (paper)
+    entropy_weight: float = 0.01         # (paper) linearly decayed to 0 ...
+    entropy_decay_iterations: int = 7500  # ... over the first 7500 iterations (paper)
+    distillation_iterations: int = 10_000  # (paper)
+    actor_critic_iterations: int = 10_000  # (paper)
+    # Curriculum (paper section 6.2 / appendix F): map sizes, block/water density, object density ranges.
+    curriculum_map_sizes: tuple[int, ...] = (7, 8, 9, 10)
+    block_density: tuple[float, float] = (0.0, 0.1)
+    water_density: tuple[float, float] = (0.0, 0.1)
+    object_density: tuple[float, float] = (0.0, 0.6)
+    analogy: AnalogyConfig = field(default_factory=AnalogyConfig)
+
+    @property
+    def episodes_per_iteration(self) -> int:
+        return self.threads * self.episodes_per_thread
+
+    def entropy_at(self, iteration: int) -> float:
+        """Entropy weight at a 0-based iteration: linear from entropy_weight down to 0 at entropy_decay_iterations."""
+        frac = min(max(iteration, 0) / self.entropy_decay_iterations, 1.0) if self.entropy_decay_iterations else 1.0
+        return self.entropy_weight * (1.0 - frac)
+
+    @classmethod
+    def from_dict(cls, data: dict):
+        data = dict(data)
+        if isinstance(data.get("analogy"), dict):
+            data["analogy"] = AnalogyConfig.from_dict(data["analogy"])
+        return super().from_dict(data)

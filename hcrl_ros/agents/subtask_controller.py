@@ -1,0 +1,245 @@
+"""The subtask controller (paper section 4, appendix F) and the per-subtask teachers used to distil it.
+
+SubtaskController maps (last two observations, subtask arguments [verb, object]) to
+    - policy logits over the 13 primitive actions,
+    - the termination logit: sigmoid(logit) = beta(s_t, g) = P(s_t is terminal for g),
+    - a value (baseline) estimate.
+
+Architecture "parameter_prediction" (the paper's):
+
+    subtask embedding  e = ReLU(W1 onehot(verb) * W2 onehot(obj))                        [B, E]
+    x  [B, 36, 10, 10]  (two observations of 18 channels, previous first)
+    Conv1  3x1x1, kernel predicted from e            -> ReLU  [B, 3, 10, 10]
+    Conv2  64x1x1                                     -> ReLU  [B, 64, 10, 10]
+    MaxPool 2                                                  [B, 64, 5, 5]
+    Conv3  128x3x3, padding 1                         -> ReLU  [B, 128, 5, 5]
+    FC1    256, factorized weight gated by e          -> ReLU  [B, 256]
+    heads  policy [B, 13], termination [B], value [B]
+
+The paper writes Conv1(3x1x1-1) and Conv2(64x1x1-1), where "-1" is a padding; zero padding around a 1x1
+convolution only adds border cells that see nothing but the bias, so we leave it out (and cells outside a
+small map are blocks already, DESIGN.md section 3).
+
+Architecture "concat" (the paper's 'Concat' baseline): e is linearly mapped to 18 channels broadcast over
+the grid and concatenated to the input (54 channels into an ordinary Conv1), and linearly mapped to a
+256-d vector concatenated to FC1's input (an ordinary FC1 of 3200 + 256 inputs).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .config import SubtaskControllerConfig, TeacherConfig
+from .layers import FactorizedPredictedLinear, PredictedConv2d
+
+ObsInput = "torch.Tensor | tuple[torch.Tensor, torch.Tensor]"
+
+
+class SubtaskOutput(NamedTuple):
+    logits: torch.Tensor             # [B, num_actions] unnormalised policy logits
+    termination_logit: torch.Tensor  # [B] sigmoid of it is beta = P(state is terminal for the subtask)
+    value: torch.Tensor              # [B]
+
+    @property
+    def termination_prob(self) -> torch.Tensor:
+        return torch.sigmoid(self.termination_logit)
+
+
+class TeacherOutput(NamedTuple):
+    logits: torch.Tensor  # [B, num_actions]
+    value: torch.Tensor   # [B]
+
+
+def stack_observations(obs: ObsInput, channels: int, channels_last: bool = False) -> torch.Tensor:
+    """[B, 2C, H, W] tensor, or a pair (previous, current) of [B, C, H, W] -> float32 [B, 2C, H, W]
+    (in channels-last memory if asked: the same logical tensor, laid out channel-fastest)."""
+    if isinstance(obs, (tuple, list)):
+        if len(obs) != 2:
+            raise ValueError(f"expected a pair (previous, current) of observations, got {len(obs)}")
+        obs = torch.cat([torch.as_tensor(o) for o in obs], dim=1)
+    obs = torch.as_tensor(obs)
+    if obs.dim() != 4 or obs.shape[1] != channels:
+        raise ValueError(f"expected observations of shape [B, {channels}, H, W], got {tuple(obs.shape)}")
+    if channels_last:
+        # permute the (1-byte) input first, then convert contiguously: ~2x faster than one strided .to()
+        return obs.permute(0, 2, 3, 1).contiguous().float().permute(0, 3, 1, 2)
+    return obs.float()
+
+
+class SubtaskController(nn.Module):
+    """forward(obs_pair, verb, obj) -> SubtaskOutput; embed(verb, obj) -> [B, E]. See the module docstring."""
+
+    checkpoint_kind = "subtask_controller"
+    config_class = SubtaskControllerConfig
+
+    def __init__(self, config: SubtaskControllerConfig | None = None):
+        super().__init__()
+        self.config = cfg = config or SubtaskControllerConfig()
+        e = cfg.embedding_dim
+        # W1 onehot(verb) and W2 onehot(obj) are column look-ups: [num_verbs, E] and [num_objects, E].
+        # Unit-normal entries: the product has unit variance, its ReLU second moment 0.5 (see layers.py).
+        self.verb_embedding = nn.Parameter(torch.randn(cfg.num_verbs, e))
+        self.object_embedding = nn.Parameter(torch.randn(cfg.num_objects, e))
+        pooled = cfg.grid_size // cfg.pool
+        flat = cfg.conv3_channels * pooled * pooled
+        if cfg.architecture == "parameter_prediction":
+            self.conv1 = PredictedConv2d(e, cfg.in_channels, cfg.conv1_channels, 1)
+            self.fc1 = FactorizedPredictedLinear(e, flat, cfg.fc1_units, cfg.fc1_factors)
+        else:
+            self.concat_obs = nn.Linear(e, cfg.concat_channels)
+            self.concat_fc = nn.Linear(e, cfg.concat_fc_units)
+            self.conv1 = nn.Conv2d(cfg.in_channels + cfg.concat_channels, cfg.conv1_channels, 1)
+            self.fc1 = nn.Linear(flat + cfg.concat_fc_units, cfg.fc1_units)
+        self.conv2 = nn.Conv2d(cfg.conv1_channels, cfg.conv2_channels, 1)
+        self.conv3 = nn.Conv2d(cfg.conv2_channels, cfg.conv3_channels, 3, padding=1)
+        self.policy_head = nn.Linear(cfg.fc1_units, cfg.num_actions)
+        self.termination_head = nn.Linear(cfg.fc1_units, 1)
+        self.value_head = nn.Linear(cfg.fc1_units, 1)
+        nn.init.normal_(self.policy_head.weight, std=0.01)   # near-uniform initial policy
+        nn.init.zeros_(self.policy_head.bias)
+
+    def embed(self, verb: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
+        """Joint subtask embedding ReLU(W1 onehot(verb) * W2 onehot(obj)): long [B], long [B] -> [B, E]."""
+        device = self.verb_embedding.device
+        verb, obj = torch.as_tensor(verb, device=device), torch.as_tensor(obj, device=device)
+        return F.relu(self.verb_embedding[verb] * self.object_embedding[obj])
+
+    def forward(self, obs_pair: ObsInput, verb: torch.Tensor, obj: torch.Tensor) -> SubtaskOutput:
+        """obs_pair: [B, 36, 10, 10] (uint8/bool/float; previous observation's 18 channels first) or a pair
+        (previous, current) of [B, 18, 10, 10]; verb, obj: long [B]. Returns SubtaskOutput."""
+        cfg = self.config
+        # Channels-last memory from here on: oneDNN's convolutions and, above all, CPU max-pooling are
+        # several times faster on it than on NCHW (the 64 x 10 x 10 stage dominated the time otherwise).
+        device = self.verb_embedding.device
+        x = stack_observations(obs_pair, cfg.in_channels, channels_last=True).to(device)  # [B, 36, 10, 10]
+        e = self.embed(verb, obj)                                                # [B, E]
+        if cfg.architecture == "parameter_prediction":
+            h = F.relu(self.conv1(x, e))                                         # [B, 3, 10, 10]
+        else:
+            b, _, hh, ww = x.shape
+            extra = self.concat_obs(e).to(x.dtype)[:, None, None, :].expand(b, hh, ww, -1)   # [B, 10, 10, 18]
+            x = torch.cat([x.permute(0, 2, 3, 1), extra], dim=-1).permute(0, 3, 1, 2)    # [B, 54, 10, 10]
+            h = F.relu(self.conv1(x))                                            # [B, 3, 10, 10]
+        # ReLU and max commute, so pool first: one pass fewer over the large tensor.
+        h = F.relu(F.max_pool2d(self.conv2(h), cfg.pool))                        # [B, 64, 5, 5]
+        h = F.relu(self.conv3(h))                                                # [B, 128, 5, 5]
+        # Flatten in (row, column, channel) order, a view of channels-last memory (no copy); FC1's input
+        # features are simply indexed in that order.
+        h = h.permute(0, 2, 3, 1).flatten(1)                                     # [B, 3200]
+        if cfg.architecture == "parameter_prediction":
+            h = F.relu(self.fc1(h, e))                                           # [B, 256]
+        else:
+            h = F.relu(self.fc1(torch.cat([h, self.concat_fc(e).to(h.dtype)], dim=1)))
+        return self._heads(h)
+
+    def _heads(self, h: torch.Tensor) -> SubtaskOutput:
+        # The heads are tiny; run them in float32 even under bf16 autocast, so that log-softmax, the
+        # termination cross-entropy and value regression always see float32 outputs.
+        with torch.autocast(h.device.type, enabled=False):
+            h = h.float()
+            return SubtaskOutput(self.policy_head(h), self.termination_head(h).squeeze(-1),
+                                 self.value_head(h).squeeze(-1))
+
+    @classmethod
+    def load(cls, path, map_location="cpu") -> "SubtaskController":
+        from .checkpoint import load_model
+        return load_model(path, cls, map_location=map_location)
+
+
+class TeacherNetwork(nn.Module):
+    """One subtask's teacher: Conv1(32x3x3-1)-Pool(2)-Conv2(64x3x3-1)-FC1(256) -> action logits, baseline.
+
+    forward(obs [B, frames*18, 10, 10] or a (previous, current) pair) -> TeacherOutput(logits [B, 13], value [B]).
+    """
+
+    checkpoint_kind = "teacher"
+    config_class = TeacherConfig
+
+    def __init__(self, config: TeacherConfig | None = None):
+        super().__init__()
+        self.config = cfg = config or TeacherConfig()
+        pooled = cfg.grid_size // cfg.pool
+        self.conv1 = nn.Conv2d(cfg.in_channels, cfg.conv1_channels, 3, padding=1)
+        self.conv2 = nn.Conv2d(cfg.conv1_channels, cfg.conv2_channels, 3, padding=1)
+        self.fc1 = nn.Linear(cfg.conv2_channels * pooled * pooled, cfg.fc1_units)
+        self.policy_head = nn.Linear(cfg.fc1_units, cfg.num_actions)
+        self.value_head = nn.Linear(cfg.fc1_units, 1)
+        nn.init.normal_(self.policy_head.weight, std=0.01)
+        nn.init.zeros_(self.policy_head.bias)
+
+    def forward(self, obs: ObsInput) -> TeacherOutput:
+        x = stack_observations(obs, self.config.in_channels, channels_last=True).to(self.conv1.weight.device)
+        h = F.relu(F.max_pool2d(self.conv1(x), self.config.pool))   # [B, 32, 5, 5]
+        h = F.relu(self.conv2(h)).permute(0, 2, 3, 1).flatten(1)     # [B, 1600], (row, column, channel) order
+        h = F.relu(self.fc1(h))                                      # [B, 256]
+        with torch.autocast(h.device.type, enabled=False):
+            h = h.float()
+            return TeacherOutput(self.policy_head(h), self.value_head(h).squeeze(-1))
+
+    @classmethod
+    def load(cls, path, map_location="cpu") -> "TeacherNetwork":
+        from .checkpoint import load_model
+        return load_model(path, cls, map_location=map_location)
+
+
+class TeacherBank(nn.Module):
+    """Separate teachers for a set of subtasks, addressed like the student: forward(obs, verb, obj).
+
+    Each sample is routed to its subtask's own TeacherNetwork (samples grouped by subtask, one forward pass
+    per subtask present in the batch). A subtask outside the bank is an error. Save it with
+    save_checkpoint(path, bank, bank.config, extra={"subtasks": bank.subtasks}); load with TeacherBank.load.
+    """
+
+    checkpoint_kind = "teacher_bank"
+    config_class = TeacherConfig
+
+    def __init__(self, config: TeacherConfig | None = None, subtasks: Sequence[tuple[int, int]] = ()):
+        super().__init__()
+        from hcrl_ros.world.tasks import SEEN_SUBTASKS
+        self.config = config or TeacherConfig()
+        self.subtasks: tuple[tuple[int, int], ...] = tuple(
+            (int(v), int(o)) for v, o in (subtasks or SEEN_SUBTASKS))
+        self.teachers = nn.ModuleList(TeacherNetwork(self.config) for _ in self.subtasks)
+        from hcrl_ros.world.objects import NUM_OBJECTS, NUM_VERBS
+        index = torch.full((NUM_VERBS, NUM_OBJECTS), -1, dtype=torch.long)
+        for i, (v, o) in enumerate(self.subtasks):
+            index[v, o] = i
+        self.register_buffer("index", index, persistent=False)
+
+    def teacher(self, verb: int, obj: int) -> TeacherNetwork:
+        i = int(self.index[verb, obj])
+        if i < 0:
+            raise KeyError(f"no teacher for subtask ({verb}, {obj})")
+        return self.teachers[i]
+
+    def forward(self, obs: ObsInput, verb: torch.Tensor, obj: torch.Tensor) -> TeacherOutput:
+        x = stack_observations(obs, self.config.in_channels, channels_last=True).to(self.index.device)
+        dev = self.index.device
+        verb, obj = torch.as_tensor(verb, device=dev), torch.as_tensor(obj, device=dev)
+        which = self.index[verb, obj]                                       # [B]
+        if bool((which < 0).any()):
+            bad = torch.nonzero(which < 0)[0, 0]
+            raise KeyError(f"no teacher for subtask ({int(verb[bad])}, {int(obj[bad])})")
+        logits = x.new_empty(x.shape[0], self.config.num_actions)
+        value = x.new_empty(x.shape[0])
+        for i in torch.unique(which).tolist():
+            rows = torch.nonzero(which == i).squeeze(1)
+            out = self.teachers[i](x[rows])
+            logits = logits.index_copy(0, rows, out.logits.to(logits.dtype))
+            value = value.index_copy(0, rows, out.value.to(value.dtype))
+        return TeacherOutput(logits, value)
+
+    @classmethod
+    def load(cls, path, map_location="cpu") -> "TeacherBank":
+        from .checkpoint import load_checkpoint
+        ckpt = load_checkpoint(path, cls.checkpoint_kind, map_location=map_location)
+        subtasks = ckpt.extra.get("subtasks")
+        if subtasks is None:
+            from .checkpoint import CheckpointError
+            raise CheckpointError(f"{path}: teacher bank checkpoint has no 'subtasks' in extra")
+        bank = cls(TeacherConfig.from_dict(ckpt.config), [tuple(s) for s in subtasks])
+        ckpt.load_into(bank)
+        return bank
