@@ -258,7 +258,7 @@ def test_qos_profiles_are_explicit():
     assert (SUMMARY_QOS.reliability, SUMMARY_QOS.durability, SUMMARY_QOS.depth) == (
         ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL, 100)
     for topic, (type_name, _) in TOPICS.items():
-        assert topic.startswith("/hcrl/")
+        assert not topic.startswith("/") and topic == topic.lower()  # relative, resolved in the namespace
         assert hasattr(M, type_name.split("/")[-1]) and type_name.startswith("hcrl_msgs/msg/")
 
 

@@ -13,7 +13,7 @@ SUMMARY_QOS   reliable, transient_local, keep_last 100 -- episode summaries: a m
               gets new ones (transient_local publisher + volatile subscriber is compatible, the reverse not).
 
 A subscriber must ask for no more than the publisher offers: transient_local subscriptions only match
-transient_local publishers, so subscribe to /hcrl/instructions with LATCHED_QOS.
+transient_local publishers, so subscribe to `instructions` with LATCHED_QOS.
 
 Nothing here needs a running executor: DDS matches endpoints in its own threads, so waiting for matches
 works from a plain loop, before spinning starts.
@@ -46,12 +46,16 @@ SUMMARY_QOS = QoSProfile(
 )
 
 # Topic names (DESIGN.md section 1), their message types and QoS: one place for nodes, recorder and replay.
-OBSERVATION_TOPIC = "/hcrl/observation"
-INSTRUCTIONS_TOPIC = "/hcrl/instructions"
-TERMINATION_TOPIC = "/hcrl/termination"
-SUBTASK_TOPIC = "/hcrl/subtask"
-ACTION_TOPIC = "/hcrl/action"
-EPISODE_SUMMARY_TOPIC = "/hcrl/episode_summary"
+# Relative names: a node resolves them in its namespace (default /hcrl, `-r __ns:=/other` moves the whole
+# system), e.g. node.resolve_topic_name(OBSERVATION_TOPIC) == "/hcrl/observation". A tool that is not one of
+# the system's nodes (recorder, replay, tests) resolves them the same way, with its node in that namespace.
+DEFAULT_NAMESPACE = "/hcrl"
+OBSERVATION_TOPIC = "observation"
+INSTRUCTIONS_TOPIC = "instructions"
+TERMINATION_TOPIC = "termination"
+SUBTASK_TOPIC = "subtask"
+ACTION_TOPIC = "action"
+EPISODE_SUMMARY_TOPIC = "episode_summary"
 
 # topic -> (full message type name, QoS profile)
 TOPICS: dict[str, tuple[str, QoSProfile]] = {
@@ -62,6 +66,14 @@ TOPICS: dict[str, tuple[str, QoSProfile]] = {
     ACTION_TOPIC: ("hcrl_msgs/msg/Action", ROUND_QOS),
     EPISODE_SUMMARY_TOPIC: ("hcrl_msgs/msg/EpisodeSummary", SUMMARY_QOS),
 }
+
+
+def resolve_topic(topic: str, namespace: str = DEFAULT_NAMESPACE) -> str:
+    """Absolute name of a relative topic in `namespace`: resolve_topic("observation") == "/hcrl/observation"."""
+    if topic.startswith("/"):
+        return topic
+    namespace = "/" + namespace.strip("/")
+    return (namespace.rstrip("/") + "/" + topic) if namespace != "/" else "/" + topic
 
 
 def wait_until(predicate: Callable[[], bool], timeout: float, poll: float = 0.005) -> bool:
@@ -111,7 +123,7 @@ def qos_summary(profile: QoSProfile) -> str:
 
 
 __all__ = [
-    "ROUND_QOS", "LATCHED_QOS", "SUMMARY_QOS", "TOPICS",
+    "ROUND_QOS", "LATCHED_QOS", "SUMMARY_QOS", "TOPICS", "DEFAULT_NAMESPACE", "resolve_topic",
     "OBSERVATION_TOPIC", "INSTRUCTIONS_TOPIC", "TERMINATION_TOPIC", "SUBTASK_TOPIC", "ACTION_TOPIC",
     "EPISODE_SUMMARY_TOPIC", "wait_until", "wait_for_subscribers", "wait_for_publishers",
     "publish_with_retry", "qos_summary",
