@@ -1,0 +1,143 @@
+"""`hcrl bench TARGET`: throughput benchmarks, each reporting ratios against a baseline run in the same
+process (DESIGN.md section 4: these machines are shared and noisy, absolute numbers drift).
+
+Targets live in BENCHMARKS ('module:function' strings, imported only when run; the function takes the
+argparse namespace and returns a JSON-ready dict, printing its table unless `args.json`). Add yours there.
+
+`world`: batched world steps/s with uniformly random actions, finished episodes reset inside `step` (so
+episode generation, drawn from the world's pool, is included), on the train split and Test #1, for
+B = 1, 128, 1024, 8192. The baseline is a plain Python loop over single episodes: K separate
+`BatchedWorld(1)` objects stepped one after the other, measured in the same run (`speedup` = batched
+episode-steps/s over the loop's). NumPy runs with one thread (OMP/BLAS thread variables set to 1).
+"""
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import importlib  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+BENCHMARKS: dict[str, str] = {
+    "world": "hcrl_ros.bench:bench_world",
+}
+
+TARGET_STEPS_PER_S = 2_000_000  # at B = 1024 on one core (the issue's target)
+
+
+def _time_steps(world, actions: np.ndarray, min_seconds: float) -> tuple[int, float]:
+    """Step `world` with the rows of `actions` cyclically for at least `min_seconds`; (steps, seconds)."""
+    n = len(actions)
+    steps = 0
+    start = time.perf_counter()
+    while True:
+        for i in range(n):
+            world.step(actions[i])
+        steps += n
+        elapsed = time.perf_counter() - start
+        if elapsed >= min_seconds:
+            return steps, elapsed
+
+
+def measure_batched(split: str, batch: int, min_seconds: float, seed: int = 0) -> dict:
+    from .world.objects import NUM_ACTIONS
+    from .world.world import BatchedWorld, WorldConfig
+    world = BatchedWorld(batch, WorldConfig(split=split), seed=seed)
+    world.reset()
+    rng = np.random.default_rng(seed + 1)
+    chunk = max(1, min(256, 2_000_000 // batch))
+    actions = rng.integers(0, NUM_ACTIONS, (chunk, batch))
+    for i in range(min(chunk, 5)):  # warm-up
+        world.step(actions[i])
+    steps, seconds = _time_steps(world, actions, min_seconds)
+    episode_steps = steps * batch
+    return {"split": split, "batch": batch, "step_calls": steps, "seconds": round(seconds, 4),
+            "steps_per_s": episode_steps / seconds, "us_per_episode_step": 1e6 * seconds / episode_steps,
+            "us_per_call": 1e6 * seconds / steps}
+
+
+def measure_python_loop(split: str, k: int, min_seconds: float, seed: int = 0) -> dict:
+    """K separate BatchedWorld(1) objects, stepped in a Python loop (the per-episode reference)."""
+    from .world.objects import NUM_ACTIONS
+    from .world.world import BatchedWorld, WorldConfig
+    config = WorldConfig(split=split)
+    worlds = [BatchedWorld(1, config, seed=seed + i) for i in range(k)]
+    for w in worlds:
+        w.reset()
+    rng = np.random.default_rng(seed + 1)
+    actions = rng.integers(0, NUM_ACTIONS, (64, k, 1))
+    steps = 0
+    start = time.perf_counter()
+    while True:
+        for t in range(len(actions)):
+            for w, a in zip(worlds, actions[t]):
+                w.step(a)
+        steps += len(actions) * k
+        seconds = time.perf_counter() - start
+        if seconds >= min_seconds:
+            break
+    return {"split": split, "batch": 1, "worlds": k, "episode_steps": steps, "seconds": round(seconds, 4),
+            "steps_per_s": steps / seconds, "us_per_episode_step": 1e6 * seconds / steps}
+
+
+def bench_world(args: argparse.Namespace) -> dict:
+    batches = [int(b) for b in str(args.batch_sizes).split(",")]
+    splits = [s.strip() for s in str(args.splits).split(",")]
+    seconds = float(args.seconds)
+    rows, loops = [], {}
+    for split in splits:
+        loop = measure_python_loop(split, 16, seconds)
+        loops[split] = loop
+        for b in batches:
+            r = measure_batched(split, b, seconds)
+            r["speedup_vs_python_loop"] = r["steps_per_s"] / loop["steps_per_s"]
+            rows.append(r)
+    at_target = [r for r in rows if r["batch"] == 1024]
+    result = {
+        "benchmark": "world",
+        "actions": "uniformly random",
+        "resets": "included (finished episodes reset inside step from the world's pool of generated episodes)",
+        "baseline": "16 separate BatchedWorld(1) objects stepped in a Python loop, same run",
+        "threads": {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
+        "numpy": np.__version__, "python": platform.python_version(), "machine": platform.machine(),
+        "target_steps_per_s_at_1024": TARGET_STEPS_PER_S,
+        "meets_target": {r["split"]: r["steps_per_s"] >= TARGET_STEPS_PER_S for r in at_target} or None,
+        "python_loop": loops,
+        "results": rows,
+    }
+    if not args.json:
+        print(f"world steps/s, random actions, resets included; numpy {np.__version__}, 1 thread; "
+              f">= {seconds:g} s per cell")
+        print(f"{'split':<7} {'B':>6} {'steps/s':>12} {'us/episode-step':>16} {'us/step call':>13} {'vs loop':>9}")
+        for split in splits:
+            loop = loops[split]
+            print(f"{split:<7} {'loop':>6} {loop['steps_per_s']:>12,.0f} {loop['us_per_episode_step']:>16.2f} "
+                  f"{'':>13} {1:>8.1f}x   (16 BatchedWorld(1) in a Python loop)")
+            for r in (r for r in rows if r["split"] == split):
+                print(f"{split:<7} {r['batch']:>6} {r['steps_per_s']:>12,.0f} {r['us_per_episode_step']:>16.3f} "
+                      f"{r['us_per_call']:>13.1f} {r['speedup_vs_python_loop']:>8.1f}x")
+        for r in at_target:
+            verdict = "meets" if r["steps_per_s"] >= TARGET_STEPS_PER_S else "below"
+            print(f"B=1024 {r['split']}: {r['steps_per_s'] / 1e6:.2f} M steps/s, {verdict} the "
+                  f"{TARGET_STEPS_PER_S / 1e6:g} M target")
+    return result
+
+
+def main(args: argparse.Namespace) -> int:
+    target = args.target
+    if target not in BENCHMARKS:
+        print(f"hcrl bench: unknown target {target!r} (known: {', '.join(BENCHMARKS)})", file=sys.stderr)
+        return 2
+    module, _, attr = BENCHMARKS[target].partition(":")
+    result = getattr(importlib.import_module(module), attr)(args)
+    if args.json:
+        print(json.dumps(result))
+    return 0
