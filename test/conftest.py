@@ -16,6 +16,7 @@ Fixtures:
                   teardown, gets SIGINT, then SIGKILL after `stop_timeout` seconds (whole group);
                   start processes from the test's main thread (PR_SET_PDEATHSIG follows the forking
                   thread)
+  (autouse)       after every test, a global rclpy context left initialised is shut down
 """
 from __future__ import annotations
 
@@ -46,6 +47,16 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 def pytest_report_header(config):
     return (f"ROS isolation: ROS_DOMAIN_ID={ROS_DOMAIN_ID} "
             f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']}")
+
+
+@pytest.fixture(autouse=True)
+def _no_leaked_default_context():
+    """A test that rclpy.init()s the global context and forgets to shut it down must not leak it into the
+    next test (costs nothing for tests that never import rclpy)."""
+    yield
+    rclpy = sys.modules.get("rclpy")
+    if rclpy is not None and rclpy.ok():
+        rclpy.shutdown()
 
 
 @pytest.fixture(scope="session")

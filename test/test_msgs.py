@@ -20,7 +20,8 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 import hcrl_msgs.msg as M
 from hcrl_ros.ros.qos import (
-    LATCHED_QOS, ROUND_QOS, SUMMARY_QOS, TOPICS, wait_for_publishers, wait_for_subscribers, wait_until,
+    LATCHED_QOS, ROUND_QOS, SUMMARY_QOS, TOPICS, spin_until, wait_for_publishers, wait_for_subscribers,
+    wait_until,
 )
 from hcrl_ros.world import objects as W
 from hcrl_ros.world import tasks as T
@@ -185,13 +186,6 @@ def test_serialize_round_trip(name):
 
 
 # ---------------------------------------------------------------- over DDS
-def _spin_until(executor, predicate, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while not predicate() and time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=0.05)
-    return predicate()
-
-
 def test_publish_subscribe_round_trip_all_types(ros_context, make_node):
     """Every message type travels between two nodes over real DDS, and names itself hcrl_msgs/msg/X."""
     talker, listener = make_node("hcrl_test_talker"), make_node("hcrl_test_listener")
@@ -213,7 +207,7 @@ def test_publish_subscribe_round_trip_all_types(ros_context, make_node):
         sent = {name: sample(name) for name in NAMES}
         for name in NAMES:
             pubs[name].publish(sent[name])
-        assert _spin_until(executor, lambda: len(received) == len(NAMES)), f"got only {sorted(received)}"
+        assert spin_until(executor, lambda: len(received) == len(NAMES), 10), f"got only {sorted(received)}"
         for name in NAMES:
             assert received[name] == sent[name], name
         types = dict(listener.get_topic_names_and_types())
@@ -240,7 +234,7 @@ def test_latched_instruction_list_reaches_late_subscriber(ros_context, make_node
     executor.add_node(late)
     try:
         assert wait_for_publishers(sub, 1, timeout=15)
-        assert _spin_until(executor, lambda: len(got) >= 1)
+        assert spin_until(executor, lambda: len(got) >= 1, 10)
         executor.spin_once(timeout_sec=0.2)  # a second (stale) message would arrive now
         assert [m.episode for m in got] == [2]
         assert got[0] == latest
@@ -300,7 +294,7 @@ def test_subprocess_node_talks_on_the_session_domain(ros_context, make_node, pro
     try:
         talker.wait_for_output(r"domain (\d+) LOCALHOST", timeout=30)
         assert f"domain {ros_domain_id} " in talker.output()
-        assert _spin_until(executor, lambda: len(got) == 1, timeout=30), talker.output()
+        assert spin_until(executor, lambda: len(got) == 1, 30), talker.output()
         assert (got[0].episode, got[0].step, got[0].verb_name, got[0].terminated) == (3, 9, "visit", True)
     finally:
         executor.shutdown()

@@ -15,8 +15,8 @@ SUMMARY_QOS   reliable, transient_local, keep_last 100 -- episode summaries: a m
 A subscriber must ask for no more than the publisher offers: transient_local subscriptions only match
 transient_local publishers, so subscribe to `instructions` with LATCHED_QOS.
 
-Nothing here needs a running executor: DDS matches endpoints in its own threads, so waiting for matches
-works from a plain loop, before spinning starts.
+Nothing here but spin_until needs a running executor: DDS matches endpoints in its own threads, so waiting
+for matches works from a plain loop, before spinning starts.
 """
 from __future__ import annotations
 
@@ -101,6 +101,19 @@ def wait_for_publishers(subscription, count: int = 1, timeout: float = 10.0, pol
     return wait_until(lambda: subscription.get_publisher_count() >= count, timeout, poll)
 
 
+def spin_until(executor, predicate: Callable[[], bool], timeout: float, step: float = 0.05) -> bool:
+    """executor.spin_once(step) until `predicate()` is true (True) or `timeout` s pass (False).
+
+    Works with SingleThreadedExecutor and EventsExecutor alike (never call EventsExecutor.spin(): it does
+    not return after shutdown in rclpy 7.1.6, DESIGN.md section 5)."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() >= deadline:
+            return False
+        executor.spin_once(timeout_sec=step)
+    return True
+
+
 def publish_with_retry(publisher, msg, attempts: int = 5, backoff: float = 0.002) -> None:
     """publisher.publish(msg), retrying a few times on RCLError ("Failed to publish" seen on an overloaded
     machine, DESIGN.md section 5) with a growing pause; re-raises the last error."""
@@ -125,6 +138,6 @@ def qos_summary(profile: QoSProfile) -> str:
 __all__ = [
     "ROUND_QOS", "LATCHED_QOS", "SUMMARY_QOS", "TOPICS", "DEFAULT_NAMESPACE", "resolve_topic",
     "OBSERVATION_TOPIC", "INSTRUCTIONS_TOPIC", "TERMINATION_TOPIC", "SUBTASK_TOPIC", "ACTION_TOPIC",
-    "EPISODE_SUMMARY_TOPIC", "wait_until", "wait_for_subscribers", "wait_for_publishers",
+    "EPISODE_SUMMARY_TOPIC", "wait_until", "wait_for_subscribers", "wait_for_publishers", "spin_until",
     "publish_with_retry", "qos_summary",
 ]
