@@ -37,6 +37,14 @@ from .tasks import KIND_IS_ALL, KIND_VERB, MAX_INSTRUCTIONS, SUBTASK_SETS, Instr
 G = GRID_SIZE
 SUBTASK_MAX_STEPS = 50  # step limit of single-subtask episodes (Table 8 gives limits for lists only)
 _VISIT_KIND, _PICK_UP_KIND, _TRANSFORM_KIND = 0, 1, 2
+GG = G * G
+_OBJECT_IDS = np.arange(NUM_OBJECTS, dtype=np.int8)[None, :, None, None]
+# _NEIGHBOUR[cell * 4 + d]: the cell (r * G + c) next to `cell` in direction d, or -1 off the grid. `step` works
+# on flat cell indices into raveled views of its arrays (one index array per lookup is much cheaper in NumPy
+# than several); an index base + (-1) lands on a valid element whose value is always masked out.
+_NEIGHBOUR = np.array([
+    (r + dr) * G + (c + dc) if 0 <= r + dr < G and 0 <= c + dc < G else -1
+    for r in range(G) for c in range(G) for dr, dc in DIRECTION_OFFSETS.tolist()], dtype=np.int64)
 
 
 @dataclass(frozen=True)
@@ -144,6 +152,10 @@ class BatchedWorld:
         self.episode_return = np.zeros(B, dtype=np.float64)
         self.episode_id = np.zeros(B, dtype=np.int64)  # increments on every reset of that row
         self._rows = np.arange(B)
+        self._row_cells = self._rows * GG                    # flat offset of each row's grid
+        self._row_obs = self._rows * (NUM_CHANNELS * GG)     # ... of its observation
+        self._row_counts = self._rows * NUM_OBJECTS          # ... of its counts
+        self._row_instructions = self._rows * (MAX_INSTRUCTIONS * 2)
 
     # ------------------------------------------------------------------ episodes
     def _draw(self, k: int) -> generation.Episodes:
@@ -197,8 +209,8 @@ class BatchedWorld:
         self.steps[rows] = 0
         self.episode_return[rows] = 0.0
         self.episode_id[rows] += 1
-        objects = ep.objects.astype(np.int64)
-        self.counts[rows] = (objects[:, None] == np.arange(NUM_OBJECTS)[None, :, None, None]).sum((2, 3))
+        one_hot = ep.objects[:, None] == _OBJECT_IDS  # [k, 15, G, G]
+        self.counts[rows] = one_hot.sum((2, 3))
         enemy = np.argwhere(ep.objects == ENEMY)  # [k, 3] (row in ep, r, c); at most one per row
         self.enemy_age[rows] = -1
         self.enemy_age[rows[enemy[:, 0]]] = 0
@@ -208,7 +220,7 @@ class BatchedWorld:
         obs[k, AGENT_CHANNEL, ep.agent[:, 0], ep.agent[:, 1]] = 1
         obs[:, BLOCK_CHANNEL] = ep.block
         obs[:, WATER_CHANNEL] = ep.water
-        obs[:, FIRST_OBJECT_CHANNEL:] = objects[:, None] == np.arange(NUM_OBJECTS)[None, :, None, None]
+        obs[:, FIRST_OBJECT_CHANNEL:] = one_hot
         self.obs[rows] = obs
         if self.config.forgiving:
             self._regenerate_targets(rows)
@@ -216,20 +228,33 @@ class BatchedWorld:
     # ------------------------------------------------------------------ cell updates (keep obs in sync)
     def _set_object(self, rows, r, c, new):
         """Replace the object at (r, c) of each row with `new` (-1: remove)."""
-        old = self.objects[rows, r, c].astype(np.int64)
+        self._set_cells(rows, np.asarray(r, dtype=np.int64) * G + c, new)
+
+    def _set_cells(self, rows, cell, new):
+        """Replace the object at flat cell `cell` (r * G + c) of each row with `new` (-1: remove). Rows are
+        unique within a call."""
+        objects = self.objects.reshape(-1)
+        obs = self.obs.reshape(-1)
+        counts = self.counts.reshape(-1)
+        at = rows * GG + cell
+        old = objects[at].astype(np.int64)
         had = old >= 0
-        self.obs[rows[had], FIRST_OBJECT_CHANNEL + old[had], r[had], c[had]] = 0
-        self.counts[rows[had], old[had]] -= 1  # rows are unique within a call
+        obs_at = rows * (NUM_CHANNELS * GG) + FIRST_OBJECT_CHANNEL * GG + cell
+        count_at = rows * NUM_OBJECTS
+        obs[(obs_at + old * GG)[had]] = 0
+        counts[(count_at + old)[had]] -= 1
         new = np.asarray(new, dtype=np.int64)
         has = new >= 0
-        self.obs[rows[has], FIRST_OBJECT_CHANNEL + new[has], r[has], c[has]] = 1
-        self.counts[rows[has], new[has]] += 1
-        self.objects[rows, r, c] = new
+        obs[(obs_at + new * GG)[has]] = 1
+        counts[(count_at + new)[has]] += 1
+        objects[at] = new
 
     def _random_empty_cells(self, rows) -> np.ndarray:
         """A random cell per row with no block, water, object or agent; (-1, -1) where there is none."""
-        free = ~self.block[rows] & ~self.water[rows] & (self.objects[rows] < 0)
-        free[np.arange(len(rows)), self.agent[rows, 0], self.agent[rows, 1]] = False
+        k = len(rows)
+        free = (~(self.block.reshape(-1, GG)[rows] | self.water.reshape(-1, GG)[rows])
+                & (self.objects.reshape(-1, GG)[rows] < 0))
+        free.reshape(-1)[np.arange(k) * GG + self.agent[rows, 0] * G + self.agent[rows, 1]] = False
         return generation._pick_cells(self.rng, free)
 
     # ------------------------------------------------------------------ step
@@ -252,44 +277,44 @@ class BatchedWorld:
         a = self.check_actions(actions)
         rows = self._rows
         reward = np.full(self.num_envs, STEP_PENALTY)
+        obs_f, objects_f = self.obs.reshape(-1), self.objects.reshape(-1)
+        agent_cell = self.agent[:, 0] * G + self.agent[:, 1]  # kept up to date below
 
         # Moves.
-        moving = (a >= FIRST_MOVE) & (a < FIRST_PICK_UP)
-        m = rows[moving]
+        m = np.flatnonzero((a >= FIRST_MOVE) & (a < FIRST_PICK_UP))
         if len(m):
-            target = self.agent[m] + DIRECTION_OFFSETS[a[m] - FIRST_MOVE]
-            ok = ((target >= 0) & (target < G)).all(1)
-            m, target = m[ok], target[ok]
-            ok = ~self.block[m, target[:, 0], target[:, 1]]
-            m, target = m[ok], target[ok]
-            self.obs[m, AGENT_CHANNEL, self.agent[m, 0], self.agent[m, 1]] = 0
-            self.obs[m, AGENT_CHANNEL, target[:, 0], target[:, 1]] = 1
-            self.agent[m] = target
-            reward[m] += WATER_PENALTY * self.water[m, target[:, 0], target[:, 1]]
+            target = _NEIGHBOUR[agent_cell[m] * 4 + (a[m] - FIRST_MOVE)]
+            at = self._row_cells[m] + target
+            ok = (target >= 0) & ~self.block.reshape(-1)[at]
+            m, target, at = m[ok], target[ok], at[ok]
+            base = self._row_obs[m] + AGENT_CHANNEL * GG
+            obs_f[base + agent_cell[m]] = 0
+            obs_f[base + target] = 1
+            agent_cell[m] = target
+            self.agent[m, 0] = target // G
+            self.agent[m, 1] = target % G
+            reward[m] += WATER_PENALTY * self.water.reshape(-1)[at]
 
         # Pick up / transform the adjacent object.
         picked = np.full(self.num_envs, -1, dtype=np.int64)
         transformed = np.full(self.num_envs, -1, dtype=np.int64)
-        acting = a >= FIRST_PICK_UP
-        k = rows[acting]
+        k = np.flatnonzero(a >= FIRST_PICK_UP)
         if len(k):
             act = a[k]
-            target = self.agent[k] + DIRECTION_OFFSETS[(act - FIRST_PICK_UP) % 4]
-            ok = ((target >= 0) & (target < G)).all(1)
-            k, act, target = k[ok], act[ok], target[ok]
-            obj = self.objects[k, target[:, 0], target[:, 1]].astype(np.int64)
-            ok = obj >= 0
-            k, act, target, obj = k[ok], act[ok], target[ok], obj[ok]
+            target = _NEIGHBOUR[agent_cell[k] * 4 + (act - FIRST_PICK_UP) % 4]
+            obj = objects_f[self._row_cells[k] + target]
+            ok = (target >= 0) & (obj >= 0)
+            k, act, target, obj = k[ok], act[ok], target[ok], obj[ok].astype(np.int64)
             is_transform = act >= FIRST_TRANSFORM
             picked[k[~is_transform]] = obj[~is_transform]
             transformed[k[is_transform]] = obj[is_transform]
-            self._set_object(k, target[:, 0], target[:, 1], np.where(is_transform, TRANSFORM_RESULT[obj], -1))
-            gone_enemy = k[obj == ENEMY]
-            self.enemy_age[gone_enemy] = -1
-            reward[k[is_transform & (obj == ENEMY)]] += ENEMY_TRANSFORM_REWARD
+            self._set_cells(k, target, np.where(is_transform, TRANSFORM_RESULT[obj], -1))
+            is_enemy = obj == ENEMY
+            self.enemy_age[k[is_enemy]] = -1
+            reward[k[is_transform & is_enemy]] += ENEMY_TRANSFORM_REWARD
 
-        self._step_enemy()
-        visited = self.objects[rows, self.agent[:, 0], self.agent[:, 1]].astype(np.int64)
+        self._step_enemy(agent_cell)
+        visited = objects_f[self._row_cells + agent_cell].astype(np.int64)
 
         # Instruction progress.
         before = self.pointer.copy()
@@ -297,9 +322,11 @@ class BatchedWorld:
         kind, obj = self.current_instruction()
         verb = KIND_VERB[kind]
         event = np.where(verb == VISIT, visited, np.where(verb == PICK_UP, picked, transformed))
-        done_now = current & np.where(KIND_IS_ALL[kind], self.counts[rows, obj] == 0, event == obj)
+        done_now = current & np.where(KIND_IS_ALL[kind], self.counts.reshape(-1)[self._row_counts + obj] == 0,
+                                      event == obj)
         self.pointer += done_now
-        self._cascade(rows[done_now])
+        if done_now.any():
+            self._cascade(rows[done_now])
         if self.config.forgiving:
             self._regenerate_targets(rows[self.pointer < self.num_instructions])
 
@@ -321,9 +348,9 @@ class BatchedWorld:
 
     def current_instruction(self) -> tuple[np.ndarray, np.ndarray]:
         """(kind [B], object [B]) of each episode's current instruction (the last one once all are done)."""
-        p = np.minimum(self.pointer, MAX_INSTRUCTIONS - 1)
-        cur = self.instructions[self._rows, p]
-        return cur[:, 0], cur[:, 1]
+        at = self._row_instructions + 2 * np.minimum(self.pointer, MAX_INSTRUCTIONS - 1)
+        flat = self.instructions.reshape(-1)
+        return flat[at], flat[at + 1]
 
     def _cascade(self, rows):
         """After an instruction is done, the next ones that already hold by state are done too."""
@@ -337,40 +364,51 @@ class BatchedWorld:
             rows = rows[holds]
             self.pointer[rows] += 1
 
-    def _step_enemy(self):
+    def _step_enemy(self, agent_cell=None):
         c = self.config
+        if agent_cell is None:
+            agent_cell = self.agent[:, 0] * G + self.agent[:, 1]
         alive = np.flatnonzero(self.enemy_age >= 0)
         if len(alive):
             self.enemy_age[alive] += 1
-            old = alive[self.enemy_age[alive] >= c.enemy_lifetime]
-            self._set_object(old, self.enemy_pos[old, 0], self.enemy_pos[old, 1], np.full(len(old), -1))
-            self.enemy_age[old] = -1
-            mover = alive[self.enemy_age[alive] >= 0]
+            expired = self.enemy_age[alive] >= c.enemy_lifetime
+            old = alive[expired]
+            if len(old):
+                self._set_cells(old, self.enemy_pos[old, 0] * G + self.enemy_pos[old, 1], -1)
+                self.enemy_age[old] = -1
+            mover = alive[~expired]
             if len(mover):
-                pos = self.enemy_pos[mover]
-                nbr = pos[:, None, :] + DIRECTION_OFFSETS[None]  # [k, 4, 2]
-                inside = ((nbr >= 0) & (nbr < G)).all(2)
-                nr, nc = np.clip(nbr[..., 0], 0, G - 1), np.clip(nbr[..., 1], 0, G - 1)
-                mr = mover[:, None]
-                free = (inside & ~self.block[mr, nr, nc] & (self.objects[mr, nr, nc] < 0)
-                        & ~((nr == self.agent[mr, 0]) & (nc == self.agent[mr, 1])))
+                pos = self.enemy_pos[mover, 0] * G + self.enemy_pos[mover, 1]
+                nbr = _NEIGHBOUR.reshape(GG, 4)[pos]  # [k, 4] cells, -1 off the grid
+                at = self._row_cells[mover][:, None] + nbr
+                here = agent_cell[mover]
+                free = ((nbr >= 0) & ~self.block.reshape(-1)[at] & (self.objects.reshape(-1)[at] < 0)
+                        & (nbr != here[:, None]))
                 # An enemy the agent stands on is caught: it stays until the agent leaves.
-                free &= ~((pos[:, 0] == self.agent[mover, 0]) & (pos[:, 1] == self.agent[mover, 1]))[:, None]
+                free &= (pos != here)[:, None]
                 keys = np.where(free, self.rng.random(free.shape), -1.0)
                 choice = keys.argmax(1)
-                can = keys.max(1) >= 0
+                can = np.flatnonzero(keys.max(1) >= 0)
                 mover, choice = mover[can], choice[can]
-                dest = nbr[can, choice]
-                self._set_object(mover, self.enemy_pos[mover, 0], self.enemy_pos[mover, 1], np.full(len(mover), -1))
-                self._set_object(mover, dest[:, 0], dest[:, 1], np.full(len(mover), ENEMY))
-                self.enemy_pos[mover] = dest
+                dest = nbr.reshape(-1)[can * 4 + choice]
+                # Move the enemy (its cell holds it; `dest` is free): counts are unchanged.
+                src = pos[can]
+                obs_f = self.obs.reshape(-1)
+                enemy_plane = self._row_obs[mover] + (FIRST_OBJECT_CHANNEL + ENEMY) * GG
+                obs_f[enemy_plane + src] = 0
+                obs_f[enemy_plane + dest] = 1
+                objects_f = self.objects.reshape(-1)
+                objects_f[self._row_cells[mover] + src] = -1
+                objects_f[self._row_cells[mover] + dest] = ENEMY
+                self.enemy_pos[mover, 0] = dest // G
+                self.enemy_pos[mover, 1] = dest % G
         if c.enemy_appear_prob > 0:
             absent = np.flatnonzero((self.enemy_age < 0) & (self.rng.random(self.num_envs) < c.enemy_appear_prob))
             if len(absent):
                 cells = self._random_empty_cells(absent)
                 ok = cells[:, 0] >= 0
                 absent, cells = absent[ok], cells[ok]
-                self._set_object(absent, cells[:, 0], cells[:, 1], np.full(len(absent), ENEMY))
+                self._set_cells(absent, cells[:, 0] * G + cells[:, 1], ENEMY)
                 self.enemy_pos[absent] = cells
                 self.enemy_age[absent] = 0
 
