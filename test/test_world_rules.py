@@ -355,7 +355,8 @@ def test_step_returns_types():
 @pytest.mark.parametrize("actions,match", [
     ([13], "13"), ([-1], "-1"), ([99], "99"),
     ([[1]], r"shape \(1, 1\)"), ([1, 2], r"shape \(2,\)"), (3, r"shape \(\)"),
-    ([1.0], "float64"), (np.array([2.5], dtype=np.float32), "float32"), ([True], "bool"),
+    ([1.0], r"float64 \(first value 1\.0\)"), (np.array([2.5], dtype=np.float32), r"float32.*2\.5"),
+    ([True], "bool"), (["move_north"], "move_north"),
 ])
 def test_bad_actions_raise_naming_the_value(actions, match):
     w = make(OPEN5)

@@ -263,7 +263,7 @@ class BatchedWorld:
         if a.shape != (self.num_envs,):
             raise ValueError(f"expected an action batch of shape ({self.num_envs},), got shape {a.shape}")
         if not np.issubdtype(a.dtype, np.integer):
-            raise ValueError(f"actions must be integers, got dtype {a.dtype}")
+            raise ValueError(f"actions must be integers, got dtype {a.dtype} (first value {a.flat[0].item()!r})")
         bad = (a < 0) | (a >= NUM_ACTIONS)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
