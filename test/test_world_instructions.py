@@ -243,3 +243,10 @@ def test_current_instruction_and_subtask():
     assert (kind[0], obj[0]) == (KIND_ID["transform"], HEART) and (verb[0], obj2[0]) == (TRANSFORM, HEART)
     assert [i.text for i in w.instruction_list(0)] == ["Visit cow", "Pick up all pig", "Transform heart"]
     assert (VISIT, PICK_UP) == (0, 1)
+
+
+def test_current_instruction_once_all_are_done_is_the_last_one():
+    w = make(["@c...", ".....", "....."], "Pick up all pig; Transform heart")
+    w.pointer[0] = 2  # as between the last instruction's completion and the reset inside `step`
+    kind, obj = w.current_instruction()
+    assert (kind[0], obj[0]) == (KIND_ID["transform"], HEART)

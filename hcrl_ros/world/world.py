@@ -348,7 +348,7 @@ class BatchedWorld:
 
     def current_instruction(self) -> tuple[np.ndarray, np.ndarray]:
         """(kind [B], object [B]) of each episode's current instruction (the last one once all are done)."""
-        at = self._row_instructions + 2 * np.minimum(self.pointer, MAX_INSTRUCTIONS - 1)
+        at = self._row_instructions + 2 * np.minimum(self.pointer, np.maximum(self.num_instructions - 1, 0))
         flat = self.instructions.reshape(-1)
         return flat[at], flat[at + 1]
 
