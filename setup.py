@@ -19,6 +19,9 @@ setup(
     entry_points={
         "console_scripts": [
             "hcrl = hcrl_ros.cli:main",
+            "env_node = hcrl_ros.ros.env_node:main",
+            "meta_controller_node = hcrl_ros.ros.meta_controller_node:main",
+            "subtask_controller_node = hcrl_ros.ros.subtask_controller_node:main",
         ],
     },
 )

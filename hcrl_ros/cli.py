@@ -83,12 +83,16 @@ def add_render_arguments(parser):
     parser.add_argument("--fps", type=float, default=4.0, help="frames per second (default 4)")
 
 
-@command("bench", "hcrl_ros.bench", "throughput benchmarks with same-run baselines (targets: world)")
+@command("bench", "hcrl_ros.bench", "throughput benchmarks with same-run baselines (targets: world, nodes)")
 def add_bench_arguments(parser):
     parser.add_argument("target", help="what to measure: world (batched world steps/s)")
     parser.add_argument("--seconds", type=float, default=1.0, help="least time per measured cell (default 1)")
     parser.add_argument("--batch-sizes", default="1,128,1024,8192", help="world: batch sizes (default 1,128,1024,8192)")
     parser.add_argument("--splits", default="train,test1", help="world: splits (default train,test1)")
+    parser.add_argument("--rounds", type=int, default=2000,
+                        help="nodes: lock-step rounds measured per configuration (default 2000)")
+    parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"),
+                        help="nodes: with the recorder node, without, or both (auto: both when it exists)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -98,6 +102,14 @@ def add_demo_arguments(parser):
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     parser.add_argument("--out", default="out/demo.gif", help="GIF to write (default out/demo.gif)")
     parser.add_argument("--fps", type=float, default=6.0, help="frames per second (default 6)")
+
+
+@command("run", "hcrl_ros.ros.run",
+         "run the ROS system (env, meta controller, subtask controller, recorder with --bag) for N episodes")
+def add_run_arguments(parser):
+    from hcrl_ros.ros.run import add_arguments  # no rclpy import: run.py imports it only when running
+
+    add_arguments(parser)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,245 @@
+"""`hcrl bench nodes`: lock-step rounds/s through the three nodes with the expert policies, recorder on and
+off, beside an in-process baseline (the same world and experts in one loop, no ROS) measured in the same run.
+
+Each configuration starts the env, meta controller and subtask controller (and the recorder) as processes,
+as `hcrl run` does, with the env on a fixed instruction-list-free train split; this process listens to the
+episode summaries. Rounds/s = the rounds of the episodes that finished between the first summary and the
+last, over the time between those two summaries' stamps (the env's clock), so start-up and discovery are
+left out and episode boundaries (terminal observation, summary, next instruction list) are in. At shutdown
+each node logs its statistics ('final stats {json}'): the age of every message it received (header stamp
+to callback: the hop's latency, publish + DDS + executor + deserialisation), and its compute per callback
+(env: world step and the whole round; meta: decide; subtask: termination, action). They are reported as
+where the time of a round goes.
+
+`reference_episodes` (also used by test/test_ros_faithful.py): the same episodes in-process, with the
+world owner's ExpertAgent.
+"""
+from __future__ import annotations
+
+import json
+import re
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+GOAL_ROUNDS_PER_S = 1000
+
+
+def reference_episodes(episodes: int, *, split: str = "train", seed: int = 0, enemy_aware: bool = True,
+                       instructions: str = "", num_instructions: int = 0, max_steps: int = 0,
+                       forgiving: bool = False) -> list[dict]:
+    """The first `episodes` episodes of BatchedWorld(1, the env node's config, seed) played in-process by
+    ExpertAgent (Near-Optimal, or Shortest-Path without enemy_aware): actions, rewards, return, success."""
+    from hcrl_ros.ros.env_node import world_config
+    from hcrl_ros.world.experts import ExpertAgent
+    from hcrl_ros.world.world import BatchedWorld
+
+    config = world_config(split, instructions, num_instructions, max_steps, forgiving)
+    world = BatchedWorld(1, config, seed)
+    world.reset()
+    agent = ExpertAgent("near-optimal" if enemy_aware else "shortest-path")
+    out = []
+    for _ in range(episodes):
+        actions, rewards = [], []
+        while True:
+            a = agent.act(world)
+            _, reward, done, info = world.step(a)
+            actions.append(int(a[0]))
+            rewards.append(float(reward[0]))
+            if done[0]:
+                out.append({"actions": actions, "rewards": rewards, "steps": int(info.steps[0]),
+                            "episode_return": float(info.episode_return[0]), "success": bool(info.success[0]),
+                            "instructions_completed": int(info.instructions_completed[0])})
+                break
+    return out
+
+
+def in_process_rate(rounds: int, seed: int = 0) -> dict:
+    """Rounds/s of the same work in one process without ROS: ScriptedMeta + ExpertSubtask (termination and
+    action) + world step, on batch-size-1 arrays, as the nodes compute them."""
+    from hcrl_ros.ros.convert import InstructionList, ObservationInfo, TerminationInfo
+    from hcrl_ros.ros.env_node import world_config
+    from hcrl_ros.ros.policies import make_meta_policy, make_subtask_policy
+    from hcrl_ros.world.world import BatchedWorld
+
+    world = BatchedWorld(1, world_config("train"), seed)
+    world.reset()
+    meta, sub = make_meta_policy("scripted"), make_subtask_policy("expert")
+    times = {"world_step": 0.0, "decide": 0.0, "termination": 0.0, "action": 0.0}
+    prev, prev_action, subtask = None, None, None
+    lst = None
+    n = 0
+    start = time.perf_counter()
+    while n < rounds:
+        if lst is None:
+            il = world.instruction_list(0)
+            lst = InstructionList(0, "train", np.array([i.kind for i in il]), np.array([i.obj for i in il]),
+                                  tuple(i.text for i in il), world.max_steps)
+            meta.reset(lst)
+            sub.reset()
+            prev, prev_action, subtask = None, None, None
+        obs = world.obs[0].copy()
+        info = ObservationInfo(0, int(world.steps[0]), 10, 0, 0, 0.0, 0.0, False, False, int(world.pointer[0]),
+                               len(lst), int(world.pointer[0]), "")
+        t0 = time.perf_counter()
+        p, term = sub.termination(prev, obs, prev_action, subtask) if subtask else (0.0, False)
+        t1 = time.perf_counter()
+        d = meta.decide(obs, info, lst, TerminationInfo(0, info.step, None, None, p, term))
+        t2 = time.perf_counter()
+        subtask = (d.verb, d.target)
+        action, _, _ = sub.act(obs, subtask)
+        t3 = time.perf_counter()
+        _, _, done, _ = world.step(np.array([action]))
+        t4 = time.perf_counter()
+        times["termination"] += t1 - t0
+        times["decide"] += t2 - t1
+        times["action"] += t3 - t2
+        times["world_step"] += t4 - t3
+        prev, prev_action = obs, action
+        n += 1
+        if done[0]:
+            lst = None
+    elapsed = time.perf_counter() - start
+    return {"rounds": n, "rounds_per_s": round(n / elapsed, 1),
+            "compute_us": {k: round(1e6 * v / n, 1) for k, v in times.items()}}
+
+
+def _final_stats(log: Path) -> dict | None:
+    match = None
+    for match in re.finditer(r"final stats (\{.*\})", log.read_text(errors="replace")):
+        pass
+    return json.loads(match.group(1)) if match else None
+
+
+def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "/hcrl_bench",
+                  timeout: float = 300.0) -> dict:
+    """Run the nodes for about `rounds` rounds (whole episodes) and measure rounds/s."""
+    from hcrl_ros.ros.convert import stamp_seconds
+    from hcrl_ros.ros.run import Monitor, NodeProcess, RECORDER_STOP_TIMEOUT, STOP_TIMEOUT, node_command, \
+        stop_processes
+
+    log_dir = Path(tempfile.mkdtemp(prefix="hcrl-bench-nodes-"))
+    bag = log_dir / "bag" if recorder else None
+    observers = 1 if recorder else 0
+    monitor = Monitor(namespace, trajectory=False)
+    specs = [("recorder", "recorder_node", {"bag_path": str(bag), "status_period": 0.0})] if recorder else []
+    specs += [("meta_controller", "meta_controller_node", {"observers": observers, "status_period": 0.0}),
+              ("subtask_controller", "subtask_controller_node", {"observers": observers, "status_period": 0.0}),
+              ("env", "env_node", {"seed": seed, "observers": observers, "status_period": 0.0})]
+    procs = [NodeProcess(name, node_command(module, namespace, params), log_dir) for name, module, params in specs]
+    error = None
+    start = time.monotonic()
+    try:
+        while True:
+            monitor.spin_once(0.05)
+            done = [monitor.summaries[e] for e in monitor.order]
+            if len(done) >= 2 and sum(int(m.steps) for m in done[1:]) >= rounds:
+                break
+            dead = [p for p in procs if not p.running()]
+            if dead:
+                error = f"{dead[0].name} exited with {dead[0].popen.returncode}: {dead[0].tail()}"
+                break
+            if time.monotonic() - start > timeout:
+                error = f"timed out after {timeout} s"
+                break
+    finally:
+        stop_processes([p for p in procs if p.name != "recorder"], STOP_TIMEOUT)
+        stop_processes([p for p in procs if p.name == "recorder"], RECORDER_STOP_TIMEOUT)
+        monitor.close()
+    done = [monitor.summaries[e] for e in monitor.order]
+    result = {"recorder": recorder, "error": error, "log_dir": str(log_dir)}
+    if len(done) >= 2:
+        dt = stamp_seconds(done[-1].header.stamp) - stamp_seconds(done[0].header.stamp)
+        n = sum(int(m.steps) for m in done[1:])
+        result.update(rounds=n, episodes=len(done) - 1, seconds=round(dt, 3),
+                      rounds_per_s=round(n / dt, 1) if dt > 0 else None,
+                      aborted=sum(bool(m.aborted) for m in done))
+    stats = {p.name: _final_stats(p.log_path) for p in procs}
+    result["stats"] = stats
+    result["breakdown_us"] = breakdown(stats)
+    return result
+
+
+def breakdown(stats: dict) -> dict:
+    """Mean microseconds of each part of a round, on its critical path, from the nodes' final stats."""
+    def get(node, section, key):
+        s = (stats.get(node) or {}).get(section, {}).get(key) or {}
+        return s.get("mean_us")
+
+    parts = {
+        "hop observation -> subtask controller": get("subtask_controller", "hop_latency", "observation"),
+        "subtask controller: termination": get("subtask_controller", "compute", "termination"),
+        "hop termination -> meta": get("meta_controller", "hop_latency", "termination"),
+        "meta: decide": get("meta_controller", "compute", "decide"),
+        "hop subtask -> subtask controller": get("subtask_controller", "hop_latency", "subtask"),
+        "subtask controller: action (when not computed ahead)": get("subtask_controller", "compute", "action"),
+        "subtask controller: action computed ahead (overlaps the meta)": get("subtask_controller", "compute",
+                                                                             "action_ahead"),
+        "hop action -> env": get("env", "hop_latency", "action"),
+        "env: world step": get("env", "compute", "world_step"),
+    }
+    parts["round (env: observation published -> action received)"] = get("env", "compute", "round")
+    ahead = (stats.get("subtask_controller") or {}).get("action_ahead") or {}
+    parts["actions computed ahead (hits / rounds)"] = (
+        f"{ahead.get('hits')}/{(stats.get('subtask_controller') or {}).get('rounds')}" if ahead else None)
+    return parts
+
+
+def bench_nodes(args) -> dict:
+    from importlib.util import find_spec
+
+    rounds = int(getattr(args, "rounds", 2000) or 2000)
+    mode = getattr(args, "recorder", "auto")
+    have_recorder = find_spec("hcrl_ros.ros.recorder_node") is not None
+    if mode == "auto":
+        mode = "both" if have_recorder else "off"
+    if mode in ("on", "both") and not have_recorder:
+        raise SystemExit("hcrl bench nodes: the recorder node (hcrl_ros.ros.recorder_node) is not available")
+    configs = {"off": [False], "on": [True], "both": [False, True]}[mode]
+    baseline = in_process_rate(min(rounds, 1000))
+    results = [measure_nodes(rounds, rec) for rec in configs]
+    out = {
+        "benchmark": "nodes",
+        "goal_rounds_per_s": GOAL_ROUNDS_PER_S,
+        "in_process": baseline,
+        "results": [{k: v for k, v in r.items() if k != "stats"} for r in results],
+        "node_stats": {("recorder_on" if r["recorder"] else "recorder_off"): r["stats"] for r in results},
+    }
+    for r in out["results"]:
+        if r.get("rounds_per_s"):
+            r["ratio_to_in_process"] = round(r["rounds_per_s"] / baseline["rounds_per_s"], 3)
+    if not getattr(args, "json", False):
+        print(f"in-process (no ROS), same experts and world: {baseline['rounds_per_s']:.0f} rounds/s; compute per "
+              f"round (us): " + ", ".join(f"{k} {v}" for k, v in baseline["compute_us"].items()))
+        for r in out["results"]:
+            label = "recorder on " if r["recorder"] else "recorder off"
+            if r.get("error"):
+                print(f"{label}: ERROR {r['error']}")
+                continue
+            print(f"{label}: {r.get('rounds_per_s') or 0:.0f} rounds/s over {r.get('rounds')} rounds "
+                  f"({r.get('episodes')} episodes, {r.get('aborted')} aborted); "
+                  f"{r.get('ratio_to_in_process')} x in-process; goal {GOAL_ROUNDS_PER_S}")
+            for part, us in r["breakdown_us"].items():
+                unit = "" if isinstance(us, str) else " us"
+                print(f"    {part:<62} {us if us is not None else '-':>8}{unit}")
+    return out
+
+
+def main(args) -> int:  # `python -m hcrl_ros.ros.bench_nodes [--rounds N] [--json]`
+    result = bench_nodes(args)
+    if getattr(args, "json", False):
+        print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=2000)
+    parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"))
+    parser.add_argument("--json", action="store_true")
+    sys.exit(main(parser.parse_args()))

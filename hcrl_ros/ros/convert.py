@@ -1,0 +1,274 @@
+"""Message <-> NumPy conversion for the hcrl_msgs round messages, with range checks.
+
+Every `*_from_msg` validates what a node is about to act on and raises `Rejected` (a ValueError) with a
+one-line reason naming the field, its value and the allowed range: out-of-range ids (action 99, verb 7,
+object 40), a grid of the wrong shape or values, mismatched instruction arrays. Nodes catch `Rejected`,
+count it and log it; they never crash on a bad message.
+
+Every `*_msg` builder fills the names beside the ids (verb_name, target_name, action_name, instruction
+texts) so that `ros2 topic echo` is readable. Builders take an optional message to refill in place (saves
+constructing one per round) and a `stamp` (builtin_interfaces/Time); the header's frame_id is "hcrl_grid"
+on observations and empty elsewhere.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+import hcrl_msgs.msg as M
+from hcrl_ros.world.objects import ACTIONS, GRID_SIZE, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, OBJECTS, VERBS
+from hcrl_ros.world.tasks import KIND_TEXT, MAX_INSTRUCTIONS, NUM_KINDS, Instruction
+
+NUM_VERBS = len(VERBS)
+GRID_CELLS = NUM_CHANNELS * GRID_SIZE * GRID_SIZE
+FRAME_ID = "hcrl_grid"
+
+
+class Rejected(ValueError):
+    """A message that a node must not act on; str() is the one-line reason."""
+
+
+def _check_id(what: str, value: int, limit: int, names=None) -> int:
+    value = int(value)
+    if not 0 <= value < limit:
+        known = f" ({', '.join(names)})" if names is not None and limit <= 16 else ""
+        raise Rejected(f"{what} {value} out of range 0..{limit - 1}{known}")
+    return value
+
+
+def _stamp(msg, stamp):
+    if stamp is not None:
+        msg.header.stamp = stamp
+
+
+def key_of(msg) -> tuple[int, int]:
+    """(episode, step) of a round message."""
+    return int(msg.episode), int(msg.step)
+
+
+# ---------------------------------------------------------------- observation
+@dataclass
+class ObservationInfo:
+    """The scalar fields of an Observation, as plain Python values."""
+    episode: int
+    step: int
+    map_size: int
+    agent_row: int
+    agent_col: int
+    reward: float
+    episode_return: float
+    done: bool
+    success: bool
+    instructions_completed: int
+    num_instructions: int
+    current_instruction: int
+    current_instruction_text: str
+
+
+def observation_msg(grid: np.ndarray, info: ObservationInfo, stamp=None, msg=None) -> M.Observation:
+    """Observation from a [18, 10, 10] uint8 grid and its scalar fields."""
+    msg = M.Observation() if msg is None else msg
+    _stamp(msg, stamp)
+    msg.header.frame_id = FRAME_ID
+    grid = np.ascontiguousarray(grid, dtype=np.uint8)
+    if grid.shape != (NUM_CHANNELS, GRID_SIZE, GRID_SIZE):
+        raise ValueError(f"observation grid shape {grid.shape}, expected {(NUM_CHANNELS, GRID_SIZE, GRID_SIZE)}")
+    msg.episode, msg.step = info.episode, info.step
+    msg.channels, msg.height, msg.width = NUM_CHANNELS, GRID_SIZE, GRID_SIZE
+    msg.grid = grid.tobytes()
+    msg.map_size, msg.agent_row, msg.agent_col = info.map_size, info.agent_row, info.agent_col
+    msg.reward, msg.episode_return = float(info.reward), float(info.episode_return)
+    msg.done, msg.success = bool(info.done), bool(info.success)
+    msg.instructions_completed, msg.num_instructions = info.instructions_completed, info.num_instructions
+    msg.current_instruction = info.current_instruction
+    msg.current_instruction_text = info.current_instruction_text
+    return msg
+
+
+def observation_from_msg(msg) -> np.ndarray:
+    """[18, 10, 10] uint8 grid of an Observation (a read-only view of the message's buffer)."""
+    if (msg.channels, msg.height, msg.width) != (NUM_CHANNELS, GRID_SIZE, GRID_SIZE):
+        raise Rejected(f"observation shape {msg.channels}x{msg.height}x{msg.width}, "
+                       f"expected {NUM_CHANNELS}x{GRID_SIZE}x{GRID_SIZE}")
+    grid = np.frombuffer(msg.grid, dtype=np.uint8)
+    if grid.size != GRID_CELLS:
+        raise Rejected(f"observation grid has {grid.size} cells, expected {GRID_CELLS}")
+    if grid.max() > 1:
+        raise Rejected(f"observation grid value {int(grid.max())} is not binary")
+    grid = grid.reshape(NUM_CHANNELS, GRID_SIZE, GRID_SIZE)
+    if int(grid[0].sum()) != 1:
+        raise Rejected(f"observation has {int(grid[0].sum())} agent cells, expected 1")
+    return grid
+
+
+def observation_info(msg) -> ObservationInfo:
+    return ObservationInfo(
+        episode=int(msg.episode), step=int(msg.step), map_size=int(msg.map_size), agent_row=int(msg.agent_row),
+        agent_col=int(msg.agent_col), reward=float(msg.reward), episode_return=float(msg.episode_return),
+        done=bool(msg.done), success=bool(msg.success), instructions_completed=int(msg.instructions_completed),
+        num_instructions=int(msg.num_instructions), current_instruction=int(msg.current_instruction),
+        current_instruction_text=str(msg.current_instruction_text))
+
+
+# ---------------------------------------------------------------- instruction list
+@dataclass(frozen=True)
+class InstructionList:
+    episode: int
+    split: str
+    kinds: np.ndarray    # int64 [n]
+    objects: np.ndarray  # int64 [n]
+    texts: tuple[str, ...]
+    max_steps: int
+
+    def __len__(self):
+        return len(self.kinds)
+
+    @property
+    def instructions(self) -> list[Instruction]:
+        return [Instruction(int(k), int(o)) for k, o in zip(self.kinds, self.objects)]
+
+
+def instruction_list_msg(instructions, episode: int, split: str, max_steps: int, stamp=None) -> M.InstructionList:
+    msg = M.InstructionList()
+    _stamp(msg, stamp)
+    msg.episode, msg.split, msg.max_steps = episode, split, max_steps
+    msg.kinds = bytes(i.kind for i in instructions)
+    msg.objects = bytes(i.obj for i in instructions)
+    msg.texts = [i.text for i in instructions]
+    return msg
+
+
+def instruction_list_from_msg(msg) -> InstructionList:
+    kinds = np.frombuffer(bytes(msg.kinds), dtype=np.uint8).astype(np.int64)
+    objects = np.frombuffer(bytes(msg.objects), dtype=np.uint8).astype(np.int64)
+    if len(kinds) != len(objects):
+        raise Rejected(f"instruction list has {len(kinds)} kinds but {len(objects)} objects")
+    if not 1 <= len(kinds) <= MAX_INSTRUCTIONS:
+        raise Rejected(f"instruction list of length {len(kinds)}, expected 1..{MAX_INSTRUCTIONS}")
+    for i, (k, o) in enumerate(zip(kinds, objects)):
+        _check_id(f"instruction {i}: kind", k, NUM_KINDS)
+        _check_id(f"instruction {i}: object", o, NUM_OBJECTS)
+    texts = tuple(msg.texts)
+    if len(texts) != len(kinds):  # texts are for people; rebuild them rather than reject
+        texts = tuple(f"{KIND_TEXT[k]} {OBJECTS[o]}" for k, o in zip(kinds, objects))
+    if msg.max_steps < 1:
+        raise Rejected(f"instruction list max_steps {msg.max_steps}, expected >= 1")
+    return InstructionList(int(msg.episode), str(msg.split), kinds, objects, texts, int(msg.max_steps))
+
+
+# ---------------------------------------------------------------- termination
+def termination_msg(episode: int, step: int, verb: int | None, target: int | None, probability: float,
+                    terminated: bool, stamp=None, msg=None) -> M.Termination:
+    """Termination of the subtask (verb, target) in force; verb None: no subtask yet (first step of an
+    episode), sent as verb 0 / target 0 with names 'none'."""
+    msg = M.Termination() if msg is None else msg
+    _stamp(msg, stamp)
+    msg.episode, msg.step = episode, step
+    if verb is None:
+        msg.verb, msg.target, msg.verb_name, msg.target_name = 0, 0, "none", "none"
+    else:
+        msg.verb, msg.target, msg.verb_name, msg.target_name = verb, target, VERBS[verb], OBJECTS[target]
+    msg.probability, msg.terminated = float(probability), bool(terminated)
+    return msg
+
+
+@dataclass(frozen=True)
+class TerminationInfo:
+    episode: int
+    step: int
+    verb: int | None  # None: no subtask was in force
+    target: int | None
+    probability: float
+    terminated: bool
+
+
+def termination_from_msg(msg) -> TerminationInfo:
+    if msg.verb_name == "none":
+        verb = target = None
+    else:
+        verb = _check_id("termination verb", msg.verb, NUM_VERBS, VERBS)
+        target = _check_id("termination target", msg.target, NUM_OBJECTS)
+    p = float(msg.probability)
+    if not 0.0 <= p <= 1.0:
+        raise Rejected(f"termination probability {p} outside 0..1")
+    return TerminationInfo(int(msg.episode), int(msg.step), verb, target, p, bool(msg.terminated))
+
+
+# ---------------------------------------------------------------- subtask arguments
+@dataclass(frozen=True)
+class SubtaskDecision:
+    """What a meta controller decides at one step (the SubtaskArguments message's content)."""
+    verb: int
+    target: int
+    pointer: int = -1
+    updated: bool = True
+    update_probability: float = 1.0
+    shift: int = 0
+    instruction_text: str = ""
+    pointer_distribution: tuple[float, ...] = ()
+
+
+def subtask_msg(episode: int, step: int, d: SubtaskDecision, stamp=None, msg=None) -> M.SubtaskArguments:
+    msg = M.SubtaskArguments() if msg is None else msg
+    _stamp(msg, stamp)
+    msg.episode, msg.step = episode, step
+    msg.verb, msg.verb_name = d.verb, VERBS[d.verb]
+    msg.target, msg.target_name = d.target, OBJECTS[d.target]
+    msg.pointer = d.pointer
+    msg.pointer_distribution = [float(x) for x in d.pointer_distribution]
+    msg.updated, msg.update_probability = bool(d.updated), float(d.update_probability)
+    msg.shift, msg.instruction_text = int(d.shift), d.instruction_text
+    return msg
+
+
+def subtask_from_msg(msg) -> tuple[int, int]:
+    """(verb, target) of a SubtaskArguments message."""
+    return (_check_id("subtask verb", msg.verb, NUM_VERBS, VERBS),
+            _check_id("subtask target object", msg.target, NUM_OBJECTS))
+
+
+# ---------------------------------------------------------------- action
+def action_msg(episode: int, step: int, action: int, probability: float = 1.0, probabilities=(),
+               stamp=None, msg=None) -> M.Action:
+    msg = M.Action() if msg is None else msg
+    _stamp(msg, stamp)
+    msg.episode, msg.step = episode, step
+    msg.action, msg.action_name = action, ACTIONS[action]
+    msg.probability = float(probability)
+    msg.probabilities = [float(x) for x in probabilities]
+    return msg
+
+
+def action_from_msg(msg) -> int:
+    return _check_id("action", msg.action, NUM_ACTIONS)
+
+
+# ---------------------------------------------------------------- episode summary
+SUMMARY_FIELDS = ("episode", "steps", "episode_return", "success", "aborted", "abort_reason",
+                  "instructions_completed", "num_instructions", "split", "seed")
+
+
+def summary_msg(*, episode: int, steps: int, episode_return: float, success: bool, aborted: bool = False,
+                abort_reason: str = "", instructions_completed: int, num_instructions: int, split: str,
+                seed: int, stamp=None) -> M.EpisodeSummary:
+    msg = M.EpisodeSummary()
+    _stamp(msg, stamp)
+    msg.episode, msg.steps, msg.episode_return = episode, steps, float(episode_return)
+    msg.success, msg.aborted, msg.abort_reason = bool(success), bool(aborted), abort_reason
+    msg.instructions_completed, msg.num_instructions = instructions_completed, num_instructions
+    msg.split, msg.seed = split, seed
+    return msg
+
+
+def summary_to_dict(msg) -> dict:
+    d = {f: getattr(msg, f) for f in SUMMARY_FIELDS}
+    d["episode_return"] = round(float(d["episode_return"]), 4)
+    for f in ("episode", "steps", "instructions_completed", "num_instructions", "seed"):
+        d[f] = int(d[f])
+    d["success"], d["aborted"] = bool(d["success"]), bool(d["aborted"])
+    return d
+
+
+def stamp_seconds(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9

@@ -1,0 +1,194 @@
+"""The meta controller node: subtask arguments g_t from (s_t, instruction list, termination b_t of g_{t-1}).
+
+    python -m hcrl_ros.ros.meta_controller_node --ros-args -r __ns:=/hcrl -p policy:=scripted -p enemy_aware:=true
+
+Subscribes (relative names, namespace default /hcrl):
+  instructions  hcrl_msgs/InstructionList   latched; buffered by episode (it may arrive after the episode's
+                                            first observation: different topics are not ordered)
+  observation   hcrl_msgs/Observation       s_t
+  termination   hcrl_msgs/Termination       b_t, from the subtask controller (may arrive before s_t: buffered)
+Publishes:
+  subtask       hcrl_msgs/SubtaskArguments  g_t, once it holds s_t, b_t and the episode's instruction list
+
+Parameters: policy (scripted; see hcrl_ros/ros/policies.py), enemy_aware (true: the Near-Optimal expert's
+enemy interrupts; false: Shortest-Path), checkpoint ('' - for learned policies), observers (0: passive
+subscribers of every round topic, e.g. a recorder), match_timeout (2.0: the first answer of an episode
+waits up to this many seconds until `subtask` has 1 + observers matched subscribers), status_period (5.0).
+"""
+from __future__ import annotations
+
+import time
+
+from rcl_interfaces.msg import ParameterDescriptor
+
+import hcrl_msgs.msg as M
+from hcrl_ros.ros import convert as C
+from hcrl_ros.ros.node_common import RoundNode, classify_next, run_node
+from hcrl_ros.ros.policies import make_meta_policy
+from hcrl_ros.ros.qos import (
+    INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC,
+    wait_for_subscribers,
+)
+from hcrl_ros.world.objects import NUM_OBJECTS, VERBS
+from hcrl_ros.world.tasks import subtask_name
+
+KEEP_LISTS = 4     # instruction lists kept (by episode)
+KEEP_PENDING = 4   # early terminations kept (by key)
+
+
+class MetaControllerNode(RoundNode):
+    def __init__(self, **kwargs):
+        super().__init__("meta_controller", **kwargs)
+        ro = ParameterDescriptor(read_only=True)
+        self.policy_name = str(self.declare_parameter("policy", "scripted", ro).value)
+        values = {"enemy_aware": self.declare_parameter("enemy_aware", True, ro).value,
+                  "checkpoint": self.declare_parameter("checkpoint", "", ro).value}
+        self.match_timeout = float(self.declare_parameter("match_timeout", 2.0, ro).value)
+        self.min_subscribers = 1 + int(self.declare_parameter("observers", 0, ro).value)
+        self.policy = make_meta_policy(self.policy_name, values)
+
+        self.subtask_pub = self.create_publisher(M.SubtaskArguments, SUBTASK_TOPIC, ROUND_QOS)
+        self.create_subscription(M.InstructionList, INSTRUCTIONS_TOPIC, self._on_instructions, LATCHED_QOS)
+        self.create_subscription(M.Observation, OBSERVATION_TOPIC, self._on_observation, ROUND_QOS)
+        self.create_subscription(M.Termination, TERMINATION_TOPIC, self._on_termination, ROUND_QOS)
+
+        self.lists: dict[int, C.InstructionList] = {}
+        self.pending: dict[tuple[int, int], C.TerminationInfo] = {}
+        self.current: tuple[int, int] | None = None
+        self.obs = self.info = self.termination = None
+        self.done = self.answered = False
+        self.policy_episode: int | None = None
+        self.last: C.SubtaskDecision | None = None
+        self.rounds = 0
+        self.episodes = 0
+        self._msg = M.SubtaskArguments()
+        self.early = not getattr(self.policy, "uses_termination", True)  # decide before the termination
+        self.decision: C.SubtaskDecision | None = None  # decided for the current round, not yet published
+        self.get_logger().info(f"meta controller ready: policy={self.policy_name} "
+                               f"enemy_aware={values['enemy_aware']}")
+
+    # ------------------------------------------------------------------ inputs
+    def _on_instructions(self, msg) -> None:
+        try:
+            lst = C.instruction_list_from_msg(msg)
+        except C.Rejected as err:
+            self.reject("instructions", "invalid", f"episode {msg.episode}: {err}")
+            return
+        if lst.episode in self.lists:
+            self.reject("instructions", "duplicate", f"episode {lst.episode}")
+            return
+        if self.current is not None and lst.episode < self.current[0]:
+            self.reject("instructions", "stale", f"episode {lst.episode} (current episode {self.current[0]})")
+            return
+        self.lists[lst.episode] = lst
+        for e in sorted(self.lists)[:-KEEP_LISTS]:
+            del self.lists[e]
+        self._try_answer()
+
+    def _on_observation(self, msg) -> None:
+        key = (msg.episode, msg.step)
+        kind = classify_next(key, self.current)
+        if kind != "ok":
+            self.reject("observation", kind, f"episode {key[0]} step {key[1]} (current: {self.current})")
+            return
+        try:
+            grid = C.observation_from_msg(msg)
+        except C.Rejected as err:
+            self.reject("observation", "invalid", f"episode {key[0]} step {key[1]}: {err}")
+            return
+        self.hop["observation"].add(self.age(msg.header.stamp))
+        if self.current is None or key[0] != self.current[0]:
+            self.episodes += 1
+            for e in [e for e in self.lists if e < key[0]]:
+                del self.lists[e]
+        self.current, self.obs, self.info = key, grid, C.observation_info(msg)
+        self.done, self.answered = self.info.done, False
+        self.termination = self.pending.pop(key, None)
+        self.pending = {k: v for k, v in self.pending.items() if k > key}
+        self.decision = None
+        self._try_answer()
+
+    def _on_termination(self, msg) -> None:
+        key = (msg.episode, msg.step)
+        try:
+            term = C.termination_from_msg(msg)
+        except C.Rejected as err:
+            self.reject("termination", "invalid", f"episode {key[0]} step {key[1]}: {err}")
+            return
+        if key == self.current:
+            if self.termination is not None or self.answered or self.done:
+                self.reject("termination", "duplicate", f"episode {key[0]} step {key[1]}")
+                return
+            self.hop["termination"].add(self.age(msg.header.stamp))
+            self.termination = term
+            self._try_answer()
+            return
+        kind = classify_next(key, self.current)
+        if kind == "ok":  # ahead of its observation (topics are not ordered): keep it for that round
+            if key in self.pending:
+                self.reject("termination", "duplicate", f"episode {key[0]} step {key[1]} (early)")
+            elif len(self.pending) >= KEEP_PENDING:
+                self.reject("termination", "out_of_order", f"episode {key[0]} step {key[1]} (too many early)")
+            else:
+                self.hop["termination"].add(self.age(msg.header.stamp))
+                self.pending[key] = term
+            return
+        self.reject("termination", kind, f"episode {key[0]} step {key[1]} (current: {self.current})")
+
+    # ------------------------------------------------------------------ decision
+    def _try_answer(self) -> None:
+        if self.current is None or self.done or self.answered:
+            return
+        if self.termination is None and not self.early:
+            return
+        episode, step = self.current
+        lst = self.lists.get(episode)
+        if lst is None:
+            return  # the episode's InstructionList has not arrived yet: answer when it does
+        if self.decision is None:
+            if self.policy_episode != episode:
+                self.policy.reset(lst)
+                self.policy_episode = episode
+            t0 = time.perf_counter()
+            d = self.policy.decide(self.obs, self.info, lst, self.termination)
+            self.compute["decide"].add(time.perf_counter() - t0)
+            if not (0 <= d.verb < len(VERBS) and 0 <= d.target < NUM_OBJECTS):
+                self.get_logger().error(f"policy {self.policy_name} gave subtask ({d.verb}, {d.target}) out of range")
+                return
+            self.decision = d
+        if self.termination is None:
+            return  # decided early (the policy ignores it); publish when the termination arrives
+        d = self.decision
+        self.answered, self.last = True, d
+        self.rounds += 1
+        pub = self.subtask_pub
+        if (step == 0 and pub.get_subscription_count() < self.min_subscribers
+                and not wait_for_subscribers(pub, self.min_subscribers, self.match_timeout)):
+            self.get_logger().warning(
+                f"{pub.topic_name} has {pub.get_subscription_count()}/{self.min_subscribers} subscribers after "
+                f"{self.match_timeout:g} s; publishing anyway")
+        self.publish(self.subtask_pub, C.subtask_msg(episode, step, d, stamp=self.stamp(), msg=self._msg))
+
+    def status_line(self) -> str:
+        waiting = "-"
+        if self.current is not None and not (self.done or self.answered):
+            waiting = ("instructions" if self.current[0] not in self.lists
+                       else "termination" if self.termination is None else "-")
+        sub = subtask_name(self.last.verb, self.last.target) if self.last else "none"
+        return (f"episode {self.current[0] if self.current else '-'} step {self.current[1] if self.current else '-'}; "
+                f"episodes {self.episodes} rounds {self.rounds}; subtask {sub} "
+                f"(instruction {self.last.pointer if self.last else '-'}); waiting for {waiting}; "
+                f"ignored: {self.reject.summary()}")
+
+    def stats(self) -> dict:
+        d = super().stats()
+        d.update(rounds=self.rounds, episodes=self.episodes, policy=self.policy_name)
+        return d
+
+
+def main(args=None) -> int:
+    return run_node(MetaControllerNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

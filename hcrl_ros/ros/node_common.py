@@ -1,0 +1,218 @@
+"""What the three round nodes (env, meta controller, subtask controller) share: the round-key protocol,
+rejection counters that log once per kind, safe publishing, latency statistics and the main loop.
+
+Round protocol. Every round message carries (episode, step). A node keeps the key of the round it is in and
+classifies each incoming key against it:
+  ok           the message it waits for
+  duplicate    the key it already handled (a second copy)
+  stale        an older key (an earlier step or episode)
+  out_of_order a key further ahead than the next one expected (a skipped step, a future episode's step > 0)
+  invalid      an id out of range or a malformed field (convert.Rejected)
+Ignored messages are counted per kind; the first of each kind is logged with its detail, later ones only
+show in the periodic status line and the final statistics.
+
+Main loop. `rclpy.experimental.EventsExecutor.spin()` never returns after shutdown or SIGINT in rclpy 7.1.6
+(DESIGN.md section 5), so `run_node` drives it with `while rclpy.ok(): executor.spin_once(timeout_sec=...)`
+and calls the node's `tick()` between events (deadlines, status lines). SIGINT / SIGTERM shut the context
+set a flag (our handlers, not rclpy's), the loop ends, and the node logs its final statistics as one
+JSON line ('final stats {...}') before it is destroyed and rclpy is shut down.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections import defaultdict
+
+import rclpy
+from rclpy._rclpy_pybind11 import RCLError
+from rclpy.node import Node
+
+from hcrl_ros.ros.qos import DEFAULT_NAMESPACE, publish_with_retry
+
+REJECT_KINDS = ("stale", "duplicate", "out_of_order", "invalid")
+
+
+def classify_next(key: tuple[int, int], current: tuple[int, int] | None) -> str:
+    """Classify an observation-like key (one that starts a round) against the current round's key.
+    ok: the next step of this episode, or step 0 of a later episode, or anything when there is no current
+    round yet (a node that starts, or restarts, joins at whatever it hears first)."""
+    if current is None:
+        return "ok"
+    if key == current:
+        return "duplicate"
+    if key < current:
+        return "stale"
+    e, s = key
+    if (e == current[0] and s == current[1] + 1) or (e > current[0] and s == 0):
+        return "ok"
+    return "out_of_order"
+
+
+def classify_answer(key: tuple[int, int], current: tuple[int, int] | None, answered: bool,
+                    last: tuple[int, int] | None = None) -> str:
+    """Classify a key that answers the current round (termination, subtask, action): ok only for the
+    current round's key, once; `last` is the key of the answer accepted before (a second copy of it is a
+    duplicate, not merely stale)."""
+    if key == last or (key == current and answered):
+        return "duplicate"
+    if current is None:
+        return "out_of_order"
+    if key == current:
+        return "ok"
+    return "stale" if key < current else "out_of_order"
+
+
+class Rejections:
+    """Counts of ignored messages per (topic, kind); logs the first of each (topic, kind)."""
+
+    def __init__(self, logger):
+        self.logger = logger
+        self.counts: dict[str, int] = defaultdict(int)
+
+    def __call__(self, topic: str, kind: str, detail: str) -> None:
+        name = f"{topic}.{kind}"
+        self.counts[name] += 1
+        if self.counts[name] == 1:
+            what = "rejected" if kind == "invalid" else f"ignored {kind.replace('_', '-')}"
+            self.logger.warning(f"{what} {topic} message: {detail} "
+                                f"(logged once; later ones are counted in the status line)")
+
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def summary(self) -> str:
+        return ", ".join(f"{k}={v}" for k, v in sorted(self.counts.items())) or "none"
+
+
+class LatencyStats:
+    """Running mean / max of a duration in seconds, reported in microseconds."""
+    __slots__ = ("n", "total", "max")
+
+    def __init__(self):
+        self.n, self.total, self.max = 0, 0.0, 0.0
+
+    def add(self, seconds: float) -> None:
+        self.n += 1
+        self.total += seconds
+        if seconds > self.max:
+            self.max = seconds
+
+    def as_dict(self) -> dict:
+        return {"n": self.n, "mean_us": round(1e6 * self.total / self.n, 1) if self.n else None,
+                "max_us": round(1e6 * self.max, 1) if self.n else None}
+
+
+class RoundNode(Node):
+    """Base of the round nodes: rejection counters, stats, safe publishing, periodic status lines."""
+
+    def __init__(self, name: str, *, namespace: str = DEFAULT_NAMESPACE, **kwargs):
+        super().__init__(name, namespace=namespace, **kwargs)
+        self.reject = Rejections(self.get_logger())
+        self.hop = defaultdict(LatencyStats)      # topic -> age of received messages (publish -> callback)
+        self.compute = defaultdict(LatencyStats)  # what -> policy / world compute time
+        self.publish_failures = 0
+        self.status_period = float(self.declare_parameter("status_period", 5.0).value)
+        self._next_status = time.monotonic() + self.status_period
+        self._round_clock = self.get_clock()
+
+    # -- publishing
+    def publish(self, publisher, msg) -> bool:
+        """publish with retries on RCLError ('Failed to publish' on an overloaded machine); a failure that
+        persists (or a context already shut down) is logged and counted, never raised."""
+        try:
+            publish_with_retry(publisher, msg)
+            return True
+        except RCLError as err:
+            self.publish_failures += 1
+            if rclpy.ok(context=self.context):
+                self.get_logger().error(f"failed to publish on {publisher.topic_name}: {err}")
+            return False
+
+    def stamp(self):
+        return self._round_clock.now().to_msg()
+
+    def age(self, stamp) -> float:
+        """Seconds from a message's header stamp to now: its hop's latency (one machine, one clock)."""
+        return self._round_clock.now().nanoseconds * 1e-9 - (stamp.sec + stamp.nanosec * 1e-9)
+
+    # -- status
+    def tick(self) -> None:
+        """Called by the main loop between events; subclasses extend (call super().tick())."""
+        if self.status_period > 0 and time.monotonic() >= self._next_status:
+            self._next_status = time.monotonic() + self.status_period
+            self.get_logger().info(self.status_line())
+
+    def status_line(self) -> str:
+        return f"ignored: {self.reject.summary()}"
+
+    def stats(self) -> dict:
+        return {
+            "node": self.get_fully_qualified_name(),
+            "ignored": dict(self.reject.counts),
+            "publish_failures": self.publish_failures,
+            "hop_latency": {k: v.as_dict() for k, v in self.hop.items()},
+            "compute": {k: v.as_dict() for k, v in self.compute.items()},
+        }
+
+
+class _StopFlag:
+    """Set by SIGINT / SIGTERM (our handlers, not rclpy's: the node logs its final statistics and destroys
+    itself while the context is still valid, then shuts rclpy down)."""
+
+    def __init__(self):
+        self.signal = None
+
+    def __call__(self, signum, frame):
+        self.signal = signum
+
+    def __bool__(self):
+        return self.signal is not None
+
+
+def spin(node: RoundNode, executor, stop=None, poll: float = 0.05) -> None:
+    """Drive `executor` until the node's context shuts down or `stop` becomes true, calling node.tick()
+    between events."""
+    from rclpy.executors import ExternalShutdownException
+
+    context = node.context
+    try:
+        while rclpy.ok(context=context) and not stop:
+            executor.spin_once(timeout_sec=poll)
+            node.tick()
+    except ExternalShutdownException:
+        pass
+
+
+def run_node(make_node, args=None) -> int:
+    """Console-script main: init rclpy (with ROS args from argv), build the node (a startup error such as a
+    bad parameter value exits with code 2 and one clear line), spin until SIGINT/SIGTERM, log final
+    statistics, clean up."""
+    import signal
+
+    from rclpy.exceptions import ParameterException
+    from rclpy.experimental import EventsExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    stop = _StopFlag()
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    rclpy.init(args=sys.argv if args is None else args, signal_handler_options=SignalHandlerOptions.NO)
+    node = None
+    try:
+        try:
+            node = make_node()
+        except (ValueError, RuntimeError, ParameterException) as err:
+            print(f"error: {err}", file=sys.stderr, flush=True)
+            return 2
+        executor = EventsExecutor(context=node.context)
+        executor.add_node(node)
+        spin(node, executor, stop)
+        node.get_logger().info("final stats " + json.dumps(node.stats()))
+        executor.shutdown()
+        return 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

@@ -1,0 +1,198 @@
+"""The controllers' policies, looked up by the nodes' `policy` parameter: a small registry.
+
+A meta-controller policy decides subtask arguments from (observation, instruction list, termination of the
+subtask in force); a subtask-controller policy gives the termination of the subtask in force and an action
+for a subtask. Both see NumPy arrays of batch size 1 and plain values, never messages, so the same objects
+run in-process (tests, benchmarks) and in the nodes.
+
+Adding a policy is one function:
+
+    @meta_policy("learned")
+    def _learned_meta(params: PolicyParams) -> MetaPolicy:
+        model = load_checkpoint(params.require("checkpoint"))   # `checkpoint:=PATH` on the node
+        return MyLearnedMeta(model)
+
+`PolicyParams` holds the node's policy parameters (`checkpoint`, `enemy_aware`, `seed`, ...); a factory reads
+what it needs and raises PolicyError (a ValueError) with a clear message when something is missing.
+
+Registered now:
+  meta     scripted  follows the instruction list (the current instruction index comes from the
+                     Observation), with enemy_aware=true interrupting for a nearby enemy as the Near-Optimal
+                     expert does (experts.scripted_subtasks)
+  subtask  expert    actions from experts.subtask_expert; termination from experts.events_from_observations
+                     + world.subtask_done, probability 1.0 (the termination oracle)
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from hcrl_ros.ros.convert import InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo
+from hcrl_ros.world.experts import (
+    NEAR_OPTIMAL_ENEMY_RADIUS, NEAR_OPTIMAL_MIN_STEPS_LEFT, events_from_observations, scripted_subtasks,
+    subtask_expert,
+)
+from hcrl_ros.world.world import subtask_done
+
+
+class PolicyError(ValueError):
+    pass
+
+
+@dataclass
+class PolicyParams:
+    """A node's policy parameters by name (values as ROS gives them)."""
+    name: str
+    values: dict = field(default_factory=dict)
+
+    def get(self, key, default=None):
+        value = self.values.get(key, default)
+        return default if value in ("", None) else value
+
+    def require(self, key):
+        value = self.get(key)
+        if value is None:
+            raise PolicyError(f"policy {self.name!r} needs parameter {key!r} (e.g. -p {key}:=...)")
+        return value
+
+
+class MetaPolicy(Protocol):
+    # False: decide() ignores the termination, so the node may decide as soon as the observation arrives
+    # and publish the moment the termination does (the round's critical path then skips the decision).
+    uses_termination: bool
+
+    def reset(self, instructions: InstructionList) -> None:
+        """A new episode begins with this instruction list."""
+
+    def decide(self, obs: np.ndarray, info: ObservationInfo, instructions: InstructionList,
+               termination: TerminationInfo) -> SubtaskDecision:
+        """Subtask arguments g_t for observation s_t ([18, 10, 10] uint8), given the termination b_t of the
+        subtask in force g_{t-1}."""
+
+
+class SubtaskPolicy(Protocol):
+    # True: act() is a pure function of (obs, subtask), so the node may compute the action for the subtask
+    # in force while the meta controller decides, and use it if the meta keeps that subtask.
+    deterministic: bool
+
+    def reset(self) -> None:
+        """A new episode begins."""
+
+    def termination(self, prev_obs: np.ndarray | None, obs: np.ndarray, prev_action: int | None,
+                    subtask: tuple[int, int]) -> tuple[float, bool]:
+        """(probability, terminated) that `subtask` is finished in `obs`, reached from `prev_obs` by
+        `prev_action` (None at an episode's first step)."""
+
+    def act(self, obs: np.ndarray, subtask: tuple[int, int]) -> tuple[int, float, tuple[float, ...]]:
+        """(action, its probability, the full distribution or ()) for `subtask` in `obs`."""
+
+
+META_POLICIES: dict[str, Callable[[PolicyParams], MetaPolicy]] = {}
+SUBTASK_POLICIES: dict[str, Callable[[PolicyParams], SubtaskPolicy]] = {}
+
+
+def meta_policy(name: str):
+    def register(factory):
+        META_POLICIES[name] = factory
+        return factory
+    return register
+
+
+def subtask_policy(name: str):
+    def register(factory):
+        SUBTASK_POLICIES[name] = factory
+        return factory
+    return register
+
+
+def _make(table: dict, kind: str, name: str, values: dict | None):
+    try:
+        factory = table[name]
+    except KeyError:
+        raise PolicyError(f"unknown {kind} policy {name!r} (known: {', '.join(sorted(table))})") from None
+    return factory(PolicyParams(name, dict(values or {})))
+
+
+def make_meta_policy(name: str, values: dict | None = None) -> MetaPolicy:
+    return _make(META_POLICIES, "meta controller", name, values)
+
+
+def make_subtask_policy(name: str, values: dict | None = None) -> SubtaskPolicy:
+    return _make(SUBTASK_POLICIES, "subtask controller", name, values)
+
+
+# ---------------------------------------------------------------- scripted meta controller
+def _as_bool(value) -> bool:
+    if isinstance(value, str):
+        return value.strip().lower() in ("1", "true", "yes", "on")
+    return bool(value)
+
+
+class ScriptedMeta:
+    """Follows the list: the current instruction's subtask ([pick_up, X] for 'Pick up all X'); with
+    `enemy_radius` it pre-empts with [transform, enemy] as the Near-Optimal expert does."""
+    uses_termination = False
+
+    def __init__(self, enemy_radius: int | None, min_steps_left: int = NEAR_OPTIMAL_MIN_STEPS_LEFT):
+        self.enemy_radius = enemy_radius
+        self.min_steps_left = min_steps_left
+        self._last: tuple[int, int] | None = None
+        self._pointer = 0
+
+    def reset(self, instructions: InstructionList) -> None:
+        self._last, self._pointer = None, 0
+
+    def decide(self, obs, info, instructions, termination) -> SubtaskDecision:
+        n = len(instructions)
+        pointer = min(info.current_instruction, n - 1)
+        verb, target = scripted_subtasks(
+            obs[None], instructions.kinds[pointer:pointer + 1], instructions.objects[pointer:pointer + 1],
+            self.enemy_radius, np.array([instructions.max_steps - info.step]), self.min_steps_left)
+        subtask = (int(verb[0]), int(target[0]))
+        updated = subtask != self._last
+        shift = int(np.clip(pointer - self._pointer, -1, 1))
+        self._last, self._pointer = subtask, pointer
+        return SubtaskDecision(verb=subtask[0], target=subtask[1], pointer=pointer, updated=updated,
+                               update_probability=1.0 if updated else 0.0, shift=shift,
+                               instruction_text=instructions.texts[pointer])
+
+
+@meta_policy("scripted")
+def _scripted(params: PolicyParams) -> MetaPolicy:
+    aware = _as_bool(params.get("enemy_aware", True))
+    radius = int(params.get("enemy_radius", NEAR_OPTIMAL_ENEMY_RADIUS))
+    return ScriptedMeta(radius if aware else None,
+                        int(params.get("min_steps_left", NEAR_OPTIMAL_MIN_STEPS_LEFT)))
+
+
+# ---------------------------------------------------------------- subtask expert
+_ONE = np.ones(1, dtype=np.int64)
+
+
+class ExpertSubtask:
+    """Shortest-path actions for the subtask; the termination oracle (probability 0 or 1)."""
+    deterministic = True
+
+    def reset(self) -> None:
+        pass
+
+    def termination(self, prev_obs, obs, prev_action, subtask) -> tuple[float, bool]:
+        if prev_obs is None or prev_action is None:
+            return 0.0, False
+        visited, picked, transformed = events_from_observations(prev_obs[None], obs[None], _ONE * prev_action)
+        done = bool(subtask_done(_ONE * subtask[0], _ONE * subtask[1], visited, picked, transformed)[0])
+        return (1.0 if done else 0.0), done
+
+    def act(self, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
+        action, _ = subtask_expert(obs[None], _ONE * subtask[0], _ONE * subtask[1])
+        return int(action[0]), 1.0, ()
+
+
+@subtask_policy("expert")
+def _expert(params: PolicyParams) -> SubtaskPolicy:
+    return ExpertSubtask()
+
+
+# Learned controllers register here (policy:=learned checkpoint:=PATH) once the agents package has a loader.

@@ -1,0 +1,350 @@
+"""`hcrl run`: start the system (env, meta controller, subtask controller, and a recorder with --bag) as
+separate processes, wait for N episode summaries, stop everything cleanly, print the results.
+
+Each node runs as `python -m hcrl_ros.ros.<node> --ros-args -r __ns:=<namespace> -p ...`, in a session
+(process group) of its own, with its output in a log file under --log-dir (default: a new temporary
+directory); a node dies with `hcrl run` (PR_SET_PDEATHSIG) even if `hcrl run` is killed. The environment
+(ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE, ...) is passed on unchanged.
+
+Stopping (after N summaries, on SIGINT / SIGTERM, on a timeout, or when a node exits early): SIGINT to the
+env and the controllers, SIGKILL after --stop-timeout seconds; then SIGINT to the recorder, which finishes
+its bag (with a longer grace period). Exit status: 0 done, 1 a node failed or the timeout passed, 130
+interrupted.
+
+This process also runs a small monitor node in the namespace: it subscribes to `episode_summary` (and, with
+--trajectory, to `observation` and `action`, so the JSON holds every episode's actions and rewards); the
+nodes are told how many such passive subscribers (`observers`: recorder, monitor) each round topic must
+have matched before an episode's first round, so neither misses the start.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+STOP_TIMEOUT = 5.0
+RECORDER_STOP_TIMEOUT = 20.0
+
+
+def _die_with_parent():  # in the child, between fork and exec
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except Exception:
+        pass
+
+
+def _ros_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        # a YAML string (so "Visit cow; ..." or "3" stay strings); ROS parses -p values as YAML
+        return json.dumps(value)
+    return str(value)
+
+
+def node_command(module: str, namespace: str, params: dict) -> list[str]:
+    cmd = [sys.executable, "-u", "-m", f"hcrl_ros.ros.{module}", "--ros-args", "-r", f"__ns:={namespace}"]
+    for name, value in params.items():
+        cmd += ["-p", f"{name}:={_ros_value(value)}"]
+    return cmd
+
+
+class NodeProcess:
+    def __init__(self, name: str, cmd: list[str], log_dir: Path):
+        self.name, self.cmd = name, cmd
+        self.log_path = log_dir / f"{name}.log"
+        self._log = open(self.log_path, "wb")
+        self.popen = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
+                                      start_new_session=True, preexec_fn=_die_with_parent)
+
+    def running(self) -> bool:
+        return self.popen.poll() is None
+
+    def signal(self, sig) -> None:
+        try:
+            os.killpg(self.popen.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+    def wait(self, timeout: float) -> int | None:
+        try:
+            return self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def tail(self, lines: int = 15) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+    def close(self):
+        if not self._log.closed:
+            self._log.close()
+
+
+def stop_processes(procs: list[NodeProcess], timeout: float) -> dict[str, int]:
+    """SIGINT every process (whole group), wait up to `timeout` s in all, SIGKILL what is left."""
+    for p in procs:
+        if p.running():
+            p.signal(signal.SIGINT)
+    deadline = time.monotonic() + timeout
+    codes = {}
+    for p in procs:
+        code = p.wait(max(0.0, deadline - time.monotonic()))
+        if code is None:
+            p.signal(signal.SIGKILL)
+            code = p.wait(10)
+        p.signal(signal.SIGKILL)  # anything the node left behind in its group
+        codes[p.name] = code
+        p.close()
+    return codes
+
+
+class Monitor:
+    """A node of this process: episode summaries (and, optionally, per-step actions and rewards)."""
+
+    def __init__(self, namespace: str, trajectory: bool):
+        import rclpy
+        from rclpy.node import Node
+        from rclpy.signals import SignalHandlerOptions
+
+        import hcrl_msgs.msg as M
+        from hcrl_ros.ros import qos as Q
+
+        from rclpy.context import Context
+
+        self.context = Context()
+        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = Node("run_monitor", namespace=namespace, context=self.context)
+        self.summaries: dict[int, object] = {}
+        self.order: list[int] = []
+        self.actions: dict[int, dict[int, int]] = {}
+        self.rewards: dict[int, dict[int, float]] = {}
+        self.node.create_subscription(M.EpisodeSummary, Q.EPISODE_SUMMARY_TOPIC, self._on_summary, Q.SUMMARY_QOS)
+        if trajectory:
+            self.node.create_subscription(M.Observation, Q.OBSERVATION_TOPIC, self._on_observation, Q.ROUND_QOS)
+            self.node.create_subscription(M.Action, Q.ACTION_TOPIC, self._on_action, Q.ROUND_QOS)
+            # subscribed only so that the controllers' wait for `observers` subscribers counts this monitor
+            self.node.create_subscription(M.Termination, Q.TERMINATION_TOPIC, lambda m: None, Q.ROUND_QOS)
+            self.node.create_subscription(M.SubtaskArguments, Q.SUBTASK_TOPIC, lambda m: None, Q.ROUND_QOS)
+        from rclpy.experimental import EventsExecutor
+
+        self.executor = EventsExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def _on_summary(self, msg):
+        if msg.episode not in self.summaries:
+            self.summaries[msg.episode] = msg
+            self.order.append(msg.episode)
+
+    def _on_observation(self, msg):
+        if msg.step > 0:
+            self.rewards.setdefault(msg.episode, {})[msg.step - 1] = float(msg.reward)
+
+    def _on_action(self, msg):
+        self.actions.setdefault(msg.episode, {}).setdefault(msg.step, int(msg.action))
+
+    def spin_once(self, timeout: float) -> None:
+        self.executor.spin_once(timeout_sec=timeout)
+
+    def trajectory(self, episode: int, steps: int) -> dict:
+        acts = self.actions.get(episode, {})
+        rews = self.rewards.get(episode, {})
+        actions = [acts.get(s, -1) for s in range(steps)]
+        rewards = [rews.get(s) for s in range(steps)]
+        digest = hashlib.sha256(np.asarray(actions, np.int64).tobytes()
+                                + np.asarray([r if r is not None else np.nan for r in rewards],
+                                             np.float32).tobytes()).hexdigest()[:16]
+        return {"actions": actions, "rewards": rewards, "digest": digest}
+
+    def close(self):
+        import rclpy
+
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def _summary_line(d: dict) -> str:
+    if d["aborted"]:
+        state = f"ABORTED ({d['abort_reason']})"
+    else:
+        state = "success" if d["success"] else "failure"
+    return (f"episode {d['episode']}: return {d['episode_return']:+.2f}, {state}, {d['steps']} steps, "
+            f"{d['instructions_completed']}/{d['num_instructions']} instructions")
+
+
+def main(args) -> int:
+    from hcrl_ros.ros.convert import stamp_seconds, summary_to_dict
+
+    namespace = "/" + args.namespace.strip("/")
+    log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="hcrl-run-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    bag = None
+    if args.bag:
+        bag = Path(args.bag).resolve()
+        if bag.exists() and any(bag.iterdir()):
+            print(f"hcrl run: bag directory {bag} exists and is not empty", file=sys.stderr)
+            return 2
+
+    stop = {"signal": None}
+
+    def on_signal(signum, frame):
+        stop["signal"] = signum
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    monitor = Monitor(namespace, args.trajectory)
+    observers = (1 if bag else 0) + (1 if args.trajectory else 0)  # passive subscribers of every round topic
+    env_params = {"split": args.split, "seed": args.seed, "episodes": args.episodes, "forgiving": args.forgiving,
+                  "action_timeout": args.action_timeout, "observers": observers}
+    if args.instructions:
+        env_params["instructions"] = args.instructions
+    if args.num_instructions:
+        env_params["num_instructions"] = args.num_instructions
+    if args.max_steps:
+        env_params["max_steps"] = args.max_steps
+    meta_params = {"policy": args.meta_policy, "enemy_aware": not args.shortest_path, "observers": observers}
+    sub_params = {"policy": args.subtask_policy, "observers": observers}
+    if args.meta_checkpoint:
+        meta_params["checkpoint"] = args.meta_checkpoint
+    if args.subtask_checkpoint:
+        sub_params["checkpoint"] = args.subtask_checkpoint
+    specs = [("recorder", "recorder_node", {"bag_path": str(bag)})] if bag else []
+    specs += [("meta_controller", "meta_controller_node", meta_params),
+              ("subtask_controller", "subtask_controller_node", sub_params),
+              ("env", "env_node", env_params)]
+    procs: list[NodeProcess] = []
+    start = time.monotonic()
+    failure = None
+    reported = 0
+    try:
+        for name, module, params in specs:
+            procs.append(NodeProcess(name, node_command(module, namespace, params), log_dir))
+        if not args.json or args.progress:
+            pids = ", ".join(f"{p.name} {p.popen.pid}" for p in procs)
+            print(f"hcrl run: {len(procs)} nodes in {namespace} (ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}; "
+                  f"pids: {pids}), logs in {log_dir}", file=sys.stderr, flush=True)
+        while len(monitor.summaries) < args.episodes:
+            if stop["signal"] is not None:
+                break
+            monitor.spin_once(0.05)
+            while reported < len(monitor.order):
+                d = summary_to_dict(monitor.summaries[monitor.order[reported]])
+                if not args.json or args.progress:
+                    print(f"hcrl run: {_summary_line(d)}", file=sys.stderr, flush=True)
+                reported += 1
+            dead = [p for p in procs if not p.running()]
+            if dead:
+                p = dead[0]
+                failure = f"{p.name} node exited with code {p.popen.returncode}:\n{p.tail()}"
+                break
+            if args.timeout and time.monotonic() - start > args.timeout:
+                failure = (f"timed out after {args.timeout:g} s with {len(monitor.summaries)}/{args.episodes} "
+                           f"episode summaries (logs in {log_dir})")
+                break
+        # summaries that arrived with the last spin
+        monitor.spin_once(0.0)
+    finally:
+        round_procs = [p for p in procs if p.name != "recorder"]
+        codes = stop_processes(round_procs, args.stop_timeout)
+        codes.update(stop_processes([p for p in procs if p.name == "recorder"], RECORDER_STOP_TIMEOUT))
+        monitor_data = (dict(monitor.summaries), list(monitor.order))
+        episodes = []
+        for e in monitor_data[1][: args.episodes]:
+            d = summary_to_dict(monitor_data[0][e])
+            if args.trajectory:
+                d.update(monitor.trajectory(e, d["steps"]))
+            episodes.append(d)
+        monitor.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+    elapsed = time.monotonic() - start
+    rate = None
+    done = [monitor_data[0][e] for e in monitor_data[1][: args.episodes]]
+    if len(done) >= 2:  # rounds between the first and the last summary, by the env's own clock
+        dt = stamp_seconds(done[-1].header.stamp) - stamp_seconds(done[0].header.stamp)
+        if dt > 0:
+            rate = sum(int(m.steps) for m in done[1:]) / dt
+    interrupted = stop["signal"] is not None
+    finished = [d for d in episodes if not d["aborted"]]
+    result = {
+        "namespace": namespace,
+        "episodes": episodes,
+        "requested_episodes": args.episodes,
+        "completed_episodes": len(episodes),
+        "aborted_episodes": sum(d["aborted"] for d in episodes),
+        "mean_return": round(float(np.mean([d["episode_return"] for d in finished])), 4) if finished else None,
+        "success_rate": round(float(np.mean([d["success"] for d in finished])), 4) if finished else None,
+        "rounds_per_s": round(rate, 1) if rate else None,
+        "seconds": round(elapsed, 2),
+        "bag": str(bag) if bag else None,
+        "log_dir": str(log_dir),
+        "exit_codes": codes,
+        "pids": {p.name: p.popen.pid for p in procs},
+        "interrupted": interrupted,
+        "error": failure,
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"{'episode':>7} {'return':>8} {'success':>7} {'steps':>5} {'instructions':>12} {'aborted':>7}")
+        for d in episodes:
+            print(f"{d['episode']:>7} {d['episode_return']:>8.2f} {'yes' if d['success'] else 'no':>7} "
+                  f"{d['steps']:>5} {str(d['instructions_completed']) + '/' + str(d['num_instructions']):>12} "
+                  f"{(d['abort_reason'] or 'yes') if d['aborted'] else 'no':>7}")
+        if finished:
+            print(f"{len(episodes)} episodes: mean return {result['mean_return']:+.2f}, success "
+                  f"{100 * result['success_rate']:.0f}%, aborted {result['aborted_episodes']}"
+                  + (f", {result['rounds_per_s']:.0f} rounds/s" if rate else "") + f", {elapsed:.1f} s")
+        print(f"bag: {bag}" if bag else "bag: none (use --bag DIR to record)")
+        print(f"logs: {log_dir}")
+    if failure:
+        print(f"hcrl run: {failure}", file=sys.stderr)
+        return 1
+    if interrupted:
+        print("hcrl run: interrupted; all nodes stopped", file=sys.stderr)
+        return 130
+    return 0
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--episodes", type=int, default=3, help="episodes to run (default 3)")
+    parser.add_argument("--split", default="train", help="task split: train, validation, test1..test4 (default train)")
+    parser.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
+    parser.add_argument("--instructions", default=None, metavar="LIST",
+                        help="a fixed instruction list, e.g. 'Visit cow; Pick up all milk'")
+    parser.add_argument("--num-instructions", type=int, default=0, metavar="K",
+                        help="list length (default: the split's maximum)")
+    parser.add_argument("--max-steps", type=int, default=0, help="step limit (default: the split's)")
+    parser.add_argument("--forgiving", action="store_true", help="the forgiving world")
+    parser.add_argument("--bag", default=None, metavar="DIR", help="record every topic into this bag directory")
+    parser.add_argument("--json", action="store_true", help="print one JSON object (progress: see --progress)")
+    parser.add_argument("--progress", action="store_true", help="with --json: still print progress on stderr")
+    parser.add_argument("--trajectory", action="store_true",
+                        help="also collect every step's action and reward (in the JSON, with a digest)")
+    parser.add_argument("--meta-policy", default="scripted", help="meta controller policy (default scripted)")
+    parser.add_argument("--subtask-policy", default="expert", help="subtask controller policy (default expert)")
+    parser.add_argument("--meta-checkpoint", default=None, help="checkpoint of a learned meta controller")
+    parser.add_argument("--subtask-checkpoint", default=None, help="checkpoint of a learned subtask controller")
+    parser.add_argument("--shortest-path", action="store_true",
+                        help="scripted meta controller ignores enemies (Shortest-Path); default Near-Optimal")
+    parser.add_argument("--namespace", default="/hcrl", help="ROS namespace of the nodes (default /hcrl)")
+    parser.add_argument("--action-timeout", type=float, default=3.0,
+                        help="env aborts an episode when no action comes within this many s (default 3)")
+    parser.add_argument("--timeout", type=float, default=300.0,
+                        help="give up after this many seconds (default 300; 0: never)")
+    parser.add_argument("--stop-timeout", type=float, default=STOP_TIMEOUT,
+                        help=f"SIGKILL a node this many s after SIGINT (default {STOP_TIMEOUT:g})")
+    parser.add_argument("--log-dir", default=None, help="node logs (default: a new temporary directory)")

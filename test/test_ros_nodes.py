@@ -1,0 +1,110 @@
+"""The nodes as processes: start-up errors, a controller that dies and comes back, `hcrl run` end to end and
+under SIGINT. Every process is started through the `process` fixture (own process group, SIGINT then
+SIGKILL at teardown); ROS traffic stays on the session's private domain (conftest.py).
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import time
+
+import pytest
+
+import hcrl_msgs.msg as M
+from hcrl_ros.ros.qos import EPISODE_SUMMARY_TOPIC, SUMMARY_QOS
+
+
+def _ros_args(ns, **params):
+    args = ["--ros-args", "-r", f"__ns:={ns}"]
+    for k, v in params.items():
+        args += ["-p", f"{k}:={v}"]
+    return args
+
+
+def _node(process, module, ns, **params):
+    return process.python("-m", f"hcrl_ros.ros.{module}", *_ros_args(ns, **params), name=module)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie is not alive
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+def test_bad_parameters_exit_with_a_clear_message(process):
+    env = _node(process, "env_node", "/hcrl_bad", instructions='"Visit cow; Jump over moon"')
+    assert env.wait(30) == 2
+    assert "error: env: bad parameters: instruction 'Jump over moon': unknown verb 'jump'" in env.output()
+    meta = _node(process, "meta_controller_node", "/hcrl_bad", policy="nope")
+    assert meta.wait(30) == 2
+    assert "unknown meta controller policy 'nope' (known: scripted)" in meta.output()
+
+
+def test_killed_meta_controller_aborts_the_episode_and_a_restarted_one_runs_the_next(process, ros_context, make_node):
+    from rclpy.executors import SingleThreadedExecutor
+
+    ns = "/hcrl_kill"
+    node = make_node("watch", namespace=ns)
+    summaries = []
+    node.create_subscription(M.EpisodeSummary, EPISODE_SUMMARY_TOPIC, summaries.append, SUMMARY_QOS)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(node)
+
+    def spin_until(pred, timeout):
+        deadline = time.monotonic() + timeout
+        while not pred() and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        return pred()
+
+    _node(process, "env_node", ns, action_timeout=1.0, status_period=0.0)
+    _node(process, "subtask_controller_node", ns, status_period=0.0)
+    meta = _node(process, "meta_controller_node", ns, status_period=0.0)
+    assert spin_until(lambda: len(summaries) >= 2, 60), "no episodes ran"
+    assert not any(s.aborted for s in summaries)
+    meta.popen.send_signal(signal.SIGKILL)  # dies mid-episode (episodes follow each other without a gap)
+    meta.wait(10)
+    assert spin_until(lambda: any(s.aborted for s in summaries), 20), "the env did not abort the episode"
+    aborted = next(s for s in summaries if s.aborted)
+    assert "no action for episode" in aborted.abort_reason and "action_timeout=1" in aborted.abort_reason
+    restarted = _node(process, "meta_controller_node", ns, status_period=0.0)
+    assert spin_until(lambda: any(not s.aborted and s.episode > aborted.episode for s in summaries), 40), \
+        f"no clean episode after the restart:\n{restarted.output()[-2000:]}"
+    clean = next(s for s in summaries if not s.aborted and s.episode > aborted.episode)
+    assert clean.steps > 0 and clean.instructions_completed > 0
+    numbers = [s.episode for s in summaries]
+    assert numbers == sorted(numbers) and len(set(numbers)) == len(numbers)
+    ex.shutdown()
+
+
+def test_hcrl_run_prints_results_and_sigint_stops_every_process(process, tmp_path):
+    run = process([sys.executable, "-u", "-m", "hcrl_ros.cli", "run", "--episodes", "2", "--namespace", "/hcrl_run1",
+                   "--log-dir", str(tmp_path / "logs1")], name="hcrl-run")
+    assert run.wait(90) == 0, run.output()
+    out = run.output()
+    assert "episode 0: return" in out and "episode 1: return" in out
+    assert "episode   return success steps instructions aborted" in out and "bag: none" in out
+    for name in ("env", "meta_controller", "subtask_controller"):
+        log = (tmp_path / "logs1" / f"{name}.log").read_text()
+        assert "final stats" in log, f"{name} did not stop cleanly:\n{log[-2000:]}"
+
+    # SIGINT while it runs (1000 episodes would take minutes): everything ends, cleanly
+    run = process([sys.executable, "-u", "-m", "hcrl_ros.cli", "run", "--episodes", "1000", "--json", "--progress",
+                   "--namespace", "/hcrl_run2", "--log-dir", str(tmp_path / "logs2")], name="hcrl-run-sigint")
+    run.wait_for_output(r"episode 1: return", timeout=60)
+    pids = {name: int(pid) for name, pid in
+            (part.split() for part in run.wait_for_output(r"pids: ([^)]*)").group(1).split(", "))}
+    assert set(pids) == {"env", "meta_controller", "subtask_controller"}
+    os.kill(run.pid, signal.SIGINT)  # to hcrl run alone, as a user's Ctrl-C would be handled by it
+    assert run.wait(30) == 130
+    result = json.loads(next(line for line in run.output().splitlines() if line.startswith("{")))
+    assert result["interrupted"] and result["completed_episodes"] >= 2
+    assert result["exit_codes"] == {"env": 0, "meta_controller": 0, "subtask_controller": 0}
+    assert not [name for name, pid in pids.items() if _alive(pid)]

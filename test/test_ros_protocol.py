@@ -1,0 +1,339 @@
+"""Round protocol integrity: conversion and range checks, the policy registry, and each node under crafted
+messages (stale, duplicate, out-of-order, out-of-range) published at it by fake peers. The node under test
+runs in this process (same class as the console script) with the fake peers on one executor, over real DDS.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+import hcrl_msgs.msg as M
+from hcrl_ros.ros import convert as C
+from hcrl_ros.ros.node_common import classify_answer, classify_next
+from hcrl_ros.ros.policies import PolicyError, make_meta_policy, make_subtask_policy
+from hcrl_ros.ros.qos import (
+    ACTION_TOPIC, INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC,
+    wait_until,
+)
+from hcrl_ros.world.experts import ExpertAgent, subtask_expert
+from hcrl_ros.world.objects import NUM_CHANNELS
+from hcrl_ros.world.tasks import Instruction, parse_instruction_list
+from hcrl_ros.world.world import BatchedWorld, WorldConfig
+
+
+# ---------------------------------------------------------------- no ROS graph
+def test_classify_keys():
+    assert classify_next((0, 0), None) == "ok"
+    assert classify_next((3, 5), (3, 4)) == "ok"
+    assert classify_next((4, 0), (3, 9)) == "ok"
+    assert classify_next((3, 4), (3, 4)) == "duplicate"
+    assert classify_next((3, 2), (3, 4)) == "stale"
+    assert classify_next((2, 0), (3, 4)) == "stale"
+    assert classify_next((3, 7), (3, 4)) == "out_of_order"
+    assert classify_next((4, 2), (3, 4)) == "out_of_order"
+    assert classify_answer((3, 4), (3, 4), False) == "ok"
+    assert classify_answer((3, 4), (3, 4), True) == "duplicate"
+    assert classify_answer((3, 3), (3, 4), False, last=(3, 3)) == "duplicate"
+    assert classify_answer((3, 1), (3, 4), False, last=(3, 3)) == "stale"
+    assert classify_answer((3, 5), (3, 4), False) == "out_of_order"
+
+
+def test_conversion_round_trip_and_names():
+    world = BatchedWorld(1, WorldConfig(split="train"), 0)
+    world.reset()
+    info = C.ObservationInfo(2, 7, 9, int(world.agent[0, 0]), int(world.agent[0, 1]), -0.1, -0.7, False, False,
+                             1, 4, 1, "Visit cow")
+    msg = C.observation_msg(world.obs[0], info)
+    assert np.array_equal(C.observation_from_msg(msg), world.obs[0])
+    assert C.observation_info(msg) == info and msg.header.frame_id == "hcrl_grid"
+    instructions = parse_instruction_list("Visit cow; Pick up all milk")
+    lst = C.instruction_list_from_msg(C.instruction_list_msg(instructions, 2, "train", 60))
+    assert lst.instructions == instructions and lst.texts == ("Visit cow", "Pick up all milk")
+    sub = C.subtask_msg(2, 7, C.SubtaskDecision(1, 7, pointer=1, instruction_text="Pick up all milk"))
+    assert (sub.verb_name, sub.target_name) == ("pick_up", "milk") and C.subtask_from_msg(sub) == (1, 7)
+    act = C.action_msg(2, 7, 11)
+    assert act.action_name == "transform_west" and C.action_from_msg(act) == 11
+    term = C.termination_msg(2, 7, None, None, 0.0, False)
+    assert term.verb_name == "none" and C.termination_from_msg(term).verb is None
+
+
+def test_out_of_range_ids_are_rejected_with_a_clear_reason():
+    with pytest.raises(C.Rejected, match=r"action 99 out of range 0\.\.12"):
+        C.action_from_msg(M.Action(action=99))
+    with pytest.raises(C.Rejected, match=r"subtask verb 7 out of range 0\.\.2"):
+        C.subtask_from_msg(M.SubtaskArguments(verb=7, target=0))
+    with pytest.raises(C.Rejected, match=r"subtask target object 40 out of range 0\.\.14"):
+        C.subtask_from_msg(M.SubtaskArguments(verb=0, target=40))
+    with pytest.raises(C.Rejected, match=r"instruction 1: object 40 out of range"):
+        C.instruction_list_from_msg(M.InstructionList(kinds=[0, 1], objects=[0, 40], texts=["a", "b"], max_steps=5))
+    with pytest.raises(C.Rejected, match="kinds but"):
+        C.instruction_list_from_msg(M.InstructionList(kinds=[0, 1], objects=[0], max_steps=5))
+    with pytest.raises(C.Rejected, match="termination verb 7"):
+        C.termination_from_msg(M.Termination(verb=7, verb_name="x"))
+    with pytest.raises(C.Rejected, match="observation shape"):
+        C.observation_from_msg(M.Observation(channels=3, height=10, width=10))
+    with pytest.raises(C.Rejected, match="cells"):
+        C.observation_from_msg(M.Observation(channels=NUM_CHANNELS, height=10, width=10, grid=bytes(5)))
+
+
+def test_policy_registry_and_experts_match_the_world_owners_agent():
+    with pytest.raises(PolicyError, match="unknown meta controller policy 'nope' \\(known: scripted"):
+        make_meta_policy("nope")
+    with pytest.raises(PolicyError, match="known: expert"):
+        make_subtask_policy("nope")
+    world = BatchedWorld(1, WorldConfig(split="train"), 3)
+    world.reset()
+    agent = ExpertAgent("near-optimal")
+    meta, sub = make_meta_policy("scripted", {"enemy_aware": True}), make_subtask_policy("expert")
+    il = world.instruction_list(0)
+    lst = C.InstructionList(0, "train", np.array([i.kind for i in il]), np.array([i.obj for i in il]),
+                            tuple(i.text for i in il), world.max_steps)
+    meta.reset(lst)
+    prev = prev_action = None
+    for step in range(15):
+        obs = world.obs[0].copy()
+        info = C.ObservationInfo(0, step, 10, 0, 0, 0.0, 0.0, False, False, int(world.pointer[0]), len(lst),
+                                 int(world.pointer[0]), "")
+        d = meta.decide(obs, info, lst, C.TerminationInfo(0, step, None, None, 0.0, False))
+        action = sub.act(obs, (d.verb, d.target))[0]
+        expected = int(agent.act(world)[0])
+        assert action == expected and (d.verb, d.target) == tuple(int(x[0]) for x in agent.last_subtask)
+        if prev is not None:  # the oracle's termination of the subtask in force
+            p, done = sub.termination(prev, obs, prev_action, (d.verb, d.target))
+            assert p in (0.0, 1.0) and done == (p == 1.0)
+        prev, prev_action = obs, action
+        _, _, done, _ = world.step(np.array([action]))
+        if done[0]:
+            break
+
+
+# ---------------------------------------------------------------- nodes under crafted messages
+NS = "/hcrl_proto"
+
+
+class Harness:
+    """The node under test and fake peers on one executor; `spin_until` also calls the node's tick()."""
+
+    def __init__(self, ros_context, node):
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.node = node
+        self.executor = SingleThreadedExecutor(context=ros_context)
+        self.executor.add_node(node)
+        self.fakes = []
+
+    def add(self, fake):
+        self.executor.add_node(fake)
+        return fake
+
+    def spin_until(self, predicate, timeout=10.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.01)
+            self.node.tick()
+        return True
+
+    def spin_for(self, seconds):
+        self.spin_until(lambda: False, seconds)
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+
+def _overrides(**values):
+    from rclpy.parameter import Parameter
+
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+def _obs_msg(world, episode, step, done=False):
+    info = C.ObservationInfo(episode, step, 10, int(world.agent[0, 0]), int(world.agent[0, 1]), -0.1, -0.1 * step,
+                             done, False, 0, 1, 0, "Visit cow")
+    return C.observation_msg(world.obs[0], info)
+
+
+@pytest.fixture
+def harness(ros_context):
+    made = []
+
+    def make(node):
+        h = Harness(ros_context, node)
+        made.append(h)
+        return h
+
+    yield make
+    for h in made:
+        h.close()
+
+
+def test_env_node_ignores_stale_duplicate_out_of_order_and_invalid_actions(ros_context, make_node, harness):
+    from hcrl_ros.ros.env_node import EnvNode
+
+    env = EnvNode(context=ros_context, namespace=NS,
+                  parameter_overrides=_overrides(seed=5, action_timeout=30.0, status_period=0.0))
+    h = harness(env)
+    sc, meta = h.add(make_node("fake_sc", namespace=NS)), h.add(make_node("fake_meta", namespace=NS))
+    got = []
+    sc.create_subscription(M.Observation, OBSERVATION_TOPIC, got.append, ROUND_QOS)
+    meta.create_subscription(M.Observation, OBSERVATION_TOPIC, lambda m: None, ROUND_QOS)
+    meta.create_publisher(M.SubtaskArguments, SUBTASK_TOPIC, ROUND_QOS)
+    act = sc.create_publisher(M.Action, ACTION_TOPIC, ROUND_QOS)
+    assert h.spin_until(lambda: len(got) == 1), "the env never started a round with both peers matched"
+    assert (got[0].episode, got[0].step) == (0, 0)
+
+    def send(episode, step, action=1):
+        act.publish(M.Action(episode=episode, step=step, action=action, action_name="crafted"))
+
+    send(0, 0, 4)
+    assert h.spin_until(lambda: len(got) == 2) and (got[1].episode, got[1].step) == (0, 1)
+    send(0, 0, 4)       # the same answer again: duplicate
+    send(0, 7)          # a step ahead: out of order
+    send(3, 0)          # a future episode: out of order
+    send(0, 1, 99)      # out-of-range action id: invalid
+    assert h.spin_until(lambda: env.reject.total() == 4)
+    h.spin_for(0.2)
+    assert len(got) == 2, "a crafted action moved the world"
+    send(0, 1, 2)
+    assert h.spin_until(lambda: len(got) == 3) and (got[2].episode, got[2].step) == (0, 2)
+    send(0, 1, 2)       # now an old step: its copy is a duplicate; (0, 0) is stale
+    send(0, 0, 2)
+    assert h.spin_until(lambda: env.reject.total() == 6)
+    assert dict(env.reject.counts) == {"action.duplicate": 2, "action.out_of_order": 2, "action.invalid": 1,
+                                       "action.stale": 1}
+    assert env.rounds == 2 and len(got) == 3
+
+
+def test_env_node_refuses_a_malformed_instruction_list_and_keeps_serving(ros_context, make_node, harness):
+    from rclpy.parameter import Parameter
+
+    from hcrl_ros.ros.env_node import EnvNode
+
+    with pytest.raises(ValueError, match="unknown object 'moon'"):
+        EnvNode(context=ros_context, namespace=NS, parameter_overrides=_overrides(instructions="Visit moon"))
+    env = EnvNode(context=ros_context, namespace=NS,
+                  parameter_overrides=_overrides(instructions="Visit cow", seed=1, status_period=0.0))
+    h = harness(env)
+    sc, meta = h.add(make_node("fake_sc", namespace=NS)), h.add(make_node("fake_meta", namespace=NS))
+    got, lists = [], []
+    sc.create_subscription(M.Observation, OBSERVATION_TOPIC, got.append, ROUND_QOS)
+    sc.create_subscription(M.InstructionList, INSTRUCTIONS_TOPIC, lists.append, LATCHED_QOS)
+    meta.create_subscription(M.Observation, OBSERVATION_TOPIC, lambda m: None, ROUND_QOS)
+    meta.create_publisher(M.SubtaskArguments, SUBTASK_TOPIC, ROUND_QOS)
+    act = sc.create_publisher(M.Action, ACTION_TOPIC, ROUND_QOS)
+    assert h.spin_until(lambda: len(got) == 1 and len(lists) == 1)
+    for bad, reason in (("Visit moon", "unknown object 'moon'"), ("Fly cow", "unknown verb 'fly'"),
+                        ("", "")):
+        result = env.set_parameters([Parameter("instructions", value=bad)])[0]
+        if bad:
+            assert not result.successful and reason in result.reason
+        else:
+            assert result.successful  # '' = draw from the split again
+    result = env.set_parameters([Parameter("split", value="test1")])[0]
+    assert not result.successful  # read-only
+    result = env.set_parameters([Parameter("instructions", value="Transform pig; Visit cow")])[0]
+    assert result.successful
+    # still serving: rounds go on; the accepted list applies from the next episode
+    for _ in range(3):
+        n = len(got)
+        act.publish(C.action_msg(got[-1].episode, got[-1].step, 0))
+        assert h.spin_until(lambda: len(got) == n + 1)
+    assert env.rounds == 3 and [str(t) for t in lists[0].texts] == ["Visit cow"]
+    env.abort("test: next episode")
+    assert h.spin_until(lambda: len(lists) == 2)
+    assert list(lists[1].texts) == ["Transform pig", "Visit cow"]
+
+
+def test_subtask_controller_ignores_crafted_messages(ros_context, make_node, harness):
+    from hcrl_ros.ros.subtask_controller_node import SubtaskControllerNode
+
+    node = SubtaskControllerNode(context=ros_context, namespace=NS, parameter_overrides=_overrides(status_period=0.0))
+    h = harness(node)
+    env, meta = h.add(make_node("fake_env", namespace=NS)), h.add(make_node("fake_meta", namespace=NS))
+    terms, actions = [], []
+    obs_pub = env.create_publisher(M.Observation, OBSERVATION_TOPIC, ROUND_QOS)
+    env.create_subscription(M.Action, ACTION_TOPIC, actions.append, ROUND_QOS)
+    meta.create_subscription(M.Termination, TERMINATION_TOPIC, terms.append, ROUND_QOS)
+    sub_pub = meta.create_publisher(M.SubtaskArguments, SUBTASK_TOPIC, ROUND_QOS)
+    assert wait_until(lambda: obs_pub.get_subscription_count() and sub_pub.get_subscription_count()
+                      and node.action_pub.get_subscription_count() and node.termination_pub.get_subscription_count(),
+                      10)
+    world = BatchedWorld(1, WorldConfig(split="train"), 2)
+    world.reset()
+    obs_pub.publish(_obs_msg(world, 4, 0))
+    assert h.spin_until(lambda: len(terms) == 1)
+    assert (terms[0].episode, terms[0].step, terms[0].verb_name, terms[0].terminated) == (4, 0, "none", False)
+    sub_pub.publish(C.subtask_msg(4, 0, C.SubtaskDecision(0, 0)))  # visit cow
+    assert h.spin_until(lambda: len(actions) == 1)
+    expected = int(subtask_expert(world.obs, np.array([0]), np.array([0]))[0][0])
+    assert (actions[0].episode, actions[0].step, actions[0].action) == (4, 0, expected)
+    assert actions[0].action_name
+    # crafted: the same observation again, an older episode, a skipped step, a second subtask, a bad one
+    obs_pub.publish(_obs_msg(world, 4, 0))
+    obs_pub.publish(_obs_msg(world, 3, 9))
+    obs_pub.publish(_obs_msg(world, 4, 5))
+    sub_pub.publish(C.subtask_msg(4, 0, C.SubtaskDecision(0, 0)))
+    sub_pub.publish(C.subtask_msg(4, 1, C.SubtaskDecision(0, 0)))  # ahead of its observation
+    assert h.spin_until(lambda: node.reject.total() == 5)
+    world.step(np.array([expected]))
+    obs_pub.publish(_obs_msg(world, 4, 1))
+    assert h.spin_until(lambda: len(terms) == 2) and terms[1].verb_name == "visit" and terms[1].target_name == "cow"
+    bad = C.subtask_msg(4, 1, C.SubtaskDecision(0, 0))
+    bad.verb = 7
+    sub_pub.publish(bad)
+    assert h.spin_until(lambda: node.reject.counts.get("subtask.invalid") == 1)
+    sub_pub.publish(C.subtask_msg(4, 1, C.SubtaskDecision(0, 0)))
+    assert h.spin_until(lambda: len(actions) == 2) and (actions[1].episode, actions[1].step) == (4, 1)
+    assert dict(node.reject.counts) == {"observation.duplicate": 1, "observation.stale": 1,
+                                        "observation.out_of_order": 1, "subtask.duplicate": 1,
+                                        "subtask.out_of_order": 1, "subtask.invalid": 1}
+    assert len(terms) == 2 and len(actions) == 2
+
+
+def test_meta_controller_buffers_late_instructions_and_early_terminations(ros_context, make_node, harness):
+    from hcrl_ros.ros.meta_controller_node import MetaControllerNode
+
+    node = MetaControllerNode(context=ros_context, namespace=NS, parameter_overrides=_overrides(status_period=0.0))
+    h = harness(node)
+    env, sc = h.add(make_node("fake_env", namespace=NS)), h.add(make_node("fake_sc", namespace=NS))
+    subtasks = []
+    obs_pub = env.create_publisher(M.Observation, OBSERVATION_TOPIC, ROUND_QOS)
+    list_pub = env.create_publisher(M.InstructionList, INSTRUCTIONS_TOPIC, LATCHED_QOS)
+    term_pub = sc.create_publisher(M.Termination, TERMINATION_TOPIC, ROUND_QOS)
+    sc.create_subscription(M.SubtaskArguments, SUBTASK_TOPIC, subtasks.append, ROUND_QOS)
+    assert wait_until(lambda: obs_pub.get_subscription_count() and term_pub.get_subscription_count()
+                      and list_pub.get_subscription_count() and node.subtask_pub.get_subscription_count(), 10)
+    world = BatchedWorld(1, WorldConfig(instructions=(Instruction(2, 0),)), 2)  # Transform cow
+    world.reset()
+    obs_pub.publish(_obs_msg(world, 0, 0))
+    term_pub.publish(C.termination_msg(0, 0, None, None, 0.0, False))
+    h.spin_for(0.3)
+    assert subtasks == [] and node.status_line().endswith("ignored: none") and "instructions" in node.status_line()
+    bad = C.instruction_list_msg([Instruction(2, 0)], 0, "train", 60)
+    bad.objects = [40]
+    list_pub.publish(bad)
+    assert h.spin_until(lambda: node.reject.counts.get("instructions.invalid") == 1)
+    list_pub.publish(C.instruction_list_msg([Instruction(2, 0)], 0, "train", 60))
+    assert h.spin_until(lambda: len(subtasks) == 1)  # the list came after the observation: buffered
+    s = subtasks[0]
+    assert (s.episode, s.step, s.verb_name, s.target_name, s.instruction_text, s.pointer) == (
+        0, 0, "transform", "cow", "Transform cow", 0)
+    term_pub.publish(C.termination_msg(0, 1, 2, 0, 0.0, False))  # before its observation: buffered
+    term_pub.publish(C.termination_msg(0, 0, None, None, 0.0, False))  # the old one again: duplicate
+    term_pub.publish(C.termination_msg(0, 9, 2, 0, 0.0, False))  # far ahead: out of order
+    h.spin_for(0.2)
+    obs_pub.publish(_obs_msg(world, 0, 1))
+    assert h.spin_until(lambda: len(subtasks) == 2) and (subtasks[1].episode, subtasks[1].step) == (0, 1)
+    obs_pub.publish(_obs_msg(world, 0, 0))  # stale
+    bad_term = C.termination_msg(0, 2, 2, 0, 0.0, False)
+    bad_term.verb = 7
+    term_pub.publish(bad_term)
+    assert h.spin_until(lambda: node.reject.total() == 5)
+    assert dict(node.reject.counts) == {"instructions.invalid": 1, "termination.duplicate": 1,
+                                        "termination.out_of_order": 1, "observation.stale": 1,
+                                        "termination.invalid": 1}
+    assert len(subtasks) == 2
