@@ -12,9 +12,8 @@ from hcrl_ros.world.experts import (
     ExpertAgent, cost_to_go, events_from_observations, scripted_subtasks, subtask_expert,
 )
 from hcrl_ros.world.objects import (
-    ACTIONS, BLOCK_CHANNEL, DIRECTION_OFFSETS, ENEMY, FIRST_MOVE, FIRST_OBJECT_CHANNEL, FIRST_PICK_UP,
-    FIRST_TRANSFORM, GRID_SIZE as G, NO_OP, NUM_ACTIONS, NUM_OBJECTS, OBJECT_ID, PICK_UP, TRANSFORM, VISIT,
-    WATER_CHANNEL,
+    ACTIONS, DIRECTION_OFFSETS, ENEMY, FIRST_MOVE, FIRST_PICK_UP, FIRST_TRANSFORM, GRID_SIZE as G, NO_OP,
+    NUM_ACTIONS, NUM_OBJECTS, OBJECT_ID, PICK_UP, TRANSFORM, VISIT,
 )
 from hcrl_ros.world.tasks import ALL_SUBTASKS
 from hcrl_ros.world.world import BatchedWorld, WorldConfig, subtask_done
