@@ -34,18 +34,26 @@ BENCHMARKS: dict[str, str] = {
 TARGET_STEPS_PER_S = 2_000_000  # at B = 1024 on one core (the issue's target)
 
 
-def _time_steps(world, actions: np.ndarray, min_seconds: float) -> tuple[int, float]:
-    """Step `world` with the rows of `actions` cyclically for at least `min_seconds`; (steps, seconds)."""
-    n = len(actions)
-    steps = 0
-    start = time.perf_counter()
-    while True:
-        for i in range(n):
-            world.step(actions[i])
-        steps += n
-        elapsed = time.perf_counter() - start
-        if elapsed >= min_seconds:
-            return steps, elapsed
+REPEATS = 5  # each cell is timed in this many slices; the best slice is reported (shared, noisy machines)
+
+
+def _time_slices(run_chunk, chunk_work: int, min_seconds: float, repeats: int = REPEATS) -> dict:
+    """Time `run_chunk()` (doing `chunk_work` episode-steps) in `repeats` slices of >= min_seconds / repeats.
+    Returns the best and the median rate, in episode-steps per second."""
+    rates, total_work, total_s = [], 0, 0.0
+    for _ in range(repeats):
+        work, start = 0, time.perf_counter()
+        while True:
+            run_chunk()
+            work += chunk_work
+            elapsed = time.perf_counter() - start
+            if elapsed >= min_seconds / repeats:
+                break
+        rates.append(work / elapsed)
+        total_work += work
+        total_s += elapsed
+    return {"steps_per_s": max(rates), "median_steps_per_s": float(np.median(rates)), "episode_steps": total_work,
+            "seconds": round(total_s, 4)}
 
 
 def measure_batched(split: str, batch: int, min_seconds: float, seed: int = 0) -> dict:
@@ -58,11 +66,14 @@ def measure_batched(split: str, batch: int, min_seconds: float, seed: int = 0) -
     actions = rng.integers(0, NUM_ACTIONS, (chunk, batch))
     for i in range(min(chunk, 5)):  # warm-up
         world.step(actions[i])
-    steps, seconds = _time_steps(world, actions, min_seconds)
-    episode_steps = steps * batch
-    return {"split": split, "batch": batch, "step_calls": steps, "seconds": round(seconds, 4),
-            "steps_per_s": episode_steps / seconds, "us_per_episode_step": 1e6 * seconds / episode_steps,
-            "us_per_call": 1e6 * seconds / steps}
+
+    def chunk_run():
+        for row in actions:
+            world.step(row)
+
+    r = _time_slices(chunk_run, chunk * batch, min_seconds)
+    return {"split": split, "batch": batch, **r, "us_per_episode_step": 1e6 / r["steps_per_s"],
+            "us_per_call": 1e6 * batch / r["steps_per_s"]}
 
 
 def measure_python_loop(split: str, k: int, min_seconds: float, seed: int = 0) -> dict:
@@ -74,19 +85,15 @@ def measure_python_loop(split: str, k: int, min_seconds: float, seed: int = 0) -
     for w in worlds:
         w.reset()
     rng = np.random.default_rng(seed + 1)
-    actions = rng.integers(0, NUM_ACTIONS, (64, k, 1))
-    steps = 0
-    start = time.perf_counter()
-    while True:
-        for t in range(len(actions)):
-            for w, a in zip(worlds, actions[t]):
+    actions = rng.integers(0, NUM_ACTIONS, (16, k, 1))
+
+    def chunk_run():
+        for row in actions:
+            for w, a in zip(worlds, row):
                 w.step(a)
-        steps += len(actions) * k
-        seconds = time.perf_counter() - start
-        if seconds >= min_seconds:
-            break
-    return {"split": split, "batch": 1, "worlds": k, "episode_steps": steps, "seconds": round(seconds, 4),
-            "steps_per_s": steps / seconds, "us_per_episode_step": 1e6 * seconds / steps}
+
+    r = _time_slices(chunk_run, len(actions) * k, min_seconds)
+    return {"split": split, "batch": 1, "worlds": k, **r, "us_per_episode_step": 1e6 / r["steps_per_s"]}
 
 
 def bench_world(args: argparse.Namespace) -> dict:
@@ -107,6 +114,7 @@ def bench_world(args: argparse.Namespace) -> dict:
         "actions": "uniformly random",
         "resets": "included (finished episodes reset inside step from the world's pool of generated episodes)",
         "baseline": "16 separate BatchedWorld(1) objects stepped in a Python loop, same run",
+        "timing": f"best of {REPEATS} slices per cell (median also given)",
         "threads": {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
         "numpy": np.__version__, "python": platform.python_version(), "machine": platform.machine(),
         "target_steps_per_s_at_1024": TARGET_STEPS_PER_S,
@@ -116,15 +124,17 @@ def bench_world(args: argparse.Namespace) -> dict:
     }
     if not args.json:
         print(f"world steps/s, random actions, resets included; numpy {np.__version__}, 1 thread; "
-              f">= {seconds:g} s per cell")
-        print(f"{'split':<7} {'B':>6} {'steps/s':>12} {'us/episode-step':>16} {'us/step call':>13} {'vs loop':>9}")
+              f">= {seconds:g} s per cell, best of {REPEATS} slices (median beside)")
+        print(f"{'split':<7} {'B':>6} {'steps/s':>12} {'(median)':>12} {'us/episode-step':>16} {'us/step call':>13} "
+              f"{'vs loop':>9}")
         for split in splits:
             loop = loops[split]
-            print(f"{split:<7} {'loop':>6} {loop['steps_per_s']:>12,.0f} {loop['us_per_episode_step']:>16.2f} "
-                  f"{'':>13} {1:>8.1f}x   (16 BatchedWorld(1) in a Python loop)")
+            print(f"{split:<7} {'loop':>6} {loop['steps_per_s']:>12,.0f} {loop['median_steps_per_s']:>12,.0f} "
+                  f"{loop['us_per_episode_step']:>16.2f} {'':>13} {1:>8.1f}x   (16 BatchedWorld(1), Python loop)")
             for r in (r for r in rows if r["split"] == split):
-                print(f"{split:<7} {r['batch']:>6} {r['steps_per_s']:>12,.0f} {r['us_per_episode_step']:>16.3f} "
-                      f"{r['us_per_call']:>13.1f} {r['speedup_vs_python_loop']:>8.1f}x")
+                print(f"{split:<7} {r['batch']:>6} {r['steps_per_s']:>12,.0f} {r['median_steps_per_s']:>12,.0f} "
+                      f"{r['us_per_episode_step']:>16.3f} {r['us_per_call']:>13.1f} "
+                      f"{r['speedup_vs_python_loop']:>8.1f}x")
         for r in at_target:
             verdict = "meets" if r["steps_per_s"] >= TARGET_STEPS_PER_S else "below"
             print(f"B=1024 {r['split']}: {r['steps_per_s'] / 1e6:.2f} M steps/s, {verdict} the "
