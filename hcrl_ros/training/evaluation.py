@@ -354,10 +354,13 @@ def format_table(results: Sequence[EvalResult]) -> str:
     for r in results:
         p = r.paper
         lens = r.num_instructions
+        contiguous = lens is not None and list(lens) == list(range(lens[0], lens[-1] + 1))
         lens_text = (str(get_split(r.split).max_instructions) if lens is None else
-                     str(lens[0]) if len(lens) == 1 else f"{lens[0]}-{lens[-1]}")
+                     str(lens[0]) if len(lens) == 1 else f"{lens[0]}-{lens[-1]}" if contiguous else
+                     ",".join(map(str, lens)))
         reward = f"{r.reward:.2f} ±{r.reward_sem:.2f}" if not math.isnan(r.reward_sem) else f"{r.reward:.2f}"
-        done = f"{r.instructions_completed:.2f}/{r.mean_num_instructions:g}"
+        n = r.mean_num_instructions
+        done = f"{r.instructions_completed:.2f}/" + (f"{n:g}" if float(n).is_integer() else f"{n:.1f}")
         lines.append(
             f"{r.world:<9} {r.agent:<14} {r.split:<10} {lens_text:>5} {r.episodes:>8}  {reward:>14} "
             f"{_fmt(p and p.reward, '.2f'):>7}  {100 * r.success:>6.1f}% "
