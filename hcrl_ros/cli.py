@@ -96,7 +96,7 @@ def add_bench_arguments(parser):
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-@command("demo", "hcrl_ros.world.render:demo_main",
+@command("demo", "hcrl_ros.world.render",
          "the Near-Optimal expert on a Test #1 instruction list: final frame, figures, and a GIF in out/")
 def add_demo_arguments(parser):
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")

@@ -375,6 +375,9 @@ def record_episode(agent_name: str = "near-optimal", split: str = "test1", seed:
 
 
 def main(args: argparse.Namespace) -> int:
+    """`hcrl render` (and `hcrl demo`, registered on this module too)."""
+    if getattr(args, "command", None) == "demo":
+        return demo_main(args)
     try:
         frames, summary, last, _ = record_episode(
             args.agent, args.split, args.seed, forgiving=args.world == "forgiving",
