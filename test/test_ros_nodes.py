@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
 import sys
 import time
 
@@ -95,16 +96,37 @@ def test_hcrl_run_prints_results_and_sigint_stops_every_process(process, tmp_pat
         log = (tmp_path / "logs1" / f"{name}.log").read_text()
         assert "final stats" in log, f"{name} did not stop cleanly:\n{log[-2000:]}"
 
-    # SIGINT while it runs (1000 episodes would take minutes): everything ends, cleanly
+    # SIGINT while it runs (1000 episodes would take minutes): everything ends, cleanly, and the recorder
+    # (when the recorder node is there) finishes its bag
+    recorder = _have("hcrl_ros.ros.recorder_node") and _have("hcrl_ros.ros.bag")
+    bag = tmp_path / "bag"
     run = process([sys.executable, "-u", "-m", "hcrl_ros.cli", "run", "--episodes", "1000", "--json", "--progress",
-                   "--namespace", "/hcrl_run2", "--log-dir", str(tmp_path / "logs2")], name="hcrl-run-sigint")
+                   "--namespace", "/hcrl_run2", "--log-dir", str(tmp_path / "logs2"),
+                   *(["--bag", str(bag)] if recorder else [])], name="hcrl-run-sigint")
     run.wait_for_output(r"episode 1: return", timeout=60)
     pids = {name: int(pid) for name, pid in
             (part.split() for part in run.wait_for_output(r"pids: ([^)]*)").group(1).split(", "))}
-    assert set(pids) == {"env", "meta_controller", "subtask_controller"}
+    nodes = {"env", "meta_controller", "subtask_controller"} | ({"recorder"} if recorder else set())
+    assert set(pids) == nodes
     os.kill(run.pid, signal.SIGINT)  # to hcrl run alone, as a user's Ctrl-C would be handled by it
-    assert run.wait(30) == 130
+    assert run.wait(40) == 130
     result = json.loads(next(line for line in run.output().splitlines() if line.startswith("{")))
     assert result["interrupted"] and result["completed_episodes"] >= 2
-    assert result["exit_codes"] == {"env": 0, "meta_controller": 0, "subtask_controller": 0}
+    assert result["exit_codes"] == {name: 0 for name in nodes}
     assert not [name for name, pid in pids.items() if _alive(pid)]
+    if recorder:
+        assert result["bag"] == str(bag)
+        info = subprocess.run([sys.executable, "-m", "hcrl_ros.cli", "bag", "info", str(bag), "--json"],
+                              capture_output=True, text=True, timeout=60)
+        info = json.loads(info.stdout)
+        counts = {t["name"].rsplit("/", 1)[-1]: t["message_count"] for t in info["topics"]}
+        assert info["complete"] and info["namespace"] == "/hcrl_run2"
+        assert counts["episode_summary"] >= result["completed_episodes"]
+        assert counts["action"] == counts["subtask"] == counts["termination"] > 0
+        assert counts["observation"] >= counts["action"] + counts["instructions"] - 1
+
+
+def _have(module: str) -> bool:
+    from importlib.util import find_spec
+
+    return find_spec(module) is not None

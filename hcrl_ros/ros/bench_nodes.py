@@ -8,8 +8,15 @@ last, over the time between those two summaries' stamps (the env's clock), so st
 left out and episode boundaries (terminal observation, summary, next instruction list) are in. At shutdown
 each node logs its statistics ('final stats {json}'): the age of every message it received (header stamp
 to callback: the hop's latency, publish + DDS + executor + deserialisation), and its compute per callback
-(env: world step and the whole round; meta: decide; subtask: termination, action). They are reported as
-where the time of a round goes.
+(env: world step and the whole round; meta: decide; subtask: termination, action), and the process's CPU
+time per round (all its threads: Python, rclpy, Fast DDS). They are reported as where the time of a round
+goes. Two same-run baselines: `in_process_rate` (the same world and expert calls in one loop, no ROS: the
+compute floor) and `ping_pong` (an Observation to another process and an Action back: one hop's latency
+with an idle receiver).
+
+Both controllers work ahead by default (`compute_ahead` on the subtask controller: the action for the
+subtask in force while the meta decides; `decide_early` on the meta controller: its decision as soon as the
+observation arrives, for policies that ignore the termination); `measure_nodes(ahead=False)` turns both off.
 
 `reference_episodes` (also used by test/test_ros_faithful.py): the same episodes in-process, with the
 world owner's ExpertAgent.
@@ -17,6 +24,7 @@ world owner's ExpertAgent.
 from __future__ import annotations
 
 import json
+import os
 import re
 import sys
 import tempfile
@@ -115,7 +123,7 @@ def _final_stats(log: Path) -> dict | None:
 
 
 def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "/hcrl_bench",
-                  timeout: float = 300.0) -> dict:
+                  timeout: float = 300.0, ahead: bool = True) -> dict:
     """Run the nodes for about `rounds` rounds (whole episodes) and measure rounds/s."""
     from hcrl_ros.ros.convert import stamp_seconds
     from hcrl_ros.ros.run import Monitor, NodeProcess, RECORDER_STOP_TIMEOUT, STOP_TIMEOUT, node_command, \
@@ -126,8 +134,10 @@ def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "
     observers = 1 if recorder else 0
     monitor = Monitor(namespace, trajectory=False)
     specs = [("recorder", "recorder_node", {"bag_path": str(bag), "status_period": 0.0})] if recorder else []
-    specs += [("meta_controller", "meta_controller_node", {"observers": observers, "status_period": 0.0}),
-              ("subtask_controller", "subtask_controller_node", {"observers": observers, "status_period": 0.0}),
+    specs += [("meta_controller", "meta_controller_node", {"observers": observers, "status_period": 0.0,
+                                                            "decide_early": ahead}),
+              ("subtask_controller", "subtask_controller_node", {"observers": observers, "status_period": 0.0,
+                                                                 "compute_ahead": ahead}),
               ("env", "env_node", {"seed": seed, "observers": observers, "status_period": 0.0})]
     procs = [NodeProcess(name, node_command(module, namespace, params), log_dir) for name, module, params in specs]
     error = None
@@ -150,7 +160,7 @@ def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "
         stop_processes([p for p in procs if p.name == "recorder"], RECORDER_STOP_TIMEOUT)
         monitor.close()
     done = [monitor.summaries[e] for e in monitor.order]
-    result = {"recorder": recorder, "error": error, "log_dir": str(log_dir)}
+    result = {"recorder": recorder, "ahead": ahead, "error": error, "log_dir": str(log_dir)}
     if len(done) >= 2:
         dt = stamp_seconds(done[-1].header.stamp) - stamp_seconds(done[0].header.stamp)
         n = sum(int(m.steps) for m in done[1:])
@@ -159,6 +169,8 @@ def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "
                       aborted=sum(bool(m.aborted) for m in done))
     stats = {p.name: _final_stats(p.log_path) for p in procs}
     result["stats"] = stats
+    cpu = {name: (st or {}).get("cpu_us_per_round") for name, st in stats.items()}
+    result["cpu_us_per_round"] = {k: v for k, v in cpu.items() if v is not None} or None
     result["breakdown_us"] = breakdown(stats)
     return result
 
@@ -188,6 +200,92 @@ def breakdown(stats: dict) -> dict:
     return parts
 
 
+def _pong_main(namespace: str) -> int:
+    """Child of `ping_pong`: answer every `bench_ping` Observation with a `bench_pong` Action."""
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+    from rclpy.node import Node
+
+    import hcrl_msgs.msg as M
+    from hcrl_ros.ros.qos import ROUND_QOS
+
+    rclpy.init()
+    node = Node("bench_pong", namespace=namespace)
+    pub = node.create_publisher(M.Action, "bench_pong", ROUND_QOS)
+    reply = M.Action()
+
+    def on_ping(msg):
+        reply.episode, reply.step = msg.episode, msg.step
+        pub.publish(reply)
+
+    node.create_subscription(M.Observation, "bench_ping", on_ping, ROUND_QOS)
+    executor = EventsExecutor()
+    executor.add_node(node)
+    try:
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.05)
+    except (KeyboardInterrupt, Exception):
+        pass
+    rclpy.try_shutdown()
+    return 0
+
+
+def ping_pong(count: int = 500, namespace: str = "/hcrl_bench_pp") -> dict:
+    """Same-run baseline for one hop: round trips of an Observation-sized message to another process and
+    an Action back, both sides on EventsExecutor as the nodes are. One hop ~ half the round trip."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.experimental import EventsExecutor
+    from rclpy.node import Node
+    from rclpy.signals import SignalHandlerOptions
+
+    import hcrl_msgs.msg as M
+    from hcrl_ros.ros import convert as C
+    from hcrl_ros.ros.qos import ROUND_QOS, wait_for_publishers, wait_for_subscribers
+    from hcrl_ros.ros.run import NodeProcess, stop_processes
+    from hcrl_ros.world.world import BatchedWorld, WorldConfig
+
+    log_dir = Path(tempfile.mkdtemp(prefix="hcrl-bench-pp-"))
+    proc = NodeProcess("pong", [sys.executable, "-u", "-m", "hcrl_ros.ros.bench_nodes", "--pong", namespace],
+                       log_dir)
+    context = Context()
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+    node = Node("bench_ping", namespace=namespace, context=context)
+    got = []
+    pub = node.create_publisher(M.Observation, "bench_ping", ROUND_QOS)
+    sub = node.create_subscription(M.Action, "bench_pong", lambda m: got.append(m.step), ROUND_QOS)
+    executor = EventsExecutor(context=context)
+    executor.add_node(node)
+    rtts = []
+    try:
+        if not (wait_for_subscribers(pub, 1, 30) and wait_for_publishers(sub, 1, 30)):
+            return {"error": "pong did not match"}
+        world = BatchedWorld(1, WorldConfig(), 0)
+        world.reset()
+        msg = C.observation_msg(world.obs[0], C.ObservationInfo(0, 0, 10, 0, 0, 0.0, 0.0, False, False, 0, 4, 0,
+                                                                "Visit cow"))
+        for i in range(count + 50):
+            msg.step = i
+            t0 = time.perf_counter()
+            pub.publish(msg)
+            deadline = t0 + 2.0
+            while not got or got[-1] != i:
+                executor.spin_once(timeout_sec=0.01)
+                if time.perf_counter() > deadline:
+                    break
+            if i >= 50:  # warm-up
+                rtts.append(time.perf_counter() - t0)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        stop_processes([proc], 5.0)
+    rtts = np.array(rtts) * 1e6
+    return {"round_trips": len(rtts), "rtt_median_us": round(float(np.median(rtts)), 1),
+            "rtt_p90_us": round(float(np.percentile(rtts, 90)), 1),
+            "hop_us": round(float(np.median(rtts)) / 2, 1)}
+
+
 def bench_nodes(args) -> dict:
     from importlib.util import find_spec
 
@@ -199,12 +297,17 @@ def bench_nodes(args) -> dict:
     if mode in ("on", "both") and not have_recorder:
         raise SystemExit("hcrl bench nodes: the recorder node (hcrl_ros.ros.recorder_node) is not available")
     configs = {"off": [False], "on": [True], "both": [False, True]}[mode]
+    load_before = os.getloadavg()[0]
     baseline = in_process_rate(min(rounds, 1000))
+    hop = ping_pong()
     results = [measure_nodes(rounds, rec) for rec in configs]
     out = {
         "benchmark": "nodes",
         "goal_rounds_per_s": GOAL_ROUNDS_PER_S,
         "in_process": baseline,
+        "ping_pong": hop,
+        "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)],
+        "cpus": os.cpu_count(),
         "results": [{k: v for k, v in r.items() if k != "stats"} for r in results],
         "node_stats": {("recorder_on" if r["recorder"] else "recorder_off"): r["stats"] for r in results},
     }
@@ -214,6 +317,11 @@ def bench_nodes(args) -> dict:
     if not getattr(args, "json", False):
         print(f"in-process (no ROS), same experts and world: {baseline['rounds_per_s']:.0f} rounds/s; compute per "
               f"round (us): " + ", ".join(f"{k} {v}" for k, v in baseline["compute_us"].items()))
+        if "hop_us" in hop:
+            print(f"ping-pong (Observation out, Action back, 2 processes): round trip median {hop['rtt_median_us']:.0f} "
+                  f"us (p90 {hop['rtt_p90_us']:.0f}): one hop ~{hop['hop_us']:.0f} us, so 4 hops/round bound "
+                  f"~{1e6 / (4 * hop['hop_us']):.0f} rounds/s before any compute")
+        print(f"load average {out['load_average'][0]} -> {out['load_average'][1]} on {out['cpus']} CPUs")
         for r in out["results"]:
             label = "recorder on " if r["recorder"] else "recorder off"
             if r.get("error"):
@@ -222,6 +330,10 @@ def bench_nodes(args) -> dict:
             print(f"{label}: {r.get('rounds_per_s') or 0:.0f} rounds/s over {r.get('rounds')} rounds "
                   f"({r.get('episodes')} episodes, {r.get('aborted')} aborted); "
                   f"{r.get('ratio_to_in_process')} x in-process; goal {GOAL_ROUNDS_PER_S}")
+            if r.get("cpu_us_per_round"):
+                cpu = r["cpu_us_per_round"]
+                print(f"    CPU per round (us): " + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items())
+                      + f"; total {sum(cpu.values()):.0f} of {1e6 / r['rounds_per_s']:.0f} us wall per round")
             for part, us in r["breakdown_us"].items():
                 unit = "" if isinstance(us, str) else " us"
                 print(f"    {part:<62} {us if us is not None else '-':>8}{unit}")
@@ -237,6 +349,9 @@ def main(args) -> int:  # `python -m hcrl_ros.ros.bench_nodes [--rounds N] [--js
 
 if __name__ == "__main__":
     import argparse
+
+    if sys.argv[1:2] == ["--pong"]:
+        sys.exit(_pong_main(sys.argv[2]))
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=2000)

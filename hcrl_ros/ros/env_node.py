@@ -113,7 +113,6 @@ class EnvNode(RoundNode):
         self._wait_logged = False
         self.finished_episodes = 0
         self.aborted_episodes = 0
-        self.rounds = 0
         self._published_at = 0.0
         self._obs_msg = M.Observation()
         self._episode_instructions = []
@@ -239,7 +238,7 @@ class EnvNode(RoundNode):
         self.hop["action"].add(self.age(msg.header.stamp))
         self.compute["round"].add(now - self._published_at)
         self.answered, self.last_key = True, key
-        self.rounds += 1
+        self.count_round()
         t0 = time.perf_counter()
         obs, reward, done, info = self.world.step(np.array([action]))
         self.compute["world_step"].add(time.perf_counter() - t0)

@@ -13,7 +13,9 @@ Publishes:
 Parameters: policy (scripted; see hcrl_ros/ros/policies.py), enemy_aware (true: the Near-Optimal expert's
 enemy interrupts; false: Shortest-Path), checkpoint ('' - for learned policies), observers (0: passive
 subscribers of every round topic, e.g. a recorder), match_timeout (2.0: the first answer of an episode
-waits up to this many seconds until `subtask` has 1 + observers matched subscribers), status_period (5.0).
+waits up to this many seconds until `subtask` has 1 + observers matched subscribers), decide_early (true:
+a policy that ignores the termination, like `scripted`, decides when the observation arrives; the subtask is
+still published only once the termination has arrived), status_period (5.0: seconds between status lines).
 """
 from __future__ import annotations
 
@@ -59,10 +61,11 @@ class MetaControllerNode(RoundNode):
         self.done = self.answered = False
         self.policy_episode: int | None = None
         self.last: C.SubtaskDecision | None = None
-        self.rounds = 0
         self.episodes = 0
         self._msg = M.SubtaskArguments()
-        self.early = not getattr(self.policy, "uses_termination", True)  # decide before the termination
+        # decide before the termination arrives (only for a policy that ignores it)
+        self.early = (bool(self.declare_parameter("decide_early", True, ro).value)
+                      and not getattr(self.policy, "uses_termination", True))
         self.decision: C.SubtaskDecision | None = None  # decided for the current round, not yet published
         self.get_logger().info(f"meta controller ready: policy={self.policy_name} "
                                f"enemy_aware={values['enemy_aware']}")
@@ -160,7 +163,7 @@ class MetaControllerNode(RoundNode):
             return  # decided early (the policy ignores it); publish when the termination arrives
         d = self.decision
         self.answered, self.last = True, d
-        self.rounds += 1
+        self.count_round()
         pub = self.subtask_pub
         if (step == 0 and pub.get_subscription_count() < self.min_subscribers
                 and not wait_for_subscribers(pub, self.min_subscribers, self.match_timeout)):

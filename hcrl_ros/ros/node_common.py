@@ -115,6 +115,14 @@ class RoundNode(Node):
         self.status_period = float(self.declare_parameter("status_period", 5.0).value)
         self._next_status = time.monotonic() + self.status_period
         self._round_clock = self.get_clock()
+        self.rounds = 0
+        self._cpu_marks = None  # (rounds, process CPU s) at the first and the latest round
+
+    def count_round(self) -> None:
+        """One more round answered; keeps this process's CPU time per round (in stats())."""
+        self.rounds += 1
+        mark = (self.rounds, time.process_time())
+        self._cpu_marks = (mark, mark) if self._cpu_marks is None else (self._cpu_marks[0], mark)
 
     # -- publishing
     def publish(self, publisher, msg) -> bool:
@@ -153,7 +161,14 @@ class RoundNode(Node):
             "publish_failures": self.publish_failures,
             "hop_latency": {k: v.as_dict() for k, v in self.hop.items()},
             "compute": {k: v.as_dict() for k, v in self.compute.items()},
+            "cpu_us_per_round": self._cpu_per_round(),
         }
+
+    def _cpu_per_round(self) -> float | None:
+        if self._cpu_marks is None or self._cpu_marks[1][0] == self._cpu_marks[0][0]:
+            return None
+        (r0, c0), (r1, c1) = self._cpu_marks
+        return round(1e6 * (c1 - c0) / (r1 - r0), 1)
 
 
 class _StopFlag:

@@ -188,6 +188,9 @@ def _summary_line(d: dict) -> str:
 def main(args) -> int:
     from hcrl_ros.ros.convert import stamp_seconds, summary_to_dict
 
+    if args.episodes < 1:
+        print("hcrl run: --episodes must be at least 1", file=sys.stderr)
+        return 2
     namespace = "/" + args.namespace.strip("/")
     log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="hcrl-run-"))
     log_dir.mkdir(parents=True, exist_ok=True)

@@ -12,7 +12,9 @@ Publishes:
 Parameters: policy (expert; see hcrl_ros/ros/policies.py), checkpoint ('' - for learned policies),
 observers (0: passive subscribers of every round topic, e.g. a recorder), match_timeout (2.0: the first
 answer of an episode waits up to this many seconds until its topic has 1 + observers matched subscribers),
-status_period (5.0).
+compute_ahead (true: for a deterministic policy, compute the action for the subtask in force right after
+publishing the termination, while the meta controller decides; used when the meta keeps that subtask, which
+is exact because the policy is a pure function), status_period (5.0: seconds between status lines).
 """
 from __future__ import annotations
 
@@ -52,11 +54,11 @@ class SubtaskControllerNode(RoundNode):
         self.prev_obs = None
         self.last_action: int | None = None
         self.subtask: tuple[int, int] | None = None
-        self.rounds = 0
         self.episodes = 0
         self._term_msg, self._action_msg = M.Termination(), M.Action()
         # (key, subtask, answer) computed ahead for the subtask in force (policy.deterministic only)
-        self.speculate = bool(getattr(self.policy, "deterministic", False))
+        self.speculate = (bool(self.declare_parameter("compute_ahead", True, ro).value)
+                          and bool(getattr(self.policy, "deterministic", False)))
         self._ahead = None
         self.ahead_hits = self.ahead_misses = 0
         self.get_logger().info(f"subtask controller ready: policy={self.policy_name}")
@@ -130,7 +132,7 @@ class SubtaskControllerNode(RoundNode):
             self.compute["action"].add(time.perf_counter() - t0)
             self.ahead_misses += ahead is not None
         self.subtask, self.answered, self.last_action = subtask, True, action
-        self.rounds += 1
+        self.count_round()
         self._publish_matched(self.action_pub, C.action_msg(
             key[0], key[1], action, probability, probabilities, stamp=self.stamp(), msg=self._action_msg))
 
