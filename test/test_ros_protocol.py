@@ -97,7 +97,7 @@ def test_policy_registry_and_experts_match_the_world_owners_agent():
         info = C.ObservationInfo(0, step, 10, 0, 0, 0.0, 0.0, False, False, int(world.pointer[0]), len(lst),
                                  int(world.pointer[0]), "")
         d = meta.decide(obs, info, lst, C.TerminationInfo(0, step, None, None, 0.0, False))
-        action = sub.act(obs, (d.verb, d.target))[0]
+        action = sub.act(prev, obs, (d.verb, d.target))[0]
         expected = int(agent.act(world)[0])
         assert action == expected and (d.verb, d.target) == tuple(int(x[0]) for x in agent.last_subtask)
         if prev is not None:  # the oracle's termination of the subtask in force
@@ -107,6 +107,28 @@ def test_policy_registry_and_experts_match_the_world_owners_agent():
         _, _, done, _ = world.step(np.array([action]))
         if done[0]:
             break
+
+
+def test_learned_subtask_policy_plugs_into_the_registry(tmp_path):
+    torch = pytest.importorskip("torch")
+    from hcrl_ros.agents.checkpoint import save_checkpoint
+    from hcrl_ros.agents.subtask_controller import SubtaskController
+
+    with pytest.raises(PolicyError, match="needs parameter 'checkpoint'"):
+        make_subtask_policy("learned")
+    with pytest.raises(PolicyError, match="not found"):
+        make_subtask_policy("learned", {"checkpoint": str(tmp_path / "missing.pt")})
+    torch.manual_seed(0)
+    path = save_checkpoint(tmp_path / "sc.pt", SubtaskController())
+    policy = make_subtask_policy("learned", {"checkpoint": str(path)})
+    world = BatchedWorld(1, WorldConfig(split="train"), 0)
+    world.reset()
+    obs = world.obs[0].copy()
+    obs.setflags(write=False)  # as a message buffer is
+    action, p, probs = policy.act(None, obs, (0, 0))
+    assert 0 <= action < 13 and len(probs) == 13 and p == pytest.approx(max(probs))
+    prob, done = policy.termination(obs, obs, action, (0, 0))
+    assert 0.0 <= prob <= 1.0 and done == (prob >= 0.5)
 
 
 # ---------------------------------------------------------------- nodes under crafted messages

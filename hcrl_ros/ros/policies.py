@@ -21,6 +21,8 @@ Registered now:
                      expert does (experts.scripted_subtasks)
   subtask  expert    actions from experts.subtask_expert; termination from experts.events_from_observations
                      + world.subtask_done, probability 1.0 (the termination oracle)
+           learned   a trained SubtaskController (checkpoint:=PATH): greedy actions, its termination head
+A learned meta controller registers the same way (`@meta_policy("learned")`) once hcrl_ros.agents has one.
 """
 from __future__ import annotations
 
@@ -85,8 +87,10 @@ class SubtaskPolicy(Protocol):
         """(probability, terminated) that `subtask` is finished in `obs`, reached from `prev_obs` by
         `prev_action` (None at an episode's first step)."""
 
-    def act(self, obs: np.ndarray, subtask: tuple[int, int]) -> tuple[int, float, tuple[float, ...]]:
-        """(action, its probability, the full distribution or ()) for `subtask` in `obs`."""
+    def act(self, prev_obs: np.ndarray | None, obs: np.ndarray,
+            subtask: tuple[int, int]) -> tuple[int, float, tuple[float, ...]]:
+        """(action, its probability, the full distribution or ()) for `subtask` in `obs` (`prev_obs`: the
+        step before, None at an episode's first step)."""
 
 
 META_POLICIES: dict[str, Callable[[PolicyParams], MetaPolicy]] = {}
@@ -185,7 +189,7 @@ class ExpertSubtask:
         done = bool(subtask_done(_ONE * subtask[0], _ONE * subtask[1], visited, picked, transformed)[0])
         return (1.0 if done else 0.0), done
 
-    def act(self, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
+    def act(self, prev_obs, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
         action, _ = subtask_expert(obs[None], _ONE * subtask[0], _ONE * subtask[1])
         return int(action[0]), 1.0, ()
 
@@ -195,4 +199,57 @@ def _expert(params: PolicyParams) -> SubtaskPolicy:
     return ExpertSubtask()
 
 
-# Learned controllers register here (policy:=learned checkpoint:=PATH) once the agents package has a loader.
+# ---------------------------------------------------------------- learned subtask controller
+class LearnedSubtask:
+    """A trained hcrl_ros.agents.SubtaskController: greedy action (argmax of the policy), termination
+    sigmoid(logit) >= 0.5, on the last two observations (an episode's first step repeats its observation,
+    as in training). One forward pass per (observations, subtask), shared by termination and action when the
+    meta controller keeps the subtask."""
+    deterministic = True
+
+    def __init__(self, model):
+        import torch
+
+        self.torch = torch
+        self.model = model.eval()
+        self._cache = None  # (prev_obs, obs, subtask, output) of the last forward pass
+
+    def reset(self) -> None:
+        self._cache = None
+
+    def _forward(self, prev_obs, obs, subtask):
+        c = self._cache
+        if c is not None and c[0] is prev_obs and c[1] is obs and c[2] == subtask:
+            return c[3]
+        torch = self.torch
+        prev = obs if prev_obs is None else prev_obs
+        with torch.no_grad():  # np.array: writable copies (message buffers are read-only)
+            out = self.model((torch.from_numpy(np.array(prev[None])), torch.from_numpy(np.array(obs[None]))),
+                             torch.tensor([subtask[0]]), torch.tensor([subtask[1]]))
+        out = (torch.softmax(out.logits.float()[0], -1).numpy(), float(torch.sigmoid(out.termination_logit[0])))
+        self._cache = (prev_obs, obs, subtask, out)
+        return out
+
+    def termination(self, prev_obs, obs, prev_action, subtask) -> tuple[float, bool]:
+        p = self._forward(prev_obs, obs, subtask)[1]
+        return p, p >= 0.5
+
+    def act(self, prev_obs, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
+        probs = self._forward(prev_obs, obs, subtask)[0]
+        action = int(probs.argmax())
+        return action, float(probs[action]), tuple(float(x) for x in probs)
+
+
+@subtask_policy("learned")
+def _learned_subtask(params: PolicyParams) -> SubtaskPolicy:
+    """policy:=learned checkpoint:=PATH (a SubtaskController checkpoint, e.g. from `hcrl train-subtask`)."""
+    path = params.require("checkpoint")
+    import torch
+
+    from hcrl_ros.agents.subtask_controller import SubtaskController
+
+    torch.set_num_threads(1)  # DESIGN.md section 5: one thread per process
+    try:
+        return LearnedSubtask(SubtaskController.load(path))
+    except ValueError as err:  # CheckpointError names the file and what is wrong with it
+        raise PolicyError(f"policy 'learned': {err}") from None

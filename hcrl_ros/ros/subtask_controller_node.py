@@ -106,7 +106,7 @@ class SubtaskControllerNode(RoundNode):
         if self.speculate and self.subtask is not None:
             # While the meta controller decides: the action for the subtask in force (most rounds keep it).
             t0 = time.perf_counter()
-            self._ahead = (key, self.subtask, self.policy.act(grid, self.subtask))
+            self._ahead = (key, self.subtask, self.policy.act(self.prev_obs, grid, self.subtask))
             self.compute["action_ahead"].add(time.perf_counter() - t0)
 
     def _on_subtask(self, msg) -> None:
@@ -128,7 +128,7 @@ class SubtaskControllerNode(RoundNode):
             self.ahead_hits += 1
         else:
             t0 = time.perf_counter()
-            action, probability, probabilities = self.policy.act(self.obs, subtask)
+            action, probability, probabilities = self.policy.act(self.prev_obs, self.obs, subtask)
             self.compute["action"].add(time.perf_counter() - t0)
             self.ahead_misses += ahead is not None
         self.subtask, self.answered, self.last_action = subtask, True, action
