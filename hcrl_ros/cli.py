@@ -1,8 +1,9 @@
 """`hcrl`: the project's command line. Each subcommand's code is imported only when it runs, so
 `hcrl eval` never loads rclpy and `hcrl run` never loads torch unless it needs it.
 
-To add a command: write `add_<name>_arguments(parser)` in this file's COMMANDS table entry and a
-`main(args) -> int` function in the module named there.
+To add a command: decorate an `add_<name>_arguments(parser)` function below with
+`@command(name, "package.module[:function]", help)`; the function named (default `main`) takes the parsed
+arguments and returns the exit status.
 """
 from __future__ import annotations
 
@@ -31,9 +32,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    module = importlib.import_module(COMMANDS[args.command][0])
+    module_name, _, function = COMMANDS[args.command][0].partition(":")
+    run = getattr(importlib.import_module(module_name), function or "main")
     try:
-        return int(module.main(args) or 0)
+        return int(run(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
@@ -110,6 +112,83 @@ def add_run_arguments(parser):
     from hcrl_ros.ros.run import add_arguments  # no rclpy import: run.py imports it only when running
 
     add_arguments(parser)
+
+
+@command("train-subtask", "hcrl_ros.training.subtask_commands:train",
+         "train the subtask controller: distillation then actor-critic on the 30 seen subtasks (Table 1)")
+def add_train_subtask_arguments(parser):
+    parser.add_argument("--out", default="runs/subtask", help="run directory (resumes from its latest.pt)")
+    parser.add_argument("--distillation-iterations", type=int, default=None,
+                        help="default: appendix F's 10K; one iteration = 128 episodes x --rollout-steps steps")
+    parser.add_argument("--actor-critic-iterations", type=int, default=None, help="default: appendix F's 10K")
+    parser.add_argument("--rollout-steps", type=int, default=8)
+    parser.add_argument("--no-analogy", action="store_true", help="train without the analogy-making regularizer")
+    parser.add_argument("--architecture", default="parameter_prediction", choices=("parameter_prediction", "concat"))
+    parser.add_argument("--eval-every", type=int, default=250)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see DESIGN.md section 5)")
+
+
+@command("eval-subtask", "hcrl_ros.training.subtask_commands:evaluate",
+         "evaluate a subtask controller checkpoint: reward, success, termination accuracy beside Table 1")
+def add_eval_subtask_arguments(parser):
+    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--set", default="seen", choices=("seen", "unseen", "validation", "all"))
+    parser.add_argument("--episodes", type=int, default=1000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true")
+
+
+@command("table1", "hcrl_ros.training.subtask_commands:table1",
+         "Table 1: evaluate the subtask controller with and without analogy on seen and unseen subtasks")
+def add_table1_arguments(parser):
+    parser.add_argument("--with-analogy", default="models/subtask_controller.pt", help="checkpoint (w/ analogy)")
+    parser.add_argument("--without-analogy", default="models/subtask_controller_no_analogy.pt",
+                        help="checkpoint (w/o analogy)")
+    parser.add_argument("--train", action="store_true",
+                        help="train both variants first (into runs/table1/...), then evaluate those")
+    parser.add_argument("--distillation-iterations", type=int, default=None, help="with --train")
+    parser.add_argument("--episodes", type=int, default=1000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true")
+
+
+@command("render", "hcrl_ros.world.render", "play one episode with a batch-1 world and write an animated GIF")
+def add_render_arguments(parser):
+    parser.add_argument("--agent", default="near-optimal", help="agent name, as for `hcrl eval` (default near-optimal)")
+    parser.add_argument("--split", default="test1", help="task split (default test1)")
+    parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    parser.add_argument("--world", default="original", choices=("original", "forgiving"))
+    parser.add_argument("--num-instructions", type=int, default=None, metavar="K",
+                        help="list length (default: the split's maximum)")
+    parser.add_argument("--instructions", default=None, metavar="LIST",
+                        help="a fixed instruction list instead of the split's, e.g. 'Visit cow; Pick up all milk'")
+    parser.add_argument("--checkpoint", default=None, help="checkpoint file of a learned agent")
+    parser.add_argument("--out", default="out/episode.gif", help="GIF to write (default out/episode.gif)")
+    parser.add_argument("--png", default=None, metavar="PATH", help="also save the last frame as a PNG")
+    parser.add_argument("--max-steps", type=int, default=None, metavar="N", help="stop after N steps")
+    parser.add_argument("--fps", type=float, default=4.0, help="frames per second (default 4)")
+
+
+@command("bench", "hcrl_ros.bench", "throughput benchmarks with same-run baselines (targets: world, nodes)")
+def add_bench_arguments(parser):
+    parser.add_argument("target", help="what to measure: world (batched world steps/s)")
+    parser.add_argument("--seconds", type=float, default=1.0, help="least time per measured cell (default 1)")
+    parser.add_argument("--batch-sizes", default="1,128,1024,8192", help="world: batch sizes (default 1,128,1024,8192)")
+    parser.add_argument("--splits", default="train,test1", help="world: splits (default train,test1)")
+    parser.add_argument("--rounds", type=int, default=2000,
+                        help="nodes: lock-step rounds measured per configuration (default 2000)")
+    parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"),
+                        help="nodes: with the recorder node, without, or both (auto: both when it exists)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+@command("demo", "hcrl_ros.world.render",
+         "the Near-Optimal expert on a Test #1 instruction list: final frame, figures, and a GIF in out/")
+def add_demo_arguments(parser):
+    parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    parser.add_argument("--out", default="out/demo.gif", help="GIF to write (default out/demo.gif)")
+    parser.add_argument("--fps", type=float, default=6.0, help="frames per second (default 6)")
 
 
 if __name__ == "__main__":

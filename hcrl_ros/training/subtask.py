@@ -1,0 +1,321 @@
+"""Training and evaluating the subtask controller (paper section 4, appendices E.1 and F), top to bottom.
+
+Phase 1, policy distillation (Eq. 8): the student acts in a batch of single-subtask episodes drawn from the
+30 seen subtasks; at every state it is pulled towards the teacher's action distribution (the subtask expert's
+uniform distribution over optimal actions by default) with KL(teacher || student), and trained to predict
+termination (binary cross-entropy, weight alpha). Phase 2, actor-critic fine-tuning with GAE (Eq. 9) on the
+world's reward, termination loss kept. Both phases add the analogy-making regularizer xi * L_AM (Eq. 10) on
+the subtask embedding, sampled over the arguments of all 45 subtasks (never their experience). The 6
+validation subtasks pick the checkpoint that is kept as `best.pt`.
+
+Termination labels come from the world's rules: the transition into a state accomplished the subtask. An
+episode ends when its subtask is done, so the terminal observation is the one state labelled 1 and is added
+to the batch for the termination loss only.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from hcrl_ros.agents.analogy import AnalogyRegularizer
+from hcrl_ros.agents.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
+from hcrl_ros.agents.subtask_controller import SubtaskController
+from hcrl_ros.world.experts import subtask_expert
+from hcrl_ros.world.tasks import SUBTASK_SETS
+from hcrl_ros.world.world import BatchedWorld, WorldConfig
+
+
+@dataclass
+class SubtaskRunOptions:
+    """How a training run is carried out (not hyperparameters of the method: those are in the configs)."""
+    out_dir: str = "runs/subtask"
+    seed: int = 0
+    distillation_iterations: int | None = None   # default: the training config's (paper: 10K)
+    actor_critic_iterations: int | None = None   # default: the training config's (paper: 10K)
+    num_envs: int = 1024            # episodes stepped in parallel (ours: many envs x few steps per update
+                                    # decorrelates a batch; 128 x 8 learned several times slower)
+    distillation_rollout_steps: int = 1
+    rollout_steps: int = 8          # steps per env per actor-critic update (A2C's n-step horizon)
+    eval_every: int = 200           # iterations between validation evaluations
+    eval_episodes: int = 300
+    checkpoint_every: int = 100     # iterations between resumable checkpoints
+    analogy: bool = True
+    architecture: str = "parameter_prediction"
+    threads: int = 1
+    bf16: bool = True               # bfloat16 autocast for the network (about 2x faster on this CPU)
+    # Ours, to cut compute (the paper: RMSProp, and the student alone generates the episodes):
+    optimizer: str = "adam"         # "adam" or "rmsprop" (appendix F's, with its smoothing and epsilon)
+    teacher_action_prob: float = 0.5  # distillation: share of steps where the teacher's action is executed
+    teacher_action_iterations: int = 1000  # ... decayed linearly to 0 over these iterations (DAgger mixing)
+    log: bool = True                # TensorBoard + progress bar
+
+
+def _world(cfg: SubtaskTrainingConfig, num_envs: int, seed: int, subtasks="seen", map_sizes=None) -> BatchedWorld:
+    return BatchedWorld(num_envs, WorldConfig(
+        subtasks=subtasks, map_sizes=map_sizes or cfg.curriculum_map_sizes, block_density=cfg.block_density,
+        water_density=cfg.water_density, object_density=cfg.object_density), seed=seed)
+
+
+class _Rollout:
+    """The student acting in a batch of subtask episodes; yields training batches of `steps` steps."""
+
+    def __init__(self, world: BatchedWorld, model: SubtaskController, generator: torch.Generator, bf16: bool):
+        self.world, self.model, self.generator, self.bf16 = world, model, generator, bf16
+        self.obs = world.reset().copy()
+        self.prev = self.obs.copy()
+        self.finished: list[tuple[float, bool]] = []  # (return, success) of episodes ended since last read
+
+    def collect(self, steps: int, with_teacher: bool, teacher_action_prob: float = 0.0):
+        w = self.world
+        batch = {k: [] for k in ("prev", "obs", "verb", "obj", "action", "teacher", "reward", "done",
+                                 "value", "logp")}
+        # Terminal states (for the termination loss only); every state in `batch` is non-terminal (label 0).
+        term = {"prev": [], "obs": [], "verb": [], "obj": [], "label": []}
+        for _ in range(steps):
+            verb, obj = (torch.as_tensor(x) for x in w.current_subtask())
+            with torch.no_grad(), _autocast(self.bf16):
+                out = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, obj)
+            probs = torch.softmax(out.logits.float(), -1)
+            action = torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
+            if with_teacher:
+                expert_action, optimal = subtask_expert(self.obs, verb.numpy(), obj.numpy())
+                batch["teacher"].append(torch.from_numpy(optimal / optimal.sum(1, keepdims=True)).float())
+                if teacher_action_prob > 0:
+                    use = torch.rand(len(action), generator=self.generator) < teacher_action_prob
+                    action = torch.where(use, torch.from_numpy(expert_action), action)
+            batch["prev"].append(torch.from_numpy(self.prev))
+            batch["obs"].append(torch.from_numpy(self.obs))
+            batch["verb"].append(verb)
+            batch["obj"].append(obj)
+            batch["action"].append(action)
+            batch["value"].append(out.value.float())
+            batch["logp"].append(torch.log(probs.gather(1, action[:, None]).squeeze(1) + 1e-12))
+            next_obs, reward, done, info = w.step(action.numpy())
+            batch["reward"].append(torch.from_numpy(reward))
+            batch["done"].append(torch.from_numpy(done))
+            if done.any():
+                rows = np.flatnonzero(done)
+                # The state an episode ends in is labelled by whether the subtask was done (success).
+                term["prev"].append(torch.from_numpy(self.obs[rows]))
+                term["obs"].append(torch.from_numpy(info.terminal_observation[rows]))
+                term["verb"].append(verb[rows])
+                term["obj"].append(obj[rows])
+                term["label"].append(torch.from_numpy(info.success[rows]).float())
+                self.finished += list(zip(info.episode_return[rows].tolist(), info.success[rows].tolist()))
+            self.prev = np.where(done[:, None, None, None], next_obs, self.obs)  # a new episode repeats frame 0
+            self.obs = next_obs.copy()
+        verb, obj = (torch.as_tensor(x) for x in w.current_subtask())
+        with torch.no_grad(), _autocast(self.bf16):
+            last_value = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, obj).value.float()
+        stacked = {k: torch.stack(v) for k, v in batch.items() if v}          # [T, B, ...]
+        stacked["last_value"] = last_value
+        terms = {k: torch.cat(v) for k, v in term.items()} if term["label"] else None  # [N, ...]
+        return stacked, terms
+
+
+def _autocast(enabled: bool):
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+
+
+def gae(reward, value, done, last_value, gamma: float, lam: float):
+    """Generalized advantage estimation over [T, B] tensors; `done` cuts the bootstrap at episode ends."""
+    T = reward.shape[0]
+    adv = torch.zeros_like(reward)
+    running = torch.zeros_like(last_value)
+    next_value = last_value
+    for t in reversed(range(T)):
+        alive = 1.0 - done[t].float()
+        delta = reward[t] + gamma * next_value * alive - value[t]
+        running = delta + gamma * lam * alive * running
+        adv[t] = running
+        next_value = value[t]
+    return adv, adv + value
+
+
+def _termination_loss(model, batch_logits, terms):
+    """Mean binary cross-entropy over the batch's states (all non-terminal) and the terminal states."""
+    total = F.binary_cross_entropy_with_logits(batch_logits, torch.zeros_like(batch_logits), reduction="sum")
+    count = batch_logits.numel()
+    if terms is not None:
+        out = model((terms["prev"], terms["obs"]), terms["verb"], terms["obj"])
+        total = total + F.binary_cross_entropy_with_logits(out.termination_logit.float(), terms["label"],
+                                                           reduction="sum")
+        count += len(terms["label"])
+    return total / count
+
+
+def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
+                  options: SubtaskRunOptions = SubtaskRunOptions()) -> Path:
+    """Run (or resume) both phases; returns the path of the best checkpoint."""
+    torch.set_num_threads(options.threads)
+    out = Path(options.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    model_cfg = SubtaskControllerConfig(architecture=options.architecture)
+    torch.manual_seed(options.seed)
+    model = SubtaskController(model_cfg)
+    n_distill = options.distillation_iterations if options.distillation_iterations is not None \
+        else train_cfg.distillation_iterations
+    n_ac = options.actor_critic_iterations if options.actor_critic_iterations is not None \
+        else train_cfg.actor_critic_iterations
+    regularizer = AnalogyRegularizer(train_cfg.analogy, seed=options.seed) if options.analogy else None
+
+    def make_optimizer(lr):
+        if options.optimizer == "adam":
+            return torch.optim.Adam(model.parameters(), lr=lr)
+        return torch.optim.RMSprop(model.parameters(), lr=lr, alpha=train_cfg.rmsprop_alpha,
+                                   eps=train_cfg.rmsprop_eps)
+
+    iteration, best_score, env_steps = 0, -math.inf, 0
+    optimizer = make_optimizer(train_cfg.lr_distillation)
+    latest = out / "latest.pt"
+    if latest.exists():
+        ckpt = load_checkpoint(latest, SubtaskController.checkpoint_kind)
+        ckpt.load_into(model)
+        iteration = int(ckpt.extra["iteration"])
+        best_score = float(ckpt.extra["best_score"])
+        env_steps = int(ckpt.extra["env_steps"])
+        if iteration >= n_distill:
+            optimizer = make_optimizer(train_cfg.lr_actor_critic)
+        optimizer.load_state_dict(ckpt.extra["optimizer"])
+        print(f"resumed {latest} at iteration {iteration}", flush=True)
+
+    generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
+    world = _world(train_cfg, options.num_envs, seed=options.seed * 1000 + iteration)
+    rollout = _Rollout(world, model, generator, options.bf16)
+    writer = None
+    if options.log:
+        from torch.utils.tensorboard import SummaryWriter
+        writer = SummaryWriter(str(out / "tb"))
+    meta = {"train_config": train_cfg.to_dict(), "options": asdict(options)}
+    (out / "run.json").write_text(json.dumps(meta, indent=2))
+
+    total = n_distill + n_ac
+    started, started_iteration = time.time(), iteration
+    recent: list[tuple[float, bool]] = []
+    while iteration < total:
+        distilling = iteration < n_distill
+        if iteration == n_distill and not distilling and optimizer.param_groups[0]["lr"] != train_cfg.lr_actor_critic:
+            optimizer = make_optimizer(train_cfg.lr_actor_critic)
+        mix = options.teacher_action_prob * max(0.0, 1.0 - iteration / max(options.teacher_action_iterations, 1))
+        steps = options.distillation_rollout_steps if distilling else options.rollout_steps
+        batch, terms = rollout.collect(steps, with_teacher=distilling,
+                                       teacher_action_prob=mix if distilling else 0.0)
+        T, B = batch["action"].shape
+        env_steps += T * B
+        flat = lambda x: x.reshape(T * B, *x.shape[2:])  # noqa: E731  [T, B, ...] -> [T*B, ...]
+        with _autocast(options.bf16):
+            out_ = model((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]), flat(batch["obj"]))
+            term_loss = _termination_loss(model, out_.termination_logit.float(), terms)
+        logp_all = torch.log_softmax(out_.logits.float(), -1)
+        adv, returns = gae(batch["reward"], batch["value"], batch["done"], batch["last_value"],
+                           train_cfg.gamma, train_cfg.gae_lambda)
+        value_loss = 0.5 * (out_.value.float() - flat(returns)).pow(2).mean()
+        entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
+        if distilling:
+            teacher = flat(batch["teacher"])
+            policy_loss = -(teacher * logp_all).sum(-1).mean()  # KL(teacher || student) + const
+            # No value loss here (Eq. 8 has none): on the shared trunk it slowed distillation several-fold.
+            loss = policy_loss
+        else:
+            a = flat(batch["action"])
+            adv_flat = flat(adv)
+            adv_flat = (adv_flat - adv_flat.mean()) / (adv_flat.std() + 1e-8)
+            policy_loss = -(logp_all.gather(1, a[:, None]).squeeze(1) * adv_flat).mean()
+            loss = policy_loss + value_loss - train_cfg.entropy_at(iteration - n_distill) * entropy
+        loss = loss + train_cfg.termination_weight * term_loss
+        am_terms = {}
+        if regularizer is not None:
+            am, am_terms = regularizer.loss(model.embed)
+            loss = loss + am
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 40.0)
+        optimizer.step()
+        iteration += 1
+
+        recent = (recent + rollout.finished)[-500:]
+        rollout.finished = []
+        if iteration % 20 == 0 and options.log:
+            rate = (iteration - started_iteration) * T * B / max(time.time() - started, 1e-6)
+            succ = np.mean([s for _, s in recent]) if recent else float("nan")
+            print(f"[{'distill' if distilling else 'a2c'}] it {iteration}/{total} env_steps {env_steps} "
+                  f"policy {policy_loss.item():.3f} term {term_loss.item():.4f} "
+                  f"am {float(am_terms.get('am', 0.0)):.3f} train_success {succ:.3f} {rate:.0f} samples/s",
+                  flush=True)
+            if writer:
+                writer.add_scalar("loss/policy", policy_loss.item(), iteration)
+                writer.add_scalar("loss/termination", term_loss.item(), iteration)
+                writer.add_scalar("loss/value", value_loss.item(), iteration)
+                writer.add_scalar("train/success", succ, iteration)
+                writer.add_scalar("train/samples_per_s", rate, iteration)
+                for k, v in am_terms.items():
+                    writer.add_scalar(f"analogy/{k}", float(v), iteration)
+        if iteration % options.eval_every == 0 or iteration == total:
+            res = evaluate_subtask(model, "validation", options.eval_episodes, seed=12345)
+            score = res["success"] + res["accuracy"]
+            print(f"  validation: success {res['success']:.3f} accuracy {res['accuracy']:.3f} "
+                  f"reward {res['reward']:.3f}", flush=True)
+            if writer:
+                for k in ("success", "accuracy", "reward"):
+                    writer.add_scalar(f"validation/{k}", res[k], iteration)
+            if score > best_score:
+                best_score = score
+                save_checkpoint(out / "best.pt", model, model_cfg, {
+                    "iteration": iteration, "validation": res, "env_steps": env_steps,
+                    "analogy": options.analogy})
+        if iteration % options.checkpoint_every == 0 or iteration == total:
+            save_checkpoint(latest, model, model_cfg, {
+                "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
+                "optimizer": optimizer.state_dict()})
+    if writer:
+        writer.close()
+    return out / "best.pt"
+
+
+@torch.no_grad()
+def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episodes: int = 1000, seed: int = 0,
+                     num_envs: int = 250, map_sizes=(10,), train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig()):
+    """Table 1's figures on one subtask set: mean reward, success rate, and termination accuracy — the share
+    of episodes whose termination prediction (beta >= 0.5) is right at every state, the last included.
+    The policy acts greedily. Each of `num_envs` rows runs a fixed number of episodes (no bias to short ones)."""
+    if subtask_set not in SUBTASK_SETS:
+        raise ValueError(f"unknown subtask set {subtask_set!r} (known: {', '.join(SUBTASK_SETS)})")
+    num_envs = min(num_envs, episodes)
+    per_row = math.ceil(episodes / num_envs)
+    world = _world(train_cfg, num_envs, seed, subtasks=subtask_set, map_sizes=map_sizes)
+    obs = world.reset().copy()
+    prev = obs.copy()
+    correct = np.ones(num_envs, dtype=bool)
+    done_count = np.zeros(num_envs, dtype=np.int64)
+    results = []  # (reward, success, accurate)
+    while (done_count < per_row).any():
+        verb, obj = (torch.as_tensor(x) for x in world.current_subtask())
+        out = model((torch.from_numpy(prev), torch.from_numpy(obs)), verb, obj)
+        correct &= (out.termination_logit.numpy() < 0)     # no non-terminal state is called terminal
+        action = out.logits.argmax(-1).numpy()
+        next_obs, reward, done, info = world.step(action)
+        if done.any():
+            rows = np.flatnonzero(done)
+            final = model((torch.from_numpy(obs[rows]), torch.from_numpy(info.terminal_observation[rows])),
+                          verb[rows], obj[rows])
+            says_done = final.termination_logit.numpy() >= 0
+            for i, r in enumerate(rows):
+                if done_count[r] < per_row:
+                    results.append((info.episode_return[r], info.success[r],
+                                    correct[r] and says_done[i] == info.success[r]))
+                done_count[r] += 1
+            correct[rows] = True
+        prev = np.where(done[:, None, None, None], next_obs, obs)
+        obs = next_obs.copy()
+    arr = np.array(results, dtype=np.float64)  # num_envs * ceil(episodes / num_envs) episodes
+    return {"set": subtask_set, "episodes": len(arr), "reward": float(arr[:, 0].mean()),
+            "success": float(arr[:, 1].mean()), "accuracy": float(arr[:, 2].mean())}

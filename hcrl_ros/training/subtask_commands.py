@@ -1,0 +1,84 @@
+"""`hcrl train-subtask`, `hcrl eval-subtask`, `hcrl table1`."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from hcrl_ros.agents.subtask_controller import SubtaskController
+from hcrl_ros.training.paper_results import TABLE1
+from hcrl_ros.training.subtask import SubtaskRunOptions, evaluate_subtask, train_subtask
+
+_PAPER_COLUMN = {"seen": "train", "unseen": "unseen"}
+
+
+def _options(args, out, analogy) -> SubtaskRunOptions:
+    return SubtaskRunOptions(out_dir=str(out), seed=args.seed, analogy=analogy,
+                             distillation_iterations=args.distillation_iterations,
+                             actor_critic_iterations=getattr(args, "actor_critic_iterations", None),
+                             rollout_steps=getattr(args, "rollout_steps", 8),
+                             eval_every=getattr(args, "eval_every", 250),
+                             architecture=getattr(args, "architecture", "parameter_prediction"),
+                             threads=getattr(args, "threads", 1))
+
+
+def train(args) -> int:
+    best = train_subtask(options=_options(args, args.out, not args.no_analogy))
+    print(f"best checkpoint (by validation subtasks): {best}")
+    return 0
+
+
+def _paper(analogy: bool, subtask_set: str):
+    cell = TABLE1["w/ Analogy" if analogy else "w/o Analogy"].get(_PAPER_COLUMN.get(subtask_set, ""))
+    return cell.as_dict() if cell else None
+
+
+def _line(name, res, paper):
+    ours = f"{res['reward']:6.2f}  {100 * res['success']:5.1f}%  {100 * res['accuracy']:5.1f}%"
+    theirs = (f"{paper['reward']:6.2f}  {paper['success_pct']:5.1f}%  {paper['accuracy_pct']:5.1f}%"
+              if paper else "     —       —       —")
+    return f"{name:<14} {res['set']:<10} {ours}    {theirs}"
+
+
+HEADER = f"{'agent':<14} {'subtasks':<10} {'reward':>6}  {'success':>6}  {'accuracy':>6}    paper (reward, success, accuracy)"
+
+
+def evaluate(args) -> int:
+    model = SubtaskController.load(args.checkpoint)
+    res = evaluate_subtask(model, args.set, args.episodes, seed=args.seed)
+    res["checkpoint"] = str(args.checkpoint)
+    analogy = _trained_with_analogy(args.checkpoint)
+    res["paper"] = _paper(analogy, args.set)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(HEADER)
+        print(_line("w/ Analogy" if analogy else "w/o Analogy", res, res["paper"]))
+    return 0
+
+
+def _trained_with_analogy(path) -> bool:
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    return bool(load_checkpoint(path, SubtaskController.checkpoint_kind).extra.get("analogy", True))
+
+
+def table1(args) -> int:
+    paths = {True: Path(args.with_analogy), False: Path(args.without_analogy)}
+    if args.train:
+        for analogy in (True, False):
+            out = Path("runs/table1") / ("analogy" if analogy else "no_analogy")
+            paths[analogy] = train_subtask(options=_options(args, out, analogy))
+    rows = []
+    for analogy in (False, True):
+        model = SubtaskController.load(paths[analogy])
+        for subtask_set in ("seen", "unseen"):
+            res = evaluate_subtask(model, subtask_set, args.episodes, seed=args.seed)
+            res.update(agent="w/ Analogy" if analogy else "w/o Analogy", checkpoint=str(paths[analogy]),
+                       paper=_paper(analogy, subtask_set))
+            rows.append(res)
+    if args.json:
+        print(json.dumps({"table1": rows}))
+    else:
+        print(HEADER)
+        for res in rows:
+            print(_line(res["agent"], res, res["paper"]))
+    return 0
