@@ -153,43 +153,5 @@ def add_table1_arguments(parser):
     parser.add_argument("--json", action="store_true")
 
 
-@command("render", "hcrl_ros.world.render", "play one episode with a batch-1 world and write an animated GIF")
-def add_render_arguments(parser):
-    parser.add_argument("--agent", default="near-optimal", help="agent name, as for `hcrl eval` (default near-optimal)")
-    parser.add_argument("--split", default="test1", help="task split (default test1)")
-    parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    parser.add_argument("--world", default="original", choices=("original", "forgiving"))
-    parser.add_argument("--num-instructions", type=int, default=None, metavar="K",
-                        help="list length (default: the split's maximum)")
-    parser.add_argument("--instructions", default=None, metavar="LIST",
-                        help="a fixed instruction list instead of the split's, e.g. 'Visit cow; Pick up all milk'")
-    parser.add_argument("--checkpoint", default=None, help="checkpoint file of a learned agent")
-    parser.add_argument("--out", default="out/episode.gif", help="GIF to write (default out/episode.gif)")
-    parser.add_argument("--png", default=None, metavar="PATH", help="also save the last frame as a PNG")
-    parser.add_argument("--max-steps", type=int, default=None, metavar="N", help="stop after N steps")
-    parser.add_argument("--fps", type=float, default=4.0, help="frames per second (default 4)")
-
-
-@command("bench", "hcrl_ros.bench", "throughput benchmarks with same-run baselines (targets: world, nodes)")
-def add_bench_arguments(parser):
-    parser.add_argument("target", help="what to measure: world (batched world steps/s)")
-    parser.add_argument("--seconds", type=float, default=1.0, help="least time per measured cell (default 1)")
-    parser.add_argument("--batch-sizes", default="1,128,1024,8192", help="world: batch sizes (default 1,128,1024,8192)")
-    parser.add_argument("--splits", default="train,test1", help="world: splits (default train,test1)")
-    parser.add_argument("--rounds", type=int, default=2000,
-                        help="nodes: lock-step rounds measured per configuration (default 2000)")
-    parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"),
-                        help="nodes: with the recorder node, without, or both (auto: both when it exists)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-
-
-@command("demo", "hcrl_ros.world.render",
-         "the Near-Optimal expert on a Test #1 instruction list: final frame, figures, and a GIF in out/")
-def add_demo_arguments(parser):
-    parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    parser.add_argument("--out", default="out/demo.gif", help="GIF to write (default out/demo.gif)")
-    parser.add_argument("--fps", type=float, default=6.0, help="frames per second (default 6)")
-
-
 if __name__ == "__main__":
     sys.exit(main())
