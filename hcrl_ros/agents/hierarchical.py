@@ -1,0 +1,59 @@
+"""The hierarchical agent: a meta controller and a (frozen) subtask controller communicating as in the paper.
+
+One environment step (section 3):
+    b_t  = [beta(s_{t-1}, s_t; g_{t-1}) >= 0.5]        subtask controller: did the previous subtask end?
+    g_t  = meta controller(s_t, b_t, memory, state)     subtask arguments (kept unless it updates)
+    a_t  ~ pi(s_{t-1}, s_t; g_t)                        subtask controller: a primitive action
+The first step of an episode has b_0 = 1 and always updates.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .meta_controller import MetaController, MetaDecision, MetaOutput
+from .subtask_controller import SubtaskController
+
+
+class HierarchicalAgent:
+    """`act(world)` / `reset(rows)` over one batched world (the evaluation protocol of hcrl_ros.training)."""
+
+    def __init__(self, meta: MetaController, subtask: SubtaskController, world, greedy: bool = True, seed: int = 0):
+        self.meta, self.subtask, self.greedy = meta.eval(), subtask.eval(), greedy
+        self.world = world
+        self.generator = torch.Generator().manual_seed(seed)
+        self.state = meta.initial_state(world.num_envs)
+        self.prev_obs = world.obs.copy()
+        self.started = np.zeros(world.num_envs, dtype=bool)
+        with torch.no_grad():
+            self.memory, self.mask = meta.encode_instructions(world.instructions, world.num_instructions)
+        # The last step's meta outputs, decisions and termination signal, for messages and renderings.
+        self.last: tuple[MetaOutput, MetaDecision, np.ndarray] | None = None
+
+    @torch.no_grad()
+    def reset(self, rows) -> None:
+        """Episodes in `rows` restarted: fresh memory, pointer and previous frame."""
+        world, rows = self.world, np.asarray(rows, dtype=np.int64)
+        self.state = self.meta.reset_rows(self.state, torch.from_numpy(rows))
+        self.prev_obs[rows] = world.obs[rows]
+        mem, mask = self.meta.encode_instructions(world.instructions[rows], world.num_instructions[rows])
+        self.memory[rows], self.mask[rows] = mem, mask
+        self.started[rows] = False
+
+    @torch.no_grad()
+    def act(self, world=None) -> np.ndarray:
+        obs = self.world.obs
+        prev, cur = torch.from_numpy(self.prev_obs), torch.from_numpy(obs)
+        beta = self.subtask((prev, cur), self.state.verb, self.state.obj).termination_logit >= 0
+        termination = torch.where(torch.from_numpy(self.started), beta, torch.ones_like(beta))
+        out, decision, self.state = self.meta.decide(cur, termination, self.state, self.memory, self.mask,
+                                                     greedy=self.greedy, generator=self.generator)
+        logits = self.subtask((prev, cur), self.state.verb, self.state.obj).logits
+        if self.greedy:
+            action = logits.argmax(-1)
+        else:
+            action = torch.multinomial(logits.softmax(-1), 1, generator=self.generator).squeeze(1)
+        self.last = (out, decision, termination.numpy())
+        self.prev_obs = obs.copy()
+        self.started[:] = True
+        return action.numpy()
