@@ -22,6 +22,7 @@ setup(
             "env_node = hcrl_ros.ros.env_node:main",
             "meta_controller_node = hcrl_ros.ros.meta_controller_node:main",
             "subtask_controller_node = hcrl_ros.ros.subtask_controller_node:main",
+            "recorder_node = hcrl_ros.ros.recorder_node:main",
         ],
     },
 )

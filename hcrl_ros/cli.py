@@ -153,5 +153,20 @@ def add_table1_arguments(parser):
     parser.add_argument("--json", action="store_true")
 
 
+@command("bag", "hcrl_ros.ros.bag", "bag tools: info (episodes, steps, success, topics), repair, bench (recorder msg/s)")
+def add_bag_arguments(parser):
+    from hcrl_ros.ros.bag import add_arguments  # no rclpy: bag.py imports it only where needed
+
+    add_arguments(parser)
+
+
+@command("replay", "hcrl_ros.ros.replay",
+         "republish a bag with its recorded QoS and timing (--rate X, --fast), optionally in another namespace")
+def add_replay_arguments(parser):
+    from hcrl_ros.ros.replay import add_arguments
+
+    add_arguments(parser)
+
+
 if __name__ == "__main__":
     sys.exit(main())
