@@ -68,52 +68,6 @@ def add_eval_arguments(parser):
     parser.add_argument("--no-progress", action="store_true", help="no progress output on stderr")
 
 
-@command("render", "hcrl_ros.world.render", "play one episode with a batch-1 world and write an animated GIF")
-def add_render_arguments(parser):
-    parser.add_argument("--agent", default="near-optimal", help="agent name, as for `hcrl eval` (default near-optimal)")
-    parser.add_argument("--split", default="test1", help="task split (default test1)")
-    parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    parser.add_argument("--world", default="original", choices=("original", "forgiving"))
-    parser.add_argument("--num-instructions", type=int, default=None, metavar="K",
-                        help="list length (default: the split's maximum)")
-    parser.add_argument("--instructions", default=None, metavar="LIST",
-                        help="a fixed instruction list instead of the split's, e.g. 'Visit cow; Pick up all milk'")
-    parser.add_argument("--checkpoint", default=None, help="checkpoint file of a learned agent")
-    parser.add_argument("--out", default="out/episode.gif", help="GIF to write (default out/episode.gif)")
-    parser.add_argument("--png", default=None, metavar="PATH", help="also save the last frame as a PNG")
-    parser.add_argument("--max-steps", type=int, default=None, metavar="N", help="stop after N steps")
-    parser.add_argument("--fps", type=float, default=4.0, help="frames per second (default 4)")
-
-
-@command("bench", "hcrl_ros.bench", "throughput benchmarks with same-run baselines (targets: world, nodes)")
-def add_bench_arguments(parser):
-    parser.add_argument("target", help="what to measure: world (batched world steps/s)")
-    parser.add_argument("--seconds", type=float, default=1.0, help="least time per measured cell (default 1)")
-    parser.add_argument("--batch-sizes", default="1,128,1024,8192", help="world: batch sizes (default 1,128,1024,8192)")
-    parser.add_argument("--splits", default="train,test1", help="world: splits (default train,test1)")
-    parser.add_argument("--rounds", type=int, default=2000,
-                        help="nodes: lock-step rounds measured per configuration (default 2000)")
-    parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"),
-                        help="nodes: with the recorder node, without, or both (auto: both when it exists)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-
-
-@command("demo", "hcrl_ros.world.render",
-         "the Near-Optimal expert on a Test #1 instruction list: final frame, figures, and a GIF in out/")
-def add_demo_arguments(parser):
-    parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    parser.add_argument("--out", default="out/demo.gif", help="GIF to write (default out/demo.gif)")
-    parser.add_argument("--fps", type=float, default=6.0, help="frames per second (default 6)")
-
-
-@command("run", "hcrl_ros.ros.run",
-         "run the ROS system (env, meta controller, subtask controller, recorder with --bag) for N episodes")
-def add_run_arguments(parser):
-    from hcrl_ros.ros.run import add_arguments  # no rclpy import: run.py imports it only when running
-
-    add_arguments(parser)
-
-
 @command("train-subtask", "hcrl_ros.training.subtask_commands:train",
          "train the subtask controller: distillation then actor-critic on the 30 seen subtasks (Table 1)")
 def add_train_subtask_arguments(parser):
@@ -153,6 +107,44 @@ def add_table1_arguments(parser):
     parser.add_argument("--json", action="store_true")
 
 
+@command("render", "hcrl_ros.world.render", "play one episode with a batch-1 world and write an animated GIF")
+def add_render_arguments(parser):
+    parser.add_argument("--agent", default="near-optimal", help="agent name, as for `hcrl eval` (default near-optimal)")
+    parser.add_argument("--split", default="test1", help="task split (default test1)")
+    parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    parser.add_argument("--world", default="original", choices=("original", "forgiving"))
+    parser.add_argument("--num-instructions", type=int, default=None, metavar="K",
+                        help="list length (default: the split's maximum)")
+    parser.add_argument("--instructions", default=None, metavar="LIST",
+                        help="a fixed instruction list instead of the split's, e.g. 'Visit cow; Pick up all milk'")
+    parser.add_argument("--checkpoint", default=None, help="checkpoint file of a learned agent")
+    parser.add_argument("--out", default="out/episode.gif", help="GIF to write (default out/episode.gif)")
+    parser.add_argument("--png", default=None, metavar="PATH", help="also save the last frame as a PNG")
+    parser.add_argument("--max-steps", type=int, default=None, metavar="N", help="stop after N steps")
+    parser.add_argument("--fps", type=float, default=4.0, help="frames per second (default 4)")
+
+
+@command("bench", "hcrl_ros.bench", "throughput benchmarks with same-run baselines (targets: world, nodes)")
+def add_bench_arguments(parser):
+    parser.add_argument("target", help="what to measure: world (batched world steps/s)")
+    parser.add_argument("--seconds", type=float, default=1.0, help="least time per measured cell (default 1)")
+    parser.add_argument("--batch-sizes", default="1,128,1024,8192", help="world: batch sizes (default 1,128,1024,8192)")
+    parser.add_argument("--splits", default="train,test1", help="world: splits (default train,test1)")
+    parser.add_argument("--rounds", type=int, default=2000,
+                        help="nodes: lock-step rounds measured per configuration (default 2000)")
+    parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"),
+                        help="nodes: with the recorder node, without, or both (auto: both when it exists)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+@command("demo", "hcrl_ros.world.render",
+         "the Near-Optimal expert on a Test #1 instruction list: final frame, figures, and a GIF in out/")
+def add_demo_arguments(parser):
+    parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    parser.add_argument("--out", default="out/demo.gif", help="GIF to write (default out/demo.gif)")
+    parser.add_argument("--fps", type=float, default=6.0, help="frames per second (default 6)")
+
+
 @command("bag", "hcrl_ros.ros.bag", "bag tools: info (episodes, steps, success, topics), repair, bench (recorder msg/s)")
 def add_bag_arguments(parser):
     from hcrl_ros.ros.bag import add_arguments  # no rclpy: bag.py imports it only where needed
@@ -166,6 +158,53 @@ def add_replay_arguments(parser):
     from hcrl_ros.ros.replay import add_arguments
 
     add_arguments(parser)
+
+
+@command("run", "hcrl_ros.ros.run",
+         "run the ROS system (env, meta controller, subtask controller, recorder with --bag) for N episodes")
+def add_run_arguments(parser):
+    from hcrl_ros.ros.run import add_arguments  # no rclpy import: run.py imports it only when running
+
+    add_arguments(parser)
+
+
+@command("train-meta", "hcrl_ros.training.meta_commands:train",
+         "train the meta controller on a frozen subtask controller (imitation warm start, then actor-critic)")
+def add_train_meta_arguments(parser):
+    parser.add_argument("--out", default="runs/meta", help="run directory (resumes from its latest.pt)")
+    parser.add_argument("--subtask-checkpoint", default="models/subtask_controller.pt")
+    parser.add_argument("--scheme", default="hard", choices=("hard", "soft", "none"),
+                        help="update scheme: hard (Algorithm 1), soft (Algorithm 2), none (no temporal abstraction)")
+    parser.add_argument("--no-analogy", action="store_true")
+    parser.add_argument("--imitation-iterations", type=int, default=600)
+    parser.add_argument("--actor-critic-iterations", type=int, default=0)
+    parser.add_argument("--num-envs", type=int, default=1024)
+    parser.add_argument("--eval-every", type=int, default=100)
+    parser.add_argument("--init", default=None, help="initialise from this meta checkpoint (e.g. hard from soft)")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+@command("table2", "hcrl_ros.training.meta_commands:table2",
+         "Table 2: the experts and each given hierarchical checkpoint on every split, beside the paper")
+def add_table2_arguments(parser):
+    parser.add_argument("--checkpoint", action="append", metavar="ROW=PATH",
+                        help="a meta controller checkpoint and its Table 2 row, e.g. "
+                             "'Hierarchical-TA-Analogy (hard)=models/meta_controller.pt' (repeatable)")
+    parser.add_argument("--world", default="original", choices=("original", "forgiving", "both"))
+    parser.add_argument("--episodes", type=int, default=1000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+@command("figure4", "hcrl_ros.training.meta_commands:figure4",
+         "Figure 4: reward, success, steps and instructions done against list length (seen and unseen), as PNG")
+def add_figure4_arguments(parser):
+    parser.add_argument("--checkpoint", default="models/meta_controller.pt")
+    parser.add_argument("--episodes", type=int, default=2000, help="episodes per split, lengths 1-20 drawn uniformly")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="out/figure4.png")
+    parser.add_argument("--no-progress", action="store_true")
 
 
 if __name__ == "__main__":

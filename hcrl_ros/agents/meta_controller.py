@@ -126,6 +126,7 @@ def shift_pointer(pointer: torch.Tensor, shift_probs: torch.Tensor) -> torch.Ten
 
 class MetaController(nn.Module):
     checkpoint_kind = "meta_controller"
+    config_class = MetaControllerConfig
 
     def __init__(self, config: MetaControllerConfig | None = None):
         super().__init__()

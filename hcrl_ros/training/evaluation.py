@@ -115,6 +115,9 @@ register_agent("near-optimal", _expert_builder("near-optimal"),
 # Learned agents ('hierarchical', 'flat', with --checkpoint) are registered by their own modules, e.g.
 #   register_agent("flat", "hcrl_ros.agents.flat:build_eval_agent", paper_row="Flat", needs_checkpoint=True)
 # Add such lines below (lazy 'module:function' strings keep `hcrl eval --agent near-optimal` torch-free).
+register_agent("hierarchical", "hcrl_ros.training.meta:build_hierarchical_agent",
+               "meta controller (checkpoint) communicating with its subtask controller",
+               paper_row="Hierarchical-TA-Analogy", needs_checkpoint=True)
 
 
 # ------------------------------------------------------------------------------------------ results

@@ -54,8 +54,12 @@ class SubtaskRunOptions:
     bf16: bool = True               # bfloat16 autocast for the network (about 2x faster on this CPU)
     # Ours, to cut compute (the paper: RMSProp, and the student alone generates the episodes):
     optimizer: str = "adam"         # "adam" or "rmsprop" (appendix F's, with its smoothing and epsilon)
-    teacher_action_prob: float = 0.5  # distillation: share of steps where the teacher's action is executed
-    teacher_action_iterations: int = 1000  # ... decayed linearly to 0 over these iterations (DAgger mixing)
+    # Distillation's behaviour policy: the teacher's action on this share of steps and a uniformly random
+    # one on as many, decayed linearly to 0 (the student alone) over `teacher_action_iterations`. With the
+    # student alone from the start, its early collapsed policy visits states that teach it nothing and
+    # distillation stalled at the marginal action distribution (measured: no progress in 500 iterations).
+    teacher_action_prob: float = 0.5
+    teacher_action_iterations: int = 2000
     log: bool = True                # TensorBoard + progress bar
 
 
@@ -90,8 +94,12 @@ class _Rollout:
                 expert_action, optimal = subtask_expert(self.obs, verb.numpy(), obj.numpy())
                 batch["teacher"].append(torch.from_numpy(optimal / optimal.sum(1, keepdims=True)).float())
                 if teacher_action_prob > 0:
-                    use = torch.rand(len(action), generator=self.generator) < teacher_action_prob
-                    action = torch.where(use, torch.from_numpy(expert_action), action)
+                    # Early in distillation the student's own (collapsed) policy explores badly: act with
+                    # the teacher on a share of steps and uniformly at random on as many.
+                    u = torch.rand(len(action), generator=self.generator)
+                    explore = torch.randint(0, probs.shape[1], action.shape, generator=self.generator)
+                    action = torch.where(u < teacher_action_prob, torch.from_numpy(expert_action),
+                                         torch.where(u < 2 * teacher_action_prob, explore, action))
             batch["prev"].append(torch.from_numpy(self.prev))
             batch["obs"].append(torch.from_numpy(self.obs))
             batch["verb"].append(verb)

@@ -1,0 +1,343 @@
+"""Training the meta controller on top of a frozen subtask controller (paper section 5.3, appendices E.2, F).
+
+Two phases, both on batches of instruction-list episodes, one env step per meta step:
+
+1. Imitation warm start (ours, to fit the compute of a 2-core machine; the paper trains from reward only for
+   150K iterations x 512 episodes). DAgger: the meta controller drives (after a short hand-over from the
+   teacher) and, at every state it reaches, is pulled towards the decisions of the scripted Near-Optimal
+   meta controller: the subtask it would send, the update decision (update when that subtask differs from
+   the one running, or the pointer must move), and the pointer shift that brings the meta controller's own
+   pointer to the world's current instruction. Curriculum of appendix F on the forgiving world: map sizes
+   7-10, object density [0, 0.15], 1-4 instructions.
+2. Actor-critic with GAE on the original world (Eq. 11): for the hard scheme the policy gradient of the
+   subtask arguments and the shift counts only where the meta controller updated, plus the gradient of the
+   update decision itself and the update penalty eta * sigma(phi_update); the soft scheme's subtask arguments;
+   the analogy regularizer on the meta controller's subtask embedding throughout (reused from the subtask
+   controller's, not copied).
+
+The instruction lists come from the seen instructions only (the `train` split); Test #2/#4 stay unseen.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from hcrl_ros.agents.analogy import AnalogyRegularizer
+from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
+from hcrl_ros.agents.config import AnalogyConfig, _DictMixin
+from hcrl_ros.agents.hierarchical import HierarchicalAgent
+from hcrl_ros.agents.meta_controller import SHIFTS, MetaController, MetaControllerConfig, MetaDecision
+from hcrl_ros.agents.subtask_controller import SubtaskController
+from hcrl_ros.training.subtask import gae
+from hcrl_ros.world.experts import NEAR_OPTIMAL_ENEMY_RADIUS, scripted_subtasks
+from hcrl_ros.world.world import BatchedWorld, WorldConfig
+
+
+@dataclass(frozen=True)
+class MetaTrainingConfig(_DictMixin):
+    """Meta controller hyperparameters (appendix F unless marked ours)."""
+    episodes_per_iteration: int = 512        # 16 threads x 32 episodes (paper); we run them as parallel rows
+    lr_curriculum: float = 2.5e-4            # soft architecture, curriculum (paper)
+    lr_finetune: float = 1e-4                # fine-tuning on the original world, and the hard one (paper)
+    rmsprop_alpha: float = 0.97              # (paper)
+    rmsprop_eps: float = 1e-6                # (paper)
+    gamma: float = 0.99                      # (paper)
+    gae_lambda: float = 0.96                 # (paper)
+    entropy_weight: float = 0.01             # (paper)
+    update_penalty: float = 1e-4             # eta (paper)
+    curriculum_iterations: int = 150_000     # (paper)
+    finetune_iterations: int = 25_000        # (paper), for both soft fine-tuning and hard
+    curriculum_map_sizes: tuple[int, ...] = (7, 8, 9, 10)  # (paper)
+    block_density: tuple[float, float] = (0.0, 0.1)        # (paper)
+    water_density: tuple[float, float] = (0.0, 0.1)        # (paper)
+    forgiving_object_density: tuple[float, float] = (0.0, 0.15)   # easier (forgiving) world (paper)
+    original_object_density: tuple[float, float] = (0.0, 0.3)     # original world (paper)
+    curriculum_lengths: tuple[int, ...] = (1, 2, 3, 4)     # (paper)
+    finetune_length: int = 4                 # (paper)
+    # Imitation warm start (ours): learning rate, and iterations during which the teacher drives a
+    # decreasing share of the rows (DAgger's mixing).
+    lr_imitation: float = 1e-3
+    teacher_drive_iterations: int = 300
+    analogy: AnalogyConfig = AnalogyConfig()
+
+    @classmethod
+    def from_dict(cls, data: dict):
+        data = dict(data)
+        if isinstance(data.get("analogy"), dict):
+            data["analogy"] = AnalogyConfig.from_dict(data["analogy"])
+        return super().from_dict(data)
+
+
+@dataclass
+class MetaRunOptions:
+    out_dir: str = "runs/meta"
+    subtask_checkpoint: str = "models/subtask_controller.pt"
+    update_scheme: str = "hard"
+    analogy: bool = True
+    imitation_iterations: int = 600
+    actor_critic_iterations: int = 0
+    num_envs: int = 1024                # rows stepped together: many rows x few steps per update keeps a
+    rollout_steps: int = 2              # batch decorrelated (the paper's 512 episodes per iteration)
+    seed: int = 0
+    eval_every: int = 100
+    eval_episodes: int = 500
+    checkpoint_every: int = 50
+    init_checkpoint: str | None = None  # start from this meta controller (e.g. hard from soft, as the paper)
+    threads: int = 1
+    bf16: bool = True
+    log: bool = True
+
+
+def _autocast(enabled):
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+
+
+class _Driver:
+    """Runs the hierarchical agent on a batched world, keeping what a training step needs."""
+
+    def __init__(self, world: BatchedWorld, meta: MetaController, subtask: SubtaskController, seed: int, bf16: bool):
+        self.world, self.meta, self.subtask, self.bf16 = world, meta, subtask, bf16
+        world.reset()
+        self.agent = HierarchicalAgent(meta, subtask, world, greedy=False, seed=seed)
+        self.generator = self.agent.generator
+        self.finished: list[tuple[float, bool]] = []
+
+    def teacher(self):
+        """The scripted Near-Optimal meta controller's decisions against the agent's current state."""
+        w, st = self.world, self.agent.state
+        kind, obj = w.current_instruction()
+        verb_t, obj_t = scripted_subtasks(w.obs, kind, obj, NEAR_OPTIMAL_ENEMY_RADIUS, w.max_steps - w.steps)
+        own = st.pointer.argmax(1).numpy()
+        shift = np.clip(w.pointer - own, -1, 1) + 1                       # index into SHIFTS
+        changed = (verb_t != st.verb.numpy()) | (obj_t != st.obj.numpy()) | (shift != 1) | ~self.agent.started
+        return MetaDecision(torch.from_numpy(changed), torch.from_numpy(shift), torch.from_numpy(verb_t),
+                            torch.from_numpy(obj_t))
+
+    @torch.no_grad()
+    def step(self, teacher_rows: np.ndarray | None, with_teacher: bool):
+        """One env step. Returns the inputs of the meta decision, the decision taken, teacher labels, reward, done."""
+        a, w = self.agent, self.world
+        obs = w.obs
+        prev, cur = torch.from_numpy(a.prev_obs), torch.from_numpy(obs)
+        with _autocast(self.bf16):
+            beta = self.subtask((prev, cur), a.state.verb, a.state.obj).termination_logit >= 0
+        termination = torch.where(torch.from_numpy(a.started), beta, torch.ones_like(beta))
+        label = self.teacher() if with_teacher else None
+        record = {"obs": cur.clone(), "termination": termination.float(), "state": a.state,
+                  "memory_rows": (w.instructions.copy(), w.num_instructions.copy()), "label": label}
+        out, decision, nxt = self.meta.decide(cur, termination, a.state, a.memory, a.mask,
+                                              generator=self.generator)
+        if teacher_rows is not None and teacher_rows.any():
+            t = torch.from_numpy(teacher_rows)
+            _, forced, forced_next = self.meta.decide(cur, termination, a.state, a.memory, a.mask, forced=label)
+            decision = MetaDecision(*(torch.where(t, f, d) for f, d in zip(forced, decision)))
+            nxt = type(nxt)(*(torch.where(t.view(-1, *([1] * (x.dim() - 1))), f, x) for f, x in zip(forced_next, nxt)))
+        a.state = nxt
+        with _autocast(self.bf16):
+            logits = self.subtask((prev, cur), nxt.verb, nxt.obj).logits.float()
+        action = torch.multinomial(logits.softmax(-1), 1, generator=self.generator).squeeze(1)
+        a.prev_obs = obs.copy()
+        a.started[:] = True
+        _, reward, done, info = w.step(action.numpy())
+        if done.any():
+            rows = np.flatnonzero(done)
+            a.reset(rows)
+            self.finished += list(zip(info.episode_return[rows].tolist(), info.success[rows].tolist()))
+        record.update(decision=decision, reward=torch.from_numpy(reward), done=torch.from_numpy(done),
+                      value=out.value.detach(), update_prob=out.update_prob.detach())
+        return record
+
+
+def _stack_states(records):
+    return type(records[0]["state"])(*(torch.cat([r["state"][i] for r in records]) for i in range(5)))
+
+
+def _memory(meta, records):
+    ins = np.concatenate([r["memory_rows"][0] for r in records])
+    num = np.concatenate([r["memory_rows"][1] for r in records])
+    return meta.encode_instructions(ins, num)
+
+
+def _world(cfg: MetaTrainingConfig, n, seed, forgiving: bool, lengths) -> BatchedWorld:
+    return BatchedWorld(n, WorldConfig(
+        split="train", num_instructions=tuple(lengths), map_sizes=cfg.curriculum_map_sizes,
+        block_density=cfg.block_density, water_density=cfg.water_density, forgiving=forgiving,
+        object_density=cfg.forgiving_object_density if forgiving else cfg.original_object_density), seed=seed)
+
+
+def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunOptions = MetaRunOptions()) -> Path:
+    """Run (or resume) imitation then actor-critic; returns the best checkpoint's path (by validation)."""
+    torch.set_num_threads(options.threads)
+    out = Path(options.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    subtask = SubtaskController.load(options.subtask_checkpoint).eval()
+    for p in subtask.parameters():
+        p.requires_grad_(False)
+    torch.manual_seed(options.seed)
+    model_cfg = MetaControllerConfig(update_scheme=options.update_scheme)
+    meta = MetaController(model_cfg)
+    if options.init_checkpoint:
+        load_checkpoint(options.init_checkpoint, MetaController.checkpoint_kind).load_into(meta, check_config=False)
+    regularizer = AnalogyRegularizer(cfg.analogy, seed=options.seed) if options.analogy else None
+    total = options.imitation_iterations + options.actor_critic_iterations
+
+    def optimizer_for(iteration):
+        lr = cfg.lr_imitation if iteration < options.imitation_iterations else cfg.lr_finetune
+        return torch.optim.RMSprop(meta.parameters(), lr=lr, alpha=cfg.rmsprop_alpha, eps=cfg.rmsprop_eps)
+
+    iteration, best_score, env_steps = 0, -math.inf, 0
+    latest = out / "latest.pt"
+    optimizer = optimizer_for(0)
+    if latest.exists():
+        ckpt = load_checkpoint(latest, MetaController.checkpoint_kind)
+        ckpt.load_into(meta)
+        iteration, best_score, env_steps = (int(ckpt.extra["iteration"]), float(ckpt.extra["best_score"]),
+                                            int(ckpt.extra["env_steps"]))
+        optimizer = optimizer_for(iteration)
+        if ckpt.extra.get("phase") == ("imitation" if iteration < options.imitation_iterations else "actor_critic"):
+            optimizer.load_state_dict(ckpt.extra["optimizer"])
+        print(f"resumed {latest} at iteration {iteration}", flush=True)
+    (out / "run.json").write_text(json.dumps({"train_config": cfg.to_dict(), "options": asdict(options)}, indent=2))
+    writer = None
+    if options.log:
+        from torch.utils.tensorboard import SummaryWriter
+        writer = SummaryWriter(str(out / "tb"))
+
+    def make_driver(it):
+        imitation = it < options.imitation_iterations
+        world = _world(cfg, options.num_envs, options.seed * 7919 + it, forgiving=imitation,
+                       lengths=cfg.curriculum_lengths if imitation else (cfg.finetune_length,))
+        return _Driver(world, meta, subtask, options.seed + it, options.bf16)
+
+    driver = make_driver(iteration)
+    rng = np.random.default_rng(options.seed + iteration)
+    started, start_it = time.time(), iteration
+    recent: list[tuple[float, bool]] = []
+    while iteration < total:
+        imitation = iteration < options.imitation_iterations
+        if iteration == options.imitation_iterations and iteration > 0 and imitation is False and \
+                optimizer.param_groups[0]["lr"] != cfg.lr_finetune:
+            optimizer = optimizer_for(iteration)
+            driver = make_driver(iteration)
+        share = 0.5 * max(0.0, 1.0 - iteration / max(cfg.teacher_drive_iterations, 1)) if imitation else 0.0
+        teacher_rows = rng.random(options.num_envs) < share
+        records = [driver.step(teacher_rows, with_teacher=imitation) for _ in range(options.rollout_steps)]
+        T, B = len(records), options.num_envs
+        env_steps += T * B
+        state = _stack_states(records)
+        memory, mask = _memory(meta, records)
+        obs = torch.cat([r["obs"] for r in records])
+        term = torch.cat([r["termination"] for r in records])
+        decision = MetaDecision(*(torch.cat([r["decision"][i] for r in records]) for i in range(4)))
+        if imitation:
+            label = MetaDecision(*(torch.cat([r["label"][i] for r in records]) for i in range(4)))
+            with _autocast(options.bf16):
+                out_ = meta(obs, term, state, memory, mask, shift=label.shift)
+            upd = label.update.float()
+            loss_update = F.binary_cross_entropy(out_.update_prob.float().clamp(1e-6, 1 - 1e-6), upd)
+            loss_shift = F.cross_entropy(out_.shift_logits.float(), label.shift)
+            ce_goal = (F.cross_entropy(out_.verb_logits.float(), label.verb, reduction="none")
+                       + F.cross_entropy(out_.obj_logits.float(), label.obj, reduction="none"))
+            loss_goal = (ce_goal * upd).sum() / upd.sum().clamp(min=1)
+            policy_loss = loss_goal + loss_shift + (loss_update if options.update_scheme != "none" else 0.0)
+            value_loss = torch.zeros(())
+            loss = policy_loss
+        else:
+            reward = torch.stack([r["reward"] for r in records])
+            done = torch.stack([r["done"] for r in records])
+            values = torch.stack([r["value"] for r in records])
+            with torch.no_grad():
+                last = meta(torch.from_numpy(driver.world.obs), torch.ones(B), driver.agent.state,
+                            driver.agent.memory, driver.agent.mask).value.float()
+            adv, returns = gae(reward, values.float(), done, last, cfg.gamma, cfg.gae_lambda)
+            adv, returns = adv.reshape(-1), returns.reshape(-1)
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+            with _autocast(options.bf16):
+                out_ = meta(obs, term, state, memory, mask, shift=decision.shift)
+            logp_goal = (-F.cross_entropy(out_.verb_logits.float(), decision.verb, reduction="none")
+                         - F.cross_entropy(out_.obj_logits.float(), decision.obj, reduction="none"))
+            logp_shift = -F.cross_entropy(out_.shift_logits.float(), decision.shift, reduction="none")
+            c = decision.update.float()
+            prob = out_.update_prob.float().clamp(1e-6, 1 - 1e-6)
+            logp_update = c * torch.log(prob) + (1 - c) * torch.log(1 - prob)
+            entropy = (torch.distributions.Categorical(logits=out_.verb_logits.float()).entropy()
+                       + torch.distributions.Categorical(logits=out_.obj_logits.float()).entropy()).mean()
+            if options.update_scheme == "soft":
+                pg = -(logp_goal * adv).mean()
+            elif options.update_scheme == "hard":
+                pg = -((c * (logp_goal + logp_shift) + logp_update) * adv).mean() + cfg.update_penalty * prob.mean()
+            else:
+                pg = -((logp_goal + logp_shift) * adv).mean()
+            value_loss = 0.5 * (out_.value.float() - returns).pow(2).mean()
+            policy_loss = pg
+            loss = pg + value_loss - cfg.entropy_weight * entropy
+        am_terms = {}
+        if regularizer is not None:
+            am, am_terms = regularizer.loss(meta.embed)
+            loss = loss + am
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(meta.parameters(), 40.0)
+        optimizer.step()
+        iteration += 1
+
+        recent = (recent + driver.finished)[-500:]
+        driver.finished = []
+        if iteration % 10 == 0 and options.log:
+            rate = (iteration - start_it) * T * B / max(time.time() - started, 1e-6)
+            succ = np.mean([s for _, s in recent]) if recent else float("nan")
+            ret = np.mean([r for r, _ in recent]) if recent else float("nan")
+            print(f"[{'imitation' if imitation else 'a2c'}] it {iteration}/{total} env_steps {env_steps} "
+                  f"loss {policy_loss.item():.3f} train_success {succ:.3f} return {ret:.2f} {rate:.0f} steps/s",
+                  flush=True)
+            if writer:
+                writer.add_scalar("loss/policy", policy_loss.item(), iteration)
+                writer.add_scalar("train/success", succ, iteration)
+                writer.add_scalar("train/return", ret, iteration)
+                for k, v in am_terms.items():
+                    writer.add_scalar(f"analogy/{k}", float(v), iteration)
+        if iteration % options.eval_every == 0 or iteration == total:
+            res = evaluate_meta(meta, subtask, "train", options.eval_episodes, seed=4242)
+            print(f"  train split (4 instructions, original world): reward {res['reward']:.2f} "
+                  f"success {res['success']:.3f}", flush=True)
+            if writer:
+                writer.add_scalar("eval/train_success", res["success"], iteration)
+                writer.add_scalar("eval/train_reward", res["reward"], iteration)
+            if res["success"] > best_score:
+                best_score = res["success"]
+                save_checkpoint(out / "best.pt", meta, model_cfg, {"iteration": iteration, "eval": res,
+                                "env_steps": env_steps, "subtask_checkpoint": options.subtask_checkpoint})
+        if iteration % options.checkpoint_every == 0 or iteration == total:
+            save_checkpoint(latest, meta, model_cfg, {
+                "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
+                "optimizer": optimizer.state_dict(),
+                "phase": "imitation" if iteration <= options.imitation_iterations else "actor_critic"})
+    if writer:
+        writer.close()
+    return out / "best.pt"
+
+
+def evaluate_meta(meta, subtask, split="train", episodes=500, seed=0, forgiving=False, greedy=True):
+    from hcrl_ros.training.evaluation import evaluate
+
+    def build(world, seed_, checkpoint=None, **_):
+        return HierarchicalAgent(meta, subtask, world, greedy=greedy, seed=seed_)
+    res = evaluate(build, split=split, episodes=episodes, seed=seed, forgiving=forgiving, progress=False)
+    return {"reward": res.reward, "success": res.success, "steps": res.steps,
+            "instructions_completed": res.instructions_completed}
+
+
+def build_hierarchical_agent(world, seed, checkpoint, subtask_checkpoint: str | None = None, greedy: bool = True):
+    """`hcrl eval --agent hierarchical --checkpoint META.pt`: the meta controller of the checkpoint on top of
+    the subtask controller it was trained with (recorded in the checkpoint), or `subtask_checkpoint`."""
+    meta = MetaController.load(checkpoint)
+    ckpt = load_checkpoint(checkpoint, MetaController.checkpoint_kind)
+    path = subtask_checkpoint or ckpt.extra.get("subtask_checkpoint") or "models/subtask_controller.pt"
+    return HierarchicalAgent(meta, SubtaskController.load(path), world, greedy=greedy, seed=seed)
