@@ -7,8 +7,10 @@
   those (reliability, durability, deadline, liveliness); otherwise the default reliable/volatile. The
   history depth, which discovery does not report, is the hcrl topic's own (qos.TOPICS) or 10.
 - Timing: a message is published when (its log time - the first one's) / rate has passed. --fast publishes
-  as fast as the subscribers take it: every `window` messages it waits until the reliable readers have
-  acknowledged everything (so a keep_last reader of depth >= window loses nothing).
+  as fast as the subscribers take it: every `window` messages of a topic it waits until the reliable
+  readers have acknowledged them (so a keep_last reader of depth >= window loses nothing). Acknowledged means
+  "in the reader's history", not "taken by its callback": a keep_last(1) reader (the latched instruction
+  list) whose callback is slower than the replay keeps only the latest message, which is what latching is.
 - Before the first message it waits until every publisher has matched N subscriptions (--wait-subscribers,
   default 1; 0 = do not wait), at most --wait-timeout seconds, and once one topic has them, one more second
   for the others (a node's endpoints are discovered together); topics left without are reported.
@@ -70,16 +72,16 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, topics: list[str]
     """Republish `bag` (a bag directory or .mcap). Needs an initialised rclpy context (default: the global
     one). Returns {'published': {topic: n}, 'seconds', 'unmatched': [...], 'problems': [...], ...}.
 
-    Acknowledgements: with rmw_fastrtps' default SYNCHRONOUS publication mode a reliable writer whose
-    history is not full sends its heartbeat only every 3 s, so each wait_for_all_acked takes up to 3 s;
-    ASYNCHRONOUS mode answers in milliseconds. main() (`hcrl replay`) therefore sets
-    RMW_FASTRTPS_PUBLICATION_MODE=ASYNCHRONOUS unless it is set; callers of replay() in their own
-    process should do the same before rclpy.init (measured here, window 50: 200 messages to the recorder
-    took 12 s SYNCHRONOUS, 0.05 s ASYNCHRONOUS; 20,000 took 2.6 s ASYNCHRONOUS, none lost)."""
+    Acknowledgements (Fast DDS, measured here): a reliable writer asks for acknowledgements with a
+    heartbeat every 3 s, or at once when its keep_last history is full (and, in ASYNCHRONOUS publication
+    mode, mostly with the data). So --fast gives each volatile topic a history of exactly `window` and waits
+    when it is full (~6 ms a wait; 20,000 Observations to the recorder in 2.6 s, none lost), and main()
+    sets RMW_FASTRTPS_PUBLICATION_MODE=ASYNCHRONOUS unless it is set. The final wait, for the last
+    partial window, can still take up to the 3 s heartbeat period."""
     import rclpy
     from rclpy.duration import Duration
     from rclpy.node import Node
-    from rclpy.qos import ReliabilityPolicy
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
     from rclpy._rclpy_pybind11 import RCLError
 
     from hcrl_ros.ros import qos as Q
@@ -103,11 +105,12 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, topics: list[str]
         for name, info in chosen.items():
             target = remap_topic(name, old_ns, namespace)
             depth = table_depth.get(name.rsplit("/", 1)[-1], 10)
-            if fast:
-                depth = max(depth, window)
             profile = adapted_qos(info.offered_qos_profiles, depth)
-            # A keep_last(d) writer overwrites unacknowledged samples: never let more than d be in flight.
-            windows[name] = max(1, min(window, profile.depth if profile.depth > 0 else window))
+            if fast and profile.durability != DurabilityPolicy.TRANSIENT_LOCAL:
+                profile.depth = window  # (a latched topic keeps its depth: that is what late joiners get)
+            # A keep_last(d) writer overwrites unacknowledged samples: never more than d in flight. Waiting
+            # exactly when the history is full is also what makes Fast DDS send its heartbeat at once.
+            windows[name] = max(1, profile.depth)
             publishers[name] = node.create_publisher(message_class(info.type), target, profile)
             remapped[name] = target
             reliable[name] = profile.reliability == ReliabilityPolicy.RELIABLE
@@ -115,6 +118,7 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, topics: list[str]
                 f"{Q.qos_summary(profile)})")
 
         unmatched = []
+        wait_started = time.monotonic()
         if wait_subscribers > 0 and publishers:
             deadline = time.monotonic() + wait_timeout
             graced = False
@@ -133,6 +137,7 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, topics: list[str]
                     break
                 time.sleep(0.01)
 
+        waited = time.monotonic() - wait_started
         published = {name: 0 for name in publishers}
         failures = 0
         max_lag = 0.0
@@ -172,16 +177,18 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, topics: list[str]
                     if not pub.wait_for_all_acked(Duration(seconds=ack_timeout)):
                         slow_acks += 1
         seconds = (time.monotonic() - t0) if t0 is not None else 0.0
+        acked_started = time.monotonic()
         for name, p in publishers.items():  # the last messages reach the readers before we go
             if reliable[name] and not p.wait_for_all_acked(Duration(seconds=ack_timeout)):
                 slow_acks += 1
+        final_ack = time.monotonic() - acked_started
         for problem in reader.problems:
             log(f"replay: warning: {problem}")
         result = {
             "bag": str(bag), "published": {remapped[n]: c for n, c in published.items()},
-            "messages": sum(published.values()), "seconds": seconds,
+            "messages": sum(published.values()), "seconds": seconds, "waited_for_subscribers_s": waited,
             "recorded_seconds": summary.duration_ns / 1e9, "rate": None if fast else rate, "fast": fast,
-            "max_lag_s": max_lag, "publish_failures": failures, "ack_timeouts": slow_acks, "unmatched": unmatched,
+            "max_lag_s": max_lag, "publish_failures": failures, "ack_timeouts": slow_acks, "final_ack_s": final_ack, "unmatched": unmatched,
             "problems": summary.problems + [p for p in reader.problems if p not in summary.problems],
         }
         return result
@@ -229,8 +236,9 @@ def main(args) -> int:
     else:
         rate = result["messages"] / result["seconds"] if result["seconds"] > 0 else 0.0
         print(f"replayed {result['messages']} messages in {result['seconds']:.3f} s ({rate:.0f} msg/s; recorded "
-              f"span {result['recorded_seconds']:.3f} s)"
-              + (f", {result['publish_failures']} publish failures" if result["publish_failures"] else ""))
+              f"span {result['recorded_seconds']:.3f} s"
+              + (f", {result['publish_failures']} publish failures" if result["publish_failures"] else "")
+              + f"; waited {result['waited_for_subscribers_s']:.2f} s for subscribers)")
         for topic, n in sorted(result["published"].items()):
             print(f"  {topic}: {n}")
     return 0 if not result["publish_failures"] else 1

@@ -1,0 +1,383 @@
+"""hcrl_ros.ros.bag: bag layout (rosbag2 Jazzy + MCAP ros2 profile), independent readers (rosbags, mcap_ros2),
+our tolerant streaming reader (truncated / unfinished files), inspect / info / repair. No DDS traffic here
+except one type-hash lookup; the recorder and replay nodes are tested in test_recorder.py / test_replay.py.
+
+`synthetic_episodes` (also used by those tests) makes the messages of a few lock-step episodes.
+"""
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import warnings
+from contextlib import redirect_stdout
+from pathlib import Path
+
+from typing import NamedTuple
+
+import pytest
+import yaml
+
+from rclpy.serialization import serialize_message
+
+import hcrl_msgs.msg as M
+from hcrl_ros.ros import bag as B
+from hcrl_ros.ros.qos import TOPICS, resolve_topic
+
+SEP = "=" * 80
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+class Rec(NamedTuple):
+    topic: str
+    type: str
+    msg: object
+    log_time: int
+    data: bytes  # serialized once: CDR padding bytes are not deterministic across serializations
+
+
+def synthetic_episodes(episodes: int = 2, steps: int = 5, namespace: str = "/hcrl", t0: int = 1_700_000_000_000_000_000,
+                       dt: int = 1_000_000, successes=(True,)) -> list[Rec]:
+    """[Rec(topic, type name, message, log time ns, serialized)] of `episodes` lock-step episodes of `steps` steps:
+    instructions, then per step observation -> termination -> subtask -> action, the last observation
+    (done), and an episode summary. Header stamps are set (sec 1000 + episode, nanosec = a counter)."""
+    out = []
+    t = t0
+    counter = 0
+
+    def add(name, msg):
+        nonlocal t, counter
+        counter += 1
+        msg.header.stamp.sec = 1000 + episode
+        msg.header.stamp.nanosec = counter
+        type_name = TOPICS[name][0]
+        out.append(Rec(resolve_topic(name, namespace), type_name, msg, t, serialize_message(msg)))
+        t += dt
+
+    for episode in range(episodes):
+        success = successes[episode % len(successes)]
+        add("instructions", M.InstructionList(episode=episode, split="train", kinds=[0, 1], objects=[0, 3],
+                                              texts=["Visit cow", "Pick up pig"], max_steps=steps + 10))
+        for step in range(steps + 1):
+            done = step == steps
+            obs = M.Observation(episode=episode, step=step, channels=18, height=10, width=10, map_size=10,
+                                agent_row=step % 10, agent_col=episode % 10, reward=-0.1 if step else 0.0,
+                                episode_return=-0.1 * step, done=done, success=done and success,
+                                num_instructions=2, current_instruction=0,
+                                current_instruction_text="Visit cow")
+            grid = [0] * 1800
+            grid[(step * 7) % 1800] = 1
+            obs.grid = grid
+            add("observation", obs)
+            if done:
+                break
+            add("termination", M.Termination(episode=episode, step=step, verb=0, verb_name="visit", target=0,
+                                             target_name="cow", probability=0.25, terminated=False))
+            add("subtask", M.SubtaskArguments(episode=episode, step=step, verb=0, verb_name="visit", target=0,
+                                              target_name="cow", pointer=0, pointer_distribution=[1.0, 0.0],
+                                              updated=step == 0, update_probability=1.0, shift=0,
+                                              instruction_text="Visit cow"))
+            add("action", M.Action(episode=episode, step=step, action=step % 13, action_name="move_north",
+                                   probability=1.0, probabilities=[1.0 / 13] * 13))
+        add("episode_summary", M.EpisodeSummary(episode=episode, steps=steps, episode_return=-0.1 * steps,
+                                                success=success, instructions_completed=2 if success else 1,
+                                                num_instructions=2, split="train", seed=episode))
+    return out
+
+
+def write_bag(path: Path, messages, namespace: str = "/hcrl", **kwargs) -> Path:
+    with B.BagWriter(path, custom_data={"hcrl_namespace": namespace}, **kwargs) as writer:
+        for rec in messages:
+            if rec.topic not in writer.topics:
+                profile = TOPICS[rec.topic.rsplit("/", 1)[-1]][1]
+                writer.add_topic(rec.topic, rec.type, [B.qos_to_dict(profile)])
+            writer.write(rec.topic, rec.data, rec.log_time)
+    return path
+
+
+def check_episode_continuity(observations) -> dict[int, list[int]]:
+    """{episode: steps} of decoded Observation messages; asserts each episode's steps are 0, 1, 2, ... with
+    no gap or repeat and that only the last is done."""
+    by_episode: dict[int, list] = {}
+    for m in observations:
+        by_episode.setdefault(m.episode, []).append(m)
+    for episode, obs in by_episode.items():
+        steps = [o.step for o in obs]
+        assert steps == list(range(len(steps))), f"episode {episode}: steps {steps}"
+        assert not any(o.done for o in obs[:-1]), f"episode {episode}: done before its last observation"
+    return {e: [o.step for o in obs] for e, obs in by_episode.items()}
+
+
+# -------------------------------------------------------------------------------------------------- tests
+def test_message_definition_matches_rosbag2_format_and_the_real_type_hash(make_node):
+    text = B.message_definition("hcrl_msgs/msg/Observation")
+    root = Path(B._msg_file("hcrl_msgs/msg/Observation")).read_text()
+    assert text.startswith(root)
+    assert text.count(SEP) == 2
+    assert f"\n{SEP}\nMSG: std_msgs/msg/Header\n" in text
+    assert f"\n{SEP}\nMSG: builtin_interfaces/msg/Time\n" in text
+    assert text.index("MSG: std_msgs/msg/Header") < text.index("MSG: builtin_interfaces/msg/Time")
+    assert B.starts_with_header(text)
+    assert not B.starts_with_header(Path(B._msg_file("builtin_interfaces/msg/Time")).read_text())
+
+    # rosbags computes the type hash from the stored text; it must be the one DDS announces for the type
+    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+
+    node = make_node("hash_probe", namespace="/hcrl_hash_probe")
+    for type_name in {t for t, _ in TOPICS.values()}:
+        store = get_typestore(Stores.EMPTY)
+        store.register(get_types_from_msg(B.message_definition(type_name), type_name))
+        cls = getattr(M, type_name.rsplit("/", 1)[-1])
+        topic = "/hcrl_hash_probe/" + type_name.rsplit("/", 1)[-1].lower()
+        node.create_subscription(cls, topic, lambda _m: None, 1)
+        real = str(node.get_subscriptions_info_by_topic(topic)[0].topic_type_hash)
+        assert store.hash_rihs01(type_name) == real, type_name
+
+
+def test_qos_dicts_round_trip_and_old_formats():
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
+
+    from hcrl_ros.ros.qos import LATCHED_QOS, ROUND_QOS
+
+    d = B.qos_to_dict(LATCHED_QOS)
+    assert (d["history"], d["depth"], d["reliability"], d["durability"]) == ("keep_last", 1, "reliable",
+                                                                             "transient_local")
+    assert set(d) == {"history", "depth", "reliability", "durability", "deadline", "lifespan", "liveliness",
+                      "liveliness_lease_duration", "avoid_ros_namespace_conventions"}
+    back = B.qos_profile_from_dict(d)
+    assert (back.history, back.depth, back.reliability, back.durability) == (
+        HistoryPolicy.KEEP_LAST, 1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)
+    # discovery reports history unknown / depth 0: playback uses keep_last(default_depth)
+    unknown = dict(B.qos_to_dict(ROUND_QOS), history="unknown", depth=0, deadline=B.INFINITE_DURATION)
+    prof = B.qos_profile_from_dict(unknown, default_depth=7)
+    assert (prof.history, prof.depth, prof.durability) == (HistoryPolicy.KEEP_LAST, 7, DurabilityPolicy.VOLATILE)
+    # channel metadata text <-> list, and rosbag2 v8 numeric policies
+    text = B.dump_qos_profiles([d, unknown])
+    assert B.parse_qos_profiles(text) == B.parse_qos_profiles([d, unknown])
+    v8 = ("- history: 3\n  depth: 0\n  reliability: 1\n  durability: 1\n  deadline: {sec: 9223372036, nsec: "
+          "854775807}\n  lifespan: {sec: 9223372036, nsec: 854775807}\n  liveliness: 1\n  "
+          "liveliness_lease_duration: {sec: 9223372036, nsec: 854775807}\n  avoid_ros_namespace_conventions: false")
+    (p,) = B.parse_qos_profiles(v8)
+    assert (p["history"], p["reliability"], p["durability"], p["liveliness"]) == ("unknown", "reliable",
+                                                                                  "transient_local", "automatic")
+
+
+def test_header_stamp_of_serialized_messages():
+    msg = M.Action(episode=3, step=4)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 12, 345
+    assert B.header_stamp_ns(serialize_message(msg)) == 12_000_000_345
+    assert B.header_stamp_ns(serialize_message(M.Action())) is None  # unset stamp
+    assert B.header_stamp_ns(b"\x00\x01") is None
+
+
+def test_bag_layout_and_every_message_decodes_with_rosbags_mcap_ros2_and_ours(tmp_path):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.highlevel import AnyReader
+
+    messages = synthetic_episodes(episodes=3, steps=4, successes=(True, False))
+    bag = write_bag(tmp_path / "run", messages, chunk_size=4096)
+    counts = {}
+    for topic, *_ in messages:
+        counts[topic] = counts.get(topic, 0) + 1
+
+    # metadata.yaml: rosbag2 Jazzy (version 9)
+    assert sorted(p.name for p in bag.iterdir()) == ["metadata.yaml", "run_0.mcap"]
+    info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["version"] == 9 and info["storage_identifier"] == "mcap" and info["ros_distro"] == "jazzy"
+    assert info["relative_file_paths"] == ["run_0.mcap"] and info["message_count"] == len(messages)
+    assert info["starting_time"]["nanoseconds_since_epoch"] == messages[0][3]
+    assert info["duration"]["nanoseconds"] == messages[-1][3] - messages[0][3]
+    assert info["files"] == [{"path": "run_0.mcap", "starting_time": info["starting_time"],
+                              "duration": info["duration"], "message_count": len(messages)}]
+    assert info["custom_data"] == {"hcrl_complete": "true", "hcrl_namespace": "/hcrl"}
+    meta_topics = {t["topic_metadata"]["name"]: t for t in info["topics_with_message_count"]}
+    assert {n: t["message_count"] for n, t in meta_topics.items()} == counts
+    assert meta_topics["/hcrl/instructions"]["topic_metadata"]["offered_qos_profiles"][0]["durability"] == \
+        "transient_local"
+
+    # the MCAP file: ros2 profile, cdr channels, ros2msg schemas with full names, same QoS YAML
+    with open(bag / "run_0.mcap", "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == len(messages) and summary.statistics.chunk_count > 3
+        for channel in summary.channels.values():
+            schema = summary.schemas[channel.schema_id]
+            meta = meta_topics[channel.topic]["topic_metadata"]
+            assert channel.message_encoding == "cdr" and schema.encoding == "ros2msg"
+            assert schema.name == meta["type"] and schema.name.count("/") == 2
+            assert schema.data.decode() == B.message_definition(schema.name)
+            assert yaml.safe_load(channel.metadata["offered_qos_profiles"]) == meta["offered_qos_profiles"]
+        names = [m.name for m in reader.iter_metadata()]
+        assert names == ["rosbag2"]
+
+    # rosbags, on the directory and on the bare file: every message, decoded, equal to what was written
+    for path in (bag, bag / "run_0.mcap"):
+        with AnyReader([path]) as reader:
+            got = [(c.topic, reader.deserialize(raw, c.msgtype), t) for c, t, raw in reader.messages()]
+        assert [(t, ts) for t, _, ts in got] == [(m[0], m[3]) for m in messages], path
+        for (_, decoded, _), original in zip(got, (m.msg for m in messages)):
+            assert decoded.episode == original.episode
+            assert decoded.header.stamp.nanosec == original.header.stamp.nanosec
+        obs = [d for t, d, _ in got if t.endswith("/observation")]
+        originals = [m[2] for m in messages if m[0].endswith("/observation")]
+        assert list(obs[1].grid) == list(originals[1].grid) and sum(obs[1].grid) == 1
+
+    # mcap_ros2's decoder through mcap's reader
+    with open(bag / "run_0.mcap", "rb") as f:
+        decoded = list(make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+    assert len(decoded) == len(messages)
+    assert [d.decoded_message.episode for d in decoded] == [m[2].episode for m in messages]
+
+    # ours: bytes identical, decoded, log-time order, publish time = header stamp
+    ours = list(B.BagReader(bag))
+    assert [m.data for m in ours] == [m.data for m in messages]
+    assert [m.log_time for m in ours] == [m[3] for m in messages]
+    assert all(m.publish_time == (1000 + orig[2].episode) * 10**9 + orig[2].header.stamp.nanosec
+               for m, orig in zip(ours, messages))
+    check_episode_continuity([m.message for m in ours if m.topic == "/hcrl/observation"])
+    assert [m.message.step for m in B.iter_messages(bag, ["action"])] == [0, 1, 2, 3] * 3
+
+
+def test_truncated_or_unfinished_mcap_is_read_up_to_the_damage_with_a_warning(tmp_path):
+    from mcap.stream_reader import StreamReader
+    from mcap.records import Message
+
+    messages = synthetic_episodes(episodes=4, steps=6)
+    data = [m.data for m in messages]
+    bag = write_bag(tmp_path / "full", messages, chunk_size=3000)
+    full = (bag / "full_0.mcap").read_bytes()
+    with open(bag / "full_0.mcap", "rb") as f:
+        from mcap.reader import make_reader
+
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) > 5
+    chunk_messages = []
+    with open(bag / "full_0.mcap", "rb") as f:
+        from mcap.stream_reader import breakup_chunk
+        from mcap.records import Chunk
+
+        for record in StreamReader(f, emit_chunks=True).records:
+            if isinstance(record, Chunk):
+                chunk_messages.append(sum(isinstance(r, Message) for r in breakup_chunk(record)))
+
+    # cuts: inside a chunk, just after a chunk, inside the summary, 1 byte off the end
+    ends = [c.chunk_start_offset + c.chunk_length + c.message_index_length for c in chunks]
+    cuts = [chunks[3].chunk_start_offset + 50, ends[2], ends[-1] + 40, len(full) - 1]
+    for cut in cuts:
+        damaged = tmp_path / f"cut_{cut}.mcap"
+        damaged.write_bytes(full[:cut])
+        with pytest.warns(B.BagDamageWarning, match="cut_"):
+            reader = B.BagReader(damaged)
+            got = list(reader)
+        assert [m.data for m in got] == data[:len(got)], cut  # a prefix, in order, nothing invented
+        whole = sum(1 for c, e in zip(chunks, ends) if c.chunk_start_offset + c.chunk_length <= cut)
+        assert len(got) == sum(chunk_messages[:whole])  # every chunk that is entirely there
+        if cut >= ends[-1]:
+            assert len(got) == len(messages)  # only the summary is damaged
+        else:
+            assert len(got) > 0 and len(got) < len(messages)
+        assert len(reader.problems) == 1 and not reader.complete[str(damaged)]
+        with pytest.raises(B.BagDamageError):
+            list(B.BagReader(damaged, on_damage="raise"))
+        # info works on it too, and says so
+        report = B.bag_report(damaged)
+        assert not report["complete"] and report["warnings"] and report["message_count"] == len(got)
+
+        # mcap's own stream reader, tolerant: the same messages up to the damage
+        n = 0
+        with open(damaged, "rb") as f:
+            try:
+                for record in StreamReader(f, validate_crcs=True).records:
+                    n += isinstance(record, Message)
+            except Exception:
+                pass
+        assert n == len(got)
+
+    # a writer that never closed (what SIGKILL leaves): every flushed chunk is there
+    writer = B.BagWriter(tmp_path / "open", chunk_size=10**9)
+    for rec in messages[:30]:
+        writer.add_topic(rec.topic, rec.type, [])
+        writer.write(rec.topic, rec.data, rec.log_time)
+    writer.flush()
+    for rec in messages[30:40]:
+        writer.add_topic(rec.topic, rec.type, [])
+        writer.write(rec.topic, rec.data, rec.log_time)  # the chunk in progress: lost
+    snapshot = tmp_path / "killed"
+    shutil.copytree(tmp_path / "open", snapshot)
+    writer.close()
+    meta = B.read_metadata(snapshot)
+    assert meta["custom_data"]["hcrl_complete"] == "false"
+    with pytest.warns(B.BagDamageWarning, match="without a summary"):
+        got = list(B.BagReader(snapshot))
+    assert [m.data for m in got] == data[:30]
+
+
+def test_many_files_merge_in_log_time_order_with_filters(tmp_path):
+    a = synthetic_episodes(episodes=1, steps=3, namespace="/a", t0=1000, dt=10)
+    b = synthetic_episodes(episodes=1, steps=3, namespace="/b", t0=1005, dt=10)
+    write_bag(tmp_path / "a", a, namespace="/a")
+    write_bag(tmp_path / "b", b, namespace="/b")
+    shutil.copy(tmp_path / "b" / "b_0.mcap", tmp_path / "bare.mcap")
+    got = list(B.BagReader([tmp_path / "a", tmp_path / "bare.mcap"], decode=False))
+    assert [m.log_time for m in got] == sorted(m[3] for m in a + b)
+    assert {m.topic.split("/")[1] for m in got} == {"a", "b"} and all(m.message is None for m in got)
+    obs = list(B.iter_messages([tmp_path / "a", tmp_path / "b"], ["observation"], start=1020, end=1080))
+    assert obs and all(m.topic.endswith("/observation") and 1020 <= m.log_time < 1080 for m in obs)
+    assert list(B.iter_messages(tmp_path / "a", ["/a/action"]))[0].message.action_name == "move_north"
+
+
+def test_hcrl_bag_info_text_and_json_on_dir_and_bare_mcap(tmp_path):
+    from hcrl_ros.cli import main
+
+    messages = synthetic_episodes(episodes=4, steps=3, namespace="/hcrl_x", successes=(True, False, True, True))
+    bag = write_bag(tmp_path / "info", messages, namespace="/hcrl_x")
+
+    def run(*argv):
+        out = io.StringIO()
+        with redirect_stdout(out):
+            assert main(list(argv)) == 0
+        return out.getvalue()
+
+    report = json.loads(run("bag", "info", str(bag), "--json"))
+    assert report["complete"] and report["episodes"] == 4 and report["successes"] == 3
+    assert report["success_rate"] == 0.75 and report["steps"] == 12 and report["source"] == "episode_summary"
+    assert report["namespace"] == "/hcrl_x" and report["message_count"] == len(messages)
+    assert report["duration_s"] == pytest.approx((messages[-1][3] - messages[0][3]) / 1e9)
+    topics = {t["name"]: t for t in report["topics"]}
+    assert topics["/hcrl_x/observation"]["message_count"] == 16
+    assert topics["/hcrl_x/observation"]["type"] == "hcrl_msgs/msg/Observation"
+    assert topics["/hcrl_x/instructions"]["qos"] == "reliable/transient_local/keep_last(1)"
+
+    text = run("bag", "info", str(bag / "info_0.mcap"))
+    assert "mcap file" in text and "episodes:    4 finished" in text and "3/4 = 75.0 %" in text
+    assert "/hcrl_x/episode_summary" in text and "INCOMPLETE" not in text
+
+    # without summaries: counted from the observations
+    only_obs = [m for m in messages if m[0].endswith("/observation")]
+    report = B.bag_report(write_bag(tmp_path / "obs", only_obs, namespace="/hcrl_x"))
+    assert (report["source"], report["episodes"], report["successes"], report["steps"]) == ("observation", 4, 3, 12)
+
+
+def test_repair_makes_a_killed_bag_readable_by_rosbags(tmp_path):
+    from rosbags.highlevel import AnyReader
+
+    messages = synthetic_episodes(episodes=2, steps=5)
+    bag = write_bag(tmp_path / "bag", messages, chunk_size=2000)
+    mcap = bag / "bag_0.mcap"
+    full = mcap.read_bytes()
+    mcap.write_bytes(full[: len(full) // 2])
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())
+    meta["rosbag2_bagfile_information"]["custom_data"]["hcrl_complete"] = "false"
+    (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", B.BagDamageWarning)
+        readable = len(list(B.BagReader(bag)))
+        result = B.repair_bag(bag)
+    assert result["messages"] == readable > 0 and result["problems"]
+    assert (bag / "bag_0.mcap.damaged").exists()
+    summary = B.inspect_bag(bag)
+    assert summary.complete and summary.message_count == readable and not summary.problems
+    with AnyReader([bag]) as reader:
+        assert sum(1 for _ in reader.messages()) == readable

@@ -1,0 +1,156 @@
+"""Replay: republishes a bag with the recorded QoS (latched topics stay transient_local), in order, in another
+namespace, fast (acknowledged windows) or at the recorded timing scaled by --rate; `hcrl replay` into the
+recorder gives the same messages back."""
+from __future__ import annotations
+
+import os
+import re
+import sys
+import threading
+import time
+import uuid
+
+import pytest
+
+import hcrl_msgs.msg as M
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
+
+from hcrl_ros.ros import bag as B
+from hcrl_ros.ros.qos import TOPICS, wait_until
+from hcrl_ros.ros.replay import adapted_qos, remap_topic
+
+from test_bag import synthetic_episodes, write_bag
+
+
+def _namespace(prefix: str) -> str:
+    return f"/{prefix}_{uuid.uuid4().hex[:6]}"
+
+
+def _subscribe_all(node, sink: dict):
+    """Subscribe to every hcrl topic as a recorder would: the topic's reliability and durability, a deep
+    history. (A keep_last(1) reader -- e.g. of the latched instruction list -- keeps only the latest of
+    messages that arrive faster than its callback takes them; that is latching, and --fast cannot help it.)"""
+    for name, (type_name, profile) in TOPICS.items():
+        cls = getattr(M, type_name.rsplit("/", 1)[-1])
+        topic = node.resolve_topic_name(name)
+        qos = QoSProfile(depth=1000, reliability=profile.reliability, durability=profile.durability)
+        node.create_subscription(cls, name, lambda msg, topic=topic: sink.setdefault(topic, []).append(msg), qos)
+
+
+def _spin_until(executor, done, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not done():
+        executor.spin_once(timeout_sec=0.02)
+
+
+def _expected(messages, ns):
+    """{topic in ns: [message as it comes off the wire]} (float32 fields rounded, as received)."""
+    out = {}
+    for m in messages:
+        out.setdefault(remap_topic(m.topic, "/hcrl", ns), []).append(deserialize_message(m.data, type(m.msg)))
+    return out
+
+
+def test_adapted_qos_follows_rosbag2_playback():
+    from hcrl_ros.ros.qos import LATCHED_QOS, ROUND_QOS
+
+    offered = dict(B.qos_to_dict(LATCHED_QOS), history="unknown", depth=0)  # as discovery reports it
+    q = adapted_qos([offered, offered], default_depth=1)
+    assert (q.durability, q.reliability, q.depth) == (DurabilityPolicy.TRANSIENT_LOCAL, ReliabilityPolicy.RELIABLE, 1)
+    mixed = adapted_qos([offered, B.qos_to_dict(ROUND_QOS)], default_depth=10)  # not all the same: default
+    assert (mixed.durability, mixed.depth) == (DurabilityPolicy.VOLATILE, 10)
+    assert remap_topic("/hcrl/observation", "/hcrl", "/x/y") == "/x/y/observation"
+    assert remap_topic("/other/observation", "/hcrl", "/x") == "/other/observation"
+    assert remap_topic("/hcrl/observation", "/hcrl", None) == "/hcrl/observation"
+
+
+def test_fast_replay_in_process_with_recorded_qos_namespace_and_topic_filter(ros_context, make_node, tmp_path):
+    from hcrl_ros.ros.replay import replay
+
+    messages = synthetic_episodes(episodes=3, steps=6)
+    bag = write_bag(tmp_path / "bag", messages, namespace="/hcrl")
+    ns = _namespace("rp_fast")
+    first, second = {}, {}
+    sub_a = make_node("sub_a", namespace=ns)
+    _subscribe_all(sub_a, first)
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(sub_a)
+    result = {}
+    worker = threading.Thread(target=lambda: result.update(replay(
+        str(bag), fast=True, namespace=ns, wait_subscribers=2, wait_timeout=30, window=10, context=ros_context,
+        log=lambda _t: None)))
+    worker.start()
+    try:
+        # replay waits for 2 subscriptions per topic: meanwhile its publishers offer the recorded QoS
+        probe = make_node("probe", namespace=ns)
+        assert wait_until(lambda: all(probe.get_publishers_info_by_topic(f"{ns}/{n}") for n in TOPICS), 20)
+        for name, (_, profile) in TOPICS.items():
+            (info,) = probe.get_publishers_info_by_topic(f"{ns}/{name}")
+            assert info.qos_profile.durability == profile.durability, name
+            assert info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+        sub_b = make_node("sub_b", namespace=ns)
+        _subscribe_all(sub_b, second)
+        executor.add_node(sub_b)
+        _spin_until(executor, lambda: not worker.is_alive() and
+                    min(sum(map(len, sink.values())) for sink in (first, second)) >= len(messages))
+    finally:
+        worker.join(30)
+    expected = _expected(messages, ns)
+    assert result["messages"] == len(messages) and not result["publish_failures"] and not result["unmatched"]
+    assert second == expected  # every message, per topic in order, nothing lost
+    assert first == expected
+
+    # only some topics
+    only = {}
+    sub_c = make_node("sub_c", namespace=ns + "_obs")
+    _subscribe_all(sub_c, only)
+    executor.add_node(sub_c)
+    result = {}
+    worker = threading.Thread(target=lambda: result.update(replay(
+        str(bag), fast=True, namespace=ns + "_obs", topics=["observation", "/hcrl/action"], wait_timeout=20,
+        context=ros_context, log=lambda _t: None)))
+    worker.start()
+    _spin_until(executor, lambda: not worker.is_alive() and sum(map(len, only.values())) >= result["messages"])
+    worker.join(30)
+    assert set(result["published"]) == {f"{ns}_obs/observation", f"{ns}_obs/action"}
+    assert set(only) == set(result["published"]) and len(only[f"{ns}_obs/observation"]) == 21
+
+
+def test_hcrl_replay_keeps_the_timing_scaled_by_rate_into_the_recorder(process, tmp_path):
+    messages = synthetic_episodes(episodes=2, steps=5, dt=20_000_000)  # 20 ms apart
+    span = (messages[-1].log_time - messages[0].log_time) / 1e9  # about 1 s
+    bag = write_bag(tmp_path / "bag", messages, namespace="/hcrl")
+    ns = _namespace("rp_rate")
+    out = tmp_path / "recorded"
+    rec = process.python("-m", "hcrl_ros.ros.recorder_node", "--ros-args", "-r", f"__ns:={ns}",
+                         "-p", f"bag_path:={out}", name="recorder")
+    rec.wait_for_output("recorder: recording to", timeout=30)
+    rep = process.python("-m", "hcrl_ros.cli", "replay", str(bag), "--rate", "2", "--namespace", ns,
+                         "--wait-subscribers", "1", name="replay")
+    assert rep.wait(60) == 0, rep.output()
+    match = re.search(r"replayed (\d+) messages in ([0-9.]+) s", rep.output())
+    assert match and int(match.group(1)) == len(messages), rep.output()
+    assert span / 2 - 0.05 <= float(match.group(2)) <= span / 2 + 1.0, (match.group(2), span)
+    assert wait_until(lambda: (B.read_metadata(out) or {}).get("message_count") == len(messages), 20)
+    rec.interrupt()
+    assert rec.wait(20) == 0, rec.output()
+
+    got = list(B.BagReader(out))
+    assert len(got) == len(messages)
+    recorded_span = (got[-1].log_time - got[0].log_time) / 1e9
+    assert span / 2 - 0.05 <= recorded_span <= span / 2 + 0.5, (recorded_span, span)
+    # each message's delay from the first, halved, within a few tens of ms
+    recorded, original = {}, {}
+    for g in got:
+        recorded.setdefault(g.topic, []).append(g.log_time - got[0].log_time)
+    for m in messages:
+        original.setdefault(remap_topic(m.topic, "/hcrl", ns), []).append((m.log_time - messages[0].log_time) / 2)
+    worst = max(abs(r - o) / 1e9 for t in original for r, o in zip(recorded[t], original[t]))
+    assert worst < 0.25, worst
+    # same messages back, per topic in order, in the new namespace
+    by_topic = {}
+    for g in got:
+        by_topic.setdefault(g.topic, []).append(deserialize_message(g.data, getattr(M, g.type.rsplit("/", 1)[-1])))
+    assert by_topic == _expected(messages, ns)
