@@ -341,7 +341,8 @@ def test_auto_reset_and_step_info():
     assert w.episode_return[0] == 0.0
     assert tuple(w.agent[1]) == (0, 0)
     np.testing.assert_array_equal(w.obs, expected_obs(w))
-    np.testing.assert_array_equal(term[1], w.obs[1])
+    # The terminal frame is only defined at done rows; it must not alias the live observation buffer.
+    assert term is not w.obs and not np.shares_memory(term, w.obs)
 
 
 def test_step_returns_types():

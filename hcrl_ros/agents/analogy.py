@@ -152,6 +152,20 @@ class AnalogyRegularizer:
             out.extend(batch)
         return np.concatenate(out, axis=0).astype(np.int64) if out else np.zeros((0, 4), dtype=np.int64)
 
+    def pretrain(self, embed_fn: EmbedFn, parameters, steps: int = 1500, lr: float = 1e-2) -> dict:
+        """Fit the embedding's own parameters to the regularizer alone before any experience: it needs only
+        the subtask arguments, and an embedding that already satisfies it does not keep shifting under the
+        policy while training starts (with xi * L_AM ~ 15 at initialisation, distillation stalled).
+        Returns the final unweighted terms."""
+        optimizer = torch.optim.Adam(list(parameters), lr=lr)
+        terms: dict = {}
+        for _ in range(steps):
+            loss, terms = self.loss(embed_fn)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+        return {k: float(v) for k, v in terms.items()}
+
     # ---------------------------------------------------------------- losses
     def loss(self, embed_fn: EmbedFn, rng=None, device: torch.device | str | None = None,
              samples: AnalogySamples | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

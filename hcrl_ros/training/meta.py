@@ -204,6 +204,8 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
         if ckpt.extra.get("phase") == ("imitation" if iteration < options.imitation_iterations else "actor_critic"):
             optimizer.load_state_dict(ckpt.extra["optimizer"])
         print(f"resumed {latest} at iteration {iteration}", flush=True)
+    if regularizer is not None and iteration == 0 and options.init_checkpoint is None:
+        regularizer.pretrain(meta.embed, [meta.verb_embedding, meta.object_embedding])
     (out / "run.json").write_text(json.dumps({"train_config": cfg.to_dict(), "options": asdict(options)}, indent=2))
     writer = None
     if options.log:

@@ -49,6 +49,7 @@ class SubtaskRunOptions:
     eval_episodes: int = 300
     checkpoint_every: int = 100     # iterations between resumable checkpoints
     analogy: bool = True
+    analogy_pretrain_steps: int = 1500  # fit the embedding to L_AM alone first (ours; see AnalogyRegularizer.pretrain)
     architecture: str = "parameter_prediction"
     threads: int = 1
     bf16: bool = True               # bfloat16 autocast for the network (about 2x faster on this CPU)
@@ -195,6 +196,11 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
             optimizer = make_optimizer(train_cfg.lr_actor_critic)
         optimizer.load_state_dict(ckpt.extra["optimizer"])
         print(f"resumed {latest} at iteration {iteration}", flush=True)
+
+    if regularizer is not None and iteration == 0 and options.analogy_pretrain_steps:
+        terms = regularizer.pretrain(model.embed, [model.verb_embedding, model.object_embedding],
+                                     options.analogy_pretrain_steps)
+        print(f"analogy pre-training of the subtask embedding: {terms}", flush=True)
 
     generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
     world = _world(train_cfg, options.num_envs, seed=options.seed * 1000 + iteration)

@@ -110,7 +110,9 @@ class StepInfo:
     visited: np.ndarray
     picked: np.ndarray
     transformed: np.ndarray
-    terminal_observation: np.ndarray | None = field(default=None, repr=False)  # [B, 18, G, G] for done rows
+    # [B, 18, G, G]: the last observation of each episode that ended this step, valid at the done rows
+    # only (other rows hold stale frames) and until the next step; None when no episode ended.
+    terminal_observation: np.ndarray | None = field(default=None, repr=False)
 
     def subtask_done(self, verb: np.ndarray, obj: np.ndarray) -> np.ndarray:
         return subtask_done(verb, obj, self.visited, self.picked, self.transformed)
@@ -137,6 +139,7 @@ class BatchedWorld:
         self._pool: generation.Episodes | None = None
         self._pool_next = 0
         self.obs = np.zeros((B, NUM_CHANNELS, G, G), dtype=np.uint8)
+        self._terminal_obs = np.zeros_like(self.obs)
         self.objects = np.full((B, G, G), -1, dtype=np.int8)
         self.block = np.zeros((B, G, G), dtype=bool)
         self.water = np.zeros((B, G, G), dtype=bool)
@@ -342,7 +345,9 @@ class BatchedWorld:
                         transformed=transformed)
         if done.any():
             finished = rows[done]
-            info.terminal_observation = self.obs.copy()
+            # Only the finished rows are copied (a whole-batch copy cost ~40% of a step at B = 8192).
+            self._terminal_obs[finished] = self.obs[finished]
+            info.terminal_observation = self._terminal_obs
             self._reset_rows(finished)
         return self.obs, reward.astype(np.float32), done, info
 
