@@ -1026,10 +1026,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     rep.add_argument("bag", help="bag directory or .mcap file")
     rep.add_argument("--output", "-o", default=None, help="write a new bag directory here instead of in place")
     bench = sub.add_parser("bench", help="recorder throughput: messages/s written from a flood publisher",
-                           description="Start the recorder node, flood it with Observation messages, report "
-                                       "messages/s recorded (and the bag writer's own speed, without DDS).")
+                           description="Start the recorder node, publish Observation messages at it (acknowledged "
+                                       "windows: lossless; then a flood), report messages/s recorded and lost, "
+                                       "beside the bag writer's own speed without DDS.")
     bench.add_argument("--seconds", type=float, default=3.0, help="flood duration (default 3)")
-    bench.add_argument("--rate", type=float, default=0.0, help="publish rate msg/s (default 0: as fast as possible)")
+    bench.add_argument("--rate", type=float, default=0.0,
+                       help="pace the second run at this many msg/s instead of flooding (default 0: flood)")
+    bench.add_argument("--modes", default="acked,flood", help="runs: acked (lossless), flood (default both)")
+    bench.add_argument("--keep", action="store_true", help="keep the bags (their directory is printed)")
     bench.add_argument("--compression", default="zstd", help="zstd, lz4 or none (default zstd)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -1052,7 +1056,8 @@ def main(args) -> int:
     if args.bag_command == "bench":
         from hcrl_ros.ros.recorder_node import bench_recorder, format_bench
 
-        result = bench_recorder(seconds=args.seconds, rate=args.rate, compression=args.compression)
+        result = bench_recorder(seconds=args.seconds, rate=args.rate, compression=args.compression,
+                                modes=tuple(m for m in args.modes.split(",") if m), keep=args.keep)
         print(json.dumps(result, indent=2) if args.json else format_bench(result))
         return 0
     raise SystemExit(f"unknown bag subcommand {args.bag_command}")

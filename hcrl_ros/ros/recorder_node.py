@@ -3,9 +3,9 @@
     python -m hcrl_ros.ros.recorder_node --ros-args -r __ns:=/hcrl -p bag_path:=out/run1
 
 Subscribes with raw (serialized) subscriptions to each topic of hcrl_ros.ros.qos.TOPICS, resolved under the
-node's namespace (default /hcrl), with that topic's QoS (transient_local for the latched ones, so a late
-recorder still gets the current instruction list and the last episode summaries) and a deeper history, so
-bursts wait in the reader instead of being overwritten. Each message is written as received: log time =
+node's namespace (default /hcrl), with that topic's reliability and durability (transient_local for the
+latched ones, so a late recorder still gets the current instruction list and the last episode summaries)
+and a keep_all reader history (see _recorder_qos). Each message is written as received: log time =
 receive time (ns since the epoch, never decreasing), publish time = the header stamp (or the receive
 time). A topic's channel is created on its first message, with the QoS its publishers offer (from
 discovery, as rosbag2 records them) and its type hash.
@@ -43,7 +43,7 @@ from hcrl_ros.ros.bag import (BagWriter, DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIO
 
 NODE_NAME = "recorder"
 DEFAULT_NAMESPACE = "/hcrl"
-RECORDER_DEPTH = 1000  # reader history of each subscription: room for bursts
+RECORDER_DEPTH = 1000  # (ignored by keep_all; kept for a keep_last variant)
 
 
 def message_class(type_name: str):
@@ -53,8 +53,14 @@ def message_class(type_name: str):
 
 
 def _recorder_qos(profile: QoSProfile) -> QoSProfile:
+    """The topic's reliability and durability (so it matches what the system offers, latched topics
+    included) with a keep_all reader history. A keep_all reader does not acknowledge samples it has no room
+    for, so a publisher that waits for acknowledgements (replay --fast, bench 'acked') is slowed to what the
+    recorder writes and nothing is lost; a keep_last reader acknowledges on arrival and then overwrites what
+    its callback has not taken yet (measured: 7% lost at 17k msg/s with keep_last(1000), none with keep_all).
+    History does not take part in QoS matching, and a keep_last publisher never blocks on it."""
     return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
+        history=HistoryPolicy.KEEP_ALL,
         depth=max(RECORDER_DEPTH, profile.depth),
         reliability=profile.reliability,
         durability=profile.durability,
@@ -223,69 +229,41 @@ def main(argv: list[str] | None = None) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- benchmark
-def bench_recorder(seconds: float = 3.0, rate: float = 0.0, compression: str = "zstd",
-                   namespace: str = "/hcrl_bench", work_dir: str | None = None) -> dict:
-    """Messages/s the recorder node writes: start it as a process, flood it from this process with
-    Observation messages (1.9 kB, pre-serialized, published raw) for `seconds`, SIGINT it, count the bag.
-    Also times the bag writer alone (no DDS) on the same machine, as a baseline. Uses a private random
-    ROS_DOMAIN_ID on localhost unless ROS_DOMAIN_ID is set. Returns a dict (format_bench prints it)."""
-    import random
-    import subprocess
-    import tempfile
+BENCH_MODES = ("acked", "flood")
 
-    import numpy as np
-    from rclpy.serialization import serialize_message
+
+def _bench_one(mode: str, seconds: float, rate: float, compression: str, namespace: str, tmp: Path, env: dict,
+               payloads: list, window: int = 500) -> dict:
+    import subprocess
 
     import hcrl_msgs.msg as M
-    from hcrl_ros.ros.bag import BagReader, inspect_bag
+    from rclpy.context import Context
+    from rclpy.qos import ReliabilityPolicy
 
-    env = dict(os.environ)
-    env.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(101, 200)))
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    from hcrl_ros.ros.bag import inspect_bag
 
-    rng = np.random.default_rng(0)
-    payloads = []
-    for i in range(64):
-        m = M.Observation(episode=0, step=i, channels=18, height=10, width=10, map_size=10)
-        m.grid = (rng.random(1800) < 0.1).astype(np.uint8).tolist()
-        m.current_instruction_text = "Pick up all milk"
-        payloads.append(serialize_message(m))
-
-    tmp = tempfile.mkdtemp(prefix="hcrl_bench_", dir=work_dir)
-    # 1. the writer alone
-    writer_bag = Path(tmp) / "writer_only"
-    w = BagWriter(writer_bag, compression=compression)
-    w.add_topic("/bench/observation", "hcrl_msgs/msg/Observation", [qos_to_dict(Q.ROUND_QOS)])
-    n_writer = 20000
-    t = time.perf_counter()
-    base = time.time_ns()
-    for i in range(n_writer):
-        w.write("/bench/observation", payloads[i % len(payloads)], base + i)
-        if i % 256 == 0:
-            w.tick()
-    w.close()
-    writer_rate = n_writer / (time.perf_counter() - t)
-
-    # 2. through DDS into the recorder process
-    bag = Path(tmp) / "recorded"
+    bag = tmp / f"recorded_{mode}"
     proc = subprocess.Popen(
         [sys.executable, "-u", "-m", "hcrl_ros.ros.recorder_node", "--ros-args", "-r", f"__ns:={namespace}",
          "-p", f"bag_path:={bag}", "-p", f"compression:={compression}", "-p", "topics:=[observation]"],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     context = None
+    sent = failed = 0
+    pub_seconds = max_ack = 0.0
     try:
-        from rclpy.context import Context
-
         context = Context()
         rclpy.init(context=context)
         node = Node("recorder_bench_publisher", namespace=namespace, context=context)
-        pub = node.create_publisher(M.Observation, "observation", Q.ROUND_QOS)
+        # acked: a keep_last(window) writer that waits for the recorder's acknowledgements whenever its history
+        # is full (what `hcrl replay --fast` does): nothing can be overwritten, so nothing is lost.
+        # flood / paced: the system's own round QoS, keep_last(100), publishing without waiting.
+        qos = (QoSProfile(depth=window, reliability=ReliabilityPolicy.RELIABLE) if mode == "acked"
+               else Q.ROUND_QOS)
+        pub = node.create_publisher(M.Observation, "observation", qos)
         if not Q.wait_for_subscribers(pub, 1, timeout=30.0):
             raise RuntimeError("the recorder's subscription never matched")
-        time.sleep(0.2)
-        sent, failed = 0, 0
-        period = 1.0 / rate if rate > 0 else 0.0
+        time.sleep(0.3)
+        period = 1.0 / rate if (rate > 0 and mode != "acked") else 0.0
         t0 = time.perf_counter()
         deadline = t0 + seconds
         while True:
@@ -301,9 +279,13 @@ def bench_recorder(seconds: float = 3.0, rate: float = 0.0, compression: str = "
                 sent += 1
             except Exception:
                 failed += 1
+            if mode == "acked" and sent % window == 0:
+                t_ack = time.perf_counter()
+                pub.wait_for_all_acked(Duration(seconds=5.0))
+                max_ack = max(max_ack, time.perf_counter() - t_ack)
         pub_seconds = time.perf_counter() - t0
         pub.wait_for_all_acked(Duration(seconds=5.0))
-        time.sleep(0.5)
+        time.sleep(0.3)
         node.destroy_node()
     finally:
         if context is not None and context.ok():
@@ -316,36 +298,87 @@ def bench_recorder(seconds: float = 3.0, rate: float = 0.0, compression: str = "
             os.killpg(proc.pid, signal.SIGKILL)
             out, _ = proc.communicate()
     summary = inspect_bag(bag)
-    times = [m.log_time for m in BagReader(bag, decode=False)]
-    span = (times[-1] - times[0]) / 1e9 if len(times) > 1 else 0.0
     recorded = summary.message_count
+    span = summary.duration_ns / 1e9
     return {
-        "seconds": seconds,
-        "compression": compression,
-        "published": sent,
-        "publish_failures": failed,
+        "mode": mode if not (rate > 0 and mode != "acked") else f"paced {rate:g} msg/s",
+        "published": sent, "publish_failures": failed,
         "publish_rate_msg_s": sent / pub_seconds if pub_seconds else 0.0,
-        "recorded": recorded,
-        "lost": sent - recorded,
+        "recorded": recorded, "lost": sent - recorded,
         "recorded_rate_msg_s": recorded / span if span else 0.0,
-        "message_bytes": len(payloads[0]),
-        "bag_bytes": sum(summary.file_sizes.values()),
-        "bag_complete": summary.complete,
-        "writer_only_rate_msg_s": writer_rate,
-        "recorder_exit_code": proc.returncode,
-        "recorder_output_tail": (out or "")[-500:],
-        "work_dir": tmp,
+        "bag_bytes": sum(summary.file_sizes.values()), "bag_complete": summary.complete,
+        "max_ack_wait_s": max_ack, "recorder_exit_code": proc.returncode, "recorder_output_tail": (out or "")[-300:],
     }
 
 
+def bench_recorder(seconds: float = 3.0, rate: float = 0.0, compression: str = "zstd",
+                   namespace: str = "/hcrl_bench", modes: tuple = BENCH_MODES, keep: bool = False) -> dict:
+    """Messages/s the recorder node writes. Starts the recorder as a process per mode and publishes
+    Observation messages (1.9 kB, pre-serialized, raw) at it from this process for `seconds`:
+      acked  lossless: a keep_last(500) publisher that waits for acknowledgements whenever its history is
+             full -- the recorder's sustained rate with nothing lost;
+      flood  the round QoS (keep_last 100) as fast as publish() goes -- what it records when overrun (the
+             publisher's history overwrites what the recorder has not acknowledged: 'lost');
+    with rate > 0, flood becomes paced at `rate` msg/s. The bag writer alone (no DDS, same payloads) is
+    timed as a same-run baseline. Uses a private random ROS_DOMAIN_ID on localhost unless ROS_DOMAIN_ID is
+    set. Returns a dict (format_bench prints it); bags are deleted unless keep."""
+    import random
+    import shutil
+    import tempfile
+
+    import numpy as np
+    from rclpy.serialization import serialize_message
+
+    import hcrl_msgs.msg as M
+
+    env = dict(os.environ)
+    env.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(101, 200)))
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.setdefault("RMW_FASTRTPS_PUBLICATION_MODE", "ASYNCHRONOUS")  # prompt acknowledgements (replay.py)
+    for key in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "RMW_FASTRTPS_PUBLICATION_MODE"):
+        os.environ[key] = env[key]
+
+    rng = np.random.default_rng(0)
+    payloads = []
+    for i in range(64):
+        m = M.Observation(episode=0, step=i, channels=18, height=10, width=10, map_size=10)
+        m.grid = (rng.random(1800) < 0.1).astype(np.uint8).tolist()
+        m.current_instruction_text = "Pick up all milk"
+        payloads.append(serialize_message(m))
+
+    tmp = Path(tempfile.mkdtemp(prefix="hcrl_bench_"))
+    try:
+        w = BagWriter(tmp / "writer_only", compression=compression)
+        w.add_topic("/bench/observation", "hcrl_msgs/msg/Observation", [qos_to_dict(Q.ROUND_QOS)])
+        n_writer = 20000
+        t = time.perf_counter()
+        base = time.time_ns()
+        for i in range(n_writer):
+            w.write("/bench/observation", payloads[i % len(payloads)], base + i)
+            if i % 256 == 0:
+                w.tick()
+        w.close()
+        writer_rate = n_writer / (time.perf_counter() - t)
+        runs = [_bench_one(mode, seconds, rate, compression, namespace, tmp, env, payloads) for mode in modes]
+    finally:
+        if not keep:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return {"seconds": seconds, "compression": compression, "message_bytes": len(payloads[0]),
+            "writer_only_rate_msg_s": writer_rate, "runs": runs, "cpus": os.cpu_count(),
+            "load_average_1min": os.getloadavg()[0], "work_dir": str(tmp) if keep else None}
+
+
 def format_bench(r: dict) -> str:
-    return (f"recorder bench ({r['seconds']:.1f} s flood, {r['message_bytes']} B Observation, {r['compression']}):\n"
-            f"  published  {r['published']:>8} msgs  {r['publish_rate_msg_s']:>9.0f} msg/s"
-            f"{'  (' + str(r['publish_failures']) + ' publish failures)' if r['publish_failures'] else ''}\n"
-            f"  recorded   {r['recorded']:>8} msgs  {r['recorded_rate_msg_s']:>9.0f} msg/s  "
-            f"(lost {r['lost']}, bag {r['bag_bytes'] / 1e6:.2f} MB, complete={r['bag_complete']})\n"
-            f"  bag writer alone (no DDS)   {r['writer_only_rate_msg_s']:>9.0f} msg/s\n"
-            f"  bags in {r['work_dir']}")
+    lines = [f"recorder bench: {r['message_bytes']} B Observation, {r['compression']}, {r['seconds']:g} s per run "
+             f"({r['cpus']} CPUs, load {r['load_average_1min']:.1f})"]
+    for run in r["runs"]:
+        lines.append(f"  {run['mode']:<18} published {run['published']:>7} ({run['publish_rate_msg_s']:>7.0f} msg/s)"
+                     f"  recorded {run['recorded']:>7} ({run['recorded_rate_msg_s']:>7.0f} msg/s)  lost {run['lost']}"
+                     + (f"  publish failures {run['publish_failures']}" if run["publish_failures"] else "")
+                     + (f"  longest ack wait {run['max_ack_wait_s'] * 1e3:.0f} ms" if run["max_ack_wait_s"] else "")
+                     + ("" if run["bag_complete"] else "  BAG INCOMPLETE"))
+    lines.append(f"  bag writer alone (no DDS){'':<14}{r['writer_only_rate_msg_s']:>7.0f} msg/s")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
