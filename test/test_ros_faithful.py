@@ -1,6 +1,11 @@
 """Faithful transport: episodes run through the nodes (`hcrl run --json --trajectory`) are exactly the
 episodes of the same seed and policies run in-process on BatchedWorld(1) by the world's own ExpertAgent:
 the same action sequences, per-step rewards, returns, step counts and outcomes.
+
+Every action the env node applied reached it over ROS from the subtask controller, which computed it from
+the observation and the meta controller's subtask it received over ROS; the env node logs what it applied
+(its `trajectory_log` parameter, read back by `hcrl run --trajectory`), so nothing depends on a third
+subscriber keeping up.
 """
 from __future__ import annotations
 

@@ -122,8 +122,10 @@ def test_hcrl_run_prints_results_and_sigint_stops_every_process(process, tmp_pat
         counts = {t["name"].rsplit("/", 1)[-1]: t["message_count"] for t in info["topics"]}
         assert info["complete"] and info["namespace"] == "/hcrl_run2"
         assert counts["episode_summary"] >= result["completed_episodes"]
-        assert counts["action"] == counts["subtask"] == counts["termination"] > 0
-        assert counts["observation"] >= counts["action"] + counts["instructions"] - 1
+        # every round is in the bag: the last one may have been cut by the SIGINT between its messages
+        rounds = [counts["termination"], counts["subtask"], counts["action"]]
+        assert min(rounds) > 0 and max(rounds) - min(rounds) <= 1, counts
+        assert counts["observation"] >= counts["action"] + counts["instructions"] - 1, counts
 
 
 def _have(module: str) -> bool:

@@ -197,7 +197,7 @@ def test_env_node_ignores_stale_duplicate_out_of_order_and_invalid_actions(ros_c
     from hcrl_ros.ros.env_node import EnvNode
 
     env = EnvNode(context=ros_context, namespace=NS,
-                  parameter_overrides=_overrides(seed=5, action_timeout=30.0, status_period=0.0))
+                  parameter_overrides=_overrides(seed=5, action_timeout=30.0, resend_period=0.0, status_period=0.0))
     h = harness(env)
     sc, meta = h.add(make_node("fake_sc", namespace=NS)), h.add(make_node("fake_meta", namespace=NS))
     got = []
@@ -230,6 +230,27 @@ def test_env_node_ignores_stale_duplicate_out_of_order_and_invalid_actions(ros_c
     assert env.rounds == 2 and len(got) == 3
 
 
+def test_env_node_resends_an_unanswered_observation(ros_context, make_node, harness):
+    from hcrl_ros.ros.env_node import EnvNode
+
+    env = EnvNode(context=ros_context, namespace=NS,
+                  parameter_overrides=_overrides(seed=5, action_timeout=30.0, resend_period=0.2, status_period=0.0))
+    h = harness(env)
+    sc, meta = h.add(make_node("fake_sc", namespace=NS)), h.add(make_node("fake_meta", namespace=NS))
+    got = []
+    sc.create_subscription(M.Observation, OBSERVATION_TOPIC, got.append, ROUND_QOS)
+    meta.create_subscription(M.Observation, OBSERVATION_TOPIC, lambda m: None, ROUND_QOS)
+    meta.create_publisher(M.SubtaskArguments, SUBTASK_TOPIC, ROUND_QOS)
+    act = sc.create_publisher(M.Action, ACTION_TOPIC, ROUND_QOS)
+    assert h.spin_until(lambda: len(got) >= 3), "no observation re-sent"
+    assert {(m.episode, m.step) for m in got} == {(0, 0)} and env.resent >= 2
+    assert np.array_equal(C.observation_from_msg(got[0]), C.observation_from_msg(got[-1]))
+    n = len(got)
+    act.publish(C.action_msg(0, 0, 1))
+    assert h.spin_until(lambda: any(m.step == 1 for m in got[n:]))
+    assert env.rounds == 1
+
+
 def test_env_node_refuses_a_malformed_instruction_list_and_keeps_serving(ros_context, make_node, harness):
     from rclpy.parameter import Parameter
 
@@ -238,7 +259,8 @@ def test_env_node_refuses_a_malformed_instruction_list_and_keeps_serving(ros_con
     with pytest.raises(ValueError, match="unknown object 'moon'"):
         EnvNode(context=ros_context, namespace=NS, parameter_overrides=_overrides(instructions="Visit moon"))
     env = EnvNode(context=ros_context, namespace=NS,
-                  parameter_overrides=_overrides(instructions="Visit cow", seed=1, status_period=0.0))
+                  parameter_overrides=_overrides(instructions="Visit cow", seed=1, resend_period=0.0,
+                                                 status_period=0.0))
     h = harness(env)
     sc, meta = h.add(make_node("fake_sc", namespace=NS)), h.add(make_node("fake_meta", namespace=NS))
     got, lists = [], []
@@ -301,19 +323,26 @@ def test_subtask_controller_ignores_crafted_messages(ros_context, make_node, har
     sub_pub.publish(C.subtask_msg(4, 0, C.SubtaskDecision(0, 0)))
     sub_pub.publish(C.subtask_msg(4, 1, C.SubtaskDecision(0, 0)))  # ahead of its observation
     assert h.spin_until(lambda: node.reject.total() == 5)
+    # the duplicate observation (a re-send by the env) is answered again: termination and action; the
+    # duplicate subtask: the action again; all with the same key, nothing new
+    assert h.spin_until(lambda: len(terms) == 2 and len(actions) == 3)
+    assert [(m.episode, m.step) for m in terms + actions] == [(4, 0)] * 5 and node.resent == 3
+    assert {m.action for m in actions} == {expected}
+    terms.clear()
+    actions.clear()
     world.step(np.array([expected]))
     obs_pub.publish(_obs_msg(world, 4, 1))
-    assert h.spin_until(lambda: len(terms) == 2) and terms[1].verb_name == "visit" and terms[1].target_name == "cow"
+    assert h.spin_until(lambda: len(terms) == 1) and terms[0].verb_name == "visit" and terms[0].target_name == "cow"
     bad = C.subtask_msg(4, 1, C.SubtaskDecision(0, 0))
     bad.verb = 7
     sub_pub.publish(bad)
     assert h.spin_until(lambda: node.reject.counts.get("subtask.invalid") == 1)
     sub_pub.publish(C.subtask_msg(4, 1, C.SubtaskDecision(0, 0)))
-    assert h.spin_until(lambda: len(actions) == 2) and (actions[1].episode, actions[1].step) == (4, 1)
+    assert h.spin_until(lambda: len(actions) == 1) and (actions[0].episode, actions[0].step) == (4, 1)
     assert dict(node.reject.counts) == {"observation.duplicate": 1, "observation.stale": 1,
                                         "observation.out_of_order": 1, "subtask.duplicate": 1,
                                         "subtask.out_of_order": 1, "subtask.invalid": 1}
-    assert len(terms) == 2 and len(actions) == 2
+    assert len(terms) == 1 and len(actions) == 1
 
 
 def test_meta_controller_buffers_late_instructions_and_early_terminations(ros_context, make_node, harness):
@@ -345,11 +374,12 @@ def test_meta_controller_buffers_late_instructions_and_early_terminations(ros_co
     assert (s.episode, s.step, s.verb_name, s.target_name, s.instruction_text, s.pointer) == (
         0, 0, "transform", "cow", "Transform cow", 0)
     term_pub.publish(C.termination_msg(0, 1, 2, 0, 0.0, False))  # before its observation: buffered
-    term_pub.publish(C.termination_msg(0, 0, None, None, 0.0, False))  # the old one again: duplicate
+    term_pub.publish(C.termination_msg(0, 0, None, None, 0.0, False))  # the old one again: duplicate, answer re-sent
     term_pub.publish(C.termination_msg(0, 9, 2, 0, 0.0, False))  # far ahead: out of order
     h.spin_for(0.2)
-    obs_pub.publish(_obs_msg(world, 0, 1))
-    assert h.spin_until(lambda: len(subtasks) == 2) and (subtasks[1].episode, subtasks[1].step) == (0, 1)
+    assert h.spin_until(lambda: len(subtasks) == 2) and (subtasks[1].episode, subtasks[1].step) == (0, 0)
+    obs_pub.publish(_obs_msg(world, 0, 1))  # its early termination was kept: answered at once
+    assert h.spin_until(lambda: len(subtasks) == 3) and (subtasks[2].episode, subtasks[2].step) == (0, 1)
     obs_pub.publish(_obs_msg(world, 0, 0))  # stale
     bad_term = C.termination_msg(0, 2, 2, 0, 0.0, False)
     bad_term.verb = 7
@@ -358,4 +388,4 @@ def test_meta_controller_buffers_late_instructions_and_early_terminations(ros_co
     assert dict(node.reject.counts) == {"instructions.invalid": 1, "termination.duplicate": 1,
                                         "termination.out_of_order": 1, "observation.stale": 1,
                                         "termination.invalid": 1}
-    assert len(subtasks) == 2
+    assert len(subtasks) == 3 and node.resent == 1

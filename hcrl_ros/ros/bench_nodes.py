@@ -132,7 +132,7 @@ def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "
     log_dir = Path(tempfile.mkdtemp(prefix="hcrl-bench-nodes-"))
     bag = log_dir / "bag" if recorder else None
     observers = 1 if recorder else 0
-    monitor = Monitor(namespace, trajectory=False)
+    monitor = Monitor(namespace)
     specs = [("recorder", "recorder_node", {"bag_path": str(bag), "status_period": 0.0})] if recorder else []
     specs += [("meta_controller", "meta_controller_node", {"observers": observers, "status_period": 0.0,
                                                             "decide_early": ahead}),

@@ -21,10 +21,17 @@ Parameters (read-only unless noted):
   num_instructions (0)       list length (0: the split's maximum, Table 8)
   max_steps (0)              step limit (0: the split's, Table 8)
   action_timeout (3.0)       seconds to wait for an action; then the episode is aborted and the next starts
+  resend_period (0.5)        publish the current observation again after this many seconds without an
+                             action (0: never). Receivers drop the copy (same episode and step) but answer
+                             it again, so a message lost while discovery was still matching the endpoints
+                             (or on an overloaded machine) costs half a second, not the episode
   observers (0)              passive subscribers of every round topic (a recorder, a monitor): the first
                              round of an episode waits until `observation` has 2 + observers matched
                              subscriptions (the two controllers and these)
   peer_timeout (0.0)         log an error when peers are still missing after this many seconds (0: 30 s)
+  trajectory_log ('')        a file to append one JSON line per finished episode to: the actions the env
+                             applied, as they arrived, and the rewards ({"episode", "actions", "rewards",
+                             "steps", "episode_return", "success", "aborted"}); '' = off
   status_period (5.0)        seconds between status lines
 
 The world does everything: after a terminal step it has already reset itself; this node publishes the
@@ -71,16 +78,20 @@ class EnvNode(RoundNode):
         ro = ParameterDescriptor(read_only=True)
         p = {name: self.declare_parameter(name, default, ro).value for name, default in (
             ("split", "train"), ("seed", 0), ("episodes", 0), ("forgiving", False), ("num_instructions", 0),
-            ("max_steps", 0), ("action_timeout", 3.0), ("observers", 0),
-            ("peer_timeout", 0.0))}
+            ("max_steps", 0), ("action_timeout", 3.0), ("resend_period", 0.5), ("observers", 0),
+            ("peer_timeout", 0.0), ("trajectory_log", ""))}
         instructions = self.declare_parameter(
             "instructions", "", ParameterDescriptor(description="e.g. 'Visit cow; Pick up all milk'")).value
         self.split, self.seed = str(p["split"]), int(p["seed"])
         self.max_episodes, self.forgiving = int(p["episodes"]), bool(p["forgiving"])
         self.num_instructions, self.max_steps = int(p["num_instructions"]), int(p["max_steps"])
         self.action_timeout = float(p["action_timeout"])
+        self.resend_period = float(p["resend_period"])
         self.min_subscribers = 2 + int(p["observers"])
         self.peer_timeout = float(p["peer_timeout"]) or 30.0
+        self.trajectory_log = str(p["trajectory_log"])
+        self._traj_actions: list[int] = []
+        self._traj_rewards: list[float] = []
         if self.seed < 0:
             raise ValueError(f"parameter seed must be >= 0, got {self.seed}")
         if self.action_timeout <= 0:
@@ -108,6 +119,7 @@ class EnvNode(RoundNode):
         self.answered = False
         self.last_key: tuple[int, int] | None = None  # key of the last action applied
         self.deadline = 0.0
+        self._resend_at = float("inf")
         self.phase = "waiting_peers"  # -> running -> (waiting_peers after an abort) ... -> done
         self._wait_since = time.monotonic()
         self._wait_logged = False
@@ -175,6 +187,7 @@ class EnvNode(RoundNode):
             self.world.reset()
             self._pending_config = None
         w = self.world
+        self._traj_actions, self._traj_rewards = [], []
         self._episode_instructions = w.instruction_list(0)
         self._map_size = int(w.map_size[0])
         self.publish(self.instructions_pub, C.instruction_list_msg(
@@ -189,9 +202,18 @@ class EnvNode(RoundNode):
         self.answered = info.done
         self._published_at = time.monotonic()
         self.deadline = self._published_at + self.action_timeout
+        self._resend_at = self._published_at + self.resend_period if self.resend_period > 0 else float("inf")
         self.publish(self.obs_pub, msg)
 
     def _end_episode(self, *, steps, episode_return, success, completed, num, aborted=False, reason="") -> None:
+        if self.trajectory_log:
+            import json
+
+            with open(self.trajectory_log, "a") as f:
+                f.write(json.dumps({"episode": self.episode, "actions": self._traj_actions,
+                                    "rewards": self._traj_rewards, "steps": steps,
+                                    "episode_return": episode_return, "success": success,
+                                    "aborted": aborted}) + "\n")
         self.publish(self.summary_pub, C.summary_msg(
             episode=self.episode, steps=steps, episode_return=episode_return, success=success, aborted=aborted,
             abort_reason=reason, instructions_completed=completed, num_instructions=num, split=self.split,
@@ -242,6 +264,9 @@ class EnvNode(RoundNode):
         t0 = time.perf_counter()
         obs, reward, done, info = self.world.step(np.array([action]))
         self.compute["world_step"].add(time.perf_counter() - t0)
+        if self.trajectory_log:
+            self._traj_actions.append(action)
+            self._traj_rewards.append(float(reward[0]))
         if done[0]:
             grid = info.terminal_observation[0]
             agent = int(np.argmax(grid[AGENT_CHANNEL]))
@@ -264,9 +289,17 @@ class EnvNode(RoundNode):
     # ------------------------------------------------------------------ main-loop hooks
     def tick(self) -> None:
         if self.phase == "running":
-            if not self.answered and time.monotonic() > self.deadline:
+            now = time.monotonic()
+            if not self.answered and now > self.deadline:
                 self.abort(f"no action for episode {self.current[0]} step {self.current[1]} "
                            f"within action_timeout={self.action_timeout:g} s")
+            elif not self.answered and now > self._resend_at:
+                self._resend_at = now + self.resend_period
+                if self.resent == 0:
+                    self.get_logger().warning(
+                        f"no action for episode {self.current[0]} step {self.current[1]} after "
+                        f"{self.resend_period:g} s: observation re-sent (logged once; counted in the stats)")
+                self._resend(self.obs_pub, self._obs_msg)
         elif self.phase == "waiting_peers":
             if self._peers_matched() and self._peers_in_graph():
                 if self._wait_logged:

@@ -93,6 +93,8 @@ class MetaControllerNode(RoundNode):
         kind = classify_next(key, self.current)
         if kind != "ok":
             self.reject("observation", kind, f"episode {key[0]} step {key[1]} (current: {self.current})")
+            if kind == "duplicate" and self.answered:  # re-sent by the env: the answer may have been lost
+                self._resend(self.subtask_pub, self._msg)
             return
         try:
             grid = C.observation_from_msg(msg)
@@ -121,6 +123,8 @@ class MetaControllerNode(RoundNode):
         if key == self.current:
             if self.termination is not None or self.answered or self.done:
                 self.reject("termination", "duplicate", f"episode {key[0]} step {key[1]}")
+                if self.answered:
+                    self._resend(self.subtask_pub, self._msg)
                 return
             self.hop["termination"].add(self.age(msg.header.stamp))
             self.termination = term

@@ -112,6 +112,7 @@ class RoundNode(Node):
         self.hop = defaultdict(LatencyStats)      # topic -> age of received messages (publish -> callback)
         self.compute = defaultdict(LatencyStats)  # what -> policy / world compute time
         self.publish_failures = 0
+        self.resent = 0  # round messages published again (answers to a re-sent observation)
         self.status_period = float(self.declare_parameter("status_period", 5.0).value)
         self._next_status = time.monotonic() + self.status_period
         self._round_clock = self.get_clock()
@@ -125,6 +126,11 @@ class RoundNode(Node):
         self._cpu_marks = (mark, mark) if self._cpu_marks is None else (self._cpu_marks[0], mark)
 
     # -- publishing
+    def _resend(self, publisher, msg) -> None:
+        """Publish the current round's answer again (same key; receivers ignore a copy they already have)."""
+        self.resent += 1
+        self.publish(publisher, msg)
+
     def publish(self, publisher, msg) -> bool:
         """publish with retries on RCLError ('Failed to publish' on an overloaded machine); a failure that
         persists (or a context already shut down) is logged and counted, never raised."""
@@ -159,6 +165,7 @@ class RoundNode(Node):
             "node": self.get_fully_qualified_name(),
             "ignored": dict(self.reject.counts),
             "publish_failures": self.publish_failures,
+            "resent": self.resent,
             "hop_latency": {k: v.as_dict() for k, v in self.hop.items()},
             "compute": {k: v.as_dict() for k, v in self.compute.items()},
             "cpu_us_per_round": self._cpu_per_round(),

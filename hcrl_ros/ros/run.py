@@ -11,10 +11,11 @@ env and the controllers, SIGKILL after --stop-timeout seconds; then SIGINT to th
 its bag (with a longer grace period). Exit status: 0 done, 1 a node failed or the timeout passed, 130
 interrupted.
 
-This process also runs a small monitor node in the namespace: it subscribes to `episode_summary` (and, with
---trajectory, to `observation` and `action`, so the JSON holds every episode's actions and rewards); the
-nodes are told how many such passive subscribers (`observers`: recorder, monitor) each round topic must
-have matched before an episode's first round, so neither misses the start.
+This process also runs a small monitor node in the namespace that subscribes to `episode_summary`. With
+--trajectory the env node appends every episode's applied actions and rewards to <log dir>/trajectory.jsonl
+(its `trajectory_log` parameter), and the JSON holds them, with a digest. A recorder is a passive
+subscriber of every round topic: the nodes are told (`observers`) to have it matched before an episode's
+first round, so it misses nothing.
 """
 from __future__ import annotations
 
@@ -114,7 +115,7 @@ def stop_processes(procs: list[NodeProcess], timeout: float) -> dict[str, int]:
 class Monitor:
     """A node of this process: episode summaries (and, optionally, per-step actions and rewards)."""
 
-    def __init__(self, namespace: str, trajectory: bool):
+    def __init__(self, namespace: str):
         import rclpy
         from rclpy.node import Node
         from rclpy.signals import SignalHandlerOptions
@@ -129,15 +130,7 @@ class Monitor:
         self.node = Node("run_monitor", namespace=namespace, context=self.context)
         self.summaries: dict[int, object] = {}
         self.order: list[int] = []
-        self.actions: dict[int, dict[int, int]] = {}
-        self.rewards: dict[int, dict[int, float]] = {}
         self.node.create_subscription(M.EpisodeSummary, Q.EPISODE_SUMMARY_TOPIC, self._on_summary, Q.SUMMARY_QOS)
-        if trajectory:
-            self.node.create_subscription(M.Observation, Q.OBSERVATION_TOPIC, self._on_observation, Q.ROUND_QOS)
-            self.node.create_subscription(M.Action, Q.ACTION_TOPIC, self._on_action, Q.ROUND_QOS)
-            # subscribed only so that the controllers' wait for `observers` subscribers counts this monitor
-            self.node.create_subscription(M.Termination, Q.TERMINATION_TOPIC, lambda m: None, Q.ROUND_QOS)
-            self.node.create_subscription(M.SubtaskArguments, Q.SUBTASK_TOPIC, lambda m: None, Q.ROUND_QOS)
         from rclpy.experimental import EventsExecutor
 
         self.executor = EventsExecutor(context=self.context)
@@ -148,25 +141,8 @@ class Monitor:
             self.summaries[msg.episode] = msg
             self.order.append(msg.episode)
 
-    def _on_observation(self, msg):
-        if msg.step > 0:
-            self.rewards.setdefault(msg.episode, {})[msg.step - 1] = float(msg.reward)
-
-    def _on_action(self, msg):
-        self.actions.setdefault(msg.episode, {}).setdefault(msg.step, int(msg.action))
-
     def spin_once(self, timeout: float) -> None:
         self.executor.spin_once(timeout_sec=timeout)
-
-    def trajectory(self, episode: int, steps: int) -> dict:
-        acts = self.actions.get(episode, {})
-        rews = self.rewards.get(episode, {})
-        actions = [acts.get(s, -1) for s in range(steps)]
-        rewards = [rews.get(s) for s in range(steps)]
-        digest = hashlib.sha256(np.asarray(actions, np.int64).tobytes()
-                                + np.asarray([r if r is not None else np.nan for r in rewards],
-                                             np.float32).tobytes()).hexdigest()[:16]
-        return {"actions": actions, "rewards": rewards, "digest": digest}
 
     def close(self):
         import rclpy
@@ -174,6 +150,29 @@ class Monitor:
         self.executor.shutdown()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
+
+
+def trajectory_digest(actions, rewards) -> str:
+    """16 hex digits of sha256 over the actions (int64) and rewards (float32) of an episode."""
+    return hashlib.sha256(np.asarray(actions, np.int64).tobytes()
+                          + np.asarray(rewards, np.float32).tobytes()).hexdigest()[:16]
+
+
+def read_trajectories(path: Path) -> dict[int, dict]:
+    """episode -> {"actions", "rewards", "digest"} from an env node's trajectory_log file."""
+    out = {}
+    try:
+        lines = path.read_text().splitlines()
+    except OSError:
+        return out
+    for line in lines:
+        try:
+            d = json.loads(line)
+        except ValueError:
+            continue  # a line cut by a kill
+        out[int(d["episode"])] = {"actions": d["actions"], "rewards": d["rewards"],
+                                  "digest": trajectory_digest(d["actions"], d["rewards"])}
+    return out
 
 
 def _summary_line(d: dict) -> str:
@@ -207,10 +206,14 @@ def main(args) -> int:
         stop["signal"] = signum
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    monitor = Monitor(namespace, args.trajectory)
-    observers = (1 if bag else 0) + (1 if args.trajectory else 0)  # passive subscribers of every round topic
+    monitor = Monitor(namespace)
+    observers = 1 if bag else 0  # passive subscribers of every round topic
     env_params = {"split": args.split, "seed": args.seed, "episodes": args.episodes, "forgiving": args.forgiving,
                   "action_timeout": args.action_timeout, "observers": observers}
+    trajectory_log = log_dir / "trajectory.jsonl"
+    if args.trajectory:
+        trajectory_log.unlink(missing_ok=True)
+        env_params["trajectory_log"] = str(trajectory_log)
     if args.instructions:
         env_params["instructions"] = args.instructions
     if args.num_instructions:
@@ -263,11 +266,12 @@ def main(args) -> int:
         codes = stop_processes(round_procs, args.stop_timeout)
         codes.update(stop_processes([p for p in procs if p.name == "recorder"], RECORDER_STOP_TIMEOUT))
         monitor_data = (dict(monitor.summaries), list(monitor.order))
+        trajectories = read_trajectories(trajectory_log) if args.trajectory else {}
         episodes = []
         for e in monitor_data[1][: args.episodes]:
             d = summary_to_dict(monitor_data[0][e])
             if args.trajectory:
-                d.update(monitor.trajectory(e, d["steps"]))
+                d.update(trajectories.get(e, {"actions": None, "rewards": None, "digest": None}))
             episodes.append(d)
         monitor.close()
         for sig, handler in previous.items():
@@ -336,7 +340,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object (progress: see --progress)")
     parser.add_argument("--progress", action="store_true", help="with --json: still print progress on stderr")
     parser.add_argument("--trajectory", action="store_true",
-                        help="also collect every step's action and reward (in the JSON, with a digest)")
+                        help="also report every step's action and reward, as the env applied them "
+                             "(in the JSON, with a digest)")
     parser.add_argument("--meta-policy", default="scripted", help="meta controller policy (default scripted)")
     parser.add_argument("--subtask-policy", default="expert", help="subtask controller policy (default expert)")
     parser.add_argument("--meta-checkpoint", default=None, help="checkpoint of a learned meta controller")

@@ -77,6 +77,10 @@ class SubtaskControllerNode(RoundNode):
         kind = classify_next(key, self.current)
         if kind != "ok":
             self.reject("observation", kind, f"episode {key[0]} step {key[1]} (current: {self.current})")
+            if kind == "duplicate" and not self.done:  # the env re-sent it: a peer may have missed our answers
+                self._resend(self.termination_pub, self._term_msg)
+                if self.answered:
+                    self._resend(self.action_pub, self._action_msg)
             return
         try:
             grid = C.observation_from_msg(msg)
@@ -115,6 +119,8 @@ class SubtaskControllerNode(RoundNode):
         if kind != "ok":
             self.reject("subtask", kind, f"episode {key[0]} step {key[1]} (current: {self.current}"
                                          f"{', answered' if self.answered else ''}{', done' if self.done else ''})")
+            if kind == "duplicate" and key == self.current and self.answered:
+                self._resend(self.action_pub, self._action_msg)
             return
         try:
             subtask = C.subtask_from_msg(msg)
