@@ -381,3 +381,28 @@ def test_repair_makes_a_killed_bag_readable_by_rosbags(tmp_path):
     assert summary.complete and summary.message_count == readable and not summary.problems
     with AnyReader([bag]) as reader:
         assert sum(1 for _ in reader.messages()) == readable
+
+
+def test_iter_episodes_groups_each_episode_and_flags_cut_ones(tmp_path):
+    messages = synthetic_episodes(episodes=3, steps=4, successes=(True, False))
+    bag = write_bag(tmp_path / "ep", messages)
+    episodes = list(B.iter_episodes(bag))
+    assert [e.episode for e in episodes] == [0, 1, 2] and all(e.complete for e in episodes)
+    assert [e.summary.success for e in episodes] == [True, False, True]
+    e = episodes[1]
+    assert e.steps == [0, 1, 2, 3, 4] and [a.step for a in e.actions] == [0, 1, 2, 3]
+    assert e.instructions.texts == ["Visit cow", "Pick up pig"] and len(e.observations[0].grid) == 1800
+    # cut in the middle of the last episode: it comes last, without summary, not complete
+    cut = write_bag(tmp_path / "cut", messages[:-5])
+    episodes = list(B.iter_episodes(cut))
+    assert [e.complete for e in episodes] == [True, True, False] and episodes[-1].summary is None
+    # the summary received before the episode's last observation: still one complete episode
+    swapped = list(messages)
+    i = next(i for i, m in enumerate(swapped) if m.topic.endswith("/episode_summary"))
+    swapped[i - 1], swapped[i] = swapped[i], swapped[i - 1]
+    swapped = [m._replace(log_time=messages[k].log_time) for k, m in enumerate(swapped)]
+    assert [e.complete for e in B.iter_episodes(write_bag(tmp_path / "swapped", swapped))] == [True] * 3
+    # a gap in the steps is not complete
+    gap = write_bag(tmp_path / "gap", [m for m in messages if not (m.topic.endswith("/observation")
+                                                                  and m.msg.episode == 0 and m.msg.step == 2)])
+    assert [e.complete for e in B.iter_episodes(gap)] == [False, True, True]

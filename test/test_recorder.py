@@ -209,4 +209,6 @@ def test_hcrl_run_bag_has_every_episode_as_consecutive_steps(process, tmp_path):
         assert sum(1 for c, _, raw in reader.messages() if reader.deserialize(raw, c.msgtype)) == len(msgs)
     report = B.bag_report(bag)
     assert report["episodes"] == len(finished) and report["source"] == "episode_summary"
+    episodes = [e for e in B.iter_episodes(bag) if e.summary is not None]
+    assert len(episodes) == len(finished) and all(e.complete for e in episodes)
     assert result["completed_episodes"] <= report["episodes"]

@@ -26,6 +26,7 @@ API (see each docstring):
     BagReader(paths, topics=, decode=)   iterate -> BagMessage in log-time order over many bags / .mcap files;
                                          tolerant of truncation (BagDamageWarning); .problems after reading
     iter_messages(paths, ...)            the same as a generator
+    iter_episodes(paths) -> Episode      decoded messages grouped per episode (offline training); .complete
     inspect_bag(path) -> BagSummary      topics, types, counts, QoS, times, completeness (no decoding)
     bag_report(path) -> dict             inspect_bag + episodes / steps / success (what `hcrl bag info` prints)
     repair_bag(path)                     rewrite a damaged bag's readable prefix as a complete bag
@@ -741,6 +742,79 @@ def iter_messages(paths, topics: Iterable[str] | None = None, **kwargs) -> Itera
     return iter(BagReader(paths, topics, **kwargs))
 
 
+_EPISODE_FIELDS = {
+    "hcrl_msgs/msg/InstructionList": "instructions",
+    "hcrl_msgs/msg/Observation": "observations",
+    "hcrl_msgs/msg/Termination": "terminations",
+    "hcrl_msgs/msg/SubtaskArguments": "subtasks",
+    "hcrl_msgs/msg/Action": "actions",
+    "hcrl_msgs/msg/EpisodeSummary": "summary",
+}
+
+
+@dataclass
+class Episode:
+    """One episode's decoded messages from one bag file (episode numbers restart with every env run)."""
+    source: str
+    episode: int
+    instructions: Any = None  # the (latest) InstructionList of the episode
+    observations: list = field(default_factory=list)
+    terminations: list = field(default_factory=list)
+    subtasks: list = field(default_factory=list)
+    actions: list = field(default_factory=list)
+    summary: Any = None  # EpisodeSummary, None if the recording ended first
+
+    @property
+    def steps(self) -> list[int]:
+        return [o.step for o in self.observations]
+
+    @property
+    def complete(self) -> bool:
+        """Summary recorded, observations 0, 1, ..., n with no gap, only the last done, and one termination,
+        subtask and action for every observation before it."""
+        steps = self.steps
+        if self.summary is None or not steps or steps != list(range(len(steps))):
+            return False
+        if not self.observations[-1].done or any(o.done for o in self.observations[:-1]):
+            return False
+        acted = steps[:-1]
+        return all([m.step for m in getattr(self, name)] == acted
+                   for name in ("terminations", "subtasks", "actions"))
+
+
+def iter_episodes(paths, *, on_damage: str = "warn") -> Iterator[Episode]:
+    """Episodes of one or many bags in log-time order, each once the recording has moved past it (its
+    summary may be None if the recording was cut short). For the offline trainer: `for ep in iter_episodes(bags): if
+    ep.complete: ...` (Observation.grid is bytes: np.frombuffer(o.grid, np.uint8).reshape(o.channels,
+    o.height, o.width)). A recorder that joined late also gets up to 100 earlier summaries (transient_local):
+    those come as episodes with a summary and no observations (complete False)."""
+    # Messages of different topics may be received slightly out of publishing order (the summary before
+    # the last observation), so an episode is handed out only once its file has moved on to a later one:
+    # with its summary as soon as a later episode appears, without one two episodes later, or at the end.
+    open_episodes: dict[tuple[str, int], Episode] = {}
+    reader = BagReader(paths, topics=None, decode=True, on_damage=on_damage)
+    for m in reader:
+        kind = _EPISODE_FIELDS.get(m.type)
+        if kind is None or m.message is None:
+            continue
+        number = int(m.message.episode)
+        key = (m.file, number)
+        ep = open_episodes.get(key)
+        if ep is None:
+            done = [k for k, e in open_episodes.items() if k[0] == m.file and
+                    ((e.summary is not None and k[1] < number) or k[1] < number - 1)]
+            for k in sorted(done, key=lambda k: k[1]):
+                yield open_episodes.pop(k)
+            ep = open_episodes[key] = Episode(m.file, number)
+        if kind == "summary":
+            ep.summary = m.message
+        elif kind == "instructions":
+            ep.instructions = m.message
+        else:
+            getattr(ep, kind).append(m.message)
+    yield from sorted(open_episodes.values(), key=lambda e: (e.source, e.episode))
+
+
 # ------------------------------------------------------------------------------------------------ inspect
 @dataclass
 class BagSummary:
@@ -1065,7 +1139,7 @@ def main(args) -> int:
 
 __all__ = [
     "BagWriter", "BagReader", "BagMessage", "BagSummary", "TopicInfo", "BagDamageWarning", "BagDamageError",
-    "iter_messages", "inspect_bag", "bag_report", "format_report", "repair_bag", "bag_files", "read_metadata",
+    "Episode", "iter_episodes", "iter_messages", "inspect_bag", "bag_report", "format_report", "repair_bag", "bag_files", "read_metadata",
     "build_metadata", "message_definition", "starts_with_header", "header_stamp_ns", "qos_to_dict",
     "qos_profile_from_dict", "dump_qos_profiles", "parse_qos_profiles", "METADATA_FILE", "ROSBAG2_VERSION",
 ]
