@@ -3,14 +3,10 @@ namespace, fast (acknowledged windows) or at the recorded timing scaled by --rat
 recorder gives the same messages back."""
 from __future__ import annotations
 
-import os
 import re
-import sys
 import threading
 import time
 import uuid
-
-import pytest
 
 import hcrl_msgs.msg as M
 from rclpy.executors import SingleThreadedExecutor

@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import argparse
 import heapq
-import io
 import json
 import logging
 import os

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
 from hcrl_ros.ros.bag import BagReader, inspect_bag, qos_profile_from_dict
 
