@@ -97,10 +97,14 @@ def write_bag(path: Path, messages, namespace: str = "/hcrl", **kwargs) -> Path:
 
 def check_episode_continuity(observations) -> dict[int, list[int]]:
     """{episode: steps} of decoded Observation messages; asserts each episode's steps are 0, 1, 2, ... with
-    no gap or repeat and that only the last is done."""
+    no gap and that only the last is done. An observation the env re-sent (the same step right again: its
+    resend_period) is counted once."""
     by_episode: dict[int, list] = {}
     for m in observations:
-        by_episode.setdefault(m.episode, []).append(m)
+        seen = by_episode.setdefault(m.episode, [])
+        if seen and seen[-1].step == m.step:
+            continue
+        seen.append(m)
     for episode, obs in by_episode.items():
         steps = [o.step for o in obs]
         assert steps == list(range(len(steps))), f"episode {episode}: steps {steps}"
@@ -402,6 +406,22 @@ def test_iter_episodes_groups_each_episode_and_flags_cut_ones(tmp_path):
     swapped[i - 1], swapped[i] = swapped[i], swapped[i - 1]
     swapped = [m._replace(log_time=messages[k].log_time) for k, m in enumerate(swapped)]
     assert [e.complete for e in B.iter_episodes(write_bag(tmp_path / "swapped", swapped))] == [True] * 3
+    # the last action received after the next episode's instructions and first observation
+    late = list(messages)
+    i = next(i for i, m in enumerate(late) if m.topic.endswith("/action") and m.msg.episode == 0 and m.msg.step == 3)
+    action = late.pop(i)
+    j = next(j for j, m in enumerate(late) if m.topic.endswith("/observation") and m.msg.episode == 1)
+    late.insert(j + 1, action)
+    late = [m._replace(log_time=messages[k].log_time) for k, m in enumerate(late)]
+    assert [e.complete for e in B.iter_episodes(write_bag(tmp_path / "late", late))] == [True] * 3
+    # a re-sent observation and action (same step again) are kept once
+    resent = list(messages)
+    k = next(i for i, m in enumerate(resent) if m.topic.endswith("/observation") and m.msg.step == 2)
+    resent[k + 1:k + 1] = [resent[k], resent[k + 1]]  # observation 2 again, then its termination again
+    resent = [m._replace(log_time=messages[0].log_time + i) for i, m in enumerate(resent)]
+    episodes = list(B.iter_episodes(write_bag(tmp_path / "resent", resent)))
+    assert [e.complete for e in episodes] == [True] * 3 and episodes[0].duplicates == 2
+    assert B.bag_report(tmp_path / "resent")["observation_steps"] == 12
     # a gap in the steps is not complete
     gap = write_bag(tmp_path / "gap", [m for m in messages if not (m.topic.endswith("/observation")
                                                                   and m.msg.episode == 0 and m.msg.step == 2)])

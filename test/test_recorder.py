@@ -199,15 +199,14 @@ def test_hcrl_run_bag_has_every_episode_as_consecutive_steps(process, tmp_path):
         assert steps[s.episode] == list(range(s.steps + 1)), (s.episode, s.steps, steps[s.episode][-3:])
         last = obs[[i for i, o in enumerate(obs) if o.episode == s.episode][-1]]
         assert last.done and last.success == s.success
-    # each observation that was acted on has its termination, subtask and action, step for step
-    for name in ("termination", "subtask", "action"):
-        rounds = [(m.message.episode, m.message.step) for m in msgs if m.topic == f"{ns}/{name}"]
-        acted = [(o.episode, o.step) for o in obs if not o.done]
-        assert rounds == acted[:len(rounds)] and len(acted) - len(rounds) <= 1, name
+    # each observation that was acted on has its termination, subtask and action, step for step (a re-sent
+    # observation -- the env's resend_period -- and its repeated answers count once)
+    episodes = {e.episode: e for e in B.iter_episodes(bag) if e.observations}
+    for s in finished:
+        assert episodes[s.episode].complete, s.episode
     with AnyReader([bag]) as reader:
         assert sum(1 for c, _, raw in reader.messages() if reader.deserialize(raw, c.msgtype)) == len(msgs)
     report = B.bag_report(bag)
     assert report["episodes"] == len(finished) and report["source"] == "episode_summary"
-    episodes = [e for e in B.iter_episodes(bag) if e.summary is not None]
-    assert len(episodes) == len(finished) and all(e.complete for e in episodes)
+    assert len([e for e in B.iter_episodes(bag) if e.summary is not None]) == len(finished)
     assert result["completed_episodes"] <= report["episodes"]

@@ -762,6 +762,7 @@ class Episode:
     subtasks: list = field(default_factory=list)
     actions: list = field(default_factory=list)
     summary: Any = None  # EpisodeSummary, None if the recording ended first
+    duplicates: int = 0  # re-sent messages (same step again: the env re-sends an unanswered observation)
 
     @property
     def steps(self) -> list[int]:
@@ -787,10 +788,12 @@ def iter_episodes(paths, *, on_damage: str = "warn") -> Iterator[Episode]:
     ep.complete: ...` (Observation.grid is bytes: np.frombuffer(o.grid, np.uint8).reshape(o.channels,
     o.height, o.width)). A recorder that joined late also gets up to 100 earlier summaries (transient_local):
     those come as episodes with a summary and no observations (complete False)."""
-    # Messages of different topics may be received slightly out of publishing order (the summary before
-    # the last observation), so an episode is handed out only once its file has moved on to a later one:
-    # with its summary as soon as a later episode appears, without one two episodes later, or at the end.
+    # Messages of different topics (and publishers) are received in slightly different orders than they
+    # were sent: the summary before the last observation, the last action after the next episode's first
+    # observation (seen with `hcrl run`). So an episode is handed out only once its file has reached the
+    # episode after next, or at the end; a message that comes later still is dropped and logged.
     open_episodes: dict[tuple[str, int], Episode] = {}
+    handed_out: set[tuple[str, int]] = set()
     reader = BagReader(paths, topics=None, decode=True, on_damage=on_damage)
     for m in reader:
         kind = _EPISODE_FIELDS.get(m.type)
@@ -800,9 +803,13 @@ def iter_episodes(paths, *, on_damage: str = "warn") -> Iterator[Episode]:
         key = (m.file, number)
         ep = open_episodes.get(key)
         if ep is None:
-            done = [k for k, e in open_episodes.items() if k[0] == m.file and
-                    ((e.summary is not None and k[1] < number) or k[1] < number - 1)]
+            if key in handed_out:
+                log.warning("%s: a %s of episode %d came after the episode was handed out; dropped",
+                            m.file, m.type.rsplit("/", 1)[-1], number)
+                continue
+            done = [k for k in open_episodes if k[0] == m.file and k[1] < number - 1]
             for k in sorted(done, key=lambda k: k[1]):
+                handed_out.add(k)
                 yield open_episodes.pop(k)
             ep = open_episodes[key] = Episode(m.file, number)
         if kind == "summary":
@@ -810,7 +817,11 @@ def iter_episodes(paths, *, on_damage: str = "warn") -> Iterator[Episode]:
         elif kind == "instructions":
             ep.instructions = m.message
         else:
-            getattr(ep, kind).append(m.message)
+            items = getattr(ep, kind)
+            if any(x.step == m.message.step for x in items[-3:]):  # a re-sent one: keep the first
+                ep.duplicates += 1
+            else:
+                items.append(m.message)
     yield from sorted(open_episodes.values(), key=lambda e: (e.source, e.episode))
 
 
@@ -946,6 +957,7 @@ def bag_report(path: str | os.PathLike) -> dict:
     returns = []
     seen = set()
     obs_steps = 0
+    obs_seen: set = set()
     obs_ends: dict[int, tuple] = {}
     for m in reader:
         msg = m.message
@@ -955,8 +967,9 @@ def bag_report(path: str | os.PathLike) -> dict:
             ends[msg.episode] = (msg.steps, bool(msg.success), float(msg.episode_return), bool(msg.aborted))
         else:
             seen.add(msg.episode)
-            if msg.step > 0:
+            if msg.step > 0 and (msg.episode, msg.step) not in obs_seen:  # (re-sent ones once)
                 obs_steps += 1
+            obs_seen.add((msg.episode, msg.step))
             if msg.done:
                 obs_ends[msg.episode] = (msg.step, bool(msg.success), float(msg.episode_return), False)
     source = ends if ends else obs_ends
