@@ -207,5 +207,35 @@ def add_figure4_arguments(parser):
     parser.add_argument("--no-progress", action="store_true")
 
 
+@command("train-offline", "hcrl_ros.training.offline:main",
+         "train from recorded bags: the subtask controller by distillation of the recorded actions, then "
+         "off-policy actor-critic (V-trace) on the recorded rewards")
+def add_train_offline_arguments(parser):
+    parser.add_argument("--bags", nargs="+", required=True, metavar="BAG",
+                        help="bag directories or .mcap files (read as a stream; broken episodes are skipped)")
+    parser.add_argument("--target", default="subtask", choices=("subtask", "meta"),
+                        help="what to train (default subtask; meta: not implemented yet)")
+    parser.add_argument("--out", default="runs/offline", help="run directory (resumes from its latest.pt)")
+    parser.add_argument("--iterations", type=int, default=2000, help="distillation iterations (default 2000)")
+    parser.add_argument("--ac-iterations", type=int, default=0,
+                        help="V-trace actor-critic iterations after distillation (default 0)")
+    parser.add_argument("--init", default=None, metavar="CHECKPOINT", help="start from this subtask controller")
+    parser.add_argument("--batch-size", type=int, default=512, help="samples per iteration (default 512)")
+    parser.add_argument("--horizon", type=int, default=8, help="actor-critic window length (default 8)")
+    parser.add_argument("--subtasks", default="seen", help="use steps of these subtasks: seen (default), all, ...")
+    parser.add_argument("--labels", default="recomputed", choices=("recomputed", "recorded"),
+                        help="termination labels: recomputed by the world's rules (default) or as recorded")
+    parser.add_argument("--max-episodes", type=int, default=None, help="read at most this many episodes")
+    parser.add_argument("--no-analogy", action="store_true", help="without the analogy-making regularizer")
+    parser.add_argument("--lr", type=float, default=None, help="learning rate (default 1e-3 distill, 1e-4 a-c)")
+    parser.add_argument("--eval-every", type=int, default=500, help="validation every N iterations (0: never)")
+    parser.add_argument("--eval-episodes", type=int, default=300)
+    parser.add_argument("--log-every", type=int, default=50)
+    parser.add_argument("--checkpoint-every", type=int, default=250)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see DESIGN.md section 5)")
+    parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
+
+
 if __name__ == "__main__":
     sys.exit(main())

@@ -11,7 +11,6 @@ import subprocess
 import sys
 import time
 
-import pytest
 
 import hcrl_msgs.msg as M
 from hcrl_ros.ros.qos import EPISODE_SUMMARY_TOPIC, SUMMARY_QOS

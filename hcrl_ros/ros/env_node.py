@@ -50,7 +50,7 @@ from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, classify_answer, run_node
 from hcrl_ros.ros.qos import (
     ACTION_TOPIC, EPISODE_SUMMARY_TOPIC, INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS,
-    SUBTASK_TOPIC, SUMMARY_QOS,
+    SUBTASK_TOPIC, SUMMARY_QOS, TERMINATION_TOPIC,
 )
 from hcrl_ros.world.objects import AGENT_CHANNEL, GRID_SIZE
 from hcrl_ros.world.tasks import get_split, parse_instruction_list
@@ -113,6 +113,7 @@ class EnvNode(RoundNode):
         self._obs_topic = self.obs_pub.topic_name
         self._action_topic = self.action_sub.topic_name
         self._subtask_topic = self.resolve_topic_name(SUBTASK_TOPIC)
+        self._termination_topic = self.resolve_topic_name(TERMINATION_TOPIC)
 
         self.episode = 0            # episode number (counts resets of this node's world, from 0)
         self.current: tuple[int, int] | None = None  # (episode, step) of the observation awaiting an action
@@ -162,13 +163,17 @@ class EnvNode(RoundNode):
                 and self.action_sub.get_publisher_count() >= 1)
 
     def _peers_in_graph(self) -> bool:
-        """A node that publishes `action` and one that publishes `subtask` both subscribe `observation`."""
+        """A node that publishes `action` and one that publishes `subtask` both subscribe `observation`, and
+        every round topic has its subscribers (its peer + the observers) in this node's view of the graph:
+        the controllers' first answers then rarely wait for a subscriber still being discovered."""
         readers = {(i.node_namespace, i.node_name) for i in self.get_subscriptions_info_by_topic(self._obs_topic)}
         for topic in (self._action_topic, self._subtask_topic):
             writers = {(i.node_namespace, i.node_name) for i in self.get_publishers_info_by_topic(topic)}
             if not writers & readers:
                 return False
-        return True
+        observers = self.min_subscribers - 2
+        return all(self.count_subscribers(topic) >= 1 + observers
+                   for topic in (self._action_topic, self._subtask_topic, self._termination_topic))
 
     # ------------------------------------------------------------------ episodes
     def _episode_info(self) -> C.ObservationInfo:

@@ -1,0 +1,262 @@
+"""Offline trainer: episodes rebuilt from a bag recorded through the nodes equal the in-process episodes step
+for step; truncated bags, dropped messages, aborted episodes and duplicates are handled (broken episodes
+skipped and counted by reason, the rest kept); V-trace; a short offline run improves imitation and success.
+
+One bag of the experts (`hcrl run --episodes 40 --bag`) is recorded once per module (by the first test that
+needs it, through the conftest `process` fixture) and reused.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from hcrl_ros.ros.bag import BagDamageWarning, BagReader, BagWriter
+from hcrl_ros.training.episodes import EpisodeReader, read_episodes
+from hcrl_ros.world.experts import ExpertAgent
+from hcrl_ros.world.world import BatchedWorld, WorldConfig
+
+EPISODES, SEED = 40, 5
+_BAG: dict = {}
+
+
+def expert_bag(process, tmp_path_factory):
+    """The module's bag of EPISODES expert episodes (split train, seed SEED), recorded on first use."""
+    if "path" not in _BAG:
+        bag = tmp_path_factory.mktemp("offline") / "expert"
+        run = process([sys.executable, "-u", "-m", "hcrl_ros.cli", "run", "--episodes", str(EPISODES), "--split",
+                       "train", "--seed", str(SEED), "--bag", str(bag), "--json", "--namespace", "/hcrl_offline_test",
+                       "--timeout", "240"], name="hcrl-run-offline")
+        assert run.wait(300) == 0, run.output()[-3000:]
+        result = json.loads(next(line for line in run.output().splitlines() if line.startswith("{")))
+        assert result["completed_episodes"] == EPISODES and result["aborted_episodes"] == 0
+        _BAG["path"] = bag
+        _BAG["episodes"], _BAG["report"] = read_episodes(bag)
+    return _BAG["path"]
+
+
+def in_process(episodes: int, seed: int) -> list[dict]:
+    """The same episodes on BatchedWorld(1) with the world's own Near-Optimal ExpertAgent."""
+    world = BatchedWorld(1, WorldConfig(split="train"), seed)
+    world.reset()
+    agent = ExpertAgent("near-optimal")
+    out = []
+    for _ in range(episodes):
+        instructions = world.instruction_list(0)
+        obs, actions, rewards, subtasks = [world.obs[0].copy()], [], [], []
+        while True:
+            a = agent.act(world)
+            subtasks.append((int(agent.last_subtask[0][0]), int(agent.last_subtask[1][0])))
+            next_obs, reward, done, info = world.step(a)
+            actions.append(int(a[0]))
+            rewards.append(float(reward[0]))
+            if done[0]:
+                obs.append(info.terminal_observation[0].copy())
+                out.append({"instructions": instructions, "observations": np.stack(obs), "actions": actions,
+                            "rewards": np.float32(rewards), "subtasks": subtasks, "success": bool(info.success[0]),
+                            "return": float(info.episode_return[0])})
+                break
+            obs.append(next_obs[0].copy())
+    return out
+
+
+def rewrite(src, dest, keep=lambda m: [(m.topic, m.data)], chunk_size=256 * 1024):
+    """Copy a bag message by message through BagWriter; keep(m) -> list of (topic, data) to write instead."""
+    reader = BagReader(src, decode=True)
+    with BagWriter(dest, chunk_size=chunk_size) as writer:
+        for m in reader:
+            if m.topic not in writer.topics:
+                t = reader.topics[m.topic]
+                writer.add_topic(m.topic, t.type, t.offered_qos_profiles, t.type_description_hash, t.definition)
+            for topic, data in keep(m):
+                writer.write(topic, data, m.log_time, m.publish_time)
+    return dest
+
+
+def assert_same_episode(a, b):
+    assert (a.episode, a.steps, a.success, a.episode_return) == (b.episode, b.steps, b.success, b.episode_return)
+    for name in ("observations", "actions", "rewards", "subtasks", "terminated", "termination_subtask"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+# ------------------------------------------------------------------------------------------- reconstruction
+def test_bag_episodes_equal_the_in_process_episodes(process, tmp_path_factory):
+    bag = expert_bag(process, tmp_path_factory)
+    episodes, report = _BAG["episodes"], _BAG["report"]
+    assert report.episodes == EPISODES and report.skipped_total == 0 and not report.damage
+    expected = in_process(EPISODES, SEED)
+    assert [ep.episode for ep in episodes] == list(range(EPISODES))
+    for ep, ref in zip(episodes, expected):
+        assert [f"{t}" for t in ep.instruction_texts] == [i.text for i in ref["instructions"]]
+        assert np.array_equal(ep.instruction_kinds, [i.kind for i in ref["instructions"]])
+        assert ep.observations.shape == ref["observations"].shape
+        assert np.array_equal(ep.observations, ref["observations"]), f"episode {ep.episode}: observations"
+        assert ep.actions.tolist() == ref["actions"], f"episode {ep.episode}: actions"
+        assert np.array_equal(ep.rewards, ref["rewards"]), f"episode {ep.episode}: rewards"
+        assert [tuple(g) for g in ep.subtasks.tolist()] == ref["subtasks"], f"episode {ep.episode}: subtasks"
+        assert ep.success == ref["success"] and ep.episode_return == pytest.approx(ref["return"], abs=1e-4)
+        assert ep.has_summary and ep.seed == SEED and ep.split == "train"
+        # the experts are deterministic (probability 1, no distribution) and their termination is the oracle:
+        # what they recorded equals what the world's rules recompute from the recorded transitions
+        assert (ep.action_probability == 1.0).all() and ep.action_probabilities is None
+        assert np.array_equal(ep.recorded_termination_labels(), ep.termination_labels())
+        assert tuple(ep.termination_subtask[0]) == (-1, -1)            # no subtask in force at step 0
+        assert np.array_equal(ep.termination_subtask[1:], ep.subtasks[:-1])  # beta(s_t, g_{t-1})
+    assert sum(ep.termination_labels().sum() for ep in episodes) > EPISODES   # subtasks were accomplished
+    # a bare .mcap file reads the same
+    mcap = next(bag.glob("*.mcap"))
+    again, _ = read_episodes(mcap)
+    assert len(again) == EPISODES
+    assert_same_episode(again[-1], episodes[-1])
+
+
+def test_truncated_bag_keeps_the_complete_episodes(process, tmp_path_factory, tmp_path):
+    bag = expert_bag(process, tmp_path_factory)
+    small = rewrite(bag, tmp_path / "small", chunk_size=4096)       # many chunks, so a cut keeps a prefix
+    mcap = next(small.glob("*.mcap"))
+    data = mcap.read_bytes()
+    for fraction in (0.6, 0.57, 0.54, 0.51, 0.48):  # a cut inside an episode (not right after its end)
+        mcap.write_bytes(data[: int(len(data) * fraction)])
+        last = list(BagReader(small, on_damage="ignore"))[-1]
+        if last.type == "hcrl_msgs/msg/Observation" and not last.message.done:
+            break
+    with pytest.warns(BagDamageWarning):
+        episodes, report = read_episodes(small)
+    full = _BAG["episodes"]
+    assert 0 < len(episodes) < EPISODES
+    for a, b in zip(episodes, full):
+        assert_same_episode(a, b)
+    assert dict(report.skipped) == {"incomplete_at_end": 1}, report.as_dict()
+    assert report.damage and "truncated" in report.damage[0]
+
+
+def test_dropped_observation_skips_that_episode_only(process, tmp_path_factory, tmp_path):
+    bag = expert_bag(process, tmp_path_factory)
+
+    def drop(m):
+        if m.type == "hcrl_msgs/msg/Observation" and (m.message.episode, m.message.step) == (2, 5):
+            return []
+        return [(m.topic, m.data)]
+
+    episodes, report = read_episodes(rewrite(bag, tmp_path / "gap", drop))
+    assert dict(report.skipped) == {"missing_observation": 1}
+    assert report.details[0][2:4] == (2, "missing_observation")
+    assert [e.episode for e in episodes] == [e for e in range(EPISODES) if e != 2]
+    for a in episodes:
+        assert_same_episode(a, _BAG["episodes"][a.episode])
+
+
+def test_aborted_episode_and_duplicates(process, tmp_path_factory, tmp_path):
+    from rclpy.serialization import serialize_message
+
+    from hcrl_ros.ros.convert import summary_msg
+
+    bag = expert_bag(process, tmp_path_factory)
+
+    def abort_3_and_repeat_4(m):
+        msg = m.message
+        if msg.episode == 3 and m.type == "hcrl_msgs/msg/EpisodeSummary":
+            aborted = summary_msg(episode=3, steps=10, episode_return=-1.0, success=False, aborted=True,
+                                  abort_reason="no action within action_timeout", instructions_completed=0,
+                                  num_instructions=int(msg.num_instructions), split="train", seed=SEED)
+            return [(m.topic, serialize_message(aborted))]
+        if msg.episode == 3 and getattr(msg, "step", 0) >= 10:
+            return []                                                # the episode stopped at step 10
+        if msg.episode == 4 and m.type in ("hcrl_msgs/msg/Observation", "hcrl_msgs/msg/Action"):
+            return [(m.topic, m.data), (m.topic, m.data)]            # re-sent copies
+        return [(m.topic, m.data)]
+
+    episodes, report = read_episodes(rewrite(bag, tmp_path / "aborted", abort_3_and_repeat_4))
+    assert dict(report.skipped) == {"aborted": 1}
+    assert [e.episode for e in episodes] == [e for e in range(EPISODES) if e != 3]
+    assert report.duplicates == _BAG["report"].duplicates + 2 * _BAG["episodes"][4].steps + 1
+    assert_same_episode(next(e for e in episodes if e.episode == 4), _BAG["episodes"][4])
+
+
+def test_training_and_reading_need_no_rclpy(process, tmp_path_factory):
+    bag = expert_bag(process, tmp_path_factory)
+    code = ("import sys; import hcrl_ros.training.offline as o; from hcrl_ros.training.episodes import read_episodes; "
+            f"eps, rep = read_episodes({str(bag)!r}); assert len(eps) == {EPISODES}, rep.as_dict(); "
+            "assert 'rclpy' not in sys.modules, 'rclpy imported'; print('ok')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+# ------------------------------------------------------------------------------------------------- learning
+def test_vtrace_on_policy_is_gae_lambda_1_and_truncates():
+    from hcrl_ros.training.offline import vtrace
+    from hcrl_ros.training.subtask import gae
+
+    g = torch.Generator().manual_seed(0)
+    T, B = 6, 5
+    r, v, boot = torch.randn(T, B, generator=g), torch.randn(T, B, generator=g), torch.randn(B, generator=g)
+    mask = torch.ones(T, B, dtype=torch.bool)
+    vs, pg = vtrace(torch.zeros(T, B), r, v, boot, mask, 0.99)
+    adv, ret = gae(r, v, torch.zeros(T, B), boot, 0.99, 1.0)
+    assert torch.allclose(vs, ret, atol=1e-5) and torch.allclose(pg, adv, atol=1e-5)
+    # a window of 3 valid steps bootstraps from its own bootstrap value, and nothing leaks from the padding
+    mask[3:, 1] = False
+    vs, _ = vtrace(torch.zeros(T, B), r, v, boot, mask, 0.99)
+    _, ret3 = gae(r[:3, 1:2], v[:3, 1:2], torch.zeros(3, 1), boot[1:2], 0.99, 1.0)
+    assert torch.allclose(vs[:3, 1], ret3[:, 0], atol=1e-5) and (vs[3:, 1] == 0).all()
+    # pi/mu > 1 is truncated to 1 (rho_bar = c_bar = 1): the same targets as on-policy
+    vs_big, _ = vtrace(torch.full((T, B), 2.0), r, v, boot, torch.ones(T, B, dtype=torch.bool), 0.99)
+    assert torch.allclose(vs_big, ret, atol=1e-5)
+    # pi/mu < 1 shrinks the correction towards V
+    vs_small, _ = vtrace(torch.full((T, B), -50.0), r, v, boot, torch.ones(T, B, dtype=torch.bool), 0.99)
+    assert torch.allclose(vs_small, v, atol=1e-5)
+
+
+def test_short_offline_run_improves_imitation_and_success(process, tmp_path_factory, tmp_path):
+    """300 distillation iterations of 256 samples (about 20 s here): imitation cross-entropy falls several-fold
+    and the greedy success on the seen subtasks rises clearly above the untrained network's (fixed seeds)."""
+    from hcrl_ros.agents.subtask_controller import SubtaskController
+    from hcrl_ros.training.offline import OfflineOptions, SubtaskDataset, imitation_loss, train_offline
+    from hcrl_ros.training.subtask import evaluate_subtask
+
+    expert_bag(process, tmp_path_factory)
+    dataset = SubtaskDataset.from_episodes(_BAG["episodes"])
+    assert dataset.num_steps == sum(e.steps for e in _BAG["episodes"])  # train split: seen subtasks only
+    torch.manual_seed(0)
+    before_model = SubtaskController()
+    before = imitation_loss(before_model, dataset)
+    before_success = evaluate_subtask(before_model, "seen", 500, seed=1)["success"]
+    result = train_offline(None, OfflineOptions(out_dir=str(tmp_path / "run"), iterations=300, batch_size=256,
+                                                lr=3e-3, eval_every=0, checkpoint_every=10**9, log=False),
+                           dataset=dataset)
+    model = SubtaskController.load(result["best"])
+    after = imitation_loss(model, dataset)
+    after_success = evaluate_subtask(model, "seen", 500, seed=1)["success"]
+    assert after["cross_entropy"] < 0.25 * before["cross_entropy"], (before, after)
+    assert after["accuracy"] > 0.9
+    # (measured: 0.01 -> 0.08; behaviour cloning of 40 episodes' ~1,100 expert steps generalises only so
+    # far to new maps, see README "Offline training" for how success grows with the number of episodes)
+    assert after_success >= before_success + 0.04, (before_success, after_success)
+
+
+def test_vtrace_phase_resumes_and_recorded_labels(process, tmp_path_factory, tmp_path):
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    from hcrl_ros.training.offline import OfflineOptions, train_offline
+
+    bag = expert_bag(process, tmp_path_factory)
+    out = tmp_path / "run"
+    opts = dict(out_dir=str(out), batch_size=64, eval_every=0, checkpoint_every=2, log=False, max_episodes=5)
+    first = train_offline([bag], OfflineOptions(iterations=2, ac_iterations=2, **opts))
+    assert first["iterations"] == 4 and first["reading"]["episodes"] == 5
+    assert load_checkpoint(out / "latest.pt", "subtask_controller").extra["iteration"] == 4
+    second = train_offline([bag], OfflineOptions(iterations=2, ac_iterations=4, labels="recorded", **opts))
+    assert second["iterations"] == 6 and np.isfinite(second["last"]["value"])
+    assert load_checkpoint(out / "latest.pt", "subtask_controller").extra["iteration"] == 6
+
+
+def test_cli_meta_target_is_a_clear_error(tmp_path, capsys):
+    from hcrl_ros.cli import main
+
+    code = main(["train-offline", "--bags", str(tmp_path), "--target", "meta", "--out", str(tmp_path / "o")])
+    assert code == 2 and "not implemented yet" in capsys.readouterr().out
