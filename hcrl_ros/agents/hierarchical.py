@@ -11,7 +11,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .meta_controller import MetaController, MetaDecision, MetaOutput
+from hcrl_ros.world.objects import OBJECTS, VERBS
+
+from .meta_controller import SHIFTS, MetaController, MetaDecision, MetaOutput
 from .subtask_controller import SubtaskController
 
 
@@ -57,3 +59,18 @@ class HierarchicalAgent:
         self.prev_obs = obs.copy()
         self.started[:] = True
         return action.numpy()
+
+    def render_text(self, row: int) -> list[str]:
+        """The last step's communication for a rendering: subtask, pointer, update decision, termination."""
+        if self.last is None:
+            return []
+        out, decision, termination = self.last
+        pointer = self.state.pointer[row]
+        slot = int(pointer.argmax())
+        num = int(self.world.num_instructions[row])
+        text = self.world.instruction_list(row)[slot].text if slot < num else "(past the list)"
+        return [f"subtask: [{VERBS[int(self.state.verb[row])]}, {OBJECTS[int(self.state.obj[row])]}]",
+                f"pointer: {slot + 1} ({float(pointer[slot]):.2f}) {text}",
+                f"update: {'yes' if bool(decision.update[row]) else 'no'} (c={float(out.update_prob[row]):.2f})"
+                f"  shift {SHIFTS[int(decision.shift[row])]:+d}",
+                f"termination b_t: {int(termination[row])}"]

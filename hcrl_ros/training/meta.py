@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -65,14 +65,7 @@ class MetaTrainingConfig(_DictMixin):
     # decreasing share of the rows (DAgger's mixing).
     lr_imitation: float = 1e-3
     teacher_drive_iterations: int = 300
-    analogy: AnalogyConfig = AnalogyConfig()
-
-    @classmethod
-    def from_dict(cls, data: dict):
-        data = dict(data)
-        if isinstance(data.get("analogy"), dict):
-            data["analogy"] = AnalogyConfig.from_dict(data["analogy"])
-        return super().from_dict(data)
+    analogy: AnalogyConfig = field(default_factory=AnalogyConfig)
 
 
 @dataclass
