@@ -204,6 +204,8 @@ def test_env_node_ignores_stale_duplicate_out_of_order_and_invalid_actions(ros_c
     sc.create_subscription(M.Observation, OBSERVATION_TOPIC, got.append, ROUND_QOS)
     meta.create_subscription(M.Observation, OBSERVATION_TOPIC, lambda m: None, ROUND_QOS)
     meta.create_publisher(M.SubtaskArguments, SUBTASK_TOPIC, ROUND_QOS)
+    meta.create_subscription(M.Termination, TERMINATION_TOPIC, lambda m: None, ROUND_QOS)
+    sc.create_subscription(M.SubtaskArguments, SUBTASK_TOPIC, lambda m: None, ROUND_QOS)
     act = sc.create_publisher(M.Action, ACTION_TOPIC, ROUND_QOS)
     assert h.spin_until(lambda: len(got) == 1), "the env never started a round with both peers matched"
     assert (got[0].episode, got[0].step) == (0, 0)
@@ -241,6 +243,8 @@ def test_env_node_resends_an_unanswered_observation(ros_context, make_node, harn
     sc.create_subscription(M.Observation, OBSERVATION_TOPIC, got.append, ROUND_QOS)
     meta.create_subscription(M.Observation, OBSERVATION_TOPIC, lambda m: None, ROUND_QOS)
     meta.create_publisher(M.SubtaskArguments, SUBTASK_TOPIC, ROUND_QOS)
+    meta.create_subscription(M.Termination, TERMINATION_TOPIC, lambda m: None, ROUND_QOS)
+    sc.create_subscription(M.SubtaskArguments, SUBTASK_TOPIC, lambda m: None, ROUND_QOS)
     act = sc.create_publisher(M.Action, ACTION_TOPIC, ROUND_QOS)
     assert h.spin_until(lambda: len(got) >= 3), "no observation re-sent"
     assert {(m.episode, m.step) for m in got} == {(0, 0)} and env.resent >= 2
@@ -268,6 +272,8 @@ def test_env_node_refuses_a_malformed_instruction_list_and_keeps_serving(ros_con
     sc.create_subscription(M.InstructionList, INSTRUCTIONS_TOPIC, lists.append, LATCHED_QOS)
     meta.create_subscription(M.Observation, OBSERVATION_TOPIC, lambda m: None, ROUND_QOS)
     meta.create_publisher(M.SubtaskArguments, SUBTASK_TOPIC, ROUND_QOS)
+    meta.create_subscription(M.Termination, TERMINATION_TOPIC, lambda m: None, ROUND_QOS)
+    sc.create_subscription(M.SubtaskArguments, SUBTASK_TOPIC, lambda m: None, ROUND_QOS)
     act = sc.create_publisher(M.Action, ACTION_TOPIC, ROUND_QOS)
     assert h.spin_until(lambda: len(got) == 1 and len(lists) == 1)
     for bad, reason in (("Visit moon", "unknown object 'moon'"), ("Fly cow", "unknown verb 'fly'"),
