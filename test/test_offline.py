@@ -8,10 +8,8 @@ needs it, through the conftest `process` fixture) and reused.
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
-import warnings
 
 import numpy as np
 import pytest
@@ -146,7 +144,7 @@ def test_dropped_observation_skips_that_episode_only(process, tmp_path_factory, 
 
     episodes, report = read_episodes(rewrite(bag, tmp_path / "gap", drop))
     assert dict(report.skipped) == {"missing_observation": 1}
-    assert report.details[0][2:4] == (2, "missing_observation")
+    assert report.details[0][1:3] == (2, "missing_observation")
     assert [e.episode for e in episodes] == [e for e in range(EPISODES) if e != 2]
     for a in episodes:
         assert_same_episode(a, _BAG["episodes"][a.episode])

@@ -6,12 +6,12 @@
     reader.report                      # EpisodeReport: kept / skipped (counts by reason), damage, duplicates
 
 Streaming. Each bag (a rosbag2 directory or a bare .mcap file, also a truncated one) is read message by
-message through `hcrl_ros.ros.bag.BagReader` (no rclpy: messages are decoded from the definitions stored
-in the file); only the episodes still in progress are held in memory, and an episode is handed out as soon
-as it is complete. Bags are read one after another; episode numbers restart with every `hcrl run`, so an
-episode is keyed by (bag, namespace, episode) and its messages by their (episode, step) fields, never by
-arrival order (the recorder receives the six topics independently: the next episode's instruction list may
-come before the last action of this one).
+message (`hcrl_ros.ros.bag.iter_episodes` over its tolerant BagReader; no rclpy: messages are decoded from
+the definitions stored in the file), which groups the messages of each episode and hands a group out once the
+recording has moved two episodes past it; only those groups are held in memory. Bags are read one after
+another; episode numbers restart with every `hcrl run`, so an episode is keyed by (bag file, episode) and its
+messages by their (episode, step) fields, never by arrival order (the recorder receives the six topics
+independently: the next episode's instruction list may come before the last action of this one).
 
 What one episode holds (T = steps taken; one lock-step round per step t = 0..T-1):
 
@@ -30,6 +30,8 @@ What one episode holds (T = steps taken; one lock-step round per step t = 0..T-1
 Broken episodes are skipped and counted by reason (EpisodeReport.skipped), the rest is used:
 
     aborted              the EpisodeSummary says aborted (a node timed out, a shutdown)
+    not_recorded         only an EpisodeSummary (and/or InstructionList): latched messages of an episode that
+                         ended before the recorder joined
     incomplete_at_end    the bag ended during the episode (truncated or killed recorder, or the recording
                          stopped) - the bag's damage warnings are in report.damage
     missing_observation, missing_action, missing_subtask, missing_termination, missing_instructions
@@ -47,12 +49,13 @@ report.without_summary.
 """
 from __future__ import annotations
 
+import logging
 import math
 import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator, Sequence
+from typing import Iterator
 
 import numpy as np
 
@@ -60,20 +63,12 @@ from hcrl_ros.world.experts import events_from_observations
 from hcrl_ros.world.objects import GRID_SIZE, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.world import subtask_done
 
-OBSERVATION = "hcrl_msgs/msg/Observation"
-INSTRUCTIONS = "hcrl_msgs/msg/InstructionList"
-TERMINATION = "hcrl_msgs/msg/Termination"
-SUBTASK = "hcrl_msgs/msg/SubtaskArguments"
-ACTION = "hcrl_msgs/msg/Action"
-SUMMARY = "hcrl_msgs/msg/EpisodeSummary"
-_ROLE = {OBSERVATION: "obs", INSTRUCTIONS: "instructions", TERMINATION: "term", SUBTASK: "sub", ACTION: "act",
-         SUMMARY: "summary"}
 _GRID_BYTES = NUM_CHANNELS * GRID_SIZE * GRID_SIZE
 # An episode still incomplete when observations of an episode this many numbers later arrive is given up
 # (its missing messages will not come: the recorder receives each round within milliseconds).
 WINDOW = 2
 
-SKIP_REASONS = ("aborted", "incomplete_at_end", "missing_observation", "missing_action", "missing_subtask",
+SKIP_REASONS = ("aborted", "not_recorded", "incomplete_at_end", "missing_observation", "missing_action", "missing_subtask",
                 "missing_termination", "missing_instructions", "inconsistent", "conflicting_duplicate", "invalid")
 
 
@@ -81,7 +76,6 @@ SKIP_REASONS = ("aborted", "incomplete_at_end", "missing_observation", "missing_
 class Episode:
     """One recorded episode, rebuilt from its messages (see the module docstring for the fields)."""
     source: str                      # the bag (directory or .mcap file) it was read from
-    namespace: str                   # the topics' namespace, e.g. /hcrl
     episode: int
     split: str
     seed: int | None                 # EpisodeSummary.seed (None without a summary)
@@ -152,11 +146,11 @@ class EpisodeReport:
     steps: int = 0                   # steps of the kept episodes
     successes: int = 0
     skipped: Counter = field(default_factory=Counter)
-    details: list = field(default_factory=list)  # (source, namespace, episode, reason, detail)
+    details: list = field(default_factory=list)  # (source, episode, reason, detail)
     duplicates: int = 0              # identical copies dropped
     without_summary: int = 0         # kept episodes that had no EpisodeSummary
-    stray: int = 0                   # messages of an episode already handed out or given up
     damage: list = field(default_factory=list)   # the bags' damage warnings (truncation, ...)
+    late: int = 0                    # messages that came after their episode was handed out (dropped)
 
     @property
     def skipped_total(self) -> int:
@@ -166,7 +160,7 @@ class EpisodeReport:
         return {"bags": list(self.bags), "messages": self.messages, "episodes": self.episodes,
                 "steps": self.steps, "successes": self.successes, "skipped": dict(self.skipped),
                 "skipped_total": self.skipped_total, "duplicates": self.duplicates,
-                "without_summary": self.without_summary, "stray_messages": self.stray,
+                "without_summary": self.without_summary, "late_messages": self.late,
                 "damage": list(self.damage), "details": [list(d) for d in self.details[:50]]}
 
     def line(self) -> str:
@@ -184,7 +178,7 @@ class _Broken(Exception):
 
 
 class _Open:
-    """The messages of one episode received so far."""
+    """The messages of one episode by step (from bag.iter_episodes' grouping), checked for conflicts."""
     __slots__ = ("instructions", "obs", "term", "sub", "act", "summary", "done_step", "broken")
 
     def __init__(self):
@@ -197,14 +191,6 @@ class _Open:
         self.done_step: int | None = None
         self.broken: _Broken | None = None
 
-    def complete(self) -> bool:
-        T = self.done_step
-        if T is None or self.instructions is None:
-            return False
-        tables = (self.term, self.sub, self.act)
-        return (len(self.obs) == T + 1 and max(self.obs) == T and all(len(d) == T for d in tables)
-                and (T == 0 or all(max(d) == T - 1 for d in tables)))
-
 
 def _content(role: str, msg):
     """What two copies of a message must agree on (header stamps may differ)."""
@@ -214,37 +200,36 @@ def _content(role: str, msg):
         return (int(msg.action), round(float(msg.probability), 6))
     if role == "sub":
         return (int(msg.verb), int(msg.target))
-    if role == "term":
-        return (int(msg.verb), int(msg.target), bool(msg.terminated))
-    if role == "instructions":
-        return (bytes(msg.kinds), bytes(msg.objects))
-    return (int(msg.steps), bool(msg.success), bool(msg.aborted))
+    return (int(msg.verb), int(msg.target), bool(msg.terminated))
 
 
-def _namespace(topic: str) -> str:
-    return topic.rsplit("/", 1)[0] or "/"
+class _BagWarnings(logging.Handler):
+    """Collects what hcrl_ros.bag logs at warning level while a bag is read (damage, late messages)."""
+
+    def __init__(self):
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record):
+        self.messages.append(record.getMessage())
 
 
 class EpisodeReader:
     """Stream Episode objects out of one or many bags (directories or .mcap files); see the module docstring.
 
-    namespaces: only topics under these namespaces (default: every namespace in the bag). on_damage: what
-    the bag reader does on a truncated/damaged file ('warn' (default), 'ignore' or 'raise'); either way the
-    damage is listed in report.damage and the episodes it cut short are skipped as incomplete_at_end.
-    max_episodes: stop after handing out this many.
+    on_damage: what the bag reader does on a truncated/damaged file ('warn' (default), 'ignore' or 'raise');
+    either way the damage is listed in report.damage and the episodes it cut short are skipped as
+    incomplete_at_end. max_episodes: stop after handing out this many.
     """
 
-    def __init__(self, paths, *, namespaces: Iterable[str] | None = None, on_damage: str = "warn",
-                 max_episodes: int | None = None):
+    def __init__(self, paths, *, on_damage: str = "warn", max_episodes: int | None = None):
         if isinstance(paths, (str, os.PathLike)):
             paths = [paths]
         self.paths = [Path(p) for p in paths]
-        self.namespaces = None if namespaces is None else {"/" + n.strip("/") for n in namespaces}
         self.on_damage = on_damage
         self.max_episodes = max_episodes
         self.report = EpisodeReport(bags=[str(p) for p in self.paths])
 
-    # -- reading
     def __iter__(self) -> Iterator[Episode]:
         for path in self.paths:
             for ep in self._read_bag(path):
@@ -252,103 +237,70 @@ class EpisodeReader:
                 if self.max_episodes is not None and self.report.episodes >= self.max_episodes:
                     return
 
-    def _decoders(self):
-        from mcap.records import Schema
-        from mcap_ros2.decoder import DecoderFactory
-
-        factory = DecoderFactory()
-        cache: dict = {}
-
-        def decoder(reader, m):
-            key = (m.file, m.topic)
-            if key not in cache:
-                info = reader.topics[m.topic]
-                schema = Schema(id=len(cache) + 1, name=info.type, encoding="ros2msg",
-                                data=(info.definition or "").encode())
-                cache[key] = factory.decoder_for(info.serialization_format, schema)
-            return cache[key]
-        return decoder
-
     def _read_bag(self, path: Path) -> Iterator[Episode]:
-        from hcrl_ros.ros.bag import BagReader
+        """bag.iter_episodes groups the messages per (file, episode) as the stream moves on; here each group is
+        checked and built. The last WINDOW episode numbers of the bag are held back until its end, so that an
+        episode the bag's end cut short is told apart from one with a gap."""
+        from hcrl_ros.ros.bag import iter_episodes
 
         source = str(path)
-        reader = BagReader(path, decode=False, on_damage=self.on_damage)
-        decoder = self._decoders()
-        open_: dict[tuple[str, int], _Open] = {}
-        finished: set[tuple[str, int]] = set()
-        newest: dict[str, int] = {}  # namespace -> newest episode number seen on observation
-        report = self.report
-        for m in reader:
-            role = _ROLE.get(m.type)
-            if role is None:
-                continue
-            ns = _namespace(m.topic)
-            if self.namespaces is not None and ns not in self.namespaces:
-                continue
-            report.messages += 1
-            try:
-                msg = decoder(reader, m)(m.data)
-            except Exception as exc:  # a message that does not decode: its episode is unknown
-                report.stray += 1
-                report.damage.append(f"{source}: a {m.type} message on {m.topic} does not decode: {exc}")
-                continue
-            key = (ns, int(msg.episode))
-            if key in finished:
-                report.stray += 1  # e.g. a re-sent copy after the episode was handed out
-                continue
-            ep = open_.get(key)
-            if ep is None:
-                ep = open_[key] = _Open()
-            self._add(ep, role, msg)
-            if role == "obs" and msg.episode > newest.get(ns, -1):
-                newest[ns] = int(msg.episode)
-                for old in [k for k in open_ if k[0] == ns and k[1] <= msg.episode - WINDOW]:
-                    finished.add(old)
-                    yield from self._finish(source, old, open_.pop(old), at_end=False)
-            if ep.broken is None and ep.complete() and ep.summary is not None:
-                finished.add(key)
-                yield from self._finish(source, key, open_.pop(key), at_end=False)
-            elif ep.summary is not None and ep.summary.aborted:
-                finished.add(key)
-                yield from self._finish(source, key, open_.pop(key), at_end=False)
-        for key in sorted(open_, key=lambda k: (k[0], k[1])):
-            yield from self._finish(source, key, open_.pop(key), at_end=True)
-        report.damage.extend(reader.problems)
+        capture = _BagWarnings()
+        logger = logging.getLogger("hcrl_ros.bag")
+        logger.addHandler(capture)
+        held: list = []
+        try:
+            for raw in iter_episodes(path, on_damage=self.on_damage):
+                newest = max([raw.episode] + [r.episode for r in held])
+                held.append(raw)
+                ready = [r for r in held if r.episode <= newest - WINDOW]
+                held = [r for r in held if r.episode > newest - WINDOW]
+                for r in ready:
+                    yield from self._finish(source, r, at_end=False)
+            for r in held:
+                yield from self._finish(source, r, at_end=True)
+        finally:
+            logger.removeHandler(capture)
+            for text in capture.messages:  # late messages are bag.iter_episodes' business, not damage
+                if "after the episode was handed out" in text:
+                    self.report.late += 1
+                else:
+                    self.report.damage.append(text)
 
-    def _add(self, ep: _Open, role: str, msg) -> None:
-        if role in ("instructions", "summary"):
-            current = getattr(ep, role)
-            if current is None:
-                setattr(ep, role, msg)
-            elif _content(role, current) == _content(role, msg):
-                self.report.duplicates += 1
-            elif ep.broken is None:
-                ep.broken = _Broken("conflicting_duplicate", f"two different {role} messages")
-            return
-        table = getattr(ep, role)
-        step = int(msg.step)
-        if step in table:
-            if _content(role, table[step]) == _content(role, msg):
-                self.report.duplicates += 1
-            elif ep.broken is None:
-                ep.broken = _Broken("conflicting_duplicate", f"two different {role} messages at step {step}")
-            return
-        table[step] = msg
-        if role == "obs" and msg.done:
-            if ep.done_step is not None and ep.broken is None:
-                ep.broken = _Broken("inconsistent", f"done at steps {ep.done_step} and {step}")
-            ep.done_step = step if ep.done_step is None else min(ep.done_step, step)
+    def _group(self, raw) -> _Open:
+        ep = _Open()
+        ep.instructions, ep.summary = raw.instructions, raw.summary
+        self.report.duplicates += int(raw.duplicates)
+        self.report.messages += (len(raw.observations) + len(raw.terminations) + len(raw.subtasks)
+                                 + len(raw.actions) + (raw.summary is not None) + (raw.instructions is not None)
+                                 + int(raw.duplicates))
+        for role, items in (("obs", raw.observations), ("term", raw.terminations), ("sub", raw.subtasks),
+                            ("act", raw.actions)):
+            table = getattr(ep, role)
+            for msg in items:
+                step = int(msg.step)
+                if step in table:
+                    if _content(role, table[step]) == _content(role, msg):
+                        self.report.duplicates += 1
+                    elif ep.broken is None:
+                        ep.broken = _Broken("conflicting_duplicate", f"two different {role} messages at step {step}")
+                    continue
+                table[step] = msg
+                if role == "obs" and msg.done:
+                    if ep.done_step is not None and ep.broken is None:
+                        ep.broken = _Broken("inconsistent", f"done at steps {ep.done_step} and {step}")
+                    ep.done_step = step if ep.done_step is None else min(ep.done_step, step)
+        return ep
 
-    def _finish(self, source: str, key, ep: _Open, at_end: bool) -> Iterator[Episode]:
-        ns, number = key
+    def _finish(self, source: str, raw, at_end: bool) -> Iterator[Episode]:
+        number = int(raw.episode)
+        ep = self._group(raw)
         try:
             if ep.broken is not None:
                 raise ep.broken
-            episode = _build(source, ns, number, ep, at_end)
+            episode = _build(source, number, ep, at_end)
         except _Broken as b:
             self.report.skipped[b.reason] += 1
-            self.report.details.append((source, ns, number, b.reason, b.detail))
+            self.report.details.append((source, number, b.reason, b.detail))
             return
         self.report.episodes += 1
         self.report.steps += episode.steps
@@ -369,10 +321,12 @@ def _missing(table: dict, upto: int) -> list[int]:
     return [s for s in range(upto) if s not in table]
 
 
-def _build(source: str, ns: str, number: int, ep: _Open, at_end: bool) -> Episode:
+def _build(source: str, number: int, ep: _Open, at_end: bool) -> Episode:
     summary = ep.summary
     if summary is not None and summary.aborted:
         raise _Broken("aborted", f"aborted at step {int(summary.steps)}: {summary.abort_reason or 'no reason given'}")
+    if not (ep.obs or ep.term or ep.sub or ep.act):
+        raise _Broken("not_recorded", "no round messages (latched summary / instruction list only)")
     T = ep.done_step
     if T is None:
         if at_end:
@@ -450,7 +404,7 @@ def _build(source: str, ns: str, number: int, ep: _Open, at_end: bool) -> Episod
     term_sub = np.array([(-1, -1) if ep.term[s].verb_name == "none" else (int(ep.term[s].verb), int(ep.term[s].target))
                          for s in range(T)], dtype=np.int64).reshape(T, 2)
     return Episode(
-        source=source, namespace=ns, episode=number, split=str(instr.split),
+        source=source, episode=number, split=str(instr.split),
         seed=int(summary.seed) if summary is not None else None,
         instruction_kinds=kinds, instruction_objects=objects, instruction_texts=tuple(instr.texts),
         max_steps=int(instr.max_steps),

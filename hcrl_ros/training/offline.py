@@ -49,7 +49,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -332,7 +332,7 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
         say(f"[offline] read {report.line()} in {read_s:.1f} s ({report.messages / max(read_s, 1e-9):.0f} msg/s)",
             flush=True)
         for d in report.details[:5]:
-            say(f"  skipped {d[0]} {d[1]} episode {d[2]}: {d[3]} ({d[4]})", flush=True)
+            say(f"  skipped {d[0]} episode {d[1]}: {d[2]} ({d[3]})", flush=True)
     else:
         read_s = 0.0
     if dataset.num_steps == 0:
