@@ -22,7 +22,7 @@ Registered now:
   subtask  expert    actions from experts.subtask_expert; termination from experts.events_from_observations
                      + world.subtask_done, probability 1.0 (the termination oracle)
            learned   a trained SubtaskController (checkpoint:=PATH): greedy actions, its termination head
-A learned meta controller registers the same way (`@meta_policy("learned")`) once hcrl_ros.agents has one.
+  meta     learned   a trained MetaController (checkpoint:=PATH): greedy decisions, as HierarchicalAgent
 """
 from __future__ import annotations
 
@@ -252,4 +252,61 @@ def _learned_subtask(params: PolicyParams) -> SubtaskPolicy:
     try:
         return LearnedSubtask(SubtaskController.load(path))
     except ValueError as err:  # CheckpointError names the file and what is wrong with it
+        raise PolicyError(f"policy 'learned': {err}") from None
+
+
+# ---------------------------------------------------------------- learned meta controller
+class LearnedMeta:
+    """A trained hcrl_ros.agents.MetaController (greedy decisions), the same `decide` the batched
+    HierarchicalAgent runs: memory from the instruction list, pointer and update decision carried across
+    steps, the subtask controller's termination as b_t (1 at an episode's first step)."""
+    uses_termination = True
+
+    def __init__(self, model):
+        import torch
+
+        self.torch = torch
+        self.model = model.eval()
+        self.state = self.memory = self.mask = None
+
+    def reset(self, instructions: InstructionList) -> None:
+        torch = self.torch
+        pairs = np.zeros((1, self.model.config.max_instructions, 2), dtype=np.int64)
+        pairs[0, : len(instructions), 0] = instructions.kinds
+        pairs[0, : len(instructions), 1] = instructions.objects
+        with torch.no_grad():
+            self.memory, self.mask = self.model.encode_instructions(pairs, np.array([len(instructions)]))
+        self.state = self.model.initial_state(1)
+
+    def decide(self, obs, info, instructions, termination) -> SubtaskDecision:
+        torch = self.torch
+        if self.state is None:
+            self.reset(instructions)
+        b = 1.0 if termination.verb is None else float(termination.terminated)
+        with torch.no_grad():
+            out, decision, self.state = self.model.decide(torch.from_numpy(np.array(obs[None])), torch.tensor([b]),
+                                                          self.state, self.memory, self.mask, greedy=True)
+        pointer = self.state.pointer[0]
+        slot = int(pointer.argmax())
+        from hcrl_ros.agents.meta_controller import SHIFTS
+        return SubtaskDecision(
+            verb=int(self.state.verb[0]), target=int(self.state.obj[0]), pointer=slot,
+            updated=bool(decision.update[0]), update_probability=float(out.update_prob[0]),
+            shift=SHIFTS[int(decision.shift[0])],
+            instruction_text=instructions.texts[slot] if slot < len(instructions) else "",
+            pointer_distribution=tuple(float(x) for x in pointer[: len(instructions)]))
+
+
+@meta_policy("learned")
+def _learned_meta(params: PolicyParams) -> MetaPolicy:
+    """policy:=learned checkpoint:=PATH (a MetaController checkpoint, e.g. from `hcrl train-meta`)."""
+    path = params.require("checkpoint")
+    import torch
+
+    from hcrl_ros.agents.meta_controller import MetaController
+
+    torch.set_num_threads(1)
+    try:
+        return LearnedMeta(MetaController.load(path))
+    except ValueError as err:
         raise PolicyError(f"policy 'learned': {err}") from None
