@@ -47,11 +47,6 @@ class SubtaskControllerConfig(_DictMixin):
     conv2_channels: int = 64             # Conv2(64x1x1) (paper)
     conv3_channels: int = 128            # Conv3(128x3x3, padding 1), after Pool(2) (paper)
     pool: int = 2                        # (paper)
-    # Where Pool(2) sits: after Conv2 as in the paper ("conv2"), or after Conv3 ("conv3", ours). After two
-    # 1x1 convolutions a 2x2 max-pool forgets where in its window the agent and the target are, so the
-    # paper's network cannot tell the direction of a target in the agent's own window; pooling after the
-    # 3x3 Conv3 keeps that (at 4x Conv3's cost) and distils several times faster (see the issue note).
-    pool_after: str = "conv2"
     fc1_units: int = 256                 # FC1(256), factorized weight predicted from the embedding (paper)
     # Factor dimension of FC1's factorization y = W' diag(phi(g)) W x + b. Not given by the paper; 256
     # (= FC1's width) keeps FC1 close to a full 3200x256 layer in capacity at a third of the cost.
@@ -62,8 +57,6 @@ class SubtaskControllerConfig(_DictMixin):
     def __post_init__(self):
         if self.architecture not in ("parameter_prediction", "concat"):
             raise ValueError(f"architecture {self.architecture!r}: expected 'parameter_prediction' or 'concat'")
-        if self.pool_after not in ("conv2", "conv3"):
-            raise ValueError(f"pool_after {self.pool_after!r}: expected 'conv2' (paper) or 'conv3'")
         if self.grid_size % self.pool:
             raise ValueError(f"grid_size {self.grid_size} is not a multiple of pool {self.pool}")
 

@@ -123,13 +123,9 @@ class SubtaskController(nn.Module):
             extra = self.concat_obs(e).to(x.dtype)[:, None, None, :].expand(b, hh, ww, -1)   # [B, 10, 10, 18]
             x = torch.cat([x.permute(0, 2, 3, 1), extra], dim=-1).permute(0, 3, 1, 2)    # [B, 54, 10, 10]
             h = F.relu(self.conv1(x))                                            # [B, 3, 10, 10]
-        if cfg.pool_after == "conv2":
-            # ReLU and max commute, so pool first: one pass fewer over the large tensor.
-            h = F.relu(F.max_pool2d(self.conv2(h), cfg.pool))                    # [B, 64, 5, 5]
-            h = F.relu(self.conv3(h))                                            # [B, 128, 5, 5]
-        else:
-            h = F.relu(self.conv3(F.relu(self.conv2(h))))                        # [B, 128, 10, 10]
-            h = F.max_pool2d(h, cfg.pool)                                        # [B, 128, 5, 5]
+        # ReLU and max commute, so pool first: one pass fewer over the large tensor.
+        h = F.relu(F.max_pool2d(self.conv2(h), cfg.pool))                        # [B, 64, 5, 5]
+        h = F.relu(self.conv3(h))                                                # [B, 128, 5, 5]
         # Flatten in (row, column, channel) order, a view of channels-last memory (no copy); FC1's input
         # features are simply indexed in that order.
         h = h.permute(0, 2, 3, 1).flatten(1)                                     # [B, 3200]
