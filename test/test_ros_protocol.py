@@ -79,7 +79,7 @@ def test_out_of_range_ids_are_rejected_with_a_clear_reason():
 
 
 def test_policy_registry_and_experts_match_the_world_owners_agent():
-    with pytest.raises(PolicyError, match="unknown meta controller policy 'nope' \\(known: scripted"):
+    with pytest.raises(PolicyError, match="unknown meta controller policy 'nope' \\(known: learned, scripted"):
         make_meta_policy("nope")
     with pytest.raises(PolicyError, match="known: expert"):
         make_subtask_policy("nope")
@@ -126,7 +126,7 @@ def test_learned_subtask_policy_plugs_into_the_registry(tmp_path):
     obs = world.obs[0].copy()
     obs.setflags(write=False)  # as a message buffer is
     action, p, probs = policy.act(None, obs, (0, 0))
-    assert 0 <= action < 13 and len(probs) == 13 and p == pytest.approx(max(probs))
+    assert 0 <= action < 13 and len(probs) == 13 and p == pytest.approx(probs[action])  # sampled
     prob, done = policy.termination(obs, obs, action, (0, 0))
     assert 0.0 <= prob <= 1.0 and done == (prob >= 0.5)
 

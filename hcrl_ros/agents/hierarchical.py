@@ -18,7 +18,8 @@ from .subtask_controller import SubtaskController
 
 
 class HierarchicalAgent:
-    """`act(world)` / `reset(rows)` over one batched world (the evaluation protocol of hcrl_ros.training)."""
+    """`act(world)` / `reset(rows)` over one batched world (the evaluation protocol of hcrl_ros.training).
+    `greedy`: the meta controller takes its most likely decisions (else it samples them)."""
 
     def __init__(self, meta: MetaController, subtask: SubtaskController, world, greedy: bool = True, seed: int = 0):
         self.meta, self.subtask, self.greedy = meta.eval(), subtask.eval(), greedy
@@ -50,11 +51,10 @@ class HierarchicalAgent:
         termination = torch.where(torch.from_numpy(self.started), beta, torch.ones_like(beta))
         out, decision, self.state = self.meta.decide(cur, termination, self.state, self.memory, self.mask,
                                                      greedy=self.greedy, generator=self.generator)
-        logits = self.subtask((prev, cur), self.state.verb, self.state.obj).logits
-        if self.greedy:
-            action = logits.argmax(-1)
-        else:
-            action = torch.multinomial(logits.softmax(-1), 1, generator=self.generator).squeeze(1)
+        # The subtask controller's actions are always sampled, as in its training: argmax actions of a
+        # policy that is unsure between two moves can oscillate forever (seen: 43% vs 92% success).
+        logits = self.subtask((prev, cur), self.state.verb, self.state.obj).logits.float()
+        action = torch.multinomial(logits.softmax(-1), 1, generator=self.generator).squeeze(1)
         self.last = (out, decision, termination.numpy())
         self.prev_obs = obs.copy()
         self.started[:] = True

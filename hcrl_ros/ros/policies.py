@@ -201,17 +201,18 @@ def _expert(params: PolicyParams) -> SubtaskPolicy:
 
 # ---------------------------------------------------------------- learned subtask controller
 class LearnedSubtask:
-    """A trained hcrl_ros.agents.SubtaskController: greedy action (argmax of the policy), termination
-    sigmoid(logit) >= 0.5, on the last two observations (an episode's first step repeats its observation,
-    as in training). One forward pass per (observations, subtask), shared by termination and action when the
-    meta controller keeps the subtask."""
-    deterministic = True
+    """A trained hcrl_ros.agents.SubtaskController: an action sampled from its policy (as in training and in
+    the batched HierarchicalAgent; argmax actions can oscillate), termination sigmoid(logit) >= 0.5, on the
+    last two observations (an episode's first step repeats its observation, as in training). One forward
+    pass per (observations, subtask), shared by termination and action when the meta keeps the subtask."""
+    deterministic = False
 
-    def __init__(self, model):
+    def __init__(self, model, seed: int = 0):
         import torch
 
         self.torch = torch
         self.model = model.eval()
+        self.rng = np.random.default_rng(seed)
         self._cache = None  # (prev_obs, obs, subtask, output) of the last forward pass
 
     def reset(self) -> None:
@@ -235,8 +236,8 @@ class LearnedSubtask:
         return p, p >= 0.5
 
     def act(self, prev_obs, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
-        probs = self._forward(prev_obs, obs, subtask)[0]
-        action = int(probs.argmax())
+        probs = self._forward(prev_obs, obs, subtask)[0].astype(np.float64)
+        action = int(self.rng.choice(len(probs), p=probs / probs.sum()))
         return action, float(probs[action]), tuple(float(x) for x in probs)
 
 
@@ -250,7 +251,7 @@ def _learned_subtask(params: PolicyParams) -> SubtaskPolicy:
 
     torch.set_num_threads(1)  # DESIGN.md section 5: one thread per process
     try:
-        return LearnedSubtask(SubtaskController.load(path))
+        return LearnedSubtask(SubtaskController.load(path), seed=int(params.get("seed", 0)))
     except ValueError as err:  # CheckpointError names the file and what is wrong with it
         raise PolicyError(f"policy 'learned': {err}") from None
 

@@ -297,15 +297,19 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
 
 @torch.no_grad()
 def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episodes: int = 1000, seed: int = 0,
-                     num_envs: int = 250, map_sizes=(10,), train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig()):
+                     num_envs: int = 250, map_sizes=(10,), train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
+                     greedy: bool = False):
     """Table 1's figures on one subtask set: mean reward, success rate, and termination accuracy — the share
     of episodes whose termination prediction (beta >= 0.5) is right at every state, the last included.
-    The policy acts greedily. Each of `num_envs` rows runs a fixed number of episodes (no bias to short ones)."""
+    The policy samples its actions, as in training (`greedy=True`: argmax; a deterministic policy can loop
+    forever where it is unsure). Each of `num_envs` rows runs a fixed number of episodes (no bias to short
+    ones)."""
     if subtask_set not in SUBTASK_SETS:
         raise ValueError(f"unknown subtask set {subtask_set!r} (known: {', '.join(SUBTASK_SETS)})")
     num_envs = min(num_envs, episodes)
     per_row = math.ceil(episodes / num_envs)
     world = _world(train_cfg, num_envs, seed, subtasks=subtask_set, map_sizes=map_sizes)
+    generator = torch.Generator().manual_seed(seed)
     obs = world.reset().copy()
     prev = obs.copy()
     correct = np.ones(num_envs, dtype=bool)
@@ -315,7 +319,10 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
         verb, obj = (torch.as_tensor(x) for x in world.current_subtask())
         out = model((torch.from_numpy(prev), torch.from_numpy(obs)), verb, obj)
         correct &= (out.termination_logit.numpy() < 0)     # no non-terminal state is called terminal
-        action = out.logits.argmax(-1).numpy()
+        if greedy:
+            action = out.logits.argmax(-1).numpy()
+        else:
+            action = torch.multinomial(out.logits.float().softmax(-1), 1, generator=generator).squeeze(1).numpy()
         next_obs, reward, done, info = world.step(action)
         if done.any():
             rows = np.flatnonzero(done)
