@@ -107,7 +107,7 @@ def add_table1_arguments(parser):
     parser.add_argument("--json", action="store_true")
 
 
-@command("render", "hcrl_ros.world.render", "play one episode with a batch-1 world and write an animated GIF")
+@command("render", "hcrl_ros.training.render_commands", "play one episode with a batch-1 world and write an animated GIF")
 def add_render_arguments(parser):
     parser.add_argument("--agent", default="near-optimal", help="agent name, as for `hcrl eval` (default near-optimal)")
     parser.add_argument("--split", default="test1", help="task split (default test1)")
@@ -137,7 +137,7 @@ def add_bench_arguments(parser):
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-@command("demo", "hcrl_ros.world.render",
+@command("demo", "hcrl_ros.training.render_commands",
          "the Near-Optimal expert on a Test #1 instruction list: final frame, figures, and a GIF in out/")
 def add_demo_arguments(parser):
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")

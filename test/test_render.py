@@ -11,6 +11,7 @@ from PIL import Image
 
 from hcrl_ros.training.evaluation import make_agent
 from hcrl_ros.world import render
+from hcrl_ros.training import render_commands
 from hcrl_ros.world.tasks import parse_instruction_list
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 
@@ -48,7 +49,7 @@ def test_episode_to_multi_frame_gif(tmp_path):
 
 
 def test_terminal_frame_of_a_finished_episode():
-    frames, summary, last, world = render.record_episode("near-optimal", "train", 0, instructions="Visit cow")
+    frames, summary, last, world = render_commands.record_episode("near-optimal", "train", 0, instructions="Visit cow")
     assert summary["finished"] and summary["success"] and last.outcome == "success"
     assert last.pointer == 1 and last.step == summary["steps"] == len(frames) - 1
     # The rebuilt world shows exactly the terminal observation, for world-reading renderers.

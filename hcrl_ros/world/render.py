@@ -1,4 +1,4 @@
-"""RGB rendering of one episode of the batched world (NumPy + Pillow), and `hcrl render` (an animated GIF).
+"""RGB rendering of one episode of the batched world (NumPy + Pillow), and `hcrl render` (hcrl_ros.training.render_commands) (an animated GIF).
 
     image = render_rgb(world, row)                       # uint8 [H, W, 3], H, W = frame_size()
     image = render_rgb(world, row, extra_text=["pointer 3", "update: yes"])
@@ -13,9 +13,7 @@ instructions: done ones greyed and struck through, the current one highlighted w
 """
 from __future__ import annotations
 
-import argparse
 import os
-import sys
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -308,10 +306,10 @@ def play_episode(agent, world, max_steps: int | None = None, reset: bool = True)
     frames: list of uint8 images (the state before each action, with the agent's decision as extra text,
     then the terminal state); summary: dict of reward, success, steps, instructions_completed,
     num_instructions; last: the final `Frame` (see `frame_to_world`)."""
-    from ..training.evaluation import reset_agent
     if reset:
         world.reset()
-        reset_agent(agent, np.arange(world.num_envs))
+        if hasattr(agent, "reset"):  # recurrent agents (the evaluation protocol of hcrl_ros.training)
+            agent.reset(np.arange(world.num_envs))
     frames, last_reward = [], None
     instructions = world.instruction_list(0)
     map_size = int(world.map_size[0])
@@ -356,45 +354,6 @@ def save_gif(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: float =
     return path
 
 
-def record_episode(agent_name: str = "near-optimal", split: str = "test1", seed: int = 0, *, forgiving=False,
-                   num_instructions=None, instructions: str | None = None, checkpoint: str | None = None,
-                   max_steps: int | None = None):
-    """Make a batch-1 world and agent (registry names of `hcrl eval`) and play one episode."""
-    from ..training.evaluation import make_agent
-    from .tasks import parse_instruction_list
-    from .world import BatchedWorld, WorldConfig
-    fixed = tuple(parse_instruction_list(instructions)) if instructions else None
-    lengths = None if num_instructions is None else (int(num_instructions),)
-    config = WorldConfig(split=split, num_instructions=None if fixed else lengths, instructions=fixed,
-                         forgiving=forgiving)
-    world_seed, agent_seed = (int(s) for s in np.random.SeedSequence(seed).generate_state(2))
-    world = BatchedWorld(1, config, seed=world_seed)
-    world.reset()
-    agent = make_agent(agent_name, world, agent_seed, checkpoint)
-    return play_episode(agent, world, max_steps=max_steps, reset=False) + (world,)
-
-
-def main(args: argparse.Namespace) -> int:
-    """`hcrl render` (and `hcrl demo`, registered on this module too)."""
-    if getattr(args, "command", None) == "demo":
-        return demo_main(args)
-    try:
-        frames, summary, last, _ = record_episode(
-            args.agent, args.split, args.seed, forgiving=args.world == "forgiving",
-            num_instructions=args.num_instructions, instructions=args.instructions, checkpoint=args.checkpoint,
-            max_steps=args.max_steps)
-    except ValueError as e:
-        print(f"hcrl render: {e}", file=sys.stderr)
-        return 2
-    path = save_gif(frames, args.out, fps=args.fps)
-    if args.png:
-        Image.fromarray(frames[-1]).save(args.png)
-    print(f"{path}: {len(frames)} frames, {WIDTH}x{HEIGHT}; reward {summary['reward']:.2f}, "
-          f"success {summary['success']}, steps {summary['steps']}, "
-          f"instructions {summary['instructions_completed']}/{summary['num_instructions']}")
-    return 0
-
-
 def ansi_of(frame: Frame) -> str | None:
     """The text picture of a frame (hcrl_ros.world.ansi), or None where that module is missing."""
     try:
@@ -406,17 +365,3 @@ def ansi_of(frame: Frame) -> str | None:
                                        steps=frame.step, max_steps=frame.max_steps,
                                        episode_return=frame.episode_return)
     return ansi.render_ansi(frame_to_world(frame), 0)
-
-
-def demo_main(args: argparse.Namespace) -> int:
-    """`hcrl demo`: the Near-Optimal expert on one Test #1 list: the final frame as text, the figures, a GIF."""
-    frames, summary, last, _ = record_episode("near-optimal", "test1", args.seed)
-    text = ansi_of(last)
-    if text is not None:
-        print(text, end="" if text.endswith("\n") else "\n")
-    path = save_gif(frames, args.out, fps=args.fps)
-    print(f"Near-Optimal expert, Test #1 list (seed {args.seed}): reward {summary['reward']:.2f}, "
-          f"success {'yes' if summary['success'] else 'no'}, steps {summary['steps']}, "
-          f"instructions completed {summary['instructions_completed']}/{summary['num_instructions']}")
-    print(f"GIF ({len(frames)} frames): {path}")
-    return 0
