@@ -1,4 +1,4 @@
-"""RGB rendering of one episode of the batched world (NumPy + Pillow), and `hcrl render` (hcrl_ros.training.render_commands) (an animated GIF).
+"""RGB rendering of one episode of the batched world (NumPy + Pillow), drawn for `hcrl render` (an animated GIF).
 
     image = render_rgb(world, row)                       # uint8 [H, W, 3], H, W = frame_size()
     image = render_rgb(world, row, extra_text=["pointer 3", "update: yes"])
