@@ -114,7 +114,8 @@ def _pick_cells(rng: np.random.Generator, allowed: np.ndarray) -> np.ndarray:
 
 def generate(rng: np.random.Generator, n: int, *, split: Split | None, lengths: tuple[int, ...],
              subtasks: np.ndarray | None, fixed_list: tuple[Instruction, ...] | None,
-             map_sizes: tuple[int, ...], block_density, water_density, object_density) -> Episodes:
+             map_sizes: tuple[int, ...], block_density, water_density, object_density,
+             max_per_type: int = 0) -> Episodes:
     """Generate n episodes. Exactly one task source is used: a fixed list, single subtasks, or a split."""
     instructions = np.zeros((n, MAX_INSTRUCTIONS, 2), dtype=np.int64)
     num = np.zeros(n, dtype=np.int64)
@@ -210,6 +211,12 @@ def generate(rng: np.random.Generator, n: int, *, split: Split | None, lengths: 
     req_list = np.where(slots < n_required[:, None], req_obj, -1)
     extras = NON_ENEMY_OBJECTS[rng.integers(0, len(NON_ENEMY_OBJECTS), (n, k_max))]
     obj_list = np.where(slots < n_required[:, None], req_list, np.where(slots < n_total[:, None], extras, -1))
+    if max_per_type:
+        # Drop extras past max(max_per_type, required) instances of their type (required slots come first).
+        onehot = obj_list[:, :, None] == np.arange(NUM_OBJECTS)[None, None, :]         # [N, K, 15]
+        rank = (np.cumsum(onehot, 1) * onehot).sum(2)                                    # [N, K] 1-based
+        allowed = np.maximum(max_per_type, required[np.arange(n)[:, None], np.clip(obj_list, 0, None)])
+        obj_list = np.where((slots >= n_required[:, None]) & (rank > allowed), -1, obj_list)
 
     keys = np.where(free.reshape(n, -1), rng.random((n, G * G)), 2.0)
     order = np.argsort(keys, 1)[:, :k_max]  # the k_max random free cells of each row

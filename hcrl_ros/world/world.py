@@ -60,6 +60,10 @@ class WorldConfig:
     block_density: tuple[float, float] = (0.0, 0.1)
     water_density: tuple[float, float] = (0.0, 0.1)
     object_density: tuple[float, float] = (0.0, 0.3)  # the original world's density (appendix F)
+    # At most this many instances of a type beyond what the list needs (0: no cap). Not in the paper: with
+    # extras uncapped, `all` instructions over 3-5 scattered instances pushed the experts' success on the
+    # 60-step train split to 98.6% / 97.6%; with 2, 99.9% / 99.8% against the paper's 99.7% / 99.5%.
+    max_objects_per_type: int = 2
     forgiving: bool = False
     enemy_appear_prob: float = ENEMY_APPEAR_PROB
     enemy_lifetime: int = ENEMY_LIFETIME
@@ -170,7 +174,8 @@ class BatchedWorld:
                 self._pool = generation.generate(
                     self.rng, self._pool_size, split=split, lengths=c.lengths, subtasks=c.subtask_array,
                     fixed_list=c.instructions, map_sizes=c.map_sizes, block_density=c.block_density,
-                    water_density=c.water_density, object_density=c.object_density)
+                    water_density=c.water_density, object_density=c.object_density,
+                    max_per_type=c.max_objects_per_type)
                 self._pool_next = 0
             take = min(need, len(self._pool) - self._pool_next)
             parts.append(self._pool.take(slice(self._pool_next, self._pool_next + take)))
