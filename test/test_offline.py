@@ -224,16 +224,19 @@ def test_short_offline_run_improves_imitation_and_success(process, tmp_path_fact
     torch.manual_seed(0)
     before_model = SubtaskController()
     before = imitation_loss(before_model, dataset)
-    before_success = evaluate_subtask(before_model, "seen", 500, seed=1)["success"]
+    # Greedy evaluation: a near-uniform untrained policy, sampled, already succeeds ~10% of the time by
+    # random walk within 50 steps; its argmax (a fixed action) almost never does, so greedy success shows what
+    # the network learned.
+    before_success = evaluate_subtask(before_model, "seen", 500, seed=1, greedy=True)["success"]
     result = train_offline(None, OfflineOptions(out_dir=str(tmp_path / "run"), iterations=300, batch_size=256,
                                                 lr=3e-3, eval_every=0, checkpoint_every=10**9, log=False),
                            dataset=dataset)
     model = SubtaskController.load(result["best"])
     after = imitation_loss(model, dataset)
-    after_success = evaluate_subtask(model, "seen", 500, seed=1)["success"]
+    after_success = evaluate_subtask(model, "seen", 500, seed=1, greedy=True)["success"]
     assert after["cross_entropy"] < 0.25 * before["cross_entropy"], (before, after)
     assert after["accuracy"] > 0.9
-    # (measured: 0.01 -> 0.08; behaviour cloning of 40 episodes' ~1,100 expert steps generalises only so
+    # (measured: 0.002 -> 0.074; behaviour cloning of 40 episodes' ~1,100 expert steps generalises only so
     # far to new maps, see README "Offline training" for how success grows with the number of episodes)
     assert after_success >= before_success + 0.04, (before_success, after_success)
 

@@ -268,10 +268,20 @@ class SubtaskDataset:
 
 
 def read_dataset(bags, subtasks: str = "seen", labels: str = "recomputed", max_episodes: int | None = None,
-                 on_damage: str = "warn") -> tuple[SubtaskDataset, EpisodeReport]:
+                 on_damage: str = "warn", progress_every: float = 0.0) -> tuple[SubtaskDataset, EpisodeReport]:
+    """Stream the bags' episodes into a SubtaskDataset; with progress_every > 0, a status line that often (s)."""
     reader = EpisodeReader(bags, max_episodes=max_episodes, on_damage=on_damage)
-    ds = SubtaskDataset.from_episodes(reader, subtasks, labels)
-    return ds, reader.report
+    ds = SubtaskDataset(subtasks, labels)
+    started = last = time.time()
+    for ep in reader:
+        ds.add(ep)
+        now = time.time()
+        if progress_every > 0 and now - last >= progress_every:
+            last = now
+            r = reader.report
+            print(f"[offline] reading: {r.episodes} episodes, {r.steps} steps, {r.skipped_total} skipped, "
+                  f"{r.messages / max(now - started, 1e-9):.0f} msg/s", flush=True)
+    return ds.finalize(), reader.report
 
 
 # ---------------------------------------------------------------------------------------------- V-trace
@@ -327,7 +337,8 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
     t0 = time.time()
     report = None
     if dataset is None:
-        dataset, report = read_dataset(bags, options.subtasks, options.labels, options.max_episodes)
+        dataset, report = read_dataset(bags, options.subtasks, options.labels, options.max_episodes,
+                                       progress_every=10.0 if options.log else 0.0)
         read_s = time.time() - t0
         say(f"[offline] read {report.line()} in {read_s:.1f} s ({report.messages / max(read_s, 1e-9):.0f} msg/s)",
             flush=True)
