@@ -1,0 +1,68 @@
+"""Short real training runs: distillation of the subtask controller and imitation by the meta controller
+measurably improve on a small world. The long learning checks (`-m slow`) train further and assert more."""
+import numpy as np
+import pytest
+import torch
+
+from hcrl_ros.agents.config import SubtaskTrainingConfig
+from hcrl_ros.agents.subtask_controller import SubtaskController
+from hcrl_ros.training.subtask import SubtaskRunOptions, evaluate_subtask, train_subtask
+
+SMALL = SubtaskTrainingConfig(curriculum_map_sizes=(5,), object_density=(0.1, 0.3))
+
+
+def _subtask_run(tmp_path, iterations, **kw):
+    options = SubtaskRunOptions(out_dir=str(tmp_path / "run"), distillation_iterations=iterations,
+                                actor_critic_iterations=0, num_envs=512, eval_every=10_000, eval_episodes=50,
+                                checkpoint_every=10_000, log=False, analogy_pretrain_steps=200, **kw)
+    return train_subtask(SMALL, options)
+
+
+def _success(model):
+    return evaluate_subtask(model, "seen", episodes=300, seed=7, map_sizes=(5,), train_cfg=SMALL)
+
+
+def test_subtask_distillation_improves_success_and_resumes(tmp_path):
+    torch.manual_seed(0)
+    before = _success(SubtaskController())
+    best = _subtask_run(tmp_path, 250)
+    after = _success(SubtaskController.load(tmp_path / "run" / "latest.pt"))
+    assert after["success"] > before["success"] + 0.3, (before, after)  # seen here: 0.22 -> 0.83
+    assert after["reward"] > before["reward"] + 1.5, (before, after)
+    assert best.exists()
+    # Resuming from latest.pt continues at the stored iteration instead of starting over.
+    _subtask_run(tmp_path, 255)
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    assert load_checkpoint(tmp_path / "run" / "latest.pt", "subtask_controller").extra["iteration"] == 255
+
+
+@pytest.mark.slow
+def test_subtask_distillation_long(tmp_path):
+    """`scripts/test -m slow`: longer distillation reaches a high success on seen subtasks of a small world."""
+    _subtask_run(tmp_path, 1500)
+    after = _success(SubtaskController.load(tmp_path / "run" / "latest.pt"))
+    assert after["success"] > 0.9, after
+
+
+def test_meta_imitation_improves_success_on_one_instruction(tmp_path):
+    """A few imitation iterations of the meta controller on the shipped subtask controller."""
+    from hcrl_ros.agents.meta_controller import MetaController
+    from hcrl_ros.training.meta import MetaRunOptions, MetaTrainingConfig, evaluate_meta, train_meta
+
+    subtask = SubtaskController.load("models/subtask_controller.pt")
+    cfg = MetaTrainingConfig(curriculum_lengths=(1,), teacher_drive_iterations=20)
+    torch.manual_seed(0)
+
+    def score(meta):
+        from hcrl_ros.training.evaluation import evaluate
+        from hcrl_ros.agents.hierarchical import HierarchicalAgent
+        return evaluate(lambda world, seed, checkpoint=None: HierarchicalAgent(meta, subtask, world, seed=seed),
+                        split="train", episodes=200, seed=3, num_instructions=1).success
+
+    before = score(MetaController())
+    options = MetaRunOptions(out_dir=str(tmp_path / "meta"), imitation_iterations=40, num_envs=256,
+                             rollout_steps=2, eval_every=10_000, eval_episodes=20, checkpoint_every=10_000,
+                             log=False)
+    train_meta(cfg, options)
+    after = score(MetaController.load(tmp_path / "meta" / "latest.pt"))
+    assert after > before + 0.5, (before, after)  # seen here: 0.075 -> 0.96
