@@ -38,6 +38,7 @@ from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.training.subtask import gae
 from hcrl_ros.world.experts import NEAR_OPTIMAL_ENEMY_RADIUS, scripted_subtasks
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
+from hcrl_ros.training.optim import update
 
 
 @dataclass(frozen=True)
@@ -273,14 +274,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
             value_loss = 0.5 * (out_.value.float() - returns).pow(2).mean()
             policy_loss = pg
             loss = pg + value_loss - cfg.entropy_weight * entropy
-        am_terms = {}
-        if regularizer is not None:
-            am, am_terms = regularizer.loss(meta.embed)
-            loss = loss + am
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(meta.parameters(), 40.0)
-        optimizer.step()
+        am_terms = update(meta, optimizer, loss, regularizer)
         iteration += 1
 
         recent = (recent + driver.finished)[-500:]

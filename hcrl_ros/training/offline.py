@@ -65,6 +65,7 @@ from hcrl_ros.training.subtask import _autocast, evaluate_subtask
 from hcrl_ros.world.objects import GRID_SIZE, LIST_DONE_REWARD, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS
 from hcrl_ros.world.world import subtask_done
+from hcrl_ros.training.optim import update
 
 _OBS_BITS = NUM_CHANNELS * GRID_SIZE * GRID_SIZE  # 1800 binary cells -> 225 bytes packed
 _OBS_SHAPE = (NUM_CHANNELS, GRID_SIZE, GRID_SIZE)
@@ -471,14 +472,7 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
             accuracy = ((logp_all.argmax(-1).reshape(shape) == a.reshape(shape)).float() * m).sum() / n
             n_samples = int(mask_np.sum())
         loss = loss + train_cfg.termination_weight * term
-        am_terms = {}
-        if regularizer is not None:
-            am, am_terms = regularizer.loss(model.embed)
-            loss = loss + am
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 40.0)
-        optimizer.step()
+        am_terms = update(model, optimizer, loss, regularizer)
         iteration += 1
         samples += n_samples
         stats = {"policy": policy_loss.item(), "termination": term.item(), "value": value_loss.item(),

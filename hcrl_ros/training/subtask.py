@@ -32,6 +32,7 @@ from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.world.experts import subtask_expert
 from hcrl_ros.world.tasks import SUBTASK_SETS
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
+from hcrl_ros.training.optim import update
 
 
 @dataclass
@@ -246,14 +247,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
             policy_loss = -(logp_all.gather(1, a[:, None]).squeeze(1) * adv_flat).mean()
             loss = policy_loss + value_loss - train_cfg.entropy_at(iteration - n_distill) * entropy
         loss = loss + train_cfg.termination_weight * term_loss
-        am_terms = {}
-        if regularizer is not None:
-            am, am_terms = regularizer.loss(model.embed)
-            loss = loss + am
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 40.0)
-        optimizer.step()
+        am_terms = update(model, optimizer, loss, regularizer)
         iteration += 1
 
         recent = (recent + rollout.finished)[-500:]
