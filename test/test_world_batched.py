@@ -8,25 +8,16 @@ import pytest
 
 from hcrl_ros.world import generation
 from hcrl_ros.world.objects import (
-    AGENT_CHANNEL, BLOCK_CHANNEL, DIRECTION_OFFSETS, ENEMY, FIRST_MOVE, FIRST_OBJECT_CHANNEL, FIRST_PICK_UP,
-    FIRST_TRANSFORM, GRID_SIZE as G, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, WATER_CHANNEL,
+    AGENT_CHANNEL, DIRECTION_OFFSETS, ENEMY, FIRST_MOVE, FIRST_PICK_UP, FIRST_TRANSFORM, GRID_SIZE as G,
+    NUM_ACTIONS, NUM_OBJECTS,
 )
 from hcrl_ros.world.tasks import SEEN_SUBTASKS, Instruction, get_split, parse_instruction_list
 from hcrl_ros.world.world import SUBTASK_MAX_STEPS, BatchedWorld, WorldConfig
 
+from test_world_rules import expected_obs  # the from-scratch observation, one copy
+
 ALL_ON = WorldConfig(split="train", num_instructions=(1, 2, 3, 4), map_sizes=(7, 8, 9, 10), forgiving=True,
                      enemy_appear_prob=0.3, object_density=(0.0, 0.6), max_steps=30)
-
-
-def expected_obs(world) -> np.ndarray:
-    b = world.num_envs
-    obs = np.zeros((b, NUM_CHANNELS, G, G), dtype=np.uint8)
-    obs[np.arange(b), AGENT_CHANNEL, world.agent[:, 0], world.agent[:, 1]] = 1
-    obs[:, BLOCK_CHANNEL] = world.block
-    obs[:, WATER_CHANNEL] = world.water
-    for o in range(NUM_OBJECTS):
-        obs[:, FIRST_OBJECT_CHANNEL + o] = world.objects == o
-    return obs
 
 
 def check_invariants(w):
