@@ -61,7 +61,7 @@ from hcrl_ros.agents.checkpoint import CheckpointError, load_checkpoint, save_ch
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.training.episodes import Episode, EpisodeReader, EpisodeReport
-from hcrl_ros.training.subtask import _autocast, evaluate_subtask
+from hcrl_ros.training.subtask import _autocast, validate
 from hcrl_ros.world.objects import GRID_SIZE, LIST_DONE_REWARD, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS
 from hcrl_ros.world.world import subtask_done
@@ -495,14 +495,8 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
                 for k, v in am_terms.items():
                     writer.add_scalar(f"analogy/{k}", float(v), iteration)
         if options.eval_every and (iteration % options.eval_every == 0 or iteration == total):
-            res = evaluate_subtask(model, "validation", options.eval_episodes, seed=12345)
-            score = res["success"] + res["accuracy"]
+            res, score = validate(model, options.eval_episodes, writer, iteration, log=say)
             history.append({"iteration": iteration, **{k: res[k] for k in ("success", "accuracy", "reward")}})
-            say(f"  validation: success {res['success']:.3f} accuracy {res['accuracy']:.3f} "
-                f"reward {res['reward']:.3f}", flush=True)
-            if writer:
-                for k in ("success", "accuracy", "reward"):
-                    writer.add_scalar(f"validation/{k}", res[k], iteration)
             if score > best_score:
                 best_score = score
                 save_checkpoint(out / "best.pt", model, model_cfg, {

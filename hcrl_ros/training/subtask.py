@@ -268,13 +268,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                 for k, v in am_terms.items():
                     writer.add_scalar(f"analogy/{k}", float(v), iteration)
         if iteration % options.eval_every == 0 or iteration == total:
-            res = evaluate_subtask(model, "validation", options.eval_episodes, seed=12345)
-            score = res["success"] + res["accuracy"]
-            print(f"  validation: success {res['success']:.3f} accuracy {res['accuracy']:.3f} "
-                  f"reward {res['reward']:.3f}", flush=True)
-            if writer:
-                for k in ("success", "accuracy", "reward"):
-                    writer.add_scalar(f"validation/{k}", res[k], iteration)
+            res, score = validate(model, options.eval_episodes, writer, iteration)
             if score > best_score:
                 best_score = score
                 save_checkpoint(out / "best.pt", model, model_cfg, {
@@ -287,6 +281,18 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     if writer:
         writer.close()
     return out / "best.pt"
+
+
+def validate(model: SubtaskController, episodes: int, writer=None, iteration: int = 0, log=print):
+    """Evaluate on the 6 validation subtasks (fixed seed), log the figures; returns (result, score) with
+    score = success + termination accuracy, the number that picks `best.pt`."""
+    res = evaluate_subtask(model, "validation", episodes, seed=12345)
+    log(f"  validation: success {res['success']:.3f} accuracy {res['accuracy']:.3f} reward {res['reward']:.3f}",
+        flush=True)
+    if writer:
+        for k in ("success", "accuracy", "reward"):
+            writer.add_scalar(f"validation/{k}", res[k], iteration)
+    return res, res["success"] + res["accuracy"]
 
 
 @torch.no_grad()
