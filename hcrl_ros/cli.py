@@ -184,12 +184,25 @@ def add_train_meta_arguments(parser):
     parser.add_argument("--seed", type=int, default=0)
 
 
+@command("train-flat", "hcrl_ros.training.meta_commands:train_flat",
+         "train the flat baseline (pre-training on single instructions, memory fine-tuning, then actor-critic)")
+def add_train_flat_arguments(parser):
+    parser.add_argument("--out", default="runs/flat", help="run directory (resumes from its latest.pt)")
+    parser.add_argument("--pretrain-iterations", type=int, default=300, help="single instructions")
+    parser.add_argument("--imitation-iterations", type=int, default=300, help="lists of 1-4 instructions")
+    parser.add_argument("--actor-critic-iterations", type=int, default=0)
+    parser.add_argument("--num-envs", type=int, default=1024)
+    parser.add_argument("--eval-every", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=0)
+
+
 @command("table2", "hcrl_ros.training.meta_commands:table2",
-         "Table 2: the experts and each given hierarchical checkpoint on every split, beside the paper")
+         "Table 2: the experts and each given hierarchical or flat checkpoint on every split, beside the paper")
 def add_table2_arguments(parser):
     parser.add_argument("--checkpoint", action="append", metavar="ROW=PATH",
-                        help="a meta controller checkpoint and its Table 2 row, e.g. "
-                             "'Hierarchical-TA-Analogy (hard)=models/meta_controller.pt' (repeatable)")
+                        help="a meta (or flat) controller checkpoint and its Table 2 row, e.g. "
+                             "'Hierarchical-TA-Analogy (hard)=models/meta_controller.pt' or "
+                             "'Flat=models/flat_controller.pt' (repeatable)")
     parser.add_argument("--world", default="original", choices=("original", "forgiving", "both"))
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)

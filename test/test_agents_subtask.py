@@ -103,16 +103,19 @@ def test_predicted_conv1_output_depends_on_subtask():
     assert model.conv1.generator.weight.grad.abs().sum() > 0
 
 
-def test_controller_matches_reference_nchw_computation():
-    """The channels-last / pool-before-ReLU fast path computes the paper's layer stack exactly."""
+@pytest.mark.parametrize("stride", [2, 1])
+def test_controller_matches_reference_nchw_computation(stride):
+    """The channels-last / pool-before-ReLU fast path computes the paper's layer stack exactly (for both
+    pooling strides: 10x10 -> 5x5 or 9x9)."""
     torch.manual_seed(0)
-    model = SubtaskController()
+    model = SubtaskController(SubtaskControllerConfig(pool_stride=stride))
     obs, verb, obj = _obs(5), torch.tensor([0, 1, 2, 1, 0]), torch.tensor([1, 4, 8, 12, 14])
     x = obs.float()
     e = model.embed(verb, obj)
     w1 = model.conv1.predict_weight(e)
     h = torch.cat([F.conv2d(x[i:i + 1], w1[i], model.conv1.bias) for i in range(5)])
-    h = F.max_pool2d(F.relu(model.conv2(F.relu(h))), 2)
+    h = F.max_pool2d(F.relu(model.conv2(F.relu(h))), 2, stride)
+    assert h.shape[-1] == (5 if stride == 2 else 9)
     h = F.relu(model.conv3(h)).permute(0, 2, 3, 1).flatten(1)
     h = F.relu(model.fc1(h, e))
     out = model(obs, verb, obj)

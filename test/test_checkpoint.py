@@ -119,6 +119,17 @@ def test_config_mismatch_names_the_fields(saved):
         load_checkpoint(path, "subtask_controller", model=other)
 
 
+def test_a_field_the_checkpoint_predates_counts_as_its_default(saved, tmp_path):
+    model, path = saved
+    ckpt = load_checkpoint(path, "subtask_controller")
+    older = {k: v for k, v in ckpt.config.items() if k != "pool_stride"}   # written before the field existed
+    path2 = save_checkpoint(tmp_path / "older.pt", model, older)
+    SubtaskController.load(path2)                                            # default 2: loads
+    with pytest.raises(CheckpointError, match="pool_stride: checkpoint has 2, model has 1"):
+        load_checkpoint(path2, "subtask_controller",
+                        model=SubtaskController(SubtaskControllerConfig(embedding_dim=32, pool_stride=1)))
+
+
 def test_shape_mismatch_and_missing_keys(saved, tmp_path):
     model, _ = saved
     sd = model.state_dict()

@@ -92,11 +92,16 @@ class Checkpoint:
     extra: dict = field(default_factory=dict)
 
     def check_config(self, config: Any) -> None:
-        """Raise CheckpointError listing each field where `config` differs from the stored one."""
+        """Raise CheckpointError listing each field where `config` differs from the stored one. A field the
+        checkpoint lacks (it predates the field) counts as that field's default."""
         current = _config_dict(config)
-        diffs = [f"{k}: checkpoint has {self.config.get(k, '<absent>')!r}, model has {current.get(k, '<absent>')!r}"
-                 for k in sorted(set(current) | set(self.config))
-                 if _normalise(self.config.get(k, "<absent>")) != _normalise(current.get(k, "<absent>"))]
+        try:
+            stored = {**_config_dict(type(config)()), **self.config}
+        except TypeError:  # a config class without defaults for every field
+            stored = self.config
+        diffs = [f"{k}: checkpoint has {stored.get(k, '<absent>')!r}, model has {current.get(k, '<absent>')!r}"
+                 for k in sorted(set(current) | set(stored))
+                 if _normalise(stored.get(k, "<absent>")) != _normalise(current.get(k, "<absent>"))]
         if diffs:
             raise CheckpointError(f"{self.path}: config mismatch with the model: " + "; ".join(diffs))
 

@@ -124,17 +124,40 @@ def shift_pointer(pointer: torch.Tensor, shift_probs: torch.Tensor) -> torch.Ten
     return shift_probs[:, 0:1] * back + shift_probs[:, 1:2] * pointer + shift_probs[:, 2:3] * fwd
 
 
-class MetaController(nn.Module):
+class InstructionMemory(nn.Module):
+    """Bag-of-words instruction memory, shared by the meta controller and the flat controller. Subclasses
+    call `_init_memory` first; `word_embedding` is the checkpoints' parameter name."""
+
+    def _init_memory(self, word_dim: int) -> None:
+        self.word_embedding = nn.Embedding(len(VOCABULARY) + 1, word_dim, padding_idx=len(VOCABULARY))
+        nn.init.normal_(self.word_embedding.weight, std=0.1)
+        with torch.no_grad():
+            self.word_embedding.weight[len(VOCABULARY)] = 0
+        self.register_buffer("instruction_words", torch.from_numpy(
+            np.where(INSTRUCTION_WORDS < 0, len(VOCABULARY), INSTRUCTION_WORDS)), persistent=False)
+
+    def encode_instructions(self, instructions: torch.Tensor, num_instructions: torch.Tensor):
+        """Instruction memory from (kind, object) ids [B, L, 2] and list lengths [B] ->
+        (memory [B, L, word_dim] bag-of-words sentence embeddings, mask [B, L] float: slot holds one)."""
+        instructions = torch.as_tensor(instructions, dtype=torch.long)
+        L = instructions.shape[1]
+        words = self.instruction_words[instructions[..., 0], instructions[..., 1]]     # [B, L, MAX_WORDS]
+        memory = self.word_embedding(words).sum(2)                                    # [B, L, D]
+        mask = (torch.arange(L)[None, :] < torch.as_tensor(num_instructions)[:, None]).float()
+        return memory * mask[..., None], mask
+
+    def embed_sentence(self, text: str) -> torch.Tensor:
+        return self.word_embedding(torch.tensor(sentence_word_ids(text))).sum(0)
+
+
+class MetaController(InstructionMemory):
     checkpoint_kind = "meta_controller"
     config_class = MetaControllerConfig
 
     def __init__(self, config: MetaControllerConfig | None = None):
         super().__init__()
         self.config = cfg = config or MetaControllerConfig()
-        self.word_embedding = nn.Embedding(len(VOCABULARY) + 1, cfg.word_dim, padding_idx=len(VOCABULARY))
-        nn.init.normal_(self.word_embedding.weight, std=0.1)
-        with torch.no_grad():
-            self.word_embedding.weight[len(VOCABULARY)] = 0
+        self._init_memory(cfg.word_dim)
         self.verb_embedding = nn.Parameter(torch.randn(NUM_VERBS, cfg.subtask_embedding_dim))
         self.object_embedding = nn.Parameter(torch.randn(NUM_OBJECTS, cfg.subtask_embedding_dim))
         self.joint = nn.Linear(cfg.word_dim + cfg.subtask_embedding_dim + 1, cfg.joint_dim)
@@ -151,26 +174,11 @@ class MetaController(nn.Module):
         # Baseline: [p_t, presence mask over memory slots, the final hidden layer of phi_goal] (paper).
         self.value_head = nn.Sequential(nn.Linear(2 * cfg.max_instructions + cfg.goal_hidden, 256), nn.ReLU(),
                                         nn.Linear(256, 1))
-        self.register_buffer("instruction_words", torch.from_numpy(
-            np.where(INSTRUCTION_WORDS < 0, len(VOCABULARY), INSTRUCTION_WORDS)), persistent=False)
 
     # ------------------------------------------------------------------ embeddings
     def embed(self, verb: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
         """Subtask embedding phi(g) = ReLU(W1 g1 * W2 g2), [B] x [B] -> [B, E]; the analogy regularizer's input."""
         return F.relu(self.verb_embedding[verb] * self.object_embedding[obj])
-
-    def encode_instructions(self, instructions: torch.Tensor, num_instructions: torch.Tensor):
-        """Instruction memory from (kind, object) ids [B, L, 2] and list lengths [B] ->
-        (memory [B, L, word_dim] bag-of-words sentence embeddings, mask [B, L] float: slot holds one)."""
-        instructions = torch.as_tensor(instructions, dtype=torch.long)
-        L = instructions.shape[1]
-        words = self.instruction_words[instructions[..., 0], instructions[..., 1]]     # [B, L, MAX_WORDS]
-        memory = self.word_embedding(words).sum(2)                                    # [B, L, D]
-        mask = (torch.arange(L)[None, :] < torch.as_tensor(num_instructions)[:, None]).float()
-        return memory * mask[..., None], mask
-
-    def embed_sentence(self, text: str) -> torch.Tensor:
-        return self.word_embedding(torch.tensor(sentence_word_ids(text))).sum(0)
 
     def initial_state(self, batch: int) -> MetaState:
         cfg = self.config
@@ -269,5 +277,5 @@ class MetaController(nn.Module):
         return load_model(path, cls, map_location=map_location)
 
 
-__all__ = ["ALL_INSTRUCTIONS", "INSTRUCTION_KINDS", "MetaController", "MetaControllerConfig", "MetaDecision",
+__all__ = ["ALL_INSTRUCTIONS", "INSTRUCTION_KINDS", "InstructionMemory", "MetaController", "MetaControllerConfig", "MetaDecision",
            "MetaOutput", "MetaState", "SHIFTS", "UPDATE_SCHEMES", "VOCABULARY", "sentence_word_ids", "shift_pointer"]

@@ -11,8 +11,8 @@ Architecture "parameter_prediction" (the paper's):
     x  [B, 36, 10, 10]  (two observations of 18 channels, previous first)
     Conv1  3x1x1, kernel predicted from e            -> ReLU  [B, 3, 10, 10]
     Conv2  64x1x1                                     -> ReLU  [B, 64, 10, 10]
-    MaxPool 2                                                  [B, 64, 5, 5]
-    Conv3  128x3x3, padding 1                         -> ReLU  [B, 128, 5, 5]
+    MaxPool 2, stride s (config.pool_stride)                   [B, 64, P, P]   P = 5 (s = 2) or 9 (s = 1)
+    Conv3  128x3x3, padding 1                         -> ReLU  [B, 128, P, P]
     FC1    256, factorized weight gated by e          -> ReLU  [B, 256]
     heads  policy [B, 13], termination [B], value [B]
 
@@ -22,7 +22,9 @@ small map are blocks already, DESIGN.md section 3).
 
 Architecture "concat" (the paper's 'Concat' baseline): e is linearly mapped to 18 channels broadcast over
 the grid and concatenated to the input (54 channels into an ordinary Conv1), and linearly mapped to a
-256-d vector concatenated to FC1's input (an ordinary FC1 of 3200 + 256 inputs).
+256-d vector concatenated to FC1's input (an ordinary FC1 of 128 P^2 + 256 inputs).
+
+The Conv1-Conv2-Pool-Conv3-FC1 trunk is `PredictedConvTrunk`, shared with the flat controller.
 """
 from __future__ import annotations
 
@@ -32,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .config import SubtaskControllerConfig, TeacherConfig
+from .config import ConvTrunkConfig, SubtaskControllerConfig, TeacherConfig
 from .layers import FactorizedPredictedLinear, PredictedConv2d
 
 ObsInput = "torch.Tensor | tuple[torch.Tensor, torch.Tensor]"
@@ -69,7 +71,38 @@ def stack_observations(obs: ObsInput, channels: int, channels_last: bool = False
     return obs.float()
 
 
-class SubtaskController(nn.Module):
+class PredictedConvTrunk(nn.Module):
+    """Conv1 (predicted) - Conv2 - Pool - Conv3 - FC1 (factorized, predicted) over two stacked observations,
+    conditioned on a vector c: the subtask embedding here, the retrieved instruction in the flat controller.
+    Subclasses call `_init_trunk`; the attribute names are the checkpoints' parameter names."""
+
+    def _init_trunk(self, cfg: ConvTrunkConfig, condition_dim: int) -> None:
+        # In this order (it fixes the order of the optimizer's state and of the random initialisation).
+        self.conv1 = PredictedConv2d(condition_dim, cfg.in_channels, cfg.conv1_channels, 1)
+        self.fc1 = FactorizedPredictedLinear(condition_dim, self._flat_features(cfg), cfg.fc1_units, cfg.fc1_factors)
+        self.conv2 = nn.Conv2d(cfg.conv1_channels, cfg.conv2_channels, 1)
+        self.conv3 = nn.Conv2d(cfg.conv2_channels, cfg.conv3_channels, 3, padding=1)
+
+    @staticmethod
+    def _flat_features(cfg: ConvTrunkConfig) -> int:
+        return cfg.conv3_channels * cfg.pooled_size ** 2
+
+    def _pooled_features(self, h: torch.Tensor, cfg: ConvTrunkConfig) -> torch.Tensor:
+        """Conv1's output [B, 3, G, G] -> Conv2 - Pool - Conv3, flattened: [B, 128 P^2]."""
+        # ReLU and max commute, so pool first: one pass fewer over the large tensor.
+        h = F.relu(F.max_pool2d(self.conv2(h), cfg.pool, cfg.pool_stride))       # [B, 64, P, P] (P = 5 or 9)
+        h = F.relu(self.conv3(h))                                                # [B, 128, P, P]
+        # Flatten in (row, column, channel) order, a view of channels-last memory (no copy); FC1's input
+        # features are simply indexed in that order.
+        return h.permute(0, 2, 3, 1).flatten(1)
+
+    def _trunk(self, x: torch.Tensor, condition: torch.Tensor, cfg: ConvTrunkConfig) -> torch.Tensor:
+        """x [B, 36, G, G] (channels-last), condition [B, C] -> h [B, 256]."""
+        h = F.relu(self.conv1(x, condition))                                     # [B, 3, G, G]
+        return F.relu(self.fc1(self._pooled_features(h, cfg), condition))        # [B, 256]
+
+
+class SubtaskController(PredictedConvTrunk):
     """forward(obs_pair, verb, obj) -> SubtaskOutput; embed(verb, obj) -> [B, E]. See the module docstring."""
 
     checkpoint_kind = "subtask_controller"
@@ -83,18 +116,12 @@ class SubtaskController(nn.Module):
         # Unit-normal entries: the product has unit variance, its ReLU second moment 0.5 (see layers.py).
         self.verb_embedding = nn.Parameter(torch.randn(cfg.num_verbs, e))
         self.object_embedding = nn.Parameter(torch.randn(cfg.num_objects, e))
-        pooled = cfg.grid_size // cfg.pool
-        flat = cfg.conv3_channels * pooled * pooled
-        if cfg.architecture == "parameter_prediction":
-            self.conv1 = PredictedConv2d(e, cfg.in_channels, cfg.conv1_channels, 1)
-            self.fc1 = FactorizedPredictedLinear(e, flat, cfg.fc1_units, cfg.fc1_factors)
-        else:
+        self._init_trunk(cfg, e)
+        if cfg.architecture == "concat":
             self.concat_obs = nn.Linear(e, cfg.concat_channels)
             self.concat_fc = nn.Linear(e, cfg.concat_fc_units)
             self.conv1 = nn.Conv2d(cfg.in_channels + cfg.concat_channels, cfg.conv1_channels, 1)
-            self.fc1 = nn.Linear(flat + cfg.concat_fc_units, cfg.fc1_units)
-        self.conv2 = nn.Conv2d(cfg.conv1_channels, cfg.conv2_channels, 1)
-        self.conv3 = nn.Conv2d(cfg.conv2_channels, cfg.conv3_channels, 3, padding=1)
+            self.fc1 = nn.Linear(self._flat_features(cfg) + cfg.concat_fc_units, cfg.fc1_units)
         self.policy_head = nn.Linear(cfg.fc1_units, cfg.num_actions)
         self.termination_head = nn.Linear(cfg.fc1_units, 1)
         self.value_head = nn.Linear(cfg.fc1_units, 1)
@@ -117,22 +144,12 @@ class SubtaskController(nn.Module):
         x = stack_observations(obs_pair, cfg.in_channels, channels_last=True).to(device)  # [B, 36, 10, 10]
         e = self.embed(verb, obj)                                                # [B, E]
         if cfg.architecture == "parameter_prediction":
-            h = F.relu(self.conv1(x, e))                                         # [B, 3, 10, 10]
-        else:
-            b, _, hh, ww = x.shape
-            extra = self.concat_obs(e).to(x.dtype)[:, None, None, :].expand(b, hh, ww, -1)   # [B, 10, 10, 18]
-            x = torch.cat([x.permute(0, 2, 3, 1), extra], dim=-1).permute(0, 3, 1, 2)    # [B, 54, 10, 10]
-            h = F.relu(self.conv1(x))                                            # [B, 3, 10, 10]
-        # ReLU and max commute, so pool first: one pass fewer over the large tensor.
-        h = F.relu(F.max_pool2d(self.conv2(h), cfg.pool))                        # [B, 64, 5, 5]
-        h = F.relu(self.conv3(h))                                                # [B, 128, 5, 5]
-        # Flatten in (row, column, channel) order, a view of channels-last memory (no copy); FC1's input
-        # features are simply indexed in that order.
-        h = h.permute(0, 2, 3, 1).flatten(1)                                     # [B, 3200]
-        if cfg.architecture == "parameter_prediction":
-            h = F.relu(self.fc1(h, e))                                           # [B, 256]
-        else:
-            h = F.relu(self.fc1(torch.cat([h, self.concat_fc(e).to(h.dtype)], dim=1)))
+            return self._heads(self._trunk(x, e, cfg))
+        b, _, hh, ww = x.shape
+        extra = self.concat_obs(e).to(x.dtype)[:, None, None, :].expand(b, hh, ww, -1)   # [B, 10, 10, 18]
+        x = torch.cat([x.permute(0, 2, 3, 1), extra], dim=-1).permute(0, 3, 1, 2)        # [B, 54, 10, 10]
+        h = self._pooled_features(F.relu(self.conv1(x)), cfg)                          # [B, 128 P^2]
+        h = F.relu(self.fc1(torch.cat([h, self.concat_fc(e).to(h.dtype)], dim=1)))     # [B, 256]
         return self._heads(h)
 
     def _heads(self, h: torch.Tensor) -> SubtaskOutput:

@@ -112,12 +112,14 @@ register_agent("shortest-path", _expert_builder("shortest-path"),
                "executes each instruction on a shortest path, ignores enemies", paper_row="Shortest Path")
 register_agent("near-optimal", _expert_builder("near-optimal"),
                "shortest path, and transforms enemies that come close", paper_row="Near-Optimal")
-# Learned agents ('hierarchical', 'flat', with --checkpoint) are registered by their own modules, e.g.
-#   register_agent("flat", "hcrl_ros.agents.flat:build_eval_agent", paper_row="Flat", needs_checkpoint=True)
-# Add such lines below (lazy 'module:function' strings keep `hcrl eval --agent near-optimal` torch-free).
+# Learned agents, with --checkpoint (lazy 'module:function' strings keep `hcrl eval --agent near-optimal`
+# torch-free).
 register_agent("hierarchical", "hcrl_ros.training.meta:build_hierarchical_agent",
                "meta controller (checkpoint) communicating with its subtask controller",
                paper_row="Hierarchical-TA-Analogy", needs_checkpoint=True)
+register_agent("flat", "hcrl_ros.training.flat:build_flat_agent",
+               "flat controller (checkpoint): instruction memory, primitive actions, no subtask controller",
+               paper_row="Flat", needs_checkpoint=True)
 
 
 # ------------------------------------------------------------------------------------------ results

@@ -1,4 +1,4 @@
-"""`hcrl train-meta`, `hcrl table2`, `hcrl figure4`."""
+"""`hcrl train-meta`, `hcrl train-flat`, `hcrl table2`, `hcrl figure4`."""
 from __future__ import annotations
 
 import json
@@ -23,6 +23,23 @@ def train(args) -> int:
     return 0
 
 
+def train_flat(args) -> int:
+    from hcrl_ros.training.flat import FlatRunOptions, train_flat as run
+    options = FlatRunOptions(out_dir=args.out, pretrain_iterations=args.pretrain_iterations,
+                             imitation_iterations=args.imitation_iterations,
+                             actor_critic_iterations=args.actor_critic_iterations, num_envs=args.num_envs,
+                             seed=args.seed, eval_every=args.eval_every)
+    print(f"best checkpoint (by success on 4-instruction train lists): {run(options=options)}")
+    return 0
+
+
+def _agent_of(path: str) -> str:
+    """'flat' or 'hierarchical', from the checkpoint's kind."""
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    from hcrl_ros.agents.flat_controller import FlatController
+    return "flat" if load_checkpoint(path, None).kind == FlatController.checkpoint_kind else "hierarchical"
+
+
 def _parse_named(items):
     out = {}
     for item in items or ():
@@ -40,11 +57,11 @@ def table2(args) -> int:
     for world in worlds:
         for name, path in agents:
             for split in SPLITS:
-                agent = "hierarchical" if path else name
+                agent = _agent_of(path) if path else name
                 res = evaluate(agent, split=split, episodes=args.episodes, seed=args.seed,
                                forgiving=world == "forgiving", checkpoint=path, agent_name=name,
                                progress=not args.no_progress)
-                if path:  # NAME is the Table 2 row, e.g. "Hierarchical-TA-Analogy (hard)"
+                if path:  # NAME is the Table 2 row, e.g. "Hierarchical-TA-Analogy (hard)" or "Flat"
                     res.paper = paper_results.table2(name, world, split)
                     res.paper_row = name
                 results.append(res)

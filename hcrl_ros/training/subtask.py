@@ -52,6 +52,7 @@ class SubtaskRunOptions:
     analogy: bool = True
     analogy_pretrain_steps: int = 1500  # fit the embedding to L_AM alone first (ours; see AnalogyRegularizer.pretrain)
     architecture: str = "parameter_prediction"
+    pool_stride: int = 2            # see SubtaskControllerConfig.pool_stride
     threads: int = 1
     bf16: bool = True               # bfloat16 autocast for the network (about 2x faster on this CPU)
     # Ours, to cut compute (the paper: RMSProp, and the student alone generates the episodes):
@@ -169,7 +170,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     torch.set_num_threads(options.threads)
     out = Path(options.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    model_cfg = SubtaskControllerConfig(architecture=options.architecture)
+    model_cfg = SubtaskControllerConfig(architecture=options.architecture, pool_stride=options.pool_stride)
     torch.manual_seed(options.seed)
     model = SubtaskController(model_cfg)
     n_distill = options.distillation_iterations if options.distillation_iterations is not None \

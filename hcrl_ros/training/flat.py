@@ -1,0 +1,239 @@
+"""Training the flat baseline (paper section 6.1, appendix F), top to bottom.
+
+The flat controller has the meta controller's inputs and instruction memory but picks primitive actions
+itself. The hyperparameters are the meta controller's (`MetaTrainingConfig`: appendix F gives the flat
+controller no others). Three phases, all on batches of episodes, one env step per decision:
+
+1. Pre-training on single seen instructions (the paper's: the memory holds one instruction, so r_t is fixed
+   throughout the episode), forgiving world.
+2. Fine-tuning with the instruction memory on lists of 1-4 seen instructions, forgiving world.
+3. Actor-critic with GAE on the original world, lists of 4.
+
+Phases 1 and 2 are imitation (ours, to fit a 2-core machine, as the meta controller's warm start; the paper
+uses actor-critic throughout): DAgger towards the Near-Optimal expert's primitive actions (its uniform
+distribution over optimal actions for the subtask it would pursue) and towards the pointer shift that
+brings the flat controller's pointer to the world's current instruction. The flat controller must tell
+from the observations alone when an instruction is done; the hierarchical agent gets that from beta.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
+from hcrl_ros.agents.flat_controller import FlatAgent, FlatController, FlatControllerConfig
+from hcrl_ros.training.meta import MetaTrainingConfig, _autocast, _world
+from hcrl_ros.training.optim import update
+from hcrl_ros.training.subtask import gae
+from hcrl_ros.world.experts import NEAR_OPTIMAL_ENEMY_RADIUS, scripted_subtasks, subtask_expert
+
+
+@dataclass
+class FlatRunOptions:
+    out_dir: str = "runs/flat"
+    pretrain_iterations: int = 300      # single instructions
+    imitation_iterations: int = 300     # lists of 1-4 instructions
+    actor_critic_iterations: int = 0
+    num_envs: int = 1024
+    rollout_steps: int = 2
+    seed: int = 0
+    eval_every: int = 100
+    eval_episodes: int = 500
+    checkpoint_every: int = 50
+    threads: int = 1
+    bf16: bool = True
+    log: bool = True
+
+    @property
+    def total(self) -> int:
+        return self.pretrain_iterations + self.imitation_iterations + self.actor_critic_iterations
+
+    def phase(self, iteration: int) -> str:
+        if iteration < self.pretrain_iterations:
+            return "pretrain"
+        return "imitation" if iteration < self.pretrain_iterations + self.imitation_iterations else "actor_critic"
+
+
+def expert_labels(world, pointer: torch.Tensor):
+    """What the Near-Optimal expert would do at the world's current state: (action distribution [B, 13],
+    the shift index [B] that moves `pointer` [B, L] towards the world's current instruction)."""
+    kind, obj = world.current_instruction()
+    verb, target = scripted_subtasks(world.obs, kind, obj, NEAR_OPTIMAL_ENEMY_RADIUS, world.max_steps - world.steps)
+    optimal = torch.from_numpy(subtask_expert(world.obs, verb, target)[1]).float()
+    shift = np.clip(world.pointer - pointer.argmax(1).numpy(), -1, 1) + 1
+    return optimal / optimal.sum(1, keepdim=True), torch.from_numpy(shift)
+
+
+def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunOptions = FlatRunOptions()) -> Path:
+    """Run (or resume) the three phases; returns the best checkpoint's path (by success on 4-instruction
+    train lists in the original world)."""
+    torch.set_num_threads(options.threads)
+    out = Path(options.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(options.seed)
+    model_cfg = FlatControllerConfig()
+    model = FlatController(model_cfg)
+
+    def optimizer_for(phase):
+        lr = cfg.lr_finetune if phase == "actor_critic" else cfg.lr_imitation
+        return torch.optim.RMSprop(model.parameters(), lr=lr, alpha=cfg.rmsprop_alpha, eps=cfg.rmsprop_eps)
+
+    iteration, best_score, env_steps = 0, -math.inf, 0
+    latest = out / "latest.pt"
+    optimizer = optimizer_for("pretrain")
+    if latest.exists():
+        ckpt = load_checkpoint(latest, FlatController.checkpoint_kind)
+        ckpt.load_into(model)
+        iteration, best_score, env_steps = (int(ckpt.extra["iteration"]), float(ckpt.extra["best_score"]),
+                                            int(ckpt.extra["env_steps"]))
+        optimizer = optimizer_for(options.phase(iteration))
+        if ckpt.extra.get("optimizer_phase") == ("actor_critic" if options.phase(iteration) == "actor_critic"
+                                                 else "imitation"):
+            optimizer.load_state_dict(ckpt.extra["optimizer"])
+        print(f"resumed {latest} at iteration {iteration}", flush=True)
+    (out / "run.json").write_text(json.dumps({"train_config": cfg.to_dict(), "options": asdict(options)}, indent=2))
+    writer = None
+    if options.log:
+        from torch.utils.tensorboard import SummaryWriter
+        writer = SummaryWriter(str(out / "tb"))
+
+    def start_phase(phase, it):
+        lengths = {"pretrain": (1,), "imitation": cfg.curriculum_lengths, "actor_critic": (cfg.finetune_length,)}[phase]
+        world = _world(cfg, options.num_envs, options.seed * 7919 + it, forgiving=phase != "actor_critic",
+                       lengths=lengths)
+        world.reset()
+        return FlatAgent(model, world, greedy=False, seed=options.seed + it)
+
+    phase = options.phase(iteration)
+    agent = start_phase(phase, iteration)
+    rng = np.random.default_rng(options.seed + iteration)
+    started, start_it = time.time(), iteration
+    recent: list[tuple[float, bool]] = []
+    while iteration < options.total:
+        if options.phase(iteration) != phase:
+            previous, phase = phase, options.phase(iteration)
+            if phase == "actor_critic" or previous == "actor_critic":
+                optimizer = optimizer_for(phase)
+            agent = start_phase(phase, iteration)
+        imitating = phase != "actor_critic"
+        world = agent.world
+        # DAgger's mixing: the expert drives a share of the rows, decaying over the first iterations.
+        share = 0.5 * max(0.0, 1.0 - iteration / max(cfg.teacher_drive_iterations, 1)) if imitating else 0.0
+        teacher_rows = torch.from_numpy(rng.random(options.num_envs) < share)
+
+        # ---- rollout: T steps of B rows
+        steps = []
+        model.eval()
+        for _ in range(options.rollout_steps):
+            obs = world.obs
+            step = {"prev": torch.from_numpy(agent.prev_obs), "obs": torch.from_numpy(obs.copy()),
+                    "state": agent.state, "instructions": (world.instructions.copy(), world.num_instructions.copy())}
+            if imitating:
+                step["teacher_actions"], step["teacher_shift"] = expert_labels(world, agent.state.pointer)
+            with torch.no_grad(), _autocast(options.bf16):
+                out_, shift, action, nxt = model.decide((step["prev"], step["obs"]), agent.state, agent.memory,
+                                                        agent.mask, generator=agent.generator)
+                if teacher_rows.any():
+                    forced = model.decide((step["prev"], step["obs"]), agent.state, agent.memory, agent.mask,
+                                          generator=agent.generator, forced_shift=step["teacher_shift"])[3]
+                    expert_action = step["teacher_actions"].argmax(1)
+                    action = torch.where(teacher_rows, expert_action, action)
+                    shift = torch.where(teacher_rows, step["teacher_shift"], shift)
+                    nxt = type(nxt)(*(torch.where(teacher_rows[:, None], f, x) for f, x in zip(forced, nxt)))
+            agent.state = nxt
+            agent.prev_obs = obs.copy()
+            _, reward, done, info = world.step(action.numpy())
+            if done.any():
+                rows = np.flatnonzero(done)
+                agent.reset(rows)
+                recent += list(zip(info.episode_return[rows].tolist(), info.success[rows].tolist()))
+            step.update(action=action, shift=shift, reward=torch.from_numpy(reward), done=torch.from_numpy(done),
+                        value=out_.value.float())
+            steps.append(step)
+        model.train()
+        T, B = len(steps), options.num_envs
+        env_steps += T * B
+
+        # ---- learning forward over all T*B states
+        cat = lambda key: torch.cat([s[key] for s in steps])  # noqa: E731  [T*B, ...]
+        state = type(steps[0]["state"])(*(torch.cat([s["state"][i] for s in steps]) for i in range(2)))
+        memory, mask = model.encode_instructions(np.concatenate([s["instructions"][0] for s in steps]),
+                                                 np.concatenate([s["instructions"][1] for s in steps]))
+        shift = cat("teacher_shift") if imitating else cat("shift")
+        with _autocast(options.bf16):
+            out_ = model((cat("prev"), cat("obs")), state, memory, mask, shift=shift)
+        logp = torch.log_softmax(out_.action_logits.float(), -1)                     # [T*B, 13]
+        if imitating:
+            action_loss = -(cat("teacher_actions") * logp).sum(1).mean()
+            shift_loss = F.cross_entropy(out_.shift_logits, shift)
+            policy_loss = loss = action_loss + shift_loss
+        else:
+            reward, done = torch.stack([s["reward"] for s in steps]), torch.stack([s["done"] for s in steps])
+            values = torch.stack([s["value"] for s in steps])
+            with torch.no_grad(), _autocast(options.bf16):
+                h, shift_logits = model.context((torch.from_numpy(agent.prev_obs), torch.from_numpy(world.obs)),
+                                                agent.state)
+                last = model.read_and_act(h, agent.state, shift_logits.argmax(-1), agent.memory, agent.mask)[3]
+            adv, returns = gae(reward, values, done, last.float(), cfg.gamma, cfg.gae_lambda)
+            adv, returns = adv.reshape(-1), returns.reshape(-1)
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+            logp_taken = (logp.gather(1, cat("action")[:, None]).squeeze(1)
+                          - F.cross_entropy(out_.shift_logits, shift, reduction="none"))
+            entropy = -(logp.exp() * logp).sum(1).mean()
+            policy_loss = -(logp_taken * adv).mean()
+            loss = policy_loss + 0.5 * (out_.value.float() - returns).pow(2).mean() - cfg.entropy_weight * entropy
+        update(model, optimizer, loss)
+        iteration += 1
+
+        recent = recent[-500:]
+        if iteration % 10 == 0 and options.log:
+            rate = (iteration - start_it) * T * B / max(time.time() - started, 1e-6)
+            succ = np.mean([s for _, s in recent]) if recent else float("nan")
+            ret = np.mean([r for r, _ in recent]) if recent else float("nan")
+            print(f"[{phase}] it {iteration}/{options.total} env_steps {env_steps} loss {policy_loss.item():.3f} "
+                  f"train_success {succ:.3f} return {ret:.2f} {rate:.0f} steps/s", flush=True)
+            if writer:
+                writer.add_scalar("loss/policy", policy_loss.item(), iteration)
+                writer.add_scalar("train/success", succ, iteration)
+                writer.add_scalar("train/return", ret, iteration)
+        if iteration % options.eval_every == 0 or iteration == options.total:
+            res = evaluate_flat(model, "train", options.eval_episodes, seed=4242)
+            print(f"  train split (4 instructions, original world): reward {res['reward']:.2f} "
+                  f"success {res['success']:.3f}", flush=True)
+            if writer:
+                writer.add_scalar("eval/train_success", res["success"], iteration)
+                writer.add_scalar("eval/train_reward", res["reward"], iteration)
+            if res["success"] > best_score:
+                best_score = res["success"]
+                save_checkpoint(out / "best.pt", model, model_cfg, {"iteration": iteration, "eval": res,
+                                                                    "env_steps": env_steps})
+        if iteration % options.checkpoint_every == 0 or iteration == options.total:
+            save_checkpoint(latest, model, model_cfg, {
+                "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
+                "optimizer": optimizer.state_dict(),
+                "optimizer_phase": "actor_critic" if phase == "actor_critic" else "imitation"})
+    if writer:
+        writer.close()
+    return out / "best.pt"
+
+
+def evaluate_flat(model: FlatController, split="train", episodes=500, seed=0, forgiving=False, greedy=True):
+    from hcrl_ros.training.evaluation import evaluate
+
+    def build(world, seed_, checkpoint=None, **_):
+        return FlatAgent(model, world, greedy=greedy, seed=seed_)
+    res = evaluate(build, split=split, episodes=episodes, seed=seed, forgiving=forgiving, progress=False)
+    return {"reward": res.reward, "success": res.success, "steps": res.steps,
+            "instructions_completed": res.instructions_completed}
+
+
+def build_flat_agent(world, seed, checkpoint, greedy: bool = True):
+    """`hcrl eval --agent flat --checkpoint FLAT.pt`."""
+    return FlatAgent(FlatController.load(checkpoint), world, greedy=greedy, seed=seed)

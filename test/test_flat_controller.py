@@ -1,0 +1,112 @@
+"""The flat baseline: its pointer, its conditioning on the retrieved instruction, checkpoints, evaluation by
+name, and a short real training run that measurably improves it."""
+import numpy as np
+import pytest
+import torch
+
+from hcrl_ros.agents.checkpoint import CheckpointError, save_checkpoint
+from hcrl_ros.agents.flat_controller import FlatAgent, FlatController, FlatControllerConfig
+from hcrl_ros.agents.meta_controller import MetaController
+from hcrl_ros.training.evaluation import evaluate
+from hcrl_ros.world.world import BatchedWorld, WorldConfig
+
+B = 6
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return FlatController().eval()
+
+
+def _world(lengths=(3,), seed=0, **kw):
+    world = BatchedWorld(B, WorldConfig(split="train", num_instructions=lengths, **kw), seed=seed)
+    world.reset()
+    return world
+
+
+def test_shapes_and_the_pointer_moves_by_the_shift_and_stays_one_hot(model):
+    world = _world()
+    memory, mask = model.encode_instructions(world.instructions, world.num_instructions)
+    state = model.initial_state(memory)
+    assert torch.equal(state.retrieved, memory[:, 0])     # r_{-1}: the first instruction
+    obs = torch.from_numpy(world.obs)
+    shift = torch.tensor([0, 1, 2, 2, 1, 0])               # -1, 0, +1, ...
+    with torch.no_grad():
+        out = model((obs, obs), state, memory, mask, shift=shift)
+    assert out.action_logits.shape == (B, 13) and out.shift_logits.shape == (B, 3) and out.value.shape == (B,)
+    # From slot 0 a -1 shift stays at slot 0 (mass past the end stays at that end).
+    assert out.pointer.argmax(1).tolist() == [0, 0, 1, 1, 0, 0]
+    assert torch.allclose(out.pointer.sum(1), torch.ones(B))
+    assert torch.allclose(out.read, torch.einsum("bl,bld->bd", out.pointer, memory))
+
+
+def test_one_instruction_memory_keeps_r_fixed_as_in_pre_training(model):
+    """With one instruction the pointer cannot leave it: r_t is that instruction at every step."""
+    world = _world(lengths=(1,))
+    agent = FlatAgent(model, world, greedy=False, seed=0)
+    first = agent.state.retrieved.clone()
+    running = np.ones(B, dtype=bool)
+    for _ in range(5):
+        running &= ~world.step(agent.act())[2]
+    assert running.any()
+    rows = torch.from_numpy(running)
+    assert torch.allclose(agent.state.retrieved[rows], first[rows])
+    assert (agent.state.pointer[rows].argmax(1) == 0).all()
+
+
+def test_the_action_depends_on_the_instruction_through_predicted_weights(model):
+    world = _world()
+    memory, mask = model.encode_instructions(world.instructions, world.num_instructions)
+    obs = torch.from_numpy(world.obs)
+    state = model.initial_state(memory)
+    with torch.no_grad():
+        h1, _ = model.context((obs, obs), state)
+        other = state._replace(retrieved=memory[:, 0].flip(0))     # another row's instruction
+        h2, _ = model.context((obs, obs), other)
+        z1, z2 = model.instruction_mlp(state.retrieved), model.instruction_mlp(other.retrieved)
+        k1, k2 = model.conv1.predict_weight(z1), model.conv1.predict_weight(z2)
+    assert not torch.allclose(k1, k2)             # Conv1's kernel is predicted from r_{t-1}
+    assert not torch.allclose(h1, h2)
+
+
+def test_checkpoint_round_trip_and_wrong_kind(tmp_path, model):
+    path = tmp_path / "flat.pt"
+    save_checkpoint(path, model, model.config, {"iteration": 0})
+    loaded = FlatController.load(path)
+    for (k, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), k
+    with pytest.raises(CheckpointError, match="kind"):
+        MetaController.load(path)
+    with pytest.raises(ValueError, match="pool_stride"):
+        FlatControllerConfig(pool_stride=3)
+
+
+def test_eval_by_name_needs_a_checkpoint_and_runs_with_one(tmp_path, model):
+    path = tmp_path / "flat.pt"
+    save_checkpoint(path, model, model.config, {})
+    with pytest.raises(ValueError, match="needs --checkpoint"):
+        evaluate("flat", split="train", episodes=4)
+    res = evaluate("flat", split="train", episodes=8, checkpoint=str(path))
+    assert res.episodes == 8 and res.paper_row == "Flat"
+
+
+def test_short_training_run_improves_success_on_single_instructions(tmp_path):
+    """Pre-training on single instructions (imitation of the Near-Optimal expert) on small maps."""
+    from hcrl_ros.training.flat import FlatRunOptions, train_flat
+    from hcrl_ros.training.meta import MetaTrainingConfig
+
+    cfg = MetaTrainingConfig(curriculum_map_sizes=(5,), teacher_drive_iterations=20)
+    small = WorldConfig(split="train", num_instructions=(1,), map_sizes=(5,), forgiving=True)
+
+    def score(model):
+        return evaluate(lambda world, seed, checkpoint=None: FlatAgent(model, world, seed=seed),
+                        episodes=200, seed=3, config=small).success
+
+    torch.manual_seed(0)
+    before = score(FlatController())
+    options = FlatRunOptions(out_dir=str(tmp_path / "flat"), pretrain_iterations=120, imitation_iterations=0,
+                             num_envs=256, eval_every=10_000, eval_episodes=10, checkpoint_every=10_000, log=False)
+    train_flat(cfg, options)
+    after = score(FlatController.load(tmp_path / "flat" / "latest.pt"))
+    assert after > before + 0.1, (before, after)  # seen here: 0.34 -> 0.49 after 100 iterations
