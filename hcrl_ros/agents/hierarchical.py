@@ -17,6 +17,19 @@ from .meta_controller import SHIFTS, MetaController, MetaDecision, MetaOutput
 from .subtask_controller import SubtaskController
 
 
+def action_logits(subtask: SubtaskController, obs_pair, before, verb, obj, new_verb, new_obj) -> torch.Tensor:
+    """Subtask controller's action logits [B, 13] for the new arguments (new_verb, new_obj), given its
+    output `before` for (verb, obj) on the same observations: only rows whose arguments changed are run
+    again (most steps keep the subtask, so this halves the subtask controller's work)."""
+    logits = before.logits.float().clone()
+    changed = (new_verb != verb) | (new_obj != obj)
+    if changed.any():
+        rows = changed.nonzero().squeeze(1)
+        prev, cur = obs_pair
+        logits[rows] = subtask((prev[rows], cur[rows]), new_verb[rows], new_obj[rows]).logits.float()
+    return logits
+
+
 class HierarchicalAgent:
     """`act(world)` / `reset(rows)` over one batched world (the evaluation protocol of hcrl_ros.training).
     `greedy`: the meta controller takes its most likely decisions (else it samples them)."""
@@ -47,13 +60,15 @@ class HierarchicalAgent:
     def act(self, world=None) -> np.ndarray:
         obs = self.world.obs
         prev, cur = torch.from_numpy(self.prev_obs), torch.from_numpy(obs)
-        beta = self.subtask((prev, cur), self.state.verb, self.state.obj).termination_logit >= 0
+        old = self.state
+        before = self.subtask((prev, cur), old.verb, old.obj)
+        beta = before.termination_logit >= 0
         termination = torch.where(torch.from_numpy(self.started), beta, torch.ones_like(beta))
         out, decision, self.state = self.meta.decide(cur, termination, self.state, self.memory, self.mask,
                                                      greedy=self.greedy, generator=self.generator)
         # The subtask controller's actions are always sampled, as in its training: argmax actions of a
         # policy that is unsure between two moves can oscillate forever (seen: 43% vs 92% success).
-        logits = self.subtask((prev, cur), self.state.verb, self.state.obj).logits.float()
+        logits = action_logits(self.subtask, (prev, cur), before, old.verb, old.obj, self.state.verb, self.state.obj)
         action = torch.multinomial(logits.softmax(-1), 1, generator=self.generator).squeeze(1)
         self.last = (out, decision, termination.numpy())
         self.prev_obs = obs.copy()

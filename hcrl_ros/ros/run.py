@@ -220,6 +220,12 @@ def main(args) -> int:
         env_params["num_instructions"] = args.num_instructions
     if args.max_steps:
         env_params["max_steps"] = args.max_steps
+    if args.learned:  # the shipped learned agent, wherever the user did not name a policy or checkpoint
+        args.meta_policy = args.meta_policy or "learned"
+        args.subtask_policy = args.subtask_policy or "learned"
+        args.meta_checkpoint = args.meta_checkpoint or LEARNED_META_CHECKPOINT
+        args.subtask_checkpoint = args.subtask_checkpoint or LEARNED_SUBTASK_CHECKPOINT
+    args.meta_policy, args.subtask_policy = args.meta_policy or "scripted", args.subtask_policy or "expert"
     meta_params = {"policy": args.meta_policy, "enemy_aware": not args.shortest_path, "observers": observers}
     sub_params = {"policy": args.subtask_policy, "observers": observers}
     if args.meta_checkpoint:
@@ -326,6 +332,10 @@ def main(args) -> int:
     return 0
 
 
+LEARNED_META_CHECKPOINT = "models/meta_controller.pt"
+LEARNED_SUBTASK_CHECKPOINT = "models/subtask_controller.pt"
+
+
 def add_arguments(parser) -> None:
     parser.add_argument("--episodes", type=int, default=3, help="episodes to run (default 3)")
     parser.add_argument("--split", default="train", help="task split: train, validation, test1..test4 (default train)")
@@ -342,8 +352,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--trajectory", action="store_true",
                         help="also report every step's action and reward, as the env applied them "
                              "(in the JSON, with a digest)")
-    parser.add_argument("--meta-policy", default="scripted", help="meta controller policy (default scripted)")
-    parser.add_argument("--subtask-policy", default="expert", help="subtask controller policy (default expert)")
+    parser.add_argument("--learned", action="store_true",
+                        help=f"the shipped learned agent: --meta-policy learned --meta-checkpoint "
+                             f"{LEARNED_META_CHECKPOINT} --subtask-policy learned --subtask-checkpoint "
+                             f"{LEARNED_SUBTASK_CHECKPOINT}")
+    parser.add_argument("--meta-policy", default=None, help="meta controller policy (default scripted)")
+    parser.add_argument("--subtask-policy", default=None, help="subtask controller policy (default expert)")
     parser.add_argument("--meta-checkpoint", default=None, help="checkpoint of a learned meta controller")
     parser.add_argument("--subtask-checkpoint", default=None, help="checkpoint of a learned subtask controller")
     parser.add_argument("--shortest-path", action="store_true",

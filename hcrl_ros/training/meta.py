@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from hcrl_ros.agents.analogy import AnalogyRegularizer
 from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
 from hcrl_ros.agents.config import AnalogyConfig, _DictMixin
-from hcrl_ros.agents.hierarchical import HierarchicalAgent
+from hcrl_ros.agents.hierarchical import HierarchicalAgent, action_logits
 from hcrl_ros.agents.meta_controller import SHIFTS, MetaController, MetaControllerConfig, MetaDecision
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.training.subtask import gae
@@ -120,8 +120,10 @@ class _Driver:
         a, w = self.agent, self.world
         obs = w.obs
         prev, cur = torch.from_numpy(a.prev_obs), torch.from_numpy(obs)
+        old = a.state
         with _autocast(self.bf16):
-            beta = self.subtask((prev, cur), a.state.verb, a.state.obj).termination_logit >= 0
+            before = self.subtask((prev, cur), old.verb, old.obj)
+        beta = before.termination_logit >= 0
         termination = torch.where(torch.from_numpy(a.started), beta, torch.ones_like(beta))
         label = self.teacher() if with_teacher else None
         record = {"obs": cur.clone(), "termination": termination.float(), "state": a.state,
@@ -135,7 +137,7 @@ class _Driver:
             nxt = type(nxt)(*(torch.where(t.view(-1, *([1] * (x.dim() - 1))), f, x) for f, x in zip(forced_next, nxt)))
         a.state = nxt
         with _autocast(self.bf16):
-            logits = self.subtask((prev, cur), nxt.verb, nxt.obj).logits.float()
+            logits = action_logits(self.subtask, (prev, cur), before, old.verb, old.obj, nxt.verb, nxt.obj)
         action = torch.multinomial(logits.softmax(-1), 1, generator=self.generator).squeeze(1)
         a.prev_obs = obs.copy()
         a.started[:] = True
