@@ -73,9 +73,12 @@ def add_eval_arguments(parser):
 def add_train_subtask_arguments(parser):
     parser.add_argument("--out", default="runs/subtask", help="run directory (resumes from its latest.pt)")
     parser.add_argument("--distillation-iterations", type=int, default=None,
-                        help="default: appendix F's 10K; one iteration = 128 episodes x --rollout-steps steps")
-    parser.add_argument("--actor-critic-iterations", type=int, default=None, help="default: appendix F's 10K")
-    parser.add_argument("--rollout-steps", type=int, default=8)
+                        help="default: appendix F's 10K; one iteration = 1024 episodes x 1 step")
+    parser.add_argument("--actor-critic-iterations", type=int, default=None,
+                        help="default: appendix F's 10K; one iteration = 1024 episodes x --rollout-steps steps")
+    parser.add_argument("--rollout-steps", type=int, default=4)
+    parser.add_argument("--pool-stride", type=int, default=1, choices=(1, 2),
+                        help="stride of Pool(2) (default 1: keeps the agent's position; 2: 10x10 -> 5x5)")
     parser.add_argument("--no-analogy", action="store_true", help="train without the analogy-making regularizer")
     parser.add_argument("--architecture", default="parameter_prediction", choices=("parameter_prediction", "concat"))
     parser.add_argument("--eval-every", type=int, default=250)

@@ -131,3 +131,15 @@ def _have(module: str) -> bool:
     from importlib.util import find_spec
 
     return find_spec(module) is not None
+
+
+def test_hcrl_run_learned_runs_the_shipped_models_through_the_nodes(process, tmp_path):
+    run = process([sys.executable, "-u", "-m", "hcrl_ros.cli", "run", "--learned", "--episodes", "1", "--split",
+                   "train", "--json", "--namespace", "/hcrl_learned", "--log-dir", str(tmp_path / "logs")],
+                  name="hcrl-run-learned")
+    assert run.wait(120) == 0, run.output()
+    result = json.loads(next(line for line in run.output().splitlines() if line.startswith("{")))
+    assert result["completed_episodes"] == 1 and result["aborted_episodes"] == 0
+    for name in ("meta_controller", "subtask_controller"):
+        log = (tmp_path / "logs" / f"{name}.log").read_text()
+        assert "ready: policy=learned" in log, log[-2000:]

@@ -45,14 +45,14 @@ class SubtaskRunOptions:
     num_envs: int = 1024            # episodes stepped in parallel (ours: many envs x few steps per update
                                     # decorrelates a batch; 128 x 8 learned several times slower)
     distillation_rollout_steps: int = 1
-    rollout_steps: int = 8          # steps per env per actor-critic update (A2C's n-step horizon)
+    rollout_steps: int = 4          # steps per env per actor-critic update (A2C's n-step horizon)
     eval_every: int = 200           # iterations between validation evaluations
     eval_episodes: int = 300
     checkpoint_every: int = 100     # iterations between resumable checkpoints
     analogy: bool = True
     analogy_pretrain_steps: int = 1500  # fit the embedding to L_AM alone first (ours; see AnalogyRegularizer.pretrain)
     architecture: str = "parameter_prediction"
-    pool_stride: int = 2            # see SubtaskControllerConfig.pool_stride
+    pool_stride: int = 1            # see ConvTrunkConfig.pool_stride (whose default, 2, older checkpoints have)
     threads: int = 1
     bf16: bool = True               # bfloat16 autocast for the network (about 2x faster on this CPU)
     # Ours, to cut compute (the paper: RMSProp, and the student alone generates the episodes):

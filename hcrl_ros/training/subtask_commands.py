@@ -15,7 +15,8 @@ def _options(args, out, analogy) -> SubtaskRunOptions:
     return SubtaskRunOptions(out_dir=str(out), seed=args.seed, analogy=analogy,
                              distillation_iterations=args.distillation_iterations,
                              actor_critic_iterations=getattr(args, "actor_critic_iterations", None),
-                             rollout_steps=getattr(args, "rollout_steps", 8),
+                             rollout_steps=getattr(args, "rollout_steps", 4),
+                             pool_stride=getattr(args, "pool_stride", 1),
                              eval_every=getattr(args, "eval_every", 250),
                              architecture=getattr(args, "architecture", "parameter_prediction"),
                              threads=getattr(args, "threads", 1))
