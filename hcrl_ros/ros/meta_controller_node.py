@@ -29,7 +29,6 @@ from hcrl_ros.ros.node_common import RoundNode, classify_next, run_node
 from hcrl_ros.ros.policies import make_meta_policy
 from hcrl_ros.ros.qos import (
     INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC,
-    wait_for_subscribers,
 )
 from hcrl_ros.world.objects import NUM_OBJECTS, VERBS
 from hcrl_ros.world.tasks import subtask_name
@@ -88,20 +87,15 @@ class MetaControllerNode(RoundNode):
             del self.lists[e]
         self._try_answer()
 
+    def _resend_answer(self) -> None:
+        if self.answered:
+            self._resend(self.subtask_pub, self._msg)
+
     def _on_observation(self, msg) -> None:
+        grid = self.accept_observation(msg, on_duplicate=self._resend_answer)
+        if grid is None:
+            return
         key = (msg.episode, msg.step)
-        kind = classify_next(key, self.current)
-        if kind != "ok":
-            self.reject("observation", kind, f"episode {key[0]} step {key[1]} (current: {self.current})")
-            if kind == "duplicate" and self.answered:  # re-sent by the env: the answer may have been lost
-                self._resend(self.subtask_pub, self._msg)
-            return
-        try:
-            grid = C.observation_from_msg(msg)
-        except C.Rejected as err:
-            self.reject("observation", "invalid", f"episode {key[0]} step {key[1]}: {err}")
-            return
-        self.hop["observation"].add(self.age(msg.header.stamp))
         if self.current is None or key[0] != self.current[0]:
             self.episodes += 1
             for e in [e for e in self.lists if e < key[0]]:
@@ -168,13 +162,7 @@ class MetaControllerNode(RoundNode):
         d = self.decision
         self.answered, self.last = True, d
         self.count_round()
-        pub = self.subtask_pub
-        if (step == 0 and pub.get_subscription_count() < self.min_subscribers
-                and not wait_for_subscribers(pub, self.min_subscribers, self.match_timeout)):
-            self.get_logger().warning(
-                f"{pub.topic_name} has {pub.get_subscription_count()}/{self.min_subscribers} subscribers after "
-                f"{self.match_timeout:g} s; publishing anyway")
-        self.publish(self.subtask_pub, C.subtask_msg(episode, step, d, stamp=self.stamp(), msg=self._msg))
+        self.publish_matched(self.subtask_pub, C.subtask_msg(episode, step, d, stamp=self.stamp(), msg=self._msg))
 
     def status_line(self) -> str:
         waiting = "-"

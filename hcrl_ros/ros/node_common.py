@@ -28,7 +28,8 @@ import rclpy
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.node import Node
 
-from hcrl_ros.ros.qos import DEFAULT_NAMESPACE, publish_with_retry
+from hcrl_ros.ros import convert as C
+from hcrl_ros.ros.qos import DEFAULT_NAMESPACE, publish_with_retry, wait_for_subscribers
 
 REJECT_KINDS = ("stale", "duplicate", "out_of_order", "invalid")
 
@@ -142,6 +143,36 @@ class RoundNode(Node):
             if rclpy.ok(context=self.context):
                 self.get_logger().error(f"failed to publish on {publisher.topic_name}: {err}")
             return False
+
+    def publish_matched(self, pub, msg) -> bool:
+        """Publish; at an episode's first step, first wait (up to `self.match_timeout`) for the topic's
+        `self.min_subscribers` peers, so that no peer misses the episode's first answer."""
+        if (msg.step == 0 and pub.get_subscription_count() < self.min_subscribers
+                and not wait_for_subscribers(pub, self.min_subscribers, self.match_timeout)):
+            self.get_logger().warning(
+                f"{pub.topic_name} has {pub.get_subscription_count()}/{self.min_subscribers} subscribers after "
+                f"{self.match_timeout:g} s; publishing anyway")
+        return self.publish(pub, msg)
+
+    # -- receiving
+    def accept_observation(self, msg, on_duplicate=None):
+        """The observation's grid if `msg` is the round after `self.current`; else None, the message
+        rejected and counted (and `on_duplicate()` called for a copy of the current round: the env re-sent
+        it, so a peer may have missed our answers)."""
+        key = (msg.episode, msg.step)
+        kind = classify_next(key, self.current)
+        if kind != "ok":
+            self.reject("observation", kind, f"episode {key[0]} step {key[1]} (current: {self.current})")
+            if kind == "duplicate" and on_duplicate is not None:
+                on_duplicate()
+            return None
+        try:
+            grid = C.observation_from_msg(msg)
+        except C.Rejected as err:
+            self.reject("observation", "invalid", f"episode {key[0]} step {key[1]}: {err}")
+            return None
+        self.hop["observation"].add(self.age(msg.header.stamp))
+        return grid
 
     def stamp(self):
         return self._round_clock.now().to_msg()

@@ -24,10 +24,9 @@ from rcl_interfaces.msg import ParameterDescriptor
 
 import hcrl_msgs.msg as M
 from hcrl_ros.ros import convert as C
-from hcrl_ros.ros.node_common import RoundNode, classify_answer, classify_next, run_node
+from hcrl_ros.ros.node_common import RoundNode, classify_answer, run_node
 from hcrl_ros.ros.policies import make_subtask_policy
-from hcrl_ros.ros.qos import ACTION_TOPIC, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC, \
-    wait_for_subscribers
+from hcrl_ros.ros.qos import ACTION_TOPIC, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC
 from hcrl_ros.world.objects import ACTIONS
 from hcrl_ros.world.tasks import subtask_name
 
@@ -63,31 +62,17 @@ class SubtaskControllerNode(RoundNode):
         self.ahead_hits = self.ahead_misses = 0
         self.get_logger().info(f"subtask controller ready: policy={self.policy_name}")
 
-    def _publish_matched(self, pub, msg) -> bool:
-        """Publish; at an episode's first step, first wait (up to match_timeout) for the topic's peers."""
-        if (msg.step == 0 and pub.get_subscription_count() < self.min_subscribers
-                and not wait_for_subscribers(pub, self.min_subscribers, self.match_timeout)):
-            self.get_logger().warning(
-                f"{pub.topic_name} has {pub.get_subscription_count()}/{self.min_subscribers} subscribers after "
-                f"{self.match_timeout:g} s; publishing anyway")
-        return self.publish(pub, msg)
+    def _resend_answers(self) -> None:
+        if not self.done:
+            self._resend(self.termination_pub, self._term_msg)
+            if self.answered:
+                self._resend(self.action_pub, self._action_msg)
 
     def _on_observation(self, msg) -> None:
+        grid = self.accept_observation(msg, on_duplicate=self._resend_answers)
+        if grid is None:
+            return
         key = (msg.episode, msg.step)
-        kind = classify_next(key, self.current)
-        if kind != "ok":
-            self.reject("observation", kind, f"episode {key[0]} step {key[1]} (current: {self.current})")
-            if kind == "duplicate" and not self.done:  # the env re-sent it: a peer may have missed our answers
-                self._resend(self.termination_pub, self._term_msg)
-                if self.answered:
-                    self._resend(self.action_pub, self._action_msg)
-            return
-        try:
-            grid = C.observation_from_msg(msg)
-        except C.Rejected as err:
-            self.reject("observation", "invalid", f"episode {key[0]} step {key[1]}: {err}")
-            return
-        self.hop["observation"].add(self.age(msg.header.stamp))
         if self.current is None or key[0] != self.current[0]:
             self.policy.reset()
             self.prev_obs, prev_action, self.subtask = None, None, None
@@ -105,7 +90,7 @@ class SubtaskControllerNode(RoundNode):
             probability, terminated = self.policy.termination(self.prev_obs, grid, prev_action, self.subtask)
             self.compute["termination"].add(time.perf_counter() - t0)
         verb, target = self.subtask if self.subtask is not None else (None, None)
-        self._publish_matched(self.termination_pub, C.termination_msg(
+        self.publish_matched(self.termination_pub, C.termination_msg(
             key[0], key[1], verb, target, probability, terminated, stamp=self.stamp(), msg=self._term_msg))
         if self.speculate and self.subtask is not None:
             # While the meta controller decides: the action for the subtask in force (most rounds keep it).
@@ -139,7 +124,7 @@ class SubtaskControllerNode(RoundNode):
             self.ahead_misses += ahead is not None
         self.subtask, self.answered, self.last_action = subtask, True, action
         self.count_round()
-        self._publish_matched(self.action_pub, C.action_msg(
+        self.publish_matched(self.action_pub, C.action_msg(
             key[0], key[1], action, probability, probabilities, stamp=self.stamp(), msg=self._action_msg))
 
     def status_line(self) -> str:
