@@ -286,14 +286,14 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
 
 def validate(model: SubtaskController, episodes: int, writer=None, iteration: int = 0, log=print):
     """Evaluate on the 6 validation subtasks (fixed seed), log the figures; returns (result, score) with
-    score = success + termination accuracy, the number that picks `best.pt`."""
+    score = success + termination accuracy (+ reward / 1000 to break ties), the number that picks `best.pt`."""
     res = evaluate_subtask(model, "validation", episodes, seed=12345)
     log(f"  validation: success {res['success']:.3f} accuracy {res['accuracy']:.3f} reward {res['reward']:.3f}",
         flush=True)
     if writer:
         for k in ("success", "accuracy", "reward"):
             writer.add_scalar(f"validation/{k}", res[k], iteration)
-    return res, res["success"] + res["accuracy"]
+    return res, res["success"] + res["accuracy"] + 1e-3 * res["reward"]
 
 
 @torch.no_grad()
