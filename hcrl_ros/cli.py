@@ -199,6 +199,15 @@ def add_train_flat_arguments(parser):
     parser.add_argument("--seed", type=int, default=0)
 
 
+@command("ship", "hcrl_ros.training.ship:main",
+         "copy a training checkpoint for models/: float16 weights, no optimizer state, training record kept")
+def add_ship_arguments(parser):
+    parser.add_argument("--checkpoint", required=True, help="a subtask, meta or flat controller checkpoint")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--subtask-checkpoint", default=None,
+                        help="meta controller: the subtask controller it runs with, as recorded in the file")
+
+
 @command("table2", "hcrl_ros.training.meta_commands:table2",
          "Table 2: the experts and each given hierarchical or flat checkpoint on every split, beside the paper")
 def add_table2_arguments(parser):

@@ -178,3 +178,28 @@ def test_failed_write_keeps_the_old_file(saved, monkeypatch):
         save_checkpoint(path, model)
     assert path.read_bytes() == before
     assert not [p for p in os.listdir(path.parent) if p.endswith(".tmp")]
+
+
+def test_ship_halves_the_file_drops_training_state_and_keeps_outputs(saved, tmp_path):
+    from hcrl_ros.agents.meta_controller import MetaController
+    from hcrl_ros.training.ship import ship_checkpoint
+
+    model, _ = saved
+    src = save_checkpoint(tmp_path / "run" / "latest.pt", model, model.config,
+                          extra={"iteration": 9, "optimizer": {"state": {}}, "best_score": 1.0})
+    dst = ship_checkpoint(src, tmp_path / "models" / "sub.pt")
+    assert dst.stat().st_size < 0.6 * src.stat().st_size
+    shipped = load_checkpoint(dst, "subtask_controller")
+    assert shipped.extra["iteration"] == 9 and "optimizer" not in shipped.extra and "best_score" not in shipped.extra
+    loaded = SubtaskController.load(dst)
+    assert all(p.dtype == torch.float32 for p in loaded.parameters())
+    obs, verb, obj = _inputs()
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(obs, verb, obj).logits, model(obs, verb, obj).logits, rtol=0, atol=2e-2)
+
+    meta = MetaController()
+    meta_src = save_checkpoint(tmp_path / "meta.pt", meta, extra={"subtask_checkpoint": "/somewhere/run/best.pt"})
+    meta_dst = ship_checkpoint(meta_src, tmp_path / "models" / "meta.pt", subtask_checkpoint="models/sub.pt")
+    assert load_checkpoint(meta_dst, "meta_controller").extra["subtask_checkpoint"] == "models/sub.pt"
+    with pytest.raises(CheckpointError, match="cannot ship"):
+        ship_checkpoint(save_checkpoint(tmp_path / "t.pt", TeacherNetwork()), tmp_path / "x.pt")
