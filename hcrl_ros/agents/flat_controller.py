@@ -115,7 +115,8 @@ class FlatController(InstructionMemory, PredictedConvTrunk):
         hidden = self.action_hidden(torch.cat([read, h.to(read.dtype)], 1))
         with torch.autocast(hidden.device.type, enabled=False):    # small heads in float32
             hidden = hidden.float()
-            value = self.value_head(torch.cat([pointer, mask, hidden], 1)).squeeze(1)
+            # No gradient from the baseline into the policy's layers, as in the meta controller (see there).
+            value = self.value_head(torch.cat([pointer, mask, hidden.detach()], 1)).squeeze(1)
             return pointer, read, self.action_head(hidden), value
 
     def forward(self, obs_pair, state: FlatState, memory, mask, shift: torch.Tensor) -> FlatOutput:

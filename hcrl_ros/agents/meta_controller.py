@@ -206,7 +206,10 @@ class MetaController(InstructionMemory):
         candidate = shift_pointer(state.pointer, shift_probs)              # p~_t
         read = torch.einsum("bl,bld->bd", candidate, memory)               # r~_t
         goal = self.goal_hidden(torch.cat([read, h], 1))
-        value = self.value_head(torch.cat([candidate, mask, goal], 1)).squeeze(1)
+        # The baseline reads phi_goal's hidden layer without back-propagating into it (ours): an untrained
+        # baseline's regression gradient, arriving when actor-critic starts after imitation, otherwise wrecked
+        # the imitated policy within 30 iterations (Train success 81% -> 0%, measured).
+        value = self.value_head(torch.cat([candidate, mask, goal.detach()], 1)).squeeze(1)
         return candidate, read, self.verb_head(goal), self.obj_head(goal), value
 
     def forward(self, obs, termination, state: MetaState, memory, mask, shift=None) -> MetaOutput:

@@ -81,22 +81,20 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
     model_cfg = FlatControllerConfig()
     model = FlatController(model_cfg)
 
-    def optimizer_for(phase):
-        lr = cfg.lr_finetune if phase == "actor_critic" else cfg.lr_imitation
-        return torch.optim.RMSprop(model.parameters(), lr=lr, alpha=cfg.rmsprop_alpha, eps=cfg.rmsprop_eps)
+    def lr_at(iteration):
+        return cfg.lr_finetune if options.phase(iteration) == "actor_critic" else cfg.lr_imitation
 
+    # One RMSprop throughout, its learning rate changed at the switch to actor-critic (a fresh one's first
+    # steps are ~6x the learning rate on every parameter: see training/meta.py).
+    optimizer = torch.optim.RMSprop(model.parameters(), lr=lr_at(0), alpha=cfg.rmsprop_alpha, eps=cfg.rmsprop_eps)
     iteration, best_score, env_steps = 0, -math.inf, 0
     latest = out / "latest.pt"
-    optimizer = optimizer_for("pretrain")
     if latest.exists():
         ckpt = load_checkpoint(latest, FlatController.checkpoint_kind)
         ckpt.load_into(model)
         iteration, best_score, env_steps = (int(ckpt.extra["iteration"]), float(ckpt.extra["best_score"]),
                                             int(ckpt.extra["env_steps"]))
-        optimizer = optimizer_for(options.phase(iteration))
-        if ckpt.extra.get("optimizer_phase") == ("actor_critic" if options.phase(iteration) == "actor_critic"
-                                                 else "imitation"):
-            optimizer.load_state_dict(ckpt.extra["optimizer"])
+        optimizer.load_state_dict(ckpt.extra["optimizer"])
         print(f"resumed {latest} at iteration {iteration}", flush=True)
     (out / "run.json").write_text(json.dumps({"train_config": cfg.to_dict(), "options": asdict(options)}, indent=2))
     writer = None
@@ -118,9 +116,8 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
     recent: list[tuple[float, bool]] = []
     while iteration < options.total:
         if options.phase(iteration) != phase:
-            previous, phase = phase, options.phase(iteration)
-            if phase == "actor_critic" or previous == "actor_critic":
-                optimizer = optimizer_for(phase)
+            phase = options.phase(iteration)
+            optimizer.param_groups[0]["lr"] = lr_at(iteration)
             agent = start_phase(phase, iteration)
         imitating = phase != "actor_critic"
         world = agent.world
@@ -188,7 +185,9 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
                           - F.cross_entropy(out_.shift_logits, shift, reduction="none"))
             entropy = -(logp.exp() * logp).sum(1).mean()
             policy_loss = -(logp_taken * adv).mean()
-            loss = policy_loss + 0.5 * (out_.value.float() - returns).pow(2).mean() - cfg.entropy_weight * entropy
+            value_loss = 0.5 * (out_.value.float() - returns).pow(2).mean()
+            warming = iteration - options.pretrain_iterations - options.imitation_iterations < cfg.value_warmup_iterations
+            loss = value_loss if warming else policy_loss + value_loss - cfg.entropy_weight * entropy
         update(model, optimizer, loss)
         iteration += 1
 
@@ -217,8 +216,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
         if iteration % options.checkpoint_every == 0 or iteration == options.total:
             save_checkpoint(latest, model, model_cfg, {
                 "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
-                "optimizer": optimizer.state_dict(),
-                "optimizer_phase": "actor_critic" if phase == "actor_critic" else "imitation"})
+                "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()
     return out / "best.pt"

@@ -66,6 +66,9 @@ class MetaTrainingConfig(_DictMixin):
     # decreasing share of the rows (DAgger's mixing).
     lr_imitation: float = 1e-3
     teacher_drive_iterations: int = 300
+    # Actor-critic after imitation (ours): the baseline alone is fitted for the first iterations, so that
+    # the policy gradient does not start from an untrained baseline's noise.
+    value_warmup_iterations: int = 50
     analogy: AnalogyConfig = field(default_factory=AnalogyConfig)
 
 
@@ -184,21 +187,22 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
     regularizer = AnalogyRegularizer(cfg.analogy, seed=options.seed) if options.analogy else None
     total = options.imitation_iterations + options.actor_critic_iterations
 
-    def optimizer_for(iteration):
-        lr = cfg.lr_imitation if iteration < options.imitation_iterations else cfg.lr_finetune
-        return torch.optim.RMSprop(meta.parameters(), lr=lr, alpha=cfg.rmsprop_alpha, eps=cfg.rmsprop_eps)
+    def lr_at(iteration):
+        return cfg.lr_imitation if iteration < options.imitation_iterations else cfg.lr_finetune
+
+    # One RMSprop for both phases: only its learning rate changes at the switch. A fresh one there (zero
+    # squared-gradient averages: first steps ~6x the learning rate on every parameter) wrecked the imitated
+    # policy in 30 actor-critic iterations (Train success 81% -> 0%, measured).
+    optimizer = torch.optim.RMSprop(meta.parameters(), lr=lr_at(0), alpha=cfg.rmsprop_alpha, eps=cfg.rmsprop_eps)
 
     iteration, best_score, env_steps = 0, -math.inf, 0
     latest = out / "latest.pt"
-    optimizer = optimizer_for(0)
     if latest.exists():
         ckpt = load_checkpoint(latest, MetaController.checkpoint_kind)
         ckpt.load_into(meta)
         iteration, best_score, env_steps = (int(ckpt.extra["iteration"]), float(ckpt.extra["best_score"]),
                                             int(ckpt.extra["env_steps"]))
-        optimizer = optimizer_for(iteration)
-        if ckpt.extra.get("phase") == ("imitation" if iteration < options.imitation_iterations else "actor_critic"):
-            optimizer.load_state_dict(ckpt.extra["optimizer"])
+        optimizer.load_state_dict(ckpt.extra["optimizer"])
         print(f"resumed {latest} at iteration {iteration}", flush=True)
     if regularizer is not None and iteration == 0 and options.init_checkpoint is None:
         regularizer.pretrain(meta.embed, [meta.verb_embedding, meta.object_embedding])
@@ -220,9 +224,8 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
     recent: list[tuple[float, bool]] = []
     while iteration < total:
         imitation = iteration < options.imitation_iterations
-        if iteration == options.imitation_iterations and iteration > 0 and imitation is False and \
-                optimizer.param_groups[0]["lr"] != cfg.lr_finetune:
-            optimizer = optimizer_for(iteration)
+        if optimizer.param_groups[0]["lr"] != lr_at(iteration):   # the switch to actor-critic
+            optimizer.param_groups[0]["lr"] = lr_at(iteration)
             driver = make_driver(iteration)
         share = 0.5 * max(0.0, 1.0 - iteration / max(cfg.teacher_drive_iterations, 1)) if imitation else 0.0
         teacher_rows = rng.random(options.num_envs) < share
@@ -275,7 +278,8 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
                 pg = -((logp_goal + logp_shift) * adv).mean()
             value_loss = 0.5 * (out_.value.float() - returns).pow(2).mean()
             policy_loss = pg
-            loss = pg + value_loss - cfg.entropy_weight * entropy
+            warming = iteration - options.imitation_iterations < cfg.value_warmup_iterations
+            loss = value_loss if warming else pg + value_loss - cfg.entropy_weight * entropy
         am_terms = update(meta, optimizer, loss, regularizer)
         iteration += 1
 
@@ -308,8 +312,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
         if iteration % options.checkpoint_every == 0 or iteration == total:
             save_checkpoint(latest, meta, model_cfg, {
                 "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
-                "optimizer": optimizer.state_dict(),
-                "phase": "imitation" if iteration <= options.imitation_iterations else "actor_critic"})
+                "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()
     return out / "best.pt"
