@@ -14,7 +14,8 @@ SMALL = SubtaskTrainingConfig(curriculum_map_sizes=(5,), object_density=(0.1, 0.
 def _subtask_run(tmp_path, iterations, **kw):
     options = SubtaskRunOptions(out_dir=str(tmp_path / "run"), distillation_iterations=iterations,
                                 actor_critic_iterations=0, num_envs=512, eval_every=10_000, eval_episodes=50,
-                                checkpoint_every=10_000, log=False, analogy_pretrain_steps=200, **kw)
+                                checkpoint_every=10_000, log=False, analogy_pretrain_steps=200,
+                                pool_stride=2, **kw)  # stride 2: 2.2x cheaper per sample, faster to start
     return train_subtask(SMALL, options)
 
 

@@ -16,6 +16,11 @@ Two phases, both on batches of instruction-list episodes, one env step per meta 
    controller's, not copied).
 
 The instruction lists come from the seen instructions only (the `train` split); Test #2/#4 stay unseen.
+
+Measured (models/README.md): from the imitation policy (81.7% on 4-instruction Train lists), phase 2 so far
+only loses ground — 81% -> 0% in 30 iterations at the paper's 1e-4 with a fresh RMSprop, and 81.7 -> 81.3 ->
+72.7 -> 61.3% at iterations 50 / 100 / 150 / 200 with 1e-5 and the baseline warmed up first. The shipped
+meta controllers are imitation only.
 """
 from __future__ import annotations
 
