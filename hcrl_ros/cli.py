@@ -179,7 +179,7 @@ def add_train_meta_arguments(parser):
     parser.add_argument("--scheme", default="hard", choices=("hard", "soft", "none"),
                         help="update scheme: hard (Algorithm 1), soft (Algorithm 2), none (no temporal abstraction)")
     parser.add_argument("--no-analogy", action="store_true")
-    parser.add_argument("--imitation-iterations", type=int, default=600)
+    parser.add_argument("--imitation-iterations", type=int, default=400, help="default 400, as the shipped models")
     parser.add_argument("--actor-critic-iterations", type=int, default=0)
     parser.add_argument("--num-envs", type=int, default=1024)
     parser.add_argument("--eval-every", type=int, default=100)
@@ -191,8 +191,9 @@ def add_train_meta_arguments(parser):
          "train the flat baseline (pre-training on single instructions, memory fine-tuning, then actor-critic)")
 def add_train_flat_arguments(parser):
     parser.add_argument("--out", default="runs/flat", help="run directory (resumes from its latest.pt)")
-    parser.add_argument("--pretrain-iterations", type=int, default=300, help="single instructions")
-    parser.add_argument("--imitation-iterations", type=int, default=300, help="lists of 1-4 instructions")
+    parser.add_argument("--pretrain-iterations", type=int, default=800, help="single instructions (default 800)")
+    parser.add_argument("--imitation-iterations", type=int, default=1700,
+                        help="lists of 1-4 instructions (default 1700; with 800, the shipped model's run)")
     parser.add_argument("--actor-critic-iterations", type=int, default=0)
     parser.add_argument("--num-envs", type=int, default=1024)
     parser.add_argument("--eval-every", type=int, default=100)

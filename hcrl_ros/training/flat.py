@@ -38,8 +38,8 @@ from hcrl_ros.world.experts import NEAR_OPTIMAL_ENEMY_RADIUS, scripted_subtasks,
 @dataclass
 class FlatRunOptions:
     out_dir: str = "runs/flat"
-    pretrain_iterations: int = 300      # single instructions
-    imitation_iterations: int = 300     # lists of 1-4 instructions
+    pretrain_iterations: int = 800      # single instructions
+    imitation_iterations: int = 1700    # lists of 1-4 instructions
     actor_critic_iterations: int = 0
     num_envs: int = 1024
     rollout_steps: int = 2

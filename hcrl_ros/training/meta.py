@@ -83,7 +83,7 @@ class MetaRunOptions:
     subtask_checkpoint: str = "models/subtask_controller.pt"
     update_scheme: str = "hard"
     analogy: bool = True
-    imitation_iterations: int = 600
+    imitation_iterations: int = 400
     actor_critic_iterations: int = 0
     num_envs: int = 1024                # rows stepped together: many rows x few steps per update keeps a
     rollout_steps: int = 2              # batch decorrelated (the paper's 512 episodes per iteration)
