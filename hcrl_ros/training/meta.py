@@ -17,10 +17,11 @@ Two phases, both on batches of instruction-list episodes, one env step per meta 
 
 The instruction lists come from the seen instructions only (the `train` split); Test #2/#4 stay unseen.
 
-Measured (models/README.md): from the imitation policy (81.7% on 4-instruction Train lists), phase 2 so far
-only loses ground — 81% -> 0% in 30 iterations at the paper's 1e-4 with a fresh RMSprop, and 81.7 -> 81.3 ->
-72.7 -> 61.3% at iterations 50 / 100 / 150 / 200 with 1e-5 and the baseline warmed up first. The shipped
-meta controllers are imitation only.
+Measured (models/README.md): from the imitation policy, phase 2 at the paper's 1e-4 with a fresh RMSprop
+lost everything in 30 iterations (81% -> 0% on 4-instruction Train lists). With one optimizer across the
+phases, the baseline detached from the policy's layers and fitted alone for 50 iterations, and 1e-5, it
+improved the policy (79.0% -> 85.7% at iteration 100, Test #1 27.6% -> 37.2%) and declined after ~150
+iterations (30.7% at 400): keep `best.pt`.
 """
 from __future__ import annotations
 
@@ -51,7 +52,9 @@ class MetaTrainingConfig(_DictMixin):
     """Meta controller hyperparameters (appendix F unless marked ours)."""
     episodes_per_iteration: int = 512        # 16 threads x 32 episodes (paper); we run them as parallel rows
     lr_curriculum: float = 2.5e-4            # soft architecture, curriculum (paper)
-    lr_finetune: float = 1e-4                # fine-tuning on the original world, and the hard one (paper)
+    # Fine-tuning on the original world, and the hard one: the paper's 1e-4 wrecked the imitated policy
+    # (81% -> 0% in 30 iterations); 1e-5 (ours) improved it for ~150 iterations, then it declined too.
+    lr_finetune: float = 1e-5
     rmsprop_alpha: float = 0.97              # (paper)
     rmsprop_eps: float = 1e-6                # (paper)
     gamma: float = 0.99                      # (paper)
