@@ -321,6 +321,15 @@ def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", ep
 
 
 # ------------------------------------------------------------------------------------------ command line
+def quick_check(factory: Callable[..., Agent], split: str = "train", episodes: int = 500, seed: int = 0,
+                forgiving: bool = False) -> dict[str, float]:
+    """A trainer's periodic check: `evaluate(factory, ...)` without progress output, as a small dict
+    (reward, success, steps, instructions_completed) for its log and best.pt's record."""
+    res = evaluate(factory, split=split, episodes=episodes, seed=seed, forgiving=forgiving, progress=False)
+    return {"reward": res.reward, "success": res.success, "steps": res.steps,
+            "instructions_completed": res.instructions_completed}
+
+
 def parse_num_instructions(text: str | None) -> tuple[int, ...] | None:
     """'20' -> (20,); '1-4' -> (1, 2, 3, 4); '5,10,20' -> (5, 10, 20)."""
     if text is None:

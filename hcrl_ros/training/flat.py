@@ -18,7 +18,6 @@ from the observations alone when an instruction is done; the hierarchical agent 
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -27,10 +26,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
+from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.flat_controller import FlatAgent, FlatController, FlatControllerConfig
 from hcrl_ros.training.meta import MetaTrainingConfig, _autocast, _world
-from hcrl_ros.training.optim import update
+from hcrl_ros.training.optim import resume, update
 from hcrl_ros.training.subtask import gae
 from hcrl_ros.world.experts import NEAR_OPTIMAL_ENEMY_RADIUS, scripted_subtasks, subtask_expert
 
@@ -87,15 +86,8 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
     # One RMSprop throughout, its learning rate changed at the switch to actor-critic (a fresh one's first
     # steps are ~6x the learning rate on every parameter: see training/meta.py).
     optimizer = torch.optim.RMSprop(model.parameters(), lr=lr_at(0), alpha=cfg.rmsprop_alpha, eps=cfg.rmsprop_eps)
-    iteration, best_score, env_steps = 0, -math.inf, 0
     latest = out / "latest.pt"
-    if latest.exists():
-        ckpt = load_checkpoint(latest, FlatController.checkpoint_kind)
-        ckpt.load_into(model)
-        iteration, best_score, env_steps = (int(ckpt.extra["iteration"]), float(ckpt.extra["best_score"]),
-                                            int(ckpt.extra["env_steps"]))
-        optimizer.load_state_dict(ckpt.extra["optimizer"])
-        print(f"resumed {latest} at iteration {iteration}", flush=True)
+    iteration, best_score, env_steps = resume(latest, model, optimizer)
     (out / "run.json").write_text(json.dumps({"train_config": cfg.to_dict(), "options": asdict(options)}, indent=2))
     writer = None
     if options.log:
@@ -223,13 +215,9 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
 
 
 def evaluate_flat(model: FlatController, split="train", episodes=500, seed=0, forgiving=False, greedy=True):
-    from hcrl_ros.training.evaluation import evaluate
-
-    def build(world, seed_, checkpoint=None, **_):
-        return FlatAgent(model, world, greedy=greedy, seed=seed_)
-    res = evaluate(build, split=split, episodes=episodes, seed=seed, forgiving=forgiving, progress=False)
-    return {"reward": res.reward, "success": res.success, "steps": res.steps,
-            "instructions_completed": res.instructions_completed}
+    from hcrl_ros.training.evaluation import quick_check
+    return quick_check(lambda world, seed_, checkpoint=None: FlatAgent(model, world, greedy=greedy, seed=seed_),
+                       split, episodes, seed, forgiving)
 
 
 def build_flat_agent(world, seed, checkpoint, greedy: bool = True):

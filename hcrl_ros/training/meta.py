@@ -26,7 +26,6 @@ iterations (30.7% at 400): keep `best.pt`.
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -44,7 +43,7 @@ from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.training.subtask import gae
 from hcrl_ros.world.experts import NEAR_OPTIMAL_ENEMY_RADIUS, scripted_subtasks
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
-from hcrl_ros.training.optim import update
+from hcrl_ros.training.optim import resume, update
 
 
 @dataclass(frozen=True)
@@ -203,15 +202,8 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
     # policy in 30 actor-critic iterations (Train success 81% -> 0%, measured).
     optimizer = torch.optim.RMSprop(meta.parameters(), lr=lr_at(0), alpha=cfg.rmsprop_alpha, eps=cfg.rmsprop_eps)
 
-    iteration, best_score, env_steps = 0, -math.inf, 0
     latest = out / "latest.pt"
-    if latest.exists():
-        ckpt = load_checkpoint(latest, MetaController.checkpoint_kind)
-        ckpt.load_into(meta)
-        iteration, best_score, env_steps = (int(ckpt.extra["iteration"]), float(ckpt.extra["best_score"]),
-                                            int(ckpt.extra["env_steps"]))
-        optimizer.load_state_dict(ckpt.extra["optimizer"])
-        print(f"resumed {latest} at iteration {iteration}", flush=True)
+    iteration, best_score, env_steps = resume(latest, meta, optimizer)
     if regularizer is not None and iteration == 0 and options.init_checkpoint is None:
         regularizer.pretrain(meta.embed, [meta.verb_embedding, meta.object_embedding])
     (out / "run.json").write_text(json.dumps({"train_config": cfg.to_dict(), "options": asdict(options)}, indent=2))
@@ -327,13 +319,10 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
 
 
 def evaluate_meta(meta, subtask, split="train", episodes=500, seed=0, forgiving=False, greedy=True):
-    from hcrl_ros.training.evaluation import evaluate
-
-    def build(world, seed_, checkpoint=None, **_):
-        return HierarchicalAgent(meta, subtask, world, greedy=greedy, seed=seed_)
-    res = evaluate(build, split=split, episodes=episodes, seed=seed, forgiving=forgiving, progress=False)
-    return {"reward": res.reward, "success": res.success, "steps": res.steps,
-            "instructions_completed": res.instructions_completed}
+    from hcrl_ros.training.evaluation import quick_check
+    return quick_check(lambda world, seed_, checkpoint=None: HierarchicalAgent(meta, subtask, world, greedy=greedy,
+                                                                              seed=seed_),
+                       split, episodes, seed, forgiving)
 
 
 def build_hierarchical_agent(world, seed, checkpoint, subtask_checkpoint: str | None = None, greedy: bool = True):

@@ -1,7 +1,12 @@
-"""The update step every trainer shares: add the analogy regularizer, back-propagate, clip, step."""
+"""What every trainer shares: the update step (add the analogy regularizer, back-propagate, clip, step) and
+resuming a run from its latest.pt."""
 from __future__ import annotations
 
+import math
+
 import torch
+
+from hcrl_ros.agents.checkpoint import load_checkpoint
 
 GRAD_CLIP_NORM = 40.0  # ours (the paper gives none): a bound for rare spikes, far above typical norms
 
@@ -18,3 +23,15 @@ def update(model: torch.nn.Module, optimizer: torch.optim.Optimizer, loss: torch
     torch.nn.utils.clip_grad_norm_(model.parameters(), GRAD_CLIP_NORM)
     optimizer.step()
     return terms
+
+
+def resume(latest, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> tuple[int, float, int]:
+    """Load a run's resumable checkpoint `latest` (if it exists) into `model` and `optimizer`. Returns
+    (iteration, best score, environment steps): (0, -inf, 0) for a fresh run."""
+    if not latest.exists():
+        return 0, -math.inf, 0
+    ckpt = load_checkpoint(latest, model.checkpoint_kind)
+    ckpt.load_into(model)
+    optimizer.load_state_dict(ckpt.extra["optimizer"])
+    print(f"resumed {latest} at iteration {ckpt.extra['iteration']}", flush=True)
+    return int(ckpt.extra["iteration"]), float(ckpt.extra["best_score"]), int(ckpt.extra["env_steps"])
