@@ -93,6 +93,8 @@ def add_eval_subtask_arguments(parser):
     parser.add_argument("--set", default="seen", choices=("seen", "unseen", "validation", "all"))
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--per-subtask", action="store_true",
+                        help="also break the figures down by subtask, with false alarms and missed ends")
     parser.add_argument("--json", action="store_true")
 
 

@@ -67,3 +67,18 @@ def test_meta_imitation_improves_success_on_one_instruction(tmp_path):
     train_meta(cfg, options)
     after = score(MetaController.load(tmp_path / "meta" / "latest.pt"))
     assert after > before + 0.5, (before, after)  # seen here: 0.075 -> 0.96
+
+
+def test_per_subtask_breakdown_adds_up_to_the_totals():
+    """`eval-subtask --per-subtask`: every subtask of the set appears, its episodes add up to the total, the
+    per-subtask figures average back to the totals, and an accurate episode has neither error kind."""
+    from hcrl_ros.world.tasks import VALIDATION_SUBTASKS, subtask_name
+    res = evaluate_subtask(SubtaskController.load("models/subtask_controller.pt"), "validation", episodes=120,
+                           seed=3, num_envs=60, per_subtask=True)
+    rows = res["per_subtask"]
+    assert sorted(r["subtask"] for r in rows) == sorted(subtask_name(*s) for s in VALIDATION_SUBTASKS)
+    assert sum(r["episodes"] for r in rows) == res["episodes"] == 120
+    for key in ("success", "accuracy", "reward"):
+        assert sum(r[key] * r["episodes"] for r in rows) / 120 == pytest.approx(res[key])
+    for r in rows:
+        assert r["accuracy"] <= 1 - max(r["false_alarm"], r["missed_end"]) + 1e-9, r

@@ -30,7 +30,7 @@ from hcrl_ros.agents.checkpoint import CheckpointError, load_checkpoint, save_ch
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.world.experts import subtask_expert
-from hcrl_ros.world.tasks import SUBTASK_SETS
+from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 from hcrl_ros.training.optim import update
 
@@ -299,12 +299,14 @@ def validate(model: SubtaskController, episodes: int, writer=None, iteration: in
 @torch.no_grad()
 def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episodes: int = 1000, seed: int = 0,
                      num_envs: int = 250, map_sizes=(10,), train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
-                     greedy: bool = False):
+                     greedy: bool = False, per_subtask: bool = False):
     """Table 1's figures on one subtask set: mean reward, success rate, and termination accuracy — the share
     of episodes whose termination prediction (beta >= 0.5) is right at every state, the last included.
     The policy samples its actions, as in training (`greedy=True`: argmax; a deterministic policy can loop
     forever where it is unsure). Each of `num_envs` rows runs a fixed number of episodes (no bias to short
-    ones)."""
+    ones). `per_subtask=True` adds "per_subtask": for each subtask, its episodes, success, accuracy and
+    the two ways termination goes wrong — a false alarm (beta >= 0.5 before the end) and a missed end
+    (beta < 0.5 in the state that accomplished the subtask)."""
     if subtask_set not in SUBTASK_SETS:
         raise ValueError(f"unknown subtask set {subtask_set!r} (known: {', '.join(SUBTASK_SETS)})")
     num_envs = min(num_envs, episodes)
@@ -313,13 +315,13 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
     generator = torch.Generator().manual_seed(seed)
     obs = world.reset().copy()
     prev = obs.copy()
-    correct = np.ones(num_envs, dtype=bool)
+    no_false_alarm = np.ones(num_envs, dtype=bool)
     done_count = np.zeros(num_envs, dtype=np.int64)
-    results = []  # (reward, success, accurate)
+    results = []  # (reward, success, accurate, false alarm, missed end, verb, object)
     while (done_count < per_row).any():
         verb, obj = (torch.as_tensor(x) for x in world.current_subtask())
         out = model((torch.from_numpy(prev), torch.from_numpy(obs)), verb, obj)
-        correct &= (out.termination_logit.numpy() < 0)     # no non-terminal state is called terminal
+        no_false_alarm &= (out.termination_logit.numpy() < 0)     # no non-terminal state is called terminal
         if greedy:
             action = out.logits.argmax(-1).numpy()
         else:
@@ -332,12 +334,23 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
             says_done = final.termination_logit.numpy() >= 0
             for i, r in enumerate(rows):
                 if done_count[r] < per_row:
-                    results.append((info.episode_return[r], info.success[r],
-                                    correct[r] and says_done[i] == info.success[r]))
+                    success = bool(info.success[r])
+                    results.append((info.episode_return[r], success,
+                                    no_false_alarm[r] and says_done[i] == success, not no_false_alarm[r],
+                                    success and not says_done[i], int(verb[r]), int(obj[r])))
                 done_count[r] += 1
-            correct[rows] = True
+            no_false_alarm[rows] = True
         prev = np.where(done[:, None, None, None], next_obs, obs)
         obs = next_obs.copy()
     arr = np.array(results, dtype=np.float64)  # num_envs * ceil(episodes / num_envs) episodes
-    return {"set": subtask_set, "episodes": len(arr), "reward": float(arr[:, 0].mean()),
-            "success": float(arr[:, 1].mean()), "accuracy": float(arr[:, 2].mean())}
+    summary = {"set": subtask_set, "episodes": len(arr), "reward": float(arr[:, 0].mean()),
+               "success": float(arr[:, 1].mean()), "accuracy": float(arr[:, 2].mean())}
+    if per_subtask:
+        summary["per_subtask"] = []
+        for v, o in sorted({(int(v), int(o)) for v, o in arr[:, 5:7]}):
+            sub = arr[(arr[:, 5] == v) & (arr[:, 6] == o)]
+            summary["per_subtask"].append({
+                "subtask": subtask_name(v, o), "episodes": len(sub), "reward": float(sub[:, 0].mean()),
+                "success": float(sub[:, 1].mean()), "accuracy": float(sub[:, 2].mean()),
+                "false_alarm": float(sub[:, 3].mean()), "missed_end": float(sub[:, 4].mean())})
+    return summary

@@ -45,7 +45,7 @@ HEADER = f"{'agent':<14} {'subtasks':<10} {'reward':>6}  {'success':>6}  {'accur
 
 def evaluate(args) -> int:
     model = SubtaskController.load(args.checkpoint)
-    res = evaluate_subtask(model, args.set, args.episodes, seed=args.seed)
+    res = evaluate_subtask(model, args.set, args.episodes, seed=args.seed, per_subtask=args.per_subtask)
     res["checkpoint"] = str(args.checkpoint)
     analogy = _trained_with_analogy(args.checkpoint)
     res["paper"] = _paper(analogy, args.set)
@@ -54,6 +54,12 @@ def evaluate(args) -> int:
     else:
         print(HEADER)
         print(_line("w/ Analogy" if analogy else "w/o Analogy", res, res["paper"]))
+        if args.per_subtask:
+            print(f"\n{'subtask':<22} {'episodes':>8} {'reward':>6} {'success':>7} {'accuracy':>8} "
+                  f"{'false alarm':>11} {'missed end':>10}")
+            for row in sorted(res["per_subtask"], key=lambda r: r["accuracy"]):
+                print(f"{row['subtask']:<22} {row['episodes']:>8} {row['reward']:>6.2f} {100 * row['success']:>6.1f}% "
+                      f"{100 * row['accuracy']:>7.1f}% {100 * row['false_alarm']:>10.1f}% {100 * row['missed_end']:>9.1f}%")
     return 0
 
 
