@@ -183,9 +183,14 @@ def add_train_meta_arguments(parser):
     parser.add_argument("--no-analogy", action="store_true")
     parser.add_argument("--imitation-iterations", type=int, default=400, help="default 400, as the shipped models")
     parser.add_argument("--actor-critic-iterations", type=int, default=0)
-    parser.add_argument("--num-envs", type=int, default=1024)
+    parser.add_argument("--num-envs", type=int, default=1024, help="rows stepped together during imitation")
+    parser.add_argument("--actor-critic-num-envs", type=int, default=256,
+                        help="rows during actor-critic (default 256, each for 8 steps per update)")
     parser.add_argument("--eval-every", type=int, default=100)
     parser.add_argument("--init", default=None, help="initialise from this meta checkpoint (e.g. hard from soft)")
+    parser.add_argument("--curriculum-success", type=float, default=0.0,
+                        help="pace the imitation lists (1, then up to 2, 3, 4 instructions) by this greedy success "
+                             "rate on the forgiving world (paper; default 0: all lengths from the start)")
     parser.add_argument("--seed", type=int, default=0)
 
 

@@ -322,10 +322,11 @@ def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", ep
 
 # ------------------------------------------------------------------------------------------ command line
 def quick_check(factory: Callable[..., Agent], split: str = "train", episodes: int = 500, seed: int = 0,
-                forgiving: bool = False) -> dict[str, float]:
+                forgiving: bool = False, num_instructions: int | None = None) -> dict[str, float]:
     """A trainer's periodic check: `evaluate(factory, ...)` without progress output, as a small dict
     (reward, success, steps, instructions_completed) for its log and best.pt's record."""
-    res = evaluate(factory, split=split, episodes=episodes, seed=seed, forgiving=forgiving, progress=False)
+    res = evaluate(factory, split=split, episodes=episodes, seed=seed, forgiving=forgiving,
+                   num_instructions=num_instructions, progress=False)
     return {"reward": res.reward, "success": res.success, "steps": res.steps,
             "instructions_completed": res.instructions_completed}
 

@@ -87,7 +87,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
     # steps are ~6x the learning rate on every parameter: see training/meta.py).
     optimizer = torch.optim.RMSprop(model.parameters(), lr=lr_at(0), alpha=cfg.rmsprop_alpha, eps=cfg.rmsprop_eps)
     latest = out / "latest.pt"
-    iteration, best_score, env_steps = resume(latest, model, optimizer)
+    iteration, best_score, env_steps, _ = resume(latest, model, optimizer)
     (out / "run.json").write_text(json.dumps({"train_config": cfg.to_dict(), "options": asdict(options)}, indent=2))
     writer = None
     if options.log:

@@ -8,7 +8,8 @@ Two phases, both on batches of instruction-list episodes, one env step per meta 
    meta controller: the subtask it would send, the update decision (update when that subtask differs from
    the one running, or the pointer must move), and the pointer shift that brings the meta controller's own
    pointer to the world's current instruction. Curriculum of appendix F on the forgiving world: map sizes
-   7-10, object density [0, 0.15], 1-4 instructions.
+   7-10, object density [0, 0.15], lists of 1-4 instructions (optionally paced by success rate, as the
+   paper: `MetaTrainingConfig.curriculum_success`; off by default, measured slower for imitation).
 2. Actor-critic with GAE on the original world (Eq. 11): for the hard scheme the policy gradient of the
    subtask arguments and the shift counts only where the meta controller updated, plus the gradient of the
    update decision itself and the update penalty eta * sigma(phi_update); the soft scheme's subtask arguments;
@@ -21,7 +22,10 @@ Measured (models/README.md): from the imitation policy, phase 2 at the paper's 1
 lost everything in 30 iterations (81% -> 0% on 4-instruction Train lists). With one optimizer across the
 phases, the baseline detached from the policy's layers and fitted alone for 50 iterations, and 1e-5, it
 improved the policy (79.0% -> 85.7% at iteration 100, Test #1 27.6% -> 37.2%) and declined after ~150
-iterations (30.7% at 400): keep `best.pt`.
+iterations (30.7% at 400) with 1024 rows x 2 steps per update. With 256 rows x 8 steps (the default now:
+`MetaRunOptions.actor_critic_rollout_steps`) it holds: 81.0% -> 83.8% at 150 iterations, 82.4-83.6% up to
+300, where the 2-step run of the same imitation policy fell to 49.0%. At 3e-5 it peaked higher (85.6% at
+100) and slid after (79.8% at 250). Keep `best.pt`.
 """
 from __future__ import annotations
 
@@ -68,6 +72,19 @@ class MetaTrainingConfig(_DictMixin):
     forgiving_object_density: tuple[float, float] = (0.0, 0.15)   # easier (forgiving) world (paper)
     original_object_density: tuple[float, float] = (0.0, 0.3)     # original world (paper)
     curriculum_lengths: tuple[int, ...] = (1, 2, 3, 4)     # (paper)
+    # "The sampling range was determined based on the success rate of the agent" (paper): lists of the
+    # lengths up to k, k starting at the shortest and raised once the greedy policy completes
+    # `curriculum_success` of `curriculum_check_episodes` forgiving-world lists of k instructions, checked
+    # every `curriculum_check_every` iterations (all three ours). A separate check, because the training
+    # episodes that end first are the quick successes (and, early on, the teacher's): their success rate
+    # read 0.9+ even for an untrained meta controller. 0 (the default) turns pacing off: every length from
+    # the start. Measured with our imitation warm start (400 iterations, same seed), pacing at 0.9 held the
+    # lists at 1-2 instructions from iteration 20 past 210 and Train success (4 instructions, original
+    # world) was 0.0% / 22.8% at iterations 100 / 200, against 0.4% / 61.4% (80.8% at 300) unpaced:
+    # DAgger's labels need no easy lists first. `hcrl train-meta --curriculum-success 0.9` turns it on.
+    curriculum_success: float = 0.0
+    curriculum_check_every: int = 20
+    curriculum_check_episodes: int = 200
     finetune_length: int = 4                 # (paper)
     # Imitation warm start (ours): learning rate, and iterations during which the teacher drives a
     # decreasing share of the rows (DAgger's mixing).
@@ -87,8 +104,14 @@ class MetaRunOptions:
     analogy: bool = True
     imitation_iterations: int = 400
     actor_critic_iterations: int = 0
-    num_envs: int = 1024                # rows stepped together: many rows x few steps per update keeps a
-    rollout_steps: int = 2              # batch decorrelated (the paper's 512 episodes per iteration)
+    num_envs: int = 1024                # imitation: rows stepped together; many rows x few steps per update
+    rollout_steps: int = 2              # keeps a batch decorrelated (the paper's 512 episodes per iteration)
+    # Actor-critic: as many samples per update, over a longer horizon. With 1024 rows x 2 steps the
+    # advantages were almost all bootstrap from an imperfect baseline, and from the imitation policy Train
+    # success (500-episode check) went 81.0% -> 82.6% (150 iterations) -> 49.0% (300); with 256 x 8 it
+    # went to 83.8% and held (82.4-83.6% up to 300 iterations). Measured on the same machine and seed.
+    actor_critic_num_envs: int = 256
+    actor_critic_rollout_steps: int = 8
     seed: int = 0
     eval_every: int = 100
     eval_episodes: int = 500
@@ -203,7 +226,10 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
     optimizer = torch.optim.RMSprop(meta.parameters(), lr=lr_at(0), alpha=cfg.rmsprop_alpha, eps=cfg.rmsprop_eps)
 
     latest = out / "latest.pt"
-    iteration, best_score, env_steps = resume(latest, meta, optimizer)
+    iteration, best_score, env_steps, extra = resume(latest, meta, optimizer)
+    paced = cfg.curriculum_success > 0
+    max_length = int(extra.get("curriculum_max_length",
+                               min(cfg.curriculum_lengths) if paced else max(cfg.curriculum_lengths)))
     if regularizer is not None and iteration == 0 and options.init_checkpoint is None:
         regularizer.pretrain(meta.embed, [meta.verb_embedding, meta.object_embedding])
     (out / "run.json").write_text(json.dumps({"train_config": cfg.to_dict(), "options": asdict(options)}, indent=2))
@@ -214,8 +240,9 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
 
     def make_driver(it):
         imitation = it < options.imitation_iterations
-        world = _world(cfg, options.num_envs, options.seed * 7919 + it, forgiving=imitation,
-                       lengths=cfg.curriculum_lengths if imitation else (cfg.finetune_length,))
+        lengths = [n for n in cfg.curriculum_lengths if n <= max_length] if imitation else [cfg.finetune_length]
+        rows = options.num_envs if imitation else options.actor_critic_num_envs
+        world = _world(cfg, rows, options.seed * 7919 + it, forgiving=imitation, lengths=lengths)
         return _Driver(world, meta, subtask, options.seed + it, options.bf16)
 
     driver = make_driver(iteration)
@@ -228,9 +255,11 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
             optimizer.param_groups[0]["lr"] = lr_at(iteration)
             driver = make_driver(iteration)
         share = 0.5 * max(0.0, 1.0 - iteration / max(cfg.teacher_drive_iterations, 1)) if imitation else 0.0
-        teacher_rows = rng.random(options.num_envs) < share
-        records = [driver.step(teacher_rows, with_teacher=imitation) for _ in range(options.rollout_steps)]
-        T, B = len(records), options.num_envs
+        B = driver.world.num_envs
+        teacher_rows = rng.random(B) < share
+        steps = options.rollout_steps if imitation else options.actor_critic_rollout_steps
+        records = [driver.step(teacher_rows, with_teacher=imitation) for _ in range(steps)]
+        T = len(records)
         env_steps += T * B
         state = _stack_states(records)
         memory, mask = _memory(meta, records)
@@ -285,6 +314,15 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
 
         recent = (recent + driver.finished)[-500:]
         driver.finished = []
+        if (imitation and paced and max_length < max(cfg.curriculum_lengths)
+                and iteration % cfg.curriculum_check_every == 0
+                and evaluate_meta(meta, subtask, "train", cfg.curriculum_check_episodes, seed=iteration,
+                                  forgiving=True, num_instructions=max_length)["success"] >= cfg.curriculum_success):
+            max_length = min(n for n in cfg.curriculum_lengths if n > max_length)
+            print(f"  curriculum: lists of up to {max_length} instructions from iteration {iteration}", flush=True)
+            if writer:
+                writer.add_scalar("curriculum/max_instructions", max_length, iteration)
+            driver = make_driver(iteration)
         if iteration % 10 == 0 and options.log:
             rate = (iteration - start_it) * T * B / max(time.time() - started, 1e-6)
             succ = np.mean([s for _, s in recent]) if recent else float("nan")
@@ -312,17 +350,18 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
         if iteration % options.checkpoint_every == 0 or iteration == total:
             save_checkpoint(latest, meta, model_cfg, {
                 "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
-                "optimizer": optimizer.state_dict()})
+                "curriculum_max_length": max_length, "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()
     return out / "best.pt"
 
 
-def evaluate_meta(meta, subtask, split="train", episodes=500, seed=0, forgiving=False, greedy=True):
+def evaluate_meta(meta, subtask, split="train", episodes=500, seed=0, forgiving=False, greedy=True,
+                  num_instructions=None):
     from hcrl_ros.training.evaluation import quick_check
     return quick_check(lambda world, seed_, checkpoint=None: HierarchicalAgent(meta, subtask, world, greedy=greedy,
                                                                               seed=seed_),
-                       split, episodes, seed, forgiving)
+                       split, episodes, seed, forgiving, num_instructions)
 
 
 def build_hierarchical_agent(world, seed, checkpoint, subtask_checkpoint: str | None = None, greedy: bool = True):

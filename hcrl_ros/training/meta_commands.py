@@ -8,7 +8,7 @@ import numpy as np
 
 from hcrl_ros.training import paper_results
 from hcrl_ros.training.evaluation import evaluate, format_table
-from hcrl_ros.training.meta import MetaRunOptions, train_meta
+from hcrl_ros.training.meta import MetaRunOptions, MetaTrainingConfig, train_meta
 
 SPLITS = ("train", "test1", "test2", "test3", "test4")
 
@@ -17,9 +17,11 @@ def train(args) -> int:
     options = MetaRunOptions(
         out_dir=args.out, subtask_checkpoint=args.subtask_checkpoint, update_scheme=args.scheme,
         analogy=not args.no_analogy, imitation_iterations=args.imitation_iterations,
-        actor_critic_iterations=args.actor_critic_iterations, num_envs=args.num_envs, seed=args.seed,
-        eval_every=args.eval_every, init_checkpoint=args.init)
-    print(f"best checkpoint (by success on 4-instruction train lists): {train_meta(options=options)}")
+        actor_critic_iterations=args.actor_critic_iterations, num_envs=args.num_envs,
+        actor_critic_num_envs=args.actor_critic_num_envs, seed=args.seed, eval_every=args.eval_every,
+        init_checkpoint=args.init)
+    cfg = MetaTrainingConfig(curriculum_success=args.curriculum_success)
+    print(f"best checkpoint (by success on 4-instruction train lists): {train_meta(cfg, options)}")
     return 0
 
 

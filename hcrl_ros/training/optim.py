@@ -25,13 +25,15 @@ def update(model: torch.nn.Module, optimizer: torch.optim.Optimizer, loss: torch
     return terms
 
 
-def resume(latest, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> tuple[int, float, int]:
+def resume(latest, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> tuple[int, float, int, dict]:
     """Load a run's resumable checkpoint `latest` (if it exists) into `model` and `optimizer`. Returns
-    (iteration, best score, environment steps): (0, -inf, 0) for a fresh run."""
+    (iteration, best score, environment steps, the checkpoint's other entries): (0, -inf, 0, {}) for a
+    fresh run."""
     if not latest.exists():
-        return 0, -math.inf, 0
+        return 0, -math.inf, 0, {}
     ckpt = load_checkpoint(latest, model.checkpoint_kind)
     ckpt.load_into(model)
     optimizer.load_state_dict(ckpt.extra["optimizer"])
     print(f"resumed {latest} at iteration {ckpt.extra['iteration']}", flush=True)
-    return int(ckpt.extra["iteration"]), float(ckpt.extra["best_score"]), int(ckpt.extra["env_steps"])
+    return (int(ckpt.extra["iteration"]), float(ckpt.extra["best_score"]), int(ckpt.extra["env_steps"]),
+            ckpt.extra)
