@@ -101,3 +101,30 @@ def test_meta_curriculum_raises_the_list_length_with_the_success_rate(tmp_path):
 
     assert run("reachable", 0.05) >= 2
     assert run("unreachable", 1.0) == 1   # all 50 lists: out of reach after 5 or 10 iterations
+
+
+def test_meta_actor_critic_fits_the_baseline_alone_first_then_moves_the_policy(tmp_path):
+    """The actor-critic phase runs on its own batch shape (rows x steps), resumes from the imitation phase's
+    latest.pt, and during the value warm-up changes only the baseline, not the policy's heads."""
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    from hcrl_ros.agents.meta_controller import MetaController
+    from hcrl_ros.training.meta import MetaRunOptions, MetaTrainingConfig, train_meta
+
+    cfg = MetaTrainingConfig(value_warmup_iterations=2, teacher_drive_iterations=2)
+
+    def run(actor_critic_iterations):
+        options = MetaRunOptions(out_dir=str(tmp_path / "meta"), imitation_iterations=3, num_envs=32,
+                                 actor_critic_iterations=actor_critic_iterations, actor_critic_num_envs=16,
+                                 actor_critic_rollout_steps=4, eval_every=10_000, eval_episodes=5,
+                                 checkpoint_every=1, log=False)
+        train_meta(cfg, options)
+        ckpt = load_checkpoint(tmp_path / "meta" / "latest.pt", "meta_controller")
+        return ckpt.extra, MetaController.load(tmp_path / "meta" / "latest.pt").state_dict()
+
+    _, imitated = run(0)
+    extra, warmed = run(2)
+    assert extra["iteration"] == 5 and extra["env_steps"] == 3 * 32 * 2 + 2 * 16 * 4
+    assert torch.equal(warmed["verb_head.weight"], imitated["verb_head.weight"])
+    assert not torch.equal(warmed["value_head.0.weight"], imitated["value_head.0.weight"])
+    _, tuned = run(4)
+    assert not torch.equal(tuned["verb_head.weight"], warmed["verb_head.weight"])
