@@ -80,8 +80,6 @@ def add_train_subtask_arguments(parser):
     parser.add_argument("--pool-stride", type=int, default=1, choices=(1, 2),
                         help="stride of Pool(2) (default 1: keeps the agent's position; 2: 10x10 -> 5x5)")
     parser.add_argument("--no-analogy", action="store_true", help="train without the analogy-making regularizer")
-    parser.add_argument("--augment-symmetry", action="store_true",
-                        help="distil each batch through a random rotation/mirror of the map (ours)")
     parser.add_argument("--architecture", default="parameter_prediction", choices=("parameter_prediction", "concat"))
     parser.add_argument("--eval-every", type=int, default=250)
     parser.add_argument("--seed", type=int, default=0)

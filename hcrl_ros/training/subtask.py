@@ -30,7 +30,6 @@ from hcrl_ros.agents.checkpoint import CheckpointError, load_checkpoint, save_ch
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.world.experts import subtask_expert
-from hcrl_ros.world.symmetry import SYMMETRIES, action_permutation, transform_observation
 from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 from hcrl_ros.training.optim import update
@@ -64,9 +63,6 @@ class SubtaskRunOptions:
     # distillation stalled at the marginal action distribution (measured: no progress in 500 iterations).
     teacher_action_prob: float = 0.5
     teacher_action_iterations: int = 2000
-    # Ours: distil each batch as seen through one of the world's 8 symmetries (a random rotation/mirror per
-    # iteration; the teacher's distribution turns with the actions, termination labels stay).
-    symmetry_augmentation: bool = False
     log: bool = True                # TensorBoard + progress bar
 
 
@@ -156,16 +152,6 @@ def gae(reward, value, done, last_value, gamma: float, lam: float):
     return adv, adv + value
 
 
-def _symmetric_image(batch: dict, terms: dict | None, k: int, mirror: bool):
-    """A distillation batch and its terminal states seen through the symmetry (k quarter turns, mirror)."""
-    turn = lambda x: transform_observation(x, k, mirror).contiguous()  # noqa: E731
-    inverse = torch.from_numpy(np.argsort(action_permutation(k, mirror)))
-    batch = dict(batch, prev=turn(batch["prev"]), obs=turn(batch["obs"]), teacher=batch["teacher"][..., inverse])
-    if terms is not None:
-        terms = dict(terms, prev=turn(terms["prev"]), obs=turn(terms["obs"]))
-    return batch, terms
-
-
 def _termination_loss(model, batch_logits, terms):
     """Mean binary cross-entropy over the batch's states (all non-terminal) and the terminal states."""
     total = F.binary_cross_entropy_with_logits(batch_logits, torch.zeros_like(batch_logits), reduction="sum")
@@ -219,7 +205,6 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         print(f"analogy pre-training of the subtask embedding: {terms}", flush=True)
 
     generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
-    symmetry_rng = np.random.default_rng(options.seed * 1000 + iteration)
     world = _world(train_cfg, options.num_envs, seed=options.seed * 1000 + iteration)
     rollout = _Rollout(world, model, generator, options.bf16)
     writer = None
@@ -242,8 +227,6 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                                        teacher_action_prob=mix if distilling else 0.0)
         T, B = batch["action"].shape
         env_steps += T * B
-        if distilling and options.symmetry_augmentation:
-            batch, terms = _symmetric_image(batch, terms, *SYMMETRIES[symmetry_rng.integers(len(SYMMETRIES))])
         flat = lambda x: x.reshape(T * B, *x.shape[2:])  # noqa: E731  [T, B, ...] -> [T*B, ...]
         with _autocast(options.bf16):
             out_ = model((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]), flat(batch["obj"]))

@@ -19,8 +19,7 @@ def _options(args, out, analogy) -> SubtaskRunOptions:
                              pool_stride=getattr(args, "pool_stride", 1),
                              eval_every=getattr(args, "eval_every", 250),
                              architecture=getattr(args, "architecture", "parameter_prediction"),
-                             threads=getattr(args, "threads", 1),
-                             symmetry_augmentation=getattr(args, "augment_symmetry", False))
+                             threads=getattr(args, "threads", 1))
 
 
 def train(args) -> int:
