@@ -85,15 +85,14 @@ def test_per_subtask_breakdown_adds_up_to_the_totals():
 
 
 def test_meta_curriculum_raises_the_list_length_with_the_success_rate(tmp_path):
-    """Pacing by success: the longest list length grows once the recent success rate reaches the bar, never
-    when the bar is out of reach, and is kept in latest.pt for a resumed run."""
+    """Pacing by success: the longest list length grows once the greedy check on lists of that length reaches
+    the bar, never when the bar is out of reach, and is kept in latest.pt for a resumed run."""
     from hcrl_ros.agents.checkpoint import load_checkpoint
     from hcrl_ros.training.meta import MetaRunOptions, MetaTrainingConfig, train_meta
 
-    def run(name, success_bar, teacher_drive_iterations=20):
+    def run(name, success_bar):
         cfg = MetaTrainingConfig(curriculum_lengths=(1, 2, 3), curriculum_success=success_bar,
-                                 curriculum_check_every=5, curriculum_check_episodes=50,
-                                 teacher_drive_iterations=teacher_drive_iterations)
+                                 curriculum_check_every=5, curriculum_check_episodes=50, teacher_drive_iterations=20)
         options = MetaRunOptions(out_dir=str(tmp_path / name), imitation_iterations=10, num_envs=64,
                                  eval_every=10_000, eval_episodes=10, checkpoint_every=10_000, log=False)
         train_meta(cfg, options)
