@@ -79,11 +79,27 @@ def add_train_subtask_arguments(parser):
     parser.add_argument("--rollout-steps", type=int, default=4)
     parser.add_argument("--pool-stride", type=int, default=1, choices=(1, 2),
                         help="stride of Pool(2) (default 1: keeps the agent's position; 2: 10x10 -> 5x5)")
+    parser.add_argument("--separate-termination", action="store_true",
+                        help="beta from a termination network of its own (stride 2) instead of the policy's FC1")
+    parser.add_argument("--init", default=None, metavar="CHECKPOINT",
+                        help="start from this subtask controller (its weights and config; iteration 0)")
+    parser.add_argument("--termination-only", action="store_true",
+                        help="train only the separate termination network, on the frozen policy's own episodes")
     parser.add_argument("--no-analogy", action="store_true", help="train without the analogy-making regularizer")
     parser.add_argument("--architecture", default="parameter_prediction", choices=("parameter_prediction", "concat"))
     parser.add_argument("--eval-every", type=int, default=250)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see DESIGN.md section 5)")
+
+
+@command("combine-subtask", "hcrl_ros.training.subtask_commands:combine",
+         "one subtask controller from two: the actions of one, the termination signal of the other")
+def add_combine_subtask_arguments(parser):
+    parser.add_argument("--actions", required=True, help="controller whose policy and value are kept (stride 1)")
+    parser.add_argument("--termination", required=True,
+                        help="controller whose termination head, trunk and embedding become the termination network")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--eval-episodes", type=int, default=300, help="validation episodes recorded in the file")
 
 
 @command("eval-subtask", "hcrl_ros.training.subtask_commands:evaluate",

@@ -123,6 +123,34 @@ def test_controller_matches_reference_nchw_computation(stride):
     torch.testing.assert_close(out.value, model.value_head(h).squeeze(-1), rtol=1e-4, atol=1e-5)
 
 
+def test_separate_termination_network_gives_beta_and_nothing_else(tmp_path):
+    """with_termination_network(actor, terminator): the actor's policy and value, the terminator's beta,
+    beta's gradient only in the termination network, both embeddings exposed, and a checkpoint round trip."""
+    from hcrl_ros.agents.checkpoint import save_checkpoint
+    torch.manual_seed(0)
+    actor = SubtaskController(SubtaskControllerConfig(pool_stride=1))
+    terminator = SubtaskController(SubtaskControllerConfig(pool_stride=2))
+    model = SubtaskController.with_termination_network(actor, terminator)
+    assert model.config.separate_termination and model.termination_network.config.pool_stride == 2
+    assert not hasattr(model, "termination_head") and len(model.embeddings()) == 2
+    obs, verb, obj = _obs(5), torch.tensor([0, 1, 2, 1, 0]), torch.tensor([1, 4, 8, 12, 14])
+    out, a, t = model(obs, verb, obj), actor(obs, verb, obj), terminator(obs, verb, obj)
+    torch.testing.assert_close(out.logits, a.logits)
+    torch.testing.assert_close(out.value, a.value)
+    torch.testing.assert_close(out.termination_logit, t.termination_logit)
+    out.termination_logit.sum().backward()
+    reached = {n for n, p in model.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    assert "termination_network.verb_embedding" in reached
+    assert all(n.startswith("termination_network.") for n in reached), reached
+    save_checkpoint(tmp_path / "c.pt", model)
+    torch.testing.assert_close(SubtaskController.load(tmp_path / "c.pt")(obs, verb, obj).termination_logit,
+                               out.termination_logit)
+    with pytest.raises(ValueError, match="embedding_dim"):
+        SubtaskController.with_termination_network(actor, SubtaskController(SubtaskControllerConfig(embedding_dim=32)))
+    with pytest.raises(ValueError, match="separate termination network already"):
+        SubtaskController.with_termination_network(model, terminator)
+
+
 def test_bf16_autocast_runs_and_stays_close():
     torch.manual_seed(0)
     model = SubtaskController()

@@ -45,6 +45,35 @@ def test_subtask_distillation_long(tmp_path):
     assert after["success"] > 0.9, after
 
 
+def test_termination_only_trains_the_termination_network_on_the_frozen_policy(tmp_path):
+    """--termination-only from --init: a fresh termination network under the shipped policy learns to say
+    when its subtasks end (termination accuracy rises), and nothing but the termination network changes."""
+    from hcrl_ros.agents.checkpoint import save_checkpoint
+    from hcrl_ros.agents.config import SubtaskControllerConfig
+    torch.manual_seed(0)
+    shipped = SubtaskController.load("models/subtask_controller.pt")
+    model = SubtaskController.with_termination_network(shipped, SubtaskController(SubtaskControllerConfig()))
+    save_checkpoint(tmp_path / "init.pt", model)
+    before = _success(model)
+    _subtask_run(tmp_path, 60, init_checkpoint=str(tmp_path / "init.pt"), termination_only=True)
+    trained = SubtaskController.load(tmp_path / "run" / "latest.pt")
+    after = _success(trained)
+    assert after["accuracy"] > before["accuracy"] + 0.3, (before, after)
+    old, new = model.state_dict(), trained.state_dict()
+    changed = {k for k in old if not torch.equal(old[k], new[k])}
+    assert changed and all(k.startswith("termination_network.") for k in changed), changed
+
+
+def test_separate_termination_from_scratch_regularizes_both_embeddings(tmp_path):
+    from hcrl_ros.agents.analogy import AnalogyRegularizer
+    _subtask_run(tmp_path, 2, separate_termination=True)
+    model = SubtaskController.load(tmp_path / "run" / "latest.pt")
+    regularizer = AnalogyRegularizer(seed=1)
+    fresh = regularizer.loss(SubtaskController().embed)[1]["sim"]
+    for embed, _ in model.embeddings():    # both pre-trained towards the analogies
+        assert regularizer.loss(embed)[1]["sim"] < 0.1 * fresh, fresh
+
+
 def test_meta_imitation_improves_success_on_one_instruction(tmp_path):
     """A few imitation iterations of the meta controller on the shipped subtask controller."""
     from hcrl_ros.agents.meta_controller import MetaController

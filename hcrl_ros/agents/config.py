@@ -6,7 +6,7 @@ Every config is a plain dataclass of primitives so that it round-trips through a
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 
 from hcrl_ros.world.objects import GRID_SIZE, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS
 
@@ -81,11 +81,24 @@ class SubtaskControllerConfig(ConvTrunkConfig):
     embedding_dim: int = 128
     concat_channels: int = NUM_CHANNELS  # 'Concat': embedding -> 18 extra input channels (paper)
     concat_fc_units: int = 256           # 'Concat': embedding -> 256-d vector concatenated at FC1 (paper)
+    # Ours: beta from a termination network of its own (the same layers, its own subtask embedding, Pool
+    # stride `termination_pool_stride`) instead of a third head on the policy's FC1. The paper has one
+    # network; with Pool stride 1 its termination head recognises seen subtasks' ends from exact positions
+    # and misses unseen ones' (unseen termination accuracy 61%), with stride 2 it generalizes (92%) but the
+    # actions are worse (models/README.md). A stride-1 policy with a stride-2 termination network has both.
+    separate_termination: bool = False
+    termination_pool_stride: int = 2
 
     def __post_init__(self):
         super().__post_init__()
         if self.architecture not in ("parameter_prediction", "concat"):
             raise ValueError(f"architecture {self.architecture!r}: expected 'parameter_prediction' or 'concat'")
+        if self.separate_termination:
+            self.termination_network_config()  # validates the termination network's stride
+
+    def termination_network_config(self) -> "SubtaskControllerConfig":
+        """The shape of the separate termination network: this one's, with its own Pool stride."""
+        return replace(self, pool_stride=self.termination_pool_stride, separate_termination=False)
 
 
 @dataclass(frozen=True)

@@ -24,11 +24,17 @@ Architecture "concat" (the paper's 'Concat' baseline): e is linearly mapped to 1
 the grid and concatenated to the input (54 channels into an ordinary Conv1), and linearly mapped to a
 256-d vector concatenated to FC1's input (an ordinary FC1 of 128 P^2 + 256 inputs).
 
+Separate termination network (ours, config.separate_termination): beta comes from a `TerminationNetwork` of
+its own — the same embedding - trunk layers with their own parameters and Pool stride (2), and the
+termination head — while policy and value keep the stride-1 trunk above. See the config field for why.
+`SubtaskController.with_termination_network(actor, terminator)` builds one from two trained controllers.
+
 The Conv1-Conv2-Pool-Conv3-FC1 trunk is `PredictedConvTrunk`, shared with the flat controller.
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from dataclasses import replace
+from typing import Callable, NamedTuple, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -102,7 +108,49 @@ class PredictedConvTrunk(nn.Module):
         return F.relu(self.fc1(self._pooled_features(h, cfg), condition))        # [B, 256]
 
 
-class SubtaskController(PredictedConvTrunk):
+class _SubtaskConditioned(PredictedConvTrunk):
+    """The joint subtask embedding and a trunk conditioned on it (subtask controller, termination network)."""
+
+    def _init_embedding(self, cfg: SubtaskControllerConfig) -> None:
+        e = cfg.embedding_dim
+        # W1 onehot(verb) and W2 onehot(obj) are column look-ups: [num_verbs, E] and [num_objects, E].
+        # Unit-normal entries: the product has unit variance, its ReLU second moment 0.5 (see layers.py).
+        self.verb_embedding = nn.Parameter(torch.randn(cfg.num_verbs, e))
+        self.object_embedding = nn.Parameter(torch.randn(cfg.num_objects, e))
+
+    def embed(self, verb: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
+        """Joint subtask embedding ReLU(W1 onehot(verb) * W2 onehot(obj)): long [B], long [B] -> [B, E]."""
+        device = self.verb_embedding.device
+        verb, obj = torch.as_tensor(verb, device=device), torch.as_tensor(obj, device=device)
+        return F.relu(self.verb_embedding[verb] * self.object_embedding[obj])
+
+    def _stacked(self, obs_pair: ObsInput) -> torch.Tensor:
+        # Channels-last memory from here on: oneDNN's convolutions and, above all, CPU max-pooling are
+        # several times faster on it than on NCHW (the 64 x 10 x 10 stage dominated the time otherwise).
+        x = stack_observations(obs_pair, self.config.in_channels, channels_last=True)
+        return x.to(self.verb_embedding.device)                                  # [B, 36, 10, 10]
+
+
+class TerminationNetwork(_SubtaskConditioned):
+    """The separate termination network: embedding - trunk - termination head, with parameters of its own.
+    forward(x [B, 36, 10, 10] float, channels-last, as SubtaskController stacks it; verb, obj) -> logit [B]."""
+
+    def __init__(self, config: SubtaskControllerConfig):
+        super().__init__()
+        if config.architecture != "parameter_prediction" or config.separate_termination:
+            raise ValueError("a termination network is a parameter_prediction network without one of its own")
+        self.config = config
+        self._init_embedding(config)
+        self._init_trunk(config, config.embedding_dim)
+        self.termination_head = nn.Linear(config.fc1_units, 1)
+
+    def forward(self, x: torch.Tensor, verb: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
+        h = self._trunk(x, self.embed(verb, obj), self.config)                   # [B, 256]
+        with torch.autocast(h.device.type, enabled=False):
+            return self.termination_head(h.float()).squeeze(-1)
+
+
+class SubtaskController(_SubtaskConditioned):
     """forward(obs_pair, verb, obj) -> SubtaskOutput; embed(verb, obj) -> [B, E]. See the module docstring."""
 
     checkpoint_kind = "subtask_controller"
@@ -111,11 +159,8 @@ class SubtaskController(PredictedConvTrunk):
     def __init__(self, config: SubtaskControllerConfig | None = None):
         super().__init__()
         self.config = cfg = config or SubtaskControllerConfig()
+        self._init_embedding(cfg)
         e = cfg.embedding_dim
-        # W1 onehot(verb) and W2 onehot(obj) are column look-ups: [num_verbs, E] and [num_objects, E].
-        # Unit-normal entries: the product has unit variance, its ReLU second moment 0.5 (see layers.py).
-        self.verb_embedding = nn.Parameter(torch.randn(cfg.num_verbs, e))
-        self.object_embedding = nn.Parameter(torch.randn(cfg.num_objects, e))
         self._init_trunk(cfg, e)
         if cfg.architecture == "concat":
             self.concat_obs = nn.Linear(e, cfg.concat_channels)
@@ -123,42 +168,64 @@ class SubtaskController(PredictedConvTrunk):
             self.conv1 = nn.Conv2d(cfg.in_channels + cfg.concat_channels, cfg.conv1_channels, 1)
             self.fc1 = nn.Linear(self._flat_features(cfg) + cfg.concat_fc_units, cfg.fc1_units)
         self.policy_head = nn.Linear(cfg.fc1_units, cfg.num_actions)
-        self.termination_head = nn.Linear(cfg.fc1_units, 1)
+        if not cfg.separate_termination:
+            self.termination_head = nn.Linear(cfg.fc1_units, 1)
         self.value_head = nn.Linear(cfg.fc1_units, 1)
         nn.init.normal_(self.policy_head.weight, std=0.01)   # near-uniform initial policy
         nn.init.zeros_(self.policy_head.bias)
+        if cfg.separate_termination:
+            self.termination_network = TerminationNetwork(cfg.termination_network_config())
 
-    def embed(self, verb: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
-        """Joint subtask embedding ReLU(W1 onehot(verb) * W2 onehot(obj)): long [B], long [B] -> [B, E]."""
-        device = self.verb_embedding.device
-        verb, obj = torch.as_tensor(verb, device=device), torch.as_tensor(obj, device=device)
-        return F.relu(self.verb_embedding[verb] * self.object_embedding[obj])
+    def embeddings(self) -> list[tuple[Callable, list[nn.Parameter]]]:
+        """Each subtask embedding as (embed function, its parameters): the analogy regularizer's targets."""
+        nets = [self] + ([self.termination_network] if self.config.separate_termination else [])
+        return [(net.embed, [net.verb_embedding, net.object_embedding]) for net in nets]
 
     def forward(self, obs_pair: ObsInput, verb: torch.Tensor, obj: torch.Tensor) -> SubtaskOutput:
         """obs_pair: [B, 36, 10, 10] (uint8/bool/float; previous observation's 18 channels first) or a pair
         (previous, current) of [B, 18, 10, 10]; verb, obj: long [B]. Returns SubtaskOutput."""
         cfg = self.config
-        # Channels-last memory from here on: oneDNN's convolutions and, above all, CPU max-pooling are
-        # several times faster on it than on NCHW (the 64 x 10 x 10 stage dominated the time otherwise).
-        device = self.verb_embedding.device
-        x = stack_observations(obs_pair, cfg.in_channels, channels_last=True).to(device)  # [B, 36, 10, 10]
+        x = self._stacked(obs_pair)                                              # [B, 36, 10, 10]
         e = self.embed(verb, obj)                                                # [B, E]
+        termination = self.termination_network(x, verb, obj) if cfg.separate_termination else None
         if cfg.architecture == "parameter_prediction":
-            return self._heads(self._trunk(x, e, cfg))
+            return self._heads(self._trunk(x, e, cfg), termination)
         b, _, hh, ww = x.shape
         extra = self.concat_obs(e).to(x.dtype)[:, None, None, :].expand(b, hh, ww, -1)   # [B, 10, 10, 18]
         x = torch.cat([x.permute(0, 2, 3, 1), extra], dim=-1).permute(0, 3, 1, 2)        # [B, 54, 10, 10]
         h = self._pooled_features(F.relu(self.conv1(x)), cfg)                          # [B, 128 P^2]
         h = F.relu(self.fc1(torch.cat([h, self.concat_fc(e).to(h.dtype)], dim=1)))     # [B, 256]
-        return self._heads(h)
+        return self._heads(h, termination)
 
-    def _heads(self, h: torch.Tensor) -> SubtaskOutput:
+    def _heads(self, h: torch.Tensor, termination_logit: torch.Tensor | None) -> SubtaskOutput:
         # The heads are tiny; run them in float32 even under bf16 autocast, so that log-softmax, the
         # termination cross-entropy and value regression always see float32 outputs.
         with torch.autocast(h.device.type, enabled=False):
             h = h.float()
-            return SubtaskOutput(self.policy_head(h), self.termination_head(h).squeeze(-1),
-                                 self.value_head(h).squeeze(-1))
+            if termination_logit is None:
+                termination_logit = self.termination_head(h).squeeze(-1)
+            return SubtaskOutput(self.policy_head(h), termination_logit, self.value_head(h).squeeze(-1))
+
+    @classmethod
+    def with_termination_network(cls, actor: "SubtaskController", terminator: "SubtaskController"
+                                 ) -> "SubtaskController":
+        """A controller that acts as `actor` and terminates as `terminator`: two trained controllers whose
+        configs differ at most in Pool stride; the terminator's embedding, trunk and termination head become
+        the termination network (its policy and value heads, and the actor's termination head, are dropped)."""
+        for name, net in (("actor", actor), ("terminator", terminator)):
+            if net.config.separate_termination:
+                raise ValueError(f"the {name} has a separate termination network already")
+        cfg = replace(actor.config, separate_termination=True, termination_pool_stride=terminator.config.pool_stride)
+        expected = cfg.termination_network_config()
+        differ = [k for k, v in expected.to_dict().items() if terminator.config.to_dict()[k] != v]
+        if differ:
+            raise ValueError(f"the terminator's config differs from the actor's in {', '.join(differ)}")
+        model = cls(cfg)
+        state = {k: v for k, v in actor.state_dict().items() if not k.startswith("termination_head.")}
+        state.update({f"termination_network.{k}": v for k, v in terminator.state_dict().items()
+                      if not k.startswith(("policy_head.", "value_head."))})
+        model.load_state_dict(state)
+        return model
 
     @classmethod
     def load(cls, path, map_location="cpu") -> "SubtaskController":

@@ -11,13 +11,17 @@ from hcrl_ros.agents.checkpoint import load_checkpoint
 GRAD_CLIP_NORM = 40.0  # ours (the paper gives none): a bound for rare spikes, far above typical norms
 
 
-def update(model: torch.nn.Module, optimizer: torch.optim.Optimizer, loss: torch.Tensor, regularizer=None) -> dict:
-    """One optimizer step on `loss` (+ xi * L_AM on `model.embed` when a regularizer is given); returns the
-    regularizer's detached terms ({} without one)."""
+def update(model: torch.nn.Module, optimizer: torch.optim.Optimizer, loss: torch.Tensor, regularizer=None,
+           embed_fns=None) -> dict:
+    """One optimizer step on `loss` (+ xi * L_AM on each of `embed_fns`, default `model.embed`, when a
+    regularizer is given); returns the regularizer's detached terms, summed over the embeddings ({} without
+    one)."""
     terms = {}
     if regularizer is not None:
-        am, terms = regularizer.loss(model.embed)
-        loss = loss + am
+        for embed in embed_fns or (model.embed,):
+            am, these = regularizer.loss(embed)
+            loss = loss + am
+            terms = {k: terms.get(k, 0.0) + v for k, v in these.items()}
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(model.parameters(), GRAD_CLIP_NORM)

@@ -53,6 +53,12 @@ class SubtaskRunOptions:
     analogy_pretrain_steps: int = 1500  # fit the embedding to L_AM alone first (ours; see AnalogyRegularizer.pretrain)
     architecture: str = "parameter_prediction"
     pool_stride: int = 1            # see ConvTrunkConfig.pool_stride (whose default, 2, older checkpoints have)
+    separate_termination: bool = False  # see SubtaskControllerConfig.separate_termination
+    # Start from this controller's weights and config (fresh optimizer, iteration 0) instead of a new one.
+    init_checkpoint: str | None = None
+    # Train only the separate termination network, on episodes of the (frozen) policy acting alone: gives
+    # a termination network trained elsewhere (e.g. its own stride-2 run) the states the policy reaches.
+    termination_only: bool = False
     threads: int = 1
     bf16: bool = True               # bfloat16 autocast for the network (about 2x faster on this CPU)
     # Ours, to cut compute (the paper: RMSProp, and the student alone generates the episodes):
@@ -170,9 +176,20 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     torch.set_num_threads(options.threads)
     out = Path(options.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    model_cfg = SubtaskControllerConfig(architecture=options.architecture, pool_stride=options.pool_stride)
     torch.manual_seed(options.seed)
-    model = SubtaskController(model_cfg)
+    if options.init_checkpoint:
+        model = SubtaskController.load(options.init_checkpoint)
+        model_cfg = model.config
+    else:
+        model_cfg = SubtaskControllerConfig(architecture=options.architecture, pool_stride=options.pool_stride,
+                                            separate_termination=options.separate_termination)
+        model = SubtaskController(model_cfg)
+    if options.termination_only and not model_cfg.separate_termination:
+        raise ValueError("termination_only needs a controller with a separate termination network")
+    # What is trained: everything, or the termination network alone (its embedding the only one regularized).
+    trained = model.termination_network if options.termination_only else model
+    embeddings = model.embeddings()[-1:] if options.termination_only else model.embeddings()
+    embed_fns = [embed for embed, _ in embeddings]
     n_distill = options.distillation_iterations if options.distillation_iterations is not None \
         else train_cfg.distillation_iterations
     n_ac = options.actor_critic_iterations if options.actor_critic_iterations is not None \
@@ -181,8 +198,8 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
 
     def make_optimizer(lr):
         if options.optimizer == "adam":
-            return torch.optim.Adam(model.parameters(), lr=lr)
-        return torch.optim.RMSprop(model.parameters(), lr=lr, alpha=train_cfg.rmsprop_alpha,
+            return torch.optim.Adam(trained.parameters(), lr=lr)
+        return torch.optim.RMSprop(trained.parameters(), lr=lr, alpha=train_cfg.rmsprop_alpha,
                                    eps=train_cfg.rmsprop_eps)
 
     iteration, best_score, env_steps = 0, -math.inf, 0
@@ -199,10 +216,10 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         optimizer.load_state_dict(ckpt.extra["optimizer"])
         print(f"resumed {latest} at iteration {iteration}", flush=True)
 
-    if regularizer is not None and iteration == 0 and options.analogy_pretrain_steps:
-        terms = regularizer.pretrain(model.embed, [model.verb_embedding, model.object_embedding],
-                                     options.analogy_pretrain_steps)
-        print(f"analogy pre-training of the subtask embedding: {terms}", flush=True)
+    if regularizer is not None and iteration == 0 and options.analogy_pretrain_steps and not options.init_checkpoint:
+        for embed, parameters in embeddings:
+            terms = regularizer.pretrain(embed, parameters, options.analogy_pretrain_steps)
+            print(f"analogy pre-training of the subtask embedding: {terms}", flush=True)
 
     generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
     world = _world(train_cfg, options.num_envs, seed=options.seed * 1000 + iteration)
@@ -222,6 +239,8 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         if iteration == n_distill and not distilling and optimizer.param_groups[0]["lr"] != train_cfg.lr_actor_critic:
             optimizer = make_optimizer(train_cfg.lr_actor_critic)
         mix = options.teacher_action_prob * max(0.0, 1.0 - iteration / max(options.teacher_action_iterations, 1))
+        if options.termination_only:
+            mix = 0.0  # the policy alone: its own states are the ones to recognise the end of
         steps = options.distillation_rollout_steps if distilling else options.rollout_steps
         batch, terms = rollout.collect(steps, with_teacher=distilling,
                                        teacher_action_prob=mix if distilling else 0.0)
@@ -247,8 +266,10 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
             adv_flat = (adv_flat - adv_flat.mean()) / (adv_flat.std() + 1e-8)
             policy_loss = -(logp_all.gather(1, a[:, None]).squeeze(1) * adv_flat).mean()
             loss = policy_loss + value_loss - train_cfg.entropy_at(iteration - n_distill) * entropy
+        if options.termination_only:
+            loss = 0.0  # the policy's losses stay diagnostics
         loss = loss + train_cfg.termination_weight * term_loss
-        am_terms = update(model, optimizer, loss, regularizer)
+        am_terms = update(trained, optimizer, loss, regularizer, embed_fns)
         iteration += 1
 
         recent = (recent + rollout.finished)[-500:]

@@ -17,6 +17,9 @@ def _options(args, out, analogy) -> SubtaskRunOptions:
                              actor_critic_iterations=getattr(args, "actor_critic_iterations", None),
                              rollout_steps=getattr(args, "rollout_steps", 4),
                              pool_stride=getattr(args, "pool_stride", 1),
+                             separate_termination=getattr(args, "separate_termination", False),
+                             init_checkpoint=getattr(args, "init", None),
+                             termination_only=getattr(args, "termination_only", False),
                              eval_every=getattr(args, "eval_every", 250),
                              architecture=getattr(args, "architecture", "parameter_prediction"),
                              threads=getattr(args, "threads", 1))
@@ -60,6 +63,23 @@ def evaluate(args) -> int:
             for row in sorted(res["per_subtask"], key=lambda r: r["accuracy"]):
                 print(f"{row['subtask']:<22} {row['episodes']:>8} {row['reward']:>6.2f} {100 * row['success']:>6.1f}% "
                       f"{100 * row['accuracy']:>7.1f}% {100 * row['false_alarm']:>10.1f}% {100 * row['missed_end']:>9.1f}%")
+    return 0
+
+
+def combine(args) -> int:
+    """`hcrl combine-subtask`: one controller acting as --actions and terminating as --termination."""
+    from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
+    from hcrl_ros.training.subtask import validate
+    actor, terminator = SubtaskController.load(args.actions), SubtaskController.load(args.termination)
+    model = SubtaskController.with_termination_network(actor, terminator)
+    record = {}
+    for role, path in (("actions", args.actions), ("termination", args.termination)):
+        extra = load_checkpoint(path, SubtaskController.checkpoint_kind).extra
+        record[role] = {"checkpoint": str(path), **{k: v for k, v in extra.items() if k != "optimizer"}}
+    res, _ = validate(model, args.eval_episodes)
+    out = save_checkpoint(args.out, model, extra={
+        **record, "validation": res, "analogy": all(r.get("analogy", True) for r in record.values())})
+    print(f"wrote {out}")
     return 0
 
 
