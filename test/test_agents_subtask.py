@@ -147,8 +147,12 @@ def test_separate_termination_network_gives_beta_and_nothing_else(tmp_path):
                                out.termination_logit)
     with pytest.raises(ValueError, match="embedding_dim"):
         SubtaskController.with_termination_network(actor, SubtaskController(SubtaskControllerConfig(embedding_dim=32)))
-    with pytest.raises(ValueError, match="separate termination network already"):
-        SubtaskController.with_termination_network(model, terminator)
+    with pytest.raises(ValueError, match="terminator has a separate termination network"):
+        SubtaskController.with_termination_network(actor, model)
+    # An actor with a termination network of its own gets the new one instead.
+    swapped = SubtaskController.with_termination_network(model, SubtaskController(SubtaskControllerConfig()))
+    torch.testing.assert_close(swapped(obs, verb, obj).logits, out.logits)
+    assert not torch.allclose(swapped(obs, verb, obj).termination_logit, out.termination_logit)
 
 
 def test_bf16_autocast_runs_and_stays_close():

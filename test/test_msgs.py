@@ -268,7 +268,7 @@ def test_subprocess_node_talks_on_the_session_domain(ros_context, make_node, pro
     """A node in a subprocess inherits the domain id and discovery range and is heard in this process."""
     script = textwrap.dedent("""
         import os, rclpy
-        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
         import hcrl_msgs.msg as M
         from hcrl_ros.ros.qos import ROUND_QOS, wait_for_subscribers
         rclpy.init()
@@ -282,7 +282,7 @@ def test_subprocess_node_talks_on_the_session_domain(ros_context, make_node, pro
         try:
             while rclpy.ok():
                 ex.spin_once(timeout_sec=0.1)
-        except KeyboardInterrupt:
+        except (KeyboardInterrupt, ExternalShutdownException):  # SIGINT: either, depending on where it lands
             print("interrupted", flush=True)
     """)
     got = []

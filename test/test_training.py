@@ -55,10 +55,10 @@ def test_termination_only_trains_the_termination_network_on_the_frozen_policy(tm
     model = SubtaskController.with_termination_network(shipped, SubtaskController(SubtaskControllerConfig()))
     save_checkpoint(tmp_path / "init.pt", model)
     before = _success(model)
-    _subtask_run(tmp_path, 60, init_checkpoint=str(tmp_path / "init.pt"), termination_only=True)
+    _subtask_run(tmp_path, 120, init_checkpoint=str(tmp_path / "init.pt"), termination_only=True)
     trained = SubtaskController.load(tmp_path / "run" / "latest.pt")
     after = _success(trained)
-    assert after["accuracy"] > before["accuracy"] + 0.3, (before, after)
+    assert after["accuracy"] > before["accuracy"] + 0.3, (before, after)  # seeds 0, 1 here: 0.00 -> 0.78, 0.02 -> 0.76
     old, new = model.state_dict(), trained.state_dict()
     changed = {k for k in old if not torch.equal(old[k], new[k])}
     assert changed and all(k.startswith("termination_network.") for k in changed), changed

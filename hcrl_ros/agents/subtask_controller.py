@@ -211,17 +211,18 @@ class SubtaskController(_SubtaskConditioned):
                                  ) -> "SubtaskController":
         """A controller that acts as `actor` and terminates as `terminator`: two trained controllers whose
         configs differ at most in Pool stride; the terminator's embedding, trunk and termination head become
-        the termination network (its policy and value heads, and the actor's termination head, are dropped)."""
-        for name, net in (("actor", actor), ("terminator", terminator)):
-            if net.config.separate_termination:
-                raise ValueError(f"the {name} has a separate termination network already")
+        the termination network (its policy and value heads, and the actor's termination head or network,
+        are dropped)."""
+        if terminator.config.separate_termination:
+            raise ValueError("the terminator has a separate termination network itself: give that network's source")
         cfg = replace(actor.config, separate_termination=True, termination_pool_stride=terminator.config.pool_stride)
         expected = cfg.termination_network_config()
         differ = [k for k, v in expected.to_dict().items() if terminator.config.to_dict()[k] != v]
         if differ:
             raise ValueError(f"the terminator's config differs from the actor's in {', '.join(differ)}")
         model = cls(cfg)
-        state = {k: v for k, v in actor.state_dict().items() if not k.startswith("termination_head.")}
+        state = {k: v for k, v in actor.state_dict().items()
+                 if not k.startswith(("termination_head.", "termination_network."))}
         state.update({f"termination_network.{k}": v for k, v in terminator.state_dict().items()
                       if not k.startswith(("policy_head.", "value_head."))})
         model.load_state_dict(state)

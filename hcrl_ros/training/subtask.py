@@ -177,9 +177,13 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     out = Path(options.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(options.seed)
+    origin = {}  # where the weights started, kept in best.pt
     if options.init_checkpoint:
         model = SubtaskController.load(options.init_checkpoint)
         model_cfg = model.config
+        record = load_checkpoint(options.init_checkpoint, SubtaskController.checkpoint_kind).extra
+        origin = {"init_checkpoint": str(options.init_checkpoint),
+                  "init_record": {k: v for k, v in record.items() if k != "optimizer"}}
     else:
         model_cfg = SubtaskControllerConfig(architecture=options.architecture, pool_stride=options.pool_stride,
                                             separate_termination=options.separate_termination)
@@ -295,7 +299,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                 best_score = score
                 save_checkpoint(out / "best.pt", model, model_cfg, {
                     "iteration": iteration, "validation": res, "env_steps": env_steps,
-                    "analogy": options.analogy})
+                    "analogy": options.analogy, **origin})
         if iteration % options.checkpoint_every == 0 or iteration == total:
             save_checkpoint(latest, model, model_cfg, {
                 "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
