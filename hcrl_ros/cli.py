@@ -232,6 +232,16 @@ def add_ship_arguments(parser):
                         help="meta controller: the subtask controller it runs with, as recorded in the file")
 
 
+@command("diagnose-meta", "hcrl_ros.training.meta_diagnosis:main",
+         "where a meta controller's episodes first go wrong against the scripted one (ahead, behind, enemy, ...)")
+def add_diagnose_meta_arguments(parser):
+    parser.add_argument("--checkpoint", required=True, help="meta controller checkpoint")
+    parser.add_argument("--subtask-checkpoint", default=None, help="default: the one recorded in the checkpoint")
+    parser.add_argument("--split", default="test1")
+    parser.add_argument("--episodes", type=int, default=600)
+    parser.add_argument("--seed", type=int, default=0)
+
+
 @command("table2", "hcrl_ros.training.meta_commands:table2",
          "Table 2: the experts and each given hierarchical or flat checkpoint on every split, beside the paper")
 def add_table2_arguments(parser):

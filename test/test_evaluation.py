@@ -165,3 +165,21 @@ def test_cli_eval_json_subprocess():
     assert p.returncode == 0 and "-0.96" in p.stdout and "99.6%" in p.stdout
     p = _hcrl("eval", "--agent", "nobody", "--episodes", "4")
     assert p.returncode == 2 and "unknown agent" in p.stderr
+
+
+def test_diagnose_meta_counts_each_episode_once_and_tells_a_trained_meta_controller_from_a_fresh_one():
+    import torch
+    from hcrl_ros.agents.meta_controller import MetaController
+    from hcrl_ros.agents.subtask_controller import SubtaskController
+    from hcrl_ros.training.meta_diagnosis import first_errors, format_counts
+    subtask = SubtaskController.load("models/subtask_controller.pt")
+    torch.manual_seed(0)
+    trained = first_errors(MetaController.load("models/meta_controller.pt"), subtask, "train", 60, batch=60)
+    fresh = first_errors(MetaController(), subtask, "train", 60, batch=60)
+    for counts in (trained, fresh):
+        assert sum(counts.values()) == 60
+        assert all(why.split(":")[0].split(" (")[0] in ("ahead", "behind", "enemy", "arguments", "none")
+                   for _, why in counts), counts
+        assert "(60)" in format_counts(counts)
+    assert sum(n for (ok, _), n in trained.items() if ok) >= 40          # seen here: 60 of 60
+    assert sum(n for (ok, why), n in fresh.items() if why == "none") <= 5  # an untrained one errs at once

@@ -1,0 +1,99 @@
+"""`hcrl diagnose-meta`: where a learned meta controller's episodes first go wrong.
+
+The hierarchical agent runs greedily, and each step its pointer and subtask arguments are compared with
+the world's instruction pointer and the scripted Near-Optimal meta controller's choice (the imitation
+teacher). The first difference of each episode is counted, with the episode's outcome:
+
+    ahead        its pointer passed the world's: it moved on before the instruction was done
+    behind       the world moved on and it did not; with the termination signal b_t it saw, the shift it
+                 took (or that it did not update), and whether copies of the done instruction's object are left on the map (a single
+                 `Pick up X` read as `Pick up all X`)
+    enemy        it and the scripted controller disagree on interrupting for an enemy
+    arguments    same pointer, other arguments for 3 steps or more
+    none         no difference (an episode can still fail: the subtask controller's actions, the step limit)
+"""
+from __future__ import annotations
+
+import collections
+
+import numpy as np
+import torch
+
+from hcrl_ros.agents.hierarchical import HierarchicalAgent
+from hcrl_ros.agents.meta_controller import MetaController
+from hcrl_ros.agents.subtask_controller import SubtaskController
+from hcrl_ros.world.experts import NEAR_OPTIMAL_ENEMY_RADIUS, scripted_subtasks
+from hcrl_ros.world.objects import ENEMY, FIRST_OBJECT_CHANNEL, TRANSFORM
+from hcrl_ros.world.world import BatchedWorld, WorldConfig
+
+ARGUMENT_PATIENCE = 3  # steps of other arguments (same pointer) before they count as an error
+
+
+@torch.no_grad()
+def first_errors(meta: MetaController, subtask: SubtaskController, split: str = "test1", episodes: int = 600,
+                 seed: int = 0, batch: int = 200) -> collections.Counter:
+    """Counter of (success, first error) over `episodes` episodes of `split` (original world)."""
+    batch = min(batch, episodes)
+    world = BatchedWorld(batch, WorldConfig(split=split), seed=seed)
+    world.reset()
+    agent = HierarchicalAgent(meta, subtask, world, greedy=True, seed=seed)
+    first: list[str | None] = [None] * batch
+    other_args = np.zeros(batch, dtype=np.int64)
+    counts: collections.Counter = collections.Counter()
+    while sum(counts.values()) < episodes:
+        kind, obj = world.current_instruction()
+        verb_t, obj_t = scripted_subtasks(world.obs, kind, obj, NEAR_OPTIMAL_ENEMY_RADIUS,
+                                          world.max_steps - world.steps)
+        action = agent.act(world)
+        _, decision, termination = agent.last
+        verb, objs = agent.state.verb.numpy(), agent.state.obj.numpy()
+        pointer = agent.state.pointer.argmax(1).numpy()
+        for i in np.flatnonzero([f is None for f in first]):
+            if pointer[i] > world.pointer[i]:
+                first[i] = f"ahead (b_t = {int(termination[i])})"
+            elif pointer[i] < world.pointer[i]:
+                done_obj = int(world.instructions[i, world.pointer[i] - 1, 1])
+                left = world.obs[i, FIRST_OBJECT_CHANNEL + done_obj].any()
+                took = f"shift {int(decision.shift[i]) - 1:+d}" if decision.update[i] else "no update"
+                first[i] = (f"behind: b_t = 1, {took}{', more of its object left' if left else ''}"
+                            if termination[i] else "behind: b_t = 0 (termination missed)")
+            elif verb[i] != verb_t[i] or objs[i] != obj_t[i]:
+                other_args[i] += 1
+                if other_args[i] >= ARGUMENT_PATIENCE:
+                    scripted_enemy = verb_t[i] == TRANSFORM and obj_t[i] == ENEMY
+                    learned_enemy = verb[i] == TRANSFORM and objs[i] == ENEMY
+                    first[i] = ("enemy: scripted interrupts, it does not" if scripted_enemy else
+                                "enemy: it interrupts, scripted does not" if learned_enemy else "arguments")
+            else:
+                other_args[i] = 0
+        _, _, done, info = world.step(action)
+        rows = np.flatnonzero(done)
+        for i in rows:
+            if sum(counts.values()) < episodes:
+                counts[(bool(info.success[i]), first[i] or "none")] += 1
+            first[i], other_args[i] = None, 0
+        if len(rows):
+            agent.reset(rows)
+    return counts
+
+
+def format_counts(counts: collections.Counter) -> str:
+    total = sum(counts.values())
+    lines = [f"{'first error':<50} {'failed':>7} {'succeeded':>9}"]
+    for why in sorted({w for _, w in counts}, key=lambda w: -(counts[(False, w)] + counts[(True, w)])):
+        lines.append(f"{why:<50} {counts[(False, why)]:>7} {counts[(True, why)]:>9}")
+    lines.append(f"{'episodes':<50} {sum(n for (ok, _), n in counts.items() if not ok):>7} "
+                 f"{sum(n for (ok, _), n in counts.items() if ok):>9}   ({total})")
+    return "\n".join(lines)
+
+
+def main(args) -> int:
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    torch.set_num_threads(1)
+    meta = MetaController.load(args.checkpoint)
+    path = (args.subtask_checkpoint or load_checkpoint(args.checkpoint, MetaController.checkpoint_kind)
+            .extra.get("subtask_checkpoint") or "models/subtask_controller.pt")
+    counts = first_errors(meta, SubtaskController.load(path), args.split, args.episodes, args.seed)
+    print(f"{args.checkpoint} over {path}, {args.split}, {args.episodes} episodes (greedy)")
+    print(format_counts(counts))
+    return 0
