@@ -472,7 +472,7 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
             accuracy = ((logp_all.argmax(-1).reshape(shape) == a.reshape(shape)).float() * m).sum() / n
             n_samples = int(mask_np.sum())
         loss = loss + train_cfg.termination_weight * term
-        am_terms = update(model, optimizer, loss, regularizer)
+        am_terms = update(model, optimizer, loss, regularizer, [embed for embed, _ in model.embeddings()])
         iteration += 1
         samples += n_samples
         stats = {"policy": policy_loss.item(), "termination": term.item(), "value": value_loss.item(),
