@@ -84,7 +84,7 @@ class SubtaskControllerConfig(ConvTrunkConfig):
     # Ours: beta from a termination network of its own (the same layers, its own subtask embedding, Pool
     # stride `termination_pool_stride`) instead of a third head on the policy's FC1. The paper has one
     # network; with Pool stride 1 its termination head recognises seen subtasks' ends from exact positions
-    # and misses unseen ones' (unseen termination accuracy 61%), with stride 2 it generalizes (92%) but the
+    # and misses unseen ones' (unseen termination accuracy 61%), with stride 2 it generalizes (90-94%) but the
     # actions are worse (models/README.md). A stride-1 policy with a stride-2 termination network has both.
     separate_termination: bool = False
     termination_pool_stride: int = 2
