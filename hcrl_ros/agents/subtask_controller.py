@@ -216,8 +216,8 @@ class SubtaskController(_SubtaskConditioned):
         if terminator.config.separate_termination:
             raise ValueError("the terminator has a separate termination network itself: give that network's source")
         cfg = replace(actor.config, separate_termination=True, termination_pool_stride=terminator.config.pool_stride)
-        expected = cfg.termination_network_config()
-        differ = [k for k, v in expected.to_dict().items() if terminator.config.to_dict()[k] != v]
+        expected, given = cfg.termination_network_config().to_dict(), terminator.config.to_dict()
+        differ = [k for k, v in expected.items() if given[k] != v]
         if differ:
             raise ValueError(f"the terminator's config differs from the actor's in {', '.join(differ)}")
         model = cls(cfg)

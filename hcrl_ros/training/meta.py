@@ -364,10 +364,16 @@ def evaluate_meta(meta, subtask, split="train", episodes=500, seed=0, forgiving=
                        split, episodes, seed, forgiving, num_instructions)
 
 
+def subtask_checkpoint_of(meta_checkpoint, override: str | None = None) -> str:
+    """The subtask controller a meta controller checkpoint runs with: `override`, else the one recorded in
+    it at training, else the shipped one."""
+    return (override or load_checkpoint(meta_checkpoint, MetaController.checkpoint_kind).extra.get("subtask_checkpoint")
+            or "models/subtask_controller.pt")
+
+
 def build_hierarchical_agent(world, seed, checkpoint, subtask_checkpoint: str | None = None, greedy: bool = True):
     """`hcrl eval --agent hierarchical --checkpoint META.pt`: the meta controller of the checkpoint on top of
     the subtask controller it was trained with (recorded in the checkpoint), or `subtask_checkpoint`."""
     meta = MetaController.load(checkpoint)
-    ckpt = load_checkpoint(checkpoint, MetaController.checkpoint_kind)
-    path = subtask_checkpoint or ckpt.extra.get("subtask_checkpoint") or "models/subtask_controller.pt"
-    return HierarchicalAgent(meta, SubtaskController.load(path), world, greedy=greedy, seed=seed)
+    subtask = SubtaskController.load(subtask_checkpoint_of(checkpoint, subtask_checkpoint))
+    return HierarchicalAgent(meta, subtask, world, greedy=greedy, seed=seed)

@@ -6,8 +6,8 @@ teacher). The first difference of each episode is counted, with the episode's ou
 
     ahead        its pointer passed the world's: it moved on before the instruction was done
     behind       the world moved on and it did not; with the termination signal b_t it saw, the shift it
-                 took (or that it did not update), and whether copies of the done instruction's object are left on the map (a single
-                 `Pick up X` read as `Pick up all X`)
+                 took (or that it did not update), and whether copies of the done instruction's object are
+                 left on the map (a single `Pick up X` read as `Pick up all X`)
     enemy        it and the scripted controller disagree on interrupting for an enemy
     arguments    same pointer, other arguments for 3 steps or more
     none         no difference (an episode can still fail: the subtask controller's actions, the step limit)
@@ -88,11 +88,10 @@ def format_counts(counts: collections.Counter) -> str:
 
 
 def main(args) -> int:
-    from hcrl_ros.agents.checkpoint import load_checkpoint
+    from hcrl_ros.training.meta import subtask_checkpoint_of
     torch.set_num_threads(1)
     meta = MetaController.load(args.checkpoint)
-    path = (args.subtask_checkpoint or load_checkpoint(args.checkpoint, MetaController.checkpoint_kind)
-            .extra.get("subtask_checkpoint") or "models/subtask_controller.pt")
+    path = subtask_checkpoint_of(args.checkpoint, args.subtask_checkpoint)
     counts = first_errors(meta, SubtaskController.load(path), args.split, args.episodes, args.seed)
     print(f"{args.checkpoint} over {path}, {args.split}, {args.episodes} episodes (greedy)")
     print(format_counts(counts))
