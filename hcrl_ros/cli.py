@@ -85,8 +85,21 @@ def add_train_subtask_arguments(parser):
                         help="start from this subtask controller (its weights and config; iteration 0)")
     parser.add_argument("--termination-only", action="store_true",
                         help="train only the separate termination network, on the frozen policy's own episodes")
+    parser.add_argument("--teacher", default=None, metavar="BANK",
+                        help="distil from this teacher bank (hcrl train-teachers) instead of the subtask expert")
     parser.add_argument("--no-analogy", action="store_true", help="train without the analogy-making regularizer")
     parser.add_argument("--architecture", default="parameter_prediction", choices=("parameter_prediction", "concat"))
+    parser.add_argument("--eval-every", type=int, default=250)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see DESIGN.md section 5)")
+
+
+@command("train-teachers", "hcrl_ros.training.subtask_commands:train_teachers",
+         "train the paper's distillation teachers: one actor-critic network per seen subtask (appendix F)")
+def add_train_teachers_arguments(parser):
+    parser.add_argument("--out", default="runs/teachers", help="run directory (resumes from its latest.pt)")
+    parser.add_argument("--iterations", type=int, default=3000,
+                        help="actor-critic iterations; one iteration = 1024 episodes x 4 steps (default 3000)")
     parser.add_argument("--eval-every", type=int, default=250)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see DESIGN.md section 5)")

@@ -156,3 +156,58 @@ def test_meta_actor_critic_fits_the_baseline_alone_first_then_moves_the_policy(t
     assert not torch.equal(warmed["value_head.0.weight"], imitated["value_head.0.weight"])
     _, tuned = run(4)
     assert not torch.equal(tuned["verb_head.weight"], warmed["verb_head.weight"])
+
+
+def test_teachers_actor_critic_improves_success_and_resumes(tmp_path):
+    """The paper's teachers (one network per subtask, trained together), here for two seen subtasks of a
+    small world: a short actor-critic run raises their success; a resumed run continues at the stored
+    iteration; a run directory holding teachers for other subtasks is refused."""
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    from hcrl_ros.agents.subtask_controller import TeacherBank
+    from hcrl_ros.training.teachers import TeacherRunOptions, evaluate_teachers, train_teachers
+    from hcrl_ros.world.tasks import SEEN_SUBTASKS
+    subtasks = tuple(SEEN_SUBTASKS[:2])
+    torch.manual_seed(0)
+
+    def run(iterations, subtasks=subtasks):
+        return train_teachers(SMALL, TeacherRunOptions(
+            out_dir=str(tmp_path / "teachers"), subtasks=subtasks, iterations=iterations, num_envs=256,
+            eval_every=10_000, eval_episodes=60, checkpoint_every=10_000, log=False))
+
+    def success(bank):
+        return evaluate_teachers(bank, episodes=300, seed=7, map_sizes=(5,), train_cfg=SMALL)["success"]
+
+    before = success(TeacherBank(subtasks=subtasks))
+    best = run(40)
+    after = success(TeacherBank.load(tmp_path / "teachers" / "latest.pt"))
+    assert after > before + 0.08, (before, after)    # seen here: 0.21 -> 0.40
+    assert best.exists()
+    run(42)
+    assert load_checkpoint(tmp_path / "teachers" / "latest.pt", "teacher_bank").extra["iteration"] == 42
+    with pytest.raises(ValueError, match="other subtasks"):
+        run(44, subtasks=tuple(SEEN_SUBTASKS[2:4]))
+
+
+def test_distillation_from_a_teacher_bank_follows_the_banks_policy(tmp_path):
+    """`train-subtask --teacher BANK`: the student is pulled towards the bank's action distribution, not the
+    subtask expert's. A bank whose every teacher always moves up makes the student move up."""
+    from hcrl_ros.agents.checkpoint import save_checkpoint
+    from hcrl_ros.agents.subtask_controller import TeacherBank
+    from hcrl_ros.world.objects import ACTIONS, DIRECTIONS
+    up = ACTIONS.index(f"move_{DIRECTIONS[0]}")
+    bank = TeacherBank()
+    with torch.no_grad():
+        for teacher in bank.teachers:
+            teacher.policy_head.weight.zero_()
+            teacher.policy_head.bias.zero_()
+            teacher.policy_head.bias[up] = 10.0
+    save_checkpoint(tmp_path / "bank.pt", bank, bank.config, extra={"subtasks": [list(s) for s in bank.subtasks]})
+    _subtask_run(tmp_path, 30, teacher_checkpoint=str(tmp_path / "bank.pt"), teacher_action_prob=0.0)
+    student = SubtaskController.load(tmp_path / "run" / "latest.pt")
+    from hcrl_ros.training.subtask import _world
+    world = _world(SMALL, 200, seed=5)
+    obs = world.reset()
+    verb, obj = (torch.as_tensor(x) for x in world.current_subtask())
+    with torch.no_grad():
+        p_up = student((torch.from_numpy(obs), torch.from_numpy(obs)), verb, obj).logits.softmax(-1)[:, up]
+    assert p_up.mean() > 0.8, p_up.mean()   # 1/13 before

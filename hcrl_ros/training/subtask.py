@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from hcrl_ros.agents.analogy import AnalogyRegularizer
 from hcrl_ros.agents.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
-from hcrl_ros.agents.subtask_controller import SubtaskController
+from hcrl_ros.agents.subtask_controller import SubtaskController, TeacherBank
 from hcrl_ros.world.experts import subtask_expert
 from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
@@ -59,6 +59,9 @@ class SubtaskRunOptions:
     # Train only the separate termination network, on episodes of the (frozen) policy acting alone: gives
     # a termination network trained elsewhere (e.g. its own stride-2 run) the states the policy reaches.
     termination_only: bool = False
+    # Distil from this teacher bank (`hcrl train-teachers`: the paper's actor-critic teacher per seen subtask)
+    # instead of the subtask expert.
+    teacher_checkpoint: str | None = None
     threads: int = 1
     bf16: bool = True               # bfloat16 autocast for the network (about 2x faster on this CPU)
     # Ours, to cut compute (the paper: RMSProp, and the student alone generates the episodes):
@@ -81,11 +84,25 @@ def _world(cfg: SubtaskTrainingConfig, num_envs: int, seed: int, subtasks="seen"
 class _Rollout:
     """The student acting in a batch of subtask episodes; yields training batches of `steps` steps."""
 
-    def __init__(self, world: BatchedWorld, model: SubtaskController, generator: torch.Generator, bf16: bool):
-        self.world, self.model, self.generator, self.bf16 = world, model, generator, bf16
+    def __init__(self, world: BatchedWorld, model, generator: torch.Generator, bf16: bool, teacher=None):
+        """`model`: the network that acts (a SubtaskController, or a TeacherBank being trained); `teacher`:
+        a TeacherBank to distil from, or None for the subtask expert."""
+        self.world, self.model, self.generator, self.bf16, self.teacher = world, model, generator, bf16, teacher
         self.obs = world.reset().copy()
         self.prev = self.obs.copy()
         self.finished: list[tuple[float, bool]] = []  # (return, success) of episodes ended since last read
+
+    def _teacher(self, verb, obj) -> tuple[torch.Tensor, torch.Tensor]:
+        """The teacher in the current states: (action distribution [B, 13], the action it takes [B]). The
+        subtask expert: uniform over its optimal actions, and its own pick; a teacher bank: its policy, and
+        a sample of it."""
+        if self.teacher is None:
+            action, optimal = subtask_expert(self.obs, verb.numpy(), obj.numpy())
+            return torch.from_numpy(optimal / optimal.sum(1, keepdims=True)).float(), torch.from_numpy(action)
+        with torch.no_grad(), _autocast(self.bf16):
+            logits = self.teacher((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, obj).logits
+        probs = torch.softmax(logits.float(), -1)
+        return probs, torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
 
     def collect(self, steps: int, with_teacher: bool, teacher_action_prob: float = 0.0):
         w = self.world
@@ -100,14 +117,14 @@ class _Rollout:
             probs = torch.softmax(out.logits.float(), -1)
             action = torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
             if with_teacher:
-                expert_action, optimal = subtask_expert(self.obs, verb.numpy(), obj.numpy())
-                batch["teacher"].append(torch.from_numpy(optimal / optimal.sum(1, keepdims=True)).float())
+                teacher_probs, teacher_action = self._teacher(verb, obj)
+                batch["teacher"].append(teacher_probs)
                 if teacher_action_prob > 0:
                     # Early in distillation the student's own (collapsed) policy explores badly: act with
                     # the teacher on a share of steps and uniformly at random on as many.
                     u = torch.rand(len(action), generator=self.generator)
                     explore = torch.randint(0, probs.shape[1], action.shape, generator=self.generator)
-                    action = torch.where(u < teacher_action_prob, torch.from_numpy(expert_action),
+                    action = torch.where(u < teacher_action_prob, teacher_action,
                                          torch.where(u < 2 * teacher_action_prob, explore, action))
             batch["prev"].append(torch.from_numpy(self.prev))
             batch["obs"].append(torch.from_numpy(self.obs))
@@ -227,7 +244,13 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
 
     generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
     world = _world(train_cfg, options.num_envs, seed=options.seed * 1000 + iteration)
-    rollout = _Rollout(world, model, generator, options.bf16)
+    teacher = None
+    if options.teacher_checkpoint:
+        teacher = TeacherBank.load(options.teacher_checkpoint).eval()
+        for p in teacher.parameters():
+            p.requires_grad_(False)
+        origin["teacher_checkpoint"] = str(options.teacher_checkpoint)
+    rollout = _Rollout(world, model, generator, options.bf16, teacher)
     writer = None
     if options.log:
         from torch.utils.tensorboard import SummaryWriter

@@ -1,4 +1,4 @@
-"""`hcrl train-subtask`, `hcrl eval-subtask`, `hcrl table1`."""
+"""`hcrl train-subtask`, `hcrl train-teachers`, `hcrl combine-subtask`, `hcrl eval-subtask`, `hcrl table1`."""
 from __future__ import annotations
 
 import json
@@ -20,6 +20,7 @@ def _options(args, out, analogy) -> SubtaskRunOptions:
                              separate_termination=getattr(args, "separate_termination", False),
                              init_checkpoint=getattr(args, "init", None),
                              termination_only=getattr(args, "termination_only", False),
+                             teacher_checkpoint=getattr(args, "teacher", None),
                              eval_every=getattr(args, "eval_every", 250),
                              architecture=getattr(args, "architecture", "parameter_prediction"),
                              threads=getattr(args, "threads", 1))
@@ -28,6 +29,14 @@ def _options(args, out, analogy) -> SubtaskRunOptions:
 def train(args) -> int:
     best = train_subtask(options=_options(args, args.out, not args.no_analogy))
     print(f"best checkpoint (by validation subtasks): {best}")
+    return 0
+
+
+def train_teachers(args) -> int:
+    from hcrl_ros.training.teachers import TeacherRunOptions, train_teachers as run
+    best = run(options=TeacherRunOptions(out_dir=args.out, seed=args.seed, iterations=args.iterations,
+                                         eval_every=args.eval_every, threads=args.threads))
+    print(f"best checkpoint (by success on the seen subtasks): {best}")
     return 0
 
 

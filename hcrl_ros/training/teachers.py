@@ -1,0 +1,157 @@
+"""The paper's route to a distillation teacher (appendix F): one actor-critic teacher per seen subtask.
+
+Each of the 30 seen subtasks gets its own teacher network (Conv1(32x3x3-1)-Pool(2)-Conv2(64x3x3-1)-FC1(256),
+action and baseline heads), trained with actor-critic and GAE on the world's reward (RMSProp at the paper's
+1e-3 for teachers, entropy 0.01 decayed to 0). All 30 train in one batched loop: every row of the batched
+world runs an episode of a random seen subtask, and `TeacherBank` routes each row to its subtask's network,
+so a teacher only ever sees its own subtask. The bank then replaces the subtask expert in distillation:
+`hcrl train-subtask --teacher runs/teachers/best.pt`.
+
+Teachers exist only for seen subtasks, so the checkpoint kept as `best.pt` is picked by success on seen
+subtasks (fixed-seed episodes), not on the validation subtasks that pick the student.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from hcrl_ros.agents.checkpoint import save_checkpoint
+from hcrl_ros.agents.config import SubtaskTrainingConfig, TeacherConfig
+from hcrl_ros.agents.subtask_controller import TeacherBank
+from hcrl_ros.training.optim import resume, update
+from hcrl_ros.world.tasks import SEEN_SUBTASKS
+from hcrl_ros.training.subtask import _autocast, _Rollout, _world, gae
+
+
+@dataclass
+class TeacherRunOptions:
+    """How a teacher training run is carried out (hyperparameters are SubtaskTrainingConfig's)."""
+    out_dir: str = "runs/teachers"
+    subtasks: tuple[tuple[int, int], ...] | None = None   # (verb, object) pairs; default: the 30 seen ones
+    seed: int = 0
+    iterations: int = 3000
+    num_envs: int = 1024            # rows stepped together (about 34 per teacher)
+    rollout_steps: int = 4          # A2C's n-step horizon, as the student's actor-critic
+    eval_every: int = 250
+    eval_episodes: int = 600        # fixed-seed episodes over the seen subtasks (about 20 each)
+    checkpoint_every: int = 100
+    optimizer: str = "rmsprop"      # "rmsprop" (appendix F's, with its smoothing and epsilon) or "adam"
+    threads: int = 1
+    bf16: bool = True
+    log: bool = True
+
+
+def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
+                   options: TeacherRunOptions = TeacherRunOptions()) -> Path:
+    """Run (or resume) actor-critic for the bank of teachers; returns the path of the best checkpoint."""
+    torch.set_num_threads(options.threads)
+    out = Path(options.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(options.seed)
+    model_cfg = TeacherConfig()
+    bank = TeacherBank(model_cfg, options.subtasks or SEEN_SUBTASKS)
+    extra = {"subtasks": [list(s) for s in bank.subtasks]}
+    if options.optimizer == "adam":
+        optimizer = torch.optim.Adam(bank.parameters(), lr=train_cfg.lr_teacher)
+    else:
+        optimizer = torch.optim.RMSprop(bank.parameters(), lr=train_cfg.lr_teacher, alpha=train_cfg.rmsprop_alpha,
+                                        eps=train_cfg.rmsprop_eps)
+    latest = out / "latest.pt"
+    iteration, best_score, env_steps, stored = resume(latest, bank, optimizer)
+    if stored and stored.get("subtasks") != extra["subtasks"]:
+        raise ValueError(f"{latest} holds teachers for other subtasks ({stored.get('subtasks')}) than asked for")
+    (out / "run.json").write_text(json.dumps({"train_config": train_cfg.to_dict(), "options": asdict(options)},
+                                             indent=2))
+    generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
+    world = _world(train_cfg, options.num_envs, seed=options.seed * 1000 + iteration, subtasks=bank.subtasks)
+    rollout = _Rollout(world, bank, generator, options.bf16)
+    writer = None
+    if options.log:
+        from torch.utils.tensorboard import SummaryWriter
+        writer = SummaryWriter(str(out / "tb"))
+    started, started_iteration = time.time(), iteration
+    recent: list[tuple[float, bool]] = []
+    while iteration < options.iterations:
+        batch, _ = rollout.collect(options.rollout_steps, with_teacher=False)
+        T, B = batch["action"].shape
+        env_steps += T * B
+        flat = lambda x: x.reshape(T * B, *x.shape[2:])  # noqa: E731  [T, B, ...] -> [T*B, ...]
+        with _autocast(options.bf16):
+            out_ = bank((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]), flat(batch["obj"]))
+        logp_all = torch.log_softmax(out_.logits.float(), -1)                   # [T*B, 13]
+        adv, returns = gae(batch["reward"], batch["value"], batch["done"], batch["last_value"],
+                           train_cfg.gamma, train_cfg.gae_lambda)               # [T, B] each
+        adv = flat(adv)
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        policy_loss = -(logp_all.gather(1, flat(batch["action"])[:, None]).squeeze(1) * adv).mean()
+        value_loss = 0.5 * (out_.value.float() - flat(returns)).pow(2).mean()
+        entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
+        update(bank, optimizer, policy_loss + value_loss - train_cfg.entropy_at(iteration) * entropy)
+        iteration += 1
+
+        recent = (recent + rollout.finished)[-1000:]
+        rollout.finished = []
+        if iteration % 20 == 0 and options.log:
+            rate = (iteration - started_iteration) * T * B / max(time.time() - started, 1e-6)
+            succ = np.mean([s for _, s in recent]) if recent else float("nan")
+            ret = np.mean([r for r, _ in recent]) if recent else float("nan")
+            print(f"[teachers] it {iteration}/{options.iterations} env_steps {env_steps} policy "
+                  f"{policy_loss.item():.3f} value {value_loss.item():.3f} entropy {entropy.item():.2f} "
+                  f"train_success {succ:.3f} return {ret:.2f} {rate:.0f} samples/s", flush=True)
+            if writer:
+                for name, value in (("loss/policy", policy_loss.item()), ("loss/value", value_loss.item()),
+                                    ("train/entropy", entropy.item()), ("train/success", succ),
+                                    ("train/return", ret), ("train/samples_per_s", rate)):
+                    writer.add_scalar(name, value, iteration)
+        if iteration % options.eval_every == 0 or iteration == options.iterations:
+            res = evaluate_teachers(bank, options.eval_episodes)
+            print(f"  its subtasks: success {res['success']:.3f} reward {res['reward']:.3f} "
+                  f"(worst subtask {res['worst_success']:.3f})", flush=True)
+            if writer:
+                for k in ("success", "reward", "worst_success"):
+                    writer.add_scalar(f"eval/{k}", res[k], iteration)
+            if res["success"] > best_score:
+                best_score = res["success"]
+                save_checkpoint(out / "best.pt", bank, model_cfg, {
+                    **extra, "iteration": iteration, "eval": res, "env_steps": env_steps})
+        if iteration % options.checkpoint_every == 0 or iteration == options.iterations:
+            save_checkpoint(latest, bank, model_cfg, {
+                **extra, "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
+                "optimizer": optimizer.state_dict()})
+    if writer:
+        writer.close()
+    return out / "best.pt"
+
+
+@torch.no_grad()
+def evaluate_teachers(bank: TeacherBank, episodes: int = 600, seed: int = 777, map_sizes=(10,),
+                      train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig()) -> dict:
+    """One episode per row on the bank's subtasks (actions sampled): mean reward, success, and the success
+    of the worst subtask."""
+    world = _world(train_cfg, episodes, seed, subtasks=bank.subtasks, map_sizes=map_sizes)
+    generator = torch.Generator().manual_seed(seed)
+    obs = world.reset().copy()
+    prev = obs.copy()
+    subtask = np.stack(world.current_subtask(), 1)              # [episodes, 2] (verb, object)
+    reward = np.full(episodes, math.nan)
+    success = np.zeros(episodes, dtype=bool)
+    while np.isnan(reward).any():
+        verb, obj = (torch.as_tensor(x) for x in world.current_subtask())
+        logits = bank((torch.from_numpy(prev), torch.from_numpy(obs)), verb, obj).logits.float()
+        action = torch.multinomial(F.softmax(logits, -1), 1, generator=generator).squeeze(1).numpy()
+        next_obs, _, done, info = world.step(action)
+        first = done & np.isnan(reward)
+        reward[first] = info.episode_return[first]
+        success[first] = info.success[first]
+        prev = np.where(done[:, None, None, None], next_obs, obs)
+        obs = next_obs.copy()
+    per_subtask = [success[(subtask == s).all(1)].mean() for s in np.unique(subtask, axis=0)]
+    return {"episodes": episodes, "reward": float(reward.mean()), "success": float(success.mean()),
+            "worst_success": float(min(per_subtask))}
