@@ -211,3 +211,10 @@ def test_distillation_from_a_teacher_bank_follows_the_banks_policy(tmp_path):
     with torch.no_grad():
         p_up = student((torch.from_numpy(obs), torch.from_numpy(obs)), verb, obj).logits.softmax(-1)[:, up]
     assert p_up.mean() > 0.8, p_up.mean()   # 1/13 before
+
+
+def test_meta_training_config_names_an_unknown_imitation_world():
+    from hcrl_ros.training.meta import MetaTrainingConfig
+    assert MetaTrainingConfig().imitation_world == "original"
+    with pytest.raises(ValueError, match="imitation_world 'easy'"):
+        MetaTrainingConfig(imitation_world="easy")

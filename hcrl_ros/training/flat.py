@@ -5,8 +5,10 @@ itself. The hyperparameters are the meta controller's (`MetaTrainingConfig`: app
 controller no others). Three phases, all on batches of episodes, one env step per decision:
 
 1. Pre-training on single seen instructions (the paper's: the memory holds one instruction, so r_t is fixed
-   throughout the episode), forgiving world.
-2. Fine-tuning with the instruction memory on lists of 1-4 seen instructions, forgiving world.
+   throughout the episode).
+2. Fine-tuning with the instruction memory on lists of 1-4 seen instructions.
+   Both in `MetaTrainingConfig.imitation_world`, as the meta controller's imitation: the original world by
+   default (the paper's curriculum: the forgiving one).
 3. Actor-critic with GAE on the original world, lists of 4.
 
 Phases 1 and 2 are imitation (ours, to fit a 2-core machine, as the meta controller's warm start; the paper
@@ -96,8 +98,8 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
 
     def start_phase(phase, it):
         lengths = {"pretrain": (1,), "imitation": cfg.curriculum_lengths, "actor_critic": (cfg.finetune_length,)}[phase]
-        world = _world(cfg, options.num_envs, options.seed * 7919 + it, forgiving=phase != "actor_critic",
-                       lengths=lengths)
+        forgiving = phase != "actor_critic" and cfg.imitation_world == "forgiving"
+        world = _world(cfg, options.num_envs, options.seed * 7919 + it, forgiving=forgiving, lengths=lengths)
         world.reset()
         return FlatAgent(model, world, greedy=False, seed=options.seed + it)
 

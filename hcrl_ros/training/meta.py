@@ -7,9 +7,10 @@ Two phases, both on batches of instruction-list episodes, one env step per meta 
    teacher) and, at every state it reaches, is pulled towards the decisions of the scripted Near-Optimal
    meta controller: the subtask it would send, the update decision (update when that subtask differs from
    the one running, or the pointer must move), and the pointer shift that brings the meta controller's own
-   pointer to the world's current instruction. Curriculum of appendix F on the forgiving world: map sizes
-   7-10, object density [0, 0.15], lists of 1-4 instructions (optionally paced by success rate, as the
-   paper: `MetaTrainingConfig.curriculum_success`; off by default, measured slower for imitation).
+   pointer to the world's current instruction. Curriculum of appendix F: map sizes 7-10, lists of 1-4
+   instructions (optionally paced by success rate, as the paper: `MetaTrainingConfig.curriculum_success`;
+   off by default, measured slower for imitation), on the original world (object density [0, 0.3]; the
+   paper's forgiving world, [0, 0.15], with `imitation_world="forgiving"`: measured worse for imitation).
 2. Actor-critic with GAE on the original world (Eq. 11): for the hard scheme the policy gradient of the
    subtask arguments and the shift counts only where the meta controller updated, plus the gradient of the
    update decision itself and the update penalty eta * sigma(phi_update); the soft scheme's subtask arguments;
@@ -89,11 +90,23 @@ class MetaTrainingConfig(_DictMixin):
     # Imitation warm start (ours): learning rate, and iterations during which the teacher drives a
     # decreasing share of the rows (DAgger's mixing).
     lr_imitation: float = 1e-3
+    # The world imitation runs in (ours). The paper's curriculum uses the forgiving world because reward
+    # alone cannot teach in the original one, where a wrongly removed object makes the list unsolvable;
+    # DAgger's labels are right in either, and the original world is the one Table 2 measures: there a
+    # single `Pick up X` often leaves more X on the map (the error that dominated Test #1). Measured, 400
+    # iterations, same seed (Train / Test #1 / #2 / #3, 300 episodes each): forgiving 83.0 / 30.0 / 1.7 /
+    # 2.3%, original 88.0 / 51.7 / 28.7 / 19.0%.
+    imitation_world: str = "original"
+    imitation_termination_weight: float = 1.0
     teacher_drive_iterations: int = 300
     # Actor-critic after imitation (ours): the baseline alone is fitted for the first iterations, so that
     # the policy gradient does not start from an untrained baseline's noise.
     value_warmup_iterations: int = 50
     analogy: AnalogyConfig = field(default_factory=AnalogyConfig)
+
+    def __post_init__(self):
+        if self.imitation_world not in ("original", "forgiving"):
+            raise ValueError(f"imitation_world {self.imitation_world!r}: expected 'original' or 'forgiving'")
 
 
 @dataclass
@@ -242,7 +255,8 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
         imitation = it < options.imitation_iterations
         lengths = [n for n in cfg.curriculum_lengths if n <= max_length] if imitation else [cfg.finetune_length]
         rows = options.num_envs if imitation else options.actor_critic_num_envs
-        world = _world(cfg, rows, options.seed * 7919 + it, forgiving=imitation, lengths=lengths)
+        forgiving = imitation and cfg.imitation_world == "forgiving"
+        world = _world(cfg, rows, options.seed * 7919 + it, forgiving=forgiving, lengths=lengths)
         return _Driver(world, meta, subtask, options.seed + it, options.bf16)
 
     driver = make_driver(iteration)
@@ -271,8 +285,12 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
             with _autocast(options.bf16):
                 out_ = meta(obs, term, state, memory, mask, shift=label.shift)
             upd = label.update.float()
-            loss_update = F.binary_cross_entropy(out_.update_prob.float().clamp(1e-6, 1 - 1e-6), upd)
-            loss_shift = F.cross_entropy(out_.shift_logits.float(), label.shift)
+            # Rows where the subtask just ended (b_t = 1) carry the decisions that move the pointer.
+            weight = 1.0 + (cfg.imitation_termination_weight - 1.0) * term.float()
+            weight = weight / weight.mean()
+            loss_update = (F.binary_cross_entropy(out_.update_prob.float().clamp(1e-6, 1 - 1e-6), upd,
+                                                  reduction="none") * weight).mean()
+            loss_shift = (F.cross_entropy(out_.shift_logits.float(), label.shift, reduction="none") * weight).mean()
             ce_goal = (F.cross_entropy(out_.verb_logits.float(), label.verb, reduction="none")
                        + F.cross_entropy(out_.obj_logits.float(), label.obj, reduction="none"))
             loss_goal = (ce_goal * upd).sum() / upd.sum().clamp(min=1)
@@ -317,7 +335,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
         if (imitation and paced and max_length < max(cfg.curriculum_lengths)
                 and iteration % cfg.curriculum_check_every == 0
                 and evaluate_meta(meta, subtask, "train", cfg.curriculum_check_episodes, seed=iteration,
-                                  forgiving=True, num_instructions=max_length)["success"] >= cfg.curriculum_success):
+                                  forgiving=cfg.imitation_world == "forgiving", num_instructions=max_length)["success"] >= cfg.curriculum_success):
             max_length = min(n for n in cfg.curriculum_lengths if n > max_length)
             print(f"  curriculum: lists of up to {max_length} instructions from iteration {iteration}", flush=True)
             if writer:
