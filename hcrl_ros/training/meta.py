@@ -97,7 +97,6 @@ class MetaTrainingConfig(_DictMixin):
     # iterations, same seed (Train / Test #1 / #2 / #3, 300 episodes each): forgiving 83.0 / 30.0 / 1.7 /
     # 2.3%, original 88.0 / 51.7 / 28.7 / 19.0%.
     imitation_world: str = "original"
-    imitation_termination_weight: float = 1.0
     teacher_drive_iterations: int = 300
     # Actor-critic after imitation (ours): the baseline alone is fitted for the first iterations, so that
     # the policy gradient does not start from an untrained baseline's noise.
@@ -285,12 +284,8 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
             with _autocast(options.bf16):
                 out_ = meta(obs, term, state, memory, mask, shift=label.shift)
             upd = label.update.float()
-            # Rows where the subtask just ended (b_t = 1) carry the decisions that move the pointer.
-            weight = 1.0 + (cfg.imitation_termination_weight - 1.0) * term.float()
-            weight = weight / weight.mean()
-            loss_update = (F.binary_cross_entropy(out_.update_prob.float().clamp(1e-6, 1 - 1e-6), upd,
-                                                  reduction="none") * weight).mean()
-            loss_shift = (F.cross_entropy(out_.shift_logits.float(), label.shift, reduction="none") * weight).mean()
+            loss_update = F.binary_cross_entropy(out_.update_prob.float().clamp(1e-6, 1 - 1e-6), upd)
+            loss_shift = F.cross_entropy(out_.shift_logits.float(), label.shift)
             ce_goal = (F.cross_entropy(out_.verb_logits.float(), label.verb, reduction="none")
                        + F.cross_entropy(out_.obj_logits.float(), label.obj, reduction="none"))
             loss_goal = (ce_goal * upd).sum() / upd.sum().clamp(min=1)
@@ -335,7 +330,8 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
         if (imitation and paced and max_length < max(cfg.curriculum_lengths)
                 and iteration % cfg.curriculum_check_every == 0
                 and evaluate_meta(meta, subtask, "train", cfg.curriculum_check_episodes, seed=iteration,
-                                  forgiving=cfg.imitation_world == "forgiving", num_instructions=max_length)["success"] >= cfg.curriculum_success):
+                                  forgiving=cfg.imitation_world == "forgiving",
+                                  num_instructions=max_length)["success"] >= cfg.curriculum_success):
             max_length = min(n for n in cfg.curriculum_lengths if n > max_length)
             print(f"  curriculum: lists of up to {max_length} instructions from iteration {iteration}", flush=True)
             if writer:
