@@ -42,7 +42,6 @@ class TeacherRunOptions:
     eval_every: int = 250
     eval_episodes: int = 600        # fixed-seed episodes over the seen subtasks (about 20 each)
     checkpoint_every: int = 100
-    optimizer: str = "rmsprop"      # "rmsprop" (appendix F's, with its smoothing and epsilon) or "adam"
     threads: int = 1
     bf16: bool = True
     log: bool = True
@@ -58,11 +57,8 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     model_cfg = TeacherConfig()
     bank = TeacherBank(model_cfg, options.subtasks or SEEN_SUBTASKS)
     extra = {"subtasks": [list(s) for s in bank.subtasks]}
-    if options.optimizer == "adam":
-        optimizer = torch.optim.Adam(bank.parameters(), lr=train_cfg.lr_teacher)
-    else:
-        optimizer = torch.optim.RMSprop(bank.parameters(), lr=train_cfg.lr_teacher, alpha=train_cfg.rmsprop_alpha,
-                                        eps=train_cfg.rmsprop_eps)
+    optimizer = torch.optim.RMSprop(bank.parameters(), lr=train_cfg.lr_teacher, alpha=train_cfg.rmsprop_alpha,
+                                    eps=train_cfg.rmsprop_eps)
     latest = out / "latest.pt"
     iteration, best_score, env_steps, stored = resume(latest, bank, optimizer)
     if stored and stored.get("subtasks") != extra["subtasks"]:
