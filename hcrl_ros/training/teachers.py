@@ -26,8 +26,8 @@ from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.config import SubtaskTrainingConfig, TeacherConfig
 from hcrl_ros.agents.subtask_controller import TeacherBank
 from hcrl_ros.training.optim import resume, update
-from hcrl_ros.world.tasks import SEEN_SUBTASKS
 from hcrl_ros.training.subtask import _autocast, _Rollout, _world, gae
+from hcrl_ros.world.tasks import SEEN_SUBTASKS
 
 
 @dataclass
