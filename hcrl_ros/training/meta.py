@@ -114,7 +114,7 @@ class MetaRunOptions:
     subtask_checkpoint: str = "models/subtask_controller.pt"
     update_scheme: str = "hard"
     analogy: bool = True
-    imitation_iterations: int = 1000     # the shipped hard model: best.pt at 800
+    imitation_iterations: int = 1600     # the shipped hard model (its best.pt)
     actor_critic_iterations: int = 0
     num_envs: int = 1024                # imitation: rows stepped together; many rows x few steps per update
     rollout_steps: int = 2              # keeps a batch decorrelated (the paper's 512 episodes per iteration)
