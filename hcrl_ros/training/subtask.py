@@ -175,6 +175,20 @@ def gae(reward, value, done, last_value, gamma: float, lam: float):
     return adv, adv + value
 
 
+def actor_critic_terms(logp_all, value, batch, train_cfg: SubtaskTrainingConfig):
+    """A2C with GAE on a rollout batch ([T, B] tensors from `_Rollout.collect`), from the network's
+    log-probabilities [T*B, 13] and values [T*B] on its states: (policy-gradient loss with normalised
+    advantages, value loss, entropy)."""
+    adv, returns = gae(batch["reward"], batch["value"], batch["done"], batch["last_value"],
+                       train_cfg.gamma, train_cfg.gae_lambda)                  # [T, B] each
+    value_loss = 0.5 * (value - returns.reshape(-1)).pow(2).mean()
+    entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
+    adv = adv.reshape(-1)
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    policy_loss = -(logp_all.gather(1, batch["action"].reshape(-1, 1)).squeeze(1) * adv).mean()
+    return policy_loss, value_loss, entropy
+
+
 def _termination_loss(model, batch_logits, terms):
     """Mean binary cross-entropy over the batch's states (all non-terminal) and the terminal states."""
     total = F.binary_cross_entropy_with_logits(batch_logits, torch.zeros_like(batch_logits), reduction="sum")
@@ -278,20 +292,13 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
             out_ = model((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]), flat(batch["obj"]))
             term_loss = _termination_loss(model, out_.termination_logit.float(), terms)
         logp_all = torch.log_softmax(out_.logits.float(), -1)
-        adv, returns = gae(batch["reward"], batch["value"], batch["done"], batch["last_value"],
-                           train_cfg.gamma, train_cfg.gae_lambda)
-        value_loss = 0.5 * (out_.value.float() - flat(returns)).pow(2).mean()
-        entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
+        policy_loss, value_loss, entropy = actor_critic_terms(logp_all, out_.value.float(), batch, train_cfg)
         if distilling:
             teacher = flat(batch["teacher"])
             policy_loss = -(teacher * logp_all).sum(-1).mean()  # KL(teacher || student) + const
             # No value loss here (Eq. 8 has none): on the shared trunk it slowed distillation several-fold.
             loss = policy_loss
         else:
-            a = flat(batch["action"])
-            adv_flat = flat(adv)
-            adv_flat = (adv_flat - adv_flat.mean()) / (adv_flat.std() + 1e-8)
-            policy_loss = -(logp_all.gather(1, a[:, None]).squeeze(1) * adv_flat).mean()
             loss = policy_loss + value_loss - train_cfg.entropy_at(iteration - n_distill) * entropy
         if options.termination_only:
             loss = 0.0  # the policy's losses stay diagnostics

@@ -26,7 +26,7 @@ from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.config import SubtaskTrainingConfig, TeacherConfig
 from hcrl_ros.agents.subtask_controller import TeacherBank
 from hcrl_ros.training.optim import resume, update
-from hcrl_ros.training.subtask import _autocast, _Rollout, _world, gae
+from hcrl_ros.training.subtask import _autocast, _Rollout, _world, actor_critic_terms
 from hcrl_ros.world.tasks import SEEN_SUBTASKS
 
 
@@ -82,13 +82,7 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         with _autocast(options.bf16):
             out_ = bank((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]), flat(batch["obj"]))
         logp_all = torch.log_softmax(out_.logits.float(), -1)                   # [T*B, 13]
-        adv, returns = gae(batch["reward"], batch["value"], batch["done"], batch["last_value"],
-                           train_cfg.gamma, train_cfg.gae_lambda)               # [T, B] each
-        adv = flat(adv)
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        policy_loss = -(logp_all.gather(1, flat(batch["action"])[:, None]).squeeze(1) * adv).mean()
-        value_loss = 0.5 * (out_.value.float() - flat(returns)).pow(2).mean()
-        entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
+        policy_loss, value_loss, entropy = actor_critic_terms(logp_all, out_.value.float(), batch, train_cfg)
         update(bank, optimizer, policy_loss + value_loss - train_cfg.entropy_at(iteration) * entropy)
         iteration += 1
 
