@@ -220,6 +220,9 @@ def add_train_meta_arguments(parser):
     parser.add_argument("--init", default=None, help="initialise from this meta checkpoint (e.g. hard from soft)")
     parser.add_argument("--imitation-world", default="original", choices=("original", "forgiving"),
                         help="world of the imitation phase (default original; the paper's curriculum: forgiving)")
+    parser.add_argument("--max-objects-per-type", type=int, default=0,
+                        help="training worlds: at most this many instances of a type beyond what the list needs "
+                             "(default 0: no cap; evaluation worlds keep 2)")
     parser.add_argument("--curriculum-success", type=float, default=0.0,
                         help="pace the imitation lists (1, then up to 2, 3, 4 instructions) by this greedy success "
                              "rate (paper; default 0: all lengths from the start)")
@@ -233,6 +236,9 @@ def add_train_flat_arguments(parser):
     parser.add_argument("--pretrain-iterations", type=int, default=800, help="single instructions (default 800)")
     parser.add_argument("--imitation-world", default="original", choices=("original", "forgiving"),
                         help="world of pre-training and imitation (default original; the paper's curriculum: forgiving)")
+    parser.add_argument("--max-objects-per-type", type=int, default=0,
+                        help="training worlds: at most this many instances of a type beyond what the list needs "
+                             "(default 0: no cap; evaluation worlds keep 2)")
     parser.add_argument("--imitation-iterations", type=int, default=1700,
                         help="lists of 1-4 instructions (default 1700; with 800, the shipped model's run)")
     parser.add_argument("--actor-critic-iterations", type=int, default=0)

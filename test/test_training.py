@@ -218,3 +218,23 @@ def test_meta_training_config_names_an_unknown_imitation_world():
     assert MetaTrainingConfig().imitation_world == "original"
     with pytest.raises(ValueError, match="imitation_world 'easy'"):
         MetaTrainingConfig(imitation_world="easy")
+
+
+def test_meta_training_worlds_leave_the_per_type_cap_to_the_config():
+    """Uncapped training worlds (the default) hold types beyond max(2, needed) instances; capped ones never."""
+    from hcrl_ros.training.meta import MetaTrainingConfig, _world
+    from hcrl_ros.world.objects import FIRST_OBJECT_CHANNEL, NUM_OBJECTS
+
+    def excess_copies(cap):
+        world = _world(MetaTrainingConfig(max_objects_per_type=cap), 256, 3, forgiving=False, lengths=(1, 2, 3, 4))
+        world.reset()
+        counts = world.obs[:, FIRST_OBJECT_CHANNEL:FIRST_OBJECT_CHANNEL + NUM_OBJECTS].sum((2, 3))   # [B, 15]
+        needed = np.zeros_like(counts)
+        for row in range(world.num_envs):
+            for kind, obj in world.instructions[row, :world.num_instructions[row]]:
+                needed[row, obj] += 1
+        return int((counts > np.maximum(2, needed)).sum())
+
+    assert MetaTrainingConfig().max_objects_per_type == 0
+    assert excess_copies(2) == 0
+    assert excess_copies(0) > 20

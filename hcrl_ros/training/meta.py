@@ -97,6 +97,15 @@ class MetaTrainingConfig(_DictMixin):
     # iterations, same seed (Train / Test #1 / #2 / #3, 300 episodes each): forgiving 83.0 / 30.0 / 1.7 /
     # 2.3%, original 88.0 / 51.7 / 28.7 / 19.0%.
     imitation_world: str = "original"
+    # At most this many instances of a type beyond what the list needs, in the training worlds (ours; 0: no
+    # cap, as the paper). The evaluation worlds keep WorldConfig's cap of 2 (set for the experts' Table 2
+    # figures), but a 20-instruction list needs several copies of its objects, so after a single `Pick up X`
+    # 2-4 X are often left; capped training worlds almost never showed that (57 of 3,064 such decisions), and
+    # the meta controller learned "X left, hold the pointer" instead of reading the `all`: on Test #3 it
+    # failed to move on 18% of the time with 2 X left, 63% with 3. Measured, 400 more imitation iterations
+    # from the 1600-iteration model (Train / Test #1 / #2 / #3, 300 episodes): capped 85.0 / 64.7 / 31.7 /
+    # 34.7%, uncapped 88.7 / 77.7 / 62.7 / 70.7%.
+    max_objects_per_type: int = 0
     teacher_drive_iterations: int = 300
     # Actor-critic after imitation (ours): the baseline alone is fitted for the first iterations, so that
     # the policy gradient does not start from an untrained baseline's noise.
@@ -210,7 +219,8 @@ def _world(cfg: MetaTrainingConfig, n, seed, forgiving: bool, lengths) -> Batche
     return BatchedWorld(n, WorldConfig(
         split="train", num_instructions=tuple(lengths), map_sizes=cfg.curriculum_map_sizes,
         block_density=cfg.block_density, water_density=cfg.water_density, forgiving=forgiving,
-        object_density=cfg.forgiving_object_density if forgiving else cfg.original_object_density), seed=seed)
+        object_density=cfg.forgiving_object_density if forgiving else cfg.original_object_density,
+        max_objects_per_type=cfg.max_objects_per_type), seed=seed)
 
 
 def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunOptions = MetaRunOptions()) -> Path:

@@ -20,7 +20,8 @@ def train(args) -> int:
         actor_critic_iterations=args.actor_critic_iterations, num_envs=args.num_envs,
         actor_critic_num_envs=args.actor_critic_num_envs, seed=args.seed, eval_every=args.eval_every,
         init_checkpoint=args.init)
-    cfg = MetaTrainingConfig(curriculum_success=args.curriculum_success, imitation_world=args.imitation_world)
+    cfg = MetaTrainingConfig(curriculum_success=args.curriculum_success, imitation_world=args.imitation_world,
+                             max_objects_per_type=args.max_objects_per_type)
     print(f"best checkpoint (by success on 4-instruction train lists): {train_meta(cfg, options)}")
     return 0
 
@@ -31,7 +32,7 @@ def train_flat(args) -> int:
                              imitation_iterations=args.imitation_iterations,
                              actor_critic_iterations=args.actor_critic_iterations, num_envs=args.num_envs,
                              seed=args.seed, eval_every=args.eval_every)
-    cfg = MetaTrainingConfig(imitation_world=args.imitation_world)
+    cfg = MetaTrainingConfig(imitation_world=args.imitation_world, max_objects_per_type=args.max_objects_per_type)
     print(f"best checkpoint (by success on 4-instruction train lists): {run(cfg, options)}")
     return 0
 
