@@ -218,6 +218,8 @@ def add_train_meta_arguments(parser):
                         help="rows during actor-critic (default 256, each for 8 steps per update)")
     parser.add_argument("--eval-every", type=int, default=100)
     parser.add_argument("--init", default=None, help="initialise from this meta checkpoint (e.g. hard from soft)")
+    parser.add_argument("--select-split", default="validation", choices=("validation", "train"),
+                        help="split whose greedy success picks best.pt (default validation: 7 instructions, some unseen)")
     parser.add_argument("--imitation-world", default="original", choices=("original", "forgiving"),
                         help="world of the imitation phase (default original; the paper's curriculum: forgiving)")
     parser.add_argument("--max-objects-per-type", type=int, default=0,

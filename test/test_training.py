@@ -93,9 +93,14 @@ def test_meta_imitation_improves_success_on_one_instruction(tmp_path):
     options = MetaRunOptions(out_dir=str(tmp_path / "meta"), imitation_iterations=40, num_envs=256,
                              rollout_steps=2, eval_every=10_000, eval_episodes=20, checkpoint_every=10_000,
                              log=False)
-    train_meta(cfg, options)
+    best = train_meta(cfg, options)
     after = score(MetaController.load(tmp_path / "meta" / "latest.pt"))
     assert after > before + 0.5, (before, after)  # seen here: 0.075 -> 0.96
+    # best.pt is picked on the validation split (7 instructions), as the run's latest.pt records.
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    record = load_checkpoint(best, MetaController.checkpoint_kind).extra
+    assert record["eval_split"] == "validation" and 0 <= record["eval"]["success"] <= 1
+    assert load_checkpoint(tmp_path / "meta" / "latest.pt", MetaController.checkpoint_kind).extra["select_split"] == "validation"
 
 
 def test_per_subtask_breakdown_adds_up_to_the_totals():

@@ -47,6 +47,7 @@ from hcrl_ros.agents.meta_controller import SHIFTS, MetaController, MetaControll
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.training.subtask import gae
 from hcrl_ros.world.experts import NEAR_OPTIMAL_ENEMY_RADIUS, scripted_subtasks
+from hcrl_ros.world.tasks import get_split
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 from hcrl_ros.training.optim import resume, update
 
@@ -136,6 +137,10 @@ class MetaRunOptions:
     seed: int = 0
     eval_every: int = 100
     eval_episodes: int = 500
+    # The split whose greedy success picks best.pt. Validation (7 instructions, seen and unseen ones, Table 7)
+    # ranks checkpoints as the long and unseen test lists do; Train (4 seen instructions) sat at 87-90% from
+    # iteration 400 on while Test #2 moved between 19% and 77% (measured on the 2800-iteration runs).
+    select_split: str = "validation"
     checkpoint_every: int = 50
     init_checkpoint: str | None = None  # start from this meta controller (e.g. hard from soft, as the paper)
     threads: int = 1
@@ -249,6 +254,8 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
 
     latest = out / "latest.pt"
     iteration, best_score, env_steps, extra = resume(latest, meta, optimizer)
+    if extra.get("select_split", "train") != options.select_split:
+        best_score = -float("inf")  # a score on another split does not compare
     paced = cfg.curriculum_success > 0
     max_length = int(extra.get("curriculum_max_length",
                                min(cfg.curriculum_lengths) if paced else max(cfg.curriculum_lengths)))
@@ -361,20 +368,22 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
                 for k, v in am_terms.items():
                     writer.add_scalar(f"analogy/{k}", float(v), iteration)
         if iteration % options.eval_every == 0 or iteration == total:
-            res = evaluate_meta(meta, subtask, "train", options.eval_episodes, seed=4242)
-            print(f"  train split (4 instructions, original world): reward {res['reward']:.2f} "
-                  f"success {res['success']:.3f}", flush=True)
+            split = options.select_split
+            res = evaluate_meta(meta, subtask, split, options.eval_episodes, seed=4242)
+            print(f"  {split} split ({get_split(split).max_instructions} instructions, original world): "
+                  f"reward {res['reward']:.2f} success {res['success']:.3f}", flush=True)
             if writer:
-                writer.add_scalar("eval/train_success", res["success"], iteration)
-                writer.add_scalar("eval/train_reward", res["reward"], iteration)
+                writer.add_scalar(f"eval/{split}_success", res["success"], iteration)
+                writer.add_scalar(f"eval/{split}_reward", res["reward"], iteration)
             if res["success"] > best_score:
                 best_score = res["success"]
                 save_checkpoint(out / "best.pt", meta, model_cfg, {"iteration": iteration, "eval": res,
-                                "env_steps": env_steps, "subtask_checkpoint": options.subtask_checkpoint})
+                                "eval_split": split, "env_steps": env_steps,
+                                "subtask_checkpoint": options.subtask_checkpoint})
         if iteration % options.checkpoint_every == 0 or iteration == total:
             save_checkpoint(latest, meta, model_cfg, {
-                "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
-                "curriculum_max_length": max_length, "optimizer": optimizer.state_dict()})
+                "iteration": iteration, "best_score": best_score, "select_split": options.select_split,
+                "env_steps": env_steps, "curriculum_max_length": max_length, "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()
     return out / "best.pt"

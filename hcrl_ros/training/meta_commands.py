@@ -19,10 +19,10 @@ def train(args) -> int:
         analogy=not args.no_analogy, imitation_iterations=args.imitation_iterations,
         actor_critic_iterations=args.actor_critic_iterations, num_envs=args.num_envs,
         actor_critic_num_envs=args.actor_critic_num_envs, seed=args.seed, eval_every=args.eval_every,
-        init_checkpoint=args.init)
+        init_checkpoint=args.init, select_split=args.select_split)
     cfg = MetaTrainingConfig(curriculum_success=args.curriculum_success, imitation_world=args.imitation_world,
                              max_objects_per_type=args.max_objects_per_type)
-    print(f"best checkpoint (by success on 4-instruction train lists): {train_meta(cfg, options)}")
+    print(f"best checkpoint (by greedy success on the {args.select_split} split): {train_meta(cfg, options)}")
     return 0
 
 
