@@ -210,8 +210,8 @@ def add_train_meta_arguments(parser):
     parser.add_argument("--scheme", default="hard", choices=("hard", "soft", "none"),
                         help="update scheme: hard (Algorithm 1), soft (Algorithm 2), none (no temporal abstraction)")
     parser.add_argument("--no-analogy", action="store_true")
-    parser.add_argument("--imitation-iterations", type=int, default=1600,
-                        help="default 1600, as the shipped hard model (the ablations: 400)")
+    parser.add_argument("--imitation-iterations", type=int, default=2800,
+                        help="default 2800, as the shipped hard model (the ablations: 400)")
     parser.add_argument("--actor-critic-iterations", type=int, default=0)
     parser.add_argument("--num-envs", type=int, default=1024, help="rows stepped together during imitation")
     parser.add_argument("--actor-critic-num-envs", type=int, default=256,

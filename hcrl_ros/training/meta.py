@@ -9,8 +9,9 @@ Two phases, both on batches of instruction-list episodes, one env step per meta 
    the one running, or the pointer must move), and the pointer shift that brings the meta controller's own
    pointer to the world's current instruction. Curriculum of appendix F: map sizes 7-10, lists of 1-4
    instructions (optionally paced by success rate, as the paper: `MetaTrainingConfig.curriculum_success`;
-   off by default, measured slower for imitation), on the original world (object density [0, 0.3]; the
-   paper's forgiving world, [0, 0.15], with `imitation_world="forgiving"`: measured worse for imitation).
+   off by default, measured slower for imitation), on the original world (object density [0, 0.3], no cap
+   on a type's copies: `max_objects_per_type`; the paper's forgiving world, [0, 0.15], with
+   `imitation_world="forgiving"`: measured worse for imitation). best.pt: greedy success on the validation split.
 2. Actor-critic with GAE on the original world (Eq. 11): for the hard scheme the policy gradient of the
    subtask arguments and the shift counts only where the meta controller updated, plus the gradient of the
    update decision itself and the update penalty eta * sigma(phi_update); the soft scheme's subtask arguments;
@@ -105,7 +106,8 @@ class MetaTrainingConfig(_DictMixin):
     # the meta controller learned "X left, hold the pointer" instead of reading the `all`: on Test #3 it
     # failed to move on 18% of the time with 2 X left, 63% with 3. Measured, 400 more imitation iterations
     # from the 1600-iteration model (Train / Test #1 / #2 / #3, 300 episodes): capped 85.0 / 64.7 / 31.7 /
-    # 34.7%, uncapped 88.7 / 77.7 / 62.7 / 70.7%.
+    # 34.7%, uncapped 88.7 / 77.7 / 62.7 / 70.7%; 2800 iterations uncapped from scratch (500 episodes, and
+    # Test #4): 89.2 / 82.0 / 75.2 / 75.6 / 57.8%.
     max_objects_per_type: int = 0
     teacher_drive_iterations: int = 300
     # Actor-critic after imitation (ours): the baseline alone is fitted for the first iterations, so that
@@ -124,7 +126,7 @@ class MetaRunOptions:
     subtask_checkpoint: str = "models/subtask_controller.pt"
     update_scheme: str = "hard"
     analogy: bool = True
-    imitation_iterations: int = 1600     # the shipped hard model (its best.pt)
+    imitation_iterations: int = 2800     # the shipped hard model (its latest.pt)
     actor_critic_iterations: int = 0
     num_envs: int = 1024                # imitation: rows stepped together; many rows x few steps per update
     rollout_steps: int = 2              # keeps a batch decorrelated (the paper's 512 episodes per iteration)
