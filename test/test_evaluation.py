@@ -183,3 +183,13 @@ def test_diagnose_meta_counts_each_episode_once_and_tells_a_trained_meta_control
         assert "(60)" in format_counts(counts)
     assert sum(n for (ok, _), n in trained.items() if ok) >= 40          # seen here: 60 of 60
     assert sum(n for (ok, why), n in fresh.items() if why == "none") <= 5  # an untrained one errs at once
+
+
+def test_near_optimal_meta_runs_a_learned_subtask_controller_on_the_true_pointer():
+    """The ceiling agent: the scripted subtask choice over the shipped subtask controller completes short
+    lists; without a subtask controller checkpoint it is a clear error."""
+    with pytest.raises(ValueError, match="needs --checkpoint"):
+        evaluate("near-optimal-meta", split="train", episodes=4)
+    res = evaluate("near-optimal-meta", split="train", episodes=60, seed=1, num_instructions=1,
+                   checkpoint="models/subtask_controller.pt")
+    assert res.episodes == 60 and res.success > 0.85, res.success   # seen here: 1.0

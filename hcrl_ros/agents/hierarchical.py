@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from hcrl_ros.world.experts import NEAR_OPTIMAL_ENEMY_RADIUS, scripted_subtasks
 from hcrl_ros.world.objects import OBJECTS, VERBS
 
 from .meta_controller import SHIFTS, MetaController, MetaDecision, MetaOutput
@@ -89,3 +90,28 @@ class HierarchicalAgent:
                 f"update: {'yes' if bool(decision.update[row]) else 'no'} (c={float(out.update_prob[row]):.2f})"
                 f"  shift {SHIFTS[int(decision.shift[row])]:+d}",
                 f"termination b_t: {int(termination[row])}"]
+
+
+class ScriptedMetaAgent:
+    """The scripted Near-Optimal meta controller over a learned subtask controller (`hcrl eval --agent
+    near-optimal-meta --checkpoint SUBTASK.pt`). It reads the world's instruction pointer, so it never
+    loses its place and needs no termination signal: what a learned meta controller could reach at best
+    over the same subtask controller. The subtask controller's actions are sampled, as in HierarchicalAgent."""
+
+    def __init__(self, subtask: SubtaskController, world, seed: int = 0):
+        self.subtask, self.world = subtask.eval(), world
+        self.generator = torch.Generator().manual_seed(seed)
+        self.prev_obs = world.obs.copy()
+
+    def reset(self, rows) -> None:
+        self.prev_obs[rows] = self.world.obs[rows]
+
+    @torch.no_grad()
+    def act(self, world=None) -> np.ndarray:
+        w = self.world
+        kind, obj = w.current_instruction()
+        verb, target = scripted_subtasks(w.obs, kind, obj, NEAR_OPTIMAL_ENEMY_RADIUS, w.max_steps - w.steps)
+        logits = self.subtask((torch.from_numpy(self.prev_obs), torch.from_numpy(w.obs)),
+                              torch.from_numpy(verb), torch.from_numpy(target)).logits.float()
+        self.prev_obs = w.obs.copy()
+        return torch.multinomial(logits.softmax(-1), 1, generator=self.generator).squeeze(1).numpy()

@@ -117,6 +117,9 @@ register_agent("near-optimal", _expert_builder("near-optimal"),
 register_agent("hierarchical", "hcrl_ros.training.meta:build_hierarchical_agent",
                "meta controller (checkpoint) communicating with its subtask controller",
                paper_row="Hierarchical-TA-Analogy", needs_checkpoint=True)
+register_agent("near-optimal-meta", "hcrl_ros.training.meta:build_scripted_meta_agent",
+               "the Near-Optimal expert's subtask choice (true instruction pointer) over a learned subtask "
+               "controller (checkpoint): a learned meta controller's ceiling over it", needs_checkpoint=True)
 register_agent("flat", "hcrl_ros.training.flat:build_flat_agent",
                "flat controller (checkpoint): instruction memory, primitive actions, no subtask controller",
                paper_row="Flat", needs_checkpoint=True)

@@ -43,7 +43,7 @@ import torch.nn.functional as F
 from hcrl_ros.agents.analogy import AnalogyRegularizer
 from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
 from hcrl_ros.agents.config import AnalogyConfig, _DictMixin
-from hcrl_ros.agents.hierarchical import HierarchicalAgent, action_logits
+from hcrl_ros.agents.hierarchical import HierarchicalAgent, ScriptedMetaAgent, action_logits
 from hcrl_ros.agents.meta_controller import SHIFTS, MetaController, MetaControllerConfig, MetaDecision
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.training.subtask import gae
@@ -412,3 +412,9 @@ def build_hierarchical_agent(world, seed, checkpoint, subtask_checkpoint: str | 
     meta = MetaController.load(checkpoint)
     subtask = SubtaskController.load(subtask_checkpoint_of(checkpoint, subtask_checkpoint))
     return HierarchicalAgent(meta, subtask, world, greedy=greedy, seed=seed)
+
+
+def build_scripted_meta_agent(world, seed, checkpoint):
+    """`hcrl eval --agent near-optimal-meta --checkpoint SUBTASK.pt`: the scripted Near-Optimal meta
+    controller over that subtask controller, the ceiling of a learned meta controller over it."""
+    return ScriptedMetaAgent(SubtaskController.load(checkpoint), world, seed=seed)
