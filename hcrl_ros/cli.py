@@ -124,6 +124,8 @@ def add_eval_subtask_arguments(parser):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--per-subtask", action="store_true",
                         help="also break the figures down by subtask, with false alarms and missed ends")
+    parser.add_argument("--action-quality", action="store_true",
+                        help="also the policy's probability on the expert's optimal actions and on moves into blocks")
     parser.add_argument("--json", action="store_true")
 
 

@@ -9,7 +9,7 @@ import pytest
 
 from hcrl_ros.world.ansi import parse_layout
 from hcrl_ros.world.experts import (
-    ExpertAgent, cost_to_go, events_from_observations, scripted_subtasks, subtask_expert,
+    ExpertAgent, blocked_moves, cost_to_go, events_from_observations, scripted_subtasks, subtask_expert,
 )
 from hcrl_ros.world.objects import (
     ACTIONS, DIRECTION_OFFSETS, ENEMY, FIRST_MOVE, FIRST_PICK_UP, FIRST_TRANSFORM, GRID_SIZE as G, NO_OP,
@@ -349,3 +349,15 @@ def test_random_agent_and_unknown_name():
     assert a.shape == (8,) and ((a >= 0) & (a < NUM_ACTIONS)).all()
     with pytest.raises(ValueError, match="unknown expert agent 'oracle'"):
         ExpertAgent("oracle")
+
+
+def test_blocked_moves_are_blocks_and_the_grid_edge_not_water_or_objects():
+    # Agent in the top row (north is off the grid), a block to its west, water south, a cow east.
+    world = make(["#@c.", ".~..", "...h"])
+    blocked = blocked_moves(world.obs)
+    assert blocked.shape == (1, 4)
+    assert dict(zip(("north", "south", "west", "east"), blocked[0].tolist())) == {
+        "north": True, "south": False, "west": True, "east": False}
+    # A 4x4 map: the cells beyond it are blocks, so east of the last column is blocked too.
+    world = make(["...@", "....", "....", "h..."])
+    assert blocked_moves(world.obs)[0].tolist() == [True, False, False, True]

@@ -243,3 +243,25 @@ def test_meta_training_worlds_leave_the_per_type_cap_to_the_config():
     assert MetaTrainingConfig().max_objects_per_type == 0
     assert excess_copies(2) == 0
     assert excess_copies(0) > 20
+
+
+def test_action_quality_of_the_expert_and_of_a_uniform_policy():
+    """evaluate_subtask(action_quality=True): all of the expert's probability is on optimal actions and none
+    on blocked moves; a uniform policy puts 1/13 on each action, so both figures sit strictly between."""
+    from hcrl_ros.agents.subtask_controller import SubtaskOutput
+    from hcrl_ros.world.experts import subtask_expert
+
+    class Expert(torch.nn.Module):
+        def forward(self, obs, verb, obj):
+            optimal = torch.from_numpy(subtask_expert(obs[1].numpy(), verb.numpy(), obj.numpy())[1])
+            return SubtaskOutput(torch.where(optimal, 0.0, -1e9), torch.zeros(len(verb)), torch.zeros(len(verb)))
+
+    class Uniform(torch.nn.Module):
+        def forward(self, obs, verb, obj):
+            return SubtaskOutput(torch.zeros(len(verb), 13), torch.zeros(len(verb)), torch.zeros(len(verb)))
+
+    expert = evaluate_subtask(Expert(), "seen", episodes=40, seed=2, map_sizes=(6,), action_quality=True)
+    assert expert["action_quality"] == {"optimal_mass": pytest.approx(1.0), "blocked_mass": 0.0}
+    uniform = evaluate_subtask(Uniform(), "seen", episodes=40, seed=2, map_sizes=(6,), action_quality=True)
+    q = uniform["action_quality"]
+    assert 1 / 13 - 1e-6 <= q["optimal_mass"] < 0.5 and 0 < q["blocked_mass"] <= 4 / 13 + 1e-6, q

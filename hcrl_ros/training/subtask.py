@@ -29,7 +29,8 @@ from hcrl_ros.agents.analogy import AnalogyRegularizer
 from hcrl_ros.agents.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController, TeacherBank
-from hcrl_ros.world.experts import subtask_expert
+from hcrl_ros.world.experts import blocked_moves, subtask_expert
+from hcrl_ros.world.objects import FIRST_MOVE
 from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 from hcrl_ros.training.optim import update
@@ -354,14 +355,16 @@ def validate(model: SubtaskController, episodes: int, writer=None, iteration: in
 @torch.no_grad()
 def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episodes: int = 1000, seed: int = 0,
                      num_envs: int = 250, map_sizes=(10,), train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
-                     greedy: bool = False, per_subtask: bool = False):
+                     greedy: bool = False, per_subtask: bool = False, action_quality: bool = False):
     """Table 1's figures on one subtask set: mean reward, success rate, and termination accuracy — the share
     of episodes whose termination prediction (beta >= 0.5) is right at every state, the last included.
     The policy samples its actions, as in training (`greedy=True`: argmax; a deterministic policy can loop
     forever where it is unsure). Each of `num_envs` rows runs a fixed number of episodes (no bias to short
     ones). `per_subtask=True` adds "per_subtask": for each subtask, its episodes, success, accuracy and
     the two ways termination goes wrong — a false alarm (beta >= 0.5 before the end) and a missed end
-    (beta < 0.5 in the state that accomplished the subtask)."""
+    (beta < 0.5 in the state that accomplished the subtask). `action_quality=True` adds "action_quality":
+    the policy's mean probability on the subtask expert's optimal actions and on moves into a block or off
+    the grid, over every step taken (where its steps go, beside the reward)."""
     if subtask_set not in SUBTASK_SETS:
         raise ValueError(f"unknown subtask set {subtask_set!r} (known: {', '.join(SUBTASK_SETS)})")
     num_envs = min(num_envs, episodes)
@@ -373,10 +376,16 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
     no_false_alarm = np.ones(num_envs, dtype=bool)
     done_count = np.zeros(num_envs, dtype=np.int64)
     results = []  # (reward, success, accurate, false alarm, missed end, verb, object)
+    optimal_mass: list[np.ndarray] = []   # per step [num_envs], with action_quality
+    blocked_mass: list[np.ndarray] = []
     while (done_count < per_row).any():
         verb, obj = (torch.as_tensor(x) for x in world.current_subtask())
         out = model((torch.from_numpy(prev), torch.from_numpy(obs)), verb, obj)
         no_false_alarm &= (out.termination_logit.numpy() < 0)     # no non-terminal state is called terminal
+        if action_quality:
+            probs = out.logits.float().softmax(-1).numpy()
+            optimal_mass.append((probs * subtask_expert(obs, verb.numpy(), obj.numpy())[1]).sum(1))
+            blocked_mass.append((probs[:, FIRST_MOVE:FIRST_MOVE + 4] * blocked_moves(obs)).sum(1))
         if greedy:
             action = out.logits.argmax(-1).numpy()
         else:
@@ -400,6 +409,9 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
     arr = np.array(results, dtype=np.float64)  # num_envs * ceil(episodes / num_envs) episodes
     summary = {"set": subtask_set, "episodes": len(arr), "reward": float(arr[:, 0].mean()),
                "success": float(arr[:, 1].mean()), "accuracy": float(arr[:, 2].mean())}
+    if action_quality:
+        summary["action_quality"] = {"optimal_mass": float(np.concatenate(optimal_mass).mean()),
+                                     "blocked_mass": float(np.concatenate(blocked_mass).mean())}
     if per_subtask:
         summary["per_subtask"] = []
         for v, o in sorted({(int(v), int(o)) for v, o in arr[:, 5:7]}):

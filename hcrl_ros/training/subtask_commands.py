@@ -57,7 +57,8 @@ HEADER = f"{'agent':<14} {'subtasks':<10} {'reward':>6}  {'success':>6}  {'accur
 
 def evaluate(args) -> int:
     model = SubtaskController.load(args.checkpoint)
-    res = evaluate_subtask(model, args.set, args.episodes, seed=args.seed, per_subtask=args.per_subtask)
+    res = evaluate_subtask(model, args.set, args.episodes, seed=args.seed, per_subtask=args.per_subtask,
+                           action_quality=args.action_quality)
     res["checkpoint"] = str(args.checkpoint)
     analogy = _trained_with_analogy(args.checkpoint)
     res["paper"] = _paper(analogy, args.set)
@@ -72,6 +73,10 @@ def evaluate(args) -> int:
             for row in sorted(res["per_subtask"], key=lambda r: r["accuracy"]):
                 print(f"{row['subtask']:<22} {row['episodes']:>8} {row['reward']:>6.2f} {100 * row['success']:>6.1f}% "
                       f"{100 * row['accuracy']:>7.1f}% {100 * row['false_alarm']:>10.1f}% {100 * row['missed_end']:>9.1f}%")
+        if args.action_quality:
+            q = res["action_quality"]
+            print(f"\naction probability on the subtask expert's optimal actions {100 * q['optimal_mass']:.1f}%, "
+                  f"on moves into a block or off the grid {100 * q['blocked_mass']:.1f}% (mean over steps)")
     return 0
 
 

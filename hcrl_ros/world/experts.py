@@ -67,6 +67,19 @@ def _adjacent(mask: np.ndarray) -> np.ndarray:
     return _shift(mask, 0, False) | _shift(mask, 1, False) | _shift(mask, 2, False) | _shift(mask, 3, False)
 
 
+def blocked_moves(obs) -> np.ndarray:
+    """[B, 4] bool: which of the four moves (DIRECTIONS order) would run into a block or off the grid, from
+    observations [B, 18, G, G]. Such a move leaves the agent where it is (a wasted step)."""
+    obs, block, _, ar, ac = _unpack(obs)
+    rows = np.arange(len(obs))
+    blocked = np.zeros((len(obs), 4), dtype=bool)
+    for d, (dr, dc) in enumerate(DIRECTION_OFFSETS):
+        r, c = ar + dr, ac + dc
+        inside = (r >= 0) & (r < G) & (c >= 0) & (c < G)
+        blocked[:, d] = ~inside | block[rows, np.clip(r, 0, G - 1), np.clip(c, 0, G - 1)]
+    return blocked
+
+
 def subtask_expert(obs, verb, obj) -> tuple[np.ndarray, np.ndarray]:
     """Optimal actions for subtasks (verb [B], obj [B]) from observations [B, 18, G, G].
 
@@ -200,7 +213,7 @@ class ExpertAgent:
         return subtask_expert(world.obs, verb, target)[0]
 
 
-__all__ = ["AGENTS", "ExpertAgent", "cost_to_go", "events_from_observations", "scripted_subtasks",
+__all__ = ["AGENTS", "ExpertAgent", "blocked_moves", "cost_to_go", "events_from_observations", "scripted_subtasks",
            "subtask_expert", "PICK_UP", "VISIT"]
 
 # Calibration (seed 0, 1000 episodes per cell, original world; paper's Table 2 in brackets):
