@@ -139,9 +139,10 @@ class MetaRunOptions:
     seed: int = 0
     eval_every: int = 100
     eval_episodes: int = 500
-    # The split whose greedy success picks best.pt. Validation (7 instructions, seen and unseen ones, Table 7)
-    # ranks checkpoints as the long and unseen test lists do; Train (4 seen instructions) sat at 87-90% from
-    # iteration 400 on while Test #2 moved between 19% and 77% (measured on the 2800-iteration runs).
+    # The split whose greedy success picks best.pt. Train (4 seen instructions) sat at 85-91% from iteration
+    # 400 on while Test #2 (unseen) moved between 19% and 77%; validation (7 instructions, seen and unseen
+    # ones, Table 7) told the bad checkpoint (62.0%, Test #2 31.7%) from the good ones (80-87%), but did not
+    # order those: its pick at 3600 iterations (87.2%) had Test #2 43.8%, the shipped 2800 (86.0%) 75.2%.
     select_split: str = "validation"
     checkpoint_every: int = 50
     init_checkpoint: str | None = None  # start from this meta controller (e.g. hard from soft, as the paper)
