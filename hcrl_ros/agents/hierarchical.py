@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from hcrl_ros.world.experts import NEAR_OPTIMAL_ENEMY_RADIUS, scripted_subtasks
+from hcrl_ros.world.experts import near_optimal_subtasks
 from hcrl_ros.world.objects import OBJECTS, VERBS
 
 from .meta_controller import SHIFTS, MetaController, MetaDecision, MetaOutput
@@ -109,8 +109,7 @@ class ScriptedMetaAgent:
     @torch.no_grad()
     def act(self, world=None) -> np.ndarray:
         w = self.world
-        kind, obj = w.current_instruction()
-        verb, target = scripted_subtasks(w.obs, kind, obj, NEAR_OPTIMAL_ENEMY_RADIUS, w.max_steps - w.steps)
+        verb, target = near_optimal_subtasks(w)
         logits = self.subtask((torch.from_numpy(self.prev_obs), torch.from_numpy(w.obs)),
                               torch.from_numpy(verb), torch.from_numpy(target)).logits.float()
         self.prev_obs = w.obs.copy()

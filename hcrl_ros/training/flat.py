@@ -33,7 +33,7 @@ from hcrl_ros.agents.flat_controller import FlatAgent, FlatController, FlatContr
 from hcrl_ros.training.meta import MetaTrainingConfig, _autocast, _world
 from hcrl_ros.training.optim import resume, update
 from hcrl_ros.training.subtask import gae
-from hcrl_ros.world.experts import NEAR_OPTIMAL_ENEMY_RADIUS, scripted_subtasks, subtask_expert
+from hcrl_ros.world.experts import near_optimal_subtasks, subtask_expert
 
 
 @dataclass
@@ -65,8 +65,7 @@ class FlatRunOptions:
 def expert_labels(world, pointer: torch.Tensor):
     """What the Near-Optimal expert would do at the world's current state: (action distribution [B, 13],
     the shift index [B] that moves `pointer` [B, L] towards the world's current instruction)."""
-    kind, obj = world.current_instruction()
-    verb, target = scripted_subtasks(world.obs, kind, obj, NEAR_OPTIMAL_ENEMY_RADIUS, world.max_steps - world.steps)
+    verb, target = near_optimal_subtasks(world)
     optimal = torch.from_numpy(subtask_expert(world.obs, verb, target)[1]).float()
     shift = np.clip(world.pointer - pointer.argmax(1).numpy(), -1, 1) + 1
     return optimal / optimal.sum(1, keepdim=True), torch.from_numpy(shift)

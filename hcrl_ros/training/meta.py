@@ -47,7 +47,7 @@ from hcrl_ros.agents.hierarchical import HierarchicalAgent, ScriptedMetaAgent, a
 from hcrl_ros.agents.meta_controller import SHIFTS, MetaController, MetaControllerConfig, MetaDecision
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.training.subtask import gae
-from hcrl_ros.world.experts import NEAR_OPTIMAL_ENEMY_RADIUS, scripted_subtasks
+from hcrl_ros.world.experts import near_optimal_subtasks
 from hcrl_ros.world.tasks import get_split
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 from hcrl_ros.training.optim import resume, update
@@ -168,8 +168,7 @@ class _Driver:
     def teacher(self):
         """The scripted Near-Optimal meta controller's decisions against the agent's current state."""
         w, st = self.world, self.agent.state
-        kind, obj = w.current_instruction()
-        verb_t, obj_t = scripted_subtasks(w.obs, kind, obj, NEAR_OPTIMAL_ENEMY_RADIUS, w.max_steps - w.steps)
+        verb_t, obj_t = near_optimal_subtasks(w)
         own = st.pointer.argmax(1).numpy()
         shift = np.clip(w.pointer - own, -1, 1) + 1                       # index into SHIFTS
         changed = (verb_t != st.verb.numpy()) | (obj_t != st.obj.numpy()) | (shift != 1) | ~self.agent.started

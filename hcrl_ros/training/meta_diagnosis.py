@@ -22,7 +22,7 @@ import torch
 from hcrl_ros.agents.hierarchical import HierarchicalAgent
 from hcrl_ros.agents.meta_controller import MetaController
 from hcrl_ros.agents.subtask_controller import SubtaskController
-from hcrl_ros.world.experts import NEAR_OPTIMAL_ENEMY_RADIUS, scripted_subtasks
+from hcrl_ros.world.experts import near_optimal_subtasks
 from hcrl_ros.world.objects import ENEMY, FIRST_OBJECT_CHANNEL, TRANSFORM
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 
@@ -41,9 +41,7 @@ def first_errors(meta: MetaController, subtask: SubtaskController, split: str = 
     other_args = np.zeros(batch, dtype=np.int64)
     counts: collections.Counter = collections.Counter()
     while sum(counts.values()) < episodes:
-        kind, obj = world.current_instruction()
-        verb_t, obj_t = scripted_subtasks(world.obs, kind, obj, NEAR_OPTIMAL_ENEMY_RADIUS,
-                                          world.max_steps - world.steps)
+        verb_t, obj_t = near_optimal_subtasks(world)
         action = agent.act(world)
         _, decision, termination = agent.last
         verb, objs = agent.state.verb.numpy(), agent.state.obj.numpy()

@@ -190,6 +190,14 @@ def scripted_subtasks(obs, kind, obj, enemy_radius: int | None = None, steps_lef
 AGENTS = ("random", "shortest-path", "near-optimal")
 
 
+def near_optimal_subtasks(world) -> tuple[np.ndarray, np.ndarray]:
+    """The Near-Optimal expert's subtask (verb [B], obj [B]) for a batched world's current state: its current
+    instructions, enemies within NEAR_OPTIMAL_ENEMY_RADIUS, the steps left. The teacher of the meta and flat
+    controllers' imitation, and the scripted meta controller of `near-optimal-meta` and `diagnose-meta`."""
+    kind, obj = world.current_instruction()
+    return scripted_subtasks(world.obs, kind, obj, NEAR_OPTIMAL_ENEMY_RADIUS, world.max_steps - world.steps)
+
+
 class ExpertAgent:
     """A hand-coded agent over the batched world: `act(world) -> actions [B]`."""
 
@@ -213,7 +221,8 @@ class ExpertAgent:
         return subtask_expert(world.obs, verb, target)[0]
 
 
-__all__ = ["AGENTS", "ExpertAgent", "blocked_moves", "cost_to_go", "events_from_observations", "scripted_subtasks",
+__all__ = ["AGENTS", "ExpertAgent", "blocked_moves", "cost_to_go", "events_from_observations", "near_optimal_subtasks",
+           "scripted_subtasks",
            "subtask_expert", "PICK_UP", "VISIT"]
 
 # Calibration (seed 0, 1000 episodes per cell, original world; paper's Table 2 in brackets):
