@@ -79,6 +79,8 @@ def add_train_subtask_arguments(parser):
     parser.add_argument("--rollout-steps", type=int, default=4)
     parser.add_argument("--pool-stride", type=int, default=1, choices=(1, 2),
                         help="stride of Pool(2) (default 1: keeps the agent's position; 2: 10x10 -> 5x5)")
+    parser.add_argument("--conv1-activation", default="linear", choices=("linear", "relu"),
+                        help="what follows the 3-channel Conv1 (default linear: under ReLU blocks went unseen)")
     parser.add_argument("--separate-termination", action="store_true",
                         help="beta from a termination network of its own (stride 2) instead of the policy's FC1")
     parser.add_argument("--init", default=None, metavar="CHECKPOINT",
@@ -110,7 +112,8 @@ def add_train_teachers_arguments(parser):
 def add_combine_subtask_arguments(parser):
     parser.add_argument("--actions", required=True, help="controller whose policy and value are kept (stride 1)")
     parser.add_argument("--termination", required=True,
-                        help="controller whose termination head, trunk and embedding become the termination network")
+                        help="controller whose termination network (its own, or else its termination head, trunk "
+                             "and embedding) becomes the termination network")
     parser.add_argument("--out", required=True)
     parser.add_argument("--eval-episodes", type=int, default=300, help="validation episodes recorded in the file")
 

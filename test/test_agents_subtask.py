@@ -147,8 +147,10 @@ def test_separate_termination_network_gives_beta_and_nothing_else(tmp_path):
                                out.termination_logit)
     with pytest.raises(ValueError, match="embedding_dim"):
         SubtaskController.with_termination_network(actor, SubtaskController(SubtaskControllerConfig(embedding_dim=32)))
-    with pytest.raises(ValueError, match="terminator has a separate termination network"):
-        SubtaskController.with_termination_network(actor, model)
+    # A terminator with a termination network of its own gives that network.
+    again = SubtaskController.with_termination_network(actor, model)
+    torch.testing.assert_close(again(obs, verb, obj).termination_logit, out.termination_logit)
+    torch.testing.assert_close(again(obs, verb, obj).logits, out.logits)
     # An actor with a termination network of its own gets the new one instead.
     swapped = SubtaskController.with_termination_network(model, SubtaskController(SubtaskControllerConfig()))
     torch.testing.assert_close(swapped(obs, verb, obj).logits, out.logits)
@@ -215,3 +217,38 @@ def test_training_config_holds_paper_values_and_round_trips():
     with pytest.raises(ValueError, match="architecture"):
         SubtaskControllerConfig(architecture="film")
     assert dataclasses.is_dataclass(cfg)
+
+
+def test_conv1_activation_linear_passes_negative_responses_and_relu_cuts_them():
+    """conv1_activation: 'relu' zeroes Conv1's negative responses (the cell reads as empty), 'linear' keeps
+    them, so a cell type Conv1 maps below zero in every channel still reaches Conv2 and still learns."""
+    torch.manual_seed(0)
+    linear = SubtaskController(SubtaskControllerConfig(conv1_activation="linear"))
+    relu = SubtaskController(SubtaskControllerConfig(conv1_activation="relu"))
+    relu.load_state_dict(linear.state_dict())
+    with torch.no_grad():  # every kernel weight negative, zero bias: all of Conv1's responses <= 0
+        linear.conv1.generator.weight.abs_().neg_()
+        relu.conv1.generator.weight.copy_(linear.conv1.generator.weight)
+    obs, verb, obj = _obs(4), torch.tensor([0, 1, 2, 1]), torch.tensor([1, 4, 8, 12])
+    out_linear, out_relu = linear(obs, verb, obj), relu(obs, verb, obj)
+    blank = relu(torch.zeros_like(obs), verb, obj)
+    torch.testing.assert_close(out_relu.logits, blank.logits)    # under ReLU the map is invisible
+    assert not torch.allclose(out_linear.logits, blank.logits)
+    out_relu.logits.sum().backward()
+    out_linear.logits.sum().backward()
+    assert relu.conv1.generator.weight.grad is None or relu.conv1.generator.weight.grad.abs().sum() == 0
+    assert linear.conv1.generator.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="conv1_activation"):
+        SubtaskControllerConfig(conv1_activation="tanh")
+
+
+def test_termination_network_keeps_its_own_conv1_activation():
+    torch.manual_seed(0)
+    actor = SubtaskController(SubtaskControllerConfig(pool_stride=1, conv1_activation="linear"))
+    terminator = SubtaskController(SubtaskControllerConfig(pool_stride=2, conv1_activation="relu"))
+    model = SubtaskController.with_termination_network(actor, terminator)
+    assert model.config.conv1_activation == "linear"
+    assert model.termination_network.config.conv1_activation == "relu"
+    obs, verb, obj = _obs(3), torch.tensor([0, 1, 2]), torch.tensor([1, 4, 8])
+    torch.testing.assert_close(model(obs, verb, obj).termination_logit, terminator(obs, verb, obj).termination_logit)
+    torch.testing.assert_close(model(obs, verb, obj).logits, actor(obs, verb, obj).logits)

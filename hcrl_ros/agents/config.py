@@ -38,6 +38,13 @@ class ConvTrunkConfig(_DictMixin):
     obs_channels: int = NUM_CHANNELS     # channels of one observation; the input is two of them
     grid_size: int = GRID_SIZE
     conv1_channels: int = 3              # Conv1(3x1x1), weight predicted from the condition (paper)
+    # What follows Conv1: "relu" or "linear" (none). The paper names no activation for its convolutions.
+    # Conv1 is a 3-channel bottleneck over one-hot cells, and under ReLU a cell type whose response turns
+    # negative in all three channels reads as an empty cell and, its gradient zero, stays so: in the
+    # ReLU controller shipped before, blocks and the other objects came out as empty cells for every
+    # subtask, so the policy walked into them. "linear" lets Conv2 (ReLU) tell every cell type apart.
+    # "relu" is the default older checkpoints have; training runs choose (SubtaskRunOptions).
+    conv1_activation: str = "relu"
     conv2_channels: int = 64             # Conv2(64x1x1) (paper)
     conv3_channels: int = 128            # Conv3(128x3x3, padding 1), after Pool(2) (paper)
     pool: int = 2                        # Pool(2): 2x2 max-pooling window (paper)
@@ -52,6 +59,8 @@ class ConvTrunkConfig(_DictMixin):
     fc1_factors: int = 256
 
     def __post_init__(self):
+        if self.conv1_activation not in ("relu", "linear"):
+            raise ValueError(f"conv1_activation {self.conv1_activation!r}: expected 'relu' or 'linear'")
         if self.pool_stride not in (1, self.pool):
             raise ValueError(f"pool_stride {self.pool_stride}: expected 1 or pool ({self.pool})")
         if self.pool_stride == self.pool and self.grid_size % self.pool:
@@ -88,6 +97,7 @@ class SubtaskControllerConfig(ConvTrunkConfig):
     # actions are worse (models/README.md). A stride-1 policy with a stride-2 termination network has both.
     separate_termination: bool = False
     termination_pool_stride: int = 2
+    termination_conv1_activation: str = "relu"
 
     def __post_init__(self):
         super().__post_init__()
@@ -97,8 +107,10 @@ class SubtaskControllerConfig(ConvTrunkConfig):
             self.termination_network_config()  # validates the termination network's stride
 
     def termination_network_config(self) -> "SubtaskControllerConfig":
-        """The shape of the separate termination network: this one's, with its own Pool stride."""
-        return replace(self, pool_stride=self.termination_pool_stride, separate_termination=False)
+        """The shape of the separate termination network: this one's, with its own Pool stride and Conv1
+        activation."""
+        return replace(self, pool_stride=self.termination_pool_stride,
+                       conv1_activation=self.termination_conv1_activation, separate_termination=False)
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ Architecture "parameter_prediction" (the paper's):
 
     subtask embedding  e = ReLU(W1 onehot(verb) * W2 onehot(obj))                        [B, E]
     x  [B, 36, 10, 10]  (two observations of 18 channels, previous first)
-    Conv1  3x1x1, kernel predicted from e            -> ReLU  [B, 3, 10, 10]
+    Conv1  3x1x1, kernel predicted from e            -> ReLU or none (config.conv1_activation)  [B, 3, 10, 10]
     Conv2  64x1x1                                     -> ReLU  [B, 64, 10, 10]
     MaxPool 2, stride s (config.pool_stride)                   [B, 64, P, P]   P = 5 (s = 2) or 9 (s = 1)
     Conv3  128x3x3, padding 1                         -> ReLU  [B, 128, P, P]
@@ -102,9 +102,13 @@ class PredictedConvTrunk(nn.Module):
         # features are simply indexed in that order.
         return h.permute(0, 2, 3, 1).flatten(1)
 
+    @staticmethod
+    def _conv1_activation(h: torch.Tensor, cfg: ConvTrunkConfig) -> torch.Tensor:
+        return F.relu(h) if cfg.conv1_activation == "relu" else h
+
     def _trunk(self, x: torch.Tensor, condition: torch.Tensor, cfg: ConvTrunkConfig) -> torch.Tensor:
         """x [B, 36, G, G] (channels-last), condition [B, C] -> h [B, 256]."""
-        h = F.relu(self.conv1(x, condition))                                     # [B, 3, G, G]
+        h = self._conv1_activation(self.conv1(x, condition), cfg)                # [B, 3, G, G]
         return F.relu(self.fc1(self._pooled_features(h, cfg), condition))        # [B, 256]
 
 
@@ -193,7 +197,7 @@ class SubtaskController(_SubtaskConditioned):
         b, _, hh, ww = x.shape
         extra = self.concat_obs(e).to(x.dtype)[:, None, None, :].expand(b, hh, ww, -1)   # [B, 10, 10, 18]
         x = torch.cat([x.permute(0, 2, 3, 1), extra], dim=-1).permute(0, 3, 1, 2)        # [B, 54, 10, 10]
-        h = self._pooled_features(F.relu(self.conv1(x)), cfg)                          # [B, 128 P^2]
+        h = self._pooled_features(self._conv1_activation(self.conv1(x), cfg), cfg)     # [B, 128 P^2]
         h = F.relu(self.fc1(torch.cat([h, self.concat_fc(e).to(h.dtype)], dim=1)))     # [B, 256]
         return self._heads(h, termination)
 
@@ -210,21 +214,26 @@ class SubtaskController(_SubtaskConditioned):
     def with_termination_network(cls, actor: "SubtaskController", terminator: "SubtaskController"
                                  ) -> "SubtaskController":
         """A controller that acts as `actor` and terminates as `terminator`: two trained controllers whose
-        configs differ at most in Pool stride; the terminator's embedding, trunk and termination head become
-        the termination network (its policy and value heads, and the actor's termination head or network,
-        are dropped)."""
+        configs differ at most in Pool stride and Conv1 activation. The termination network is the
+        terminator's own if it has one, else its embedding, trunk and termination head (its policy and
+        value heads, and the actor's termination head or network, are dropped)."""
         if terminator.config.separate_termination:
-            raise ValueError("the terminator has a separate termination network itself: give that network's source")
-        cfg = replace(actor.config, separate_termination=True, termination_pool_stride=terminator.config.pool_stride)
-        expected, given = cfg.termination_network_config().to_dict(), terminator.config.to_dict()
+            source_cfg = terminator.config.termination_network_config()
+            source = dict(terminator.termination_network.state_dict())
+        else:
+            source_cfg = terminator.config
+            source = {k: v for k, v in terminator.state_dict().items()
+                      if not k.startswith(("policy_head.", "value_head."))}
+        cfg = replace(actor.config, separate_termination=True, termination_pool_stride=source_cfg.pool_stride,
+                      termination_conv1_activation=source_cfg.conv1_activation)
+        expected, given = cfg.termination_network_config().to_dict(), source_cfg.to_dict()
         differ = [k for k, v in expected.items() if given[k] != v]
         if differ:
             raise ValueError(f"the terminator's config differs from the actor's in {', '.join(differ)}")
         model = cls(cfg)
         state = {k: v for k, v in actor.state_dict().items()
                  if not k.startswith(("termination_head.", "termination_network."))}
-        state.update({f"termination_network.{k}": v for k, v in terminator.state_dict().items()
-                      if not k.startswith(("policy_head.", "value_head."))})
+        state.update({f"termination_network.{k}": v for k, v in source.items()})
         model.load_state_dict(state)
         return model
 

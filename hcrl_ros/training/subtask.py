@@ -54,6 +54,7 @@ class SubtaskRunOptions:
     analogy_pretrain_steps: int = 1500  # fit the embedding to L_AM alone first (ours; see AnalogyRegularizer.pretrain)
     architecture: str = "parameter_prediction"
     pool_stride: int = 1            # see ConvTrunkConfig.pool_stride (whose default, 2, older checkpoints have)
+    conv1_activation: str = "linear"  # see ConvTrunkConfig.conv1_activation (whose default, relu, older ones have)
     separate_termination: bool = False  # see SubtaskControllerConfig.separate_termination
     # Start from this controller's weights and config (fresh optimizer, iteration 0) instead of a new one.
     init_checkpoint: str | None = None
@@ -218,6 +219,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                   "init_record": {k: v for k, v in record.items() if k != "optimizer"}}
     else:
         model_cfg = SubtaskControllerConfig(architecture=options.architecture, pool_stride=options.pool_stride,
+                                            conv1_activation=options.conv1_activation,
                                             separate_termination=options.separate_termination)
         model = SubtaskController(model_cfg)
     if options.termination_only and not model_cfg.separate_termination:

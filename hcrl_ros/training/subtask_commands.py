@@ -17,6 +17,7 @@ def _options(args, out, analogy) -> SubtaskRunOptions:
                              actor_critic_iterations=getattr(args, "actor_critic_iterations", None),
                              rollout_steps=getattr(args, "rollout_steps", 4),
                              pool_stride=getattr(args, "pool_stride", 1),
+                             conv1_activation=getattr(args, "conv1_activation", "linear"),
                              separate_termination=getattr(args, "separate_termination", False),
                              init_checkpoint=getattr(args, "init", None),
                              termination_only=getattr(args, "termination_only", False),
