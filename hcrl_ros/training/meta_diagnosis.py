@@ -7,7 +7,8 @@ teacher). The first difference of each episode is counted, with the episode's ou
     ahead        its pointer passed the world's: it moved on before the instruction was done
     behind       the world moved on and it did not; with the termination signal b_t it saw, the shift it
                  took (or that it did not update), and whether copies of the done instruction's object are
-                 left on the map (a single `Pick up X` read as `Pick up all X`)
+                 left on the map (a single `Pick up X` read as `Pick up all X`); where b_t = 0 (the subtask
+                 controller missed the end), which instruction it was
     enemy        it and the scripted controller disagree on interrupting for an enemy
     arguments    same pointer, other arguments for 3 steps or more
     none         no difference (an episode can still fail: the subtask controller's actions, the step limit)
@@ -24,6 +25,7 @@ from hcrl_ros.agents.meta_controller import MetaController
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.world.experts import near_optimal_subtasks
 from hcrl_ros.world.objects import ENEMY, FIRST_OBJECT_CHANNEL, TRANSFORM
+from hcrl_ros.world.tasks import Instruction
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 
 ARGUMENT_PATIENCE = 3  # steps of other arguments (same pointer) before they count as an error
@@ -50,11 +52,12 @@ def first_errors(meta: MetaController, subtask: SubtaskController, split: str = 
             if pointer[i] > world.pointer[i]:
                 first[i] = f"ahead (b_t = {int(termination[i])})"
             elif pointer[i] < world.pointer[i]:
-                done_obj = int(world.instructions[i, world.pointer[i] - 1, 1])
+                done_kind, done_obj = (int(x) for x in world.instructions[i, world.pointer[i] - 1, :2])
                 left = world.obs[i, FIRST_OBJECT_CHANNEL + done_obj].any()
                 took = f"shift {int(decision.shift[i]) - 1:+d}" if decision.update[i] else "no update"
                 first[i] = (f"behind: b_t = 1, {took}{', more of its object left' if left else ''}"
-                            if termination[i] else "behind: b_t = 0 (termination missed)")
+                            if termination[i] else
+                            f"behind: b_t = 0 (termination missed), {Instruction(done_kind, done_obj)}")
             elif verb[i] != verb_t[i] or objs[i] != obj_t[i]:
                 other_args[i] += 1
                 if other_args[i] >= ARGUMENT_PATIENCE:
@@ -77,10 +80,10 @@ def first_errors(meta: MetaController, subtask: SubtaskController, split: str = 
 
 def format_counts(counts: collections.Counter) -> str:
     total = sum(counts.values())
-    lines = [f"{'first error':<50} {'failed':>7} {'succeeded':>9}"]
+    lines = [f"{'first error':<62} {'failed':>7} {'succeeded':>9}"]
     for why in sorted({w for _, w in counts}, key=lambda w: -(counts[(False, w)] + counts[(True, w)])):
-        lines.append(f"{why:<50} {counts[(False, why)]:>7} {counts[(True, why)]:>9}")
-    lines.append(f"{'episodes':<50} {sum(n for (ok, _), n in counts.items() if not ok):>7} "
+        lines.append(f"{why:<62} {counts[(False, why)]:>7} {counts[(True, why)]:>9}")
+    lines.append(f"{'episodes':<62} {sum(n for (ok, _), n in counts.items() if not ok):>7} "
                  f"{sum(n for (ok, _), n in counts.items() if ok):>9}   ({total})")
     return "\n".join(lines)
 

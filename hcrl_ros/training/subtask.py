@@ -210,7 +210,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     out = Path(options.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(options.seed)
-    origin = {}  # where the weights started, kept in best.pt
+    origin = {}  # where the weights started, kept in best.pt and latest.pt
     if options.init_checkpoint:
         model = SubtaskController.load(options.init_checkpoint)
         model_cfg = model.config
@@ -336,7 +336,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         if iteration % options.checkpoint_every == 0 or iteration == total:
             save_checkpoint(latest, model, model_cfg, {
                 "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
-                "optimizer": optimizer.state_dict()})
+                "analogy": options.analogy, **origin, "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()
     return out / "best.pt"
