@@ -60,6 +60,9 @@ def add_eval_arguments(parser):
                         help="list length K, a range A-B or a comma list, drawn uniformly "
                              "(default: the split's maximum, Table 8, as in the paper)")
     parser.add_argument("--checkpoint", default=None, help="checkpoint file of a learned agent")
+    parser.add_argument("--subtask-checkpoint", default=None,
+                        help="hierarchical: run the meta controller over this subtask controller instead of the one "
+                             "recorded in its checkpoint")
     parser.add_argument("--batch-size", type=int, default=1000,
                         help="most episodes run in parallel (default 1000); results depend on it, like the seed")
     parser.add_argument("--by-length", action="store_true", help="also break results down by list length (Figure 4)")
@@ -87,6 +90,13 @@ def add_train_subtask_arguments(parser):
                         help="start from this subtask controller (its weights and config; iteration 0)")
     parser.add_argument("--termination-only", action="store_true",
                         help="train only the separate termination network, on the frozen policy's own episodes")
+    parser.add_argument("--termination-list-share", type=float, default=0.0, metavar="SHARE",
+                        help="with --termination-only: this share of the episodes are instruction lists of the "
+                             "train split, subtasks chosen by the scripted Near-Optimal meta controller")
+    parser.add_argument("--lr", type=float, default=None,
+                        help="learning rate of both phases (default: appendix F's, 1e-3 and 1e-4)")
+    parser.add_argument("--termination-positive-weight", type=float, default=1.0, metavar="W",
+                        help="weight of the terminal states in the termination loss (default 1)")
     parser.add_argument("--teacher", default=None, metavar="BANK",
                         help="distil from this teacher bank (hcrl train-teachers) instead of the subtask expert")
     parser.add_argument("--no-analogy", action="store_true", help="train without the analogy-making regularizer")
@@ -108,12 +118,13 @@ def add_train_teachers_arguments(parser):
 
 
 @command("combine-subtask", "hcrl_ros.training.subtask_commands:combine",
-         "one subtask controller from two: the actions of one, the termination signal of the other")
+         "one subtask controller from two: the actions of one, the termination signal of the other "
+         "(or the average of several)")
 def add_combine_subtask_arguments(parser):
     parser.add_argument("--actions", required=True, help="controller whose policy and value are kept (stride 1)")
-    parser.add_argument("--termination", required=True,
+    parser.add_argument("--termination", required=True, nargs="+", metavar="CHECKPOINT",
                         help="controller whose termination network (its own, or else its termination head, trunk "
-                             "and embedding) becomes the termination network")
+                             "and embedding) becomes the termination network; several: their weights averaged")
     parser.add_argument("--out", required=True)
     parser.add_argument("--eval-episodes", type=int, default=300, help="validation episodes recorded in the file")
 

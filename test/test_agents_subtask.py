@@ -157,6 +157,25 @@ def test_separate_termination_network_gives_beta_and_nothing_else(tmp_path):
     assert not torch.allclose(swapped(obs, verb, obj).termination_logit, out.termination_logit)
 
 
+def test_several_terminators_give_the_average_of_their_termination_networks():
+    torch.manual_seed(0)
+    actor = SubtaskController(SubtaskControllerConfig(pool_stride=1))
+    a, b = (SubtaskController(SubtaskControllerConfig(pool_stride=2)) for _ in range(2))
+    model = SubtaskController.with_termination_network(actor, a, b)
+    single = SubtaskController.with_termination_network(actor, a)
+    for name, p in model.termination_network.state_dict().items():
+        torch.testing.assert_close(p, (a.state_dict()[name] + b.state_dict()[name]) / 2)
+    assert not torch.equal(model.termination_network.conv3.weight, single.termination_network.conv3.weight)
+    torch.testing.assert_close(SubtaskController.with_termination_network(actor, a, a).state_dict(),
+                               single.state_dict())
+    obs, verb, obj = _obs(3), torch.tensor([0, 1, 2]), torch.tensor([1, 4, 8])
+    torch.testing.assert_close(model(obs, verb, obj).logits, actor(obs, verb, obj).logits)
+    with pytest.raises(ValueError, match="share one termination network config"):
+        SubtaskController.with_termination_network(actor, a, SubtaskController(SubtaskControllerConfig(pool_stride=1)))
+    with pytest.raises(ValueError, match="at least one"):
+        SubtaskController.with_termination_network(actor)
+
+
 def test_bf16_autocast_runs_and_stays_close():
     torch.manual_seed(0)
     model = SubtaskController()

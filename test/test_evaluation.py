@@ -193,3 +193,20 @@ def test_near_optimal_meta_runs_a_learned_subtask_controller_on_the_true_pointer
     res = evaluate("near-optimal-meta", split="train", episodes=60, seed=1, num_instructions=1,
                    checkpoint="models/subtask_controller.pt")
     assert res.episodes == 60 and res.success > 0.85, res.success   # seen here: 1.0
+
+
+def test_hierarchical_eval_over_another_subtask_controller(tmp_path):
+    """`hcrl eval --agent hierarchical --subtask-checkpoint S`: the meta controller runs over S (an untrained
+    subtask controller fails where the shipped one succeeds); other agents refuse the option."""
+    import torch
+    from hcrl_ros.agents.checkpoint import save_checkpoint
+    from hcrl_ros.agents.subtask_controller import SubtaskController
+    torch.manual_seed(0)
+    fresh = SubtaskController.load("models/subtask_controller.pt")
+    fresh = SubtaskController(fresh.config)
+    save_checkpoint(tmp_path / "fresh.pt", fresh)
+    run = lambda **kw: evaluate("hierarchical", "train", 40, seed=1, checkpoint="models/meta_controller.pt", **kw)  # noqa: E731
+    assert run().success > 0.7
+    assert run(agent_options={"subtask_checkpoint": str(tmp_path / "fresh.pt")}).success < 0.2
+    p = _hcrl("eval", "--agent", "near-optimal", "--episodes", "4", "--subtask-checkpoint", str(tmp_path / "fresh.pt"))
+    assert p.returncode == 2 and "applies to the hierarchical agent" in p.stderr

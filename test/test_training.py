@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from hcrl_ros.agents.config import SubtaskTrainingConfig
+from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.training.subtask import SubtaskRunOptions, evaluate_subtask, train_subtask
 
@@ -49,7 +49,6 @@ def test_termination_only_trains_the_termination_network_on_the_frozen_policy(tm
     """--termination-only from --init: a fresh termination network under the shipped policy learns to say
     when its subtasks end (termination accuracy rises), and nothing but the termination network changes."""
     from hcrl_ros.agents.checkpoint import save_checkpoint
-    from hcrl_ros.agents.config import SubtaskControllerConfig
     torch.manual_seed(0)
     shipped = SubtaskController.load("models/subtask_controller.pt")
     model = SubtaskController.with_termination_network(shipped, SubtaskController(SubtaskControllerConfig()))
@@ -62,6 +61,61 @@ def test_termination_only_trains_the_termination_network_on_the_frozen_policy(tm
     old, new = model.state_dict(), trained.state_dict()
     changed = {k for k in old if not torch.equal(old[k], new[k])}
     assert changed and all(k.startswith("termination_network.") for k in changed), changed
+
+
+def test_list_rollout_labels_each_step_by_the_termination_oracle():
+    """The list-world examples are (s_t, s_t+1; g_t) with g_t the scripted meta controller's subtask, labelled
+    by whether the step did it: a `visit` labelled 1 stands the agent on its object in s_t+1 and not in s_t."""
+    from hcrl_ros.training.subtask import _ListRollout
+    from hcrl_ros.world.objects import AGENT_CHANNEL, FIRST_OBJECT_CHANNEL, VISIT
+    from hcrl_ros.world.world import BatchedWorld, WorldConfig
+    model = SubtaskController.load("models/subtask_controller.pt")
+    rollout = _ListRollout(BatchedWorld(64, WorldConfig(split="train"), seed=3), model,
+                           torch.Generator().manual_seed(0), bf16=True)
+    steps = [rollout.collect() for _ in range(30)]
+    label = torch.cat([s["label"] for s in steps])
+    assert 0 < int(label.sum()) < len(label)
+    visits = 0
+    for s in steps:
+        for i in torch.nonzero((s["label"] == 1) & (s["verb"] == VISIT)).squeeze(1).tolist():
+            o = int(s["obj"][i])
+            on = lambda frame: bool((frame[AGENT_CHANNEL] * frame[FIRST_OBJECT_CHANNEL + o]).any())  # noqa: E731
+            assert on(s["obs"][i]) and not on(s["prev"][i])
+            visits += 1
+    assert visits > 0
+
+
+def test_termination_only_with_list_worlds_trains_the_termination_network_alone(tmp_path):
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    _subtask_run(tmp_path, 3, init_checkpoint="models/subtask_controller.pt", termination_only=True,
+                 termination_list_share=0.5, termination_positive_weight=5.0)
+    ckpt = load_checkpoint(tmp_path / "run" / "latest.pt", "subtask_controller")
+    assert ckpt.extra["env_steps"] == 3 * 512   # 256 single-subtask and 256 list episodes stepped
+    old = SubtaskController.load("models/subtask_controller.pt").state_dict()
+    new = SubtaskController.load(tmp_path / "run" / "latest.pt").state_dict()
+    changed = {k for k in old if not torch.equal(old[k], new[k])}
+    assert changed and all(k.startswith("termination_network.") for k in changed), changed
+
+
+def test_termination_list_share_needs_termination_only_and_a_share_below_one(tmp_path):
+    with pytest.raises(ValueError, match="termination_only"):
+        _subtask_run(tmp_path, 1, termination_list_share=0.5)
+    with pytest.raises(ValueError, match="termination_list_share"):
+        _subtask_run(tmp_path, 1, termination_list_share=1.0, termination_only=True, separate_termination=True)
+
+
+def test_termination_positive_weight_scales_the_terminal_states_loss():
+    from hcrl_ros.training.subtask import _termination_loss
+    torch.manual_seed(0)
+    model = SubtaskController(SubtaskControllerConfig(pool_stride=2, separate_termination=True))
+    obs = torch.zeros(2, 18, 10, 10, dtype=torch.uint8)
+    terms = {"prev": obs, "obs": obs, "verb": torch.tensor([0, 0]), "obj": torch.tensor([1, 1]),
+             "label": torch.tensor([1.0, 0.0])}
+    logit = model.termination_logit((obs, obs), terms["verb"], terms["obj"]).detach()
+    none = torch.empty(0)
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+    expected = (4 * bce(logit[0], torch.tensor(1.0)) + bce(logit[1], torch.tensor(0.0))) / 2
+    assert torch.allclose(_termination_loss(model, none, terms, positive_weight=4.0), expected, atol=1e-6)
 
 
 def test_separate_termination_from_scratch_regularizes_both_embeddings(tmp_path):

@@ -201,6 +201,12 @@ class SubtaskController(_SubtaskConditioned):
         h = F.relu(self.fc1(torch.cat([h, self.concat_fc(e).to(h.dtype)], dim=1)))     # [B, 256]
         return self._heads(h, termination)
 
+    def termination_logit(self, obs_pair: ObsInput, verb: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
+        """The termination logit [B] alone: with a separate termination network, without running the policy."""
+        if self.config.separate_termination:
+            return self.termination_network(self._stacked(obs_pair), verb, obj)
+        return self(obs_pair, verb, obj).termination_logit
+
     def _heads(self, h: torch.Tensor, termination_logit: torch.Tensor | None) -> SubtaskOutput:
         # The heads are tiny; run them in float32 even under bf16 autocast, so that log-softmax, the
         # termination cross-entropy and value regression always see float32 outputs.
@@ -211,19 +217,27 @@ class SubtaskController(_SubtaskConditioned):
             return SubtaskOutput(self.policy_head(h), termination_logit, self.value_head(h).squeeze(-1))
 
     @classmethod
-    def with_termination_network(cls, actor: "SubtaskController", terminator: "SubtaskController"
+    def with_termination_network(cls, actor: "SubtaskController", *terminators: "SubtaskController"
                                  ) -> "SubtaskController":
-        """A controller that acts as `actor` and terminates as `terminator`: two trained controllers whose
-        configs differ at most in Pool stride and Conv1 activation. The termination network is the
-        terminator's own if it has one, else its embedding, trunk and termination head (its policy and
-        value heads, and the actor's termination head or network, are dropped)."""
-        if terminator.config.separate_termination:
-            source_cfg = terminator.config.termination_network_config()
-            source = dict(terminator.termination_network.state_dict())
-        else:
-            source_cfg = terminator.config
-            source = {k: v for k, v in terminator.state_dict().items()
-                      if not k.startswith(("policy_head.", "value_head."))}
+        """A controller that acts as `actor` and terminates as the terminators: trained controllers whose
+        configs differ from the actor's at most in Pool stride and Conv1 activation. The termination network
+        is a terminator's own if it has one, else its embedding, trunk and termination head (its policy and
+        value heads, and the actor's termination head or network, are dropped). Several terminators (of one
+        config) give the average of their weights: fine-tunes of one network differ most in the unseen
+        subtasks they miss the ends of, and their average misses fewer than any of them (models/README.md)."""
+        if not terminators:
+            raise ValueError("with_termination_network needs at least one terminator")
+        sources = []
+        for terminator in terminators:
+            if terminator.config.separate_termination:
+                sources.append((terminator.config.termination_network_config(),
+                                dict(terminator.termination_network.state_dict())))
+            else:
+                sources.append((terminator.config, {k: v for k, v in terminator.state_dict().items()
+                                                    if not k.startswith(("policy_head.", "value_head."))}))
+        source_cfg = sources[0][0]
+        if any(c != source_cfg for c, _ in sources[1:]):
+            raise ValueError("terminators to average must share one termination network config")
         cfg = replace(actor.config, separate_termination=True, termination_pool_stride=source_cfg.pool_stride,
                       termination_conv1_activation=source_cfg.conv1_activation)
         expected, given = cfg.termination_network_config().to_dict(), source_cfg.to_dict()
@@ -233,7 +247,8 @@ class SubtaskController(_SubtaskConditioned):
         model = cls(cfg)
         state = {k: v for k, v in actor.state_dict().items()
                  if not k.startswith(("termination_head.", "termination_network."))}
-        state.update({f"termination_network.{k}": v for k, v in source.items()})
+        for k in sources[0][1]:
+            state[f"termination_network.{k}"] = torch.stack([src[k].float() for _, src in sources]).mean(0)
         model.load_state_dict(state)
         return model
 

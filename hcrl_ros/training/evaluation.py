@@ -242,12 +242,13 @@ def _lengths(num_instructions) -> tuple[int, ...] | None:
 def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", episodes: int = 1000, seed: int = 0,
              *, forgiving: bool = False, num_instructions: int | Sequence[int] | None = None,
              max_batch: int = DEFAULT_MAX_BATCH, config: WorldConfig | None = None, checkpoint: str | None = None,
-             agent_name: str | None = None, progress: bool = False) -> EvalResult:
+             agent_name: str | None = None, progress: bool = False, agent_options: dict | None = None) -> EvalResult:
     """Run `episodes` episodes of `split` and summarise them (see the module docstring for which count).
 
     agent: a registered name, an agent object, or a factory `factory(world, seed) -> agent`.
     num_instructions: list length, or lengths drawn uniformly (default: the split's maximum, as in Table 2).
     config: a full WorldConfig instead of (split, forgiving, num_instructions) (then no paper figure is shown).
+    agent_options: keyword arguments for a registered agent's builder (e.g. `subtask_checkpoint`).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -267,7 +268,7 @@ def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", ep
         name = agent_name or agent
         paper_row = agent_spec(agent).paper_row
         world.reset()
-        agent = make_agent(agent, world, agent_seed, checkpoint)
+        agent = make_agent(agent, world, agent_seed, checkpoint, **(agent_options or {}))
     else:
         name = agent_name or getattr(agent, "name", type(agent).__name__)
         paper_row = paper_results.AGENT_ROWS.get(name)
@@ -399,6 +400,8 @@ def main(args: argparse.Namespace) -> int:
             spec = agent_spec(a)
             if spec.needs_checkpoint and args.checkpoint is None:
                 raise ValueError(f"agent {a!r} needs --checkpoint")
+            if args.subtask_checkpoint is not None and a != "hierarchical":
+                raise ValueError(f"--subtask-checkpoint applies to the hierarchical agent, not {a!r}")
     except ValueError as e:
         print(f"hcrl eval: {e}", file=sys.stderr)
         return 2
@@ -411,7 +414,9 @@ def main(args: argparse.Namespace) -> int:
                     r = evaluate(agent, split, args.episodes, args.seed, forgiving=world == "forgiving",
                                  num_instructions=lengths, max_batch=args.batch_size,
                                  checkpoint=args.checkpoint if agent_spec(agent).needs_checkpoint else None,
-                                 progress=not args.no_progress)
+                                 progress=not args.no_progress,
+                                 agent_options={"subtask_checkpoint": args.subtask_checkpoint}
+                                 if args.subtask_checkpoint else None)
                 except ValueError as e:
                     print(f"hcrl eval: {e}", file=sys.stderr)
                     return 2

@@ -42,7 +42,12 @@ def first_errors(meta: MetaController, subtask: SubtaskController, split: str = 
     first: list[str | None] = [None] * batch
     other_args = np.zeros(batch, dtype=np.int64)
     counts: collections.Counter = collections.Counter()
-    while sum(counts.values()) < episodes:
+    # A fixed number of episodes per row, as `evaluate` counts them: counting whichever episodes end first
+    # would over-count short (mostly successful) ones.
+    quota = np.full(batch, episodes // batch, dtype=np.int64)
+    quota[: episodes % batch] += 1
+    counted = np.zeros(batch, dtype=np.int64)
+    while (counted < quota).any():
         verb_t, obj_t = near_optimal_subtasks(world)
         action = agent.act(world)
         _, decision, termination = agent.last
@@ -70,8 +75,9 @@ def first_errors(meta: MetaController, subtask: SubtaskController, split: str = 
         _, _, done, info = world.step(action)
         rows = np.flatnonzero(done)
         for i in rows:
-            if sum(counts.values()) < episodes:
+            if counted[i] < quota[i]:
                 counts[(bool(info.success[i]), first[i] or "none")] += 1
+                counted[i] += 1
             first[i], other_args[i] = None, 0
         if len(rows):
             agent.reset(rows)

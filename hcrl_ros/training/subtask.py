@@ -29,7 +29,7 @@ from hcrl_ros.agents.analogy import AnalogyRegularizer
 from hcrl_ros.agents.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController, TeacherBank
-from hcrl_ros.world.experts import blocked_moves, subtask_expert
+from hcrl_ros.world.experts import blocked_moves, near_optimal_subtasks, subtask_expert
 from hcrl_ros.world.objects import FIRST_MOVE
 from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
@@ -61,9 +61,19 @@ class SubtaskRunOptions:
     # Train only the separate termination network, on episodes of the (frozen) policy acting alone: gives
     # a termination network trained elsewhere (e.g. its own stride-2 run) the states the policy reaches.
     termination_only: bool = False
+    # With termination_only: this share of the environments runs instruction lists of seen instructions
+    # (the train split) instead of single subtasks, the scripted Near-Optimal meta controller choosing each
+    # step's subtask (see _ListRollout); every step is a termination example. Trained on single subtasks
+    # alone, the termination network missed 1.3% of the ends it met in Test #4's lists (6.6% of `Pick up
+    # tree`'s), and fine-tuning it on single subtasks alone made that worse (models/README.md).
+    termination_list_share: float = 0.0
+    # Weight of the terminal states (label 1) in the termination loss: a missed end stalls a hard meta
+    # controller, which waits for it, while a false alarm only makes it decide again.
+    termination_positive_weight: float = 1.0
     # Distil from this teacher bank (`hcrl train-teachers`: the paper's actor-critic teacher per seen subtask)
     # instead of the subtask expert.
     teacher_checkpoint: str | None = None
+    lr: float | None = None         # both phases' learning rate instead of the training config's
     threads: int = 1
     bf16: bool = True               # bfloat16 autocast for the network (about 2x faster on this CPU)
     # Ours, to cut compute (the paper: RMSProp, and the student alone generates the episodes):
@@ -158,6 +168,41 @@ class _Rollout:
         return stacked, terms
 
 
+class _ListRollout:
+    """The (frozen) policy acting in instruction-list worlds, the scripted Near-Optimal meta controller
+    choosing its subtask g_t each step (the current instruction's, or [transform, enemy] when an enemy comes
+    close): the state sequences a meta controller puts the subtask controller through, where instructions
+    follow one another on one map and objects of other instructions are left around. Each step gives one
+    termination example, the pair (s_t, s_t+1) under g_t, labelled by whether the step accomplished g_t:
+    what the hierarchical agent asks beta at t + 1."""
+
+    def __init__(self, world: BatchedWorld, model: SubtaskController, generator: torch.Generator, bf16: bool):
+        self.world, self.model, self.generator, self.bf16 = world, model, generator, bf16
+        self.obs = world.reset().copy()
+        self.prev = self.obs.copy()
+
+    def collect(self) -> dict[str, torch.Tensor]:
+        w = self.world
+        verb, obj = near_optimal_subtasks(w)
+        with torch.no_grad(), _autocast(self.bf16):
+            logits = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), torch.from_numpy(verb),
+                                torch.from_numpy(obj)).logits
+        action = torch.multinomial(logits.float().softmax(-1), 1, generator=self.generator).squeeze(1)
+        before = self.obs.copy()
+        next_obs, _, done, info = w.step(action.numpy())
+        after = np.where(done[:, None, None, None], info.terminal_observation, next_obs) if done.any() \
+            else next_obs.copy()
+        label = info.subtask_done(verb, obj)
+        self.prev = np.where(done[:, None, None, None], next_obs, before)
+        self.obs = next_obs.copy()
+        return {"prev": torch.from_numpy(before), "obs": torch.from_numpy(after), "verb": torch.from_numpy(verb),
+                "obj": torch.from_numpy(obj), "label": torch.from_numpy(label).float()}
+
+
+def _concat_terms(terms: dict | None, more: dict) -> dict:
+    return more if terms is None else {k: torch.cat([terms[k], more[k]]) for k in terms}
+
+
 def _autocast(enabled: bool):
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
 
@@ -191,14 +236,15 @@ def actor_critic_terms(logp_all, value, batch, train_cfg: SubtaskTrainingConfig)
     return policy_loss, value_loss, entropy
 
 
-def _termination_loss(model, batch_logits, terms):
-    """Mean binary cross-entropy over the batch's states (all non-terminal) and the terminal states."""
+def _termination_loss(model, batch_logits, terms, positive_weight: float = 1.0):
+    """Mean binary cross-entropy over the batch's states (all non-terminal) and the labelled states of
+    `terms` (terminal states, and list-world steps), those labelled 1 weighted `positive_weight`."""
     total = F.binary_cross_entropy_with_logits(batch_logits, torch.zeros_like(batch_logits), reduction="sum")
     count = batch_logits.numel()
     if terms is not None:
-        out = model((terms["prev"], terms["obs"]), terms["verb"], terms["obj"])
-        total = total + F.binary_cross_entropy_with_logits(out.termination_logit.float(), terms["label"],
-                                                           reduction="sum")
+        logit = model.termination_logit((terms["prev"], terms["obs"]), terms["verb"], terms["obj"]).float()
+        weight = 1.0 + (positive_weight - 1.0) * terms["label"]
+        total = total + F.binary_cross_entropy_with_logits(logit, terms["label"], weight=weight, reduction="sum")
         count += len(terms["label"])
     return total / count
 
@@ -224,6 +270,10 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         model = SubtaskController(model_cfg)
     if options.termination_only and not model_cfg.separate_termination:
         raise ValueError("termination_only needs a controller with a separate termination network")
+    if not 0.0 <= options.termination_list_share < 1.0:
+        raise ValueError(f"termination_list_share must be in [0, 1), got {options.termination_list_share}")
+    if options.termination_list_share and not options.termination_only:
+        raise ValueError("termination_list_share applies to termination_only runs (the policy is frozen there)")
     # What is trained: everything, or the termination network alone (its embedding the only one regularized).
     trained = model.termination_network if options.termination_only else model
     embeddings = model.embeddings()[-1:] if options.termination_only else model.embeddings()
@@ -241,7 +291,9 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                                    eps=train_cfg.rmsprop_eps)
 
     iteration, best_score, env_steps = 0, -math.inf, 0
-    optimizer = make_optimizer(train_cfg.lr_distillation)
+    lr_distillation = options.lr or train_cfg.lr_distillation
+    lr_actor_critic = options.lr or train_cfg.lr_actor_critic
+    optimizer = make_optimizer(lr_distillation)
     latest = out / "latest.pt"
     if latest.exists():
         ckpt = load_checkpoint(latest, SubtaskController.checkpoint_kind)
@@ -250,7 +302,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         best_score = float(ckpt.extra["best_score"])
         env_steps = int(ckpt.extra["env_steps"])
         if iteration >= n_distill:
-            optimizer = make_optimizer(train_cfg.lr_actor_critic)
+            optimizer = make_optimizer(lr_actor_critic)
         optimizer.load_state_dict(ckpt.extra["optimizer"])
         print(f"resumed {latest} at iteration {iteration}", flush=True)
 
@@ -260,7 +312,10 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
             print(f"analogy pre-training of the subtask embedding: {terms}", flush=True)
 
     generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
-    world = _world(train_cfg, options.num_envs, seed=options.seed * 1000 + iteration)
+    list_envs = int(round(options.num_envs * options.termination_list_share))
+    world = _world(train_cfg, options.num_envs - list_envs, seed=options.seed * 1000 + iteration)
+    lists = _ListRollout(BatchedWorld(list_envs, WorldConfig(split="train"), seed=options.seed * 1000 + iteration + 1),
+                         model, generator, options.bf16) if list_envs else None
     teacher = None
     if options.teacher_checkpoint:
         teacher = TeacherBank.load(options.teacher_checkpoint).eval()
@@ -276,12 +331,12 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     (out / "run.json").write_text(json.dumps(meta, indent=2))
 
     total = n_distill + n_ac
-    started, started_iteration = time.time(), iteration
+    started, started_steps = time.time(), env_steps
     recent: list[tuple[float, bool]] = []
     while iteration < total:
         distilling = iteration < n_distill
-        if iteration == n_distill and not distilling and optimizer.param_groups[0]["lr"] != train_cfg.lr_actor_critic:
-            optimizer = make_optimizer(train_cfg.lr_actor_critic)
+        if iteration == n_distill and not distilling and optimizer.param_groups[0]["lr"] != lr_actor_critic:
+            optimizer = make_optimizer(lr_actor_critic)
         mix = options.teacher_action_prob * max(0.0, 1.0 - iteration / max(options.teacher_action_iterations, 1))
         if options.termination_only:
             mix = 0.0  # the policy alone: its own states are the ones to recognise the end of
@@ -290,10 +345,14 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                                        teacher_action_prob=mix if distilling else 0.0)
         T, B = batch["action"].shape
         env_steps += T * B
+        if lists is not None:
+            terms = _concat_terms(terms, lists.collect())
+            env_steps += list_envs
         flat = lambda x: x.reshape(T * B, *x.shape[2:])  # noqa: E731  [T, B, ...] -> [T*B, ...]
         with _autocast(options.bf16):
             out_ = model((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]), flat(batch["obj"]))
-            term_loss = _termination_loss(model, out_.termination_logit.float(), terms)
+            term_loss = _termination_loss(model, out_.termination_logit.float(), terms,
+                                          options.termination_positive_weight)
         logp_all = torch.log_softmax(out_.logits.float(), -1)
         policy_loss, value_loss, entropy = actor_critic_terms(logp_all, out_.value.float(), batch, train_cfg)
         if distilling:
@@ -312,7 +371,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         recent = (recent + rollout.finished)[-500:]
         rollout.finished = []
         if iteration % 20 == 0 and options.log:
-            rate = (iteration - started_iteration) * T * B / max(time.time() - started, 1e-6)
+            rate = (env_steps - started_steps) / max(time.time() - started, 1e-6)
             succ = np.mean([s for _, s in recent]) if recent else float("nan")
             print(f"[{'distill' if distilling else 'a2c'}] it {iteration}/{total} env_steps {env_steps} "
                   f"policy {policy_loss.item():.3f} term {term_loss.item():.4f} "

@@ -21,6 +21,9 @@ def _options(args, out, analogy) -> SubtaskRunOptions:
                              separate_termination=getattr(args, "separate_termination", False),
                              init_checkpoint=getattr(args, "init", None),
                              termination_only=getattr(args, "termination_only", False),
+                             termination_list_share=getattr(args, "termination_list_share", 0.0),
+                             termination_positive_weight=getattr(args, "termination_positive_weight", 1.0),
+                             lr=getattr(args, "lr", None),
                              teacher_checkpoint=getattr(args, "teacher", None),
                              eval_every=getattr(args, "eval_every", 250),
                              architecture=getattr(args, "architecture", "parameter_prediction"),
@@ -82,18 +85,21 @@ def evaluate(args) -> int:
 
 
 def combine(args) -> int:
-    """`hcrl combine-subtask`: one controller acting as --actions and terminating as --termination."""
+    """`hcrl combine-subtask`: one controller acting as --actions and terminating as --termination (the
+    average of several)."""
     from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
     from hcrl_ros.training.subtask import validate
-    actor, terminator = SubtaskController.load(args.actions), SubtaskController.load(args.termination)
-    model = SubtaskController.with_termination_network(actor, terminator)
-    record = {}
-    for role, path in (("actions", args.actions), ("termination", args.termination)):
+    model = SubtaskController.with_termination_network(SubtaskController.load(args.actions),
+                                                       *(SubtaskController.load(p) for p in args.termination))
+
+    def record(path):
         extra = load_checkpoint(path, SubtaskController.checkpoint_kind).extra
-        record[role] = {"checkpoint": str(path), **{k: v for k, v in extra.items() if k != "optimizer"}}
+        return {"checkpoint": str(path), **{k: v for k, v in extra.items() if k != "optimizer"}}
+    actions, termination = record(args.actions), [record(p) for p in args.termination]
     res, _ = validate(model, args.eval_episodes)
     out = save_checkpoint(args.out, model, extra={
-        **record, "validation": res, "analogy": all(r.get("analogy", True) for r in record.values())})
+        "actions": actions, "termination": termination[0] if len(termination) == 1 else termination,
+        "validation": res, "analogy": all(r.get("analogy", True) for r in [actions, *termination])})
     print(f"wrote {out}")
     return 0
 
