@@ -95,6 +95,9 @@ def add_train_subtask_arguments(parser):
                              "train split, subtasks chosen by the scripted Near-Optimal meta controller")
     parser.add_argument("--lr", type=float, default=None,
                         help="learning rate of both phases (default: appendix F's, 1e-3 and 1e-4)")
+    parser.add_argument("--termination-list-objects-cap", type=int, default=0, metavar="N",
+                        help="in those lists, at most N copies of a type beyond what the list needs "
+                             "(default 0: no cap, as the meta controller's training worlds)")
     parser.add_argument("--termination-positive-weight", type=float, default=1.0, metavar="W",
                         help="weight of the terminal states in the termination loss (default 1)")
     parser.add_argument("--teacher", default=None, metavar="BANK",
@@ -140,6 +143,9 @@ def add_eval_subtask_arguments(parser):
                         help="also break the figures down by subtask, with false alarms and missed ends")
     parser.add_argument("--action-quality", action="store_true",
                         help="also the policy's probability on the expert's optimal actions and on moves into blocks")
+    parser.add_argument("--lists", default=None, metavar="SPLIT",
+                        help="instead: the termination signal in instruction lists of SPLIT (e.g. test4), the "
+                             "scripted Near-Optimal meta controller choosing the subtasks: missed ends, false alarms")
     parser.add_argument("--json", action="store_true")
 
 

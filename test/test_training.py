@@ -319,3 +319,24 @@ def test_action_quality_of_the_expert_and_of_a_uniform_policy():
     uniform = evaluate_subtask(Uniform(), "seen", episodes=40, seed=2, map_sizes=(6,), action_quality=True)
     q = uniform["action_quality"]
     assert 1 / 13 - 1e-6 <= q["optimal_mass"] < 0.5 and 0 < q["blocked_mass"] <= 4 / 13 + 1e-6, q
+
+
+def test_termination_in_lists_counts_missed_ends_and_false_alarms():
+    """A termination signal stuck at 1 misses no end and raises an alarm on every other step; stuck at 0 it
+    misses every end; the shipped one misses few. Episodes are a fixed number per row."""
+    from hcrl_ros.training.subtask import termination_in_lists
+    model = SubtaskController.load("models/subtask_controller.pt")
+    res = termination_in_lists(model, "train", episodes=40, seed=2, batch=20)
+    assert res["episodes"] == 40 and res["ends"] > 40
+    assert sum(r["steps"] for r in res["per_subtask"]) == res["steps"]
+    assert res["missed"] < 0.1 * res["ends"]
+    head = model.termination_network.termination_head
+    with torch.no_grad():
+        head.weight.zero_()
+        head.bias.fill_(10.0)
+    always = termination_in_lists(model, "train", episodes=40, seed=2, batch=20)
+    assert always["missed"] == 0 and always["false_alarms"] == always["steps"] - always["ends"]
+    with torch.no_grad():
+        head.bias.fill_(-10.0)
+    never = termination_in_lists(model, "train", episodes=40, seed=2, batch=20)
+    assert never["missed"] == never["ends"] and never["false_alarms"] == 0

@@ -64,9 +64,14 @@ class SubtaskRunOptions:
     # With termination_only: this share of the environments runs instruction lists of seen instructions
     # (the train split) instead of single subtasks, the scripted Near-Optimal meta controller choosing each
     # step's subtask (see _ListRollout); every step is a termination example. Trained on single subtasks
-    # alone, the termination network missed 1.3% of the ends it met in Test #4's lists (6.6% of `Pick up
-    # tree`'s), and fine-tuning it on single subtasks alone made that worse (models/README.md).
+    # alone, the termination network missed 1.4% of the ends in Test #4's lists (`hcrl eval-subtask --lists
+    # test4`), and fine-tuning it on single subtasks alone made that worse (models/README.md).
     termination_list_share: float = 0.0
+    # The list worlds' cap on copies of a type beyond what the list needs (WorldConfig.max_objects_per_type;
+    # 0: none, as in the meta controller's training worlds). Most ends missed in Test #4's lists were of a
+    # `Pick up X` / `Transform X` with 3-6 X on the map, which capped 4-instruction lists seldom show;
+    # averaged over 4 seeds, Test #4's lists: 0.29% of ends missed uncapped, 0.85% with the cap of 2.
+    termination_list_max_objects_per_type: int = 0
     # Weight of the terminal states (label 1) in the termination loss: a missed end stalls a hard meta
     # controller, which waits for it, while a false alarm only makes it decide again.
     termination_positive_weight: float = 1.0
@@ -195,6 +200,7 @@ class _ListRollout:
         label = info.subtask_done(verb, obj)
         self.prev = np.where(done[:, None, None, None], next_obs, before)
         self.obs = next_obs.copy()
+        self.done = done  # [B] which episodes the step ended
         return {"prev": torch.from_numpy(before), "obs": torch.from_numpy(after), "verb": torch.from_numpy(verb),
                 "obj": torch.from_numpy(obj), "label": torch.from_numpy(label).float()}
 
@@ -314,7 +320,8 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
     list_envs = int(round(options.num_envs * options.termination_list_share))
     world = _world(train_cfg, options.num_envs - list_envs, seed=options.seed * 1000 + iteration)
-    lists = _ListRollout(BatchedWorld(list_envs, WorldConfig(split="train"), seed=options.seed * 1000 + iteration + 1),
+    list_world = WorldConfig(split="train", max_objects_per_type=options.termination_list_max_objects_per_type)
+    lists = _ListRollout(BatchedWorld(list_envs, list_world, seed=options.seed * 1000 + iteration + 1),
                          model, generator, options.bf16) if list_envs else None
     teacher = None
     if options.teacher_checkpoint:
@@ -482,3 +489,33 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
                 "success": float(sub[:, 1].mean()), "accuracy": float(sub[:, 2].mean()),
                 "false_alarm": float(sub[:, 3].mean()), "missed_end": float(sub[:, 4].mean())})
     return summary
+
+
+@torch.no_grad()
+def termination_in_lists(model: SubtaskController, split: str = "test4", episodes: int = 300, seed: int = 0,
+                         batch: int = 200) -> dict:
+    """The termination signal where a meta controller relies on it: the controller runs instruction lists of
+    `split` (original world) under the scripted Near-Optimal meta controller (see _ListRollout), and every
+    step's beta >= 0.5 is compared with the world's oracle. Returns totals and, per subtask, "ends" (steps
+    that accomplished it), "missed" (ends with beta < 0.5: a hard meta controller waits on), "false_alarms"
+    (beta >= 0.5 on other steps) and "steps". A fixed number of episodes per row, as `evaluate` counts."""
+    batch = min(batch, episodes)
+    rollout = _ListRollout(BatchedWorld(batch, WorldConfig(split=split), seed=seed), model,
+                           torch.Generator().manual_seed(seed), bf16=False)
+    quota = np.full(batch, episodes // batch, dtype=np.int64)
+    quota[: episodes % batch] += 1
+    counted = np.zeros(batch, dtype=np.int64)
+    tally: dict[tuple[int, int], np.ndarray] = {}   # (verb, obj) -> [ends, missed, false alarms, steps]
+    while (counted < quota).any():
+        ex = rollout.collect()
+        says = (model.termination_logit((ex["prev"], ex["obs"]), ex["verb"], ex["obj"]) >= 0).numpy()
+        label = ex["label"].numpy() > 0
+        for i in np.flatnonzero(counted < quota):
+            row = tally.setdefault((int(ex["verb"][i]), int(ex["obj"][i])), np.zeros(4, dtype=np.int64))
+            row += (label[i], label[i] and not says[i], says[i] and not label[i], 1)
+        counted += rollout.done
+    total = sum(tally.values())
+    return {"split": split, "episodes": int(quota.sum()), "ends": int(total[0]), "missed": int(total[1]),
+            "false_alarms": int(total[2]), "steps": int(total[3]),
+            "per_subtask": [{"subtask": subtask_name(v, o), "ends": int(r[0]), "missed": int(r[1]),
+                             "false_alarms": int(r[2]), "steps": int(r[3])} for (v, o), r in sorted(tally.items())]}

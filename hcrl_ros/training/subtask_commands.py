@@ -6,7 +6,7 @@ from pathlib import Path
 
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.training.paper_results import TABLE1
-from hcrl_ros.training.subtask import SubtaskRunOptions, evaluate_subtask, train_subtask
+from hcrl_ros.training.subtask import SubtaskRunOptions, evaluate_subtask, termination_in_lists, train_subtask
 
 _PAPER_COLUMN = {"seen": "train", "unseen": "unseen"}
 
@@ -22,6 +22,7 @@ def _options(args, out, analogy) -> SubtaskRunOptions:
                              init_checkpoint=getattr(args, "init", None),
                              termination_only=getattr(args, "termination_only", False),
                              termination_list_share=getattr(args, "termination_list_share", 0.0),
+                             termination_list_max_objects_per_type=getattr(args, "termination_list_objects_cap", 0),
                              termination_positive_weight=getattr(args, "termination_positive_weight", 1.0),
                              lr=getattr(args, "lr", None),
                              teacher_checkpoint=getattr(args, "teacher", None),
@@ -59,8 +60,26 @@ def _line(name, res, paper):
 HEADER = f"{'agent':<14} {'subtasks':<10} {'reward':>6}  {'success':>6}  {'accuracy':>6}    paper (reward, success, accuracy)"
 
 
+def _evaluate_in_lists(model, args) -> int:
+    res = termination_in_lists(model, args.lists, args.episodes, seed=args.seed)
+    if args.json:
+        print(json.dumps({**res, "checkpoint": str(args.checkpoint)}))
+        return 0
+    rate = lambda n, d: f"{100 * n / d:5.2f}%" if d else "    —"  # noqa: E731
+    print(f"{args.checkpoint}: termination in {res['episodes']} lists of {res['split']} (scripted meta controller)")
+    print(f"{'subtask':<22} {'ends':>6} {'missed':>7} {'':>6} {'steps':>7} {'false alarms':>12}")
+    for row in sorted(res["per_subtask"], key=lambda r: -(r["missed"] + r["false_alarms"])):
+        print(f"{row['subtask']:<22} {row['ends']:>6} {row['missed']:>7} {rate(row['missed'], row['ends'])} "
+              f"{row['steps']:>7} {row['false_alarms']:>12}")
+    print(f"{'all':<22} {res['ends']:>6} {res['missed']:>7} {rate(res['missed'], res['ends'])} "
+          f"{res['steps']:>7} {res['false_alarms']:>12}")
+    return 0
+
+
 def evaluate(args) -> int:
     model = SubtaskController.load(args.checkpoint)
+    if getattr(args, "lists", None):
+        return _evaluate_in_lists(model, args)
     res = evaluate_subtask(model, args.set, args.episodes, seed=args.seed, per_subtask=args.per_subtask,
                            action_quality=args.action_quality)
     res["checkpoint"] = str(args.checkpoint)
