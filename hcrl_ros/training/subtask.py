@@ -11,6 +11,10 @@ validation subtasks pick the checkpoint that is kept as `best.pt`.
 Termination labels come from the world's rules: the transition into a state accomplished the subtask. An
 episode ends when its subtask is done, so the terminal observation is the one state labelled 1 and is added
 to the batch for the termination loss only.
+
+A termination-only run (`termination_only`: the policy frozen, only a separate termination network trained)
+can give part of its batch to instruction lists of seen instructions (`termination_list_share`), the scripted
+meta controller choosing the subtask: there every step is a labelled example (`_ListRollout`).
 """
 from __future__ import annotations
 
@@ -70,7 +74,7 @@ class SubtaskRunOptions:
     # The list worlds' cap on copies of a type beyond what the list needs (WorldConfig.max_objects_per_type;
     # 0: none, as in the meta controller's training worlds). Most ends missed in Test #4's lists were of a
     # `Pick up X` / `Transform X` with 3-6 X on the map, which capped 4-instruction lists seldom show;
-    # averaged over 4 seeds, Test #4's lists: 0.29% of ends missed uncapped, 0.85% with the cap of 2.
+    # averaged over 4 seeds, 500 of Test #4's lists: 0.24% of ends missed uncapped, 0.85% with the cap of 2.
     termination_list_max_objects_per_type: int = 0
     # Weight of the terminal states (label 1) in the termination loss: a missed end stalls a hard meta
     # controller, which waits for it, while a false alarm only makes it decide again.
