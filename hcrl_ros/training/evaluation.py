@@ -239,6 +239,14 @@ def _lengths(num_instructions) -> tuple[int, ...] | None:
     return tuple(int(k) for k in num_instructions)
 
 
+def episode_quota(episodes: int, rows: int) -> np.ndarray:
+    """Episodes each of `rows` batch rows counts [rows] (module docstring): `episodes` in all, no bias to
+    short episodes."""
+    quota = np.full(rows, episodes // rows, dtype=np.int64)
+    quota[: episodes % rows] += 1
+    return quota
+
+
 def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", episodes: int = 1000, seed: int = 0,
              *, forgiving: bool = False, num_instructions: int | Sequence[int] | None = None,
              max_batch: int = DEFAULT_MAX_BATCH, config: WorldConfig | None = None, checkpoint: str | None = None,
@@ -278,8 +286,7 @@ def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", ep
     rows = np.arange(B)
     reset_agent(agent, rows)
 
-    quota = np.full(B, episodes // B, dtype=np.int64)
-    quota[: episodes % B] += 1
+    quota = episode_quota(episodes, B)
     offset = np.concatenate([[0], np.cumsum(quota)[:-1]])
     count = np.zeros(B, dtype=np.int64)
     returns = np.zeros(episodes)

@@ -23,6 +23,7 @@ import torch
 from hcrl_ros.agents.hierarchical import HierarchicalAgent
 from hcrl_ros.agents.meta_controller import MetaController
 from hcrl_ros.agents.subtask_controller import SubtaskController
+from hcrl_ros.training.evaluation import episode_quota
 from hcrl_ros.world.experts import near_optimal_subtasks
 from hcrl_ros.world.objects import ENEMY, FIRST_OBJECT_CHANNEL, TRANSFORM
 from hcrl_ros.world.tasks import Instruction
@@ -42,10 +43,8 @@ def first_errors(meta: MetaController, subtask: SubtaskController, split: str = 
     first: list[str | None] = [None] * batch
     other_args = np.zeros(batch, dtype=np.int64)
     counts: collections.Counter = collections.Counter()
-    # A fixed number of episodes per row, as `evaluate` counts them: counting whichever episodes end first
-    # would over-count short (mostly successful) ones.
-    quota = np.full(batch, episodes // batch, dtype=np.int64)
-    quota[: episodes % batch] += 1
+    # Counting whichever episodes end first would over-count short (mostly successful) ones.
+    quota = episode_quota(episodes, batch)
     counted = np.zeros(batch, dtype=np.int64)
     while (counted < quota).any():
         verb_t, obj_t = near_optimal_subtasks(world)

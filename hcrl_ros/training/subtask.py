@@ -37,6 +37,7 @@ from hcrl_ros.world.experts import blocked_moves, near_optimal_subtasks, subtask
 from hcrl_ros.world.objects import FIRST_MOVE
 from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
+from hcrl_ros.training.evaluation import episode_quota
 from hcrl_ros.training.optim import update
 
 
@@ -506,8 +507,7 @@ def termination_in_lists(model: SubtaskController, split: str = "test4", episode
     batch = min(batch, episodes)
     rollout = _ListRollout(BatchedWorld(batch, WorldConfig(split=split), seed=seed), model,
                            torch.Generator().manual_seed(seed), bf16=False)
-    quota = np.full(batch, episodes // batch, dtype=np.int64)
-    quota[: episodes % batch] += 1
+    quota = episode_quota(episodes, batch)
     counted = np.zeros(batch, dtype=np.int64)
     tally: dict[tuple[int, int], np.ndarray] = {}   # (verb, obj) -> [ends, missed, false alarms, steps]
     while (counted < quota).any():
