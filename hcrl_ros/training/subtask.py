@@ -34,7 +34,7 @@ from hcrl_ros.agents.checkpoint import CheckpointError, load_checkpoint, save_ch
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController, TeacherBank
 from hcrl_ros.world.experts import blocked_moves, near_optimal_subtasks, subtask_expert
-from hcrl_ros.world.objects import FIRST_MOVE
+from hcrl_ros.world.objects import FIRST_MOVE, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 from hcrl_ros.training.evaluation import episode_quota
@@ -509,17 +509,17 @@ def termination_in_lists(model: SubtaskController, split: str = "test4", episode
                            torch.Generator().manual_seed(seed), bf16=False)
     quota = episode_quota(episodes, batch)
     counted = np.zeros(batch, dtype=np.int64)
-    tally: dict[tuple[int, int], np.ndarray] = {}   # (verb, obj) -> [ends, missed, false alarms, steps]
+    columns = ("ends", "missed", "false_alarms", "steps")
+    tally = np.zeros((NUM_VERBS, NUM_OBJECTS, len(columns)), dtype=np.int64)   # [verb, object, column]
     while (counted < quota).any():
         ex = rollout.collect()
         says = (model.termination_logit((ex["prev"], ex["obs"]), ex["verb"], ex["obj"]) >= 0).numpy()
         label = ex["label"].numpy() > 0
-        for i in np.flatnonzero(counted < quota):
-            row = tally.setdefault((int(ex["verb"][i]), int(ex["obj"][i])), np.zeros(4, dtype=np.int64))
-            row += (label[i], label[i] and not says[i], says[i] and not label[i], 1)
+        rows = counted < quota
+        np.add.at(tally, (ex["verb"].numpy()[rows], ex["obj"].numpy()[rows]),
+                  np.stack([label, label & ~says, says & ~label, np.ones_like(label)], 1)[rows])
         counted += rollout.done
-    total = sum(tally.values())
-    return {"split": split, "episodes": int(quota.sum()), "ends": int(total[0]), "missed": int(total[1]),
-            "false_alarms": int(total[2]), "steps": int(total[3]),
-            "per_subtask": [{"subtask": subtask_name(v, o), "ends": int(r[0]), "missed": int(r[1]),
-                             "false_alarms": int(r[2]), "steps": int(r[3])} for (v, o), r in sorted(tally.items())]}
+    count = lambda r: dict(zip(columns, (int(x) for x in r)))  # noqa: E731
+    return {"split": split, "episodes": int(quota.sum()), **count(tally.sum((0, 1))),
+            "per_subtask": [{"subtask": subtask_name(int(v), int(o)), **count(tally[v, o])}
+                            for v, o in zip(*np.nonzero(tally[..., 3]))]}

@@ -9,6 +9,7 @@ from hcrl_ros.training.paper_results import TABLE1
 from hcrl_ros.training.subtask import SubtaskRunOptions, evaluate_subtask, termination_in_lists, train_subtask
 
 _PAPER_COLUMN = {"seen": "train", "unseen": "unseen"}
+_DEFAULTS = SubtaskRunOptions()  # what a command without a flag (e.g. `hcrl table1 --train`) gets
 
 
 def _options(args, out, analogy) -> SubtaskRunOptions:
@@ -16,15 +17,17 @@ def _options(args, out, analogy) -> SubtaskRunOptions:
                              distillation_iterations=args.distillation_iterations,
                              actor_critic_iterations=getattr(args, "actor_critic_iterations", None),
                              rollout_steps=getattr(args, "rollout_steps", 4),
-                             pool_stride=getattr(args, "pool_stride", 1),
-                             conv1_activation=getattr(args, "conv1_activation", "linear"),
+                             pool_stride=getattr(args, "pool_stride", _DEFAULTS.pool_stride),
+                             conv1_activation=getattr(args, "conv1_activation", _DEFAULTS.conv1_activation),
                              separate_termination=getattr(args, "separate_termination", False),
                              init_checkpoint=getattr(args, "init", None),
                              termination_only=getattr(args, "termination_only", False),
-                             termination_list_share=getattr(args, "termination_list_share", 0.0),
-                             termination_list_max_objects_per_type=getattr(args, "termination_list_objects_cap", 0),
-                             termination_positive_weight=getattr(args, "termination_positive_weight", 1.0),
-                             lr=getattr(args, "lr", None),
+                             termination_list_share=getattr(args, "termination_list_share", _DEFAULTS.termination_list_share),
+                             termination_list_max_objects_per_type=getattr(
+                                 args, "termination_list_objects_cap", _DEFAULTS.termination_list_max_objects_per_type),
+                             termination_positive_weight=getattr(args, "termination_positive_weight",
+                                                                 _DEFAULTS.termination_positive_weight),
+                             lr=getattr(args, "lr", _DEFAULTS.lr),
                              teacher_checkpoint=getattr(args, "teacher", None),
                              eval_every=getattr(args, "eval_every", 250),
                              architecture=getattr(args, "architecture", "parameter_prediction"),
