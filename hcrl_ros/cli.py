@@ -287,6 +287,7 @@ def add_diagnose_meta_arguments(parser):
     parser.add_argument("--subtask-checkpoint", default=None, help="default: the one recorded in the checkpoint")
     parser.add_argument("--split", default="test1")
     parser.add_argument("--episodes", type=int, default=600)
+    parser.add_argument("--world", choices=("original", "forgiving"), default="original")
     parser.add_argument("--seed", type=int, default=0)
 
 

@@ -183,6 +183,9 @@ def test_diagnose_meta_counts_each_episode_once_and_tells_a_trained_meta_control
         assert "(60)" in format_counts(counts)
     assert sum(n for (ok, _), n in trained.items() if ok) >= 40          # seen here: 60 of 60
     assert sum(n for (ok, why), n in fresh.items() if why == "none") <= 5  # an untrained one errs at once
+    p = _hcrl("diagnose-meta", "--checkpoint", "models/meta_controller.pt", "--split", "train", "--episodes", "20",
+              "--world", "forgiving")
+    assert p.returncode == 0 and "forgiving world, 20 episodes" in p.stdout and "(20)" in p.stdout, p.stdout + p.stderr
 
 
 def test_near_optimal_meta_runs_a_learned_subtask_controller_on_the_true_pointer():

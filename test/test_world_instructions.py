@@ -10,7 +10,7 @@ from hcrl_ros.world.objects import ACTIONS, OBJECT_ID
 from hcrl_ros.world.tasks import KIND_ID, PICK_UP, TRANSFORM, VISIT
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 
-COW, PIG, MILK, HEART = (OBJECT_ID[n] for n in ("cow", "pig", "milk", "heart"))
+COW, PIG, MILK, HEART, STONE = (OBJECT_ID[n] for n in ("cow", "pig", "milk", "heart", "stone"))
 
 
 def make(layout, instructions, agent=None, water=(), **cfg):
@@ -177,21 +177,22 @@ def free_cells(w):
     return free
 
 
-def test_forgiving_regenerates_missing_targets_at_reset():
+def test_forgiving_places_the_current_instructions_missing_target_at_reset():
     w = make(["@....", ".~~..", "....."], "Visit pig; Pick up cow; Transform all heart", forgiving=True)
-    assert w.counts[0, PIG] == 1 and w.counts[0, COW] == 1
-    assert w.counts[0, HEART] == 0  # not for an `all` instruction
-    for obj in (PIG, COW):
-        (r, c), = np.argwhere(w.objects[0] == obj)
-        assert not w.water[0, r, c] and not w.block[0, r, c] and (r, c) != tuple(w.agent[0])
+    assert w.counts[0, PIG] == 1
+    assert w.counts[0, COW] == 0    # not yet: only the current instruction's target
+    assert w.counts[0, HEART] == 0  # and never for an `all` instruction
+    (r, c), = np.argwhere(w.objects[0] == PIG)
+    assert not w.water[0, r, c] and not w.block[0, r, c] and (r, c) != tuple(w.agent[0])
 
 
-def test_forgiving_regenerates_what_an_out_of_order_action_removed():
-    w = make(["@c...", ".....", "....."], "Visit heart; Pick up cow", forgiving=True)
-    assert w.counts[0, HEART] == 1
+def test_forgiving_regenerates_what_an_out_of_order_action_removed_once_it_is_needed():
+    w = make(["@ch..", ".....", "....."], "Visit heart; Pick up cow", forgiving=True)
     step(w, "pick_up_east")  # the cow, out of order
-    assert w.counts[0, COW] == 1 and w.objects[0, 0, 1] != COW
-    assert w.counts[0, HEART] == 1
+    assert w.counts[0, COW] == 0 and w.counts[0, HEART] == 1
+    step(w, "move_east")
+    step(w, "move_east")     # onto the heart: `Pick up cow` is current, and a cow is placed
+    assert pointer(w) == 1 and w.counts[0, COW] == 1
 
 
 def test_forgiving_regenerates_for_the_next_instruction():
@@ -211,11 +212,18 @@ def test_forgiving_does_not_regenerate_all_targets():
 
 
 def test_forgiving_all_then_visit_same_type():
-    # While "Pick up all milk" is current the later "Visit milk" keeps a milk alive only once the `all`
-    # is done: picking the last milk completes it, and then one is placed for the visit.
+    # Picking the last milk completes "Pick up all milk"; only then, "Visit milk" being current, is one placed.
     w = make(["@m...", ".....", "....."], "Pick up all milk; Visit milk", forgiving=True)
     step(w, "pick_up_east")
     assert pointer(w) == 1 and w.counts[0, MILK] == 1
+
+
+def test_forgiving_places_nothing_for_a_later_instruction_after_an_all():
+    # "Pick up all stone" done, the stone a later instruction needs comes from transforming the rock: no
+    # stone appears in the meantime (it would read as "Pick up all stone" not being done).
+    w = make(["@sr..", ".....", "....."], "Pick up all stone; Transform rock; Pick up stone", forgiving=True)
+    step(w, "pick_up_east")
+    assert pointer(w) == 1 and w.counts[0, STONE] == 0
 
 
 def test_unforgiving_never_regenerates():

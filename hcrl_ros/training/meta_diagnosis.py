@@ -34,10 +34,11 @@ ARGUMENT_PATIENCE = 3  # steps of other arguments (same pointer) before they cou
 
 @torch.no_grad()
 def first_errors(meta: MetaController, subtask: SubtaskController, split: str = "test1", episodes: int = 600,
-                 seed: int = 0, batch: int = 200) -> collections.Counter:
-    """Counter of (success, first error) over `episodes` episodes of `split` (original world)."""
+                 seed: int = 0, batch: int = 200, forgiving: bool = False) -> collections.Counter:
+    """Counter of (success, first error) over `episodes` episodes of `split` (the original world, or the
+    forgiving one)."""
     batch = min(batch, episodes)
-    world = BatchedWorld(batch, WorldConfig(split=split), seed=seed)
+    world = BatchedWorld(batch, WorldConfig(split=split, forgiving=forgiving), seed=seed)
     world.reset()
     agent = HierarchicalAgent(meta, subtask, world, greedy=True, seed=seed)
     first: list[str | None] = [None] * batch
@@ -98,7 +99,8 @@ def main(args) -> int:
     torch.set_num_threads(1)
     meta = MetaController.load(args.checkpoint)
     path = subtask_checkpoint_of(args.checkpoint, args.subtask_checkpoint)
-    counts = first_errors(meta, SubtaskController.load(path), args.split, args.episodes, args.seed)
-    print(f"{args.checkpoint} over {path}, {args.split}, {args.episodes} episodes (greedy)")
+    counts = first_errors(meta, SubtaskController.load(path), args.split, args.episodes, args.seed,
+                          forgiving=args.world == "forgiving")
+    print(f"{args.checkpoint} over {path}, {args.split}, {args.world} world, {args.episodes} episodes (greedy)")
     print(format_counts(counts))
     return 0

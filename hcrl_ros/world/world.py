@@ -13,8 +13,8 @@ Rules (paper section 6.1 and appendix D; DESIGN.md section 3 fixes what the pape
   `Transform X` when the agent picks up / transforms an X; `... all X` when no X is left. After an
   instruction is done, the following ones that already hold by state (a visit of the cell the agent stands
   on, an `all` whose target is gone) are done in the same step.
-- Forgiving world: whenever a remaining non-`all` instruction's target has no instance, one is placed on a
-  random empty cell.
+- Forgiving world: whenever the current instruction is not an `all` one and its target has no instance, one
+  is placed on a random empty cell.
 
 Finished episodes are reset inside `step` from a pool of pre-generated episodes (see generation.py), so a
 caller only ever calls `step`. The observation buffer is updated in place, cell by cell.
@@ -423,23 +423,21 @@ class BatchedWorld:
                 self.enemy_age[absent] = 0
 
     def _regenerate_targets(self, rows):
-        """Forgiving world: place a missing target of any remaining non-`all` instruction."""
+        """Forgiving world: place an instance of the current instruction's target where none is left (not for
+        an `all` instruction). Only the current one's: an X placed for a later instruction right after
+        `Pick up all X` was done showed the agent an X as if that instruction were not done."""
         if not len(rows):
             return
-        need = np.zeros((len(rows), NUM_OBJECTS), dtype=bool)
-        k = np.arange(len(rows))
-        for i in range(int(self.num_instructions[rows].max())):
-            kind, obj = self.instructions[rows, i, 0], self.instructions[rows, i, 1]
-            remaining = (i >= self.pointer[rows]) & (i < self.num_instructions[rows]) & ~KIND_IS_ALL[kind]
-            need[k[remaining], obj[remaining]] = True
-        missing = need & (self.counts[rows] == 0)
-        for obj in np.flatnonzero(missing.any(0)):
-            sub = rows[missing[:, obj]]
+        kind, obj = (x[rows] for x in self.current_instruction())
+        missing = ~KIND_IS_ALL[kind] & (self.counts[rows, obj] == 0)
+        rows, obj = rows[missing], obj[missing]
+        for target in np.unique(obj):
+            sub = rows[obj == target]
             cells = self._random_empty_cells(sub)
             ok = cells[:, 0] >= 0
             sub, cells = sub[ok], cells[ok]
-            self._set_object(sub, cells[:, 0], cells[:, 1], np.full(len(sub), obj))
-            if obj == ENEMY:
+            self._set_object(sub, cells[:, 0], cells[:, 1], np.full(len(sub), target))
+            if target == ENEMY:
                 self.enemy_pos[sub] = cells
                 self.enemy_age[sub] = 0
 
