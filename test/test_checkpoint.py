@@ -62,6 +62,13 @@ def test_teachers_round_trip(tmp_path):
     assert torch.equal(loaded(obs[:2], v, o).logits, bank(obs[:2], v, o).logits)
 
 
+def test_saved_file_has_the_mode_open_would_give_it(saved, tmp_path):
+    _, path = saved
+    plain = tmp_path / "plain"
+    plain.write_bytes(b"")
+    assert path.stat().st_mode & 0o777 == plain.stat().st_mode & 0o777
+
+
 def test_missing_file(tmp_path):
     with pytest.raises(CheckpointError, match="not found") as e:
         load_checkpoint(tmp_path / "nope.pt", "subtask_controller")
