@@ -263,8 +263,8 @@ def test_distillation_from_a_teacher_bank_follows_the_banks_policy(tmp_path):
     save_checkpoint(tmp_path / "bank.pt", bank, bank.config, extra={"subtasks": [list(s) for s in bank.subtasks]})
     _subtask_run(tmp_path, 30, teacher_checkpoint=str(tmp_path / "bank.pt"), teacher_action_prob=0.0)
     student = SubtaskController.load(tmp_path / "run" / "latest.pt")
-    from hcrl_ros.training.subtask import _world
-    world = _world(SMALL, 200, seed=5)
+    from hcrl_ros.training.subtask import subtask_world
+    world = subtask_world(SMALL, 200, seed=5)
     obs = world.reset()
     verb, obj = (torch.as_tensor(x) for x in world.current_subtask())
     with torch.no_grad():
@@ -281,11 +281,11 @@ def test_meta_training_config_names_an_unknown_imitation_world():
 
 def test_meta_training_worlds_leave_the_per_type_cap_to_the_config():
     """Uncapped training worlds (the default) hold types beyond max(2, needed) instances; capped ones never."""
-    from hcrl_ros.training.meta import MetaTrainingConfig, _world
+    from hcrl_ros.training.meta import MetaTrainingConfig, instruction_world
     from hcrl_ros.world.objects import FIRST_OBJECT_CHANNEL, NUM_OBJECTS
 
     def excess_copies(cap):
-        world = _world(MetaTrainingConfig(max_objects_per_type=cap), 256, 3, forgiving=False, lengths=(1, 2, 3, 4))
+        world = instruction_world(MetaTrainingConfig(max_objects_per_type=cap), 256, 3, forgiving=False, lengths=(1, 2, 3, 4))
         world.reset()
         counts = world.obs[:, FIRST_OBJECT_CHANNEL:FIRST_OBJECT_CHANNEL + NUM_OBJECTS].sum((2, 3))   # [B, 15]
         needed = np.zeros_like(counts)

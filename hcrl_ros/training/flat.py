@@ -30,8 +30,8 @@ import torch.nn.functional as F
 
 from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.flat_controller import FlatAgent, FlatController, FlatControllerConfig
-from hcrl_ros.training.meta import MetaTrainingConfig, _autocast, _world
-from hcrl_ros.training.optim import resume, update
+from hcrl_ros.training.meta import MetaTrainingConfig, instruction_world
+from hcrl_ros.training.optim import bf16_autocast, resume, update
 from hcrl_ros.training.subtask import gae
 from hcrl_ros.world.experts import near_optimal_subtasks, subtask_expert
 
@@ -98,7 +98,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
     def start_phase(phase, it):
         lengths = {"pretrain": (1,), "imitation": cfg.curriculum_lengths, "actor_critic": (cfg.finetune_length,)}[phase]
         forgiving = phase != "actor_critic" and cfg.imitation_world == "forgiving"
-        world = _world(cfg, options.num_envs, options.seed * 7919 + it, forgiving=forgiving, lengths=lengths)
+        world = instruction_world(cfg, options.num_envs, options.seed * 7919 + it, forgiving=forgiving, lengths=lengths)
         world.reset()
         return FlatAgent(model, world, greedy=False, seed=options.seed + it)
 
@@ -127,7 +127,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
                     "state": agent.state, "instructions": (world.instructions.copy(), world.num_instructions.copy())}
             if imitating:
                 step["teacher_actions"], step["teacher_shift"] = expert_labels(world, agent.state.pointer)
-            with torch.no_grad(), _autocast(options.bf16):
+            with torch.no_grad(), bf16_autocast(options.bf16):
                 out_, shift, action, nxt = model.decide((step["prev"], step["obs"]), agent.state, agent.memory,
                                                         agent.mask, generator=agent.generator)
                 if teacher_rows.any():
@@ -157,7 +157,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
         memory, mask = model.encode_instructions(np.concatenate([s["instructions"][0] for s in steps]),
                                                  np.concatenate([s["instructions"][1] for s in steps]))
         shift = cat("teacher_shift") if imitating else cat("shift")
-        with _autocast(options.bf16):
+        with bf16_autocast(options.bf16):
             out_ = model((cat("prev"), cat("obs")), state, memory, mask, shift=shift)
         logp = torch.log_softmax(out_.action_logits.float(), -1)                     # [T*B, 13]
         if imitating:
@@ -167,7 +167,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
         else:
             reward, done = torch.stack([s["reward"] for s in steps]), torch.stack([s["done"] for s in steps])
             values = torch.stack([s["value"] for s in steps])
-            with torch.no_grad(), _autocast(options.bf16):
+            with torch.no_grad(), bf16_autocast(options.bf16):
                 h, shift_logits = model.context((torch.from_numpy(agent.prev_obs), torch.from_numpy(world.obs)),
                                                 agent.state)
                 last = model.read_and_act(h, agent.state, shift_logits.argmax(-1), agent.memory, agent.mask)[3]

@@ -50,7 +50,7 @@ from hcrl_ros.training.subtask import gae
 from hcrl_ros.world.experts import near_optimal_subtasks
 from hcrl_ros.world.tasks import get_split
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
-from hcrl_ros.training.optim import resume, update
+from hcrl_ros.training.optim import bf16_autocast, resume, update
 
 
 @dataclass(frozen=True)
@@ -151,10 +151,6 @@ class MetaRunOptions:
     log: bool = True
 
 
-def _autocast(enabled):
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
-
-
 class _Driver:
     """Runs the hierarchical agent on a batched world, keeping what a training step needs."""
 
@@ -182,7 +178,7 @@ class _Driver:
         obs = w.obs
         prev, cur = torch.from_numpy(a.prev_obs), torch.from_numpy(obs)
         old = a.state
-        with _autocast(self.bf16):
+        with bf16_autocast(self.bf16):
             before = self.subtask((prev, cur), old.verb, old.obj)
         beta = before.termination_logit >= 0
         termination = torch.where(torch.from_numpy(a.started), beta, torch.ones_like(beta))
@@ -197,7 +193,7 @@ class _Driver:
             decision = MetaDecision(*(torch.where(t, f, d) for f, d in zip(forced, decision)))
             nxt = type(nxt)(*(torch.where(t.view(-1, *([1] * (x.dim() - 1))), f, x) for f, x in zip(forced_next, nxt)))
         a.state = nxt
-        with _autocast(self.bf16):
+        with bf16_autocast(self.bf16):
             logits = action_logits(self.subtask, (prev, cur), before, old.verb, old.obj, nxt.verb, nxt.obj)
         action = torch.multinomial(logits.softmax(-1), 1, generator=self.generator).squeeze(1)
         a.prev_obs = obs.copy()
@@ -222,7 +218,7 @@ def _memory(meta, records):
     return meta.encode_instructions(ins, num)
 
 
-def _world(cfg: MetaTrainingConfig, n, seed, forgiving: bool, lengths) -> BatchedWorld:
+def instruction_world(cfg: MetaTrainingConfig, n, seed, forgiving: bool, lengths) -> BatchedWorld:
     return BatchedWorld(n, WorldConfig(
         split="train", num_instructions=tuple(lengths), map_sizes=cfg.curriculum_map_sizes,
         block_density=cfg.block_density, water_density=cfg.water_density, forgiving=forgiving,
@@ -274,7 +270,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
         lengths = [n for n in cfg.curriculum_lengths if n <= max_length] if imitation else [cfg.finetune_length]
         rows = options.num_envs if imitation else options.actor_critic_num_envs
         forgiving = imitation and cfg.imitation_world == "forgiving"
-        world = _world(cfg, rows, options.seed * 7919 + it, forgiving=forgiving, lengths=lengths)
+        world = instruction_world(cfg, rows, options.seed * 7919 + it, forgiving=forgiving, lengths=lengths)
         return _Driver(world, meta, subtask, options.seed + it, options.bf16)
 
     driver = make_driver(iteration)
@@ -300,7 +296,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
         decision = MetaDecision(*(torch.cat([r["decision"][i] for r in records]) for i in range(4)))
         if imitation:
             label = MetaDecision(*(torch.cat([r["label"][i] for r in records]) for i in range(4)))
-            with _autocast(options.bf16):
+            with bf16_autocast(options.bf16):
                 out_ = meta(obs, term, state, memory, mask, shift=label.shift)
             upd = label.update.float()
             loss_update = F.binary_cross_entropy(out_.update_prob.float().clamp(1e-6, 1 - 1e-6), upd)
@@ -321,7 +317,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
             adv, returns = gae(reward, values.float(), done, last, cfg.gamma, cfg.gae_lambda)
             adv, returns = adv.reshape(-1), returns.reshape(-1)
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-            with _autocast(options.bf16):
+            with bf16_autocast(options.bf16):
                 out_ = meta(obs, term, state, memory, mask, shift=decision.shift)
             logp_goal = (-F.cross_entropy(out_.verb_logits.float(), decision.verb, reduction="none")
                          - F.cross_entropy(out_.obj_logits.float(), decision.obj, reduction="none"))

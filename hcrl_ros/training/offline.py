@@ -61,11 +61,11 @@ from hcrl_ros.agents.checkpoint import CheckpointError, load_checkpoint, save_ch
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.training.episodes import Episode, EpisodeReader, EpisodeReport
-from hcrl_ros.training.subtask import _autocast, validate
+from hcrl_ros.training.subtask import validate
 from hcrl_ros.world.objects import GRID_SIZE, LIST_DONE_REWARD, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS
 from hcrl_ros.world.world import subtask_done
-from hcrl_ros.training.optim import update
+from hcrl_ros.training.optim import bf16_autocast, update
 
 _OBS_BITS = NUM_CHANNELS * GRID_SIZE * GRID_SIZE  # 1800 binary cells -> 225 bytes packed
 _OBS_SHAPE = (NUM_CHANNELS, GRID_SIZE, GRID_SIZE)
@@ -424,7 +424,7 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
         extra_count = (B if dataset.labels == "recorded" else max(1, int(round(B * extra_share))))
         if distilling:
             i = rng.integers(0, dataset.num_steps, B)
-            with _autocast(options.bf16):
+            with bf16_autocast(options.bf16):
                 out_ = model(_pair(dataset, dataset.prev[i], dataset.cur[i]),
                              torch.from_numpy(dataset.verb[i]), torch.from_numpy(dataset.obj[i]))
                 term = termination_loss(out_.termination_logit.float(),
@@ -440,7 +440,7 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
             starts = rng.integers(0, dataset.num_steps, max(1, B // H))
             idx, mask_np, last = dataset.windows(starts, H)
             flat = idx.reshape(-1)
-            with _autocast(options.bf16):
+            with bf16_autocast(options.bf16):
                 out_ = model(_pair(dataset, dataset.prev[flat], dataset.cur[flat]),
                              torch.from_numpy(dataset.verb[flat]), torch.from_numpy(dataset.obj[flat]))
                 mflat = torch.from_numpy(mask_np.reshape(-1))

@@ -11,6 +11,11 @@ from hcrl_ros.agents.checkpoint import load_checkpoint
 GRAD_CLIP_NORM = 40.0  # ours (the paper gives none): a bound for rare spikes, far above typical norms
 
 
+def bf16_autocast(enabled: bool):
+    """bfloat16 autocast on the CPU (about 2x faster for these networks here), or nothing when disabled."""
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+
+
 def update(model: torch.nn.Module, optimizer: torch.optim.Optimizer, loss: torch.Tensor, regularizer=None,
            embed_fns=None) -> dict:
     """One optimizer step on `loss` (+ xi * L_AM on each of `embed_fns`, default `model.embed`, when a

@@ -38,7 +38,7 @@ from hcrl_ros.world.objects import FIRST_MOVE, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 from hcrl_ros.training.evaluation import episode_quota
-from hcrl_ros.training.optim import update
+from hcrl_ros.training.optim import bf16_autocast, update
 
 
 @dataclass
@@ -97,13 +97,14 @@ class SubtaskRunOptions:
     log: bool = True                # TensorBoard + progress bar
 
 
-def _world(cfg: SubtaskTrainingConfig, num_envs: int, seed: int, subtasks="seen", map_sizes=None) -> BatchedWorld:
+def subtask_world(cfg: SubtaskTrainingConfig, num_envs: int, seed: int, subtasks="seen",
+                  map_sizes=None) -> BatchedWorld:
     return BatchedWorld(num_envs, WorldConfig(
         subtasks=subtasks, map_sizes=map_sizes or cfg.curriculum_map_sizes, block_density=cfg.block_density,
         water_density=cfg.water_density, object_density=cfg.object_density), seed=seed)
 
 
-class _Rollout:
+class SubtaskRollout:
     """The student acting in a batch of subtask episodes; yields training batches of `steps` steps."""
 
     def __init__(self, world: BatchedWorld, model, generator: torch.Generator, bf16: bool, teacher=None):
@@ -121,7 +122,7 @@ class _Rollout:
         if self.teacher is None:
             action, optimal = subtask_expert(self.obs, verb.numpy(), obj.numpy())
             return torch.from_numpy(optimal / optimal.sum(1, keepdims=True)).float(), torch.from_numpy(action)
-        with torch.no_grad(), _autocast(self.bf16):
+        with torch.no_grad(), bf16_autocast(self.bf16):
             logits = self.teacher((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, obj).logits
         probs = torch.softmax(logits.float(), -1)
         return probs, torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
@@ -134,7 +135,7 @@ class _Rollout:
         term = {"prev": [], "obs": [], "verb": [], "obj": [], "label": []}
         for _ in range(steps):
             verb, obj = (torch.as_tensor(x) for x in w.current_subtask())
-            with torch.no_grad(), _autocast(self.bf16):
+            with torch.no_grad(), bf16_autocast(self.bf16):
                 out = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, obj)
             probs = torch.softmax(out.logits.float(), -1)
             action = torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
@@ -170,7 +171,7 @@ class _Rollout:
             self.prev = np.where(done[:, None, None, None], next_obs, self.obs)  # a new episode repeats frame 0
             self.obs = next_obs.copy()
         verb, obj = (torch.as_tensor(x) for x in w.current_subtask())
-        with torch.no_grad(), _autocast(self.bf16):
+        with torch.no_grad(), bf16_autocast(self.bf16):
             last_value = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, obj).value.float()
         stacked = {k: torch.stack(v) for k, v in batch.items() if v}          # [T, B, ...]
         stacked["last_value"] = last_value
@@ -194,7 +195,7 @@ class _ListRollout:
     def collect(self) -> dict[str, torch.Tensor]:
         w = self.world
         verb, obj = near_optimal_subtasks(w)
-        with torch.no_grad(), _autocast(self.bf16):
+        with torch.no_grad(), bf16_autocast(self.bf16):
             logits = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), torch.from_numpy(verb),
                                 torch.from_numpy(obj)).logits
         action = torch.multinomial(logits.float().softmax(-1), 1, generator=self.generator).squeeze(1)
@@ -214,10 +215,6 @@ def _concat_terms(terms: dict | None, more: dict) -> dict:
     return more if terms is None else {k: torch.cat([terms[k], more[k]]) for k in terms}
 
 
-def _autocast(enabled: bool):
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
-
-
 def gae(reward, value, done, last_value, gamma: float, lam: float):
     """Generalized advantage estimation over [T, B] tensors; `done` cuts the bootstrap at episode ends."""
     T = reward.shape[0]
@@ -234,7 +231,7 @@ def gae(reward, value, done, last_value, gamma: float, lam: float):
 
 
 def actor_critic_terms(logp_all, value, batch, train_cfg: SubtaskTrainingConfig):
-    """A2C with GAE on a rollout batch ([T, B] tensors from `_Rollout.collect`), from the network's
+    """A2C with GAE on a rollout batch ([T, B] tensors from `SubtaskRollout.collect`), from the network's
     log-probabilities [T*B, 13] and values [T*B] on its states: (policy-gradient loss with normalised
     advantages, value loss, entropy)."""
     adv, returns = gae(batch["reward"], batch["value"], batch["done"], batch["last_value"],
@@ -324,7 +321,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
 
     generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
     list_envs = int(round(options.num_envs * options.termination_list_share))
-    world = _world(train_cfg, options.num_envs - list_envs, seed=options.seed * 1000 + iteration)
+    world = subtask_world(train_cfg, options.num_envs - list_envs, seed=options.seed * 1000 + iteration)
     list_world = WorldConfig(split="train", max_objects_per_type=options.termination_list_max_objects_per_type)
     lists = _ListRollout(BatchedWorld(list_envs, list_world, seed=options.seed * 1000 + iteration + 1),
                          model, generator, options.bf16) if list_envs else None
@@ -334,7 +331,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         for p in teacher.parameters():
             p.requires_grad_(False)
         origin["teacher_checkpoint"] = str(options.teacher_checkpoint)
-    rollout = _Rollout(world, model, generator, options.bf16, teacher)
+    rollout = SubtaskRollout(world, model, generator, options.bf16, teacher)
     writer = None
     if options.log:
         from torch.utils.tensorboard import SummaryWriter
@@ -361,7 +358,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
             terms = _concat_terms(terms, lists.collect())
             env_steps += list_envs
         flat = lambda x: x.reshape(T * B, *x.shape[2:])  # noqa: E731  [T, B, ...] -> [T*B, ...]
-        with _autocast(options.bf16):
+        with bf16_autocast(options.bf16):
             out_ = model((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]), flat(batch["obj"]))
             term_loss = _termination_loss(model, out_.termination_logit.float(), terms,
                                           options.termination_positive_weight)
@@ -442,7 +439,7 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
         raise ValueError(f"unknown subtask set {subtask_set!r} (known: {', '.join(SUBTASK_SETS)})")
     num_envs = min(num_envs, episodes)
     per_row = math.ceil(episodes / num_envs)
-    world = _world(train_cfg, num_envs, seed, subtasks=subtask_set, map_sizes=map_sizes)
+    world = subtask_world(train_cfg, num_envs, seed, subtasks=subtask_set, map_sizes=map_sizes)
     generator = torch.Generator().manual_seed(seed)
     obs = world.reset().copy()
     prev = obs.copy()

@@ -25,8 +25,8 @@ import torch.nn.functional as F
 from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.config import SubtaskTrainingConfig, TeacherConfig
 from hcrl_ros.agents.subtask_controller import TeacherBank
-from hcrl_ros.training.optim import resume, update
-from hcrl_ros.training.subtask import _autocast, _Rollout, _world, actor_critic_terms
+from hcrl_ros.training.optim import bf16_autocast, resume, update
+from hcrl_ros.training.subtask import SubtaskRollout, actor_critic_terms, subtask_world
 from hcrl_ros.world.tasks import SEEN_SUBTASKS
 
 
@@ -66,8 +66,8 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     (out / "run.json").write_text(json.dumps({"train_config": train_cfg.to_dict(), "options": asdict(options)},
                                              indent=2))
     generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
-    world = _world(train_cfg, options.num_envs, seed=options.seed * 1000 + iteration, subtasks=bank.subtasks)
-    rollout = _Rollout(world, bank, generator, options.bf16)
+    world = subtask_world(train_cfg, options.num_envs, seed=options.seed * 1000 + iteration, subtasks=bank.subtasks)
+    rollout = SubtaskRollout(world, bank, generator, options.bf16)
     writer = None
     if options.log:
         from torch.utils.tensorboard import SummaryWriter
@@ -79,7 +79,7 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         T, B = batch["action"].shape
         env_steps += T * B
         flat = lambda x: x.reshape(T * B, *x.shape[2:])  # noqa: E731  [T, B, ...] -> [T*B, ...]
-        with _autocast(options.bf16):
+        with bf16_autocast(options.bf16):
             out_ = bank((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]), flat(batch["obj"]))
         logp_all = torch.log_softmax(out_.logits.float(), -1)                   # [T*B, 13]
         policy_loss, value_loss, entropy = actor_critic_terms(logp_all, out_.value.float(), batch, train_cfg)
@@ -125,7 +125,7 @@ def evaluate_teachers(bank: TeacherBank, episodes: int = 600, seed: int = 777, m
                       train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig()) -> dict:
     """One episode per row on the bank's subtasks (actions sampled): mean reward, success, and the success
     of the worst subtask."""
-    world = _world(train_cfg, episodes, seed, subtasks=bank.subtasks, map_sizes=map_sizes)
+    world = subtask_world(train_cfg, episodes, seed, subtasks=bank.subtasks, map_sizes=map_sizes)
     generator = torch.Generator().manual_seed(seed)
     obs = world.reset().copy()
     prev = obs.copy()
