@@ -191,6 +191,7 @@ class _ListRollout:
         self.world, self.model, self.generator, self.bf16 = world, model, generator, bf16
         self.obs = world.reset().copy()
         self.prev = self.obs.copy()
+        self.done = np.zeros(world.num_envs, dtype=bool)  # [B] which episodes the last step ended
 
     def collect(self) -> dict[str, torch.Tensor]:
         w = self.world
@@ -206,7 +207,7 @@ class _ListRollout:
         label = info.subtask_done(verb, obj)
         self.prev = np.where(done[:, None, None, None], next_obs, before)
         self.obs = next_obs.copy()
-        self.done = done  # [B] which episodes the step ended
+        self.done = done
         return {"prev": torch.from_numpy(before), "obs": torch.from_numpy(after), "verb": torch.from_numpy(verb),
                 "obj": torch.from_numpy(obj), "label": torch.from_numpy(label).float()}
 
