@@ -180,9 +180,10 @@ def add_render_arguments(parser):
     parser.add_argument("--fps", type=float, default=4.0, help="frames per second (default 4)")
 
 
-@command("bench", "hcrl_ros.bench", "throughput benchmarks with same-run baselines (targets: world, nodes)")
+@command("bench", "hcrl_ros.bench", "throughput benchmarks with same-run baselines (targets: world, nodes, recorder)")
 def add_bench_arguments(parser):
-    parser.add_argument("target", help="what to measure: world (batched world steps/s)")
+    parser.add_argument("target", help="what to measure: world (batched world steps/s), nodes (lock-step rounds/s "
+                                       "through the ROS nodes), recorder (messages/s the recorder node writes)")
     parser.add_argument("--seconds", type=float, default=1.0, help="least time per measured cell (default 1)")
     parser.add_argument("--batch-sizes", default="1,128,1024,8192", help="world: batch sizes (default 1,128,1024,8192)")
     parser.add_argument("--splits", default="train,test1", help="world: splits (default train,test1)")
@@ -190,6 +191,12 @@ def add_bench_arguments(parser):
                         help="nodes: lock-step rounds measured per configuration (default 2000)")
     parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"),
                         help="nodes: with the recorder node, without, or both (auto: both when it exists)")
+    parser.add_argument("--modes", default="acked,flood",
+                        help="recorder: acked (a publisher that waits for acknowledgements: lossless), flood")
+    parser.add_argument("--rate", type=float, default=0.0,
+                        help="recorder: pace the flood at this many msg/s (default 0: as fast as it goes)")
+    parser.add_argument("--compression", default="zstd", help="recorder: zstd, lz4 or none (default zstd)")
+    parser.add_argument("--keep", action="store_true", help="recorder: keep the bags (their directory is printed)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -201,9 +208,9 @@ def add_demo_arguments(parser):
     parser.add_argument("--fps", type=float, default=6.0, help="frames per second (default 6)")
 
 
-@command("bag", "hcrl_ros.ros.bag", "bag tools: info (episodes, steps, success, topics), repair, bench (recorder msg/s)")
+@command("bag", "hcrl_ros.bags.cli", "bag tools: info (episodes, steps, success, topics), repair")
 def add_bag_arguments(parser):
-    from hcrl_ros.ros.bag import add_arguments  # no rclpy: bag.py imports it only where needed
+    from hcrl_ros.bags.cli import add_arguments  # no rclpy, no torch
 
     add_arguments(parser)
 

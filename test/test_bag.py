@@ -1,4 +1,4 @@
-"""hcrl_ros.ros.bag: bag layout (rosbag2 Jazzy + MCAP ros2 profile), independent readers (rosbags, mcap_ros2),
+"""hcrl_ros.bags: bag layout (rosbag2 Jazzy + MCAP ros2 profile), independent readers (rosbags, mcap_ros2),
 our tolerant streaming reader (truncated / unfinished files), inspect / info / repair. No DDS traffic here
 except one type-hash lookup; the recorder and replay nodes are tested in test_recorder.py / test_replay.py.
 
@@ -21,7 +21,8 @@ import yaml
 from rclpy.serialization import serialize_message
 
 import hcrl_msgs.msg as M
-from hcrl_ros.ros import bag as B
+from hcrl_ros import bags as B
+from hcrl_ros.bags import format as F
 from hcrl_ros.ros.qos import TOPICS, resolve_topic
 
 SEP = "=" * 80
@@ -115,14 +116,14 @@ def check_episode_continuity(observations) -> dict[int, list[int]]:
 # -------------------------------------------------------------------------------------------------- tests
 def test_message_definition_matches_rosbag2_format_and_the_real_type_hash(make_node):
     text = B.message_definition("hcrl_msgs/msg/Observation")
-    root = Path(B._msg_file("hcrl_msgs/msg/Observation")).read_text()
+    root = Path(F._msg_file("hcrl_msgs/msg/Observation")).read_text()
     assert text.startswith(root)
     assert text.count(SEP) == 2
     assert f"\n{SEP}\nMSG: std_msgs/msg/Header\n" in text
     assert f"\n{SEP}\nMSG: builtin_interfaces/msg/Time\n" in text
     assert text.index("MSG: std_msgs/msg/Header") < text.index("MSG: builtin_interfaces/msg/Time")
     assert B.starts_with_header(text)
-    assert not B.starts_with_header(Path(B._msg_file("builtin_interfaces/msg/Time")).read_text())
+    assert not B.starts_with_header(Path(F._msg_file("builtin_interfaces/msg/Time")).read_text())
 
     # rosbags computes the type hash from the stored text; it must be the one DDS announces for the type
     from rosbags.typesys import Stores, get_typestore, get_types_from_msg
@@ -141,19 +142,19 @@ def test_message_definition_matches_rosbag2_format_and_the_real_type_hash(make_n
 def test_qos_dicts_round_trip_and_old_formats():
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
 
-    from hcrl_ros.ros.qos import LATCHED_QOS, ROUND_QOS
+    from hcrl_ros.ros.qos import LATCHED_QOS, ROUND_QOS, qos_profile_from_dict
 
     d = B.qos_to_dict(LATCHED_QOS)
     assert (d["history"], d["depth"], d["reliability"], d["durability"]) == ("keep_last", 1, "reliable",
                                                                              "transient_local")
     assert set(d) == {"history", "depth", "reliability", "durability", "deadline", "lifespan", "liveliness",
                       "liveliness_lease_duration", "avoid_ros_namespace_conventions"}
-    back = B.qos_profile_from_dict(d)
+    back = qos_profile_from_dict(d)
     assert (back.history, back.depth, back.reliability, back.durability) == (
         HistoryPolicy.KEEP_LAST, 1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)
     # discovery reports history unknown / depth 0: playback uses keep_last(default_depth)
-    unknown = dict(B.qos_to_dict(ROUND_QOS), history="unknown", depth=0, deadline=B.INFINITE_DURATION)
-    prof = B.qos_profile_from_dict(unknown, default_depth=7)
+    unknown = dict(B.qos_to_dict(ROUND_QOS), history="unknown", depth=0, deadline=F.INFINITE_DURATION)
+    prof = qos_profile_from_dict(unknown, default_depth=7)
     assert (prof.history, prof.depth, prof.durability) == (HistoryPolicy.KEEP_LAST, 7, DurabilityPolicy.VOLATILE)
     # channel metadata text <-> list, and rosbag2 v8 numeric policies
     text = B.dump_qos_profiles([d, unknown])
@@ -394,7 +395,7 @@ def test_iter_episodes_groups_each_episode_and_flags_cut_ones(tmp_path):
     assert [e.episode for e in episodes] == [0, 1, 2] and all(e.complete for e in episodes)
     assert [e.summary.success for e in episodes] == [True, False, True]
     e = episodes[1]
-    assert e.steps == [0, 1, 2, 3, 4] and [a.step for a in e.actions] == [0, 1, 2, 3]
+    assert e.steps == [0, 1, 2, 3, 4] and sorted(e.actions) == [0, 1, 2, 3]
     assert e.instructions.texts == ["Visit cow", "Pick up pig"] and len(e.observations[0].grid) == 1800
     # cut in the middle of the last episode: it comes last, without summary, not complete
     cut = write_bag(tmp_path / "cut", messages[:-5])

@@ -15,8 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from hcrl_ros.ros.bag import BagDamageWarning, BagReader, BagWriter
-from hcrl_ros.training.episodes import EpisodeReader, read_episodes
+from hcrl_ros.bags import BagDamageWarning, BagReader, BagWriter, EpisodeReader, read_episodes
 from hcrl_ros.world.experts import ExpertAgent
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 
@@ -179,7 +178,7 @@ def test_aborted_episode_and_duplicates(process, tmp_path_factory, tmp_path):
 
 def test_training_and_reading_need_no_rclpy(process, tmp_path_factory):
     bag = expert_bag(process, tmp_path_factory)
-    code = ("import sys; import hcrl_ros.training.offline as o; from hcrl_ros.training.episodes import read_episodes; "
+    code = ("import sys; import hcrl_ros.training.offline as o; from hcrl_ros.bags import read_episodes; "
             f"eps, rep = read_episodes({str(bag)!r}); assert len(eps) == {EPISODES}, rep.as_dict(); "
             "assert 'rclpy' not in sys.modules, 'rclpy imported'; print('ok')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

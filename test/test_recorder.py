@@ -14,7 +14,7 @@ import warnings
 import pytest
 
 import hcrl_msgs.msg as M
-from hcrl_ros.ros import bag as B
+from hcrl_ros import bags as B
 from hcrl_ros.ros.qos import TOPICS, wait_for_subscribers, wait_until
 
 from test_bag import check_episode_continuity, synthetic_episodes

@@ -13,7 +13,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 
-from hcrl_ros.ros import bag as B
+from hcrl_ros import bags as B
 from hcrl_ros.ros.qos import TOPICS, wait_until
 from hcrl_ros.ros.replay import adapted_qos, remap_topic
 

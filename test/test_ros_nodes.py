@@ -97,7 +97,7 @@ def test_hcrl_run_prints_results_and_sigint_stops_every_process(process, tmp_pat
 
     # SIGINT while it runs (1000 episodes would take minutes): everything ends, cleanly, and the recorder
     # (when the recorder node is there) finishes its bag
-    recorder = _have("hcrl_ros.ros.recorder_node") and _have("hcrl_ros.ros.bag")
+    recorder = _have("hcrl_ros.ros.recorder_node") and _have("hcrl_ros.bags")
     bag = tmp_path / "bag"
     run = process([sys.executable, "-u", "-m", "hcrl_ros.cli", "run", "--episodes", "1000", "--json", "--progress",
                    "--namespace", "/hcrl_run2", "--log-dir", str(tmp_path / "logs2"),

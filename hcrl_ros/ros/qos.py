@@ -24,7 +24,10 @@ import time
 from typing import Callable
 
 from rclpy._rclpy_pybind11 import RCLError
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.duration import Duration
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
+
+from hcrl_ros.bags.format import INFINITE_DURATION, duration_dict
 
 ROUND_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
@@ -141,3 +144,34 @@ __all__ = [
     "EPISODE_SUMMARY_TOPIC", "wait_until", "wait_for_subscribers", "wait_for_publishers", "spin_until",
     "publish_with_retry", "qos_summary",
 ]
+
+
+def qos_profile_from_dict(d: dict, default_depth: int = 10):
+    """A recorded (rosbag2 v9) QoS dict -> the QoSProfile of a publisher that offers what was recorded.
+    A recorded 'unknown' history (what discovery reports) becomes keep_last(default_depth), as rosbag2's
+    playback does; infinite durations stay the rmw default."""
+    def policy(enum, name, fallback):
+        try:
+            value = enum[name.upper()]
+        except KeyError:
+            return fallback
+        return fallback if value.name in ("UNKNOWN", "BEST_AVAILABLE") else value
+
+    history = policy(HistoryPolicy, d.get("history", "unknown"), HistoryPolicy.KEEP_LAST)
+    depth = int(d.get("depth", 0))
+    if history == HistoryPolicy.KEEP_LAST and depth <= 0:
+        depth = default_depth
+    if history == HistoryPolicy.SYSTEM_DEFAULT:
+        history, depth = HistoryPolicy.KEEP_LAST, default_depth
+    kwargs = dict(
+        history=history,
+        depth=depth,
+        reliability=policy(ReliabilityPolicy, d.get("reliability", "reliable"), ReliabilityPolicy.RELIABLE),
+        durability=policy(DurabilityPolicy, d.get("durability", "volatile"), DurabilityPolicy.VOLATILE),
+        liveliness=policy(LivelinessPolicy, d.get("liveliness", "automatic"), LivelinessPolicy.AUTOMATIC),
+    )
+    for key in ("deadline", "lifespan", "liveliness_lease_duration"):
+        dur = duration_dict(d.get(key, INFINITE_DURATION))
+        if dur != INFINITE_DURATION and (dur["sec"] or dur["nsec"]):
+            kwargs[key] = Duration(seconds=dur["sec"], nanoseconds=dur["nsec"])
+    return QoSProfile(**kwargs)

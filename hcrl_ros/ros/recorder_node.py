@@ -1,4 +1,4 @@
-"""The recorder node: every hcrl topic, serialized, into a rosbag2-style MCAP bag (hcrl_ros.ros.bag).
+"""The recorder node: every hcrl topic, serialized, into a rosbag2-style MCAP bag (hcrl_ros.bags).
 
     python -m hcrl_ros.ros.recorder_node --ros-args -r __ns:=/hcrl -p bag_path:=out/run1
 
@@ -16,9 +16,9 @@ default all), status_period (s; 0 = quiet).
 
 SIGINT / SIGTERM: drain what has arrived, write the summary section and the final metadata.yaml, exit 0.
 SIGKILL: the bag keeps every chunk already flushed (at most chunk_size bytes or flush_period seconds are
-lost); readers in hcrl_ros.ros.bag read it, and `hcrl bag repair` makes it a complete bag again.
+lost); readers in hcrl_ros.bags read it, and `hcrl bag repair` makes it a complete bag again.
 
-bench_recorder(): messages/s the recorder writes from a flood publisher (`hcrl bag bench`).
+bench_recorder(): messages/s the recorder writes from a flood publisher (`hcrl bench recorder`).
 """
 from __future__ import annotations
 
@@ -38,8 +38,8 @@ from rclpy.qos import HistoryPolicy, QoSProfile
 from rclpy.signals import SignalHandlerOptions
 
 from hcrl_ros.ros import qos as Q
-from hcrl_ros.ros.bag import (BagWriter, DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD, DEFAULT_METADATA_PERIOD,
-                              message_definition, qos_to_dict)
+from hcrl_ros.bags import BagWriter, inspect_bag, message_definition, qos_to_dict
+from hcrl_ros.bags.format import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD, DEFAULT_METADATA_PERIOD
 
 NODE_NAME = "recorder"
 DEFAULT_NAMESPACE = "/hcrl"
@@ -240,8 +240,6 @@ def _bench_one(mode: str, seconds: float, rate: float, compression: str, namespa
     from rclpy.context import Context
     from rclpy.qos import ReliabilityPolicy
 
-    from hcrl_ros.ros.bag import inspect_bag
-
     bag = tmp / f"recorded_{mode}"
     proc = subprocess.Popen(
         [sys.executable, "-u", "-m", "hcrl_ros.ros.recorder_node", "--ros-args", "-r", f"__ns:={namespace}",
@@ -366,6 +364,15 @@ def bench_recorder(seconds: float = 3.0, rate: float = 0.0, compression: str = "
     return {"seconds": seconds, "compression": compression, "message_bytes": len(payloads[0]),
             "writer_only_rate_msg_s": writer_rate, "runs": runs, "cpus": os.cpu_count(),
             "load_average_1min": os.getloadavg()[0], "work_dir": str(tmp) if keep else None}
+
+
+def bench(args) -> dict:
+    """`hcrl bench recorder`: bench_recorder with the command's flags; prints its table unless --json."""
+    result = bench_recorder(seconds=args.seconds, rate=args.rate, compression=args.compression,
+                            modes=tuple(m for m in args.modes.split(",") if m), keep=args.keep)
+    if not args.json:
+        print(format_bench(result))
+    return result
 
 
 def format_bench(r: dict) -> str:

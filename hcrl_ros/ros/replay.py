@@ -22,7 +22,8 @@ from __future__ import annotations
 import sys
 import time
 
-from hcrl_ros.ros.bag import BagReader, inspect_bag, qos_profile_from_dict
+from hcrl_ros.bags import BagReader, inspect_bag
+from hcrl_ros.ros.qos import qos_profile_from_dict
 
 _COMPAT_KEYS = ("reliability", "durability", "deadline", "liveliness", "liveliness_lease_duration")
 

@@ -4,7 +4,7 @@
     hcrl train-offline --bags bags/expert --target subtask --out runs/offline --iterations 3000
     hcrl eval-subtask --checkpoint runs/offline/best.pt --set seen
 
-Input: episodes rebuilt exactly from the bags by `hcrl_ros.training.episodes.EpisodeReader` (streamed; broken
+Input: episodes rebuilt exactly from the bags by `hcrl_ros.bags.EpisodeReader` (streamed; broken
 episodes skipped and counted by reason). They are packed into a SubtaskDataset (observations bit-packed,
 225 bytes each, stored once per episode; per-step index arrays), the only thing held in memory.
 
@@ -60,7 +60,7 @@ from hcrl_ros.agents.analogy import AnalogyRegularizer
 from hcrl_ros.agents.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController
-from hcrl_ros.training.episodes import Episode, EpisodeReader, EpisodeReport
+from hcrl_ros.bags import Episode, EpisodeReader, EpisodeReport
 from hcrl_ros.training.subtask import validate
 from hcrl_ros.world.objects import GRID_SIZE, LIST_DONE_REWARD, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS

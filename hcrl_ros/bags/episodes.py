@@ -1,4 +1,7 @@
-"""Recorded bags -> episodes: the offline trainer's input, rebuilt exactly from the messages.
+"""Recorded episodes: the messages of each episode grouped by step, and rebuilt as arrays for training.
+
+    for group in iter_episodes(bags):  # RecordedEpisode: one episode's messages by (episode, step)
+        group.observations[step], group.actions[step], group.summary, group.complete, ...
 
     reader = EpisodeReader(["bags/run1", "bags/run2/run2_0.mcap"])
     for ep in reader:                  # Episode objects, one at a time, as the stream completes them
@@ -6,14 +9,14 @@
     reader.report                      # EpisodeReport: kept / skipped (counts by reason), damage, duplicates
 
 Streaming. Each bag (a rosbag2 directory or a bare .mcap file, also a truncated one) is read message by
-message (`hcrl_ros.ros.bag.iter_episodes` over its tolerant BagReader; no rclpy: messages are decoded from
-the definitions stored in the file), which groups the messages of each episode and hands a group out once the
+message (`iter_episodes` over the tolerant BagReader; no rclpy: messages are decoded from the definitions
+stored in the file), which groups the messages of each episode and hands a group out once the
 recording has moved two episodes past it; only those groups are held in memory. Bags are read one after
 another; episode numbers restart with every `hcrl run`, so an episode is keyed by (bag file, episode) and its
 messages by their (episode, step) fields, never by arrival order (the recorder receives the six topics
 independently: the next episode's instruction list may come before the last action of this one).
 
-What one episode holds (T = steps taken; one lock-step round per step t = 0..T-1):
+What one training Episode holds (T = steps taken; one lock-step round per step t = 0..T-1):
 
     observations  uint8 [T+1, 18, 10, 10]  s_0 .. s_T (Observation.grid; s_T is the terminal observation)
     rewards       float32 [T]              reward of step t (Observation(t+1).reward)
@@ -55,13 +58,17 @@ import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 
 from hcrl_ros.world.experts import events_from_observations
 from hcrl_ros.world.objects import GRID_SIZE, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.world import subtask_done
+
+from .reader import BagReader
+
+log = logging.getLogger("hcrl_ros.bags")
 
 _GRID_BYTES = NUM_CHANNELS * GRID_SIZE * GRID_SIZE
 # An episode still incomplete when observations of an episode this many numbers later arrive is given up
@@ -72,6 +79,143 @@ SKIP_REASONS = ("aborted", "not_recorded", "incomplete_at_end", "missing_observa
                 "missing_termination", "missing_instructions", "inconsistent", "conflicting_duplicate", "invalid")
 
 
+# ------------------------------------------------------------------------------------ grouping by episode
+# The message type of each part of an episode, and the attribute of RecordedEpisode it goes to.
+_PART_OF_TYPE = {
+    "hcrl_msgs/msg/InstructionList": "instructions",
+    "hcrl_msgs/msg/Observation": "observations",
+    "hcrl_msgs/msg/Termination": "terminations",
+    "hcrl_msgs/msg/SubtaskArguments": "subtasks",
+    "hcrl_msgs/msg/Action": "actions",
+    "hcrl_msgs/msg/EpisodeSummary": "summary",
+}
+_ROUND_PARTS = ("observations", "terminations", "subtasks", "actions")
+
+
+def _content(part: str, msg) -> tuple:
+    """What two copies of a round message must agree on to be the same message re-sent (stamps may differ)."""
+    if part == "observations":
+        return (bytes(msg.grid), bool(msg.done), round(float(msg.reward), 6))
+    if part == "actions":
+        return (int(msg.action), round(float(msg.probability), 6))
+    if part == "subtasks":
+        return (int(msg.verb), int(msg.target))
+    return (int(msg.verb), int(msg.target), bool(msg.terminated))
+
+
+@dataclass
+class RecordedEpisode:
+    """One episode's decoded messages from one bag file, by step (episode numbers restart with every env run).
+    Identical re-sent copies of a round message (the env re-sends an unanswered observation, the controllers
+    their answers) are counted in `duplicates` and dropped; a different message at a step already held is a
+    conflict, named in `conflicts` (the first copy is kept)."""
+    source: str
+    episode: int
+    instructions: Any = None  # the (latest) InstructionList of the episode
+    observations: dict = field(default_factory=dict)  # step -> Observation
+    terminations: dict = field(default_factory=dict)  # step -> Termination
+    subtasks: dict = field(default_factory=dict)      # step -> SubtaskArguments
+    actions: dict = field(default_factory=dict)       # step -> Action
+    summary: Any = None  # EpisodeSummary, None if the recording ended first
+    duplicates: int = 0
+    conflicts: list = field(default_factory=list)
+    done_step: int | None = None  # the first step whose observation is done
+
+    def add(self, part: str, msg) -> None:
+        if part == "summary":
+            self.summary = msg
+            return
+        if part == "instructions":
+            self.instructions = msg
+            return
+        table, step = getattr(self, part), int(msg.step)
+        held = table.get(step)
+        if held is not None:
+            if _content(part, held) == _content(part, msg):
+                self.duplicates += 1
+            else:
+                self.conflicts.append(f"two different {part} messages at step {step}")
+            return
+        table[step] = msg
+        if part == "observations" and msg.done:  # a second done step makes _build's "inconsistent"
+            self.done_step = step if self.done_step is None else min(self.done_step, step)
+
+    @property
+    def steps(self) -> list[int]:
+        return sorted(self.observations)
+
+    @property
+    def message_count(self) -> int:
+        """Every message of the episode read from the bag, copies included."""
+        return (sum(len(getattr(self, part)) for part in _ROUND_PARTS) + (self.summary is not None)
+                + (self.instructions is not None) + self.duplicates + len(self.conflicts))
+
+    @property
+    def complete(self) -> bool:
+        """Summary recorded, observations 0, 1, ..., n with no gap, only the last done, one termination,
+        subtask and action for every observation before it, and no conflicting copies."""
+        steps = self.steps
+        if self.summary is None or not steps or steps != list(range(len(steps))) or self.conflicts:
+            return False
+        if self.done_step != steps[-1]:
+            return False
+        acted = steps[:-1]
+        return all(sorted(getattr(self, part)) == acted for part in ("terminations", "subtasks", "actions"))
+
+
+class EpisodeGrouping:
+    """Iterate RecordedEpisode groups of one or many bags in log-time order, each once the recording has moved
+    past it (its summary may be None if the recording was cut short). A recorder that joined late also gets
+    up to 100 earlier summaries (transient_local): those come as episodes with a summary and no observations.
+
+    After iterating: `late` counts messages that came after their episode was handed out (dropped), and
+    `problems` lists the bags' damage (truncation, undecodable messages). topics: read only these."""
+
+    def __init__(self, paths, *, on_damage: str = "warn", topics: Iterable[str] | None = None):
+        self.reader = BagReader(paths, topics=topics, decode=True, on_damage=on_damage)
+        self.late = 0
+
+    @property
+    def problems(self) -> list[str]:
+        return self.reader.problems
+
+    def __iter__(self) -> Iterator[RecordedEpisode]:
+        # Messages of different topics (and publishers) are received in slightly different orders than they
+        # were sent: the summary before the last observation, the last action after the next episode's first
+        # observation (seen with `hcrl run`). So an episode is handed out only once its file has reached the
+        # episode after next, or at the end; a message that comes later still is dropped and counted.
+        open_episodes: dict[tuple[str, int], RecordedEpisode] = {}
+        handed_out: set[tuple[str, int]] = set()
+        for m in self.reader:
+            part = _PART_OF_TYPE.get(m.type)
+            if part is None or m.message is None:
+                continue
+            number = int(m.message.episode)
+            key = (m.file, number)
+            ep = open_episodes.get(key)
+            if ep is None:
+                if key in handed_out:
+                    self.late += 1
+                    log.warning("%s: a %s of episode %d came after the episode was handed out; dropped",
+                                m.file, m.type.rsplit("/", 1)[-1], number)
+                    continue
+                done = [k for k in open_episodes if k[0] == m.file and k[1] < number - 1]
+                for k in sorted(done, key=lambda k: k[1]):
+                    handed_out.add(k)
+                    yield open_episodes.pop(k)
+                ep = open_episodes[key] = RecordedEpisode(m.file, number)
+            ep.add(part, m.message)
+        yield from sorted(open_episodes.values(), key=lambda e: (e.source, e.episode))
+
+
+def iter_episodes(paths, *, on_damage: str = "warn", topics: Iterable[str] | None = None
+                  ) -> Iterator[RecordedEpisode]:
+    """Shorthand for iter(EpisodeGrouping(paths, ...)) (Observation.grid is bytes: np.frombuffer(o.grid,
+    np.uint8).reshape(o.channels, o.height, o.width))."""
+    return iter(EpisodeGrouping(paths, on_damage=on_damage, topics=topics))
+
+
+# ------------------------------------------------------------------------------------- training episodes
 @dataclass
 class Episode:
     """One recorded episode, rebuilt from its messages (see the module docstring for the fields)."""
@@ -177,43 +321,6 @@ class _Broken(Exception):
         self.reason, self.detail = reason, detail
 
 
-class _Open:
-    """The messages of one episode by step (from bag.iter_episodes' grouping), checked for conflicts."""
-    __slots__ = ("instructions", "obs", "term", "sub", "act", "summary", "done_step", "broken")
-
-    def __init__(self):
-        self.instructions = None
-        self.obs: dict = {}
-        self.term: dict = {}
-        self.sub: dict = {}
-        self.act: dict = {}
-        self.summary = None
-        self.done_step: int | None = None
-        self.broken: _Broken | None = None
-
-
-def _content(role: str, msg):
-    """What two copies of a message must agree on (header stamps may differ)."""
-    if role == "obs":
-        return (bytes(msg.grid), bool(msg.done), round(float(msg.reward), 6))
-    if role == "act":
-        return (int(msg.action), round(float(msg.probability), 6))
-    if role == "sub":
-        return (int(msg.verb), int(msg.target))
-    return (int(msg.verb), int(msg.target), bool(msg.terminated))
-
-
-class _BagWarnings(logging.Handler):
-    """Collects what hcrl_ros.bag logs at warning level while a bag is read (damage, late messages)."""
-
-    def __init__(self):
-        super().__init__(logging.WARNING)
-        self.messages: list[str] = []
-
-    def emit(self, record):
-        self.messages.append(record.getMessage())
-
-
 class EpisodeReader:
     """Stream Episode objects out of one or many bags (directories or .mcap files); see the module docstring.
 
@@ -238,69 +345,36 @@ class EpisodeReader:
                     return
 
     def _read_bag(self, path: Path) -> Iterator[Episode]:
-        """bag.iter_episodes groups the messages per (file, episode) as the stream moves on; here each group is
+        """iter_episodes groups the messages per (file, episode) as the stream moves on; here each group is
         checked and built. The last WINDOW episode numbers of the bag are held back until its end, so that an
         episode the bag's end cut short is told apart from one with a gap."""
-        from hcrl_ros.ros.bag import iter_episodes
-
         source = str(path)
-        capture = _BagWarnings()
-        logger = logging.getLogger("hcrl_ros.bag")
-        logger.addHandler(capture)
-        held: list = []
+        grouping = EpisodeGrouping(path, on_damage=self.on_damage)
+        held: list[RecordedEpisode] = []
         try:
-            for raw in iter_episodes(path, on_damage=self.on_damage):
-                newest = max([raw.episode] + [r.episode for r in held])
-                held.append(raw)
-                ready = [r for r in held if r.episode <= newest - WINDOW]
-                held = [r for r in held if r.episode > newest - WINDOW]
-                for r in ready:
-                    yield from self._finish(source, r, at_end=False)
-            for r in held:
-                yield from self._finish(source, r, at_end=True)
+            for group in grouping:
+                newest = max([group.episode] + [g.episode for g in held])
+                held.append(group)
+                ready = [g for g in held if g.episode <= newest - WINDOW]
+                held = [g for g in held if g.episode > newest - WINDOW]
+                for g in ready:
+                    yield from self._finish(source, g, at_end=False)
+            for g in held:
+                yield from self._finish(source, g, at_end=True)
         finally:
-            logger.removeHandler(capture)
-            for text in capture.messages:  # late messages are bag.iter_episodes' business, not damage
-                if "after the episode was handed out" in text:
-                    self.report.late += 1
-                else:
-                    self.report.damage.append(text)
+            self.report.late += grouping.late
+            self.report.damage.extend(grouping.problems)
 
-    def _group(self, raw) -> _Open:
-        ep = _Open()
-        ep.instructions, ep.summary = raw.instructions, raw.summary
-        self.report.duplicates += int(raw.duplicates)
-        self.report.messages += (len(raw.observations) + len(raw.terminations) + len(raw.subtasks)
-                                 + len(raw.actions) + (raw.summary is not None) + (raw.instructions is not None)
-                                 + int(raw.duplicates))
-        for role, items in (("obs", raw.observations), ("term", raw.terminations), ("sub", raw.subtasks),
-                            ("act", raw.actions)):
-            table = getattr(ep, role)
-            for msg in items:
-                step = int(msg.step)
-                if step in table:
-                    if _content(role, table[step]) == _content(role, msg):
-                        self.report.duplicates += 1
-                    elif ep.broken is None:
-                        ep.broken = _Broken("conflicting_duplicate", f"two different {role} messages at step {step}")
-                    continue
-                table[step] = msg
-                if role == "obs" and msg.done:
-                    if ep.done_step is not None and ep.broken is None:
-                        ep.broken = _Broken("inconsistent", f"done at steps {ep.done_step} and {step}")
-                    ep.done_step = step if ep.done_step is None else min(ep.done_step, step)
-        return ep
-
-    def _finish(self, source: str, raw, at_end: bool) -> Iterator[Episode]:
-        number = int(raw.episode)
-        ep = self._group(raw)
+    def _finish(self, source: str, group: RecordedEpisode, at_end: bool) -> Iterator[Episode]:
+        self.report.duplicates += group.duplicates
+        self.report.messages += group.message_count
         try:
-            if ep.broken is not None:
-                raise ep.broken
-            episode = _build(source, number, ep, at_end)
+            if group.conflicts:
+                raise _Broken("conflicting_duplicate", group.conflicts[0])
+            episode = _build(source, group, at_end)
         except _Broken as b:
             self.report.skipped[b.reason] += 1
-            self.report.details.append((source, number, b.reason, b.detail))
+            self.report.details.append((source, group.episode, b.reason, b.detail))
             return
         self.report.episodes += 1
         self.report.steps += episode.steps
@@ -321,18 +395,18 @@ def _missing(table: dict, upto: int) -> list[int]:
     return [s for s in range(upto) if s not in table]
 
 
-def _build(source: str, number: int, ep: _Open, at_end: bool) -> Episode:
-    summary = ep.summary
+def _build(source: str, ep: RecordedEpisode, at_end: bool) -> Episode:
+    number, summary = ep.episode, ep.summary
     if summary is not None and summary.aborted:
         raise _Broken("aborted", f"aborted at step {int(summary.steps)}: {summary.abort_reason or 'no reason given'}")
-    if not (ep.obs or ep.term or ep.sub or ep.act):
+    if not (ep.observations or ep.terminations or ep.subtasks or ep.actions):
         raise _Broken("not_recorded", "no round messages (latched summary / instruction list only)")
     T = ep.done_step
     if T is None:
         if at_end:
-            seen = max(ep.obs) if ep.obs else -1
+            seen = max(ep.observations) if ep.observations else -1
             raise _Broken("incomplete_at_end", f"the bag ends during the episode (last observation step {seen})")
-        if summary is not None and int(summary.steps) not in ep.obs:
+        if summary is not None and int(summary.steps) not in ep.observations:
             raise _Broken("missing_observation", f"no observation at step {int(summary.steps)} (the terminal one)")
         raise _Broken("missing_observation", "no terminal observation (done) in the bag")
 
@@ -343,18 +417,18 @@ def _build(source: str, number: int, ep: _Open, at_end: bool) -> Episode:
             raise _Broken(reason, f"no {name} at step(s) {', '.join(map(str, missing[:5]))}"
                                   + (" ..." if len(missing) > 5 else ""))
 
-    gap("obs", ep.obs, T + 1, "observation")
-    gap("sub", ep.sub, T, "subtask")
-    gap("act", ep.act, T, "action")
-    gap("term", ep.term, T, "termination")
+    gap("obs", ep.observations, T + 1, "observation")
+    gap("sub", ep.subtasks, T, "subtask")
+    gap("act", ep.actions, T, "action")
+    gap("term", ep.terminations, T, "termination")
     if ep.instructions is None:
         raise _Broken("missing_instructions", "no InstructionList for the episode")
-    beyond = [s for table in (ep.obs, ep.term, ep.sub, ep.act) for s in table
-              if s > T or (table is not ep.obs and s == T)]
+    beyond = [s for table in (ep.observations, ep.terminations, ep.subtasks, ep.actions) for s in table
+              if s > T or (table is not ep.observations and s == T)]
     if beyond:
         raise _Broken("inconsistent", f"messages after the terminal step {T} (step {min(beyond)})")
 
-    obs_msgs = [ep.obs[s] for s in range(T + 1)]
+    obs_msgs = [ep.observations[s] for s in range(T + 1)]
     try:
         grids = np.empty((T + 1, _GRID_BYTES), dtype=np.uint8)
         for s, m in enumerate(obs_msgs):
@@ -370,9 +444,9 @@ def _build(source: str, number: int, ep: _Open, at_end: bool) -> Episode:
         objects = np.frombuffer(bytes(instr.objects), dtype=np.uint8).astype(np.int64)
         if len(kinds) != len(objects) or not len(kinds):
             raise ValueError(f"instruction list with {len(kinds)} kinds and {len(objects)} objects")
-        subtasks = np.array([(int(ep.sub[s].verb), int(ep.sub[s].target)) for s in range(T)],
+        subtasks = np.array([(int(ep.subtasks[s].verb), int(ep.subtasks[s].target)) for s in range(T)],
                             dtype=np.int64).reshape(T, 2)
-        actions = np.array([int(ep.act[s].action) for s in range(T)], dtype=np.int64)
+        actions = np.array([int(ep.actions[s].action) for s in range(T)], dtype=np.int64)
         if T and ((subtasks[:, 0] >= NUM_VERBS).any() or (subtasks[:, 1] >= NUM_OBJECTS).any()):
             raise ValueError("a subtask id out of range")
         if T and (actions >= NUM_ACTIONS).any():
@@ -394,14 +468,14 @@ def _build(source: str, number: int, ep: _Open, at_end: bool) -> Episode:
             raise _Broken("inconsistent", f"summary (steps {int(summary.steps)}, success {bool(summary.success)}, "
                                           f"return {float(summary.episode_return):.3f}) disagrees with the "
                                           f"observations (steps {T}, success {success}, return {episode_return:.3f})")
-    probs = [list(ep.act[s].probabilities) for s in range(T)]
+    probs = [list(ep.actions[s].probabilities) for s in range(T)]
     dists = None
     if any(len(p) for p in probs):
         dists = np.full((T, NUM_ACTIONS), np.nan, dtype=np.float32)
         for s, p in enumerate(probs):
             if len(p) == NUM_ACTIONS:
                 dists[s] = p
-    term_sub = np.array([(-1, -1) if ep.term[s].verb_name == "none" else (int(ep.term[s].verb), int(ep.term[s].target))
+    term_sub = np.array([(-1, -1) if ep.terminations[s].verb_name == "none" else (int(ep.terminations[s].verb), int(ep.terminations[s].target))
                          for s in range(T)], dtype=np.int64).reshape(T, 2)
     return Episode(
         source=source, episode=number, split=str(instr.split),
@@ -411,16 +485,17 @@ def _build(source: str, number: int, ep: _Open, at_end: bool) -> Episode:
         observations=grids.reshape(T + 1, NUM_CHANNELS, GRID_SIZE, GRID_SIZE),
         current_instruction=np.array([int(m.current_instruction) for m in obs_msgs], dtype=np.int64),
         rewards=rewards, episode_return=episode_return, success=success, subtasks=subtasks,
-        pointer=np.array([int(ep.sub[s].pointer) for s in range(T)], dtype=np.int64),
-        updated=np.array([bool(ep.sub[s].updated) for s in range(T)], dtype=bool),
-        update_probability=np.array([float(ep.sub[s].update_probability) for s in range(T)], dtype=np.float32),
+        pointer=np.array([int(ep.subtasks[s].pointer) for s in range(T)], dtype=np.int64),
+        updated=np.array([bool(ep.subtasks[s].updated) for s in range(T)], dtype=bool),
+        update_probability=np.array([float(ep.subtasks[s].update_probability) for s in range(T)], dtype=np.float32),
         actions=actions,
-        action_probability=np.array([float(ep.act[s].probability) for s in range(T)], dtype=np.float32),
+        action_probability=np.array([float(ep.actions[s].probability) for s in range(T)], dtype=np.float32),
         action_probabilities=dists, termination_subtask=term_sub,
-        termination_probability=np.array([float(ep.term[s].probability) for s in range(T)], dtype=np.float32),
-        terminated=np.array([bool(ep.term[s].terminated) for s in range(T)], dtype=bool),
+        termination_probability=np.array([float(ep.terminations[s].probability) for s in range(T)], dtype=np.float32),
+        terminated=np.array([bool(ep.terminations[s].terminated) for s in range(T)], dtype=bool),
         has_summary=summary is not None,
     )
 
 
-__all__ = ["Episode", "EpisodeReader", "EpisodeReport", "SKIP_REASONS", "read_episodes"]
+__all__ = ["Episode", "EpisodeGrouping", "EpisodeReader", "EpisodeReport", "RecordedEpisode", "SKIP_REASONS",
+           "iter_episodes", "read_episodes"]
