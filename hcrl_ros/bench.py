@@ -1,5 +1,5 @@
 """`hcrl bench TARGET`: throughput benchmarks, each reporting ratios against a baseline run in the same
-process (DESIGN.md section 4: these machines are shared and noisy, absolute numbers drift).
+process (docs/design.md §5: these machines are shared and noisy, absolute numbers drift).
 
 Targets live in BENCHMARKS ('module:function' strings, imported only when run; the function takes the
 argparse namespace and returns a JSON-ready dict, printing its table unless `args.json`). Add yours there.

@@ -106,7 +106,7 @@ def add_train_subtask_arguments(parser):
     parser.add_argument("--architecture", default="parameter_prediction", choices=("parameter_prediction", "concat"))
     parser.add_argument("--eval-every", type=int, default=250)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see DESIGN.md section 5)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see docs/design.md §6)")
 
 
 @command("train-teachers", "hcrl_ros.training.subtask_commands:train_teachers",
@@ -117,7 +117,7 @@ def add_train_teachers_arguments(parser):
                         help="actor-critic iterations; one iteration = 1024 episodes x 4 steps (default 3000)")
     parser.add_argument("--eval-every", type=int, default=250)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see DESIGN.md section 5)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see docs/design.md §6)")
 
 
 @command("combine-subtask", "hcrl_ros.training.subtask_commands:combine",
@@ -341,7 +341,7 @@ def add_train_offline_arguments(parser):
     parser.add_argument("--log-every", type=int, default=50)
     parser.add_argument("--checkpoint-every", type=int, default=250)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see DESIGN.md section 5)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see docs/design.md §6)")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
 
 

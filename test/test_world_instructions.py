@@ -1,5 +1,5 @@
 """Instruction semantics on hand-drawn maps: strict order, `all` instructions, cascades, out-of-order
-actions, and the forgiving world's regeneration (DESIGN.md section 3)."""
+actions, and the forgiving world's regeneration (docs/design.md §3)."""
 from __future__ import annotations
 
 import numpy as np
@@ -102,7 +102,7 @@ def test_transform_all_products_do_not_count():
 
 
 def test_all_counts_removal_by_any_action():
-    # "Pick up all X" is done when no X is left, however they went (DESIGN.md: done by state).
+    # "Pick up all X" is done when no X is left, however they went (docs/design.md §3: done by state).
     w = make([".@c..", ".....", "....."], "Pick up all cow; Visit heart")
     step(w, "transform_east")
     assert pointer(w) == 1

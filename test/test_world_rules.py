@@ -1,4 +1,4 @@
-"""The world's rules on small hand-drawn maps (DESIGN.md section 3): actions, transformations, rewards, the
+"""The world's rules on small hand-drawn maps (docs/design.md §3): actions, transformations, rewards, the
 enemy's life cycle, the step limit, auto-reset and bad actions. Maps use `ansi.parse_layout`'s characters:
 @ agent, # block, ~ water, . empty, and one letter per object (c cow, E enemy, m milk, ...)."""
 from __future__ import annotations

@@ -18,7 +18,7 @@ Architecture "parameter_prediction" (the paper's):
 
 The paper writes Conv1(3x1x1-1) and Conv2(64x1x1-1), where "-1" is a padding; zero padding around a 1x1
 convolution only adds border cells that see nothing but the bias, so we leave it out (and cells outside a
-small map are blocks already, DESIGN.md section 3).
+small map are blocks already, docs/design.md §3).
 
 Architecture "concat" (the paper's 'Concat' baseline): e is linearly mapped to 18 channels broadcast over
 the grid and concatenated to the input (54 channels into an ordinary Conv1), and linearly mapped to a

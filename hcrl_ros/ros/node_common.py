@@ -12,7 +12,7 @@ Ignored messages are counted per kind; the first of each kind is logged with its
 show in the periodic status line and the final statistics.
 
 Main loop. `rclpy.experimental.EventsExecutor.spin()` never returns after shutdown or SIGINT in rclpy 7.1.6
-(DESIGN.md section 5), so `run_node` drives it with `while rclpy.ok(): executor.spin_once(timeout_sec=...)`
+(docs/design.md §6), so `run_node` drives it with `while rclpy.ok(): executor.spin_once(timeout_sec=...)`
 and calls the node's `tick()` between events (deadlines, status lines). SIGINT / SIGTERM shut the context
 set a flag (our handlers, not rclpy's), the loop ends, and the node logs its final statistics as one
 JSON line ('final stats {...}') before it is destroyed and rclpy is shut down.

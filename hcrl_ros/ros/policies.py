@@ -249,7 +249,7 @@ def _learned_subtask(params: PolicyParams) -> SubtaskPolicy:
 
     from hcrl_ros.agents.subtask_controller import SubtaskController
 
-    torch.set_num_threads(1)  # DESIGN.md section 5: one thread per process
+    torch.set_num_threads(1)  # docs/design.md §6: one thread per process
     try:
         return LearnedSubtask(SubtaskController.load(path), seed=int(params.get("seed", 0)))
     except ValueError as err:  # CheckpointError names the file and what is wrong with it

@@ -5,7 +5,7 @@ QoS choices (all explicit, none left to the rmw's defaults):
 ROUND_QOS     reliable, volatile, keep_last 100 -- the lock-step round topics (observation, termination,
               subtask, action). One message per topic is in flight per round, so the depth only absorbs
               bursts (e.g. a replay running faster than real time) without blocking the publisher, which
-              KEEP_ALL would (DESIGN.md section 5). Volatile: a late joiner must not act on old rounds.
+              KEEP_ALL would (docs/design.md §2). Volatile: a late joiner must not act on old rounds.
 LATCHED_QOS   reliable, transient_local, keep_last 1 -- the episode's instruction list: published once per
               episode, and a controller that starts (or restarts) mid-episode still receives the current one.
 SUMMARY_QOS   reliable, transient_local, keep_last 100 -- episode summaries: a monitor or recorder that joins
@@ -45,7 +45,7 @@ SUMMARY_QOS = QoSProfile(
     depth=100,
 )
 
-# Topic names (DESIGN.md section 1), their message types and QoS: one place for nodes, recorder and replay.
+# Topic names (docs/design.md §2), their message types and QoS: one place for nodes, recorder and replay.
 # Relative names: a node resolves them in its namespace (default /hcrl, `-r __ns:=/other` moves the whole
 # system), e.g. node.resolve_topic_name(OBSERVATION_TOPIC) == "/hcrl/observation". A tool that is not one of
 # the system's nodes (recorder, replay, tests) resolves them the same way, with its node in that namespace.
@@ -90,7 +90,7 @@ def wait_until(predicate: Callable[[], bool], timeout: float, poll: float = 0.00
 def wait_for_subscribers(publisher, count: int = 1, timeout: float = 10.0, poll: float = 0.005) -> bool:
     """Wait until `publisher` has matched at least `count` subscriptions; False on timeout.
 
-    Messages published before a subscription has matched are lost (DESIGN.md section 5): call this before
+    Messages published before a subscription has matched are lost (docs/design.md §6): call this before
     the first message of a round. Discovery of a new node took ~2 s on a loaded machine; allow for it.
     """
     return wait_until(lambda: publisher.get_subscription_count() >= count, timeout, poll)
@@ -105,7 +105,7 @@ def spin_until(executor, predicate: Callable[[], bool], timeout: float, step: fl
     """executor.spin_once(step) until `predicate()` is true (True) or `timeout` s pass (False).
 
     Works with SingleThreadedExecutor and EventsExecutor alike (never call EventsExecutor.spin(): it does
-    not return after shutdown in rclpy 7.1.6, DESIGN.md section 5)."""
+    not return after shutdown in rclpy 7.1.6, docs/design.md §6)."""
     deadline = time.monotonic() + timeout
     while not predicate():
         if time.monotonic() >= deadline:
@@ -116,7 +116,7 @@ def spin_until(executor, predicate: Callable[[], bool], timeout: float, step: fl
 
 def publish_with_retry(publisher, msg, attempts: int = 5, backoff: float = 0.002) -> None:
     """publisher.publish(msg), retrying a few times on RCLError ("Failed to publish" seen on an overloaded
-    machine, DESIGN.md section 5) with a growing pause; re-raises the last error."""
+    machine, docs/design.md §6) with a growing pause; re-raises the last error."""
     for attempt in range(attempts):
         try:
             publisher.publish(msg)

@@ -68,7 +68,7 @@ def _recorder_qos(profile: QoSProfile) -> QoSProfile:
 
 
 def make_executor(context):
-    """EventsExecutor where it works (5-10x the one-way throughput, DESIGN.md section 5), else single-threaded.
+    """EventsExecutor where it works (5-10x the one-way throughput, docs/design.md §6), else single-threaded.
     Either way, drive it with spin_once in a loop: EventsExecutor.spin() never returns after shutdown."""
     try:
         from rclpy.experimental import EventsExecutor

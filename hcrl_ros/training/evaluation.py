@@ -1,4 +1,4 @@
-"""Batched evaluation of agents on the instruction-list world (`hcrl eval`; DESIGN.md section 4).
+"""Batched evaluation of agents on the instruction-list world (`hcrl eval`; docs/design.md §5).
 
     result = evaluate("near-optimal", split="test1", episodes=2000, seed=0)            # a registered agent
     result = evaluate(my_agent, split="train", episodes=500, seed=1, forgiving=True)  # anything with act()

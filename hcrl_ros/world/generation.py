@@ -1,4 +1,4 @@
-"""Vectorized episode generation: maps, instruction lists, object placement (DESIGN.md section 3).
+"""Vectorized episode generation: maps, instruction lists, object placement (docs/design.md §3).
 
 Every episode is generated so that
 - every non-block cell is reachable from the agent (enclosed pockets are filled with blocks),

@@ -1,7 +1,7 @@
 """The world's vocabulary as data: object types, transformations, observation channels, actions, verbs.
 
 Everything that names an object, action or verb by number comes from here, so that the table of what
-becomes what (the paper's Figure 8, missing from our text; see DESIGN.md section 3) can change in one place.
+becomes what (the paper's Figure 8, missing from our text; see docs/design.md §3) can change in one place.
 """
 from __future__ import annotations
 
@@ -60,7 +60,7 @@ WATER_PENALTY = -0.3
 ENEMY_TRANSFORM_REWARD = 0.9
 LIST_DONE_REWARD = 1.0
 
-# Enemy life cycle (DESIGN.md section 3). The appearance probability is calibrated so that the gap between
+# Enemy life cycle (docs/design.md §3). The appearance probability is calibrated so that the gap between
 # the Near-Optimal and Shortest-Path experts matches the paper's Table 2 (see the foundation issue's note).
 ENEMY_LIFETIME = 10
 ENEMY_APPEAR_PROB = 0.08  # calibrated: see hcrl_ros/world/experts.py and the foundation issue note

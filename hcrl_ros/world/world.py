@@ -1,6 +1,6 @@
 """The batched instruction-execution grid world: B episodes stepped at once with NumPy array code.
 
-Rules (paper section 6.1 and appendix D; DESIGN.md section 3 fixes what the paper leaves open):
+Rules (paper section 6.1 and appendix D; docs/design.md §3 fixes what the paper leaves open):
 - 13 actions: no-op, move N/S/W/E, pick up N/S/W/E, transform N/S/W/E (acting on the adjacent cell).
 - Blocks and the map edge stop movement; water does not but costs -0.3 on entering. The agent may stand on
   an object; a cell holds at most one object.
