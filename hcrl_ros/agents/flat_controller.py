@@ -67,9 +67,8 @@ class FlatController(InstructionMemory, PredictedConvTrunk):
         super().__init__()
         self.config = cfg = config or FlatControllerConfig()
         self._init_memory(cfg.word_dim)
-        # The layer norm (ours) gives the condition the scale the predicted layers are initialised for (ReLU of
-        # unit-variance entries, see layers.py): bag-of-words sums are ~0.2 in scale, and without it Conv1's
-        # predicted kernel starts near zero and imitation did not move in 200 iterations (measured).
+        # The layer norm (ours) gives the condition the scale the predicted layers are initialised for (see
+        # layers.py): bag-of-words sums are ~0.2 in scale, so without it Conv1's predicted kernel starts near zero.
         self.instruction_mlp = nn.Sequential(
             nn.Linear(cfg.word_dim, cfg.instruction_hidden), nn.ReLU(),
             nn.Linear(cfg.instruction_hidden, cfg.instruction_hidden), nn.LayerNorm(cfg.instruction_hidden),

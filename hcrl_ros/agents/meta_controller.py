@@ -206,9 +206,8 @@ class MetaController(InstructionMemory):
         candidate = shift_pointer(state.pointer, shift_probs)              # p~_t
         read = torch.einsum("bl,bld->bd", candidate, memory)               # r~_t
         goal = self.goal_hidden(torch.cat([read, h], 1))
-        # The baseline reads phi_goal's hidden layer without back-propagating into it (ours): an untrained
-        # baseline's regression gradient, arriving when actor-critic starts after imitation, otherwise wrecked
-        # the imitated policy within 30 iterations (Train success 81% -> 0%, measured).
+        # The baseline does not back-propagate into phi_goal (ours): an untrained baseline's gradient otherwise
+        # wrecks the imitated policy when actor-critic starts (docs/experiments.md §4.5).
         value = self.value_head(torch.cat([candidate, mask, goal.detach()], 1)).squeeze(1)
         return candidate, read, self.verb_head(goal), self.obj_head(goal), value
 

@@ -224,7 +224,7 @@ class SubtaskController(_SubtaskConditioned):
         is a terminator's own if it has one, else its embedding, trunk and termination head (its policy and
         value heads, and the actor's termination head or network, are dropped). Several terminators (of one
         config) give the average of their weights: fine-tunes of one network differ most in the unseen
-        subtasks they miss the ends of, and their average misses fewer than any of them (models/README.md)."""
+        subtasks they miss the ends of, and their average misses fewer than most (docs/experiments.md §3.4)."""
         if not terminators:
             raise ValueError("with_termination_network needs at least one terminator")
         sources = []

@@ -1,4 +1,4 @@
-"""The paper's published results as data (Oh et al., /work/shared/paper.md), copied digit for digit.
+"""The paper's published results as data (Oh et al., Tables 1-5), copied digit for digit.
 
 - Table 1: the subtask controller without / with analogy-making (train and unseen subtasks).
 - Table 2: the meta controller, every row, Forgiving and Original worlds, Train and Test #1-#4.

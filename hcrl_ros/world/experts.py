@@ -225,7 +225,5 @@ __all__ = ["AGENTS", "ExpertAgent", "blocked_moves", "cost_to_go", "events_from_
            "scripted_subtasks",
            "subtask_expert", "PICK_UP", "VISIT"]
 
-# Calibration (seed 0, 1000 episodes per cell, original world; paper's Table 2 in brackets):
-# with ENEMY_APPEAR_PROB = 0.08, radius 2, 30 steps left, Near-Optimal minus Shortest-Path reward is
-# Train +0.27 [+0.28], Test #1 +1.53 [+1.64], Test #3 +1.38 [+1.10]. Larger radii cost more steps per
-# enemy than its +0.9 repays (the chase needs parity waits), so the gap *shrinks* as the radius grows.
+# ENEMY_APPEAR_PROB and the Near-Optimal radius are calibrated against Table 2's gap between the two experts
+# (figures: docs/experiments.md §1).

@@ -61,6 +61,6 @@ ENEMY_TRANSFORM_REWARD = 0.9
 LIST_DONE_REWARD = 1.0
 
 # Enemy life cycle (docs/design.md §3). The appearance probability is calibrated so that the gap between
-# the Near-Optimal and Shortest-Path experts matches the paper's Table 2 (see the foundation issue's note).
+# the Near-Optimal and Shortest-Path experts matches the paper's Table 2 (docs/experiments.md §1).
 ENEMY_LIFETIME = 10
-ENEMY_APPEAR_PROB = 0.08  # calibrated: see hcrl_ros/world/experts.py and the foundation issue note
+ENEMY_APPEAR_PROB = 0.08  # calibrated (above)

@@ -60,9 +60,8 @@ class WorldConfig:
     block_density: tuple[float, float] = (0.0, 0.1)
     water_density: tuple[float, float] = (0.0, 0.1)
     object_density: tuple[float, float] = (0.0, 0.3)  # the original world's density (appendix F)
-    # At most this many instances of a type beyond what the list needs (0: no cap). Not in the paper: with
-    # extras uncapped, `all` instructions over 3-5 scattered instances pushed the experts' success on the
-    # 60-step train split to 98.6% / 97.6%; with 2, 99.9% / 99.8% against the paper's 99.7% / 99.5%.
+    # At most this many instances of a type beyond what the list needs (0: no cap). Not in the paper: 2 brings
+    # the experts' success on the train split to the paper's (docs/experiments.md §1).
     max_objects_per_type: int = 2
     forgiving: bool = False
     enemy_appear_prob: float = ENEMY_APPEAR_PROB
