@@ -18,7 +18,7 @@ Architecture "parameter_prediction" (the paper's):
 
 The paper writes Conv1(3x1x1-1) and Conv2(64x1x1-1), where "-1" is a padding; zero padding around a 1x1
 convolution only adds border cells that see nothing but the bias, so we leave it out (and cells outside a
-small map are blocks already, DESIGN.md section 3).
+small map are blocks already, docs/design.md §3).
 
 Architecture "concat" (the paper's 'Concat' baseline): e is linearly mapped to 18 channels broadcast over
 the grid and concatenated to the input (54 channels into an ordinary Conv1), and linearly mapped to a
@@ -224,7 +224,7 @@ class SubtaskController(_SubtaskConditioned):
         is a terminator's own if it has one, else its embedding, trunk and termination head (its policy and
         value heads, and the actor's termination head or network, are dropped). Several terminators (of one
         config) give the average of their weights: fine-tunes of one network differ most in the unseen
-        subtasks they miss the ends of, and their average misses fewer than any of them (models/README.md)."""
+        subtasks they miss the ends of, and their average misses fewer than most (docs/experiments.md §3.4)."""
         if not terminators:
             raise ValueError("with_termination_network needs at least one terminator")
         sources = []

@@ -1,6 +1,6 @@
 """The batched instruction-execution grid world: B episodes stepped at once with NumPy array code.
 
-Rules (paper section 6.1 and appendix D; DESIGN.md section 3 fixes what the paper leaves open):
+Rules (paper section 6.1 and appendix D; docs/design.md §3 fixes what the paper leaves open):
 - 13 actions: no-op, move N/S/W/E, pick up N/S/W/E, transform N/S/W/E (acting on the adjacent cell).
 - Blocks and the map edge stop movement; water does not but costs -0.3 on entering. The agent may stand on
   an object; a cell holds at most one object.
@@ -60,9 +60,8 @@ class WorldConfig:
     block_density: tuple[float, float] = (0.0, 0.1)
     water_density: tuple[float, float] = (0.0, 0.1)
     object_density: tuple[float, float] = (0.0, 0.3)  # the original world's density (appendix F)
-    # At most this many instances of a type beyond what the list needs (0: no cap). Not in the paper: with
-    # extras uncapped, `all` instructions over 3-5 scattered instances pushed the experts' success on the
-    # 60-step train split to 98.6% / 97.6%; with 2, 99.9% / 99.8% against the paper's 99.7% / 99.5%.
+    # At most this many instances of a type beyond what the list needs (0: no cap). Not in the paper: 2 brings
+    # the experts' success on the train split to the paper's (docs/experiments.md §1).
     max_objects_per_type: int = 2
     forgiving: bool = False
     enemy_appear_prob: float = ENEMY_APPEAR_PROB
