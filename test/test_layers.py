@@ -1,5 +1,5 @@
-"""The layers import one way (docs/design.md §1): world -> agents / bags -> training -> ros, and nothing below
-ros/ needs rclpy or the message package."""
+"""The layers import one way (docs/design.md §1): world -> protocol -> agents / bags -> training -> ros, and
+nothing below ros/ needs rclpy or the message package."""
 from __future__ import annotations
 
 import ast
@@ -13,10 +13,11 @@ PACKAGE = Path(__file__).resolve().parent.parent / "hcrl_ros"
 # command line, may import anything, each command's module only when it runs).
 ALLOWED = {
     "world": set(),
-    "agents": {"world"},
-    "bags": {"world"},
-    "training": {"world", "agents", "bags"},
-    "ros": {"world", "agents", "bags", "training"},
+    "protocol": {"world"},
+    "agents": {"world", "protocol"},
+    "bags": {"world", "protocol"},
+    "training": {"world", "protocol", "agents", "bags"},
+    "ros": {"world", "protocol", "agents", "bags", "training"},
 }
 
 

@@ -95,12 +95,12 @@ def test_hard_scheme_keeps_everything_when_not_updating():
     ins, num = _lists(B)
     memory, mask = model.encode_instructions(ins, num)
     state = model.initial_state(B)._replace(started=torch.ones(B, dtype=torch.bool),
-                                            verb=torch.tensor([1, 2, 0]), obj=torch.tensor([4, 5, 6]))
+                                            verb=torch.tensor([1, 2, 0]), target=torch.tensor([4, 5, 6]))
     forced = MetaDecision(torch.zeros(B, dtype=torch.bool), torch.full((B,), 2), torch.zeros(B, dtype=torch.long),
                           torch.zeros(B, dtype=torch.long))
     _, decision, nxt = model.decide(torch.zeros(B, 18, 10, 10), torch.zeros(B), state, memory, mask, forced=forced)
     assert torch.equal(nxt.pointer, state.pointer)
-    assert torch.equal(nxt.verb, state.verb) and torch.equal(nxt.obj, state.obj)
+    assert torch.equal(nxt.verb, state.verb) and torch.equal(nxt.target, state.target)
 
 
 def test_first_step_of_an_episode_always_updates_and_reset_rows_restarts_only_those():
@@ -112,10 +112,10 @@ def test_first_step_of_an_episode_always_updates_and_reset_rows_restarts_only_th
     forced = MetaDecision(torch.zeros(B, dtype=torch.bool), torch.ones(B, dtype=torch.long),
                           torch.full((B,), 2), torch.full((B,), 7))
     _, decision, nxt = model.decide(torch.zeros(B, 18, 10, 10), torch.ones(B), state, memory, mask, forced=forced)
-    assert decision.update.all() and nxt.started.all() and torch.equal(nxt.obj, torch.full((B,), 7))
+    assert decision.update.all() and nxt.started.all() and torch.equal(nxt.target, torch.full((B,), 7))
     again = model.reset_rows(nxt, torch.tensor([1, 3]))
     assert again.started.tolist() == [True, False, True, False]
-    assert torch.equal(again.obj, torch.tensor([7, 0, 7, 0]))
+    assert torch.equal(again.target, torch.tensor([7, 0, 7, 0]))
 
 
 def test_no_temporal_abstraction_updates_every_step():

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import hcrl_msgs.msg as M
+from hcrl_ros import protocol as P
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import classify_answer, classify_next
 from hcrl_ros.ros.policies import PolicyError, make_meta_policy, make_subtask_policy
@@ -43,7 +44,7 @@ def test_classify_keys():
 def test_conversion_round_trip_and_names():
     world = BatchedWorld(1, WorldConfig(split="train"), 0)
     world.reset()
-    info = C.ObservationInfo(2, 7, 9, int(world.agent[0, 0]), int(world.agent[0, 1]), -0.1, -0.7, False, False,
+    info = P.ObservationInfo(2, 7, 9, int(world.agent[0, 0]), int(world.agent[0, 1]), -0.1, -0.7, False, False,
                              1, 4, 1, "Visit cow")
     msg = C.observation_msg(world.obs[0], info)
     assert np.array_equal(C.observation_from_msg(msg), world.obs[0])
@@ -51,7 +52,7 @@ def test_conversion_round_trip_and_names():
     instructions = parse_instruction_list("Visit cow; Pick up all milk")
     lst = C.instruction_list_from_msg(C.instruction_list_msg(instructions, 2, "train", 60))
     assert lst.instructions == instructions and lst.texts == ("Visit cow", "Pick up all milk")
-    sub = C.subtask_msg(2, 7, C.SubtaskDecision(1, 7, pointer=1, instruction_text="Pick up all milk"))
+    sub = C.subtask_msg(2, 7, P.SubtaskDecision(1, 7, pointer=1, instruction_text="Pick up all milk"))
     assert (sub.verb_name, sub.target_name) == ("pick_up", "milk") and C.subtask_from_msg(sub) == (1, 7)
     act = C.action_msg(2, 7, 11)
     assert act.action_name == "transform_west" and C.action_from_msg(act) == 11
@@ -88,15 +89,15 @@ def test_policy_registry_and_experts_match_the_world_owners_agent():
     agent = ExpertAgent("near-optimal")
     meta, sub = make_meta_policy("scripted", {"enemy_aware": True}), make_subtask_policy("expert")
     il = world.instruction_list(0)
-    lst = C.InstructionList(0, "train", np.array([i.kind for i in il]), np.array([i.obj for i in il]),
+    lst = P.InstructionList(0, "train", np.array([i.kind for i in il]), np.array([i.obj for i in il]),
                             tuple(i.text for i in il), world.max_steps)
     meta.reset(lst)
     prev = prev_action = None
     for step in range(15):
         obs = world.obs[0].copy()
-        info = C.ObservationInfo(0, step, 10, 0, 0, 0.0, 0.0, False, False, int(world.pointer[0]), len(lst),
+        info = P.ObservationInfo(0, step, 10, 0, 0, 0.0, 0.0, False, False, int(world.pointer[0]), len(lst),
                                  int(world.pointer[0]), "")
-        d = meta.decide(obs, info, lst, C.TerminationInfo(0, step, None, None, 0.0, False))
+        d = meta.decide(obs, info, lst, P.TerminationInfo(0, step, None, None, 0.0, False))
         action = sub.act(prev, obs, (d.verb, d.target))[0]
         expected = int(agent.act(world)[0])
         assert action == expected and (d.verb, d.target) == tuple(int(x[0]) for x in agent.last_subtask)
@@ -174,7 +175,7 @@ def _overrides(**values):
 
 
 def _obs_msg(world, episode, step, done=False):
-    info = C.ObservationInfo(episode, step, 10, int(world.agent[0, 0]), int(world.agent[0, 1]), -0.1, -0.1 * step,
+    info = P.ObservationInfo(episode, step, 10, int(world.agent[0, 0]), int(world.agent[0, 1]), -0.1, -0.1 * step,
                              done, False, 0, 1, 0, "Visit cow")
     return C.observation_msg(world.obs[0], info)
 
@@ -317,7 +318,7 @@ def test_subtask_controller_ignores_crafted_messages(ros_context, make_node, har
     obs_pub.publish(_obs_msg(world, 4, 0))
     assert h.spin_until(lambda: len(terms) == 1)
     assert (terms[0].episode, terms[0].step, terms[0].verb_name, terms[0].terminated) == (4, 0, "none", False)
-    sub_pub.publish(C.subtask_msg(4, 0, C.SubtaskDecision(0, 0)))  # visit cow
+    sub_pub.publish(C.subtask_msg(4, 0, P.SubtaskDecision(0, 0)))  # visit cow
     assert h.spin_until(lambda: len(actions) == 1)
     expected = int(subtask_expert(world.obs, np.array([0]), np.array([0]))[0][0])
     assert (actions[0].episode, actions[0].step, actions[0].action) == (4, 0, expected)
@@ -326,8 +327,8 @@ def test_subtask_controller_ignores_crafted_messages(ros_context, make_node, har
     obs_pub.publish(_obs_msg(world, 4, 0))
     obs_pub.publish(_obs_msg(world, 3, 9))
     obs_pub.publish(_obs_msg(world, 4, 5))
-    sub_pub.publish(C.subtask_msg(4, 0, C.SubtaskDecision(0, 0)))
-    sub_pub.publish(C.subtask_msg(4, 1, C.SubtaskDecision(0, 0)))  # ahead of its observation
+    sub_pub.publish(C.subtask_msg(4, 0, P.SubtaskDecision(0, 0)))
+    sub_pub.publish(C.subtask_msg(4, 1, P.SubtaskDecision(0, 0)))  # ahead of its observation
     assert h.spin_until(lambda: node.reject.total() == 5)
     # the duplicate observation (a re-send by the env) is answered again: termination and action; the
     # duplicate subtask: the action again; all with the same key, nothing new
@@ -339,11 +340,11 @@ def test_subtask_controller_ignores_crafted_messages(ros_context, make_node, har
     world.step(np.array([expected]))
     obs_pub.publish(_obs_msg(world, 4, 1))
     assert h.spin_until(lambda: len(terms) == 1) and terms[0].verb_name == "visit" and terms[0].target_name == "cow"
-    bad = C.subtask_msg(4, 1, C.SubtaskDecision(0, 0))
+    bad = C.subtask_msg(4, 1, P.SubtaskDecision(0, 0))
     bad.verb = 7
     sub_pub.publish(bad)
     assert h.spin_until(lambda: node.reject.counts.get("subtask.invalid") == 1)
-    sub_pub.publish(C.subtask_msg(4, 1, C.SubtaskDecision(0, 0)))
+    sub_pub.publish(C.subtask_msg(4, 1, P.SubtaskDecision(0, 0)))
     assert h.spin_until(lambda: len(actions) == 1) and (actions[0].episode, actions[0].step) == (4, 1)
     assert dict(node.reject.counts) == {"observation.duplicate": 1, "observation.stale": 1,
                                         "observation.out_of_order": 1, "subtask.duplicate": 1,

@@ -25,11 +25,12 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from hcrl_ros.protocol import SHIFTS
 from hcrl_ros.world.objects import NUM_ACTIONS
 from hcrl_ros.world.tasks import MAX_INSTRUCTIONS
 
 from .config import ConvTrunkConfig
-from .meta_controller import SHIFTS, InstructionMemory, shift_pointer
+from .meta_controller import InstructionMemory, shift_pointer
 from .subtask_controller import PredictedConvTrunk, stack_observations
 
 

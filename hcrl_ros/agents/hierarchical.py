@@ -1,34 +1,111 @@
-"""The hierarchical agent: a meta controller and a (frozen) subtask controller communicating as in the paper.
+"""The hierarchical step: a meta controller and a (frozen) subtask controller communicating as in the paper.
 
-One environment step (section 3):
-    b_t  = [beta(s_{t-1}, s_t; g_{t-1}) >= 0.5]        subtask controller: did the previous subtask end?
+One environment step (section 3), batched over B episodes:
+    b_t  = [beta(s_{t-1}, s_t; g_{t-1}) >= 0.5]        subtask controller: did the subtask in force end?
     g_t  = meta controller(s_t, b_t, memory, state)     subtask arguments (kept unless it updates)
     a_t  ~ pi(s_{t-1}, s_t; g_t)                        subtask controller: a primitive action
 The first step of an episode has b_0 = 1 and always updates.
+
+`hierarchical_step` is that step, written once; its three parts (`subtask_termination`, `meta_decision`,
+`subtask_action`) are what the ROS nodes run on either side of the topics (hcrl_ros.ros.policies), and
+`subtask_decision` says a step's decision in the protocol's words (hcrl_ros.protocol.SubtaskDecision).
+HierarchicalAgent runs the step over a batched world for evaluation; the meta trainer drives it with teacher
+rows (hcrl_ros.training.meta).
 """
 from __future__ import annotations
+
+from contextlib import nullcontext
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
 
+from hcrl_ros.protocol import SHIFTS, SubtaskDecision
 from hcrl_ros.world.experts import near_optimal_subtasks
 from hcrl_ros.world.objects import OBJECTS, VERBS
 
-from .meta_controller import SHIFTS, MetaController, MetaDecision, MetaOutput
-from .subtask_controller import SubtaskController
+from .meta_controller import MetaController, MetaDecision, MetaOutput, MetaState
+from .subtask_controller import SubtaskController, SubtaskOutput
 
 
-def action_logits(subtask: SubtaskController, obs_pair, before, verb, obj, new_verb, new_obj) -> torch.Tensor:
-    """Subtask controller's action logits [B, 13] for the new arguments (new_verb, new_obj), given its
-    output `before` for (verb, obj) on the same observations: only rows whose arguments changed are run
-    again (most steps keep the subtask, so this halves the subtask controller's work)."""
+class HierarchicalStep(NamedTuple):
+    termination: torch.Tensor  # [B] bool b_t
+    out: MetaOutput            # the meta controller's scores at s_t
+    decision: MetaDecision     # its decisions (the teacher's on teacher rows)
+    state: MetaState           # its state after deciding: g_t is (state.verb, state.target)
+    action: torch.Tensor       # [B] long a_t
+
+
+def subtask_termination(before: SubtaskOutput, state: MetaState) -> torch.Tensor:
+    """b_t [B] bool from the subtask controller's output for the subtask in force; 1 where none is in force
+    yet (an episode's first step)."""
+    beta = before.termination_logit >= 0
+    return torch.where(state.started, beta, torch.ones_like(beta))
+
+
+def meta_decision(meta: MetaController, obs, termination, state: MetaState, memory, mask, *, greedy: bool,
+                  generator: torch.Generator | None = None,
+                  teacher: tuple[torch.Tensor, MetaDecision] | None = None):
+    """The meta controller's step: (MetaOutput, MetaDecision, next MetaState). `teacher`: (rows [B] bool,
+    decisions) taken instead of the meta controller's own on those rows (DAgger's mixing)."""
+    out, decision, nxt = meta.decide(obs, termination, state, memory, mask, greedy=greedy, generator=generator)
+    if teacher is not None and teacher[0].any():
+        rows, label = teacher
+        _, forced, forced_next = meta.decide(obs, termination, state, memory, mask, forced=label)
+        decision = MetaDecision(*(torch.where(rows, f, d) for f, d in zip(forced, decision)))
+        nxt = MetaState(*(torch.where(rows.view(-1, *([1] * (x.dim() - 1))), f, x) for f, x in zip(forced_next, nxt)))
+    return out, decision, nxt
+
+
+def subtask_action_logits(subtask: SubtaskController, obs_pair, before: SubtaskOutput, state: MetaState,
+                          new_state: MetaState) -> torch.Tensor:
+    """The subtask controller's action logits [B, 13] for the new arguments g_t, given its output `before`
+    for g_{t-1} on the same observations: only rows whose arguments changed are run again (most steps keep
+    the subtask, so this halves the subtask controller's work)."""
     logits = before.logits.float().clone()
-    changed = (new_verb != verb) | (new_obj != obj)
+    changed = (new_state.verb != state.verb) | (new_state.target != state.target)
     if changed.any():
         rows = changed.nonzero().squeeze(1)
         prev, cur = obs_pair
-        logits[rows] = subtask((prev[rows], cur[rows]), new_verb[rows], new_obj[rows]).logits.float()
+        logits[rows] = subtask((prev[rows], cur[rows]), new_state.verb[rows], new_state.target[rows]).logits.float()
     return logits
+
+
+def sample_action(logits: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """a_t ~ pi [B]. Always sampled, as in the subtask controller's training: argmax actions of a policy that
+    is unsure between two moves can oscillate forever (seen: 43% vs 92% success)."""
+    return torch.multinomial(logits.softmax(-1), 1, generator=generator).squeeze(1)
+
+
+def hierarchical_step(meta: MetaController, subtask: SubtaskController, prev_obs, obs, state: MetaState, memory,
+                      mask, *, greedy: bool, generator: torch.Generator | None = None,
+                      teacher: tuple[torch.Tensor, MetaDecision] | None = None,
+                      subtask_precision: Callable = nullcontext) -> HierarchicalStep:
+    """One step over B episodes: observations prev_obs, obs [B, 18, 10, 10] (an episode's first step repeats
+    its observation), the meta controller's state, memory and mask. `greedy`: the meta controller's most
+    likely decisions (else sampled); `subtask_precision`: a context for the subtask controller's passes
+    (e.g. bf16 autocast in training)."""
+    with subtask_precision():
+        before = subtask((prev_obs, obs), state.verb, state.target)
+    termination = subtask_termination(before, state)
+    out, decision, nxt = meta_decision(meta, obs, termination, state, memory, mask, greedy=greedy,
+                                       generator=generator, teacher=teacher)
+    with subtask_precision():
+        logits = subtask_action_logits(subtask, (prev_obs, obs), before, state, nxt)
+    return HierarchicalStep(termination, out, decision, nxt, sample_action(logits, generator))
+
+
+def subtask_decision(step_out: MetaOutput, decision: MetaDecision, state: MetaState, row: int,
+                     texts) -> SubtaskDecision:
+    """Row `row` of a meta controller step as the protocol's SubtaskDecision (`state`: after the decision;
+    `texts`: the row's instruction texts, whose length bounds the pointer's slots)."""
+    pointer = state.pointer[row]
+    slot = int(pointer.argmax())
+    n = len(texts)
+    return SubtaskDecision(
+        verb=int(state.verb[row]), target=int(state.target[row]), pointer=slot, update=bool(decision.update[row]),
+        update_probability=float(step_out.update_probability[row]), shift=SHIFTS[int(decision.shift[row])],
+        instruction_text=texts[slot] if slot < n else "", pointer_distribution=tuple(float(x) for x in pointer[:n]))
 
 
 class HierarchicalAgent:
@@ -41,11 +118,9 @@ class HierarchicalAgent:
         self.generator = torch.Generator().manual_seed(seed)
         self.state = meta.initial_state(world.num_envs)
         self.prev_obs = world.obs.copy()
-        self.started = np.zeros(world.num_envs, dtype=bool)
         with torch.no_grad():
             self.memory, self.mask = meta.encode_instructions(world.instructions, world.num_instructions)
-        # The last step's meta outputs, decisions and termination signal, for messages and renderings.
-        self.last: tuple[MetaOutput, MetaDecision, np.ndarray] | None = None
+        self.last: HierarchicalStep | None = None  # the last step, for messages and renderings
 
     @torch.no_grad()
     def reset(self, rows) -> None:
@@ -55,48 +130,34 @@ class HierarchicalAgent:
         self.prev_obs[rows] = world.obs[rows]
         mem, mask = self.meta.encode_instructions(world.instructions[rows], world.num_instructions[rows])
         self.memory[rows], self.mask[rows] = mem, mask
-        self.started[rows] = False
 
     @torch.no_grad()
     def act(self, world=None) -> np.ndarray:
         obs = self.world.obs
-        prev, cur = torch.from_numpy(self.prev_obs), torch.from_numpy(obs)
-        old = self.state
-        before = self.subtask((prev, cur), old.verb, old.obj)
-        beta = before.termination_logit >= 0
-        termination = torch.where(torch.from_numpy(self.started), beta, torch.ones_like(beta))
-        out, decision, self.state = self.meta.decide(cur, termination, self.state, self.memory, self.mask,
-                                                     greedy=self.greedy, generator=self.generator)
-        # The subtask controller's actions are always sampled, as in its training: argmax actions of a
-        # policy that is unsure between two moves can oscillate forever (seen: 43% vs 92% success).
-        logits = action_logits(self.subtask, (prev, cur), before, old.verb, old.obj, self.state.verb, self.state.obj)
-        action = torch.multinomial(logits.softmax(-1), 1, generator=self.generator).squeeze(1)
-        self.last = (out, decision, termination.numpy())
+        self.last = hierarchical_step(self.meta, self.subtask, torch.from_numpy(self.prev_obs), torch.from_numpy(obs),
+                                      self.state, self.memory, self.mask, greedy=self.greedy, generator=self.generator)
+        self.state = self.last.state
         self.prev_obs = obs.copy()
-        self.started[:] = True
-        return action.numpy()
+        return self.last.action.numpy()
 
     def render_text(self, row: int) -> list[str]:
         """The last step's communication for a rendering: subtask, pointer, update decision, termination."""
         if self.last is None:
             return []
-        out, decision, termination = self.last
-        pointer = self.state.pointer[row]
-        slot = int(pointer.argmax())
-        num = int(self.world.num_instructions[row])
-        text = self.world.instruction_list(row)[slot].text if slot < num else "(past the list)"
-        return [f"subtask: [{VERBS[int(self.state.verb[row])]}, {OBJECTS[int(self.state.obj[row])]}]",
-                f"pointer: {slot + 1} ({float(pointer[slot]):.2f}) {text}",
-                f"update: {'yes' if bool(decision.update[row]) else 'no'} (c={float(out.update_prob[row]):.2f})"
-                f"  shift {SHIFTS[int(decision.shift[row])]:+d}",
-                f"termination b_t: {int(termination[row])}"]
+        d = subtask_decision(self.last.out, self.last.decision, self.state, row,
+                             [i.text for i in self.world.instruction_list(row)])
+        return [f"subtask: [{VERBS[d.verb]}, {OBJECTS[d.target]}]",
+                f"pointer: {d.pointer + 1} ({float(self.state.pointer[row, d.pointer]):.2f}) "
+                f"{d.instruction_text or '(past the list)'}",
+                f"update: {'yes' if d.update else 'no'} (c={d.update_probability:.2f})  shift {d.shift:+d}",
+                f"termination b_t: {int(self.last.termination[row])}"]
 
 
 class ScriptedMetaAgent:
     """The scripted Near-Optimal meta controller over a learned subtask controller (`hcrl eval --agent
-    near-optimal-meta --checkpoint SUBTASK.pt`). It reads the world's instruction pointer, so it never
+    near-optimal-meta --checkpoint SUBTASK.pt`). It reads the world's current instruction, so it never
     loses its place and needs no termination signal: what a learned meta controller could reach at best
-    over the same subtask controller. The subtask controller's actions are sampled, as in HierarchicalAgent."""
+    over the same subtask controller. Actions are sampled (sample_action), as in HierarchicalAgent."""
 
     def __init__(self, subtask: SubtaskController, world, seed: int = 0):
         self.subtask, self.world = subtask.eval(), world
@@ -113,4 +174,4 @@ class ScriptedMetaAgent:
         logits = self.subtask((torch.from_numpy(self.prev_obs), torch.from_numpy(w.obs)),
                               torch.from_numpy(verb), torch.from_numpy(target)).logits.float()
         self.prev_obs = w.obs.copy()
-        return torch.multinomial(logits.softmax(-1), 1, generator=self.generator).squeeze(1).numpy()
+        return sample_action(logits, self.generator).numpy()

@@ -26,6 +26,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from hcrl_ros.protocol import SHIFTS
 from hcrl_ros.world.objects import GRID_SIZE, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS, OBJECTS
 from hcrl_ros.world.tasks import ALL_INSTRUCTIONS, INSTRUCTION_KINDS, KIND_TEXT, MAX_INSTRUCTIONS, NUM_KINDS
 
@@ -33,7 +34,6 @@ from .config import _DictMixin
 from .layers import FactorizedPredictedLinear, PredictedConv2d
 
 UPDATE_SCHEMES = ("hard", "soft", "none")
-SHIFTS = (-1, 0, 1)
 
 # ------------------------------------------------------------------------------------------ vocabulary
 VOCABULARY: tuple[str, ...] = tuple(dict.fromkeys(
@@ -94,15 +94,15 @@ class MetaState(NamedTuple):
     pointer: torch.Tensor    # [B, L] distribution over memory slots (one-hot in the hard scheme)
     retrieved: torch.Tensor  # [B, word_dim] r_{t-1}
     verb: torch.Tensor       # [B] long, g_{t-1}^(1)
-    obj: torch.Tensor        # [B] long, g_{t-1}^(2)
+    target: torch.Tensor     # [B] long, g_{t-1}^(2)
     started: torch.Tensor    # [B] bool: a subtask has been chosen in this episode
 
 
 class MetaOutput(NamedTuple):
-    update_prob: torch.Tensor    # [B] sigma(phi_update(h))
+    update_probability: torch.Tensor  # [B] sigma(phi_update(h))
     shift_logits: torch.Tensor   # [B, 3] over shifts (-1, 0, +1)
     verb_logits: torch.Tensor    # [B, 3]
-    obj_logits: torch.Tensor     # [B, 15]
+    target_logits: torch.Tensor  # [B, 15]
     value: torch.Tensor          # [B]
     candidate_pointer: torch.Tensor  # [B, L] p~_t (with the shift that was applied)
 
@@ -111,7 +111,7 @@ class MetaDecision(NamedTuple):
     update: torch.Tensor     # [B] bool c_t (hard/none) or the Bernoulli draw that picked g_t (soft)
     shift: torch.Tensor      # [B] long index into SHIFTS
     verb: torch.Tensor       # [B] long
-    obj: torch.Tensor        # [B] long
+    target: torch.Tensor     # [B] long
 
 
 def shift_pointer(pointer: torch.Tensor, shift_probs: torch.Tensor) -> torch.Tensor:
@@ -176,9 +176,9 @@ class MetaController(InstructionMemory):
                                         nn.Linear(256, 1))
 
     # ------------------------------------------------------------------ embeddings
-    def embed(self, verb: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
+    def embed(self, verb: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Subtask embedding phi(g) = ReLU(W1 g1 * W2 g2), [B] x [B] -> [B, E]; the analogy regularizer's input."""
-        return F.relu(self.verb_embedding[verb] * self.object_embedding[obj])
+        return F.relu(self.verb_embedding[verb] * self.object_embedding[target])
 
     def initial_state(self, batch: int) -> MetaState:
         cfg = self.config
@@ -189,10 +189,10 @@ class MetaController(InstructionMemory):
 
     # ------------------------------------------------------------------ one step
     def context(self, obs, termination, state: MetaState):
-        """h_t and the two decisions computed from it: (h [B, 256], update_prob [B], shift_logits [B, 3]).
+        """h_t and the two decisions computed from it: (h [B, 256], update_probability [B], shift_logits [B, 3]).
         obs [B, 18, G, G]; termination b_t [B] (0/1)."""
         x = torch.as_tensor(obs).float()
-        prev_g = self.embed(state.verb, state.obj) * state.started[:, None].float()
+        prev_g = self.embed(state.verb, state.target) * state.started[:, None].float()
         b = torch.as_tensor(termination).float()[:, None]
         joint = F.relu(self.joint(torch.cat([state.retrieved, prev_g, b], 1)))
         h = F.relu(self.conv1(x, joint))                                   # [B, 3, G, G]
@@ -202,7 +202,7 @@ class MetaController(InstructionMemory):
 
     def read_and_choose(self, h, state: MetaState, shift_probs, memory, mask):
         """Shift the pointer, read the memory, score subtask arguments and the baseline:
-        (p~ [B, L], r~ [B, D], verb_logits [B, 3], obj_logits [B, 15], value [B])."""
+        (p~ [B, L], r~ [B, D], verb_logits [B, 3], target_logits [B, 15], value [B])."""
         candidate = shift_pointer(state.pointer, shift_probs)              # p~_t
         read = torch.einsum("bl,bld->bd", candidate, memory)               # r~_t
         goal = self.goal_hidden(torch.cat([read, h], 1))
@@ -214,12 +214,12 @@ class MetaController(InstructionMemory):
     def forward(self, obs, termination, state: MetaState, memory, mask, shift=None) -> MetaOutput:
         """All scores of one step. `shift` [B] (index into SHIFTS) forms p~ in the hard scheme; without it
         (and always in the soft scheme) p~ = l * p with the predicted shift distribution."""
-        h, update_prob, shift_logits = self.context(obs, termination, state)
+        h, update_probability, shift_logits = self.context(obs, termination, state)
         probs = shift_logits.softmax(-1)
         if shift is not None and self.config.update_scheme != "soft":
             probs = F.one_hot(shift, len(SHIFTS)).float()
-        candidate, _, verb_logits, obj_logits, value = self.read_and_choose(h, state, probs, memory, mask)
-        return MetaOutput(update_prob, shift_logits, verb_logits, obj_logits, value, candidate)
+        candidate, _, verb_logits, target_logits, value = self.read_and_choose(h, state, probs, memory, mask)
+        return MetaOutput(update_probability, shift_logits, verb_logits, target_logits, value, candidate)
 
     def decide(self, obs, termination, state: MetaState, memory, mask, greedy: bool = False,
                generator: torch.Generator | None = None, forced: MetaDecision | None = None):
@@ -227,7 +227,7 @@ class MetaController(InstructionMemory):
         Returns (MetaOutput, MetaDecision, next MetaState). The first step of an episode always updates."""
         scheme = self.config.update_scheme
         B = len(state.verb)
-        h, update_prob, shift_logits = self.context(obs, termination, state)
+        h, update_probability, shift_logits = self.context(obs, termination, state)
         shift_dist = shift_logits.softmax(-1)
         if forced is not None:
             shift = forced.shift
@@ -236,25 +236,25 @@ class MetaController(InstructionMemory):
         else:
             shift = torch.multinomial(shift_dist, 1, generator=generator).squeeze(1)
         probs = shift_dist if scheme == "soft" else F.one_hot(shift, len(SHIFTS)).float()
-        candidate, read, verb_logits, obj_logits, value = self.read_and_choose(h, state, probs, memory, mask)
-        out = MetaOutput(update_prob, shift_logits, verb_logits, obj_logits, value, candidate)
+        candidate, read, verb_logits, target_logits, value = self.read_and_choose(h, state, probs, memory, mask)
+        out = MetaOutput(update_probability, shift_logits, verb_logits, target_logits, value, candidate)
         if forced is not None:
-            update, verb, obj = forced.update, forced.verb, forced.obj
+            update, verb, target = forced.update, forced.verb, forced.target
         else:
             if scheme == "none":
                 update = torch.ones(B, dtype=torch.bool)
             elif greedy:
-                update = update_prob >= 0.5
+                update = update_probability >= 0.5
             else:
-                update = torch.rand(B, generator=generator) < update_prob
+                update = torch.rand(B, generator=generator) < update_probability
             if greedy:
-                verb, obj = verb_logits.argmax(-1), obj_logits.argmax(-1)
+                verb, target = verb_logits.argmax(-1), target_logits.argmax(-1)
             else:
                 verb = torch.multinomial(verb_logits.softmax(-1), 1, generator=generator).squeeze(1)
-                obj = torch.multinomial(obj_logits.softmax(-1), 1, generator=generator).squeeze(1)
+                target = torch.multinomial(target_logits.softmax(-1), 1, generator=generator).squeeze(1)
         update = update | ~state.started
         if scheme == "soft":
-            c = update_prob[:, None]
+            c = update_probability[:, None]
             pointer = c * candidate + (1 - c) * state.pointer
             retrieved = c * read + (1 - c) * state.retrieved
         else:
@@ -262,9 +262,9 @@ class MetaController(InstructionMemory):
             pointer = u * candidate + (1 - u) * state.pointer
             retrieved = u * read + (1 - u) * state.retrieved
         verb = torch.where(update, verb, state.verb)
-        obj = torch.where(update, obj, state.obj)
-        nxt = MetaState(pointer.detach(), retrieved.detach(), verb, obj, torch.ones(B, dtype=torch.bool))
-        return out, MetaDecision(update, shift, verb, obj), nxt
+        target = torch.where(update, target, state.target)
+        nxt = MetaState(pointer.detach(), retrieved.detach(), verb, target, torch.ones(B, dtype=torch.bool))
+        return out, MetaDecision(update, shift, verb, target), nxt
 
     def reset_rows(self, state: MetaState, rows: torch.Tensor) -> MetaState:
         """Start new episodes in `rows` (bool [B] or indices)."""

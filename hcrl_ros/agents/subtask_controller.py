@@ -7,7 +7,7 @@ SubtaskController maps (last two observations, subtask arguments [verb, object])
 
 Architecture "parameter_prediction" (the paper's):
 
-    subtask embedding  e = ReLU(W1 onehot(verb) * W2 onehot(obj))                        [B, E]
+    subtask embedding  e = ReLU(W1 onehot(verb) * W2 onehot(target))                        [B, E]
     x  [B, 36, 10, 10]  (two observations of 18 channels, previous first)
     Conv1  3x1x1, kernel predicted from e            -> ReLU or none (config.conv1_activation)  [B, 3, 10, 10]
     Conv2  64x1x1                                     -> ReLU  [B, 64, 10, 10]
@@ -117,16 +117,16 @@ class _SubtaskConditioned(PredictedConvTrunk):
 
     def _init_embedding(self, cfg: SubtaskControllerConfig) -> None:
         e = cfg.embedding_dim
-        # W1 onehot(verb) and W2 onehot(obj) are column look-ups: [num_verbs, E] and [num_objects, E].
+        # W1 onehot(verb) and W2 onehot(target) are column look-ups: [num_verbs, E] and [num_objects, E].
         # Unit-normal entries: the product has unit variance, its ReLU second moment 0.5 (see layers.py).
         self.verb_embedding = nn.Parameter(torch.randn(cfg.num_verbs, e))
         self.object_embedding = nn.Parameter(torch.randn(cfg.num_objects, e))
 
-    def embed(self, verb: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
-        """Joint subtask embedding ReLU(W1 onehot(verb) * W2 onehot(obj)): long [B], long [B] -> [B, E]."""
+    def embed(self, verb: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Joint subtask embedding ReLU(W1 onehot(verb) * W2 onehot(target)): long [B], long [B] -> [B, E]."""
         device = self.verb_embedding.device
-        verb, obj = torch.as_tensor(verb, device=device), torch.as_tensor(obj, device=device)
-        return F.relu(self.verb_embedding[verb] * self.object_embedding[obj])
+        verb, target = torch.as_tensor(verb, device=device), torch.as_tensor(target, device=device)
+        return F.relu(self.verb_embedding[verb] * self.object_embedding[target])
 
     def _stacked(self, obs_pair: ObsInput) -> torch.Tensor:
         # Channels-last memory from here on: oneDNN's convolutions and, above all, CPU max-pooling are
@@ -137,7 +137,7 @@ class _SubtaskConditioned(PredictedConvTrunk):
 
 class TerminationNetwork(_SubtaskConditioned):
     """The separate termination network: embedding - trunk - termination head, with parameters of its own.
-    forward(x [B, 36, 10, 10] float, channels-last, as SubtaskController stacks it; verb, obj) -> logit [B]."""
+    forward(x [B, 36, 10, 10] float, channels-last, as SubtaskController stacks it; verb, target) -> logit [B]."""
 
     def __init__(self, config: SubtaskControllerConfig):
         super().__init__()
@@ -148,14 +148,14 @@ class TerminationNetwork(_SubtaskConditioned):
         self._init_trunk(config, config.embedding_dim)
         self.termination_head = nn.Linear(config.fc1_units, 1)
 
-    def forward(self, x: torch.Tensor, verb: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
-        h = self._trunk(x, self.embed(verb, obj), self.config)                   # [B, 256]
+    def forward(self, x: torch.Tensor, verb: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        h = self._trunk(x, self.embed(verb, target), self.config)                   # [B, 256]
         with torch.autocast(h.device.type, enabled=False):
             return self.termination_head(h.float()).squeeze(-1)
 
 
 class SubtaskController(_SubtaskConditioned):
-    """forward(obs_pair, verb, obj) -> SubtaskOutput; embed(verb, obj) -> [B, E]. See the module docstring."""
+    """forward(obs_pair, verb, target) -> SubtaskOutput; embed(verb, target) -> [B, E]. See the module docstring."""
 
     checkpoint_kind = "subtask_controller"
     config_class = SubtaskControllerConfig
@@ -185,13 +185,13 @@ class SubtaskController(_SubtaskConditioned):
         nets = [self] + ([self.termination_network] if self.config.separate_termination else [])
         return [(net.embed, [net.verb_embedding, net.object_embedding]) for net in nets]
 
-    def forward(self, obs_pair: ObsInput, verb: torch.Tensor, obj: torch.Tensor) -> SubtaskOutput:
+    def forward(self, obs_pair: ObsInput, verb: torch.Tensor, target: torch.Tensor) -> SubtaskOutput:
         """obs_pair: [B, 36, 10, 10] (uint8/bool/float; previous observation's 18 channels first) or a pair
-        (previous, current) of [B, 18, 10, 10]; verb, obj: long [B]. Returns SubtaskOutput."""
+        (previous, current) of [B, 18, 10, 10]; verb, target: long [B]. Returns SubtaskOutput."""
         cfg = self.config
         x = self._stacked(obs_pair)                                              # [B, 36, 10, 10]
-        e = self.embed(verb, obj)                                                # [B, E]
-        termination = self.termination_network(x, verb, obj) if cfg.separate_termination else None
+        e = self.embed(verb, target)                                                # [B, E]
+        termination = self.termination_network(x, verb, target) if cfg.separate_termination else None
         if cfg.architecture == "parameter_prediction":
             return self._heads(self._trunk(x, e, cfg), termination)
         b, _, hh, ww = x.shape
@@ -201,11 +201,11 @@ class SubtaskController(_SubtaskConditioned):
         h = F.relu(self.fc1(torch.cat([h, self.concat_fc(e).to(h.dtype)], dim=1)))     # [B, 256]
         return self._heads(h, termination)
 
-    def termination_logit(self, obs_pair: ObsInput, verb: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
+    def termination_logit(self, obs_pair: ObsInput, verb: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """The termination logit [B] alone: with a separate termination network, without running the policy."""
         if self.config.separate_termination:
-            return self.termination_network(self._stacked(obs_pair), verb, obj)
-        return self(obs_pair, verb, obj).termination_logit
+            return self.termination_network(self._stacked(obs_pair), verb, target)
+        return self(obs_pair, verb, target).termination_logit
 
     def _heads(self, h: torch.Tensor, termination_logit: torch.Tensor | None) -> SubtaskOutput:
         # The heads are tiny; run them in float32 even under bf16 autocast, so that log-softmax, the
@@ -295,7 +295,7 @@ class TeacherNetwork(nn.Module):
 
 
 class TeacherBank(nn.Module):
-    """Separate teachers for a set of subtasks, addressed like the student: forward(obs, verb, obj).
+    """Separate teachers for a set of subtasks, addressed like the student: forward(obs, verb, target).
 
     Each sample is routed to its subtask's own TeacherNetwork (samples grouped by subtask, one forward pass
     per subtask present in the batch). A subtask outside the bank is an error. Save it with
@@ -318,20 +318,20 @@ class TeacherBank(nn.Module):
             index[v, o] = i
         self.register_buffer("index", index, persistent=False)
 
-    def teacher(self, verb: int, obj: int) -> TeacherNetwork:
-        i = int(self.index[verb, obj])
+    def teacher(self, verb: int, target: int) -> TeacherNetwork:
+        i = int(self.index[verb, target])
         if i < 0:
-            raise KeyError(f"no teacher for subtask ({verb}, {obj})")
+            raise KeyError(f"no teacher for subtask ({verb}, {target})")
         return self.teachers[i]
 
-    def forward(self, obs: ObsInput, verb: torch.Tensor, obj: torch.Tensor) -> TeacherOutput:
+    def forward(self, obs: ObsInput, verb: torch.Tensor, target: torch.Tensor) -> TeacherOutput:
         x = stack_observations(obs, self.config.in_channels, channels_last=True).to(self.index.device)
         dev = self.index.device
-        verb, obj = torch.as_tensor(verb, device=dev), torch.as_tensor(obj, device=dev)
-        which = self.index[verb, obj]                                       # [B]
+        verb, target = torch.as_tensor(verb, device=dev), torch.as_tensor(target, device=dev)
+        which = self.index[verb, target]                                       # [B]
         if bool((which < 0).any()):
             bad = torch.nonzero(which < 0)[0, 0]
-            raise KeyError(f"no teacher for subtask ({int(verb[bad])}, {int(obj[bad])})")
+            raise KeyError(f"no teacher for subtask ({int(verb[bad])}, {int(target[bad])})")
         logits = x.new_empty(x.shape[0], self.config.num_actions)
         value = x.new_empty(x.shape[0])
         for i in torch.unique(which).tolist():

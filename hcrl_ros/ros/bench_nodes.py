@@ -68,7 +68,7 @@ def reference_episodes(episodes: int, *, split: str = "train", seed: int = 0, en
 def in_process_rate(rounds: int, seed: int = 0) -> dict:
     """Rounds/s of the same work in one process without ROS: ScriptedMeta + ExpertSubtask (termination and
     action) + world step, on batch-size-1 arrays, as the nodes compute them."""
-    from hcrl_ros.ros.convert import InstructionList, ObservationInfo, TerminationInfo
+    from hcrl_ros.protocol import InstructionList, ObservationInfo, TerminationInfo
     from hcrl_ros.ros.env_node import world_config
     from hcrl_ros.ros.policies import make_meta_policy, make_subtask_policy
     from hcrl_ros.world.world import BatchedWorld
@@ -240,6 +240,7 @@ def ping_pong(count: int = 500, namespace: str = "/hcrl_bench_pp") -> dict:
     from rclpy.signals import SignalHandlerOptions
 
     import hcrl_msgs.msg as M
+    from hcrl_ros import protocol as P
     from hcrl_ros.ros import convert as C
     from hcrl_ros.ros.qos import ROUND_QOS, wait_for_publishers, wait_for_subscribers
     from hcrl_ros.ros.run import NodeProcess, stop_processes
@@ -262,7 +263,7 @@ def ping_pong(count: int = 500, namespace: str = "/hcrl_bench_pp") -> dict:
             return {"error": "pong did not match"}
         world = BatchedWorld(1, WorldConfig(), 0)
         world.reset()
-        msg = C.observation_msg(world.obs[0], C.ObservationInfo(0, 0, 10, 0, 0, 0.0, 0.0, False, False, 0, 4, 0,
+        msg = C.observation_msg(world.obs[0], P.ObservationInfo(0, 0, 10, 0, 0, 0.0, 0.0, False, False, 0, 4, 0,
                                                                 "Visit cow"))
         for i in range(count + 50):
             msg.step = i

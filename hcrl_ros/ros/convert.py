@@ -1,4 +1,4 @@
-"""Message <-> NumPy conversion for the hcrl_msgs round messages, with range checks.
+"""hcrl_msgs messages <-> the protocol's plain values (hcrl_ros.protocol) and NumPy grids, with range checks.
 
 Every `*_from_msg` validates what a node is about to act on and raises `Rejected` (a ValueError) with a
 one-line reason naming the field, its value and the allowed range: out-of-range ids (action 99, verb 7,
@@ -12,13 +12,12 @@ on observations and empty elsewhere.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 import hcrl_msgs.msg as M
 from hcrl_ros.world.objects import ACTIONS, GRID_SIZE, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, OBJECTS, VERBS
-from hcrl_ros.world.tasks import KIND_TEXT, MAX_INSTRUCTIONS, NUM_KINDS, Instruction
+from hcrl_ros.protocol import InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo
+from hcrl_ros.world.tasks import KIND_TEXT, MAX_INSTRUCTIONS, NUM_KINDS
 
 NUM_VERBS = len(VERBS)
 GRID_CELLS = NUM_CHANNELS * GRID_SIZE * GRID_SIZE
@@ -48,24 +47,6 @@ def key_of(msg) -> tuple[int, int]:
 
 
 # ---------------------------------------------------------------- observation
-@dataclass
-class ObservationInfo:
-    """The scalar fields of an Observation, as plain Python values."""
-    episode: int
-    step: int
-    map_size: int
-    agent_row: int
-    agent_col: int
-    reward: float
-    episode_return: float
-    done: bool
-    success: bool
-    instructions_completed: int
-    num_instructions: int
-    current_instruction: int
-    current_instruction_text: str
-
-
 def observation_msg(grid: np.ndarray, info: ObservationInfo, stamp=None, msg=None) -> M.Observation:
     """Observation from a [18, 10, 10] uint8 grid and its scalar fields."""
     msg = M.Observation() if msg is None else msg
@@ -112,23 +93,6 @@ def observation_info(msg) -> ObservationInfo:
 
 
 # ---------------------------------------------------------------- instruction list
-@dataclass(frozen=True)
-class InstructionList:
-    episode: int
-    split: str
-    kinds: np.ndarray    # int64 [n]
-    objects: np.ndarray  # int64 [n]
-    texts: tuple[str, ...]
-    max_steps: int
-
-    def __len__(self):
-        return len(self.kinds)
-
-    @property
-    def instructions(self) -> list[Instruction]:
-        return [Instruction(int(k), int(o)) for k, o in zip(self.kinds, self.objects)]
-
-
 def instruction_list_msg(instructions, episode: int, split: str, max_steps: int, stamp=None) -> M.InstructionList:
     msg = M.InstructionList()
     _stamp(msg, stamp)
@@ -173,16 +137,6 @@ def termination_msg(episode: int, step: int, verb: int | None, target: int | Non
     return msg
 
 
-@dataclass(frozen=True)
-class TerminationInfo:
-    episode: int
-    step: int
-    verb: int | None  # None: no subtask was in force
-    target: int | None
-    probability: float
-    terminated: bool
-
-
 def termination_from_msg(msg) -> TerminationInfo:
     if msg.verb_name == "none":
         verb = target = None
@@ -196,19 +150,6 @@ def termination_from_msg(msg) -> TerminationInfo:
 
 
 # ---------------------------------------------------------------- subtask arguments
-@dataclass(frozen=True)
-class SubtaskDecision:
-    """What a meta controller decides at one step (the SubtaskArguments message's content)."""
-    verb: int
-    target: int
-    pointer: int = -1
-    updated: bool = True
-    update_probability: float = 1.0
-    shift: int = 0
-    instruction_text: str = ""
-    pointer_distribution: tuple[float, ...] = ()
-
-
 def subtask_msg(episode: int, step: int, d: SubtaskDecision, stamp=None, msg=None) -> M.SubtaskArguments:
     msg = M.SubtaskArguments() if msg is None else msg
     _stamp(msg, stamp)
@@ -217,7 +158,7 @@ def subtask_msg(episode: int, step: int, d: SubtaskDecision, stamp=None, msg=Non
     msg.target, msg.target_name = d.target, OBJECTS[d.target]
     msg.pointer = d.pointer
     msg.pointer_distribution = [float(x) for x in d.pointer_distribution]
-    msg.updated, msg.update_probability = bool(d.updated), float(d.update_probability)
+    msg.updated, msg.update_probability = bool(d.update), float(d.update_probability)
     msg.shift, msg.instruction_text = int(d.shift), d.instruction_text
     return msg
 

@@ -46,6 +46,7 @@ import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 
 import hcrl_msgs.msg as M
+from hcrl_ros import protocol as P
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, classify_answer, run_node
 from hcrl_ros.ros.qos import (
@@ -176,11 +177,11 @@ class EnvNode(RoundNode):
                    for topic in (self._action_topic, self._subtask_topic, self._termination_topic))
 
     # ------------------------------------------------------------------ episodes
-    def _episode_info(self) -> C.ObservationInfo:
+    def _episode_info(self) -> P.ObservationInfo:
         w = self.world
         pointer, n = int(w.pointer[0]), int(w.num_instructions[0])
         instr = self._episode_instructions
-        return C.ObservationInfo(
+        return P.ObservationInfo(
             episode=self.episode, step=int(w.steps[0]), map_size=self._map_size, agent_row=int(w.agent[0, 0]),
             agent_col=int(w.agent[0, 1]), reward=0.0, episode_return=float(w.episode_return[0]), done=False,
             success=False, instructions_completed=pointer, num_instructions=n, current_instruction=pointer,
@@ -201,7 +202,7 @@ class EnvNode(RoundNode):
         self._publish_observation(w.obs[0], self._episode_info())
         self.get_logger().debug(f"episode {self.episode} started")
 
-    def _publish_observation(self, grid, info: C.ObservationInfo) -> None:
+    def _publish_observation(self, grid, info: P.ObservationInfo) -> None:
         msg = C.observation_msg(grid, info, stamp=self.stamp(), msg=self._obs_msg)
         self.current = (info.episode, info.step)
         self.answered = info.done
@@ -277,7 +278,7 @@ class EnvNode(RoundNode):
             agent = int(np.argmax(grid[AGENT_CHANNEL]))
             completed, num = int(info.instructions_completed[0]), int(info.num_instructions[0])
             instr = self._episode_instructions
-            terminal = C.ObservationInfo(
+            terminal = P.ObservationInfo(
                 episode=self.episode, step=int(info.steps[0]), map_size=self._map_size,
                 agent_row=agent // GRID_SIZE, agent_col=agent % GRID_SIZE, reward=float(reward[0]),
                 episode_return=float(info.episode_return[0]), done=True, success=bool(info.success[0]),

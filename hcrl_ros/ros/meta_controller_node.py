@@ -24,6 +24,7 @@ import time
 from rcl_interfaces.msg import ParameterDescriptor
 
 import hcrl_msgs.msg as M
+from hcrl_ros import protocol as P
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, classify_next, run_node
 from hcrl_ros.ros.policies import make_meta_policy
@@ -53,19 +54,19 @@ class MetaControllerNode(RoundNode):
         self.create_subscription(M.Observation, OBSERVATION_TOPIC, self._on_observation, ROUND_QOS)
         self.create_subscription(M.Termination, TERMINATION_TOPIC, self._on_termination, ROUND_QOS)
 
-        self.lists: dict[int, C.InstructionList] = {}
-        self.pending: dict[tuple[int, int], C.TerminationInfo] = {}
+        self.lists: dict[int, P.InstructionList] = {}
+        self.pending: dict[tuple[int, int], P.TerminationInfo] = {}
         self.current: tuple[int, int] | None = None
         self.obs = self.info = self.termination = None
         self.done = self.answered = False
         self.policy_episode: int | None = None
-        self.last: C.SubtaskDecision | None = None
+        self.last: P.SubtaskDecision | None = None
         self.episodes = 0
         self._msg = M.SubtaskArguments()
         # decide before the termination arrives (only for a policy that ignores it)
         self.early = (bool(self.declare_parameter("decide_early", True, ro).value)
                       and not getattr(self.policy, "uses_termination", True))
-        self.decision: C.SubtaskDecision | None = None  # decided for the current round, not yet published
+        self.decision: P.SubtaskDecision | None = None  # decided for the current round, not yet published
         self.get_logger().info(f"meta controller ready: policy={self.policy_name} "
                                f"enemy_aware={values['enemy_aware']}")
 

@@ -21,7 +21,7 @@ Registered now:
                      expert does (experts.scripted_subtasks)
   subtask  expert    actions from experts.subtask_expert; termination from experts.events_from_observations
                      + world.subtask_done, probability 1.0 (the termination oracle)
-           learned   a trained SubtaskController (checkpoint:=PATH): greedy actions, its termination head
+           learned   a trained SubtaskController (checkpoint:=PATH): sampled actions, its termination signal
   meta     learned   a trained MetaController (checkpoint:=PATH): greedy decisions, as HierarchicalAgent
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from hcrl_ros.ros.convert import InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo
+from hcrl_ros.protocol import InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo, shift_towards
 from hcrl_ros.world.experts import (
     NEAR_OPTIMAL_ENEMY_RADIUS, NEAR_OPTIMAL_MIN_STEPS_LEFT, events_from_observations, scripted_subtasks,
     subtask_expert,
@@ -155,11 +155,11 @@ class ScriptedMeta:
             obs[None], instructions.kinds[pointer:pointer + 1], instructions.objects[pointer:pointer + 1],
             self.enemy_radius, np.array([instructions.max_steps - info.step]), self.min_steps_left)
         subtask = (int(verb[0]), int(target[0]))
-        updated = subtask != self._last
-        shift = int(np.clip(pointer - self._pointer, -1, 1))
+        update = subtask != self._last
+        shift = int(shift_towards(self._pointer, pointer))
         self._last, self._pointer = subtask, pointer
-        return SubtaskDecision(verb=subtask[0], target=subtask[1], pointer=pointer, updated=updated,
-                               update_probability=1.0 if updated else 0.0, shift=shift,
+        return SubtaskDecision(verb=subtask[0], target=subtask[1], pointer=pointer, update=update,
+                               update_probability=1.0 if update else 0.0, shift=shift,
                                instruction_text=instructions.texts[pointer])
 
 
@@ -201,10 +201,11 @@ def _expert(params: PolicyParams) -> SubtaskPolicy:
 
 # ---------------------------------------------------------------- learned subtask controller
 class LearnedSubtask:
-    """A trained hcrl_ros.agents.SubtaskController: an action sampled from its policy (as in training and in
-    the batched HierarchicalAgent; argmax actions can oscillate), termination sigmoid(logit) >= 0.5, on the
-    last two observations (an episode's first step repeats its observation, as in training). One forward
-    pass per (observations, subtask), shared by termination and action when the meta keeps the subtask."""
+    """A trained hcrl_ros.agents.SubtaskController: the subtask controller's half of
+    hcrl_ros.agents.hierarchical's step at batch size 1 (termination b_t = [beta >= 0.5], an action sampled
+    from pi), on the last two observations (an episode's first step repeats its observation, as in
+    training). One forward pass per (observations, subtask), shared by termination and action when the meta
+    keeps the subtask."""
     deterministic = False
 
     def __init__(self, model, seed: int = 0):
@@ -212,7 +213,7 @@ class LearnedSubtask:
 
         self.torch = torch
         self.model = model.eval()
-        self.rng = np.random.default_rng(seed)
+        self.generator = torch.Generator().manual_seed(seed)
         self._cache = None  # (prev_obs, obs, subtask, output) of the last forward pass
 
     def reset(self) -> None:
@@ -227,17 +228,19 @@ class LearnedSubtask:
         with torch.no_grad():  # np.array: writable copies (message buffers are read-only)
             out = self.model((torch.from_numpy(np.array(prev[None])), torch.from_numpy(np.array(obs[None]))),
                              torch.tensor([subtask[0]]), torch.tensor([subtask[1]]))
-        out = (torch.softmax(out.logits.float()[0], -1).numpy(), float(torch.sigmoid(out.termination_logit[0])))
         self._cache = (prev_obs, obs, subtask, out)
         return out
 
     def termination(self, prev_obs, obs, prev_action, subtask) -> tuple[float, bool]:
-        p = self._forward(prev_obs, obs, subtask)[1]
-        return p, p >= 0.5
+        out = self._forward(prev_obs, obs, subtask)
+        return float(out.termination_prob[0]), bool(out.termination_logit[0] >= 0)
 
     def act(self, prev_obs, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
-        probs = self._forward(prev_obs, obs, subtask)[0].astype(np.float64)
-        action = int(self.rng.choice(len(probs), p=probs / probs.sum()))
+        from hcrl_ros.agents.hierarchical import sample_action
+
+        logits = self._forward(prev_obs, obs, subtask).logits.float()
+        action = int(sample_action(logits, self.generator)[0])
+        probs = logits[0].softmax(-1)
         return action, float(probs[action]), tuple(float(x) for x in probs)
 
 
@@ -258,9 +261,10 @@ def _learned_subtask(params: PolicyParams) -> SubtaskPolicy:
 
 # ---------------------------------------------------------------- learned meta controller
 class LearnedMeta:
-    """A trained hcrl_ros.agents.MetaController (greedy decisions), the same `decide` the batched
-    HierarchicalAgent runs: memory from the instruction list, pointer and update decision carried across
-    steps, the subtask controller's termination as b_t (1 at an episode's first step)."""
+    """A trained hcrl_ros.agents.MetaController (greedy decisions): the meta controller's half of
+    hcrl_ros.agents.hierarchical's step at batch size 1, memory from the instruction list, pointer and update
+    decision carried across steps, the subtask controller's termination as b_t (1 where no subtask is in
+    force: an episode's first step)."""
     uses_termination = True
 
     def __init__(self, model):
@@ -280,22 +284,16 @@ class LearnedMeta:
         self.state = self.model.initial_state(1)
 
     def decide(self, obs, info, instructions, termination) -> SubtaskDecision:
+        from hcrl_ros.agents.hierarchical import meta_decision, subtask_decision
+
         torch = self.torch
         if self.state is None:
             self.reset(instructions)
-        b = 1.0 if termination.verb is None else float(termination.terminated)
+        b = torch.tensor([termination.terminated or not termination.in_force])
         with torch.no_grad():
-            out, decision, self.state = self.model.decide(torch.from_numpy(np.array(obs[None])), torch.tensor([b]),
-                                                          self.state, self.memory, self.mask, greedy=True)
-        pointer = self.state.pointer[0]
-        slot = int(pointer.argmax())
-        from hcrl_ros.agents.meta_controller import SHIFTS
-        return SubtaskDecision(
-            verb=int(self.state.verb[0]), target=int(self.state.obj[0]), pointer=slot,
-            updated=bool(decision.update[0]), update_probability=float(out.update_prob[0]),
-            shift=SHIFTS[int(decision.shift[0])],
-            instruction_text=instructions.texts[slot] if slot < len(instructions) else "",
-            pointer_distribution=tuple(float(x) for x in pointer[: len(instructions)]))
+            out, decision, self.state = meta_decision(self.model, torch.from_numpy(np.array(obs[None])), b,
+                                                      self.state, self.memory, self.mask, greedy=True)
+        return subtask_decision(out, decision, self.state, 0, instructions.texts)
 
 
 @meta_policy("learned")

@@ -43,10 +43,11 @@ import torch.nn.functional as F
 from hcrl_ros.agents.analogy import AnalogyRegularizer
 from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
 from hcrl_ros.agents.config import AnalogyConfig, _DictMixin
-from hcrl_ros.agents.hierarchical import HierarchicalAgent, ScriptedMetaAgent, action_logits
-from hcrl_ros.agents.meta_controller import SHIFTS, MetaController, MetaControllerConfig, MetaDecision
+from hcrl_ros.agents.hierarchical import HierarchicalAgent, ScriptedMetaAgent, hierarchical_step
+from hcrl_ros.agents.meta_controller import MetaController, MetaControllerConfig, MetaDecision
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.training.subtask import gae
+from hcrl_ros.protocol import shift_towards
 from hcrl_ros.world.experts import near_optimal_subtasks
 from hcrl_ros.world.tasks import get_split
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
@@ -164,47 +165,33 @@ class _Driver:
     def teacher(self):
         """The scripted Near-Optimal meta controller's decisions against the agent's current state."""
         w, st = self.world, self.agent.state
-        verb_t, obj_t = near_optimal_subtasks(w)
-        own = st.pointer.argmax(1).numpy()
-        shift = np.clip(w.pointer - own, -1, 1) + 1                       # index into SHIFTS
-        changed = (verb_t != st.verb.numpy()) | (obj_t != st.obj.numpy()) | (shift != 1) | ~self.agent.started
+        verb_t, target_t = near_optimal_subtasks(w)
+        shift = shift_towards(st.pointer.argmax(1).numpy(), w.pointer) + 1   # index into SHIFTS
+        changed = (verb_t != st.verb.numpy()) | (target_t != st.target.numpy()) | (shift != 1) | ~st.started.numpy()
         return MetaDecision(torch.from_numpy(changed), torch.from_numpy(shift), torch.from_numpy(verb_t),
-                            torch.from_numpy(obj_t))
+                            torch.from_numpy(target_t))
 
     @torch.no_grad()
     def step(self, teacher_rows: np.ndarray | None, with_teacher: bool):
         """One env step. Returns the inputs of the meta decision, the decision taken, teacher labels, reward, done."""
         a, w = self.agent, self.world
         obs = w.obs
-        prev, cur = torch.from_numpy(a.prev_obs), torch.from_numpy(obs)
-        old = a.state
-        with bf16_autocast(self.bf16):
-            before = self.subtask((prev, cur), old.verb, old.obj)
-        beta = before.termination_logit >= 0
-        termination = torch.where(torch.from_numpy(a.started), beta, torch.ones_like(beta))
         label = self.teacher() if with_teacher else None
-        record = {"obs": cur.clone(), "termination": termination.float(), "state": a.state,
+        teacher = None if teacher_rows is None or label is None else (torch.from_numpy(teacher_rows), label)
+        step = hierarchical_step(self.meta, self.subtask, torch.from_numpy(a.prev_obs), torch.from_numpy(obs), a.state,
+                                 a.memory, a.mask, greedy=False, generator=self.generator, teacher=teacher,
+                                 subtask_precision=lambda: bf16_autocast(self.bf16))
+        record = {"obs": torch.from_numpy(obs.copy()), "termination": step.termination.float(), "state": a.state,
                   "memory_rows": (w.instructions.copy(), w.num_instructions.copy()), "label": label}
-        out, decision, nxt = self.meta.decide(cur, termination, a.state, a.memory, a.mask,
-                                              generator=self.generator)
-        if teacher_rows is not None and teacher_rows.any():
-            t = torch.from_numpy(teacher_rows)
-            _, forced, forced_next = self.meta.decide(cur, termination, a.state, a.memory, a.mask, forced=label)
-            decision = MetaDecision(*(torch.where(t, f, d) for f, d in zip(forced, decision)))
-            nxt = type(nxt)(*(torch.where(t.view(-1, *([1] * (x.dim() - 1))), f, x) for f, x in zip(forced_next, nxt)))
-        a.state = nxt
-        with bf16_autocast(self.bf16):
-            logits = action_logits(self.subtask, (prev, cur), before, old.verb, old.obj, nxt.verb, nxt.obj)
-        action = torch.multinomial(logits.softmax(-1), 1, generator=self.generator).squeeze(1)
+        a.state = step.state
         a.prev_obs = obs.copy()
-        a.started[:] = True
-        _, reward, done, info = w.step(action.numpy())
+        _, reward, done, info = w.step(step.action.numpy())
         if done.any():
             rows = np.flatnonzero(done)
             a.reset(rows)
             self.finished += list(zip(info.episode_return[rows].tolist(), info.success[rows].tolist()))
-        record.update(decision=decision, reward=torch.from_numpy(reward), done=torch.from_numpy(done),
-                      value=out.value.detach(), update_prob=out.update_prob.detach())
+        record.update(decision=step.decision, reward=torch.from_numpy(reward), done=torch.from_numpy(done),
+                      value=step.out.value.detach())
         return record
 
 
@@ -299,10 +286,10 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
             with bf16_autocast(options.bf16):
                 out_ = meta(obs, term, state, memory, mask, shift=label.shift)
             upd = label.update.float()
-            loss_update = F.binary_cross_entropy(out_.update_prob.float().clamp(1e-6, 1 - 1e-6), upd)
+            loss_update = F.binary_cross_entropy(out_.update_probability.float().clamp(1e-6, 1 - 1e-6), upd)
             loss_shift = F.cross_entropy(out_.shift_logits.float(), label.shift)
             ce_goal = (F.cross_entropy(out_.verb_logits.float(), label.verb, reduction="none")
-                       + F.cross_entropy(out_.obj_logits.float(), label.obj, reduction="none"))
+                       + F.cross_entropy(out_.target_logits.float(), label.target, reduction="none"))
             loss_goal = (ce_goal * upd).sum() / upd.sum().clamp(min=1)
             policy_loss = loss_goal + loss_shift + (loss_update if options.update_scheme != "none" else 0.0)
             value_loss = torch.zeros(())
@@ -320,13 +307,13 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
             with bf16_autocast(options.bf16):
                 out_ = meta(obs, term, state, memory, mask, shift=decision.shift)
             logp_goal = (-F.cross_entropy(out_.verb_logits.float(), decision.verb, reduction="none")
-                         - F.cross_entropy(out_.obj_logits.float(), decision.obj, reduction="none"))
+                         - F.cross_entropy(out_.target_logits.float(), decision.target, reduction="none"))
             logp_shift = -F.cross_entropy(out_.shift_logits.float(), decision.shift, reduction="none")
             c = decision.update.float()
-            prob = out_.update_prob.float().clamp(1e-6, 1 - 1e-6)
+            prob = out_.update_probability.float().clamp(1e-6, 1 - 1e-6)
             logp_update = c * torch.log(prob) + (1 - c) * torch.log(1 - prob)
             entropy = (torch.distributions.Categorical(logits=out_.verb_logits.float()).entropy()
-                       + torch.distributions.Categorical(logits=out_.obj_logits.float()).entropy()).mean()
+                       + torch.distributions.Categorical(logits=out_.target_logits.float()).entropy()).mean()
             if options.update_scheme == "soft":
                 pg = -(logp_goal * adv).mean()
             elif options.update_scheme == "hard":

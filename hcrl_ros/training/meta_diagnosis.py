@@ -48,10 +48,10 @@ def first_errors(meta: MetaController, subtask: SubtaskController, split: str = 
     quota = episode_quota(episodes, batch)
     counted = np.zeros(batch, dtype=np.int64)
     while (counted < quota).any():
-        verb_t, obj_t = near_optimal_subtasks(world)
+        verb_t, target_t = near_optimal_subtasks(world)
         action = agent.act(world)
-        _, decision, termination = agent.last
-        verb, objs = agent.state.verb.numpy(), agent.state.obj.numpy()
+        decision, termination = agent.last.decision, agent.last.termination.numpy()
+        verb, targets = agent.state.verb.numpy(), agent.state.target.numpy()
         pointer = agent.state.pointer.argmax(1).numpy()
         for i in np.flatnonzero([f is None for f in first]):
             if pointer[i] > world.pointer[i]:
@@ -63,11 +63,11 @@ def first_errors(meta: MetaController, subtask: SubtaskController, split: str = 
                 first[i] = (f"behind: b_t = 1, {took}{', more of its object left' if left else ''}"
                             if termination[i] else
                             f"behind: b_t = 0 (termination missed), {Instruction(done_kind, done_obj)}")
-            elif verb[i] != verb_t[i] or objs[i] != obj_t[i]:
+            elif verb[i] != verb_t[i] or targets[i] != target_t[i]:
                 other_args[i] += 1
                 if other_args[i] >= ARGUMENT_PATIENCE:
-                    scripted_enemy = verb_t[i] == TRANSFORM and obj_t[i] == ENEMY
-                    learned_enemy = verb[i] == TRANSFORM and objs[i] == ENEMY
+                    scripted_enemy = verb_t[i] == TRANSFORM and target_t[i] == ENEMY
+                    learned_enemy = verb[i] == TRANSFORM and targets[i] == ENEMY
                     first[i] = ("enemy: scripted interrupts, it does not" if scripted_enemy else
                                 "enemy: it interrupts, scripted does not" if learned_enemy else "arguments")
             else:
