@@ -333,7 +333,7 @@ def bench_nodes(args) -> dict:
                   f"{r.get('ratio_to_in_process')} x in-process; goal {GOAL_ROUNDS_PER_S}")
             if r.get("cpu_us_per_round"):
                 cpu = r["cpu_us_per_round"]
-                print(f"    CPU per round (us): " + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items())
+                print("    CPU per round (us): " + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items())
                       + f"; total {sum(cpu.values()):.0f} of {1e6 / r['rounds_per_s']:.0f} us wall per round")
             for part, us in r["breakdown_us"].items():
                 unit = "" if isinstance(us, str) else " us"

@@ -48,7 +48,7 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
 from hcrl_ros.ros import convert as C
-from hcrl_ros.ros.node_common import RoundNode, classify_answer, run_node
+from hcrl_ros.ros.node_common import RoundNode, run_node
 from hcrl_ros.ros.qos import (
     ACTION_TOPIC, EPISODE_SUMMARY_TOPIC, INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS,
     SUBTASK_TOPIC, SUMMARY_QOS, TERMINATION_TOPIC,
@@ -251,21 +251,11 @@ class EnvNode(RoundNode):
 
     # ------------------------------------------------------------------ rounds
     def _on_action(self, msg) -> None:
-        key = (msg.episode, msg.step)
-        kind = classify_answer(key, self.current, self.answered, self.last_key)
-        if kind != "ok":
-            self.reject("action", kind, f"episode {key[0]} step {key[1]} (current: "
-                                        f"{'none' if self.current is None else self.current})")
+        action = self.accept_answer("action", msg, C.action_from_msg, answered=self.answered, last_key=self.last_key)
+        if action is None:
             return
-        try:
-            action = C.action_from_msg(msg)
-        except C.Rejected as err:
-            self.reject("action", "invalid", f"episode {key[0]} step {key[1]}: {err}")
-            return
-        now = time.monotonic()
-        self.hop["action"].add(self.age(msg.header.stamp))
-        self.compute["round"].add(now - self._published_at)
-        self.answered, self.last_key = True, key
+        self.compute["round"].add(time.monotonic() - self._published_at)
+        self.answered, self.last_key = True, (msg.episode, msg.step)
         self.count_round()
         t0 = time.perf_counter()
         obs, reward, done, info = self.world.step(np.array([action]))

@@ -174,6 +174,25 @@ class RoundNode(Node):
         self.hop["observation"].add(self.age(msg.header.stamp))
         return grid
 
+    def accept_answer(self, topic: str, msg, convert, *, answered: bool, last_key=None, state: str = "",
+                      on_duplicate=None):
+        """`convert(msg)` if `msg` answers the current round (see classify_answer); else None, the message
+        rejected and counted (`state`: extra words for the log) and `on_duplicate(key)` called for a copy."""
+        key = (msg.episode, msg.step)
+        kind = classify_answer(key, self.current, answered, last_key)
+        if kind != "ok":
+            self.reject(topic, kind, f"episode {key[0]} step {key[1]} (current: {self.current}{state})")
+            if kind == "duplicate" and on_duplicate is not None:
+                on_duplicate(key)
+            return None
+        try:
+            value = convert(msg)
+        except C.Rejected as err:
+            self.reject(topic, "invalid", f"episode {key[0]} step {key[1]}: {err}")
+            return None
+        self.hop[topic].add(self.age(msg.header.stamp))
+        return value
+
     def stamp(self):
         return self._round_clock.now().to_msg()
 

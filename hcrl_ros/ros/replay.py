@@ -78,7 +78,6 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, topics: list[str]
     when it is full (~6 ms a wait; 20,000 Observations to the recorder in 2.6 s, none lost), and main()
     sets RMW_FASTRTPS_PUBLICATION_MODE=ASYNCHRONOUS unless it is set. The final wait, for the last
     partial window, can still take up to the 3 s heartbeat period."""
-    import rclpy
     from rclpy.duration import Duration
     from rclpy.node import Node
     from rclpy.qos import DurabilityPolicy, ReliabilityPolicy

@@ -24,7 +24,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 
 import hcrl_msgs.msg as M
 from hcrl_ros.ros import convert as C
-from hcrl_ros.ros.node_common import RoundNode, classify_answer, run_node
+from hcrl_ros.ros.node_common import RoundNode, run_node
 from hcrl_ros.ros.policies import make_subtask_policy
 from hcrl_ros.ros.qos import ACTION_TOPIC, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC
 from hcrl_ros.world.objects import ACTIONS
@@ -61,6 +61,10 @@ class SubtaskControllerNode(RoundNode):
         self._ahead = None
         self.ahead_hits = self.ahead_misses = 0
         self.get_logger().info(f"subtask controller ready: policy={self.policy_name}")
+
+    def _resend_action(self, key) -> None:
+        if key == self.current and self.answered:
+            self._resend(self.action_pub, self._action_msg)
 
     def _resend_answers(self) -> None:
         if not self.done:
@@ -100,19 +104,12 @@ class SubtaskControllerNode(RoundNode):
 
     def _on_subtask(self, msg) -> None:
         key = (msg.episode, msg.step)
-        kind = classify_answer(key, self.current, self.answered or self.done)
-        if kind != "ok":
-            self.reject("subtask", kind, f"episode {key[0]} step {key[1]} (current: {self.current}"
-                                         f"{', answered' if self.answered else ''}{', done' if self.done else ''})")
-            if kind == "duplicate" and key == self.current and self.answered:
-                self._resend(self.action_pub, self._action_msg)
+        subtask = self.accept_answer(
+            "subtask", msg, C.subtask_from_msg, answered=self.answered or self.done,
+            state=f"{', answered' if self.answered else ''}{', done' if self.done else ''}",
+            on_duplicate=self._resend_action)
+        if subtask is None:
             return
-        try:
-            subtask = C.subtask_from_msg(msg)
-        except C.Rejected as err:
-            self.reject("subtask", "invalid", f"episode {key[0]} step {key[1]}: {err}")
-            return
-        self.hop["subtask"].add(self.age(msg.header.stamp))
         ahead, self._ahead = self._ahead, None
         if ahead is not None and ahead[0] == key and ahead[1] == subtask:
             action, probability, probabilities = ahead[2]
