@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .objects import ENEMY, GRID_SIZE, NUM_OBJECTS, TRANSFORM_RESULT
-from .tasks import KIND_IS_ALL, MAX_INSTRUCTIONS, Instruction, Split
+from .tasks import MAX_INSTRUCTIONS, Instruction, Split
 
 G = GRID_SIZE
 NON_ENEMY_OBJECTS = np.array([o for o in range(NUM_OBJECTS) if o != ENEMY])
