@@ -274,14 +274,14 @@ def test_subtask_done_on_a_hand_made_map():
 # ---------------------------------------------------------------- list experts
 def test_scripted_subtasks():
     w = make(["@E...", ".....", "....c"], "Visit cow", enemy_lifetime=50)
-    kind, obj = w.current_instruction()
+    kind, obj = w.current_kind_and_object()
     assert scripted_subtasks(w.obs, kind, obj) == (VISIT, COW)
     verb, target = scripted_subtasks(w.obs, kind, obj, enemy_radius=2)
     assert (verb[0], target[0]) == (TRANSFORM, ENEMY)
     verb, target = scripted_subtasks(w.obs, kind, obj, enemy_radius=2, steps_left=np.array([5]), min_steps_left=6)
     assert (verb[0], target[0]) == (VISIT, COW)
     w = make(["@....", ".....", "...Ec"], "Visit cow", enemy_lifetime=50)
-    verb, target = scripted_subtasks(w.obs, *w.current_instruction(), enemy_radius=2)
+    verb, target = scripted_subtasks(w.obs, *w.current_kind_and_object(), enemy_radius=2)
     assert (verb[0], target[0]) == (VISIT, COW)  # too far (cost 4 to its side)
 
 

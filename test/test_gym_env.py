@@ -54,7 +54,7 @@ def test_env_and_batched_world_agree_step_for_step():
     episodes = 0
     for t in range(400):
         np.testing.assert_array_equal(obs["grid"], world.obs[0])
-        assert obs["current_instruction"] == world.pointer[0]
+        assert obs["current_instruction"] == world.current_instruction[0]
         a = int(rng.integers(0, NUM_ACTIONS))
         obs, reward, terminated, truncated, info = env.step(a)
         w_obs, w_reward, w_done, w_info = world.step(np.array([a]))

@@ -51,7 +51,7 @@ def test_episode_to_multi_frame_gif(tmp_path):
 def test_terminal_frame_of_a_finished_episode():
     frames, summary, last, world = render_commands.record_episode("near-optimal", "train", 0, instructions="Visit cow")
     assert summary["finished"] and summary["success"] and last.outcome == "success"
-    assert last.pointer == 1 and last.step == summary["steps"] == len(frames) - 1
+    assert last.current_instruction == 1 and last.step == summary["steps"] == len(frames) - 1
     # The rebuilt world shows exactly the terminal observation, for world-reading renderers.
     rebuilt = render.frame_to_world(last)
     np.testing.assert_array_equal(rebuilt.obs[0], last.obs)

@@ -95,8 +95,8 @@ def test_policy_registry_and_experts_match_the_world_owners_agent():
     prev = prev_action = None
     for step in range(15):
         obs = world.obs[0].copy()
-        info = P.ObservationInfo(0, step, 10, 0, 0, 0.0, 0.0, False, False, int(world.pointer[0]), len(lst),
-                                 int(world.pointer[0]), "")
+        info = P.ObservationInfo(0, step, 10, 0, 0, 0.0, 0.0, False, False, int(world.current_instruction[0]), len(lst),
+                                 int(world.current_instruction[0]), "")
         d = meta.decide(obs, info, lst, P.TerminationInfo(0, step, None, None, 0.0, False))
         action = sub.act(prev, obs, (d.verb, d.target))[0]
         expected = int(agent.act(world)[0])

@@ -37,7 +37,7 @@ def check_invariants(w):
     has = enemies == 1
     assert (w.objects[b[has], w.enemy_pos[has, 0], w.enemy_pos[has, 1]] == ENEMY).all()
     assert (w.enemy_age < w.config.enemy_lifetime).all()
-    assert ((w.pointer >= 0) & (w.pointer < w.num_instructions)).all()
+    assert ((w.current_instruction >= 0) & (w.current_instruction < w.num_instructions)).all()
     assert (w.steps < w.max_steps).all()
 
 
@@ -123,7 +123,7 @@ def test_rows_are_independent():
         for i, s in enumerate(singles):
             _, rs, ds, is_ = s.step(a[i:i + 1])
             np.testing.assert_array_equal(batch.obs[i], s.obs[0])
-            assert rb[i] == rs[0] and batch.pointer[i] == s.pointer[0] and ib.picked[i] == is_.picked[0]
+            assert rb[i] == rs[0] and batch.current_instruction[i] == s.current_instruction[0] and ib.picked[i] == is_.picked[0]
 
 
 def test_small_pool_refills():

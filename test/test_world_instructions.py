@@ -26,7 +26,7 @@ def step(world, name):
 
 
 def pointer(world) -> int:
-    return int(world.pointer[0])
+    return int(world.current_instruction[0])
 
 
 # ---------------------------------------------------------------- order
@@ -243,10 +243,10 @@ def test_forgiving_with_no_free_cell_does_not_crash():
 # ---------------------------------------------------------------- views
 def test_current_instruction_and_subtask():
     w = make(["@c...", ".....", "....."], "Visit cow; Pick up all pig; Transform heart")
-    kind, obj = w.current_instruction()
+    kind, obj = w.current_kind_and_object()
     assert (kind[0], obj[0]) == (KIND_ID["visit"], COW)
     step(w, "move_east")
-    kind, obj = w.current_instruction()
+    kind, obj = w.current_kind_and_object()
     verb, obj2 = w.current_subtask()
     assert (kind[0], obj[0]) == (KIND_ID["transform"], HEART) and (verb[0], obj2[0]) == (TRANSFORM, HEART)
     assert [i.text for i in w.instruction_list(0)] == ["Visit cow", "Pick up all pig", "Transform heart"]
@@ -255,6 +255,6 @@ def test_current_instruction_and_subtask():
 
 def test_current_instruction_once_all_are_done_is_the_last_one():
     w = make(["@c...", ".....", "....."], "Pick up all pig; Transform heart")
-    w.pointer[0] = 2  # as between the last instruction's completion and the reset inside `step`
-    kind, obj = w.current_instruction()
+    w.current_instruction[0] = 2  # as between the last instruction's completion and the reset inside `step`
+    kind, obj = w.current_kind_and_object()
     assert (kind[0], obj[0]) == (KIND_ID["transform"], HEART)

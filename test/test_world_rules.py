@@ -337,7 +337,7 @@ def test_auto_reset_and_step_info():
     assert term.shape == (2, NUM_CHANNELS, G, G) and term.dtype == np.uint8
     assert term[0, AGENT_CHANNEL, 0, 1] == 1 and term[0, FIRST_OBJECT_CHANNEL + COW, 0, 1] == 1
     # Row 0 now holds a fresh generated episode; row 1 is untouched.
-    assert w.episode_id.tolist() == [2, 1] and w.steps.tolist() == [0, 2] and w.pointer[0] == 0
+    assert w.episode_id.tolist() == [2, 1] and w.steps.tolist() == [0, 2] and w.current_instruction[0] == 0
     assert w.episode_return[0] == 0.0
     assert tuple(w.agent[1]) == (0, 0)
     np.testing.assert_array_equal(w.obs, expected_obs(w))

@@ -90,8 +90,8 @@ def in_process_rate(rounds: int, seed: int = 0) -> dict:
             sub.reset()
             prev, prev_action, subtask = None, None, None
         obs = world.obs[0].copy()
-        info = ObservationInfo(0, int(world.steps[0]), 10, 0, 0, 0.0, 0.0, False, False, int(world.pointer[0]),
-                               len(lst), int(world.pointer[0]), "")
+        info = ObservationInfo(0, int(world.steps[0]), 10, 0, 0, 0.0, 0.0, False, False, int(world.current_instruction[0]),
+                               len(lst), int(world.current_instruction[0]), "")
         t0 = time.perf_counter()
         p, term = sub.termination(prev, obs, prev_action, subtask) if subtask else (0.0, False)
         t1 = time.perf_counter()

@@ -179,13 +179,13 @@ class EnvNode(RoundNode):
     # ------------------------------------------------------------------ episodes
     def _episode_info(self) -> P.ObservationInfo:
         w = self.world
-        pointer, n = int(w.pointer[0]), int(w.num_instructions[0])
+        current, n = int(w.current_instruction[0]), int(w.num_instructions[0])
         instr = self._episode_instructions
         return P.ObservationInfo(
             episode=self.episode, step=int(w.steps[0]), map_size=self._map_size, agent_row=int(w.agent[0, 0]),
             agent_col=int(w.agent[0, 1]), reward=0.0, episode_return=float(w.episode_return[0]), done=False,
-            success=False, instructions_completed=pointer, num_instructions=n, current_instruction=pointer,
-            current_instruction_text=instr[pointer].text if pointer < n else "")
+            success=False, instructions_completed=current, num_instructions=n, current_instruction=current,
+            current_instruction_text=instr[current].text if current < n else "")
 
     def _start_episode(self) -> None:
         if self._pending_config is not None:
@@ -245,7 +245,7 @@ class EnvNode(RoundNode):
         w = self.world
         self.get_logger().warning(f"episode {self.episode} aborted at step {int(w.steps[0])}: {reason}")
         self._end_episode(steps=int(w.steps[0]), episode_return=float(w.episode_return[0]), success=False,
-                          completed=int(w.pointer[0]), num=int(w.num_instructions[0]), aborted=True, reason=reason)
+                          completed=int(w.current_instruction[0]), num=int(w.num_instructions[0]), aborted=True, reason=reason)
         if self.phase != "done":
             w.reset()  # the next episode (the world draws it)
 

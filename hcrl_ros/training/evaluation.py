@@ -5,7 +5,7 @@
     result.reward, result.success, result.steps, result.instructions_completed, result.by_num_instructions()
 
 An agent is anything with `act(world) -> actions [B]` (the batched world's current state is the agent's
-input: `world.obs`, `world.current_instruction()`, ...). Recurrent agents also define `reset(rows)`, called
+input: `world.obs`, `world.current_kind_and_object()`, ...). Recurrent agents also define `reset(rows)`, called
 with every row index right after the world's first reset and, after each step, with the rows whose
 episode ended (the world has already started their next episode, so `world.obs[rows]` is its first frame).
 

@@ -67,7 +67,7 @@ def expert_labels(world, pointer: torch.Tensor):
     the shift index [B] that moves `pointer` [B, L] towards the world's current instruction)."""
     verb, target = near_optimal_subtasks(world)
     optimal = torch.from_numpy(subtask_expert(world.obs, verb, target)[1]).float()
-    shift = np.clip(world.pointer - pointer.argmax(1).numpy(), -1, 1) + 1
+    shift = np.clip(world.current_instruction - pointer.argmax(1).numpy(), -1, 1) + 1
     return optimal / optimal.sum(1, keepdim=True), torch.from_numpy(shift)
 
 

@@ -166,7 +166,7 @@ class _Driver:
         """The scripted Near-Optimal meta controller's decisions against the agent's current state."""
         w, st = self.world, self.agent.state
         verb_t, target_t = near_optimal_subtasks(w)
-        shift = shift_towards(st.pointer.argmax(1).numpy(), w.pointer) + 1   # index into SHIFTS
+        shift = shift_towards(st.pointer.argmax(1).numpy(), w.current_instruction) + 1   # index into SHIFTS
         changed = (verb_t != st.verb.numpy()) | (target_t != st.target.numpy()) | (shift != 1) | ~st.started.numpy()
         return MetaDecision(torch.from_numpy(changed), torch.from_numpy(shift), torch.from_numpy(verb_t),
                             torch.from_numpy(target_t))

@@ -54,10 +54,10 @@ def first_errors(meta: MetaController, subtask: SubtaskController, split: str = 
         verb, targets = agent.state.verb.numpy(), agent.state.target.numpy()
         pointer = agent.state.pointer.argmax(1).numpy()
         for i in np.flatnonzero([f is None for f in first]):
-            if pointer[i] > world.pointer[i]:
+            if pointer[i] > world.current_instruction[i]:
                 first[i] = f"ahead (b_t = {int(termination[i])})"
-            elif pointer[i] < world.pointer[i]:
-                done_kind, done_obj = (int(x) for x in world.instructions[i, world.pointer[i] - 1, :2])
+            elif pointer[i] < world.current_instruction[i]:
+                done_kind, done_obj = (int(x) for x in world.instructions[i, world.current_instruction[i] - 1, :2])
                 left = world.obs[i, FIRST_OBJECT_CHANNEL + done_obj].any()
                 took = f"shift {int(decision.shift[i]) - 1:+d}" if decision.update[i] else "no update"
                 first[i] = (f"behind: b_t = 1, {took}{', more of its object left' if left else ''}"

@@ -60,11 +60,11 @@ def _grid_chars(obs: np.ndarray, map_size: int) -> tuple[list[str], str | None]:
     return lines, under
 
 
-def render_observation(obs, instructions: Sequence[Instruction], pointer: int, *, map_size: int = GRID_SIZE,
+def render_observation(obs, instructions: Sequence[Instruction], current_instruction: int, *, map_size: int = GRID_SIZE,
                        steps: int | None = None, max_steps: int | None = None,
                        episode_return: float | None = None) -> str:
     """The text picture of one observation [18, G, G] with its instruction list (the current one,
-    index `pointer`, marked with `>`; done ones with `x`), the step count and the return so far."""
+    index `current_instruction`, marked with `>`; done ones with `x`), the step count and the return so far."""
     obs = np.asarray(obs)
     lines, under = _grid_chars(obs, map_size)
     status = []
@@ -82,7 +82,7 @@ def render_observation(obs, instructions: Sequence[Instruction], pointer: int, *
     out.append("legend: " + "  ".join(legend))
     out.append("instructions:")
     for i, ins in enumerate(instructions):
-        mark = "x" if i < pointer else (">" if i == pointer else " ")
+        mark = "x" if i < current_instruction else (">" if i == current_instruction else " ")
         out.append(f" {mark} {i + 1:2d}. {ins.text}")
     return "\n".join(out) + "\n"
 
@@ -90,7 +90,7 @@ def render_observation(obs, instructions: Sequence[Instruction], pointer: int, *
 def render_ansi(world, row: int = 0) -> str:
     """The text picture of episode `row` of a BatchedWorld: map, legend, instructions, step and return."""
     return render_observation(
-        world.obs[row], world.instruction_list(row), int(world.pointer[row]), map_size=int(world.map_size[row]),
+        world.obs[row], world.instruction_list(row), int(world.current_instruction[row]), map_size=int(world.map_size[row]),
         steps=int(world.steps[row]), max_steps=int(world.max_steps),
         episode_return=float(world.episode_return[row]))
 

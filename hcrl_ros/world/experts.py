@@ -194,7 +194,7 @@ def near_optimal_subtasks(world) -> tuple[np.ndarray, np.ndarray]:
     """The Near-Optimal expert's subtask (verb [B], obj [B]) for a batched world's current state: its current
     instructions, enemies within NEAR_OPTIMAL_ENEMY_RADIUS, the steps left. The teacher of the meta and flat
     controllers' imitation, and the scripted meta controller of `near-optimal-meta` and `diagnose-meta`."""
-    kind, obj = world.current_instruction()
+    kind, obj = world.current_kind_and_object()
     return scripted_subtasks(world.obs, kind, obj, NEAR_OPTIMAL_ENEMY_RADIUS, world.max_steps - world.steps)
 
 
@@ -214,7 +214,7 @@ class ExpertAgent:
     def act(self, world) -> np.ndarray:
         if self.name == "random":
             return self.rng.integers(0, NUM_ACTIONS, world.num_envs)
-        kind, obj = world.current_instruction()
+        kind, obj = world.current_kind_and_object()
         verb, target = scripted_subtasks(world.obs, kind, obj, self.enemy_radius,
                                          world.max_steps - world.steps, self.min_steps_left)
         self.last_subtask = (verb, target)

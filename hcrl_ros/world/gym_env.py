@@ -84,13 +84,13 @@ class InstructionGridEnv(gym.Env):
         table[:n] = w.instructions[0, :n]
         return table, n
 
-    def _observation(self, grid, table, n, pointer) -> dict[str, Any]:
+    def _observation(self, grid, table, n, current_instruction) -> dict[str, Any]:
         return {"grid": np.array(grid, dtype=np.uint8), "instructions": table.copy(),
-                "num_instructions": np.int64(n), "current_instruction": np.int64(pointer)}
+                "num_instructions": np.int64(n), "current_instruction": np.int64(current_instruction)}
 
-    def _texts(self, table, n, pointer) -> dict[str, Any]:
+    def _texts(self, table, n, current_instruction) -> dict[str, Any]:
         texts = [Instruction(int(k), int(o)).text for k, o in table[:n]]
-        return {"instructions": texts, "current_instruction_text": texts[pointer] if pointer < n else None}
+        return {"instructions": texts, "current_instruction_text": texts[current_instruction] if current_instruction < n else None}
 
     # ------------------------------------------------------------------ API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -109,7 +109,7 @@ class InstructionGridEnv(gym.Env):
         table, n = self._list()
         info = self._texts(table, n, 0)
         info.update(success=False, episode_id=int(self.world.episode_id[0]))
-        return self._observation(self.world.obs[0], table, n, int(self.world.pointer[0])), info
+        return self._observation(self.world.obs[0], table, n, int(self.world.current_instruction[0])), info
 
     def step(self, action):
         if self.world is None:
@@ -121,23 +121,23 @@ class InstructionGridEnv(gym.Env):
         table, n = self._list()
         map_size, episode_id = int(w.map_size[0]), int(w.episode_id[0])
         _, reward, done, info = w.step(a)
-        pointer = int(info.instructions_completed[0])
+        current_instruction = int(info.instructions_completed[0])
         if done[0]:
             grid = info.terminal_observation[0]
-            self._final = dict(grid=grid.copy(), table=table, n=n, pointer=pointer, map_size=map_size,
+            self._final = dict(grid=grid.copy(), table=table, n=n, current_instruction=current_instruction, map_size=map_size,
                                steps=int(info.steps[0]), episode_return=float(info.episode_return[0]),
                                success=bool(info.success[0]))
         else:
             grid = w.obs[0]
             self._final = None
         self._ended = bool(done[0])
-        out = self._texts(table, n, pointer)
+        out = self._texts(table, n, current_instruction)
         out.update(success=bool(info.success[0]), timeout=bool(info.timeout[0]), steps=int(info.steps[0]),
                    episode_return=float(info.episode_return[0]),
                    instructions_completed=int(info.instructions_completed[0]),
                    num_instructions=int(info.num_instructions[0]), visited=int(info.visited[0]),
                    picked=int(info.picked[0]), transformed=int(info.transformed[0]), episode_id=episode_id)
-        obs = self._observation(grid, table, n, pointer)
+        obs = self._observation(grid, table, n, current_instruction)
         return obs, float(reward[0]), bool(info.success[0]), bool(info.timeout[0]), out
 
     def render(self):
@@ -151,13 +151,13 @@ class InstructionGridEnv(gym.Env):
         if self.render_mode == "ansi":
             if f is None:
                 return ansi.render_ansi(self.world, 0)
-            return ansi.render_observation(f["grid"], ins, f["pointer"], map_size=f["map_size"], steps=f["steps"],
+            return ansi.render_observation(f["grid"], ins, f["current_instruction"], map_size=f["map_size"], steps=f["steps"],
                                            max_steps=self.world.max_steps, episode_return=f["episode_return"])
         from . import render  # Pillow: imported only when an image is asked for
         if f is None:
             return render.render_rgb(self.world, 0)
         return render.render_rgb(render.Frame(
-            obs=f["grid"], instructions=ins, pointer=f["pointer"], step=f["steps"], max_steps=self.world.max_steps,
+            obs=f["grid"], instructions=ins, current_instruction=f["current_instruction"], step=f["steps"], max_steps=self.world.max_steps,
             episode_return=f["episode_return"], outcome="success" if f["success"] else "timeout",
             map_size=f["map_size"]))
 

@@ -5,7 +5,7 @@
     frames, summary = play_episode(agent, world)         # batch-1 world; the last frame is the terminal state
 
 The picture is drawn from the observation channels (agent, block, water, 15 objects) plus the instruction
-list, pointer, step and return, gathered in a `Frame`; `frame_of(world, row)` reads a live world and
+list, current_instruction, step and return, gathered in a `Frame`; `frame_of(world, row)` reads a live world and
 `terminal_frame(...)` the final state of an episode that `step` has already reset (from
 `info.terminal_observation`). Each object type has its own colour and a two-letter label; blocks are dark,
 water blue with waves, the agent a navy ring (with an 'A' badge) around its cell. The side panel lists the
@@ -105,7 +105,7 @@ class Frame:
     """Everything one picture shows."""
     obs: np.ndarray                       # uint8 [18, G, G]
     instructions: list[Instruction]
-    pointer: int                          # index of the current instruction (= number done)
+    current_instruction: int                          # index of the current instruction (= number done)
     step: int
     max_steps: int
     episode_return: float
@@ -118,7 +118,7 @@ class Frame:
 def frame_of(world, row: int = 0, last_reward: float | None = None) -> Frame:
     """The current state of `row` of a BatchedWorld."""
     return Frame(obs=world.obs[row].copy(), instructions=world.instruction_list(row),
-                 pointer=int(world.pointer[row]), step=int(world.steps[row]), max_steps=int(world.max_steps),
+                 current_instruction=int(world.current_instruction[row]), step=int(world.steps[row]), max_steps=int(world.max_steps),
                  episode_return=float(world.episode_return[row]), last_reward=last_reward,
                  map_size=int(world.map_size[row]))
 
@@ -128,7 +128,7 @@ def terminal_frame(world, row: int, info, instructions: Sequence[Instruction], l
     """The final state of `row`'s episode that ended at the last `step` (already reset in the world): pass
     the episode's instruction list and map size, read before that step."""
     return Frame(obs=info.terminal_observation[row].copy(), instructions=list(instructions),
-                 pointer=int(info.instructions_completed[row]), step=int(info.steps[row]),
+                 current_instruction=int(info.instructions_completed[row]), step=int(info.steps[row]),
                  max_steps=int(world.max_steps), episode_return=float(info.episode_return[row]),
                  last_reward=last_reward, outcome="success" if info.success[row] else "timeout",
                  map_size=int(map_size))
@@ -154,7 +154,7 @@ def frame_to_world(frame: Frame, config=None):
     w.instructions[0] = 0
     w.instructions[0, : len(frame.instructions)] = [(i.kind, i.obj) for i in frame.instructions]
     w.num_instructions[0] = len(frame.instructions)
-    w.pointer[0] = frame.pointer
+    w.current_instruction[0] = frame.current_instruction
     w.steps[0] = frame.step
     w.episode_return[0] = frame.episode_return
     w.map_size[0] = frame.map_size
@@ -247,18 +247,18 @@ def _draw_panel(draw: ImageDraw.ImageDraw, f: Frame, extra_text: Sequence[str]):
     last = "" if f.last_reward is None else f"   (last step {f.last_reward:+.2f})"
     draw.text((x, y), f"Return {f.episode_return:+.2f}{last}", font=font, fill=TEXT)
     y += 22
-    draw.text((x, y), f"Instructions: {min(f.pointer, n)} of {n} done", font=font, fill=TEXT)
+    draw.text((x, y), f"Instructions: {min(f.current_instruction, n)} of {n} done", font=font, fill=TEXT)
     y += 22 + 10
     for i, ins in enumerate(f.instructions):
         yy = y + i * LINE
         number = f"{i + 1:>2}."
-        if i < f.pointer:  # done
+        if i < f.current_instruction:  # done
             draw.text((x + 18, yy), number, font=small, fill=DONE_TEXT)
             draw.text((x + 44, yy), ins.text, font=small, fill=DONE_TEXT)
             l, t, r, b = draw.textbbox((x + 44, yy), ins.text, font=small)
             draw.line((x + 44, (t + b) / 2 + 1, r, (t + b) / 2 + 1), fill=DONE_TEXT, width=1)
             draw.line([(x + 3, yy + 8), (x + 7, yy + 12), (x + 14, yy + 3)], fill=SUCCESS, width=2)  # tick
-        elif i == f.pointer:  # current
+        elif i == f.current_instruction:  # current
             draw.rectangle((x - 2, yy - 2, x + PANEL_W - 2, yy + LINE - 3), fill=CURRENT_BAR)
             draw.polygon([(x + 2, yy + 1), (x + 2, yy + 13), (x + 12, yy + 7)], fill=FAILURE)
             draw.text((x + 18, yy), number, font=bold, fill=TEXT)
@@ -324,13 +324,13 @@ def play_episode(agent, world, max_steps: int | None = None, reset: bool = True)
         if done[0]:
             last = terminal_frame(world, 0, info, instructions, last_reward, map_size)
             summary = {"reward": last.episode_return, "success": bool(info.success[0]), "steps": last.step,
-                       "instructions_completed": last.pointer, "num_instructions": len(instructions),
+                       "instructions_completed": last.current_instruction, "num_instructions": len(instructions),
                        "finished": True}
             break
     else:
         last = frame_of(world, 0, last_reward)
         summary = {"reward": last.episode_return, "success": False, "steps": last.step,
-                   "instructions_completed": last.pointer, "num_instructions": len(instructions),
+                   "instructions_completed": last.current_instruction, "num_instructions": len(instructions),
                    "finished": False}
     frames.append(render_frame(last))
     return frames, summary, last
@@ -361,7 +361,7 @@ def ansi_of(frame: Frame) -> str | None:
     except ImportError:
         return None
     if hasattr(ansi, "render_observation"):
-        return ansi.render_observation(frame.obs, frame.instructions, frame.pointer, map_size=frame.map_size,
+        return ansi.render_observation(frame.obs, frame.instructions, frame.current_instruction, map_size=frame.map_size,
                                        steps=frame.step, max_steps=frame.max_steps,
                                        episode_return=frame.episode_return)
     return ansi.render_ansi(frame_to_world(frame), 0)

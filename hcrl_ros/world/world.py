@@ -152,7 +152,7 @@ class BatchedWorld:
         self.enemy_pos = np.zeros((B, 2), dtype=np.int64)
         self.instructions = np.zeros((B, MAX_INSTRUCTIONS, 2), dtype=np.int64)
         self.num_instructions = np.zeros(B, dtype=np.int64)
-        self.pointer = np.zeros(B, dtype=np.int64)  # index of the current instruction
+        self.current_instruction = np.zeros(B, dtype=np.int64)  # index of the current instruction
         self.map_size = np.zeros(B, dtype=np.int64)
         self.steps = np.zeros(B, dtype=np.int64)
         self.episode_return = np.zeros(B, dtype=np.float64)
@@ -212,7 +212,7 @@ class BatchedWorld:
         self.instructions[rows] = ep.instructions
         self.num_instructions[rows] = ep.num_instructions
         self.map_size[rows] = ep.map_size
-        self.pointer[rows] = 0
+        self.current_instruction[rows] = 0
         self.steps[rows] = 0
         self.episode_return[rows] = 0.0
         self.episode_id[rows] += 1
@@ -324,27 +324,27 @@ class BatchedWorld:
         visited = objects_f[self._row_cells + agent_cell].astype(np.int64)
 
         # Instruction progress.
-        before = self.pointer.copy()
-        current = self.pointer < self.num_instructions
-        kind, obj = self.current_instruction()
+        before = self.current_instruction.copy()
+        current = self.current_instruction < self.num_instructions
+        kind, obj = self.current_kind_and_object()
         verb = KIND_VERB[kind]
         event = np.where(verb == VISIT, visited, np.where(verb == PICK_UP, picked, transformed))
         done_now = current & np.where(KIND_IS_ALL[kind], self.counts.reshape(-1)[self._row_counts + obj] == 0,
                                       event == obj)
-        self.pointer += done_now
+        self.current_instruction += done_now
         if done_now.any():
             self._cascade(rows[done_now])
         if self.config.forgiving:
-            self._regenerate_targets(rows[self.pointer < self.num_instructions])
+            self._regenerate_targets(rows[self.current_instruction < self.num_instructions])
 
         self.steps += 1
-        success = (self.pointer >= self.num_instructions) & (before < self.num_instructions)
+        success = (self.current_instruction >= self.num_instructions) & (before < self.num_instructions)
         reward[success] += LIST_DONE_REWARD
         timeout = ~success & (self.steps >= self.max_steps)
         done = success | timeout
         self.episode_return += reward
         info = StepInfo(success=success, timeout=timeout, steps=self.steps.copy(),
-                        episode_return=self.episode_return.copy(), instructions_completed=self.pointer.copy(),
+                        episode_return=self.episode_return.copy(), instructions_completed=self.current_instruction.copy(),
                         num_instructions=self.num_instructions.copy(), visited=visited, picked=picked,
                         transformed=transformed)
         if done.any():
@@ -355,23 +355,23 @@ class BatchedWorld:
             self._reset_rows(finished)
         return self.obs, reward.astype(np.float32), done, info
 
-    def current_instruction(self) -> tuple[np.ndarray, np.ndarray]:
+    def current_kind_and_object(self) -> tuple[np.ndarray, np.ndarray]:
         """(kind [B], object [B]) of each episode's current instruction (the last one once all are done)."""
-        at = self._row_instructions + 2 * np.minimum(self.pointer, np.maximum(self.num_instructions - 1, 0))
+        at = self._row_instructions + 2 * np.minimum(self.current_instruction, np.maximum(self.num_instructions - 1, 0))
         flat = self.instructions.reshape(-1)
         return flat[at], flat[at + 1]
 
     def _cascade(self, rows):
         """After an instruction is done, the next ones that already hold by state are done too."""
         while len(rows):
-            rows = rows[self.pointer[rows] < self.num_instructions[rows]]
-            cur = self.instructions[rows, self.pointer[rows]]
+            rows = rows[self.current_instruction[rows] < self.num_instructions[rows]]
+            cur = self.instructions[rows, self.current_instruction[rows]]
             kind, obj = cur[:, 0], cur[:, 1]
             standing = self.objects[rows, self.agent[rows, 0], self.agent[rows, 1]]
             holds = np.where(KIND_IS_ALL[kind], self.counts[rows, obj] == 0,
                              (kind == _VISIT_KIND) & (standing == obj))
             rows = rows[holds]
-            self.pointer[rows] += 1
+            self.current_instruction[rows] += 1
 
     def _step_enemy(self, agent_cell=None):
         c = self.config
@@ -427,7 +427,7 @@ class BatchedWorld:
         `Pick up all X` was done showed the agent an X as if that instruction were not done."""
         if not len(rows):
             return
-        kind, obj = (x[rows] for x in self.current_instruction())
+        kind, obj = (x[rows] for x in self.current_kind_and_object())
         missing = ~KIND_IS_ALL[kind] & (self.counts[rows, obj] == 0)
         rows, obj = rows[missing], obj[missing]
         for target in np.unique(obj):
@@ -446,7 +446,7 @@ class BatchedWorld:
 
     def current_subtask(self) -> tuple[np.ndarray, np.ndarray]:
         """(verb [B], object [B]) of each episode's current instruction (the last one once all are done)."""
-        kind, obj = self.current_instruction()
+        kind, obj = self.current_kind_and_object()
         return KIND_VERB[kind], obj
 
 
