@@ -1,9 +1,12 @@
-"""`hcrl`: the project's command line. Each subcommand's code is imported only when it runs, so
-`hcrl eval` never loads rclpy and `hcrl run` never loads torch unless it needs it.
+"""`hcrl`: the project's command line.
+
+A command's code is imported only when that command is used (run, or asked for its `--help`), so `hcrl
+--help` and `hcrl eval` never load rclpy and the trainers' `--help` never loads torch.
 
 To add a command: decorate an `add_<name>_arguments(parser)` function below with
 `@command(name, "package.module[:function]", help)`; the function named (default `main`) takes the parsed
-arguments and returns the exit status.
+arguments and returns the exit status. A trainer's flags are generated from its options dataclass
+(`hcrl_ros/training/run_options.py`, by `hcrl_ros.options`): declare a knob there, once.
 """
 from __future__ import annotations
 
@@ -22,16 +25,28 @@ def command(name: str, module: str, help: str):
     return register
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every command, or, with `only`, one whose other commands have no arguments yet (what
+    `main` uses: adding a command's arguments may import its module)."""
     parser = argparse.ArgumentParser(prog="hcrl", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (_, help_text, add_arguments) in COMMANDS.items():
-        add_arguments(sub.add_parser(name, help=help_text, description=help_text))
+        command_parser = sub.add_parser(name, help=help_text, description=help_text)
+        if only is None or name == only:
+            add_arguments(command_parser)
     return parser
 
 
+def _command_in(argv: list[str]) -> str | None:
+    """The command named on the command line: its first word that is not an option."""
+    return next((word for word in argv if not word.startswith("-")), None)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    name = _command_in(argv)
+    # No command (`hcrl --help`) or an unknown one: no command's arguments are needed.
+    args = build_parser(only=name if name in COMMANDS else "").parse_args(argv)
     module_name, _, function = COMMANDS[args.command][0].partition(":")
     run = getattr(importlib.import_module(module_name), function or "main")
     try:
@@ -39,6 +54,14 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+
+
+def _add_options(parser, options_class: str, only=None):
+    """Add the flags of a dataclass of hcrl_ros.training.run_options (all, or those named in `only`)."""
+    from hcrl_ros.options import add_arguments
+    from hcrl_ros.training import run_options
+
+    add_arguments(parser, getattr(run_options, options_class), only=only)
 
 
 # ---------------------------------------------------------------------------------------------- commands
@@ -74,50 +97,13 @@ def add_eval_arguments(parser):
 @command("train-subtask", "hcrl_ros.training.subtask_commands:train",
          "train the subtask controller: distillation then actor-critic on the 30 seen subtasks (Table 1)")
 def add_train_subtask_arguments(parser):
-    parser.add_argument("--out", default="runs/subtask", help="run directory (resumes from its latest.pt)")
-    parser.add_argument("--distillation-iterations", type=int, default=None,
-                        help="default: appendix F's 10K; one iteration = 1024 episodes x 1 step")
-    parser.add_argument("--actor-critic-iterations", type=int, default=None,
-                        help="default: appendix F's 10K; one iteration = 1024 episodes x --rollout-steps steps")
-    parser.add_argument("--rollout-steps", type=int, default=4)
-    parser.add_argument("--pool-stride", type=int, default=1, choices=(1, 2),
-                        help="stride of Pool(2) (default 1: keeps the agent's position; 2: 10x10 -> 5x5)")
-    parser.add_argument("--conv1-activation", default="linear", choices=("linear", "relu"),
-                        help="what follows the 3-channel Conv1 (default linear: under ReLU blocks went unseen)")
-    parser.add_argument("--separate-termination", action="store_true",
-                        help="beta from a termination network of its own (stride 2) instead of the policy's FC1")
-    parser.add_argument("--init", default=None, metavar="CHECKPOINT",
-                        help="start from this subtask controller (its weights and config; iteration 0)")
-    parser.add_argument("--termination-only", action="store_true",
-                        help="train only the separate termination network, on the frozen policy's own episodes")
-    parser.add_argument("--termination-list-share", type=float, default=0.0, metavar="SHARE",
-                        help="with --termination-only: this share of the episodes are instruction lists of the "
-                             "train split, subtasks chosen by the scripted Near-Optimal meta controller")
-    parser.add_argument("--lr", type=float, default=None,
-                        help="learning rate of both phases (default: appendix F's, 1e-3 and 1e-4)")
-    parser.add_argument("--termination-list-objects-cap", type=int, default=0, metavar="N",
-                        help="in those lists, at most N copies of a type beyond what the list needs "
-                             "(default 0: no cap, as the meta controller's training worlds)")
-    parser.add_argument("--termination-positive-weight", type=float, default=1.0, metavar="W",
-                        help="weight of the terminal states in the termination loss (default 1)")
-    parser.add_argument("--teacher", default=None, metavar="BANK",
-                        help="distil from this teacher bank (hcrl train-teachers) instead of the subtask expert")
-    parser.add_argument("--no-analogy", action="store_true", help="train without the analogy-making regularizer")
-    parser.add_argument("--architecture", default="parameter_prediction", choices=("parameter_prediction", "concat"))
-    parser.add_argument("--eval-every", type=int, default=250)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see DESIGN.md section 5)")
+    _add_options(parser, "SubtaskRunOptions")
 
 
 @command("train-teachers", "hcrl_ros.training.subtask_commands:train_teachers",
          "train the paper's distillation teachers: one actor-critic network per seen subtask (appendix F)")
 def add_train_teachers_arguments(parser):
-    parser.add_argument("--out", default="runs/teachers", help="run directory (resumes from its latest.pt)")
-    parser.add_argument("--iterations", type=int, default=3000,
-                        help="actor-critic iterations; one iteration = 1024 episodes x 4 steps (default 3000)")
-    parser.add_argument("--eval-every", type=int, default=250)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see DESIGN.md section 5)")
+    _add_options(parser, "TeacherRunOptions")
 
 
 @command("combine-subtask", "hcrl_ros.training.subtask_commands:combine",
@@ -157,7 +143,7 @@ def add_table1_arguments(parser):
                         help="checkpoint (w/o analogy)")
     parser.add_argument("--train", action="store_true",
                         help="train both variants first (into runs/table1/...), then evaluate those")
-    parser.add_argument("--distillation-iterations", type=int, default=None, help="with --train")
+    _add_options(parser, "SubtaskRunOptions", only=("distillation_iterations",))
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true")
@@ -227,48 +213,13 @@ def add_run_arguments(parser):
 @command("train-meta", "hcrl_ros.training.meta_commands:train",
          "train the meta controller on a frozen subtask controller (imitation warm start, then actor-critic)")
 def add_train_meta_arguments(parser):
-    parser.add_argument("--out", default="runs/meta", help="run directory (resumes from its latest.pt)")
-    parser.add_argument("--subtask-checkpoint", default="models/subtask_controller.pt")
-    parser.add_argument("--scheme", default="hard", choices=("hard", "soft", "none"),
-                        help="update scheme: hard (Algorithm 1), soft (Algorithm 2), none (no temporal abstraction)")
-    parser.add_argument("--no-analogy", action="store_true")
-    parser.add_argument("--imitation-iterations", type=int, default=2800,
-                        help="default 2800, as the shipped hard model (the ablations: 400)")
-    parser.add_argument("--actor-critic-iterations", type=int, default=0)
-    parser.add_argument("--num-envs", type=int, default=1024, help="rows stepped together during imitation")
-    parser.add_argument("--actor-critic-num-envs", type=int, default=256,
-                        help="rows during actor-critic (default 256, each for 8 steps per update)")
-    parser.add_argument("--eval-every", type=int, default=100)
-    parser.add_argument("--init", default=None, help="initialise from this meta checkpoint (e.g. hard from soft)")
-    parser.add_argument("--select-split", default="validation", choices=("validation", "train"),
-                        help="split whose greedy success picks best.pt (default validation: 7 instructions, some unseen)")
-    parser.add_argument("--imitation-world", default="original", choices=("original", "forgiving"),
-                        help="world of the imitation phase (default original; the paper's curriculum: forgiving)")
-    parser.add_argument("--max-objects-per-type", type=int, default=0,
-                        help="training worlds: at most this many instances of a type beyond what the list needs "
-                             "(default 0: no cap; evaluation worlds keep 2)")
-    parser.add_argument("--curriculum-success", type=float, default=0.0,
-                        help="pace the imitation lists (1, then up to 2, 3, 4 instructions) by this greedy success "
-                             "rate (paper; default 0: all lengths from the start)")
-    parser.add_argument("--seed", type=int, default=0)
+    _add_options(parser, "MetaRunOptions")
 
 
 @command("train-flat", "hcrl_ros.training.meta_commands:train_flat",
          "train the flat baseline (pre-training on single instructions, memory fine-tuning, then actor-critic)")
 def add_train_flat_arguments(parser):
-    parser.add_argument("--out", default="runs/flat", help="run directory (resumes from its latest.pt)")
-    parser.add_argument("--pretrain-iterations", type=int, default=800, help="single instructions (default 800)")
-    parser.add_argument("--imitation-world", default="original", choices=("original", "forgiving"),
-                        help="world of pre-training and imitation (default original; the paper's curriculum: forgiving)")
-    parser.add_argument("--max-objects-per-type", type=int, default=0,
-                        help="training worlds: at most this many instances of a type beyond what the list needs "
-                             "(default 0: no cap; evaluation worlds keep 2)")
-    parser.add_argument("--imitation-iterations", type=int, default=1700,
-                        help="lists of 1-4 instructions (default 1700; with 800, the shipped model's run)")
-    parser.add_argument("--actor-critic-iterations", type=int, default=0)
-    parser.add_argument("--num-envs", type=int, default=1024)
-    parser.add_argument("--eval-every", type=int, default=100)
-    parser.add_argument("--seed", type=int, default=0)
+    _add_options(parser, "FlatRunOptions")
 
 
 @command("ship", "hcrl_ros.training.ship:main",
@@ -321,27 +272,7 @@ def add_figure4_arguments(parser):
 def add_train_offline_arguments(parser):
     parser.add_argument("--bags", nargs="+", required=True, metavar="BAG",
                         help="bag directories or .mcap files (read as a stream; broken episodes are skipped)")
-    parser.add_argument("--target", default="subtask", choices=("subtask", "meta"),
-                        help="what to train (default subtask; meta: not implemented yet)")
-    parser.add_argument("--out", default="runs/offline", help="run directory (resumes from its latest.pt)")
-    parser.add_argument("--iterations", type=int, default=2000, help="distillation iterations (default 2000)")
-    parser.add_argument("--ac-iterations", type=int, default=0,
-                        help="V-trace actor-critic iterations after distillation (default 0)")
-    parser.add_argument("--init", default=None, metavar="CHECKPOINT", help="start from this subtask controller")
-    parser.add_argument("--batch-size", type=int, default=512, help="samples per iteration (default 512)")
-    parser.add_argument("--horizon", type=int, default=8, help="actor-critic window length (default 8)")
-    parser.add_argument("--subtasks", default="seen", help="use steps of these subtasks: seen (default), all, ...")
-    parser.add_argument("--labels", default="recomputed", choices=("recomputed", "recorded"),
-                        help="termination labels: recomputed by the world's rules (default) or as recorded")
-    parser.add_argument("--max-episodes", type=int, default=None, help="read at most this many episodes")
-    parser.add_argument("--no-analogy", action="store_true", help="without the analogy-making regularizer")
-    parser.add_argument("--lr", type=float, default=None, help="learning rate (default 1e-3 distill, 1e-4 a-c)")
-    parser.add_argument("--eval-every", type=int, default=500, help="validation every N iterations (0: never)")
-    parser.add_argument("--eval-episodes", type=int, default=300)
-    parser.add_argument("--log-every", type=int, default=50)
-    parser.add_argument("--checkpoint-every", type=int, default=250)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1, see DESIGN.md section 5)")
+    _add_options(parser, "OfflineOptions")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
 
 

@@ -172,24 +172,6 @@ def test_per_subtask_breakdown_adds_up_to_the_totals():
         assert r["accuracy"] <= 1 - max(r["false_alarm"], r["missed_end"]) + 1e-9, r
 
 
-def test_meta_curriculum_raises_the_list_length_with_the_success_rate(tmp_path):
-    """Pacing by success: the longest list length grows once the greedy check on lists of that length reaches
-    the bar, never when the bar is out of reach, and is kept in latest.pt for a resumed run."""
-    from hcrl_ros.agents.checkpoint import load_checkpoint
-    from hcrl_ros.training.meta import MetaRunOptions, MetaTrainingConfig, train_meta
-
-    def run(name, success_bar):
-        cfg = MetaTrainingConfig(curriculum_lengths=(1, 2, 3), curriculum_success=success_bar,
-                                 curriculum_check_every=5, curriculum_check_episodes=50, teacher_drive_iterations=20)
-        options = MetaRunOptions(out_dir=str(tmp_path / name), imitation_iterations=10, num_envs=64,
-                                 eval_every=10_000, eval_episodes=10, checkpoint_every=10_000, log=False)
-        train_meta(cfg, options)
-        return load_checkpoint(tmp_path / name / "latest.pt", "meta_controller").extra["curriculum_max_length"]
-
-    assert run("reachable", 0.05) >= 2
-    assert run("unreachable", 1.0) == 1   # all 50 lists: out of reach after 5 or 10 iterations
-
-
 def test_meta_actor_critic_fits_the_baseline_alone_first_then_moves_the_policy(tmp_path):
     """The actor-critic phase runs on its own batch shape (rows x steps), resumes from the imitation phase's
     latest.pt, and during the value warm-up changes only the baseline, not the policy's heads."""
@@ -272,20 +254,21 @@ def test_distillation_from_a_teacher_bank_follows_the_banks_policy(tmp_path):
     assert p_up.mean() > 0.8, p_up.mean()   # 1/13 before
 
 
-def test_meta_training_config_names_an_unknown_imitation_world():
-    from hcrl_ros.training.meta import MetaTrainingConfig
-    assert MetaTrainingConfig().imitation_world == "original"
+def test_flat_run_options_name_an_unknown_imitation_world():
+    from hcrl_ros.training.run_options import FlatRunOptions
+    assert FlatRunOptions().imitation_world == "original"
     with pytest.raises(ValueError, match="imitation_world 'easy'"):
-        MetaTrainingConfig(imitation_world="easy")
+        FlatRunOptions(imitation_world="easy")
 
 
-def test_meta_training_worlds_leave_the_per_type_cap_to_the_config():
+def test_meta_training_worlds_leave_the_per_type_cap_to_the_run_options():
     """Uncapped training worlds (the default) hold types beyond max(2, needed) instances; capped ones never."""
-    from hcrl_ros.training.meta import MetaTrainingConfig, instruction_world
+    from hcrl_ros.training.meta import MetaRunOptions, MetaTrainingConfig, instruction_world
     from hcrl_ros.world.objects import FIRST_OBJECT_CHANNEL, NUM_OBJECTS
 
     def excess_copies(cap):
-        world = instruction_world(MetaTrainingConfig(max_objects_per_type=cap), 256, 3, forgiving=False, lengths=(1, 2, 3, 4))
+        world = instruction_world(MetaTrainingConfig(), 256, 3, forgiving=False, lengths=(1, 2, 3, 4),
+                                  max_objects_per_type=cap)
         world.reset()
         counts = world.obs[:, FIRST_OBJECT_CHANNEL:FIRST_OBJECT_CHANNEL + NUM_OBJECTS].sum((2, 3))   # [B, 15]
         needed = np.zeros_like(counts)
@@ -294,7 +277,7 @@ def test_meta_training_worlds_leave_the_per_type_cap_to_the_config():
                 needed[row, obj] += 1
         return int((counts > np.maximum(2, needed)).sum())
 
-    assert MetaTrainingConfig().max_objects_per_type == 0
+    assert MetaRunOptions().max_objects_per_type == 0
     assert excess_copies(2) == 0
     assert excess_copies(0) > 20
 

@@ -1,6 +1,9 @@
 """Hyperparameters of the subtask controller, its teachers and its training, in one visible place.
 
-Numbers marked (paper) come from appendix F of the paper; the others are ours, with the reason beside them.
+Numbers marked (paper) come from appendix F of the paper; the others are ours, with the reason beside them
+(the measurements behind them: docs/experiments.md). The meta controller's and the flat baseline's are
+`MetaTrainingConfig` (hcrl_ros/training/meta.py) and their model configs; how a training run is carried out
+(iterations, rows, cadence) is each trainer's options in hcrl_ros/training/run_options.py.
 Every config is a plain dataclass of primitives so that it round-trips through a checkpoint as a dict
 (`asdict` / `from_dict`) and can be printed or logged as JSON.
 """
@@ -38,20 +41,14 @@ class ConvTrunkConfig(_DictMixin):
     obs_channels: int = NUM_CHANNELS     # channels of one observation; the input is two of them
     grid_size: int = GRID_SIZE
     conv1_channels: int = 3              # Conv1(3x1x1), weight predicted from the condition (paper)
-    # What follows Conv1: "relu" or "linear" (none). The paper names no activation for its convolutions.
-    # Conv1 is a 3-channel bottleneck over one-hot cells, and under ReLU a cell type whose response turns
-    # negative in all three channels reads as an empty cell and, its gradient zero, stays so: in the
-    # ReLU controller shipped before, blocks and the other objects came out as empty cells for every
-    # subtask, so the policy walked into them. "linear" lets Conv2 (ReLU) tell every cell type apart.
-    # "relu" is the default older checkpoints have; training runs choose (SubtaskRunOptions).
+    # What follows Conv1: "relu" or "linear" (none; the paper names no activation). Under ReLU the 3-channel
+    # bottleneck can map a cell type to an empty cell for good; "relu" is older checkpoints' (see SubtaskRunOptions).
     conv1_activation: str = "relu"
     conv2_channels: int = 64             # Conv2(64x1x1) (paper)
     conv3_channels: int = 128            # Conv3(128x3x3, padding 1), after Pool(2) (paper)
     pool: int = 2                        # Pool(2): 2x2 max-pooling window (paper)
-    # Pool(2)'s stride is not given by the paper. Stride 2 (10x10 -> 5x5) after two 1x1 convolutions loses
-    # where the agent stands within each 2x2 cell, so an agent next to its target in the same cell cannot
-    # tell which way to pick up or transform; stride 1 (10x10 -> 9x9) keeps it. Measured (600 distillation
-    # iterations, same seed): validation success 92.8% -> 97.0%, reward -1.08 -> -0.15, at 2.2x the cost.
+    # Pool(2)'s stride (not given by the paper): 2 (10x10 -> 5x5) loses where the agent stands within a 2x2
+    # cell, 1 (10x10 -> 9x9) keeps it; 2 is older checkpoints' (see SubtaskRunOptions).
     pool_stride: int = 2
     fc1_units: int = 256                 # FC1(256), factorized weight predicted from the condition (paper)
     # Factor dimension of FC1's factorization y = W' diag(u) W x + b. Not given by the paper; 256
@@ -91,10 +88,8 @@ class SubtaskControllerConfig(ConvTrunkConfig):
     concat_channels: int = NUM_CHANNELS  # 'Concat': embedding -> 18 extra input channels (paper)
     concat_fc_units: int = 256           # 'Concat': embedding -> 256-d vector concatenated at FC1 (paper)
     # Ours: beta from a termination network of its own (the same layers, its own subtask embedding, Pool
-    # stride `termination_pool_stride`) instead of a third head on the policy's FC1. The paper has one
-    # network; with Pool stride 1 its termination head recognises seen subtasks' ends from exact positions
-    # and misses unseen ones' (unseen termination accuracy 61%), with stride 2 it generalizes (90-94%) but the
-    # actions are worse (models/README.md). A stride-1 policy with a stride-2 termination network has both.
+    # stride `termination_pool_stride`) instead of a third head on the policy's FC1: a stride-1 policy acts
+    # better, a stride-2 termination network recognises unseen subtasks' ends better.
     separate_termination: bool = False
     termination_pool_stride: int = 2
     termination_conv1_activation: str = "relu"

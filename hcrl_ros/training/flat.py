@@ -7,8 +7,8 @@ controller no others). Three phases, all on batches of episodes, one env step pe
 1. Pre-training on single seen instructions (the paper's: the memory holds one instruction, so r_t is fixed
    throughout the episode).
 2. Fine-tuning with the instruction memory on lists of 1-4 seen instructions.
-   Both in `MetaTrainingConfig.imitation_world`, as the meta controller's imitation: the original world by
-   default (the paper's curriculum: the forgiving one).
+   Both in `FlatRunOptions.imitation_world`: the original world by default, as the meta controller's
+   imitation (the paper's curriculum, and the shipped flat_controller.pt: the forgiving one).
 3. Actor-critic with GAE on the original world, lists of 4.
 
 Phases 1 and 2 are imitation (ours, to fit a 2-core machine, as the meta controller's warm start; the paper
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -31,35 +31,9 @@ import torch.nn.functional as F
 from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.flat_controller import FlatAgent, FlatController, FlatControllerConfig
 from hcrl_ros.training.meta import MetaTrainingConfig, instruction_world
-from hcrl_ros.training.optim import bf16_autocast, resume, update
-from hcrl_ros.training.subtask import gae
+from hcrl_ros.training.optim import bf16_autocast, normalized_gae, resume, update
+from hcrl_ros.training.run_options import FlatRunOptions
 from hcrl_ros.world.experts import near_optimal_subtasks, subtask_expert
-
-
-@dataclass
-class FlatRunOptions:
-    out_dir: str = "runs/flat"
-    pretrain_iterations: int = 800      # single instructions
-    imitation_iterations: int = 1700    # lists of 1-4 instructions
-    actor_critic_iterations: int = 0
-    num_envs: int = 1024
-    rollout_steps: int = 2
-    seed: int = 0
-    eval_every: int = 100
-    eval_episodes: int = 500
-    checkpoint_every: int = 50
-    threads: int = 1
-    bf16: bool = True
-    log: bool = True
-
-    @property
-    def total(self) -> int:
-        return self.pretrain_iterations + self.imitation_iterations + self.actor_critic_iterations
-
-    def phase(self, iteration: int) -> str:
-        if iteration < self.pretrain_iterations:
-            return "pretrain"
-        return "imitation" if iteration < self.pretrain_iterations + self.imitation_iterations else "actor_critic"
 
 
 def expert_labels(world, pointer: torch.Tensor):
@@ -97,8 +71,9 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
 
     def start_phase(phase, it):
         lengths = {"pretrain": (1,), "imitation": cfg.curriculum_lengths, "actor_critic": (cfg.finetune_length,)}[phase]
-        forgiving = phase != "actor_critic" and cfg.imitation_world == "forgiving"
-        world = instruction_world(cfg, options.num_envs, options.seed * 7919 + it, forgiving=forgiving, lengths=lengths)
+        forgiving = phase != "actor_critic" and options.imitation_world == "forgiving"
+        world = instruction_world(cfg, options.num_envs, options.seed * 7919 + it, forgiving=forgiving, lengths=lengths,
+                                  max_objects_per_type=options.max_objects_per_type)
         world.reset()
         return FlatAgent(model, world, greedy=False, seed=options.seed + it)
 
@@ -171,9 +146,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
                 h, shift_logits = model.context((torch.from_numpy(agent.prev_obs), torch.from_numpy(world.obs)),
                                                 agent.state)
                 last = model.read_and_act(h, agent.state, shift_logits.argmax(-1), agent.memory, agent.mask)[3]
-            adv, returns = gae(reward, values, done, last.float(), cfg.gamma, cfg.gae_lambda)
-            adv, returns = adv.reshape(-1), returns.reshape(-1)
-            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+            adv, returns = normalized_gae(reward, values, done, last.float(), cfg.gamma, cfg.gae_lambda)
             logp_taken = (logp.gather(1, cat("action")[:, None]).squeeze(1)
                           - F.cross_entropy(out_.shift_logits, shift, reduction="none"))
             entropy = -(logp.exp() * logp).sum(1).mean()

@@ -4,36 +4,27 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
-
+from hcrl_ros.options import from_args
 from hcrl_ros.training import paper_results
 from hcrl_ros.training.evaluation import evaluate, format_table
-from hcrl_ros.training.meta import MetaRunOptions, MetaTrainingConfig, train_meta
+from hcrl_ros.training.run_options import FlatRunOptions, MetaRunOptions
 
 SPLITS = ("train", "test1", "test2", "test3", "test4")
 
 
 def train(args) -> int:
-    options = MetaRunOptions(
-        out_dir=args.out, subtask_checkpoint=args.subtask_checkpoint, update_scheme=args.scheme,
-        analogy=not args.no_analogy, imitation_iterations=args.imitation_iterations,
-        actor_critic_iterations=args.actor_critic_iterations, num_envs=args.num_envs,
-        actor_critic_num_envs=args.actor_critic_num_envs, seed=args.seed, eval_every=args.eval_every,
-        init_checkpoint=args.init, select_split=args.select_split)
-    cfg = MetaTrainingConfig(curriculum_success=args.curriculum_success, imitation_world=args.imitation_world,
-                             max_objects_per_type=args.max_objects_per_type)
-    print(f"best checkpoint (by greedy success on the {args.select_split} split): {train_meta(cfg, options)}")
+    from hcrl_ros.training.meta import MetaTrainingConfig, train_meta
+    options = from_args(MetaRunOptions, args)
+    best = train_meta(MetaTrainingConfig(), options)
+    print(f"best checkpoint (by greedy success on the {options.select_split} split): {best}")
     return 0
 
 
 def train_flat(args) -> int:
-    from hcrl_ros.training.flat import FlatRunOptions, train_flat as run
-    options = FlatRunOptions(out_dir=args.out, pretrain_iterations=args.pretrain_iterations,
-                             imitation_iterations=args.imitation_iterations,
-                             actor_critic_iterations=args.actor_critic_iterations, num_envs=args.num_envs,
-                             seed=args.seed, eval_every=args.eval_every)
-    cfg = MetaTrainingConfig(imitation_world=args.imitation_world, max_objects_per_type=args.max_objects_per_type)
-    print(f"best checkpoint (by success on 4-instruction train lists): {run(cfg, options)}")
+    from hcrl_ros.training.flat import train_flat as run
+    from hcrl_ros.training.meta import MetaTrainingConfig
+    print(f"best checkpoint (by success on 4-instruction train lists): "
+          f"{run(MetaTrainingConfig(), from_args(FlatRunOptions, args))}")
     return 0
 
 

@@ -49,7 +49,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -60,46 +60,22 @@ from hcrl_ros.agents.analogy import AnalogyRegularizer
 from hcrl_ros.agents.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController
+from hcrl_ros.options import from_args
 from hcrl_ros.training.episodes import Episode, EpisodeReader, EpisodeReport
 from hcrl_ros.training.subtask import validate
 from hcrl_ros.world.objects import GRID_SIZE, LIST_DONE_REWARD, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS
 from hcrl_ros.world.world import subtask_done
 from hcrl_ros.training.optim import bf16_autocast, update
+from hcrl_ros.training.run_options import OFFLINE_TARGETS, OfflineOptions
 
 _OBS_BITS = NUM_CHANNELS * GRID_SIZE * GRID_SIZE  # 1800 binary cells -> 225 bytes packed
 _OBS_SHAPE = (NUM_CHANNELS, GRID_SIZE, GRID_SIZE)
-TARGETS = ("subtask", "meta")
+TARGETS = OFFLINE_TARGETS
 
 
 class OfflineError(RuntimeError):
     """A bag set or option the offline trainer cannot train from (the message says why)."""
-
-
-@dataclass
-class OfflineOptions:
-    out_dir: str = "runs/offline"
-    target: str = "subtask"
-    iterations: int = 2000            # distillation iterations
-    ac_iterations: int = 0            # V-trace actor-critic iterations after distillation
-    batch_size: int = 512             # samples per iteration (actor-critic: batch_size // horizon windows)
-    horizon: int = 8                  # actor-critic window length (steps)
-    init: str | None = None           # start from this subtask controller checkpoint
-    subtasks: str = "seen"            # train on steps with these subtasks: a SUBTASK_SETS name, or 'all'
-    labels: str = "recomputed"        # termination labels: recomputed (world rules) or recorded
-    max_episodes: int | None = None   # read at most this many episodes from the bags
-    analogy: bool = True
-    seed: int = 0
-    lr: float | None = None           # default: the training config's (distillation 1e-3, actor-critic 1e-4)
-    rho_bar: float = 1.0
-    c_bar: float = 1.0
-    eval_every: int = 500
-    eval_episodes: int = 300
-    checkpoint_every: int = 250
-    log_every: int = 50
-    threads: int = 1
-    bf16: bool = True
-    log: bool = True                  # status lines and TensorBoard
 
 
 # ---------------------------------------------------------------------------------------------- dataset
@@ -536,12 +512,7 @@ def imitation_loss(model: SubtaskController, dataset: SubtaskDataset, count: int
 # ---------------------------------------------------------------------------------------------- command
 def main(args) -> int:
     """`hcrl train-offline` (arguments in hcrl_ros/cli.py)."""
-    options = OfflineOptions(
-        out_dir=args.out, target=args.target, iterations=args.iterations, ac_iterations=args.ac_iterations,
-        batch_size=args.batch_size, horizon=args.horizon, init=args.init, subtasks=args.subtasks,
-        labels=args.labels, max_episodes=args.max_episodes, analogy=not args.no_analogy, seed=args.seed,
-        lr=args.lr, eval_every=args.eval_every, eval_episodes=args.eval_episodes, log_every=args.log_every,
-        checkpoint_every=args.checkpoint_every, threads=args.threads)
+    options = from_args(OfflineOptions, args)
     try:
         result = train_offline(args.bags, options)
     except (OfflineError, CheckpointError, FileNotFoundError) as err:

@@ -1,5 +1,5 @@
-"""What every trainer shares: the update step (add the analogy regularizer, back-propagate, clip, step) and
-resuming a run from its latest.pt."""
+"""What every trainer shares: the actor-critic terms (GAE, A2C's losses), the update step (add the analogy
+regularizer, back-propagate, clip, step), bf16 autocast and resuming a run from its latest.pt."""
 from __future__ import annotations
 
 import math
@@ -46,3 +46,37 @@ def resume(latest, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> 
     print(f"resumed {latest} at iteration {ckpt.extra['iteration']}", flush=True)
     return (int(ckpt.extra["iteration"]), float(ckpt.extra["best_score"]), int(ckpt.extra["env_steps"]),
             ckpt.extra)
+
+
+def gae(reward, value, done, last_value, gamma: float, lam: float):
+    """Generalized advantage estimation over [T, B] tensors; `done` cuts the bootstrap at episode ends."""
+    T = reward.shape[0]
+    adv = torch.zeros_like(reward)
+    running = torch.zeros_like(last_value)
+    next_value = last_value
+    for t in reversed(range(T)):
+        alive = 1.0 - done[t].float()
+        delta = reward[t] + gamma * next_value * alive - value[t]
+        running = delta + gamma * lam * alive * running
+        adv[t] = running
+        next_value = value[t]
+    return adv, adv + value
+
+
+def normalized_gae(reward, value, done, last_value, gamma: float, lam: float):
+    """`gae`, flattened to [T*B]: (advantages normalised to mean 0 and std 1, returns)."""
+    adv, returns = gae(reward, value, done, last_value, gamma, lam)
+    adv, returns = adv.reshape(-1), returns.reshape(-1)
+    return (adv - adv.mean()) / (adv.std() + 1e-8), returns
+
+
+def actor_critic_terms(logp_all, value, batch, train_cfg):
+    """A2C with GAE on a rollout batch ([T, B] tensors from `SubtaskRollout.collect`), from the network's
+    log-probabilities [T*B, 13] and values [T*B] on its states, with `train_cfg`'s gamma and gae_lambda
+    (a SubtaskTrainingConfig): (policy-gradient loss with normalised advantages, value loss, entropy)."""
+    adv, returns = normalized_gae(batch["reward"], batch["value"], batch["done"], batch["last_value"],
+                                  train_cfg.gamma, train_cfg.gae_lambda)
+    value_loss = 0.5 * (value - returns).pow(2).mean()
+    entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
+    policy_loss = -(logp_all.gather(1, batch["action"].reshape(-1, 1)).squeeze(1) * adv).mean()
+    return policy_loss, value_loss, entropy

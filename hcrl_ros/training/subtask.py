@@ -20,9 +20,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from hcrl_ros.agents.analogy import AnalogyRegularizer
-from hcrl_ros.agents.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController, TeacherBank
 from hcrl_ros.world.experts import blocked_moves, near_optimal_subtasks, subtask_expert
@@ -38,63 +37,8 @@ from hcrl_ros.world.objects import FIRST_MOVE, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 from hcrl_ros.training.evaluation import episode_quota
-from hcrl_ros.training.optim import bf16_autocast, update
-
-
-@dataclass
-class SubtaskRunOptions:
-    """How a training run is carried out (not hyperparameters of the method: those are in the configs)."""
-    out_dir: str = "runs/subtask"
-    seed: int = 0
-    distillation_iterations: int | None = None   # default: the training config's (paper: 10K)
-    actor_critic_iterations: int | None = None   # default: the training config's (paper: 10K)
-    num_envs: int = 1024            # episodes stepped in parallel (ours: many envs x few steps per update
-                                    # decorrelates a batch; 128 x 8 learned several times slower)
-    distillation_rollout_steps: int = 1
-    rollout_steps: int = 4          # steps per env per actor-critic update (A2C's n-step horizon)
-    eval_every: int = 200           # iterations between validation evaluations
-    eval_episodes: int = 300
-    checkpoint_every: int = 100     # iterations between resumable checkpoints
-    analogy: bool = True
-    analogy_pretrain_steps: int = 1500  # fit the embedding to L_AM alone first (ours; see AnalogyRegularizer.pretrain)
-    architecture: str = "parameter_prediction"
-    pool_stride: int = 1            # see ConvTrunkConfig.pool_stride (whose default, 2, older checkpoints have)
-    conv1_activation: str = "linear"  # see ConvTrunkConfig.conv1_activation (whose default, relu, older ones have)
-    separate_termination: bool = False  # see SubtaskControllerConfig.separate_termination
-    # Start from this controller's weights and config (fresh optimizer, iteration 0) instead of a new one.
-    init_checkpoint: str | None = None
-    # Train only the separate termination network, on episodes of the (frozen) policy acting alone: gives
-    # a termination network trained elsewhere (e.g. its own stride-2 run) the states the policy reaches.
-    termination_only: bool = False
-    # With termination_only: this share of the environments runs instruction lists of seen instructions
-    # (the train split) instead of single subtasks, the scripted Near-Optimal meta controller choosing each
-    # step's subtask (see _ListRollout); every step is a termination example. Trained on single subtasks
-    # alone, the termination network missed 1.4% of the ends in Test #4's lists (`hcrl eval-subtask --lists
-    # test4`), and fine-tuning it on single subtasks alone made that worse (models/README.md).
-    termination_list_share: float = 0.0
-    # The list worlds' cap on copies of a type beyond what the list needs (WorldConfig.max_objects_per_type;
-    # 0: none, as in the meta controller's training worlds). Most ends missed in Test #4's lists were of a
-    # `Pick up X` / `Transform X` with 3-6 X on the map, which capped 4-instruction lists seldom show;
-    # averaged over 4 seeds, 500 of Test #4's lists: 0.24% of ends missed uncapped, 0.85% with the cap of 2.
-    termination_list_max_objects_per_type: int = 0
-    # Weight of the terminal states (label 1) in the termination loss: a missed end stalls a hard meta
-    # controller, which waits for it, while a false alarm only makes it decide again.
-    termination_positive_weight: float = 1.0
-    # Distil from this teacher bank (`hcrl train-teachers`: the paper's actor-critic teacher per seen subtask)
-    # instead of the subtask expert.
-    teacher_checkpoint: str | None = None
-    lr: float | None = None         # both phases' learning rate instead of the training config's
-    threads: int = 1
-    bf16: bool = True               # bfloat16 autocast for the network (about 2x faster on this CPU)
-    # Ours, to cut compute (the paper: RMSProp, and the student alone generates the episodes):
-    optimizer: str = "adam"         # "adam" or "rmsprop" (appendix F's, with its smoothing and epsilon)
-    # Distillation's behaviour policy: the teacher's action on this share of steps and a uniformly random
-    # one on as many, decayed linearly to 0 (the student alone) over `teacher_action_iterations`. With the
-    # student alone from the start, its early collapsed policy visits states that teach it nothing and
-    # distillation stalled at the marginal action distribution (measured: no progress in 500 iterations).
-    teacher_action_prob: float = 0.5
-    teacher_action_iterations: int = 2000
-    log: bool = True                # TensorBoard + progress bar
+from hcrl_ros.training.optim import actor_critic_terms, bf16_autocast, update
+from hcrl_ros.training.run_options import SubtaskRunOptions
 
 
 def subtask_world(cfg: SubtaskTrainingConfig, num_envs: int, seed: int, subtasks="seen",
@@ -216,35 +160,6 @@ def _concat_terms(terms: dict | None, more: dict) -> dict:
     return more if terms is None else {k: torch.cat([terms[k], more[k]]) for k in terms}
 
 
-def gae(reward, value, done, last_value, gamma: float, lam: float):
-    """Generalized advantage estimation over [T, B] tensors; `done` cuts the bootstrap at episode ends."""
-    T = reward.shape[0]
-    adv = torch.zeros_like(reward)
-    running = torch.zeros_like(last_value)
-    next_value = last_value
-    for t in reversed(range(T)):
-        alive = 1.0 - done[t].float()
-        delta = reward[t] + gamma * next_value * alive - value[t]
-        running = delta + gamma * lam * alive * running
-        adv[t] = running
-        next_value = value[t]
-    return adv, adv + value
-
-
-def actor_critic_terms(logp_all, value, batch, train_cfg: SubtaskTrainingConfig):
-    """A2C with GAE on a rollout batch ([T, B] tensors from `SubtaskRollout.collect`), from the network's
-    log-probabilities [T*B, 13] and values [T*B] on its states: (policy-gradient loss with normalised
-    advantages, value loss, entropy)."""
-    adv, returns = gae(batch["reward"], batch["value"], batch["done"], batch["last_value"],
-                       train_cfg.gamma, train_cfg.gae_lambda)                  # [T, B] each
-    value_loss = 0.5 * (value - returns.reshape(-1)).pow(2).mean()
-    entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
-    adv = adv.reshape(-1)
-    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    policy_loss = -(logp_all.gather(1, batch["action"].reshape(-1, 1)).squeeze(1) * adv).mean()
-    return policy_loss, value_loss, entropy
-
-
 def _termination_loss(model, batch_logits, terms, positive_weight: float = 1.0):
     """Mean binary cross-entropy over the batch's states (all non-terminal) and the labelled states of
     `terms` (terminal states, and list-world steps), those labelled 1 weighted `positive_weight`."""
@@ -323,7 +238,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
     list_envs = int(round(options.num_envs * options.termination_list_share))
     world = subtask_world(train_cfg, options.num_envs - list_envs, seed=options.seed * 1000 + iteration)
-    list_world = WorldConfig(split="train", max_objects_per_type=options.termination_list_max_objects_per_type)
+    list_world = WorldConfig(split="train", max_objects_per_type=0)  # no cap, as the meta controller's worlds
     lists = _ListRollout(BatchedWorld(list_envs, list_world, seed=options.seed * 1000 + iteration + 1),
                          model, generator, options.bf16) if list_envs else None
     teacher = None

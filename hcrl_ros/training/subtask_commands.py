@@ -5,45 +5,23 @@ import json
 from pathlib import Path
 
 from hcrl_ros.agents.subtask_controller import SubtaskController
+from hcrl_ros.options import from_args
 from hcrl_ros.training.paper_results import TABLE1
-from hcrl_ros.training.subtask import SubtaskRunOptions, evaluate_subtask, termination_in_lists, train_subtask
+from hcrl_ros.training.run_options import SubtaskRunOptions, TeacherRunOptions
+from hcrl_ros.training.subtask import evaluate_subtask, termination_in_lists, train_subtask
 
 _PAPER_COLUMN = {"seen": "train", "unseen": "unseen"}
-_DEFAULTS = SubtaskRunOptions()  # what a command without a flag (e.g. `hcrl table1 --train`) gets
-
-
-def _options(args, out, analogy) -> SubtaskRunOptions:
-    return SubtaskRunOptions(out_dir=str(out), seed=args.seed, analogy=analogy,
-                             distillation_iterations=args.distillation_iterations,
-                             actor_critic_iterations=getattr(args, "actor_critic_iterations", None),
-                             rollout_steps=getattr(args, "rollout_steps", 4),
-                             pool_stride=getattr(args, "pool_stride", _DEFAULTS.pool_stride),
-                             conv1_activation=getattr(args, "conv1_activation", _DEFAULTS.conv1_activation),
-                             separate_termination=getattr(args, "separate_termination", False),
-                             init_checkpoint=getattr(args, "init", None),
-                             termination_only=getattr(args, "termination_only", False),
-                             termination_list_share=getattr(args, "termination_list_share", _DEFAULTS.termination_list_share),
-                             termination_list_max_objects_per_type=getattr(
-                                 args, "termination_list_objects_cap", _DEFAULTS.termination_list_max_objects_per_type),
-                             termination_positive_weight=getattr(args, "termination_positive_weight",
-                                                                 _DEFAULTS.termination_positive_weight),
-                             lr=getattr(args, "lr", _DEFAULTS.lr),
-                             teacher_checkpoint=getattr(args, "teacher", None),
-                             eval_every=getattr(args, "eval_every", 250),
-                             architecture=getattr(args, "architecture", "parameter_prediction"),
-                             threads=getattr(args, "threads", 1))
 
 
 def train(args) -> int:
-    best = train_subtask(options=_options(args, args.out, not args.no_analogy))
+    best = train_subtask(options=from_args(SubtaskRunOptions, args))
     print(f"best checkpoint (by validation subtasks): {best}")
     return 0
 
 
 def train_teachers(args) -> int:
-    from hcrl_ros.training.teachers import TeacherRunOptions, train_teachers as run
-    best = run(options=TeacherRunOptions(out_dir=args.out, seed=args.seed, iterations=args.iterations,
-                                         eval_every=args.eval_every, threads=args.threads))
+    from hcrl_ros.training.teachers import train_teachers as run
+    best = run(options=from_args(TeacherRunOptions, args))
     print(f"best checkpoint (by success on the seen subtasks): {best}")
     return 0
 
@@ -136,7 +114,9 @@ def table1(args) -> int:
     if args.train:
         for analogy in (True, False):
             out = Path("runs/table1") / ("analogy" if analogy else "no_analogy")
-            paths[analogy] = train_subtask(options=_options(args, out, analogy))
+            # `hcrl table1 --train`: its --distillation-iterations and --seed, the other options' defaults
+            paths[analogy] = train_subtask(options=from_args(SubtaskRunOptions, args, out_dir=str(out),
+                                                             analogy=analogy))
     rows = []
     for analogy in (False, True):
         model = SubtaskController.load(paths[analogy])

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -25,26 +25,10 @@ import torch.nn.functional as F
 from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.config import SubtaskTrainingConfig, TeacherConfig
 from hcrl_ros.agents.subtask_controller import TeacherBank
-from hcrl_ros.training.optim import bf16_autocast, resume, update
-from hcrl_ros.training.subtask import SubtaskRollout, actor_critic_terms, subtask_world
+from hcrl_ros.training.optim import actor_critic_terms, bf16_autocast, resume, update
+from hcrl_ros.training.run_options import TeacherRunOptions
+from hcrl_ros.training.subtask import SubtaskRollout, subtask_world
 from hcrl_ros.world.tasks import SEEN_SUBTASKS
-
-
-@dataclass
-class TeacherRunOptions:
-    """How a teacher training run is carried out (hyperparameters are SubtaskTrainingConfig's)."""
-    out_dir: str = "runs/teachers"
-    subtasks: tuple[tuple[int, int], ...] | None = None   # (verb, object) pairs; default: the 30 seen ones
-    seed: int = 0
-    iterations: int = 3000
-    num_envs: int = 1024            # rows stepped together (about 34 per teacher)
-    rollout_steps: int = 4          # A2C's n-step horizon, as the student's actor-critic
-    eval_every: int = 250
-    eval_episodes: int = 600        # fixed-seed episodes over the seen subtasks (about 20 each)
-    checkpoint_every: int = 100
-    threads: int = 1
-    bf16: bool = True
-    log: bool = True
 
 
 def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
