@@ -85,7 +85,8 @@ def test_generated_flags_follow_the_fields():
     parser = add_arguments(argparse.ArgumentParser(), cls)
     args = parser.parse_args(["--scheme", "soft", "--no-analogy", "--num-envs", "8", "--init", "x.pt"])
     options = from_args(cls, args)
-    assert (options.update_scheme, options.analogy, options.num_envs, options.init_checkpoint) == ("soft", False, 8, "x.pt")
+    assert (options.update_scheme, options.analogy, options.num_envs, options.init_checkpoint) == \
+        ("soft", False, 8, "x.pt")
     with pytest.raises(SystemExit):
         parser.parse_args(["--scheme", "medium"])           # choices where the code checks the value
     assert all(kind in (int, float, str, bool) for _, kind, _ in cli_fields(cls))

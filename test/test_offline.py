@@ -189,7 +189,7 @@ def test_training_and_reading_need_no_rclpy(process, tmp_path_factory):
 # ------------------------------------------------------------------------------------------------- learning
 def test_vtrace_on_policy_is_gae_lambda_1_and_truncates():
     from hcrl_ros.training.offline import vtrace
-    from hcrl_ros.training.subtask import gae
+    from hcrl_ros.training.optim import gae
 
     g = torch.Generator().manual_seed(0)
     T, B = 6, 5

@@ -48,9 +48,11 @@ from hcrl_ros.training.run_options import MetaRunOptions
 class MetaTrainingConfig(_DictMixin):
     """Meta controller hyperparameters, also the flat baseline's: appendix F's (marked paper) and ours. The
     subtask controller's are `SubtaskTrainingConfig` in hcrl_ros/agents/config.py; how a run is carried out
-    (iterations, rows, cadence, worlds' cap) is `MetaRunOptions` / `FlatRunOptions` (training/run_options.py)."""
-    episodes_per_iteration: int = 512        # 16 threads x 32 episodes (paper); we run them as parallel rows
-    lr_curriculum: float = 2.5e-4            # soft architecture, curriculum (paper)
+    (iterations, rows, cadence, worlds' cap) is `MetaRunOptions` / `FlatRunOptions` (training/run_options.py).
+    Four of the paper's are kept as its record only (marked "unused"): the imitation warm start replaces its
+    reward-only curriculum, and the run options set the iterations and rows."""
+    episodes_per_iteration: int = 512        # 16 threads x 32 episodes (paper; unused: MetaRunOptions' rows)
+    lr_curriculum: float = 2.5e-4            # soft architecture, curriculum (paper; unused)
     # Actor-critic after imitation (ours): the paper's 1e-4 wrecked the imitated policy (81% -> 0% in 30
     # iterations).
     lr_finetune: float = 1e-5
@@ -60,8 +62,8 @@ class MetaTrainingConfig(_DictMixin):
     gae_lambda: float = 0.96                 # (paper)
     entropy_weight: float = 0.01             # (paper)
     update_penalty: float = 1e-4             # eta (paper)
-    curriculum_iterations: int = 150_000     # (paper)
-    finetune_iterations: int = 25_000        # (paper), for both soft fine-tuning and hard
+    curriculum_iterations: int = 150_000     # (paper; unused)
+    finetune_iterations: int = 25_000        # (paper; unused), for both soft fine-tuning and hard
     curriculum_map_sizes: tuple[int, ...] = (7, 8, 9, 10)  # (paper)
     block_density: tuple[float, float] = (0.0, 0.1)        # (paper)
     water_density: tuple[float, float] = (0.0, 0.1)        # (paper)
