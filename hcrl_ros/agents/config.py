@@ -166,8 +166,10 @@ class SubtaskTrainingConfig(_DictMixin):
     termination_weight: float = 0.1      # alpha in Eq. 8-9 (paper)
     gamma: float = 0.99                  # (paper)
     gae_lambda: float = 0.96             # (paper)
-    threads: int = 16                    # (paper) 16 threads x batch 8 = 128 episodes per iteration
-    episodes_per_thread: int = 8         # (paper)
+    # (paper) 16 threads x batch 8 = 128 episodes per iteration; recorded only: SubtaskRunOptions.num_envs
+    # sets the episodes of an iteration here.
+    threads: int = 16
+    episodes_per_thread: int = 8         # (paper; recorded only)
     entropy_weight: float = 0.01         # (paper) linearly decayed to 0 ...
     entropy_decay_iterations: int = 7500  # ... over the first 7500 iterations (paper)
     distillation_iterations: int = 10_000  # (paper)

@@ -511,7 +511,7 @@ def imitation_loss(model: SubtaskController, dataset: SubtaskDataset, count: int
 
 # ---------------------------------------------------------------------------------------------- command
 def main(args) -> int:
-    """`hcrl train-offline` (arguments in hcrl_ros/cli.py)."""
+    """`hcrl train-offline`: `--bags` and `--json` (hcrl_ros/cli.py), and the flags of OfflineOptions."""
     options = from_args(OfflineOptions, args)
     try:
         result = train_offline(args.bags, options)

@@ -26,7 +26,7 @@ class RunOptions:
     checkpoint_every: int = option(help="iterations between resumable checkpoints (latest.pt)")
     threads: int = option(1, "torch threads")
     bf16: bool = option(True, "no bfloat16 autocast (it is about 2x faster for these networks on a CPU)")
-    log: bool = option(True, "no status lines and no TensorBoard (RUN/tb)")
+    log: bool = option(True, "no periodic status line and no TensorBoard (RUN/tb)")
 
 
 @dataclass(kw_only=True)
