@@ -12,12 +12,13 @@ PACKAGE = Path(__file__).resolve().parent.parent / "hcrl_ros"
 # What each layer may import from the others (a layer may always import itself; cli.py and bench.py, the
 # command line, may import anything, each command's module only when it runs).
 ALLOWED = {
+    "options": set(),  # the flag generator: dataclass fields -> argparse flags (standard library only)
     "world": set(),
     "protocol": {"world"},
     "agents": {"world", "protocol"},
     "bags": {"world", "protocol"},
-    "training": {"world", "protocol", "agents", "bags"},
-    "ros": {"world", "protocol", "agents", "bags", "training"},
+    "training": {"options", "world", "protocol", "agents", "bags"},
+    "ros": {"options", "world", "protocol", "agents", "bags", "training"},
 }
 
 

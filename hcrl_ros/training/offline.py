@@ -49,7 +49,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -61,45 +61,21 @@ from hcrl_ros.agents.checkpoint import CheckpointError, load_checkpoint, save_ch
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.bags import Episode, EpisodeReader, EpisodeReport
+from hcrl_ros.options import from_args
 from hcrl_ros.training.subtask import validate
 from hcrl_ros.world.objects import GRID_SIZE, LIST_DONE_REWARD, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS
 from hcrl_ros.world.world import subtask_done
 from hcrl_ros.training.optim import bf16_autocast, update
+from hcrl_ros.training.run_options import OFFLINE_TARGETS, OfflineOptions
 
 _OBS_BITS = NUM_CHANNELS * GRID_SIZE * GRID_SIZE  # 1800 binary cells -> 225 bytes packed
 _OBS_SHAPE = (NUM_CHANNELS, GRID_SIZE, GRID_SIZE)
-TARGETS = ("subtask", "meta")
+TARGETS = OFFLINE_TARGETS
 
 
 class OfflineError(RuntimeError):
     """A bag set or option the offline trainer cannot train from (the message says why)."""
-
-
-@dataclass
-class OfflineOptions:
-    out_dir: str = "runs/offline"
-    target: str = "subtask"
-    iterations: int = 2000            # distillation iterations
-    ac_iterations: int = 0            # V-trace actor-critic iterations after distillation
-    batch_size: int = 512             # samples per iteration (actor-critic: batch_size // horizon windows)
-    horizon: int = 8                  # actor-critic window length (steps)
-    init: str | None = None           # start from this subtask controller checkpoint
-    subtasks: str = "seen"            # train on steps with these subtasks: a SUBTASK_SETS name, or 'all'
-    labels: str = "recomputed"        # termination labels: recomputed (world rules) or recorded
-    max_episodes: int | None = None   # read at most this many episodes from the bags
-    analogy: bool = True
-    seed: int = 0
-    lr: float | None = None           # default: the training config's (distillation 1e-3, actor-critic 1e-4)
-    rho_bar: float = 1.0
-    c_bar: float = 1.0
-    eval_every: int = 500
-    eval_episodes: int = 300
-    checkpoint_every: int = 250
-    log_every: int = 50
-    threads: int = 1
-    bf16: bool = True
-    log: bool = True                  # status lines and TensorBoard
 
 
 # ---------------------------------------------------------------------------------------------- dataset
@@ -107,7 +83,7 @@ class SubtaskDataset:
     """Steps of recorded episodes as subtask-controller samples (see the module docstring).
 
     Per observation: `obs` uint8 [N_obs, 225] (np.packbits of the 18x10x10 grid). Per kept step i:
-    prev/cur/next observation indices, verb, obj, action, mu (behaviour probability of the action),
+    prev/cur/next observation indices, verb, target, action, mu (behaviour probability of the action),
     dist_index (row of `dists`, -1: none recorded), label (termination of (prev, cur, g_t)), reward (the
     subtask reward of the step), seg_end (index of the last step of its segment), seg_terminal (that segment
     ends terminally). Extra termination samples (pairs labelled for g_{t-1}): term_prev, term_cur,
@@ -125,7 +101,7 @@ class SubtaskDataset:
             allowed[v, o] = True
         self._allowed = allowed
         self._parts: dict[str, list] = {k: [] for k in (
-            "obs", "prev", "cur", "next", "verb", "obj", "action", "mu", "dist_index", "label", "reward",
+            "obs", "prev", "cur", "next", "verb", "target", "action", "mu", "dist_index", "label", "reward",
             "seg_end", "seg_terminal", "term_prev", "term_cur", "term_verb", "term_obj", "term_label", "dists")}
         self.num_obs = self.num_steps = self.num_dists = 0
         self.episodes = 0
@@ -183,7 +159,7 @@ class SubtaskDataset:
         p["cur"].append(base + k)
         p["next"].append(base + k + 1)
         p["verb"].append(g[k, 0])
-        p["obj"].append(g[k, 1])
+        p["target"].append(g[k, 1])
         p["action"].append(ep.actions[k])
         p["mu"].append(ep.action_probability[k].astype(np.float32))
         dist_index = np.full(len(k), -1, dtype=np.int64)
@@ -237,7 +213,7 @@ class SubtaskDataset:
         return len(self.term_label)
 
     def nbytes(self) -> int:
-        return sum(getattr(self, k).nbytes for k in ("obs", "prev", "cur", "next", "verb", "obj", "action", "mu",
+        return sum(getattr(self, k).nbytes for k in ("obs", "prev", "cur", "next", "verb", "target", "action", "mu",
                                                      "dist_index", "label", "reward", "seg_end", "seg_terminal",
                                                      "term_prev", "term_cur", "term_verb", "term_obj",
                                                      "term_label", "dists"))
@@ -247,15 +223,15 @@ class SubtaskDataset:
         bits = np.unpackbits(self.obs[index], axis=1, count=_OBS_BITS)
         return torch.from_numpy(bits.reshape(len(index), *_OBS_SHAPE))
 
-    def targets(self, i: np.ndarray) -> torch.Tensor:
+    def action_distributions(self, i: np.ndarray) -> torch.Tensor:
         """float32 [len(i), 13]: the recorded distribution where there is one, else one-hot of the action."""
-        target = F.one_hot(torch.from_numpy(self.action[i]), NUM_ACTIONS).float()
+        wanted = F.one_hot(torch.from_numpy(self.action[i]), NUM_ACTIONS).float()
         d = self.dist_index[i]
         has = d >= 0
         if has.any():
             dist = torch.from_numpy(self.dists[d[has]]).clamp_min(0)
-            target[torch.from_numpy(has)] = dist / dist.sum(1, keepdim=True).clamp_min(1e-12)
-        return target
+            wanted[torch.from_numpy(has)] = dist / dist.sum(1, keepdim=True).clamp_min(1e-12)
+        return wanted
 
     def windows(self, starts: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Windows of up to `horizon` steps from each start, inside its segment: (index [H, B] (clipped),
@@ -426,12 +402,12 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
             i = rng.integers(0, dataset.num_steps, B)
             with bf16_autocast(options.bf16):
                 out_ = model(_pair(dataset, dataset.prev[i], dataset.cur[i]),
-                             torch.from_numpy(dataset.verb[i]), torch.from_numpy(dataset.obj[i]))
+                             torch.from_numpy(dataset.verb[i]), torch.from_numpy(dataset.target[i]))
                 term = termination_loss(out_.termination_logit.float(),
                                         torch.from_numpy(dataset.label[i]).float(), extra_count)
             logp = torch.log_softmax(out_.logits.float(), -1)
-            target = dataset.targets(i)
-            policy_loss = -(target * logp).sum(-1).mean()       # cross-entropy (KL to the recorded + const)
+            wanted = dataset.action_distributions(i)
+            policy_loss = -(wanted * logp).sum(-1).mean()       # cross-entropy (KL to the recorded + const)
             value_loss = torch.zeros(())
             loss = policy_loss
             accuracy = (logp.argmax(-1) == torch.from_numpy(dataset.action[i])).float().mean()
@@ -442,13 +418,13 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
             flat = idx.reshape(-1)
             with bf16_autocast(options.bf16):
                 out_ = model(_pair(dataset, dataset.prev[flat], dataset.cur[flat]),
-                             torch.from_numpy(dataset.verb[flat]), torch.from_numpy(dataset.obj[flat]))
+                             torch.from_numpy(dataset.verb[flat]), torch.from_numpy(dataset.target[flat]))
                 mflat = torch.from_numpy(mask_np.reshape(-1))
                 term = termination_loss(out_.termination_logit.float()[mflat],
                                         torch.from_numpy(dataset.label[flat]).float()[mflat], extra_count)
                 with torch.no_grad():
                     boot = model(_pair(dataset, dataset.cur[last], dataset.next[last]),
-                                 torch.from_numpy(dataset.verb[last]), torch.from_numpy(dataset.obj[last])).value.float()
+                                 torch.from_numpy(dataset.verb[last]), torch.from_numpy(dataset.target[last])).value.float()
             terminal = dataset.seg_terminal[last] & (last == dataset.seg_end[last])
             boot = boot * torch.from_numpy(~terminal).float()
             shape = idx.shape
@@ -526,22 +502,17 @@ def imitation_loss(model: SubtaskController, dataset: SubtaskDataset, count: int
     rng = np.random.default_rng(seed)
     i = rng.choice(dataset.num_steps, min(count, dataset.num_steps), replace=False)
     out = model(_pair(dataset, dataset.prev[i], dataset.cur[i]), torch.from_numpy(dataset.verb[i]),
-                torch.from_numpy(dataset.obj[i]))
+                torch.from_numpy(dataset.target[i]))
     logp = torch.log_softmax(out.logits.float(), -1)
-    ce = float(-(dataset.targets(i) * logp).sum(-1).mean())
+    ce = float(-(dataset.action_distributions(i) * logp).sum(-1).mean())
     acc = float((logp.argmax(-1) == torch.from_numpy(dataset.action[i])).float().mean())
     return {"cross_entropy": ce, "accuracy": acc}
 
 
 # ---------------------------------------------------------------------------------------------- command
 def main(args) -> int:
-    """`hcrl train-offline` (arguments in hcrl_ros/cli.py)."""
-    options = OfflineOptions(
-        out_dir=args.out, target=args.target, iterations=args.iterations, ac_iterations=args.ac_iterations,
-        batch_size=args.batch_size, horizon=args.horizon, init=args.init, subtasks=args.subtasks,
-        labels=args.labels, max_episodes=args.max_episodes, analogy=not args.no_analogy, seed=args.seed,
-        lr=args.lr, eval_every=args.eval_every, eval_episodes=args.eval_episodes, log_every=args.log_every,
-        checkpoint_every=args.checkpoint_every, threads=args.threads)
+    """`hcrl train-offline`: `--bags` and `--json` (hcrl_ros/cli.py), and the flags of OfflineOptions."""
+    options = from_args(OfflineOptions, args)
     try:
         result = train_offline(args.bags, options)
     except (OfflineError, CheckpointError, FileNotFoundError) as err:

@@ -20,9 +20,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from hcrl_ros.agents.analogy import AnalogyRegularizer
-from hcrl_ros.agents.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController, TeacherBank
 from hcrl_ros.world.experts import blocked_moves, near_optimal_subtasks, subtask_expert
@@ -38,63 +37,8 @@ from hcrl_ros.world.objects import FIRST_MOVE, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 from hcrl_ros.training.evaluation import episode_quota
-from hcrl_ros.training.optim import bf16_autocast, update
-
-
-@dataclass
-class SubtaskRunOptions:
-    """How a training run is carried out (not hyperparameters of the method: those are in the configs)."""
-    out_dir: str = "runs/subtask"
-    seed: int = 0
-    distillation_iterations: int | None = None   # default: the training config's (paper: 10K)
-    actor_critic_iterations: int | None = None   # default: the training config's (paper: 10K)
-    num_envs: int = 1024            # episodes stepped in parallel (ours: many envs x few steps per update
-                                    # decorrelates a batch; 128 x 8 learned several times slower)
-    distillation_rollout_steps: int = 1
-    rollout_steps: int = 4          # steps per env per actor-critic update (A2C's n-step horizon)
-    eval_every: int = 200           # iterations between validation evaluations
-    eval_episodes: int = 300
-    checkpoint_every: int = 100     # iterations between resumable checkpoints
-    analogy: bool = True
-    analogy_pretrain_steps: int = 1500  # fit the embedding to L_AM alone first (ours; see AnalogyRegularizer.pretrain)
-    architecture: str = "parameter_prediction"
-    pool_stride: int = 1            # see ConvTrunkConfig.pool_stride (whose default, 2, older checkpoints have)
-    conv1_activation: str = "linear"  # see ConvTrunkConfig.conv1_activation (whose default, relu, older ones have)
-    separate_termination: bool = False  # see SubtaskControllerConfig.separate_termination
-    # Start from this controller's weights and config (fresh optimizer, iteration 0) instead of a new one.
-    init_checkpoint: str | None = None
-    # Train only the separate termination network, on episodes of the (frozen) policy acting alone: gives
-    # a termination network trained elsewhere (e.g. its own stride-2 run) the states the policy reaches.
-    termination_only: bool = False
-    # With termination_only: this share of the environments runs instruction lists of seen instructions
-    # (the train split) instead of single subtasks, the scripted Near-Optimal meta controller choosing each
-    # step's subtask (see _ListRollout); every step is a termination example. Trained on single subtasks
-    # alone, the termination network missed 1.4% of the ends in Test #4's lists (`hcrl eval-subtask --lists
-    # test4`), and fine-tuning it on single subtasks alone made that worse (models/README.md).
-    termination_list_share: float = 0.0
-    # The list worlds' cap on copies of a type beyond what the list needs (WorldConfig.max_objects_per_type;
-    # 0: none, as in the meta controller's training worlds). Most ends missed in Test #4's lists were of a
-    # `Pick up X` / `Transform X` with 3-6 X on the map, which capped 4-instruction lists seldom show;
-    # averaged over 4 seeds, 500 of Test #4's lists: 0.24% of ends missed uncapped, 0.85% with the cap of 2.
-    termination_list_max_objects_per_type: int = 0
-    # Weight of the terminal states (label 1) in the termination loss: a missed end stalls a hard meta
-    # controller, which waits for it, while a false alarm only makes it decide again.
-    termination_positive_weight: float = 1.0
-    # Distil from this teacher bank (`hcrl train-teachers`: the paper's actor-critic teacher per seen subtask)
-    # instead of the subtask expert.
-    teacher_checkpoint: str | None = None
-    lr: float | None = None         # both phases' learning rate instead of the training config's
-    threads: int = 1
-    bf16: bool = True               # bfloat16 autocast for the network (about 2x faster on this CPU)
-    # Ours, to cut compute (the paper: RMSProp, and the student alone generates the episodes):
-    optimizer: str = "adam"         # "adam" or "rmsprop" (appendix F's, with its smoothing and epsilon)
-    # Distillation's behaviour policy: the teacher's action on this share of steps and a uniformly random
-    # one on as many, decayed linearly to 0 (the student alone) over `teacher_action_iterations`. With the
-    # student alone from the start, its early collapsed policy visits states that teach it nothing and
-    # distillation stalled at the marginal action distribution (measured: no progress in 500 iterations).
-    teacher_action_prob: float = 0.5
-    teacher_action_iterations: int = 2000
-    log: bool = True                # TensorBoard + progress bar
+from hcrl_ros.training.optim import actor_critic_terms, bf16_autocast, update
+from hcrl_ros.training.run_options import SubtaskRunOptions
 
 
 def subtask_world(cfg: SubtaskTrainingConfig, num_envs: int, seed: int, subtasks="seen",
@@ -115,32 +59,32 @@ class SubtaskRollout:
         self.prev = self.obs.copy()
         self.finished: list[tuple[float, bool]] = []  # (return, success) of episodes ended since last read
 
-    def _teacher(self, verb, obj) -> tuple[torch.Tensor, torch.Tensor]:
+    def _teacher(self, verb, target) -> tuple[torch.Tensor, torch.Tensor]:
         """The teacher in the current states: (action distribution [B, 13], the action it takes [B]). The
         subtask expert: uniform over its optimal actions, and its own pick; a teacher bank: its policy, and
         a sample of it."""
         if self.teacher is None:
-            action, optimal = subtask_expert(self.obs, verb.numpy(), obj.numpy())
+            action, optimal = subtask_expert(self.obs, verb.numpy(), target.numpy())
             return torch.from_numpy(optimal / optimal.sum(1, keepdims=True)).float(), torch.from_numpy(action)
         with torch.no_grad(), bf16_autocast(self.bf16):
-            logits = self.teacher((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, obj).logits
+            logits = self.teacher((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, target).logits
         probs = torch.softmax(logits.float(), -1)
         return probs, torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
 
     def collect(self, steps: int, with_teacher: bool, teacher_action_prob: float = 0.0):
         w = self.world
-        batch = {k: [] for k in ("prev", "obs", "verb", "obj", "action", "teacher", "reward", "done",
+        batch = {k: [] for k in ("prev", "obs", "verb", "target", "action", "teacher", "reward", "done",
                                  "value", "logp")}
         # Terminal states (for the termination loss only); every state in `batch` is non-terminal (label 0).
-        term = {"prev": [], "obs": [], "verb": [], "obj": [], "label": []}
+        term = {"prev": [], "obs": [], "verb": [], "target": [], "label": []}
         for _ in range(steps):
-            verb, obj = (torch.as_tensor(x) for x in w.current_subtask())
+            verb, target = (torch.as_tensor(x) for x in w.current_subtask())
             with torch.no_grad(), bf16_autocast(self.bf16):
-                out = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, obj)
+                out = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, target)
             probs = torch.softmax(out.logits.float(), -1)
             action = torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
             if with_teacher:
-                teacher_probs, teacher_action = self._teacher(verb, obj)
+                teacher_probs, teacher_action = self._teacher(verb, target)
                 batch["teacher"].append(teacher_probs)
                 if teacher_action_prob > 0:
                     # Early in distillation the student's own (collapsed) policy explores badly: act with
@@ -152,7 +96,7 @@ class SubtaskRollout:
             batch["prev"].append(torch.from_numpy(self.prev))
             batch["obs"].append(torch.from_numpy(self.obs))
             batch["verb"].append(verb)
-            batch["obj"].append(obj)
+            batch["target"].append(target)
             batch["action"].append(action)
             batch["value"].append(out.value.float())
             batch["logp"].append(torch.log(probs.gather(1, action[:, None]).squeeze(1) + 1e-12))
@@ -165,14 +109,14 @@ class SubtaskRollout:
                 term["prev"].append(torch.from_numpy(self.obs[rows]))
                 term["obs"].append(torch.from_numpy(info.terminal_observation[rows]))
                 term["verb"].append(verb[rows])
-                term["obj"].append(obj[rows])
+                term["target"].append(target[rows])
                 term["label"].append(torch.from_numpy(info.success[rows]).float())
                 self.finished += list(zip(info.episode_return[rows].tolist(), info.success[rows].tolist()))
             self.prev = np.where(done[:, None, None, None], next_obs, self.obs)  # a new episode repeats frame 0
             self.obs = next_obs.copy()
-        verb, obj = (torch.as_tensor(x) for x in w.current_subtask())
+        verb, target = (torch.as_tensor(x) for x in w.current_subtask())
         with torch.no_grad(), bf16_autocast(self.bf16):
-            last_value = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, obj).value.float()
+            last_value = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, target).value.float()
         stacked = {k: torch.stack(v) for k, v in batch.items() if v}          # [T, B, ...]
         stacked["last_value"] = last_value
         terms = {k: torch.cat(v) for k, v in term.items()} if term["label"] else None  # [N, ...]
@@ -195,54 +139,25 @@ class _ListRollout:
 
     def collect(self) -> dict[str, torch.Tensor]:
         w = self.world
-        verb, obj = near_optimal_subtasks(w)
+        verb, target = near_optimal_subtasks(w)
         with torch.no_grad(), bf16_autocast(self.bf16):
             logits = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), torch.from_numpy(verb),
-                                torch.from_numpy(obj)).logits
+                                torch.from_numpy(target)).logits
         action = torch.multinomial(logits.float().softmax(-1), 1, generator=self.generator).squeeze(1)
         before = self.obs.copy()
         next_obs, _, done, info = w.step(action.numpy())
         after = np.where(done[:, None, None, None], info.terminal_observation, next_obs) if done.any() \
             else next_obs.copy()
-        label = info.subtask_done(verb, obj)
+        label = info.subtask_done(verb, target)
         self.prev = np.where(done[:, None, None, None], next_obs, before)
         self.obs = next_obs.copy()
         self.done = done
         return {"prev": torch.from_numpy(before), "obs": torch.from_numpy(after), "verb": torch.from_numpy(verb),
-                "obj": torch.from_numpy(obj), "label": torch.from_numpy(label).float()}
+                "target": torch.from_numpy(target), "label": torch.from_numpy(label).float()}
 
 
 def _concat_terms(terms: dict | None, more: dict) -> dict:
     return more if terms is None else {k: torch.cat([terms[k], more[k]]) for k in terms}
-
-
-def gae(reward, value, done, last_value, gamma: float, lam: float):
-    """Generalized advantage estimation over [T, B] tensors; `done` cuts the bootstrap at episode ends."""
-    T = reward.shape[0]
-    adv = torch.zeros_like(reward)
-    running = torch.zeros_like(last_value)
-    next_value = last_value
-    for t in reversed(range(T)):
-        alive = 1.0 - done[t].float()
-        delta = reward[t] + gamma * next_value * alive - value[t]
-        running = delta + gamma * lam * alive * running
-        adv[t] = running
-        next_value = value[t]
-    return adv, adv + value
-
-
-def actor_critic_terms(logp_all, value, batch, train_cfg: SubtaskTrainingConfig):
-    """A2C with GAE on a rollout batch ([T, B] tensors from `SubtaskRollout.collect`), from the network's
-    log-probabilities [T*B, 13] and values [T*B] on its states: (policy-gradient loss with normalised
-    advantages, value loss, entropy)."""
-    adv, returns = gae(batch["reward"], batch["value"], batch["done"], batch["last_value"],
-                       train_cfg.gamma, train_cfg.gae_lambda)                  # [T, B] each
-    value_loss = 0.5 * (value - returns.reshape(-1)).pow(2).mean()
-    entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
-    adv = adv.reshape(-1)
-    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    policy_loss = -(logp_all.gather(1, batch["action"].reshape(-1, 1)).squeeze(1) * adv).mean()
-    return policy_loss, value_loss, entropy
 
 
 def _termination_loss(model, batch_logits, terms, positive_weight: float = 1.0):
@@ -251,7 +166,7 @@ def _termination_loss(model, batch_logits, terms, positive_weight: float = 1.0):
     total = F.binary_cross_entropy_with_logits(batch_logits, torch.zeros_like(batch_logits), reduction="sum")
     count = batch_logits.numel()
     if terms is not None:
-        logit = model.termination_logit((terms["prev"], terms["obs"]), terms["verb"], terms["obj"]).float()
+        logit = model.termination_logit((terms["prev"], terms["obs"]), terms["verb"], terms["target"]).float()
         weight = 1.0 + (positive_weight - 1.0) * terms["label"]
         total = total + F.binary_cross_entropy_with_logits(logit, terms["label"], weight=weight, reduction="sum")
         count += len(terms["label"])
@@ -323,7 +238,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
     list_envs = int(round(options.num_envs * options.termination_list_share))
     world = subtask_world(train_cfg, options.num_envs - list_envs, seed=options.seed * 1000 + iteration)
-    list_world = WorldConfig(split="train", max_objects_per_type=options.termination_list_max_objects_per_type)
+    list_world = WorldConfig(split="train", max_objects_per_type=0)  # no cap, as the meta controller's worlds
     lists = _ListRollout(BatchedWorld(list_envs, list_world, seed=options.seed * 1000 + iteration + 1),
                          model, generator, options.bf16) if list_envs else None
     teacher = None
@@ -360,7 +275,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
             env_steps += list_envs
         flat = lambda x: x.reshape(T * B, *x.shape[2:])  # noqa: E731  [T, B, ...] -> [T*B, ...]
         with bf16_autocast(options.bf16):
-            out_ = model((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]), flat(batch["obj"]))
+            out_ = model((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]), flat(batch["target"]))
             term_loss = _termination_loss(model, out_.termination_logit.float(), terms,
                                           options.termination_positive_weight)
         logp_all = torch.log_softmax(out_.logits.float(), -1)
@@ -450,12 +365,12 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
     optimal_mass: list[np.ndarray] = []   # per step [num_envs], with action_quality
     blocked_mass: list[np.ndarray] = []
     while (done_count < per_row).any():
-        verb, obj = (torch.as_tensor(x) for x in world.current_subtask())
-        out = model((torch.from_numpy(prev), torch.from_numpy(obs)), verb, obj)
+        verb, target = (torch.as_tensor(x) for x in world.current_subtask())
+        out = model((torch.from_numpy(prev), torch.from_numpy(obs)), verb, target)
         no_false_alarm &= (out.termination_logit.numpy() < 0)     # no non-terminal state is called terminal
         if action_quality:
             probs = out.logits.float().softmax(-1).numpy()
-            optimal_mass.append((probs * subtask_expert(obs, verb.numpy(), obj.numpy())[1]).sum(1))
+            optimal_mass.append((probs * subtask_expert(obs, verb.numpy(), target.numpy())[1]).sum(1))
             blocked_mass.append((probs[:, FIRST_MOVE:FIRST_MOVE + 4] * blocked_moves(obs)).sum(1))
         if greedy:
             action = out.logits.argmax(-1).numpy()
@@ -465,14 +380,14 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
         if done.any():
             rows = np.flatnonzero(done)
             final = model((torch.from_numpy(obs[rows]), torch.from_numpy(info.terminal_observation[rows])),
-                          verb[rows], obj[rows])
+                          verb[rows], target[rows])
             says_done = final.termination_logit.numpy() >= 0
             for i, r in enumerate(rows):
                 if done_count[r] < per_row:
                     success = bool(info.success[r])
                     results.append((info.episode_return[r], success,
                                     no_false_alarm[r] and says_done[i] == success, not no_false_alarm[r],
-                                    success and not says_done[i], int(verb[r]), int(obj[r])))
+                                    success and not says_done[i], int(verb[r]), int(target[r])))
                 done_count[r] += 1
             no_false_alarm[rows] = True
         prev = np.where(done[:, None, None, None], next_obs, obs)
@@ -511,10 +426,10 @@ def termination_in_lists(model: SubtaskController, split: str = "test4", episode
     tally = np.zeros((NUM_VERBS, NUM_OBJECTS, len(columns)), dtype=np.int64)   # [verb, object, column]
     while (counted < quota).any():
         ex = rollout.collect()
-        says = (model.termination_logit((ex["prev"], ex["obs"]), ex["verb"], ex["obj"]) >= 0).numpy()
+        says = (model.termination_logit((ex["prev"], ex["obs"]), ex["verb"], ex["target"]) >= 0).numpy()
         label = ex["label"].numpy() > 0
         rows = counted < quota
-        np.add.at(tally, (ex["verb"].numpy()[rows], ex["obj"].numpy()[rows]),
+        np.add.at(tally, (ex["verb"].numpy()[rows], ex["target"].numpy()[rows]),
                   np.stack([label, label & ~says, says & ~label, np.ones_like(label)], 1)[rows])
         counted += rollout.done
     count = lambda r: dict(zip(columns, (int(x) for x in r)))  # noqa: E731
