@@ -32,7 +32,7 @@ from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.flat_controller import FlatAgent, FlatController, FlatControllerConfig
 from hcrl_ros.protocol import shift_towards
 from hcrl_ros.training.meta import MetaTrainingConfig, instruction_world
-from hcrl_ros.training.optim import bf16_autocast, normalized_gae, resume, update
+from hcrl_ros.training.optim import bf16_autocast, log_scalars, normalized_gae, open_writer, resume, start_run, update
 from hcrl_ros.training.run_options import FlatRunOptions
 from hcrl_ros.world.experts import near_optimal_subtasks, subtask_expert
 
@@ -49,10 +49,7 @@ def expert_labels(world, pointer: torch.Tensor):
 def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunOptions = FlatRunOptions()) -> Path:
     """Run (or resume) the three phases; returns the best checkpoint's path (by success on 4-instruction
     train lists in the original world)."""
-    torch.set_num_threads(options.threads)
-    out = Path(options.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(options.seed)
+    out = start_run(options)
     model_cfg = FlatControllerConfig()
     model = FlatController(model_cfg)
 
@@ -65,10 +62,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
     latest = out / "latest.pt"
     iteration, best_score, env_steps, _ = resume(latest, model, optimizer)
     (out / "run.json").write_text(json.dumps({"train_config": cfg.to_dict(), "options": asdict(options)}, indent=2))
-    writer = None
-    if options.log:
-        from torch.utils.tensorboard import SummaryWriter
-        writer = SummaryWriter(str(out / "tb"))
+    writer = open_writer(options, out)
 
     def start_phase(phase, it):
         lengths = {"pretrain": (1,), "imitation": cfg.curriculum_lengths, "actor_critic": (cfg.finetune_length,)}[phase]
@@ -165,17 +159,13 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
             ret = np.mean([r for r, _ in recent]) if recent else float("nan")
             print(f"[{phase}] it {iteration}/{options.total} env_steps {env_steps} loss {policy_loss.item():.3f} "
                   f"train_success {succ:.3f} return {ret:.2f} {rate:.0f} steps/s", flush=True)
-            if writer:
-                writer.add_scalar("loss/policy", policy_loss.item(), iteration)
-                writer.add_scalar("train/success", succ, iteration)
-                writer.add_scalar("train/return", ret, iteration)
+            log_scalars(writer, iteration, {"loss/policy": policy_loss.item(), "train/success": succ,
+                                            "train/return": ret})
         if iteration % options.eval_every == 0 or iteration == options.total:
             res = evaluate_flat(model, "train", options.eval_episodes, seed=4242)
             print(f"  train split (4 instructions, original world): reward {res['reward']:.2f} "
                   f"success {res['success']:.3f}", flush=True)
-            if writer:
-                writer.add_scalar("eval/train_success", res["success"], iteration)
-                writer.add_scalar("eval/train_reward", res["reward"], iteration)
+            log_scalars(writer, iteration, {"eval/train_success": res["success"], "eval/train_reward": res["reward"]})
             if res["success"] > best_score:
                 best_score = res["success"]
                 save_checkpoint(out / "best.pt", model, model_cfg, {"iteration": iteration, "eval": res,

@@ -38,7 +38,7 @@ from hcrl_ros.agents.hierarchical import HierarchicalAgent, ScriptedMetaAgent, h
 from hcrl_ros.agents.meta_controller import MetaController, MetaControllerConfig, MetaDecision
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.protocol import shift_towards
-from hcrl_ros.training.optim import bf16_autocast, normalized_gae, resume, update
+from hcrl_ros.training.optim import bf16_autocast, log_scalars, normalized_gae, open_writer, resume, start_run, update
 from hcrl_ros.training.run_options import MetaRunOptions
 from hcrl_ros.world.experts import near_optimal_subtasks
 from hcrl_ros.world.tasks import get_split
@@ -145,13 +145,10 @@ def instruction_world(cfg: MetaTrainingConfig, n, seed, forgiving: bool, lengths
 
 def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunOptions = MetaRunOptions()) -> Path:
     """Run (or resume) imitation then actor-critic; returns the best checkpoint's path (by validation)."""
-    torch.set_num_threads(options.threads)
-    out = Path(options.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    subtask = SubtaskController.load(options.subtask_checkpoint).eval()
+    subtask = SubtaskController.load(options.subtask_checkpoint).eval()  # (before seeding: it builds a model)
     for p in subtask.parameters():
         p.requires_grad_(False)
-    torch.manual_seed(options.seed)
+    out = start_run(options)
     model_cfg = MetaControllerConfig(update_scheme=options.update_scheme)
     meta = MetaController(model_cfg)
     if options.init_checkpoint:
@@ -173,10 +170,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
     if regularizer is not None and iteration == 0 and options.init_checkpoint is None:
         regularizer.pretrain(meta.embed, [meta.verb_embedding, meta.object_embedding])
     (out / "run.json").write_text(json.dumps({"train_config": cfg.to_dict(), "options": asdict(options)}, indent=2))
-    writer = None
-    if options.log:
-        from torch.utils.tensorboard import SummaryWriter
-        writer = SummaryWriter(str(out / "tb"))
+    writer = open_writer(options, out)
 
     def make_driver(it):
         imitation = it < options.imitation_iterations
@@ -260,20 +254,14 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
             print(f"[{'imitation' if imitation else 'a2c'}] it {iteration}/{total} env_steps {env_steps} "
                   f"loss {policy_loss.item():.3f} train_success {succ:.3f} return {ret:.2f} {rate:.0f} steps/s",
                   flush=True)
-            if writer:
-                writer.add_scalar("loss/policy", policy_loss.item(), iteration)
-                writer.add_scalar("train/success", succ, iteration)
-                writer.add_scalar("train/return", ret, iteration)
-                for k, v in am_terms.items():
-                    writer.add_scalar(f"analogy/{k}", float(v), iteration)
+            log_scalars(writer, iteration, {"loss/policy": policy_loss.item(), "train/success": succ,
+                                            "train/return": ret, **{f"analogy/{k}": v for k, v in am_terms.items()}})
         if iteration % options.eval_every == 0 or iteration == total:
             split = options.select_split
             res = evaluate_meta(meta, subtask, split, options.eval_episodes, seed=4242)
             print(f"  {split} split ({get_split(split).max_instructions} instructions, original world): "
                   f"reward {res['reward']:.2f} success {res['success']:.3f}", flush=True)
-            if writer:
-                writer.add_scalar(f"eval/{split}_success", res["success"], iteration)
-                writer.add_scalar(f"eval/{split}_reward", res["reward"], iteration)
+            log_scalars(writer, iteration, {f"eval/{split}_success": res["success"], f"eval/{split}_reward": res["reward"]})
             if res["success"] > best_score:
                 best_score = res["success"]
                 save_checkpoint(out / "best.pt", meta, model_cfg, {"iteration": iteration, "eval": res,

@@ -66,7 +66,7 @@ from hcrl_ros.training.subtask import validate
 from hcrl_ros.world.objects import GRID_SIZE, LIST_DONE_REWARD, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS
 from hcrl_ros.world.world import subtask_done
-from hcrl_ros.training.optim import bf16_autocast, update
+from hcrl_ros.training.optim import bf16_autocast, log_scalars, open_writer, start_run, update
 from hcrl_ros.training.run_options import OFFLINE_TARGETS, OfflineOptions
 
 _OBS_BITS = NUM_CHANNELS * GRID_SIZE * GRID_SIZE  # 1800 binary cells -> 225 bytes packed
@@ -306,9 +306,7 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
                            "learning from the recorded SubtaskArguments/pointer decisions is future work)")
     if options.target != "subtask":
         raise OfflineError(f"unknown target {options.target!r} (known: {', '.join(TARGETS)})")
-    torch.set_num_threads(options.threads)
-    out = Path(options.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = start_run(options)
     say = print if options.log else (lambda *a, **k: None)
 
     t0 = time.time()
@@ -332,7 +330,6 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
 
     # Model: a fresh one, or --init; a latest.pt in OUT resumes (and wins over --init).
     latest = out / "latest.pt"
-    torch.manual_seed(options.seed)
     if options.init and not latest.exists():
         model = SubtaskController.load(options.init)
     else:
@@ -360,10 +357,7 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
     model_cfg = model.config
     regularizer = AnalogyRegularizer(train_cfg.analogy, seed=options.seed + iteration) if options.analogy else None
     rng = np.random.default_rng(options.seed * 1000 + iteration)
-    writer = None
-    if options.log:
-        from torch.utils.tensorboard import SummaryWriter
-        writer = SummaryWriter(str(out / "tb"))
+    writer = open_writer(options, out)
     run_info = {"options": asdict(options), "bags": [str(b) for b in bags] if bags else None,
                 "train_config": train_cfg.to_dict(), "reading": report.as_dict() if report else None,
                 "dataset": {"episodes": dataset.episodes, "steps": dataset.num_steps,
@@ -462,14 +456,10 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
                 f"{'ce' if distilling else 'pg'} {stats['policy']:.4f} term {stats['termination']:.4f} "
                 + ("" if distilling else f"value {stats['value']:.4f} ")
                 + f"am {stats['am']:.3f} acc {stats['accuracy']:.3f} {rate:.0f} samples/s", flush=True)
-            if writer:
-                writer.add_scalar("loss/policy", stats["policy"], iteration)
-                writer.add_scalar("loss/termination", stats["termination"], iteration)
-                writer.add_scalar("loss/value", stats["value"], iteration)
-                writer.add_scalar("train/imitation_accuracy", stats["accuracy"], iteration)
-                writer.add_scalar("train/samples_per_s", rate, iteration)
-                for k, v in am_terms.items():
-                    writer.add_scalar(f"analogy/{k}", float(v), iteration)
+            log_scalars(writer, iteration, {
+                "loss/policy": stats["policy"], "loss/termination": stats["termination"], "loss/value": stats["value"],
+                "train/imitation_accuracy": stats["accuracy"], "train/samples_per_s": rate,
+                **{f"analogy/{k}": v for k, v in am_terms.items()}})
         if options.eval_every and (iteration % options.eval_every == 0 or iteration == total):
             res, score = validate(model, options.eval_episodes, writer, iteration, log=say)
             history.append({"iteration": iteration, **{k: res[k] for k in ("success", "accuracy", "reward")}})

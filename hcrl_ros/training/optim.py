@@ -3,12 +3,38 @@ regularizer, back-propagate, clip, step), bf16 autocast and resuming a run from 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import torch
 
 from hcrl_ros.agents.checkpoint import load_checkpoint
 
 GRAD_CLIP_NORM = 40.0  # ours (the paper gives none): a bound for rare spikes, far above typical norms
+
+
+def start_run(options) -> Path:
+    """What every trainer does first (the RunOptions skeleton): its torch threads, the run directory (where
+    latest.pt resumes from), the seed. Returns the run directory."""
+    torch.set_num_threads(options.threads)
+    out = Path(options.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(options.seed)
+    return out
+
+
+def open_writer(options, out: Path):
+    """TensorBoard's SummaryWriter in RUN/tb, or None with --no-log."""
+    if not options.log:
+        return None
+    from torch.utils.tensorboard import SummaryWriter
+    return SummaryWriter(str(out / "tb"))
+
+
+def log_scalars(writer, iteration: int, scalars: dict) -> None:
+    """{tag: value} to TensorBoard at `iteration`; nothing without a writer."""
+    if writer is not None:
+        for tag, value in scalars.items():
+            writer.add_scalar(tag, float(value), iteration)
 
 
 def bf16_autocast(enabled: bool):

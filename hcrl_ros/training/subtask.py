@@ -37,7 +37,7 @@ from hcrl_ros.world.objects import FIRST_MOVE, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 from hcrl_ros.training.evaluation import episode_quota
-from hcrl_ros.training.optim import actor_critic_terms, bf16_autocast, update
+from hcrl_ros.training.optim import actor_critic_terms, bf16_autocast, log_scalars, open_writer, start_run, update
 from hcrl_ros.training.run_options import SubtaskRunOptions
 
 
@@ -176,10 +176,7 @@ def _termination_loss(model, batch_logits, terms, positive_weight: float = 1.0):
 def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                   options: SubtaskRunOptions = SubtaskRunOptions()) -> Path:
     """Run (or resume) both phases; returns the path of the best checkpoint."""
-    torch.set_num_threads(options.threads)
-    out = Path(options.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(options.seed)
+    out = start_run(options)
     origin = {}  # where the weights started, kept in best.pt and latest.pt
     if options.init_checkpoint:
         model = SubtaskController.load(options.init_checkpoint)
@@ -248,10 +245,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
             p.requires_grad_(False)
         origin["teacher_checkpoint"] = str(options.teacher_checkpoint)
     rollout = SubtaskRollout(world, model, generator, options.bf16, teacher)
-    writer = None
-    if options.log:
-        from torch.utils.tensorboard import SummaryWriter
-        writer = SummaryWriter(str(out / "tb"))
+    writer = open_writer(options, out)
     meta = {"train_config": train_cfg.to_dict(), "options": asdict(options)}
     (out / "run.json").write_text(json.dumps(meta, indent=2))
 
@@ -302,14 +296,9 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                   f"policy {policy_loss.item():.3f} term {term_loss.item():.4f} "
                   f"am {float(am_terms.get('am', 0.0)):.3f} train_success {succ:.3f} {rate:.0f} samples/s",
                   flush=True)
-            if writer:
-                writer.add_scalar("loss/policy", policy_loss.item(), iteration)
-                writer.add_scalar("loss/termination", term_loss.item(), iteration)
-                writer.add_scalar("loss/value", value_loss.item(), iteration)
-                writer.add_scalar("train/success", succ, iteration)
-                writer.add_scalar("train/samples_per_s", rate, iteration)
-                for k, v in am_terms.items():
-                    writer.add_scalar(f"analogy/{k}", float(v), iteration)
+            log_scalars(writer, iteration, {
+                "loss/policy": policy_loss.item(), "loss/termination": term_loss.item(), "loss/value": value_loss.item(),
+                "train/success": succ, "train/samples_per_s": rate, **{f"analogy/{k}": v for k, v in am_terms.items()}})
         if iteration % options.eval_every == 0 or iteration == total:
             res, score = validate(model, options.eval_episodes, writer, iteration)
             if score > best_score:
@@ -332,9 +321,7 @@ def validate(model: SubtaskController, episodes: int, writer=None, iteration: in
     res = evaluate_subtask(model, "validation", episodes, seed=12345)
     log(f"  validation: success {res['success']:.3f} accuracy {res['accuracy']:.3f} reward {res['reward']:.3f}",
         flush=True)
-    if writer:
-        for k in ("success", "accuracy", "reward"):
-            writer.add_scalar(f"validation/{k}", res[k], iteration)
+    log_scalars(writer, iteration, {f"validation/{k}": res[k] for k in ("success", "accuracy", "reward")})
     return res, res["success"] + res["accuracy"] + 1e-3 * res["reward"]
 
 

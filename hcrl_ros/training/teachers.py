@@ -25,7 +25,8 @@ import torch.nn.functional as F
 from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.config import SubtaskTrainingConfig, TeacherConfig
 from hcrl_ros.agents.subtask_controller import TeacherBank
-from hcrl_ros.training.optim import actor_critic_terms, bf16_autocast, resume, update
+from hcrl_ros.training.optim import (actor_critic_terms, bf16_autocast, log_scalars, open_writer,
+                                     resume, start_run, update)
 from hcrl_ros.training.run_options import TeacherRunOptions
 from hcrl_ros.training.subtask import SubtaskRollout, subtask_world
 from hcrl_ros.world.tasks import SEEN_SUBTASKS
@@ -34,10 +35,7 @@ from hcrl_ros.world.tasks import SEEN_SUBTASKS
 def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                    options: TeacherRunOptions = TeacherRunOptions()) -> Path:
     """Run (or resume) actor-critic for the bank of teachers; returns the path of the best checkpoint."""
-    torch.set_num_threads(options.threads)
-    out = Path(options.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(options.seed)
+    out = start_run(options)
     model_cfg = TeacherConfig()
     bank = TeacherBank(model_cfg, options.subtasks or SEEN_SUBTASKS)
     extra = {"subtasks": [list(s) for s in bank.subtasks]}
@@ -52,10 +50,7 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
     world = subtask_world(train_cfg, options.num_envs, seed=options.seed * 1000 + iteration, subtasks=bank.subtasks)
     rollout = SubtaskRollout(world, bank, generator, options.bf16)
-    writer = None
-    if options.log:
-        from torch.utils.tensorboard import SummaryWriter
-        writer = SummaryWriter(str(out / "tb"))
+    writer = open_writer(options, out)
     started, started_iteration = time.time(), iteration
     recent: list[tuple[float, bool]] = []
     while iteration < options.iterations:
@@ -79,18 +74,14 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
             print(f"[teachers] it {iteration}/{options.iterations} env_steps {env_steps} policy "
                   f"{policy_loss.item():.3f} value {value_loss.item():.3f} entropy {entropy.item():.2f} "
                   f"train_success {succ:.3f} return {ret:.2f} {rate:.0f} samples/s", flush=True)
-            if writer:
-                for name, value in (("loss/policy", policy_loss.item()), ("loss/value", value_loss.item()),
-                                    ("train/entropy", entropy.item()), ("train/success", succ),
-                                    ("train/return", ret), ("train/samples_per_s", rate)):
-                    writer.add_scalar(name, value, iteration)
+            log_scalars(writer, iteration, {"loss/policy": policy_loss.item(), "loss/value": value_loss.item(),
+                                            "train/entropy": entropy.item(), "train/success": succ,
+                                            "train/return": ret, "train/samples_per_s": rate})
         if iteration % options.eval_every == 0 or iteration == options.iterations:
             res = evaluate_teachers(bank, options.eval_episodes)
             print(f"  its subtasks: success {res['success']:.3f} reward {res['reward']:.3f} "
                   f"(worst subtask {res['worst_success']:.3f})", flush=True)
-            if writer:
-                for k in ("success", "reward", "worst_success"):
-                    writer.add_scalar(f"eval/{k}", res[k], iteration)
+            log_scalars(writer, iteration, {f"eval/{k}": res[k] for k in ("success", "reward", "worst_success")})
             if res["success"] > best_score:
                 best_score = res["success"]
                 save_checkpoint(out / "best.pt", bank, model_cfg, {
