@@ -32,7 +32,8 @@ from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.flat_controller import FlatAgent, FlatController, FlatControllerConfig
 from hcrl_ros.protocol import shift_towards
 from hcrl_ros.training.meta import MetaTrainingConfig, instruction_world
-from hcrl_ros.training.optim import bf16_autocast, log_scalars, normalized_gae, open_writer, resume, start_run, update
+from hcrl_ros.training.optim import (RecentEpisodes, bf16_autocast, log_scalars, normalized_gae, open_writer, resume,
+                                     start_run, update)
 from hcrl_ros.training.run_options import FlatRunOptions
 from hcrl_ros.world.experts import near_optimal_subtasks, subtask_expert
 
@@ -76,7 +77,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
     agent = start_phase(phase, iteration)
     rng = np.random.default_rng(options.seed + iteration)
     started, start_it = time.time(), iteration
-    recent: list[tuple[float, bool]] = []
+    recent = RecentEpisodes(500)
     while iteration < options.total:
         if options.phase(iteration) != phase:
             phase = options.phase(iteration)
@@ -113,7 +114,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
             if done.any():
                 rows = np.flatnonzero(done)
                 agent.reset(rows)
-                recent += list(zip(info.episode_return[rows].tolist(), info.success[rows].tolist()))
+                recent.add(zip(info.episode_return[rows].tolist(), info.success[rows].tolist()))
             step.update(action=action, shift=shift, reward=torch.from_numpy(reward), done=torch.from_numpy(done),
                         value=out_.value.float())
             steps.append(step)
@@ -152,11 +153,9 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
         update(model, optimizer, loss)
         iteration += 1
 
-        recent = recent[-500:]
         if iteration % 10 == 0 and options.log:
             rate = (iteration - start_it) * T * B / max(time.time() - started, 1e-6)
-            succ = np.mean([s for _, s in recent]) if recent else float("nan")
-            ret = np.mean([r for r, _ in recent]) if recent else float("nan")
+            succ, ret = recent.success, recent.mean_return
             print(f"[{phase}] it {iteration}/{options.total} env_steps {env_steps} loss {policy_loss.item():.3f} "
                   f"train_success {succ:.3f} return {ret:.2f} {rate:.0f} steps/s", flush=True)
             log_scalars(writer, iteration, {"loss/policy": policy_loss.item(), "train/success": succ,

@@ -38,7 +38,8 @@ from hcrl_ros.agents.hierarchical import HierarchicalAgent, ScriptedMetaAgent, h
 from hcrl_ros.agents.meta_controller import MetaController, MetaControllerConfig, MetaDecision
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.protocol import shift_towards
-from hcrl_ros.training.optim import bf16_autocast, log_scalars, normalized_gae, open_writer, resume, start_run, update
+from hcrl_ros.training.optim import (RecentEpisodes, bf16_autocast, log_scalars, normalized_gae, open_writer, resume,
+                                     start_run, update)
 from hcrl_ros.training.run_options import MetaRunOptions
 from hcrl_ros.world.experts import near_optimal_subtasks
 from hcrl_ros.world.tasks import get_split
@@ -183,7 +184,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
     driver = make_driver(iteration)
     rng = np.random.default_rng(options.seed + iteration)
     started, start_it = time.time(), iteration
-    recent: list[tuple[float, bool]] = []
+    recent = RecentEpisodes(500)
     while iteration < total:
         imitation = iteration < options.imitation_iterations
         if optimizer.param_groups[0]["lr"] != lr_at(iteration):   # the switch to actor-critic
@@ -245,12 +246,11 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
         am_terms = update(meta, optimizer, loss, regularizer)
         iteration += 1
 
-        recent = (recent + driver.finished)[-500:]
+        recent.add(driver.finished)
         driver.finished = []
         if iteration % 10 == 0 and options.log:
             rate = (iteration - start_it) * T * B / max(time.time() - started, 1e-6)
-            succ = np.mean([s for _, s in recent]) if recent else float("nan")
-            ret = np.mean([r for r, _ in recent]) if recent else float("nan")
+            succ, ret = recent.success, recent.mean_return
             print(f"[{'imitation' if imitation else 'a2c'}] it {iteration}/{total} env_steps {env_steps} "
                   f"loss {policy_loss.item():.3f} train_success {succ:.3f} return {ret:.2f} {rate:.0f} steps/s",
                   flush=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from hcrl_ros.agents.checkpoint import load_checkpoint
@@ -35,6 +36,24 @@ def log_scalars(writer, iteration: int, scalars: dict) -> None:
     if writer is not None:
         for tag, value in scalars.items():
             writer.add_scalar(tag, float(value), iteration)
+
+
+class RecentEpisodes:
+    """(return, success) of the last `keep` finished training episodes, for the status line."""
+
+    def __init__(self, keep: int):
+        self.keep, self.episodes = keep, []
+
+    def add(self, finished: list[tuple[float, bool]]) -> None:
+        self.episodes = (self.episodes + list(finished))[-self.keep:]
+
+    @property
+    def success(self) -> float:
+        return float(np.mean([s for _, s in self.episodes])) if self.episodes else float("nan")
+
+    @property
+    def mean_return(self) -> float:
+        return float(np.mean([r for r, _ in self.episodes])) if self.episodes else float("nan")
 
 
 def bf16_autocast(enabled: bool):

@@ -37,7 +37,8 @@ from hcrl_ros.world.objects import FIRST_MOVE, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 from hcrl_ros.training.evaluation import episode_quota
-from hcrl_ros.training.optim import actor_critic_terms, bf16_autocast, log_scalars, open_writer, start_run, update
+from hcrl_ros.training.optim import (RecentEpisodes, actor_critic_terms, bf16_autocast, log_scalars, open_writer,
+                                     start_run, update)
 from hcrl_ros.training.run_options import SubtaskRunOptions
 
 
@@ -251,7 +252,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
 
     total = n_distill + n_ac
     started, started_steps = time.time(), env_steps
-    recent: list[tuple[float, bool]] = []
+    recent = RecentEpisodes(500)
     while iteration < total:
         distilling = iteration < n_distill
         if iteration == n_distill and not distilling and optimizer.param_groups[0]["lr"] != lr_actor_critic:
@@ -287,11 +288,11 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         am_terms = update(trained, optimizer, loss, regularizer, embed_fns)
         iteration += 1
 
-        recent = (recent + rollout.finished)[-500:]
+        recent.add(rollout.finished)
         rollout.finished = []
         if iteration % 20 == 0 and options.log:
             rate = (env_steps - started_steps) / max(time.time() - started, 1e-6)
-            succ = np.mean([s for _, s in recent]) if recent else float("nan")
+            succ = recent.success
             print(f"[{'distill' if distilling else 'a2c'}] it {iteration}/{total} env_steps {env_steps} "
                   f"policy {policy_loss.item():.3f} term {term_loss.item():.4f} "
                   f"am {float(am_terms.get('am', 0.0)):.3f} train_success {succ:.3f} {rate:.0f} samples/s",

@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.config import SubtaskTrainingConfig, TeacherConfig
 from hcrl_ros.agents.subtask_controller import TeacherBank
-from hcrl_ros.training.optim import (actor_critic_terms, bf16_autocast, log_scalars, open_writer,
+from hcrl_ros.training.optim import (RecentEpisodes, actor_critic_terms, bf16_autocast, log_scalars, open_writer,
                                      resume, start_run, update)
 from hcrl_ros.training.run_options import TeacherRunOptions
 from hcrl_ros.training.subtask import SubtaskRollout, subtask_world
@@ -52,7 +52,7 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     rollout = SubtaskRollout(world, bank, generator, options.bf16)
     writer = open_writer(options, out)
     started, started_iteration = time.time(), iteration
-    recent: list[tuple[float, bool]] = []
+    recent = RecentEpisodes(1000)
     while iteration < options.iterations:
         batch, _ = rollout.collect(options.rollout_steps, with_teacher=False)
         T, B = batch["action"].shape
@@ -65,12 +65,11 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         update(bank, optimizer, policy_loss + value_loss - train_cfg.entropy_at(iteration) * entropy)
         iteration += 1
 
-        recent = (recent + rollout.finished)[-1000:]
+        recent.add(rollout.finished)
         rollout.finished = []
         if iteration % 20 == 0 and options.log:
             rate = (iteration - started_iteration) * T * B / max(time.time() - started, 1e-6)
-            succ = np.mean([s for _, s in recent]) if recent else float("nan")
-            ret = np.mean([r for r, _ in recent]) if recent else float("nan")
+            succ, ret = recent.success, recent.mean_return
             print(f"[teachers] it {iteration}/{options.iterations} env_steps {env_steps} policy "
                   f"{policy_loss.item():.3f} value {value_loss.item():.3f} entropy {entropy.item():.2f} "
                   f"train_success {succ:.3f} return {ret:.2f} {rate:.0f} samples/s", flush=True)
