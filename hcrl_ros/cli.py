@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # name -> (module with `main(args)`, help line, function that adds the command's arguments)
@@ -47,6 +48,10 @@ def main(argv: list[str] | None = None) -> int:
     name = _command_in(argv)
     # No command (`hcrl --help`) or an unknown one: no command's arguments are needed.
     args = build_parser(only=name if name in COMMANDS else "").parse_args(argv)
+    # One OpenMP thread per process unless the environment says otherwise (docs/design.md §6): with torch's
+    # default of one per core, `hcrl eval` ran 5.6x slower on a 2-core machine (spin-waiting threads).
+    # Trainers set their own count (--threads); results do not depend on it.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
     module_name, _, function = COMMANDS[args.command][0].partition(":")
     run = getattr(importlib.import_module(module_name), function or "main")
     try:
