@@ -15,7 +15,7 @@ def _subtask_run(tmp_path, iterations, **kw):
     options = SubtaskRunOptions(out_dir=str(tmp_path / "run"), distillation_iterations=iterations,
                                 actor_critic_iterations=0, num_envs=512, eval_every=10_000, eval_episodes=50,
                                 checkpoint_every=10_000, log=False, analogy_pretrain_steps=200,
-                                pool_stride=2, **kw)  # stride 2: 2.2x cheaper per sample, faster to start
+                                pool_stride=2, bf16=False, **kw)  # stride 2: 2.2x cheaper per sample, faster to start
     return train_subtask(SMALL, options)
 
 
@@ -71,7 +71,7 @@ def test_list_rollout_labels_each_step_by_the_termination_oracle():
     from hcrl_ros.world.world import BatchedWorld, WorldConfig
     model = SubtaskController.load("models/subtask_controller.pt")
     rollout = _ListRollout(BatchedWorld(64, WorldConfig(split="train"), seed=3), model,
-                           torch.Generator().manual_seed(0), bf16=True)
+                           torch.Generator().manual_seed(0), bf16=False)
     steps = [rollout.collect() for _ in range(30)]
     label = torch.cat([s["label"] for s in steps])
     assert 0 < int(label.sum()) < len(label)
@@ -146,7 +146,7 @@ def test_meta_imitation_improves_success_on_one_instruction(tmp_path):
     before = score(MetaController())
     options = MetaRunOptions(out_dir=str(tmp_path / "meta"), imitation_iterations=40, num_envs=256,
                              rollout_steps=2, eval_every=10_000, eval_episodes=20, checkpoint_every=10_000,
-                             log=False)
+                             log=False, bf16=False)
     best = train_meta(cfg, options)
     after = score(MetaController.load(tmp_path / "meta" / "latest.pt"))
     assert after > before + 0.5, (before, after)  # seen here: 0.075 -> 0.96
@@ -182,7 +182,7 @@ def test_meta_curriculum_raises_the_list_length_with_the_success_rate(tmp_path):
         cfg = MetaTrainingConfig(curriculum_lengths=(1, 2, 3), curriculum_success=success_bar,
                                  curriculum_check_every=5, curriculum_check_episodes=50, teacher_drive_iterations=20)
         options = MetaRunOptions(out_dir=str(tmp_path / name), imitation_iterations=10, num_envs=64,
-                                 eval_every=10_000, eval_episodes=10, checkpoint_every=10_000, log=False)
+                                 eval_every=10_000, eval_episodes=10, checkpoint_every=10_000, log=False, bf16=False)
         train_meta(cfg, options)
         return load_checkpoint(tmp_path / name / "latest.pt", "meta_controller").extra["curriculum_max_length"]
 
@@ -203,7 +203,7 @@ def test_meta_actor_critic_fits_the_baseline_alone_first_then_moves_the_policy(t
         options = MetaRunOptions(out_dir=str(tmp_path / "meta"), imitation_iterations=3, num_envs=32,
                                  actor_critic_iterations=actor_critic_iterations, actor_critic_num_envs=16,
                                  actor_critic_rollout_steps=4, eval_every=10_000, eval_episodes=5,
-                                 checkpoint_every=1, log=False)
+                                 checkpoint_every=1, log=False, bf16=False)
         train_meta(cfg, options)
         ckpt = load_checkpoint(tmp_path / "meta" / "latest.pt", "meta_controller")
         return ckpt.extra, MetaController.load(tmp_path / "meta" / "latest.pt").state_dict()
@@ -231,7 +231,7 @@ def test_teachers_actor_critic_improves_success_and_resumes(tmp_path):
     def run(iterations, subtasks=subtasks):
         return train_teachers(SMALL, TeacherRunOptions(
             out_dir=str(tmp_path / "teachers"), subtasks=subtasks, iterations=iterations, num_envs=256,
-            eval_every=10_000, eval_episodes=60, checkpoint_every=10_000, log=False))
+            eval_every=10_000, eval_episodes=60, checkpoint_every=10_000, log=False, bf16=False))
 
     def success(bank):
         return evaluate_teachers(bank, episodes=300, seed=7, map_sizes=(5,), train_cfg=SMALL)["success"]
