@@ -11,43 +11,128 @@ from hcrl_ros.training.subtask import SubtaskRunOptions, evaluate_subtask, train
 SMALL = SubtaskTrainingConfig(curriculum_map_sizes=(5,), object_density=(0.1, 0.3))
 
 
-def _subtask_run(tmp_path, iterations, **kw):
+def _subtask_run(tmp_path, iterations, num_envs=512, **kw):
     options = SubtaskRunOptions(out_dir=str(tmp_path / "run"), distillation_iterations=iterations,
-                                actor_critic_iterations=0, num_envs=512, eval_every=10_000, eval_episodes=50,
+                                actor_critic_iterations=0, num_envs=num_envs, eval_every=10_000, eval_episodes=10,
                                 checkpoint_every=10_000, log=False, analogy_pretrain_steps=200,
                                 pool_stride=2, bf16=False, **kw)  # stride 2: 2.2x cheaper per sample, faster to start
     return train_subtask(SMALL, options)
 
 
-def _success(model):
-    return evaluate_subtask(model, "seen", episodes=300, seed=7, map_sizes=(5,), train_cfg=SMALL)
+def _success(model, episodes=300):
+    return evaluate_subtask(model, "seen", episodes=episodes, seed=7, map_sizes=(5,), train_cfg=SMALL)
 
 
-def test_subtask_distillation_improves_success_and_resumes(tmp_path):
+# The smallest subtask controller that still learns the small world within a few seconds: the paper's layers
+# at a quarter of their widths (the shipped one's Pool stride 1 and linear Conv1 aside). A run starts from it
+# through init_checkpoint, since the run options name no widths.
+TINY = SubtaskControllerConfig(pool_stride=2, conv1_activation="linear", conv2_channels=16, conv3_channels=32,
+                               fc1_units=64, fc1_factors=64, embedding_dim=32)
+TINY_DISTILLATION = dict(num_envs=128, lr=3e-3)   # 300 iterations: about 6 s of one core here
+
+
+@pytest.fixture(scope="module")
+def tiny_distilled(tmp_path_factory):
+    """A TINY controller before and after 300 distillation iterations (one run per module, seed 0):
+    (untrained model, the run's directory)."""
+    from hcrl_ros.agents.checkpoint import save_checkpoint
+    root = tmp_path_factory.mktemp("tiny")
     torch.manual_seed(0)
-    before = _success(SubtaskController())
-    best = _subtask_run(tmp_path, 250)
-    after = _success(SubtaskController.load(tmp_path / "run" / "latest.pt"))
-    assert after["success"] > before["success"] + 0.3, (before, after)  # seen here: 0.22 -> 0.83
-    assert after["reward"] > before["reward"] + 1.5, (before, after)
+    untrained = SubtaskController(TINY)
+    save_checkpoint(root / "init.pt", untrained, untrained.config)
+    best = _subtask_run(root, 300, init_checkpoint=str(root / "init.pt"), **TINY_DISTILLATION)
     assert best.exists()
-    # Resuming from latest.pt continues at the stored iteration instead of starting over.
-    _subtask_run(tmp_path, 255)
+    return untrained, root / "run"
+
+
+def test_subtask_distillation_improves_success_and_resumes(tiny_distilled, tmp_path):
+    """Distillation from the subtask expert, on the small world: success and reward rise clearly above the
+    same network's untrained figures (fixed seeds; measured for seeds 0-4: +0.50 to +0.59 success, +2.0 to
+    +2.5 reward). A resumed run continues at the stored iteration."""
+    import shutil
     from hcrl_ros.agents.checkpoint import load_checkpoint
-    assert load_checkpoint(tmp_path / "run" / "latest.pt", "subtask_controller").extra["iteration"] == 255
+    untrained, run = tiny_distilled
+    before = _success(untrained, 200)
+    after = _success(SubtaskController.load(run / "latest.pt"), 200)
+    assert after["success"] > before["success"] + 0.3, (before, after)  # seen here: 0.22 -> 0.81
+    assert after["reward"] > before["reward"] + 1.5, (before, after)
+    # Resuming from latest.pt continues at the stored iteration instead of starting over.
+    shutil.copytree(run, tmp_path / "run")
+    _subtask_run(tmp_path, 305, init_checkpoint=str(run.parent / "init.pt"), **TINY_DISTILLATION)
+    assert load_checkpoint(tmp_path / "run" / "latest.pt", "subtask_controller").extra["iteration"] == 305
 
 
 @pytest.mark.slow
 def test_subtask_distillation_long(tmp_path):
-    """`scripts/test -m slow`: longer distillation reaches a high success on seen subtasks of a small world."""
+    """`scripts/test -m slow`: longer distillation of the paper-sized network reaches a high success on seen
+    subtasks of a small world."""
     _subtask_run(tmp_path, 1500)
     after = _success(SubtaskController.load(tmp_path / "run" / "latest.pt"))
     assert after["success"] > 0.9, after
 
 
-def test_termination_only_trains_the_termination_network_on_the_frozen_policy(tmp_path):
-    """--termination-only from --init: a fresh termination network under the shipped policy learns to say
-    when its subtasks end (termination accuracy rises), and nothing but the termination network changes."""
+@pytest.mark.slow
+def test_subtask_distillation_of_the_paper_sized_network(tmp_path):
+    """`-m slow`: 250 iterations of the paper-sized network (stride 2) from scratch, with the analogy
+    pre-training, raise success and reward clearly (seen: 0.22 -> 0.83)."""
+    torch.manual_seed(0)
+    before = _success(SubtaskController())
+    _subtask_run(tmp_path, 250)
+    after = _success(SubtaskController.load(tmp_path / "run" / "latest.pt"))
+    assert after["success"] > before["success"] + 0.3, (before, after)
+    assert after["reward"] > before["reward"] + 1.5, (before, after)
+
+
+def _termination_separation(model, seed=11):
+    """How well beta tells the states that end a subtask from the others, on the policy's own episodes of
+    the small world (256 episodes x 12 steps; the policy is the model's): (mean logit of the states that
+    accomplished their subtask - mean logit of the other states, the share of (end, other) pairs ordered
+    right (ROC AUC))."""
+    from hcrl_ros.training.subtask import SubtaskRollout, subtask_world
+    rollout = SubtaskRollout(subtask_world(SMALL, 256, seed=seed), model, torch.Generator().manual_seed(seed),
+                             bf16=False)
+    batch, terms = rollout.collect(12, with_teacher=False)
+    flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
+    with torch.no_grad():
+        others = model.termination_logit((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]),
+                                         flat(batch["obj"]))
+        last = model.termination_logit((terms["prev"], terms["obs"]), terms["verb"], terms["obj"])
+    ends = terms["label"] > 0
+    pos, neg = last[ends], torch.cat([others, last[~ends]])
+    assert len(pos) > 50
+    auc = (pos[:, None] > neg[None, :]).float().mean() + 0.5 * (pos[:, None] == neg[None, :]).float().mean()
+    return float(pos.mean() - neg.mean()), float(auc)
+
+
+def test_termination_only_trains_the_termination_network_on_the_frozen_policy(tiny_distilled, tmp_path):
+    """--termination-only from --init: a fresh termination network under a trained, frozen policy (the TINY
+    one distilled above) starts to tell the states that end its subtasks from the others, and nothing but
+    the termination network changes. (Measured, seeds 0-2, 100 iterations: logit gap 0.00 -> 0.27-0.48,
+    AUC 0.50-0.57 -> 0.63-0.70; the Table-1 accuracy moves later: the `-m slow` version below.)"""
+    from dataclasses import replace
+    from hcrl_ros.agents.checkpoint import save_checkpoint
+    _, run = tiny_distilled
+    torch.manual_seed(0)
+    policy = SubtaskController.load(run / "latest.pt")
+    model = SubtaskController.with_termination_network(
+        policy, SubtaskController(replace(TINY, termination_conv1_activation="linear")))
+    save_checkpoint(tmp_path / "init.pt", model)
+    gap_before, auc_before = _termination_separation(model)
+    _subtask_run(tmp_path, 100, init_checkpoint=str(tmp_path / "init.pt"), termination_only=True,
+                 termination_positive_weight=5.0, **TINY_DISTILLATION)
+    trained = SubtaskController.load(tmp_path / "run" / "latest.pt")
+    gap_after, auc_after = _termination_separation(trained)
+    assert abs(gap_before) < 0.05 and gap_after > 0.1, (gap_before, gap_after)
+    assert auc_after > max(auc_before, 0.5) + 0.03 and auc_after > 0.58, (auc_before, auc_after)
+    old, new = model.state_dict(), trained.state_dict()
+    changed = {k for k in old if not torch.equal(old[k], new[k])}
+    assert changed and all(k.startswith("termination_network.") for k in changed), changed
+
+
+@pytest.mark.slow
+def test_termination_only_raises_the_termination_accuracy_under_the_shipped_policy(tmp_path):
+    """`-m slow`: a fresh paper-sized termination network under the shipped policy, 120 iterations of 512
+    episodes: the Table-1 termination accuracy rises (seeds 0, 1 here: 0.00 -> 0.78, 0.02 -> 0.76)."""
     from hcrl_ros.agents.checkpoint import save_checkpoint
     torch.manual_seed(0)
     shipped = SubtaskController.load("models/subtask_controller.pt")
@@ -57,7 +142,7 @@ def test_termination_only_trains_the_termination_network_on_the_frozen_policy(tm
     _subtask_run(tmp_path, 120, init_checkpoint=str(tmp_path / "init.pt"), termination_only=True)
     trained = SubtaskController.load(tmp_path / "run" / "latest.pt")
     after = _success(trained)
-    assert after["accuracy"] > before["accuracy"] + 0.3, (before, after)  # seeds 0, 1 here: 0.00 -> 0.78, 0.02 -> 0.76
+    assert after["accuracy"] > before["accuracy"] + 0.3, (before, after)
     old, new = model.state_dict(), trained.state_dict()
     changed = {k for k in old if not torch.equal(old[k], new[k])}
     assert changed and all(k.startswith("termination_network.") for k in changed), changed
