@@ -115,7 +115,7 @@ def test_short_training_run_brings_the_policy_towards_the_expert(tmp_path):
     """Pre-training on single instructions (imitation of the Near-Optimal expert) on small maps. The flat
     controller's success moves little in a few dozen iterations (seeds 0-2 after 120: +0.00 to +0.05), so
     this asserts on what imitation minimises: the cross-entropy to the expert's actions drops from uniform
-    (ln 13 = 2.56) to 1.92-2.01 after 60 iterations for seeds 0, 1 and 2."""
+    (ln 13 = 2.56) to 1.96-2.01 after 40 iterations of 128 one-step rows for seeds 0, 1 and 2."""
     from hcrl_ros.training.flat import FlatRunOptions, train_flat
     from hcrl_ros.training.meta import MetaTrainingConfig
 
@@ -123,8 +123,8 @@ def test_short_training_run_brings_the_policy_towards_the_expert(tmp_path):
     small = WorldConfig(split="train", num_instructions=(1,), map_sizes=(5,), forgiving=True)
     torch.manual_seed(0)
     before = _expert_cross_entropy(FlatController(), small)
-    options = FlatRunOptions(out_dir=str(tmp_path / "flat"), pretrain_iterations=60, imitation_iterations=0,
-                             num_envs=256, eval_every=10_000, eval_episodes=10, checkpoint_every=10_000, log=False, bf16=False)
+    options = FlatRunOptions(out_dir=str(tmp_path / "flat"), pretrain_iterations=40, imitation_iterations=0,
+                             num_envs=128, rollout_steps=1, eval_every=10_000, eval_episodes=4, checkpoint_every=10_000, log=False, bf16=False)
     train_flat(cfg, options)
     after = _expert_cross_entropy(FlatController.load(tmp_path / "flat" / "latest.pt"), small)
     assert after < before - 0.3, (before, after)

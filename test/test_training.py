@@ -226,15 +226,15 @@ def test_meta_imitation_improves_success_on_one_instruction(tmp_path):
         from hcrl_ros.training.evaluation import evaluate
         from hcrl_ros.agents.hierarchical import HierarchicalAgent
         return evaluate(lambda world, seed, checkpoint=None: HierarchicalAgent(meta, subtask, world, seed=seed),
-                        split="train", episodes=200, seed=3, num_instructions=1).success
+                        split="train", episodes=100, seed=3, num_instructions=1).success
 
     before = score(MetaController())
-    options = MetaRunOptions(out_dir=str(tmp_path / "meta"), imitation_iterations=40, num_envs=256,
-                             rollout_steps=2, eval_every=10_000, eval_episodes=20, checkpoint_every=10_000,
+    options = MetaRunOptions(out_dir=str(tmp_path / "meta"), imitation_iterations=30, num_envs=64,
+                             rollout_steps=2, eval_every=10_000, eval_episodes=4, checkpoint_every=10_000,
                              log=False, bf16=False)
     best = train_meta(cfg, options)
     after = score(MetaController.load(tmp_path / "meta" / "latest.pt"))
-    assert after > before + 0.5, (before, after)  # seen here: 0.075 -> 0.96
+    assert after > before + 0.5, (before, after)  # seeds 0, 1 here: 0.03 -> 0.99, 0.04 -> 0.89
     # best.pt is picked on the validation split (7 instructions), as the run's latest.pt records.
     from hcrl_ros.agents.checkpoint import load_checkpoint
     record = load_checkpoint(best, MetaController.checkpoint_kind).extra
@@ -346,7 +346,7 @@ def test_distillation_from_a_teacher_bank_follows_the_banks_policy(tmp_path):
             teacher.policy_head.bias.zero_()
             teacher.policy_head.bias[up] = 10.0
     save_checkpoint(tmp_path / "bank.pt", bank, bank.config, extra={"subtasks": [list(s) for s in bank.subtasks]})
-    _subtask_run(tmp_path, 30, teacher_checkpoint=str(tmp_path / "bank.pt"), teacher_action_prob=0.0)
+    _subtask_run(tmp_path, 30, num_envs=128, teacher_checkpoint=str(tmp_path / "bank.pt"), teacher_action_prob=0.0)
     student = SubtaskController.load(tmp_path / "run" / "latest.pt")
     from hcrl_ros.training.subtask import subtask_world
     world = subtask_world(SMALL, 200, seed=5)
