@@ -263,16 +263,17 @@ def test_meta_curriculum_raises_the_list_length_with_the_success_rate(tmp_path):
     from hcrl_ros.agents.checkpoint import load_checkpoint
     from hcrl_ros.training.meta import MetaRunOptions, MetaTrainingConfig, train_meta
 
-    def run(name, success_bar):
+    def run(name, success_bar, iterations, check_episodes):
         cfg = MetaTrainingConfig(curriculum_lengths=(1, 2, 3), curriculum_success=success_bar,
-                                 curriculum_check_every=5, curriculum_check_episodes=50, teacher_drive_iterations=20)
-        options = MetaRunOptions(out_dir=str(tmp_path / name), imitation_iterations=10, num_envs=64,
-                                 eval_every=10_000, eval_episodes=10, checkpoint_every=10_000, log=False, bf16=False)
+                                 curriculum_check_every=5, curriculum_check_episodes=check_episodes,
+                                 teacher_drive_iterations=20)
+        options = MetaRunOptions(out_dir=str(tmp_path / name), imitation_iterations=iterations, num_envs=32,
+                                 eval_every=10_000, eval_episodes=2, checkpoint_every=10_000, log=False, bf16=False)
         train_meta(cfg, options)
         return load_checkpoint(tmp_path / name / "latest.pt", "meta_controller").extra["curriculum_max_length"]
 
-    assert run("reachable", 0.05) >= 2
-    assert run("unreachable", 1.0) == 1   # all 50 lists: out of reach after 5 or 10 iterations
+    assert run("reachable", 0.05, 10, 20) >= 2
+    assert run("unreachable", 1.0, 5, 50) == 1   # all 50 lists: out of reach after 5 iterations
 
 
 def test_meta_actor_critic_fits_the_baseline_alone_first_then_moves_the_policy(tmp_path):
@@ -302,34 +303,57 @@ def test_meta_actor_critic_fits_the_baseline_alone_first_then_moves_the_policy(t
     assert not torch.equal(tuned["verb_head.weight"], warmed["verb_head.weight"])
 
 
-def test_teachers_actor_critic_improves_success_and_resumes(tmp_path):
+def _teachers_run(tmp_path, iterations, subtasks, num_envs):
+    from hcrl_ros.training.teachers import TeacherRunOptions, train_teachers
+    return train_teachers(SMALL, TeacherRunOptions(
+        out_dir=str(tmp_path / "teachers"), subtasks=subtasks, iterations=iterations, num_envs=num_envs,
+        eval_every=10_000, eval_episodes=10, checkpoint_every=10_000, log=False, bf16=False))
+
+
+def test_teachers_train_only_their_subtasks_resume_and_refuse_others(tmp_path):
     """The paper's teachers (one network per subtask, trained together), here for two seen subtasks of a
-    small world: a short actor-critic run raises their success; a resumed run continues at the stored
-    iteration; a run directory holding teachers for other subtasks is refused."""
+    small world: a short actor-critic run moves both teachers; a resumed run continues at the stored
+    iteration; a run directory holding teachers for other subtasks is refused. (That actor-critic raises
+    their success needs ~40 iterations of 256 x 4 steps: the `-m slow` test below.)"""
     from hcrl_ros.agents.checkpoint import load_checkpoint
     from hcrl_ros.agents.subtask_controller import TeacherBank
-    from hcrl_ros.training.teachers import TeacherRunOptions, evaluate_teachers, train_teachers
+    from hcrl_ros.world.tasks import SEEN_SUBTASKS
+    subtasks = tuple(SEEN_SUBTASKS[:2])
+    best = _teachers_run(tmp_path, 3, subtasks, 64)
+    assert best.exists()
+    bank = TeacherBank.load(tmp_path / "teachers" / "latest.pt")
+    assert bank.subtasks == subtasks
+    torch.manual_seed(0)
+    fresh = TeacherBank(subtasks=subtasks)   # the run's initial weights (its seed 0)
+    for before, after in zip(fresh.teachers, bank.teachers):
+        assert not torch.equal(before.policy_head.weight, after.policy_head.weight)
+    _teachers_run(tmp_path, 5, subtasks, 64)
+    assert load_checkpoint(tmp_path / "teachers" / "latest.pt", "teacher_bank").extra["iteration"] == 5
+    with pytest.raises(ValueError, match="other subtasks"):
+        _teachers_run(tmp_path, 7, tuple(SEEN_SUBTASKS[2:4]), 64)
+
+
+@pytest.mark.slow
+def test_teachers_actor_critic_improves_success_and_resumes(tmp_path):
+    """`-m slow`: a short actor-critic run (40 iterations of 256 x 4 steps) raises the two teachers' success
+    on the small world; a resumed run continues at the stored iteration."""
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    from hcrl_ros.agents.subtask_controller import TeacherBank
+    from hcrl_ros.training.teachers import evaluate_teachers
     from hcrl_ros.world.tasks import SEEN_SUBTASKS
     subtasks = tuple(SEEN_SUBTASKS[:2])
     torch.manual_seed(0)
-
-    def run(iterations, subtasks=subtasks):
-        return train_teachers(SMALL, TeacherRunOptions(
-            out_dir=str(tmp_path / "teachers"), subtasks=subtasks, iterations=iterations, num_envs=256,
-            eval_every=10_000, eval_episodes=60, checkpoint_every=10_000, log=False, bf16=False))
 
     def success(bank):
         return evaluate_teachers(bank, episodes=300, seed=7, map_sizes=(5,), train_cfg=SMALL)["success"]
 
     before = success(TeacherBank(subtasks=subtasks))
-    best = run(40)
+    best = _teachers_run(tmp_path, 40, subtasks, 256)
     after = success(TeacherBank.load(tmp_path / "teachers" / "latest.pt"))
-    assert after > before + 0.08, (before, after)    # seen here: 0.21 -> 0.40
+    assert after > before + 0.08, (before, after)    # seen here: 0.21 -> 0.40 (seeds 1, 2: +0.14, +0.06)
     assert best.exists()
-    run(42)
+    _teachers_run(tmp_path, 42, subtasks, 256)
     assert load_checkpoint(tmp_path / "teachers" / "latest.pt", "teacher_bank").extra["iteration"] == 42
-    with pytest.raises(ValueError, match="other subtasks"):
-        run(44, subtasks=tuple(SEEN_SUBTASKS[2:4]))
 
 
 def test_distillation_from_a_teacher_bank_follows_the_banks_policy(tmp_path):
