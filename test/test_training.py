@@ -268,7 +268,8 @@ def test_meta_curriculum_raises_the_list_length_with_the_success_rate(tmp_path):
                                  curriculum_check_every=5, curriculum_check_episodes=check_episodes,
                                  teacher_drive_iterations=20)
         options = MetaRunOptions(out_dir=str(tmp_path / name), imitation_iterations=iterations, num_envs=32,
-                                 eval_every=10_000, eval_episodes=2, checkpoint_every=10_000, log=False, bf16=False)
+                                 eval_every=10_000, eval_episodes=2, checkpoint_every=10_000, log=False, bf16=False,
+                                 analogy=False)   # no analogy pre-training: 1,500 steps, beside the point here
         train_meta(cfg, options)
         return load_checkpoint(tmp_path / name / "latest.pt", "meta_controller").extra["curriculum_max_length"]
 
@@ -288,8 +289,8 @@ def test_meta_actor_critic_fits_the_baseline_alone_first_then_moves_the_policy(t
     def run(actor_critic_iterations):
         options = MetaRunOptions(out_dir=str(tmp_path / "meta"), imitation_iterations=3, num_envs=32,
                                  actor_critic_iterations=actor_critic_iterations, actor_critic_num_envs=16,
-                                 actor_critic_rollout_steps=4, eval_every=10_000, eval_episodes=5,
-                                 checkpoint_every=1, log=False, bf16=False)
+                                 actor_critic_rollout_steps=4, eval_every=10_000, eval_episodes=2,
+                                 checkpoint_every=1, log=False, bf16=False, analogy=False)
         train_meta(cfg, options)
         ckpt = load_checkpoint(tmp_path / "meta" / "latest.pt", "meta_controller")
         return ckpt.extra, MetaController.load(tmp_path / "meta" / "latest.pt").state_dict()
