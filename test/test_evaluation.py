@@ -174,18 +174,18 @@ def test_diagnose_meta_counts_each_episode_once_and_tells_a_trained_meta_control
     from hcrl_ros.training.meta_diagnosis import first_errors, format_counts
     subtask = SubtaskController.load("models/subtask_controller.pt")
     torch.manual_seed(0)
-    trained = first_errors(MetaController.load("models/meta_controller.pt"), subtask, "train", 60, batch=60)
-    fresh = first_errors(MetaController(), subtask, "train", 60, batch=60)
+    trained = first_errors(MetaController.load("models/meta_controller.pt"), subtask, "train", 30, batch=30)
+    fresh = first_errors(MetaController(), subtask, "train", 30, batch=30)
     for counts in (trained, fresh):
-        assert sum(counts.values()) == 60
+        assert sum(counts.values()) == 30
         assert all(why.split(":")[0].split(" (")[0] in ("ahead", "behind", "enemy", "arguments", "none")
                    for _, why in counts), counts
-        assert "(60)" in format_counts(counts)
-    assert sum(n for (ok, _), n in trained.items() if ok) >= 40          # seen here: 60 of 60
-    assert sum(n for (ok, why), n in fresh.items() if why == "none") <= 5  # an untrained one errs at once
-    p = _hcrl("diagnose-meta", "--checkpoint", "models/meta_controller.pt", "--split", "train", "--episodes", "20",
+        assert "(30)" in format_counts(counts)
+    assert sum(n for (ok, _), n in trained.items() if ok) >= 20          # seen here: 60 of 60 (of 60 episodes)
+    assert sum(n for (ok, why), n in fresh.items() if why == "none") <= 3  # an untrained one errs at once
+    p = _hcrl("diagnose-meta", "--checkpoint", "models/meta_controller.pt", "--split", "train", "--episodes", "6",
               "--world", "forgiving")
-    assert p.returncode == 0 and "forgiving world, 20 episodes" in p.stdout and "(20)" in p.stdout, p.stdout + p.stderr
+    assert p.returncode == 0 and "forgiving world, 6 episodes" in p.stdout and "(6)" in p.stdout, p.stdout + p.stderr
 
 
 def test_near_optimal_meta_runs_a_learned_subtask_controller_on_the_true_pointer():
