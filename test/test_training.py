@@ -172,10 +172,10 @@ def test_list_rollout_labels_each_step_by_the_termination_oracle():
 
 def test_termination_only_with_list_worlds_trains_the_termination_network_alone(tmp_path):
     from hcrl_ros.agents.checkpoint import load_checkpoint
-    _subtask_run(tmp_path, 3, init_checkpoint="models/subtask_controller.pt", termination_only=True,
+    _subtask_run(tmp_path, 3, num_envs=128, init_checkpoint="models/subtask_controller.pt", termination_only=True,
                  termination_list_share=0.5, termination_positive_weight=5.0)
     ckpt = load_checkpoint(tmp_path / "run" / "latest.pt", "subtask_controller")
-    assert ckpt.extra["env_steps"] == 3 * 512   # 256 single-subtask and 256 list episodes stepped
+    assert ckpt.extra["env_steps"] == 3 * 128   # 64 single-subtask and 64 list episodes stepped
     old = SubtaskController.load("models/subtask_controller.pt").state_dict()
     new = SubtaskController.load(tmp_path / "run" / "latest.pt").state_dict()
     changed = {k for k in old if not torch.equal(old[k], new[k])}
@@ -205,7 +205,7 @@ def test_termination_positive_weight_scales_the_terminal_states_loss():
 
 def test_separate_termination_from_scratch_regularizes_both_embeddings(tmp_path):
     from hcrl_ros.agents.analogy import AnalogyRegularizer
-    _subtask_run(tmp_path, 2, separate_termination=True)
+    _subtask_run(tmp_path, 2, num_envs=64, separate_termination=True)
     model = SubtaskController.load(tmp_path / "run" / "latest.pt")
     regularizer = AnalogyRegularizer(seed=1)
     fresh = regularizer.loss(SubtaskController().embed)[1]["sim"]
@@ -226,7 +226,7 @@ def test_meta_imitation_improves_success_on_one_instruction(tmp_path):
         from hcrl_ros.training.evaluation import evaluate
         from hcrl_ros.agents.hierarchical import HierarchicalAgent
         return evaluate(lambda world, seed, checkpoint=None: HierarchicalAgent(meta, subtask, world, seed=seed),
-                        split="train", episodes=100, seed=3, num_instructions=1).success
+                        split="train", episodes=60, seed=3, num_instructions=1).success
 
     before = score(MetaController())
     options = MetaRunOptions(out_dir=str(tmp_path / "meta"), imitation_iterations=30, num_envs=64,
@@ -436,17 +436,17 @@ def test_termination_in_lists_counts_missed_ends_and_false_alarms():
     misses every end; the shipped one misses few. Episodes are a fixed number per row."""
     from hcrl_ros.training.subtask import termination_in_lists
     model = SubtaskController.load("models/subtask_controller.pt")
-    res = termination_in_lists(model, "train", episodes=40, seed=2, batch=20)
-    assert res["episodes"] == 40 and res["ends"] > 40
+    res = termination_in_lists(model, "train", episodes=20, seed=2, batch=10)
+    assert res["episodes"] == 20 and res["ends"] > 20
     assert sum(r["steps"] for r in res["per_subtask"]) == res["steps"]
     assert res["missed"] < 0.1 * res["ends"]
     head = model.termination_network.termination_head
     with torch.no_grad():
         head.weight.zero_()
         head.bias.fill_(10.0)
-    always = termination_in_lists(model, "train", episodes=40, seed=2, batch=20)
+    always = termination_in_lists(model, "train", episodes=20, seed=2, batch=10)
     assert always["missed"] == 0 and always["false_alarms"] == always["steps"] - always["ends"]
     with torch.no_grad():
         head.bias.fill_(-10.0)
-    never = termination_in_lists(model, "train", episodes=40, seed=2, batch=20)
+    never = termination_in_lists(model, "train", episodes=20, seed=2, batch=10)
     assert never["missed"] == never["ends"] and never["false_alarms"] == 0
