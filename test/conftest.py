@@ -3,7 +3,9 @@
 At import (before any test module can import rclpy) this sets, in os.environ, so that subprocess nodes
 inherit them:
   ROS_DOMAIN_ID                    random in 1..100 per session (HCRL_TEST_DOMAIN_ID overrides), so parallel
-                                   test runs on one machine never hear each other
+                                   test runs on one machine never hear each other; under pytest-xdist (pytest.ini:
+                                   -n 2) each worker is a session, and the workers of one run get distinct ids
+                                   (one draw from the run's id, plus the worker's index)
   ROS_AUTOMATIC_DISCOVERY_RANGE    LOCALHOST: nothing leaves the machine
   OMP_NUM_THREADS                  1 unless already set (torch spin-waiting on a busy 2-core machine)
 
@@ -33,7 +35,16 @@ import pytest
 
 # ---------------------------------------------------------------- isolation (at import time, on purpose)
 _domain = os.environ.get("HCRL_TEST_DOMAIN_ID")
-ROS_DOMAIN_ID = int(_domain) if _domain else random.SystemRandom().randint(1, 100)
+_worker = os.environ.get("PYTEST_XDIST_WORKER")   # gw0, gw1, ... under pytest-xdist (-n N): one session each
+if _worker and os.environ.get("PYTEST_XDIST_TESTRUNUID"):
+    # Workers of one run get distinct domains (one draw per run, from the run's id, plus the worker's index),
+    # so they never hear each other; another run on the machine draws its own.
+    _index = int(re.sub(r"\D", "", _worker) or 0)
+    _base = int(os.environ["PYTEST_XDIST_TESTRUNUID"][:8], 16) % 100
+    ROS_DOMAIN_ID = (int(_domain) if _domain else 1 + _base) + _index
+    ROS_DOMAIN_ID = 1 + (ROS_DOMAIN_ID - 1) % 101   # 1..101: valid ids on every platform (0..101)
+else:
+    ROS_DOMAIN_ID = int(_domain) if _domain else random.SystemRandom().randint(1, 100)
 os.environ["ROS_DOMAIN_ID"] = str(ROS_DOMAIN_ID)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.pop("ROS_STATIC_PEERS", None)
