@@ -11,43 +11,128 @@ from hcrl_ros.training.subtask import SubtaskRunOptions, evaluate_subtask, train
 SMALL = SubtaskTrainingConfig(curriculum_map_sizes=(5,), object_density=(0.1, 0.3))
 
 
-def _subtask_run(tmp_path, iterations, **kw):
+def _subtask_run(tmp_path, iterations, num_envs=512, **kw):
     options = SubtaskRunOptions(out_dir=str(tmp_path / "run"), distillation_iterations=iterations,
-                                actor_critic_iterations=0, num_envs=512, eval_every=10_000, eval_episodes=50,
+                                actor_critic_iterations=0, num_envs=num_envs, eval_every=10_000, eval_episodes=10,
                                 checkpoint_every=10_000, log=False, analogy_pretrain_steps=200,
-                                pool_stride=2, **kw)  # stride 2: 2.2x cheaper per sample, faster to start
+                                pool_stride=2, bf16=False, **kw)  # stride 2: 2.2x cheaper per sample, faster to start
     return train_subtask(SMALL, options)
 
 
-def _success(model):
-    return evaluate_subtask(model, "seen", episodes=300, seed=7, map_sizes=(5,), train_cfg=SMALL)
+def _success(model, episodes=300):
+    return evaluate_subtask(model, "seen", episodes=episodes, seed=7, map_sizes=(5,), train_cfg=SMALL)
 
 
-def test_subtask_distillation_improves_success_and_resumes(tmp_path):
+# The smallest subtask controller that still learns the small world within a few seconds: the paper's layers
+# at a quarter of their widths (the shipped one's Pool stride 1 and linear Conv1 aside). A run starts from it
+# through init_checkpoint, since the run options name no widths.
+TINY = SubtaskControllerConfig(pool_stride=2, conv1_activation="linear", conv2_channels=16, conv3_channels=32,
+                               fc1_units=64, fc1_factors=64, embedding_dim=32)
+TINY_DISTILLATION = dict(num_envs=128, lr=3e-3)   # 300 iterations: about 6 s of one core here
+
+
+@pytest.fixture(scope="module")
+def tiny_distilled(tmp_path_factory):
+    """A TINY controller before and after 300 distillation iterations (one run per module, seed 0):
+    (untrained model, the run's directory)."""
+    from hcrl_ros.agents.checkpoint import save_checkpoint
+    root = tmp_path_factory.mktemp("tiny")
     torch.manual_seed(0)
-    before = _success(SubtaskController())
-    best = _subtask_run(tmp_path, 250)
-    after = _success(SubtaskController.load(tmp_path / "run" / "latest.pt"))
-    assert after["success"] > before["success"] + 0.3, (before, after)  # seen here: 0.22 -> 0.83
-    assert after["reward"] > before["reward"] + 1.5, (before, after)
+    untrained = SubtaskController(TINY)
+    save_checkpoint(root / "init.pt", untrained, untrained.config)
+    best = _subtask_run(root, 300, init_checkpoint=str(root / "init.pt"), **TINY_DISTILLATION)
     assert best.exists()
-    # Resuming from latest.pt continues at the stored iteration instead of starting over.
-    _subtask_run(tmp_path, 255)
+    return untrained, root / "run"
+
+
+def test_subtask_distillation_improves_success_and_resumes(tiny_distilled, tmp_path):
+    """Distillation from the subtask expert, on the small world: success and reward rise clearly above the
+    same network's untrained figures (fixed seeds; measured for seeds 0-4: +0.50 to +0.59 success, +2.0 to
+    +2.5 reward). A resumed run continues at the stored iteration."""
+    import shutil
     from hcrl_ros.agents.checkpoint import load_checkpoint
-    assert load_checkpoint(tmp_path / "run" / "latest.pt", "subtask_controller").extra["iteration"] == 255
+    untrained, run = tiny_distilled
+    before = _success(untrained, 200)
+    after = _success(SubtaskController.load(run / "latest.pt"), 200)
+    assert after["success"] > before["success"] + 0.3, (before, after)  # seen here: 0.22 -> 0.81
+    assert after["reward"] > before["reward"] + 1.5, (before, after)
+    # Resuming from latest.pt continues at the stored iteration instead of starting over.
+    shutil.copytree(run, tmp_path / "run")
+    _subtask_run(tmp_path, 305, init_checkpoint=str(run.parent / "init.pt"), **TINY_DISTILLATION)
+    assert load_checkpoint(tmp_path / "run" / "latest.pt", "subtask_controller").extra["iteration"] == 305
 
 
 @pytest.mark.slow
 def test_subtask_distillation_long(tmp_path):
-    """`scripts/test -m slow`: longer distillation reaches a high success on seen subtasks of a small world."""
+    """`scripts/test -m slow`: longer distillation of the paper-sized network reaches a high success on seen
+    subtasks of a small world."""
     _subtask_run(tmp_path, 1500)
     after = _success(SubtaskController.load(tmp_path / "run" / "latest.pt"))
     assert after["success"] > 0.9, after
 
 
-def test_termination_only_trains_the_termination_network_on_the_frozen_policy(tmp_path):
-    """--termination-only from --init: a fresh termination network under the shipped policy learns to say
-    when its subtasks end (termination accuracy rises), and nothing but the termination network changes."""
+@pytest.mark.slow
+def test_subtask_distillation_of_the_paper_sized_network(tmp_path):
+    """`-m slow`: 250 iterations of the paper-sized network (stride 2) from scratch, with the analogy
+    pre-training, raise success and reward clearly (seen: 0.22 -> 0.83)."""
+    torch.manual_seed(0)
+    before = _success(SubtaskController())
+    _subtask_run(tmp_path, 250)
+    after = _success(SubtaskController.load(tmp_path / "run" / "latest.pt"))
+    assert after["success"] > before["success"] + 0.3, (before, after)
+    assert after["reward"] > before["reward"] + 1.5, (before, after)
+
+
+def _termination_separation(model, seed=11):
+    """How well beta tells the states that end a subtask from the others, on the policy's own episodes of
+    the small world (256 episodes x 12 steps; the policy is the model's): (mean logit of the states that
+    accomplished their subtask - mean logit of the other states, the share of (end, other) pairs ordered
+    right (ROC AUC))."""
+    from hcrl_ros.training.subtask import SubtaskRollout, subtask_world
+    rollout = SubtaskRollout(subtask_world(SMALL, 256, seed=seed), model, torch.Generator().manual_seed(seed),
+                             bf16=False)
+    batch, terms = rollout.collect(12, with_teacher=False)
+    flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
+    with torch.no_grad():
+        others = model.termination_logit((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]),
+                                         flat(batch["target"]))
+        last = model.termination_logit((terms["prev"], terms["obs"]), terms["verb"], terms["target"])
+    ends = terms["label"] > 0
+    pos, neg = last[ends], torch.cat([others, last[~ends]])
+    assert len(pos) > 50
+    auc = (pos[:, None] > neg[None, :]).float().mean() + 0.5 * (pos[:, None] == neg[None, :]).float().mean()
+    return float(pos.mean() - neg.mean()), float(auc)
+
+
+def test_termination_only_trains_the_termination_network_on_the_frozen_policy(tiny_distilled, tmp_path):
+    """--termination-only from --init: a fresh termination network under a trained, frozen policy (the TINY
+    one distilled above) starts to tell the states that end its subtasks from the others, and nothing but
+    the termination network changes. (Measured, seeds 0-2, 100 iterations: logit gap 0.00 -> 0.27-0.48,
+    AUC 0.50-0.57 -> 0.63-0.70; the Table-1 accuracy moves later: the `-m slow` version below.)"""
+    from dataclasses import replace
+    from hcrl_ros.agents.checkpoint import save_checkpoint
+    _, run = tiny_distilled
+    torch.manual_seed(0)
+    policy = SubtaskController.load(run / "latest.pt")
+    model = SubtaskController.with_termination_network(
+        policy, SubtaskController(replace(TINY, termination_conv1_activation="linear")))
+    save_checkpoint(tmp_path / "init.pt", model)
+    gap_before, auc_before = _termination_separation(model)
+    _subtask_run(tmp_path, 100, init_checkpoint=str(tmp_path / "init.pt"), termination_only=True,
+                 termination_positive_weight=5.0, **TINY_DISTILLATION)
+    trained = SubtaskController.load(tmp_path / "run" / "latest.pt")
+    gap_after, auc_after = _termination_separation(trained)
+    assert abs(gap_before) < 0.05 and gap_after > 0.1, (gap_before, gap_after)
+    assert auc_after > max(auc_before, 0.5) + 0.03 and auc_after > 0.58, (auc_before, auc_after)
+    old, new = model.state_dict(), trained.state_dict()
+    changed = {k for k in old if not torch.equal(old[k], new[k])}
+    assert changed and all(k.startswith("termination_network.") for k in changed), changed
+
+
+@pytest.mark.slow
+def test_termination_only_raises_the_termination_accuracy_under_the_shipped_policy(tmp_path):
+    """`-m slow`: a fresh paper-sized termination network under the shipped policy, 120 iterations of 512
+    episodes: the Table-1 termination accuracy rises (seeds 0, 1 here: 0.00 -> 0.78, 0.02 -> 0.76)."""
     from hcrl_ros.agents.checkpoint import save_checkpoint
     torch.manual_seed(0)
     shipped = SubtaskController.load("models/subtask_controller.pt")
@@ -57,7 +142,7 @@ def test_termination_only_trains_the_termination_network_on_the_frozen_policy(tm
     _subtask_run(tmp_path, 120, init_checkpoint=str(tmp_path / "init.pt"), termination_only=True)
     trained = SubtaskController.load(tmp_path / "run" / "latest.pt")
     after = _success(trained)
-    assert after["accuracy"] > before["accuracy"] + 0.3, (before, after)  # seeds 0, 1 here: 0.00 -> 0.78, 0.02 -> 0.76
+    assert after["accuracy"] > before["accuracy"] + 0.3, (before, after)
     old, new = model.state_dict(), trained.state_dict()
     changed = {k for k in old if not torch.equal(old[k], new[k])}
     assert changed and all(k.startswith("termination_network.") for k in changed), changed
@@ -71,7 +156,7 @@ def test_list_rollout_labels_each_step_by_the_termination_oracle():
     from hcrl_ros.world.world import BatchedWorld, WorldConfig
     model = SubtaskController.load("models/subtask_controller.pt")
     rollout = _ListRollout(BatchedWorld(64, WorldConfig(split="train"), seed=3), model,
-                           torch.Generator().manual_seed(0), bf16=True)
+                           torch.Generator().manual_seed(0), bf16=False)
     steps = [rollout.collect() for _ in range(30)]
     label = torch.cat([s["label"] for s in steps])
     assert 0 < int(label.sum()) < len(label)
@@ -87,10 +172,10 @@ def test_list_rollout_labels_each_step_by_the_termination_oracle():
 
 def test_termination_only_with_list_worlds_trains_the_termination_network_alone(tmp_path):
     from hcrl_ros.agents.checkpoint import load_checkpoint
-    _subtask_run(tmp_path, 3, init_checkpoint="models/subtask_controller.pt", termination_only=True,
+    _subtask_run(tmp_path, 3, num_envs=128, init_checkpoint="models/subtask_controller.pt", termination_only=True,
                  termination_list_share=0.5, termination_positive_weight=5.0)
     ckpt = load_checkpoint(tmp_path / "run" / "latest.pt", "subtask_controller")
-    assert ckpt.extra["env_steps"] == 3 * 512   # 256 single-subtask and 256 list episodes stepped
+    assert ckpt.extra["env_steps"] == 3 * 128   # 64 single-subtask and 64 list episodes stepped
     old = SubtaskController.load("models/subtask_controller.pt").state_dict()
     new = SubtaskController.load(tmp_path / "run" / "latest.pt").state_dict()
     changed = {k for k in old if not torch.equal(old[k], new[k])}
@@ -120,7 +205,7 @@ def test_termination_positive_weight_scales_the_terminal_states_loss():
 
 def test_separate_termination_from_scratch_regularizes_both_embeddings(tmp_path):
     from hcrl_ros.agents.analogy import AnalogyRegularizer
-    _subtask_run(tmp_path, 2, separate_termination=True)
+    _subtask_run(tmp_path, 2, num_envs=64, separate_termination=True)
     model = SubtaskController.load(tmp_path / "run" / "latest.pt")
     regularizer = AnalogyRegularizer(seed=1)
     fresh = regularizer.loss(SubtaskController().embed)[1]["sim"]
@@ -141,15 +226,15 @@ def test_meta_imitation_improves_success_on_one_instruction(tmp_path):
         from hcrl_ros.training.evaluation import evaluate
         from hcrl_ros.agents.hierarchical import HierarchicalAgent
         return evaluate(lambda world, seed, checkpoint=None: HierarchicalAgent(meta, subtask, world, seed=seed),
-                        split="train", episodes=200, seed=3, num_instructions=1).success
+                        split="train", episodes=60, seed=3, num_instructions=1).success
 
     before = score(MetaController())
-    options = MetaRunOptions(out_dir=str(tmp_path / "meta"), imitation_iterations=40, num_envs=256,
-                             rollout_steps=2, eval_every=10_000, eval_episodes=20, checkpoint_every=10_000,
-                             log=False)
+    options = MetaRunOptions(out_dir=str(tmp_path / "meta"), imitation_iterations=30, num_envs=64,
+                             rollout_steps=2, eval_every=10_000, eval_episodes=4, checkpoint_every=10_000,
+                             log=False, bf16=False)
     best = train_meta(cfg, options)
     after = score(MetaController.load(tmp_path / "meta" / "latest.pt"))
-    assert after > before + 0.5, (before, after)  # seen here: 0.075 -> 0.96
+    assert after > before + 0.5, (before, after)  # seeds 0, 1 here: 0.03 -> 0.99, 0.04 -> 0.89
     # best.pt is picked on the validation split (7 instructions), as the run's latest.pt records.
     from hcrl_ros.agents.checkpoint import load_checkpoint
     record = load_checkpoint(best, MetaController.checkpoint_kind).extra
@@ -184,8 +269,8 @@ def test_meta_actor_critic_fits_the_baseline_alone_first_then_moves_the_policy(t
     def run(actor_critic_iterations):
         options = MetaRunOptions(out_dir=str(tmp_path / "meta"), imitation_iterations=3, num_envs=32,
                                  actor_critic_iterations=actor_critic_iterations, actor_critic_num_envs=16,
-                                 actor_critic_rollout_steps=4, eval_every=10_000, eval_episodes=5,
-                                 checkpoint_every=1, log=False)
+                                 actor_critic_rollout_steps=4, eval_every=10_000, eval_episodes=2,
+                                 checkpoint_every=1, log=False, bf16=False, analogy=False)
         train_meta(cfg, options)
         ckpt = load_checkpoint(tmp_path / "meta" / "latest.pt", "meta_controller")
         return ckpt.extra, MetaController.load(tmp_path / "meta" / "latest.pt").state_dict()
@@ -199,34 +284,57 @@ def test_meta_actor_critic_fits_the_baseline_alone_first_then_moves_the_policy(t
     assert not torch.equal(tuned["verb_head.weight"], warmed["verb_head.weight"])
 
 
-def test_teachers_actor_critic_improves_success_and_resumes(tmp_path):
+def _teachers_run(tmp_path, iterations, subtasks, num_envs):
+    from hcrl_ros.training.teachers import TeacherRunOptions, train_teachers
+    return train_teachers(SMALL, TeacherRunOptions(
+        out_dir=str(tmp_path / "teachers"), subtasks=subtasks, iterations=iterations, num_envs=num_envs,
+        eval_every=10_000, eval_episodes=10, checkpoint_every=10_000, log=False, bf16=False))
+
+
+def test_teachers_train_only_their_subtasks_resume_and_refuse_others(tmp_path):
     """The paper's teachers (one network per subtask, trained together), here for two seen subtasks of a
-    small world: a short actor-critic run raises their success; a resumed run continues at the stored
-    iteration; a run directory holding teachers for other subtasks is refused."""
+    small world: a short actor-critic run moves both teachers; a resumed run continues at the stored
+    iteration; a run directory holding teachers for other subtasks is refused. (That actor-critic raises
+    their success needs ~40 iterations of 256 x 4 steps: the `-m slow` test below.)"""
     from hcrl_ros.agents.checkpoint import load_checkpoint
     from hcrl_ros.agents.subtask_controller import TeacherBank
-    from hcrl_ros.training.teachers import TeacherRunOptions, evaluate_teachers, train_teachers
+    from hcrl_ros.world.tasks import SEEN_SUBTASKS
+    subtasks = tuple(SEEN_SUBTASKS[:2])
+    best = _teachers_run(tmp_path, 3, subtasks, 64)
+    assert best.exists()
+    bank = TeacherBank.load(tmp_path / "teachers" / "latest.pt")
+    assert bank.subtasks == subtasks
+    torch.manual_seed(0)
+    fresh = TeacherBank(subtasks=subtasks)   # the run's initial weights (its seed 0)
+    for before, after in zip(fresh.teachers, bank.teachers):
+        assert not torch.equal(before.policy_head.weight, after.policy_head.weight)
+    _teachers_run(tmp_path, 5, subtasks, 64)
+    assert load_checkpoint(tmp_path / "teachers" / "latest.pt", "teacher_bank").extra["iteration"] == 5
+    with pytest.raises(ValueError, match="other subtasks"):
+        _teachers_run(tmp_path, 7, tuple(SEEN_SUBTASKS[2:4]), 64)
+
+
+@pytest.mark.slow
+def test_teachers_actor_critic_improves_success_and_resumes(tmp_path):
+    """`-m slow`: a short actor-critic run (40 iterations of 256 x 4 steps) raises the two teachers' success
+    on the small world; a resumed run continues at the stored iteration."""
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    from hcrl_ros.agents.subtask_controller import TeacherBank
+    from hcrl_ros.training.teachers import evaluate_teachers
     from hcrl_ros.world.tasks import SEEN_SUBTASKS
     subtasks = tuple(SEEN_SUBTASKS[:2])
     torch.manual_seed(0)
-
-    def run(iterations, subtasks=subtasks):
-        return train_teachers(SMALL, TeacherRunOptions(
-            out_dir=str(tmp_path / "teachers"), subtasks=subtasks, iterations=iterations, num_envs=256,
-            eval_every=10_000, eval_episodes=60, checkpoint_every=10_000, log=False))
 
     def success(bank):
         return evaluate_teachers(bank, episodes=300, seed=7, map_sizes=(5,), train_cfg=SMALL)["success"]
 
     before = success(TeacherBank(subtasks=subtasks))
-    best = run(40)
+    best = _teachers_run(tmp_path, 40, subtasks, 256)
     after = success(TeacherBank.load(tmp_path / "teachers" / "latest.pt"))
-    assert after > before + 0.08, (before, after)    # seen here: 0.21 -> 0.40
+    assert after > before + 0.08, (before, after)    # seen here: 0.21 -> 0.40 (seeds 1, 2: +0.14, +0.06)
     assert best.exists()
-    run(42)
+    _teachers_run(tmp_path, 42, subtasks, 256)
     assert load_checkpoint(tmp_path / "teachers" / "latest.pt", "teacher_bank").extra["iteration"] == 42
-    with pytest.raises(ValueError, match="other subtasks"):
-        run(44, subtasks=tuple(SEEN_SUBTASKS[2:4]))
 
 
 def test_distillation_from_a_teacher_bank_follows_the_banks_policy(tmp_path):
@@ -243,7 +351,7 @@ def test_distillation_from_a_teacher_bank_follows_the_banks_policy(tmp_path):
             teacher.policy_head.bias.zero_()
             teacher.policy_head.bias[up] = 10.0
     save_checkpoint(tmp_path / "bank.pt", bank, bank.config, extra={"subtasks": [list(s) for s in bank.subtasks]})
-    _subtask_run(tmp_path, 30, teacher_checkpoint=str(tmp_path / "bank.pt"), teacher_action_prob=0.0)
+    _subtask_run(tmp_path, 30, num_envs=128, teacher_checkpoint=str(tmp_path / "bank.pt"), teacher_action_prob=0.0)
     student = SubtaskController.load(tmp_path / "run" / "latest.pt")
     from hcrl_ros.training.subtask import subtask_world
     world = subtask_world(SMALL, 200, seed=5)
@@ -309,17 +417,17 @@ def test_termination_in_lists_counts_missed_ends_and_false_alarms():
     misses every end; the shipped one misses few. Episodes are a fixed number per row."""
     from hcrl_ros.training.subtask import termination_in_lists
     model = SubtaskController.load("models/subtask_controller.pt")
-    res = termination_in_lists(model, "train", episodes=40, seed=2, batch=20)
-    assert res["episodes"] == 40 and res["ends"] > 40
+    res = termination_in_lists(model, "train", episodes=20, seed=2, batch=10)
+    assert res["episodes"] == 20 and res["ends"] > 20
     assert sum(r["steps"] for r in res["per_subtask"]) == res["steps"]
     assert res["missed"] < 0.1 * res["ends"]
     head = model.termination_network.termination_head
     with torch.no_grad():
         head.weight.zero_()
         head.bias.fill_(10.0)
-    always = termination_in_lists(model, "train", episodes=40, seed=2, batch=20)
+    always = termination_in_lists(model, "train", episodes=20, seed=2, batch=10)
     assert always["missed"] == 0 and always["false_alarms"] == always["steps"] - always["ends"]
     with torch.no_grad():
         head.bias.fill_(-10.0)
-    never = termination_in_lists(model, "train", episodes=40, seed=2, batch=20)
+    never = termination_in_lists(model, "train", episodes=20, seed=2, batch=10)
     assert never["missed"] == never["ends"] and never["false_alarms"] == 0
