@@ -72,11 +72,12 @@ def synthetic_episodes(episodes: int = 2, steps: int = 5, namespace: str = "/hcr
             add("observation", obs)
             if done:
                 break
-            add("termination", M.Termination(episode=episode, step=step, verb=0, verb_name="visit", target=0,
-                                             target_name="cow", probability=0.25, terminated=False))
+            add("termination", M.Termination(episode=episode, step=step, in_force=step > 0, verb=0,
+                                             verb_name="visit" if step else "", target=0,
+                                             target_name="cow" if step else "", probability=0.25, terminated=False))
             add("subtask", M.SubtaskArguments(episode=episode, step=step, verb=0, verb_name="visit", target=0,
                                               target_name="cow", pointer=0, pointer_distribution=[1.0, 0.0],
-                                              updated=step == 0, update_probability=1.0, shift=0,
+                                              update=step == 0, update_probability=1.0, shift=0,
                                               instruction_text="Visit cow"))
             add("action", M.Action(episode=episode, step=step, action=step % 13, action_name="move_north",
                                    probability=1.0, probabilities=[1.0 / 13] * 13))

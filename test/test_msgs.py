@@ -42,12 +42,12 @@ EXPECTED_FIELDS = {
     "SubtaskArguments": [
         ("header", "std_msgs/Header"), ("episode", "uint32"), ("step", "uint32"), ("verb", "uint8"),
         ("verb_name", "string"), ("target", "uint8"), ("target_name", "string"), ("pointer", "int16"),
-        ("pointer_distribution", "sequence<float>"), ("updated", "boolean"), ("update_probability", "float"),
+        ("pointer_distribution", "sequence<float>"), ("update", "boolean"), ("update_probability", "float"),
         ("shift", "int8"), ("instruction_text", "string"),
     ],
     "Termination": [
-        ("header", "std_msgs/Header"), ("episode", "uint32"), ("step", "uint32"), ("verb", "uint8"),
-        ("verb_name", "string"), ("target", "uint8"), ("target_name", "string"), ("probability", "float"),
+        ("header", "std_msgs/Header"), ("episode", "uint32"), ("step", "uint32"), ("in_force", "boolean"),
+        ("verb", "uint8"), ("verb_name", "string"), ("target", "uint8"), ("target_name", "string"), ("probability", "float"),
         ("terminated", "boolean"),
     ],
     "Action": [
@@ -87,11 +87,11 @@ def sample(name: str):
     if name == "SubtaskArguments":
         return _header(M.SubtaskArguments(
             episode=7, step=42, verb=W.TRANSFORM, verb_name="transform", target=W.OBJECT_ID["pig"],
-            target_name="pig", pointer=1, pointer_distribution=[0.05, 0.9, 0.05], updated=True,
+            target_name="pig", pointer=1, pointer_distribution=[0.05, 0.9, 0.05], update=True,
             update_probability=0.75, shift=-1, instruction_text="Transform all pig"))
     if name == "Termination":
         return _header(M.Termination(
-            episode=7, step=42, verb=W.VISIT, verb_name="visit", target=W.OBJECT_ID["cow"], target_name="cow",
+            episode=7, step=42, in_force=True, verb=W.VISIT, verb_name="visit", target=W.OBJECT_ID["cow"], target_name="cow",
             probability=0.875, terminated=True))
     if name == "Action":
         p = rng.random(W.NUM_ACTIONS).astype(np.float32)

@@ -57,7 +57,7 @@ def test_conversion_round_trip_and_names():
     act = C.action_msg(2, 7, 11)
     assert act.action_name == "transform_west" and C.action_from_msg(act) == 11
     term = C.termination_msg(2, 7, None, None, 0.0, False)
-    assert term.verb_name == "none" and C.termination_from_msg(term).verb is None
+    assert not term.in_force and term.verb_name == "" and not C.termination_from_msg(term).in_force
 
 
 def test_out_of_range_ids_are_rejected_with_a_clear_reason():
@@ -72,7 +72,9 @@ def test_out_of_range_ids_are_rejected_with_a_clear_reason():
     with pytest.raises(C.Rejected, match="kinds but"):
         C.instruction_list_from_msg(M.InstructionList(kinds=[0, 1], objects=[0], max_steps=5))
     with pytest.raises(C.Rejected, match="termination verb 7"):
-        C.termination_from_msg(M.Termination(verb=7, verb_name="x"))
+        C.termination_from_msg(M.Termination(in_force=True, verb=7, verb_name="x"))
+    with pytest.raises(C.Rejected, match="no subtask in force names verb 2"):
+        C.termination_from_msg(M.Termination(in_force=False, verb=2))
     with pytest.raises(C.Rejected, match="observation shape"):
         C.observation_from_msg(M.Observation(channels=3, height=10, width=10))
     with pytest.raises(C.Rejected, match="cells"):
@@ -317,7 +319,7 @@ def test_subtask_controller_ignores_crafted_messages(ros_context, make_node, har
     world.reset()
     obs_pub.publish(_obs_msg(world, 4, 0))
     assert h.spin_until(lambda: len(terms) == 1)
-    assert (terms[0].episode, terms[0].step, terms[0].verb_name, terms[0].terminated) == (4, 0, "none", False)
+    assert (terms[0].episode, terms[0].step, terms[0].in_force, terms[0].terminated) == (4, 0, False, False)
     sub_pub.publish(C.subtask_msg(4, 0, P.SubtaskDecision(0, 0)))  # visit cow
     assert h.spin_until(lambda: len(actions) == 1)
     expected = int(subtask_expert(world.obs, np.array([0]), np.array([0]))[0][0])

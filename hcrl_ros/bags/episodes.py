@@ -234,7 +234,7 @@ class Episode:
     success: bool
     subtasks: np.ndarray             # int64 [T, 2]
     pointer: np.ndarray              # int64 [T]  (SubtaskArguments.pointer)
-    updated: np.ndarray              # bool [T]
+    update: np.ndarray               # bool [T]  (SubtaskArguments.update)
     update_probability: np.ndarray   # float32 [T]
     actions: np.ndarray              # int64 [T]
     action_probability: np.ndarray   # float32 [T]
@@ -475,7 +475,7 @@ def _build(source: str, ep: RecordedEpisode, at_end: bool) -> Episode:
         for s, p in enumerate(probs):
             if len(p) == NUM_ACTIONS:
                 dists[s] = p
-    term_sub = np.array([(-1, -1) if ep.terminations[s].verb_name == "none" else (int(ep.terminations[s].verb), int(ep.terminations[s].target))
+    term_sub = np.array([(int(ep.terminations[s].verb), int(ep.terminations[s].target)) if ep.terminations[s].in_force else (-1, -1)
                          for s in range(T)], dtype=np.int64).reshape(T, 2)
     return Episode(
         source=source, episode=number, split=str(instr.split),
@@ -486,7 +486,7 @@ def _build(source: str, ep: RecordedEpisode, at_end: bool) -> Episode:
         current_instruction=np.array([int(m.current_instruction) for m in obs_msgs], dtype=np.int64),
         rewards=rewards, episode_return=episode_return, success=success, subtasks=subtasks,
         pointer=np.array([int(ep.subtasks[s].pointer) for s in range(T)], dtype=np.int64),
-        updated=np.array([bool(ep.subtasks[s].updated) for s in range(T)], dtype=bool),
+        update=np.array([bool(ep.subtasks[s].update) for s in range(T)], dtype=bool),
         update_probability=np.array([float(ep.subtasks[s].update_probability) for s in range(T)], dtype=np.float32),
         actions=actions,
         action_probability=np.array([float(ep.actions[s].probability) for s in range(T)], dtype=np.float32),

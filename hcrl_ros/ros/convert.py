@@ -124,13 +124,14 @@ def instruction_list_from_msg(msg) -> InstructionList:
 # ---------------------------------------------------------------- termination
 def termination_msg(episode: int, step: int, verb: int | None, target: int | None, probability: float,
                     terminated: bool, stamp=None, msg=None) -> M.Termination:
-    """Termination of the subtask (verb, target) in force; verb None: no subtask yet (first step of an
-    episode), sent as verb 0 / target 0 with names 'none'."""
+    """Termination of the subtask (verb, target) in force; verb None: no subtask in force yet (an episode's
+    first step), sent with in_force false, verb and target 0 and empty names."""
     msg = M.Termination() if msg is None else msg
     _stamp(msg, stamp)
     msg.episode, msg.step = episode, step
+    msg.in_force = verb is not None
     if verb is None:
-        msg.verb, msg.target, msg.verb_name, msg.target_name = 0, 0, "none", "none"
+        msg.verb, msg.target, msg.verb_name, msg.target_name = 0, 0, "", ""
     else:
         msg.verb, msg.target, msg.verb_name, msg.target_name = verb, target, VERBS[verb], OBJECTS[target]
     msg.probability, msg.terminated = float(probability), bool(terminated)
@@ -138,7 +139,9 @@ def termination_msg(episode: int, step: int, verb: int | None, target: int | Non
 
 
 def termination_from_msg(msg) -> TerminationInfo:
-    if msg.verb_name == "none":
+    if not msg.in_force:
+        if msg.verb or msg.target:
+            raise Rejected(f"termination with no subtask in force names verb {msg.verb}, target {msg.target}")
         verb = target = None
     else:
         verb = _check_id("termination verb", msg.verb, NUM_VERBS, VERBS)
@@ -158,7 +161,7 @@ def subtask_msg(episode: int, step: int, d: SubtaskDecision, stamp=None, msg=Non
     msg.target, msg.target_name = d.target, OBJECTS[d.target]
     msg.pointer = d.pointer
     msg.pointer_distribution = [float(x) for x in d.pointer_distribution]
-    msg.updated, msg.update_probability = bool(d.update), float(d.update_probability)
+    msg.update, msg.update_probability = bool(d.update), float(d.update_probability)
     msg.shift, msg.instruction_text = int(d.shift), d.instruction_text
     return msg
 

@@ -20,10 +20,10 @@ uint8 target
 string target_name
 # Argmax of the memory pointer distribution: index of the instruction attended to (-1 if none).
 int16 pointer
-# Full memory pointer distribution over the instruction list (empty for a hard pointer).
+# Full memory pointer distribution over the instruction list (empty for a scripted meta controller).
 float32[] pointer_distribution
 # The update decision c_t: true when the meta controller updated the subtask at this step.
-bool updated
+bool update
 # Probability of updating at this step (1.0 or 0.0 when deterministic, e.g. every-step or TA-off).
 float32 update_probability
 # Pointer shift chosen at this step: -1 (back), 0 (stay) or +1 (forward).

@@ -10,6 +10,9 @@ std_msgs/Header header
 uint32 episode
 # Step of the observation this answers.
 uint32 step
+# Whether a subtask is in force: false at an episode's first step, before the meta controller's first
+# decision (verb and target are then 0 and their names empty).
+bool in_force
 # Verb id of the subtask this refers to (the previous step's subtask g_{t-1}).
 uint8 verb
 # Verb name of that subtask.
