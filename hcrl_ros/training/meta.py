@@ -246,8 +246,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
         am_terms = update(meta, optimizer, loss, regularizer)
         iteration += 1
 
-        recent.add(driver.finished)
-        driver.finished = []
+        recent.take(driver)
         if iteration % 10 == 0 and options.log:
             rate = (iteration - start_it) * T * B / max(time.time() - started, 1e-6)
             succ, ret = recent.success, recent.mean_return

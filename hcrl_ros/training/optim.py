@@ -47,6 +47,11 @@ class RecentEpisodes:
     def add(self, finished: list[tuple[float, bool]]) -> None:
         self.episodes = (self.episodes + list(finished))[-self.keep:]
 
+    def take(self, rollout) -> None:
+        """Add the episodes a rollout (or driver) has finished since the last call, and clear its list."""
+        self.add(rollout.finished)
+        rollout.finished = []
+
     @property
     def success(self) -> float:
         return float(np.mean([s for _, s in self.episodes])) if self.episodes else float("nan")

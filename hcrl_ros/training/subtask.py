@@ -288,8 +288,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         am_terms = update(trained, optimizer, loss, regularizer, embed_fns)
         iteration += 1
 
-        recent.add(rollout.finished)
-        rollout.finished = []
+        recent.take(rollout)
         if iteration % 20 == 0 and options.log:
             rate = (env_steps - started_steps) / max(time.time() - started, 1e-6)
             succ = recent.success

@@ -65,8 +65,7 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         update(bank, optimizer, policy_loss + value_loss - train_cfg.entropy_at(iteration) * entropy)
         iteration += 1
 
-        recent.add(rollout.finished)
-        rollout.finished = []
+        recent.take(rollout)
         if iteration % 20 == 0 and options.log:
             rate = (iteration - started_iteration) * T * B / max(time.time() - started, 1e-6)
             succ, ret = recent.success, recent.mean_return
