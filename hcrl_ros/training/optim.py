@@ -62,7 +62,8 @@ class RecentEpisodes:
 
 
 def bf16_autocast(enabled: bool):
-    """bfloat16 autocast on the CPU (about 2x faster for these networks here), or nothing when disabled."""
+    """bfloat16 autocast on the CPU, or nothing when disabled (faster only where the CPU has native bf16:
+    docs/design.md §6)."""
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
 
 

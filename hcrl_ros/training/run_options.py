@@ -25,7 +25,8 @@ class RunOptions:
     eval_episodes: int = option(help="episodes per evaluation")
     checkpoint_every: int = option(help="iterations between resumable checkpoints (latest.pt)")
     threads: int = option(1, "torch threads")
-    bf16: bool = option(True, "no bfloat16 autocast (it is about 2x faster for these networks on a CPU)")
+    bf16: bool = option(True, "no bfloat16 autocast (faster with AMX; several times slower on a CPU without "
+                                     "native bf16, as these 2-core machines: docs/design.md §6)")
     log: bool = option(True, "no periodic status line and no TensorBoard (RUN/tb)")
 
 
