@@ -63,6 +63,7 @@ def test_subtask_distillation_improves_success_and_resumes(tiny_distilled, tmp_p
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # 1,500 iterations of the paper-sized network: ~9 min on these 2-core machines
 def test_subtask_distillation_long(tmp_path):
     """`scripts/test -m slow`: longer distillation of the paper-sized network reaches a high success on seen
     subtasks of a small world."""
