@@ -8,6 +8,8 @@ uint8 KIND_TRANSFORM_ALL=4
 
 # Stamp of the episode's reset.
 std_msgs/Header header
+# Id of the environment node's run that published it (as in its Observations).
+string run_id
 # Episode this list belongs to.
 uint32 episode
 # Task split the list was drawn from (train, validation, test1..test4).

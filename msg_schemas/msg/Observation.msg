@@ -5,6 +5,9 @@ uint8 GRID_SIZE=10     # observation grid side; smaller maps sit in the top-left
 
 # Stamp (sim or wall time of the step) and frame_id "hcrl_grid".
 std_msgs/Header header
+# Id of the environment node's run (random at its start). With instructions_digest it binds the episode
+# to its InstructionList: controllers accept a list only when both match (docs/design.md §2).
+string run_id
 # Episode number (counts resets of this environment, from 0).
 uint32 episode
 # Steps taken in this episode so far (0 right after reset).
@@ -39,3 +42,6 @@ uint8 num_instructions
 uint8 current_instruction
 # Text of the current instruction (e.g. "Pick up all milk"); empty when all are done.
 string current_instruction_text
+# Digest of this episode's InstructionList (split, kinds, objects, texts, max_steps): the first 16 hex digits
+# of its SHA-256 (hcrl_ros/protocol.py InstructionList.digest).
+string instructions_digest
