@@ -15,10 +15,17 @@ Names used for one concept everywhere:
     update               the meta controller's update decision c_t, with update_probability sigma(phi_update)
     shift                the pointer's move, one of SHIFTS; models index it as shift + 1
     in_force             whether a subtask is in force (False at an episode's first step, before any decision)
+    run_id               the env node's run: ID_HEX_DIGITS random hex digits drawn at its start (new_run_id)
+    digest               an instruction list's digest (instructions_digest); an episode's observations carry
+                         it with the run_id, which binds the episode to its list (docs/design.md §2)
 """
 from __future__ import annotations
 
+import hashlib
+import json
+import secrets
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -30,6 +37,28 @@ SHIFTS = (-1, 0, 1)  # back, stay, forward: the pointer's moves (Eq. 7), index =
 def shift_towards(slot, wanted_slot):
     """The shift (of SHIFTS) that moves a pointer at `slot` towards `wanted_slot` (ints or arrays)."""
     return np.clip(np.asarray(wanted_slot) - np.asarray(slot), -1, 1)
+
+
+ID_HEX_DIGITS = 16  # length of a run id and of an instruction list's digest
+_HEX = frozenset("0123456789abcdef")
+
+
+def new_run_id() -> str:
+    """A fresh run id: ID_HEX_DIGITS random lowercase hex digits."""
+    return secrets.token_hex(ID_HEX_DIGITS // 2)
+
+
+def is_hex_id(text: str) -> bool:
+    """Whether `text` has the form of a run id or digest (ID_HEX_DIGITS lowercase hex digits)."""
+    return len(text) == ID_HEX_DIGITS and set(text) <= _HEX
+
+
+def instructions_digest(split: str, kinds, objects, texts, max_steps: int) -> str:
+    """The first ID_HEX_DIGITS hex digits of the SHA-256 of an instruction list's canonical encoding: compact
+    JSON of [split, kinds, objects, texts, max_steps] (ints, UTF-8 strings), the same in every process."""
+    canonical = json.dumps([str(split), [int(k) for k in kinds], [int(o) for o in objects],
+                            [str(t) for t in texts], int(max_steps)], ensure_ascii=False, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode("utf-8")).hexdigest()[:ID_HEX_DIGITS]
 
 
 @dataclass
@@ -48,6 +77,8 @@ class ObservationInfo:
     num_instructions: int
     current_instruction: int
     current_instruction_text: str
+    run_id: str = ""               # the env node's run
+    instructions_digest: str = ""  # the digest of the episode's InstructionList
 
 
 @dataclass(frozen=True)
@@ -59,9 +90,14 @@ class InstructionList:
     objects: np.ndarray  # int64 [n]
     texts: tuple[str, ...]
     max_steps: int
+    run_id: str = ""     # the env node's run that published it
 
     def __len__(self):
         return len(self.kinds)
+
+    @cached_property
+    def digest(self) -> str:
+        return instructions_digest(self.split, self.kinds, self.objects, self.texts, self.max_steps)
 
     @property
     def instructions(self) -> list[Instruction]:

@@ -50,14 +50,34 @@ def test_conversion_round_trip_and_names():
     assert np.array_equal(C.observation_from_msg(msg), world.obs[0])
     assert C.observation_info(msg) == info and msg.header.frame_id == "hcrl_grid"
     instructions = parse_instruction_list("Visit cow; Pick up all milk")
-    lst = C.instruction_list_from_msg(C.instruction_list_msg(instructions, 2, "train", 60))
+    lst = C.instruction_list_from_msg(C.instruction_list_msg(instructions, 2, "train", 60, run_id=RUN))
     assert lst.instructions == instructions and lst.texts == ("Visit cow", "Pick up all milk")
+    assert lst.run_id == RUN and lst.digest == P.instructions_digest("train", [0, 3], [0, 7], lst.texts, 60)
     sub = C.subtask_msg(2, 7, P.SubtaskDecision(1, 7, pointer=1, instruction_text="Pick up all milk"))
     assert (sub.verb_name, sub.target_name) == ("pick_up", "milk") and C.subtask_from_msg(sub) == (1, 7)
     act = C.action_msg(2, 7, 11)
     assert act.action_name == "transform_west" and C.action_from_msg(act) == 11
     term = C.termination_msg(2, 7, None, None, 0.0, False)
     assert not term.in_force and term.verb_name == "" and not C.termination_from_msg(term).in_force
+
+
+def test_instructions_digest_is_the_sha256_of_one_canonical_encoding():
+    import hashlib
+
+    texts = ("Visit cow", "Pick up all milk")
+    expected = hashlib.sha256(b'["train",[0,3],[0,7],["Visit cow","Pick up all milk"],60]').hexdigest()[:16]
+    assert P.instructions_digest("train", [0, 3], [0, 7], texts, 60) == expected
+    # the same from numpy arrays, bytes (a decoded message's uint8[]) and the dataclass
+    lst = P.InstructionList(4, "train", np.array([0, 3]), np.array([0, 7]), texts, 60, RUN)
+    assert lst.digest == P.instructions_digest("train", b"\x00\x03", bytes([0, 7]), list(texts), np.int64(60))
+    assert lst.digest == expected  # neither the episode nor the run id is in it
+    changed = [("test1", [0, 3], [0, 7], texts, 60), ("train", [0, 4], [0, 7], texts, 60),
+               ("train", [0, 3], [0, 8], texts, 60), ("train", [0, 3], [0, 7], ("Visit cow", "Pick up milk"), 60),
+               ("train", [0, 3], [0, 7], texts, 61), ("train", [3, 0], [7, 0], texts[::-1], 60)]
+    assert len({P.instructions_digest(*c) for c in changed} | {expected}) == len(changed) + 1
+    run_ids = {P.new_run_id() for _ in range(100)}
+    assert len(run_ids) == 100 and all(P.is_hex_id(r) for r in run_ids)
+    assert not any(P.is_hex_id(x) for x in ("", "0123456789ABCDEF", "0123456789abcde", "0123456789abcdefa"))
 
 
 def test_out_of_range_ids_are_rejected_with_a_clear_reason():
@@ -71,6 +91,16 @@ def test_out_of_range_ids_are_rejected_with_a_clear_reason():
         C.instruction_list_from_msg(M.InstructionList(kinds=[0, 1], objects=[0, 40], texts=["a", "b"], max_steps=5))
     with pytest.raises(C.Rejected, match="kinds but"):
         C.instruction_list_from_msg(M.InstructionList(kinds=[0, 1], objects=[0], max_steps=5))
+    with pytest.raises(C.Rejected, match="2 kinds but 1 texts"):
+        C.instruction_list_from_msg(M.InstructionList(kinds=[0, 1], objects=[0, 3], texts=["Visit cow"], max_steps=5))
+    with pytest.raises(C.Rejected, match=r"instruction 1: text 'Visit milk' does not match kind 1, object 2 "
+                                         r"\('Pick up pig'\)"):
+        C.instruction_list_from_msg(M.InstructionList(kinds=[0, 1], objects=[0, 2], texts=["Visit cow", "Visit milk"],
+                                                      max_steps=5, run_id=RUN))
+    with pytest.raises(C.Rejected, match="instruction list run_id '' is not 16 lowercase hex digits"):
+        C.instruction_list_from_msg(M.InstructionList(kinds=[0], objects=[0], texts=["Visit cow"], max_steps=5))
+    with pytest.raises(C.Rejected, match="observation instructions_digest 'x' is not 16"):
+        C.observation_binding(M.Observation(run_id=RUN, instructions_digest="x"))
     with pytest.raises(C.Rejected, match="termination verb 7"):
         C.termination_from_msg(M.Termination(in_force=True, verb=7, verb_name="x"))
     with pytest.raises(C.Rejected, match="no subtask in force names verb 2"):
@@ -176,9 +206,12 @@ def _overrides(**values):
     return [Parameter(k, value=v) for k, v in values.items()]
 
 
-def _obs_msg(world, episode, step, done=False):
+RUN = "0123456789abcdef"  # the fake env's run id
+
+
+def _obs_msg(world, episode, step, done=False, digest="f" * 16, run_id=RUN):
     info = P.ObservationInfo(episode, step, 10, int(world.agent[0, 0]), int(world.agent[0, 1]), -0.1, -0.1 * step,
-                             done, False, 0, 1, 0, "Visit cow")
+                             done, False, 0, 1, 0, "Visit cow", run_id, digest)
     return C.observation_msg(world.obs[0], info)
 
 
@@ -369,15 +402,17 @@ def test_meta_controller_buffers_late_instructions_and_early_terminations(ros_co
                       and list_pub.get_subscription_count() and node.subtask_pub.get_subscription_count(), 10)
     world = BatchedWorld(1, WorldConfig(instructions=(Instruction(2, 0),)), 2)  # Transform cow
     world.reset()
-    obs_pub.publish(_obs_msg(world, 0, 0))
+    good = C.instruction_list_msg([Instruction(2, 0)], 0, "train", 60, run_id=RUN)
+    digest = C.instruction_list_from_msg(good).digest
+    obs_pub.publish(_obs_msg(world, 0, 0, digest=digest))
     term_pub.publish(C.termination_msg(0, 0, None, None, 0.0, False))
     h.spin_for(0.3)
     assert subtasks == [] and node.status_line().endswith("ignored: none") and "instructions" in node.status_line()
-    bad = C.instruction_list_msg([Instruction(2, 0)], 0, "train", 60)
+    bad = C.instruction_list_msg([Instruction(2, 0)], 0, "train", 60, run_id=RUN)
     bad.objects = [40]
     list_pub.publish(bad)
     assert h.spin_until(lambda: node.reject.counts.get("instructions.invalid") == 1)
-    list_pub.publish(C.instruction_list_msg([Instruction(2, 0)], 0, "train", 60))
+    list_pub.publish(good)
     assert h.spin_until(lambda: len(subtasks) == 1)  # the list came after the observation: buffered
     s = subtasks[0]
     assert (s.episode, s.step, s.verb_name, s.target_name, s.instruction_text, s.pointer) == (
@@ -387,9 +422,9 @@ def test_meta_controller_buffers_late_instructions_and_early_terminations(ros_co
     term_pub.publish(C.termination_msg(0, 9, 2, 0, 0.0, False))  # far ahead: out of order
     h.spin_for(0.2)
     assert h.spin_until(lambda: len(subtasks) == 2) and (subtasks[1].episode, subtasks[1].step) == (0, 0)
-    obs_pub.publish(_obs_msg(world, 0, 1))  # its early termination was kept: answered at once
+    obs_pub.publish(_obs_msg(world, 0, 1, digest=digest))  # its early termination was kept: answered at once
     assert h.spin_until(lambda: len(subtasks) == 3) and (subtasks[2].episode, subtasks[2].step) == (0, 1)
-    obs_pub.publish(_obs_msg(world, 0, 0))  # stale
+    obs_pub.publish(_obs_msg(world, 0, 0, digest=digest))  # stale
     bad_term = C.termination_msg(0, 2, 2, 0, 0.0, False)
     bad_term.verb = 7
     term_pub.publish(bad_term)
@@ -398,3 +433,84 @@ def test_meta_controller_buffers_late_instructions_and_early_terminations(ros_co
                                         "termination.out_of_order": 1, "observation.stale": 1,
                                         "termination.invalid": 1}
     assert len(subtasks) == 3 and node.resent == 1
+
+
+def test_meta_controller_uses_only_the_list_its_observations_name(ros_context, make_node, harness):
+    """Spoofed lists on `instructions` (same run id but another list, another run id, mismatched texts, a
+    flood) are rejected; the env's list wins whatever the order of arrival; a new env run is followed."""
+    from hcrl_ros.ros.meta_controller_node import KEEP_LISTS, MetaControllerNode
+
+    node = MetaControllerNode(context=ros_context, namespace=NS, parameter_overrides=_overrides(status_period=0.0))
+    h = harness(node)
+    env, sc = h.add(make_node("fake_env", namespace=NS)), h.add(make_node("fake_sc", namespace=NS))
+    spoofer = h.add(make_node("spoofer", namespace=NS))
+    subtasks = []
+    obs_pub = env.create_publisher(M.Observation, OBSERVATION_TOPIC, ROUND_QOS)
+    list_pub = env.create_publisher(M.InstructionList, INSTRUCTIONS_TOPIC, LATCHED_QOS)
+    spoof_pub = spoofer.create_publisher(M.InstructionList, INSTRUCTIONS_TOPIC, LATCHED_QOS)
+    term_pub = sc.create_publisher(M.Termination, TERMINATION_TOPIC, ROUND_QOS)
+    sc.create_subscription(M.SubtaskArguments, SUBTASK_TOPIC, subtasks.append, ROUND_QOS)
+    assert wait_until(lambda: obs_pub.get_subscription_count() and term_pub.get_subscription_count()
+                      and list_pub.get_subscription_count() and spoof_pub.get_subscription_count()
+                      and node.subtask_pub.get_subscription_count(), 10)
+    world = BatchedWorld(1, WorldConfig(instructions=(Instruction(2, 0),)), 2)
+    world.reset()
+    other_run = "fedcba9876543210"
+
+    def lst(instruction, episode, run_id=RUN):
+        return C.instruction_list_msg([instruction], episode, "train", 60, run_id=run_id)
+
+    def heard():  # every list the node takes is held, bound or counted
+        return len(node.candidates) + node.reject.total() + (node.list is not None)
+
+    def send(pub, msg):  # one at a time: a keep_last(1) writer replaces what it has not delivered
+        n = heard()
+        pub.publish(msg)
+        assert h.spin_until(lambda: heard() > n), f"list for episode {msg.episode} not heard"
+
+    def round_(episode, step, digest, run_id=RUN):
+        n = len(subtasks)
+        obs_pub.publish(_obs_msg(world, episode, step, digest=digest, run_id=run_id))
+        term_pub.publish(C.termination_msg(episode, step, None if step == 0 else 2, None if step == 0 else 0,
+                                           0.0, False))
+        assert h.spin_until(lambda: len(subtasks) > n), f"no answer to episode {episode} step {step}"
+        return subtasks[-1]
+
+    transform_cow, visit_pig, pick_up_milk = Instruction(2, 0), Instruction(0, 2), Instruction(1, 7)
+    digest = {e: C.instruction_list_from_msg(lst(transform_cow, e)).digest for e in range(2)}
+    # episode 0: spoofed lists (a list for a future episode, and another run's) come before the env's
+    send(spoof_pub, lst(visit_pig, 0))
+    send(spoof_pub, lst(visit_pig, 0, other_run))
+    send(spoof_pub, lst(pick_up_milk, 1))
+    send(list_pub, lst(transform_cow, 0))
+    assert round_(0, 0, digest[0]).instruction_text == "Transform cow"
+    assert node.reject.counts["instructions.mismatched"] == 2  # ruled out by the observation
+    send(spoof_pub, lst(visit_pig, 0))  # for the current episode, after the env's: mismatched at once
+    bad = lst(visit_pig, 1)
+    bad.texts = ["Transform cow"]
+    send(spoof_pub, bad)
+    assert node.reject.counts["instructions.invalid"] == 1
+    assert round_(0, 1, digest[0]).instruction_text == "Transform cow"
+    # episode 1: its observation comes first, the env's list after the spoofer's
+    obs_pub.publish(_obs_msg(world, 1, 0, digest=digest[1]))
+    term_pub.publish(C.termination_msg(1, 0, None, None, 0.0, False))
+    h.spin_for(0.2)
+    assert len(subtasks) == 2 and "waiting for instructions" in node.status_line()
+    send(spoof_pub, lst(visit_pig, 1))
+    n = len(subtasks)
+    list_pub.publish(lst(transform_cow, 1))
+    assert h.spin_until(lambda: len(subtasks) > n) and subtasks[-1].instruction_text == "Transform cow"
+    assert node.reject.counts["instructions.mismatched"] == 5  # + the episode-1 list held since episode 0
+    # a flood of another run's lists for the next episode does not push out the env's, heard before it
+    send(list_pub, lst(transform_cow, 2))
+    for i in range(KEEP_LISTS + 4):
+        send(spoof_pub, lst(Instruction(i % 5, i), 2, other_run))
+    assert len(node.candidates) == KEEP_LISTS and node.reject.counts["instructions.out_of_order"] == 5
+    assert round_(2, 0, digest[0]).instruction_text == "Transform cow"  # (the digest has no episode in it)
+    # a new env run (an env restarted): followed from its first observation, with its own list
+    new_run = "00112233aabbccdd"
+    send(list_pub, lst(visit_pig, 0, new_run))
+    d = round_(0, 0, C.instruction_list_from_msg(lst(visit_pig, 0, new_run)).digest, run_id=new_run)
+    assert d.instruction_text == "Visit pig" and node.run_changes == 1 and node.run_id == new_run
+    stats = node.stats()
+    assert stats["ignored"]["instructions.mismatched"] >= 5 and stats["run_changes"] == 1

@@ -2,8 +2,9 @@
 
 Every `*_from_msg` validates what a node is about to act on and raises `Rejected` (a ValueError) with a
 one-line reason naming the field, its value and the allowed range: out-of-range ids (action 99, verb 7,
-object 40), a grid of the wrong shape or values, mismatched instruction arrays. Nodes catch `Rejected`,
-count it and log it; they never crash on a bad message.
+object 40), a grid of the wrong shape or values, mismatched instruction arrays, an instruction text that is
+not the world's text of its kind and object, a run id or digest that is not 16 hex digits. Nodes catch
+`Rejected`, count it and log it; they never crash on a bad message.
 
 Every `*_msg` builder fills the names beside the ids (verb_name, target_name, action_name, instruction
 texts) so that `ros2 topic echo` is readable. Builders take an optional message to refill in place (saves
@@ -16,8 +17,10 @@ import numpy as np
 
 import hcrl_msgs.msg as M
 from hcrl_ros.world.objects import ACTIONS, GRID_SIZE, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, OBJECTS, VERBS
-from hcrl_ros.protocol import InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo
-from hcrl_ros.world.tasks import KIND_TEXT, MAX_INSTRUCTIONS, NUM_KINDS
+from hcrl_ros.protocol import (
+    ID_HEX_DIGITS, InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo, is_hex_id,
+)
+from hcrl_ros.world.tasks import MAX_INSTRUCTIONS, NUM_KINDS, Instruction
 
 NUM_VERBS = len(VERBS)
 GRID_CELLS = NUM_CHANNELS * GRID_SIZE * GRID_SIZE
@@ -33,6 +36,13 @@ def _check_id(what: str, value: int, limit: int, names=None) -> int:
     if not 0 <= value < limit:
         known = f" ({', '.join(names)})" if names is not None and limit <= 16 else ""
         raise Rejected(f"{what} {value} out of range 0..{limit - 1}{known}")
+    return value
+
+
+def _check_hex_id(what: str, value: str) -> str:
+    value = str(value)
+    if not is_hex_id(value):
+        raise Rejected(f"{what} {value!r} is not {ID_HEX_DIGITS} lowercase hex digits")
     return value
 
 
@@ -64,7 +74,14 @@ def observation_msg(grid: np.ndarray, info: ObservationInfo, stamp=None, msg=Non
     msg.instructions_completed, msg.num_instructions = info.instructions_completed, info.num_instructions
     msg.current_instruction = info.current_instruction
     msg.current_instruction_text = info.current_instruction_text
+    msg.run_id, msg.instructions_digest = info.run_id, info.instructions_digest
     return msg
+
+
+def observation_binding(msg) -> tuple[str, str]:
+    """(run_id, instructions_digest) of an Observation: the env's run and its episode's list."""
+    return (_check_hex_id("observation run_id", msg.run_id),
+            _check_hex_id("observation instructions_digest", msg.instructions_digest))
 
 
 def observation_from_msg(msg) -> np.ndarray:
@@ -89,14 +106,16 @@ def observation_info(msg) -> ObservationInfo:
         agent_col=int(msg.agent_col), reward=float(msg.reward), episode_return=float(msg.episode_return),
         done=bool(msg.done), success=bool(msg.success), instructions_completed=int(msg.instructions_completed),
         num_instructions=int(msg.num_instructions), current_instruction=int(msg.current_instruction),
-        current_instruction_text=str(msg.current_instruction_text))
+        current_instruction_text=str(msg.current_instruction_text), run_id=str(msg.run_id),
+        instructions_digest=str(msg.instructions_digest))
 
 
 # ---------------------------------------------------------------- instruction list
-def instruction_list_msg(instructions, episode: int, split: str, max_steps: int, stamp=None) -> M.InstructionList:
+def instruction_list_msg(instructions, episode: int, split: str, max_steps: int, run_id: str = "",
+                         stamp=None) -> M.InstructionList:
     msg = M.InstructionList()
     _stamp(msg, stamp)
-    msg.episode, msg.split, msg.max_steps = episode, split, max_steps
+    msg.run_id, msg.episode, msg.split, msg.max_steps = run_id, episode, split, max_steps
     msg.kinds = bytes(i.kind for i in instructions)
     msg.objects = bytes(i.obj for i in instructions)
     msg.texts = [i.text for i in instructions]
@@ -113,12 +132,18 @@ def instruction_list_from_msg(msg) -> InstructionList:
     for i, (k, o) in enumerate(zip(kinds, objects)):
         _check_id(f"instruction {i}: kind", k, NUM_KINDS)
         _check_id(f"instruction {i}: object", o, NUM_OBJECTS)
-    texts = tuple(msg.texts)
-    if len(texts) != len(kinds):  # texts are for people; rebuild them rather than reject
-        texts = tuple(f"{KIND_TEXT[k]} {OBJECTS[o]}" for k, o in zip(kinds, objects))
+    texts = tuple(str(t) for t in msg.texts)
+    if len(texts) != len(kinds):
+        raise Rejected(f"instruction list has {len(kinds)} kinds but {len(texts)} texts")
+    for i, (k, o, text) in enumerate(zip(kinds, objects, texts)):
+        # what a policy reads may be the ids or the words: a list whose words say something else is refused
+        expected = Instruction(int(k), int(o)).text
+        if text != expected:
+            raise Rejected(f"instruction {i}: text {text!r} does not match kind {k}, object {o} ({expected!r})")
     if msg.max_steps < 1:
         raise Rejected(f"instruction list max_steps {msg.max_steps}, expected >= 1")
-    return InstructionList(int(msg.episode), str(msg.split), kinds, objects, texts, int(msg.max_steps))
+    run_id = _check_hex_id("instruction list run_id", msg.run_id)
+    return InstructionList(int(msg.episode), str(msg.split), kinds, objects, texts, int(msg.max_steps), run_id)
 
 
 # ---------------------------------------------------------------- termination

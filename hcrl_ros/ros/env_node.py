@@ -3,8 +3,9 @@
     ros2 run / python -m hcrl_ros.ros.env_node --ros-args -r __ns:=/hcrl -p split:=test1 -p seed:=3
 
 Publishes (relative names, under the node's namespace, default /hcrl):
-  instructions     hcrl_msgs/InstructionList  latched (transient local), once per episode
-  observation      hcrl_msgs/Observation      after every reset and step (a round starts here)
+  instructions     hcrl_msgs/InstructionList  latched (transient local), once per episode, with the run id
+  observation      hcrl_msgs/Observation      after every reset and step (a round starts here), with the run
+                                              id and the digest of the episode's list (docs/design.md §2)
   episode_summary  hcrl_msgs/EpisodeSummary   latched (keep last 100), once per finished or aborted episode
 Subscribes:
   action           hcrl_msgs/Action           the answer to the current observation, (episode, step) keyed
@@ -36,7 +37,7 @@ Parameters (read-only unless noted):
 
 The world does everything: after a terminal step it has already reset itself; this node publishes the
 terminal observation (done=True), the EpisodeSummary, then the next episode's InstructionList and first
-observation.
+observation. The run id is drawn at start (protocol.new_run_id), so a restarted env is a new run.
 """
 from __future__ import annotations
 
@@ -130,9 +131,12 @@ class EnvNode(RoundNode):
         self._published_at = 0.0
         self._obs_msg = M.Observation()
         self._episode_instructions = []
+        self._episode_digest = ""
         self._map_size = 0
+        self.run_id = P.new_run_id()
         self.get_logger().info(
-            f"env ready: split={self.split} seed={self.seed} episodes={self.max_episodes or 'unlimited'} "
+            f"env ready: run {self.run_id} split={self.split} seed={self.seed} "
+            f"episodes={self.max_episodes or 'unlimited'} "
             f"forgiving={self.forgiving} step_limit={self.world.max_steps} "
             f"instructions={'; '.join(map(str, config.instructions)) if config.instructions else '(drawn)'}; "
             f"waiting for {self.min_subscribers} observation subscribers, an action and a subtask publisher")
@@ -185,7 +189,8 @@ class EnvNode(RoundNode):
             episode=self.episode, step=int(w.steps[0]), map_size=self._map_size, agent_row=int(w.agent[0, 0]),
             agent_col=int(w.agent[0, 1]), reward=0.0, episode_return=float(w.episode_return[0]), done=False,
             success=False, instructions_completed=current, num_instructions=n, current_instruction=current,
-            current_instruction_text=instr[current].text if current < n else "")
+            current_instruction_text=instr[current].text if current < n else "", run_id=self.run_id,
+            instructions_digest=self._episode_digest)
 
     def _start_episode(self) -> None:
         if self._pending_config is not None:
@@ -194,10 +199,12 @@ class EnvNode(RoundNode):
             self._pending_config = None
         w = self.world
         self._traj_actions, self._traj_rewards = [], []
-        self._episode_instructions = w.instruction_list(0)
+        self._episode_instructions = instr = w.instruction_list(0)
+        self._episode_digest = P.instructions_digest(self.split, [i.kind for i in instr], [i.obj for i in instr],
+                                                     [i.text for i in instr], w.max_steps)
         self._map_size = int(w.map_size[0])
         self.publish(self.instructions_pub, C.instruction_list_msg(
-            self._episode_instructions, self.episode, self.split, w.max_steps, stamp=self.stamp()))
+            instr, self.episode, self.split, w.max_steps, run_id=self.run_id, stamp=self.stamp()))
         self.phase = "running"
         self._publish_observation(w.obs[0], self._episode_info())
         self.get_logger().debug(f"episode {self.episode} started")
@@ -273,7 +280,8 @@ class EnvNode(RoundNode):
                 agent_row=agent // GRID_SIZE, agent_col=agent % GRID_SIZE, reward=float(reward[0]),
                 episode_return=float(info.episode_return[0]), done=True, success=bool(info.success[0]),
                 instructions_completed=completed, num_instructions=num, current_instruction=completed,
-                current_instruction_text=instr[completed].text if completed < num else "")
+                current_instruction_text=instr[completed].text if completed < num else "", run_id=self.run_id,
+                instructions_digest=self._episode_digest)
             self._publish_observation(grid, terminal)
             self._end_episode(steps=terminal.step, episode_return=terminal.episode_return,
                               success=terminal.success, completed=completed, num=num)

@@ -3,8 +3,12 @@
     python -m hcrl_ros.ros.meta_controller_node --ros-args -r __ns:=/hcrl -p policy:=scripted -p enemy_aware:=true
 
 Subscribes (relative names, namespace default /hcrl):
-  instructions  hcrl_msgs/InstructionList   latched; buffered by episode (it may arrive after the episode's
-                                            first observation: different topics are not ordered)
+  instructions  hcrl_msgs/InstructionList   latched; candidates buffered by (run id, episode, digest) until
+                                            the episode's observations name theirs (they may come before or
+                                            after it: different topics are not ordered). Anyone can publish
+                                            here, so only the list whose run id and digest match the
+                                            observations' is used; the others are rejected as mismatched
+                                            (docs/design.md §2)
   observation   hcrl_msgs/Observation       s_t
   termination   hcrl_msgs/Termination       b_t, from the subtask controller (may arrive before s_t: buffered)
 Publishes:
@@ -19,6 +23,7 @@ still published only once the termination has arrived), status_period (5.0: seco
 """
 from __future__ import annotations
 
+import itertools
 import time
 
 from rcl_interfaces.msg import ParameterDescriptor
@@ -29,13 +34,73 @@ from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, classify_next, run_node
 from hcrl_ros.ros.policies import make_meta_policy
 from hcrl_ros.ros.qos import (
-    INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC,
+    INSTRUCTIONS_TOPIC, LATCHED_READER_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC,
 )
 from hcrl_ros.world.objects import NUM_OBJECTS, VERBS
 from hcrl_ros.world.tasks import subtask_name
 
-KEEP_LISTS = 4     # instruction lists kept (by episode)
+KEEP_LISTS = 8     # candidate instruction lists kept, not yet bound to an episode
 KEEP_PENDING = 4   # early terminations kept (by key)
+
+
+def list_key(lst: P.InstructionList) -> tuple[str, int, str]:
+    """What tells instruction lists apart: (run id, episode, digest)."""
+    return lst.run_id, lst.episode, lst.digest
+
+
+class ListCandidates:
+    """Instruction lists heard on `instructions` and not yet bound to an episode, by (run id, episode,
+    digest). The bound is kept against a flood of spoofed lists: what goes first is a list of another run
+    than the observations' (kept at all only for an env that restarts: its first list may come before its
+    first observation), then the list for the furthest episode, then the oldest; the env's real list for the
+    next episode, published just before that episode's first observation, is the last to go."""
+
+    def __init__(self, limit: int = KEEP_LISTS):
+        self.limit = limit
+        self.lists: dict[tuple[str, int, str], tuple[int, P.InstructionList]] = {}  # key -> (arrival, list)
+        self._arrival = itertools.count()
+
+    def __len__(self):
+        return len(self.lists)
+
+    def __contains__(self, key) -> bool:
+        return key in self.lists
+
+    def add(self, lst: P.InstructionList, run_id: str | None, episode: int | None) -> P.InstructionList | None:
+        """Keep `lst` (the observations followed are of `run_id`, in `episode`); the list given up for the
+        bound, if one is (it may be `lst` itself)."""
+        self.lists[list_key(lst)] = (next(self._arrival), lst)
+        if len(self.lists) <= self.limit:
+            return None
+
+        def worth(item):  # higher: keep
+            (run, e, _), (arrival, _) = item
+            ours = run == run_id
+            return ours, -(e - episode) if ours and episode is not None else 0, arrival
+
+        key, (_, dropped) = min(self.lists.items(), key=worth)
+        del self.lists[key]
+        return dropped
+
+    def bind(self, run_id: str, episode: int, digest: str):
+        """At an observation of (run_id, episode) naming `digest`: the episode's list (or None, not heard
+        yet), and [(list, kind, reason)] of the lists that this observation rules out: the same run's lists
+        for earlier episodes (stale), and every other list for this episode or an earlier one (mismatched)."""
+        found, ruled_out = None, []
+        for key, (_, lst) in list(self.lists.items()):
+            run, e, d = key
+            if key == (run_id, episode, digest):
+                found = lst
+            elif e > episode:
+                continue
+            elif run == run_id and e < episode:
+                ruled_out.append((lst, "stale", f"episode {e} (current episode {episode})"))
+            elif run != run_id:
+                ruled_out.append((lst, "mismatched", f"episode {e}: run id {run}, the observations' is {run_id}"))
+            else:
+                ruled_out.append((lst, "mismatched", f"episode {e}: digest {d}, the observations' is {digest}"))
+            del self.lists[key]
+        return found, ruled_out
 
 
 class MetaControllerNode(RoundNode):
@@ -50,16 +115,17 @@ class MetaControllerNode(RoundNode):
         self.policy = make_meta_policy(self.policy_name, values)
 
         self.subtask_pub = self.create_publisher(M.SubtaskArguments, SUBTASK_TOPIC, ROUND_QOS)
-        self.create_subscription(M.InstructionList, INSTRUCTIONS_TOPIC, self._on_instructions, LATCHED_QOS)
+        self.create_subscription(M.InstructionList, INSTRUCTIONS_TOPIC, self._on_instructions, LATCHED_READER_QOS)
         self.create_subscription(M.Observation, OBSERVATION_TOPIC, self._on_observation, ROUND_QOS)
         self.create_subscription(M.Termination, TERMINATION_TOPIC, self._on_termination, ROUND_QOS)
 
-        self.lists: dict[int, P.InstructionList] = {}
+        self.candidates = ListCandidates()
+        self.list: P.InstructionList | None = None  # the current episode's, bound by the observations
         self.pending: dict[tuple[int, int], P.TerminationInfo] = {}
         self.current: tuple[int, int] | None = None
         self.obs = self.info = self.termination = None
         self.done = self.answered = False
-        self.policy_episode: int | None = None
+        self.policy_list: tuple[str, int, str] | None = None  # (run id, episode, digest) the policy was reset for
         self.last: P.SubtaskDecision | None = None
         self.episodes = 0
         self._msg = M.SubtaskArguments()
@@ -77,16 +143,29 @@ class MetaControllerNode(RoundNode):
         except C.Rejected as err:
             self.reject("instructions", "invalid", f"episode {msg.episode}: {err}")
             return
-        if lst.episode in self.lists:
-            self.reject("instructions", "duplicate", f"episode {lst.episode}")
+        key = list_key(lst)
+        if key in self.candidates or (self.list is not None and key == list_key(self.list)):
+            self.reject("instructions", "duplicate", f"episode {lst.episode} (run {lst.run_id}, digest {lst.digest})")
             return
-        if self.current is not None and lst.episode < self.current[0]:
-            self.reject("instructions", "stale", f"episode {lst.episode} (current episode {self.current[0]})")
-            return
-        self.lists[lst.episode] = lst
-        for e in sorted(self.lists)[:-KEEP_LISTS]:
-            del self.lists[e]
-        self._try_answer()
+        episode = self.current[0] if self.current is not None else None
+        # not decidable yet: before any observation, for a later episode, or another run's (an env restarting)
+        if lst.run_id != self.run_id or episode is None or lst.episode > episode:
+            dropped = self.candidates.add(lst, self.run_id, episode)
+            if dropped is not None:
+                self.reject("instructions", "out_of_order",
+                            f"episode {dropped.episode} (run {dropped.run_id}): more than {KEEP_LISTS} lists "
+                            f"waiting for their episode")
+        elif lst.episode < episode:
+            self.reject("instructions", "stale", f"episode {lst.episode} (current episode {episode})")
+        elif self.list is None and lst.digest == self.info.instructions_digest:
+            self.list = lst
+            self._try_answer()
+        else:
+            self.reject("instructions", "mismatched", f"episode {lst.episode}: digest {lst.digest}, the "
+                                                      f"observations' is {self.info.instructions_digest}")
+
+    def on_new_run(self) -> None:
+        self.pending.clear()  # terminations of the run followed before
 
     def _resend_answer(self) -> None:
         if self.answered:
@@ -99,9 +178,11 @@ class MetaControllerNode(RoundNode):
         key = (msg.episode, msg.step)
         if self.current is None or key[0] != self.current[0]:
             self.episodes += 1
-            for e in [e for e in self.lists if e < key[0]]:
-                del self.lists[e]
         self.current, self.obs, self.info = key, grid, C.observation_info(msg)
+        if self.list is None or list_key(self.list) != (self.run_id, key[0], self.info.instructions_digest):
+            self.list, ruled_out = self.candidates.bind(self.run_id, key[0], self.info.instructions_digest)
+            for lst, kind, reason in ruled_out:
+                self.reject("instructions", kind, reason)
         self.done, self.answered = self.info.done, False
         self.termination = self.pending.pop(key, None)
         self.pending = {k: v for k, v in self.pending.items() if k > key}
@@ -144,13 +225,13 @@ class MetaControllerNode(RoundNode):
         if self.termination is None and not self.early:
             return
         episode, step = self.current
-        lst = self.lists.get(episode)
+        lst = self.list
         if lst is None:
             return  # the episode's InstructionList has not arrived yet: answer when it does
         if self.decision is None:
-            if self.policy_episode != episode:
+            if self.policy_list != list_key(lst):
                 self.policy.reset(lst)
-                self.policy_episode = episode
+                self.policy_list = list_key(lst)
             t0 = time.perf_counter()
             d = self.policy.decide(self.obs, self.info, lst, self.termination)
             self.compute["decide"].add(time.perf_counter() - t0)
@@ -168,7 +249,7 @@ class MetaControllerNode(RoundNode):
     def status_line(self) -> str:
         waiting = "-"
         if self.current is not None and not (self.done or self.answered):
-            waiting = ("instructions" if self.current[0] not in self.lists
+            waiting = ("instructions" if self.list is None
                        else "termination" if self.termination is None else "-")
         sub = subtask_name(self.last.verb, self.last.target) if self.last else "none"
         return (f"episode {self.current[0] if self.current else '-'} step {self.current[1] if self.current else '-'}; "
@@ -178,7 +259,8 @@ class MetaControllerNode(RoundNode):
 
     def stats(self) -> dict:
         d = super().stats()
-        d.update(rounds=self.rounds, episodes=self.episodes, policy=self.policy_name)
+        d.update(rounds=self.rounds, episodes=self.episodes, policy=self.policy_name,
+                 lists_waiting=len(self.candidates))
         return d
 
 

@@ -8,8 +8,14 @@ classifies each incoming key against it:
   stale        an older key (an earlier step or episode)
   out_of_order a key further ahead than the next one expected (a skipped step, a future episode's step > 0)
   invalid      an id out of range or a malformed field (convert.Rejected)
+  mismatched   an instruction list that is not the one the env's observations name (another run id or
+               another digest: docs/design.md §2)
 Ignored messages are counted per kind; the first of each kind is logged with its detail, later ones only
 show in the periodic status line and the final statistics.
+
+Env runs. Every observation carries the run id its env node drew at start. The controllers follow the run
+of the observations: one with a run id other than the run followed so far (an env restarted) starts afresh,
+as a node that has just started does (it joins at that observation).
 
 Main loop. `rclpy.experimental.EventsExecutor.spin()` never returns after shutdown or SIGINT in rclpy 7.1.6
 (docs/design.md §6), so `run_node` drives it with `while rclpy.ok(): executor.spin_once(timeout_sec=...)`
@@ -31,7 +37,7 @@ from rclpy.node import Node
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.qos import DEFAULT_NAMESPACE, publish_with_retry, wait_for_subscribers
 
-REJECT_KINDS = ("stale", "duplicate", "out_of_order", "invalid")
+REJECT_KINDS = ("stale", "duplicate", "out_of_order", "invalid", "mismatched")
 
 
 def classify_next(key: tuple[int, int], current: tuple[int, int] | None) -> str:
@@ -75,7 +81,7 @@ class Rejections:
         name = f"{topic}.{kind}"
         self.counts[name] += 1
         if self.counts[name] == 1:
-            what = "rejected" if kind == "invalid" else f"ignored {kind.replace('_', '-')}"
+            what = "rejected" if kind in ("invalid", "mismatched") else f"ignored {kind.replace('_', '-')}"
             self.logger.warning(f"{what} {topic} message: {detail} "
                                 f"(logged once; later ones are counted in the status line)")
 
@@ -119,6 +125,8 @@ class RoundNode(Node):
         self._round_clock = self.get_clock()
         self.rounds = 0
         self._cpu_marks = None  # (rounds, process CPU s) at the first and the latest round
+        self.run_id: str | None = None  # the env run whose observations this node follows
+        self.run_changes = 0            # times the observations' run id changed (an env restarted)
 
     def count_round(self) -> None:
         """One more round answered; keeps this process's CPU time per round (in stats())."""
@@ -156,11 +164,18 @@ class RoundNode(Node):
 
     # -- receiving
     def accept_observation(self, msg, on_duplicate=None):
-        """The observation's grid if `msg` is the round after `self.current`; else None, the message
-        rejected and counted (and `on_duplicate()` called for a copy of the current round: the env re-sent
-        it, so a peer may have missed our answers)."""
+        """The observation's grid if `msg` is the round after `self.current` (or of another env run: then
+        `self.current` is None and `on_new_run()` has been called); else None, the message rejected and
+        counted (and `on_duplicate()` called for a copy of the current round: the env re-sent it, so a peer
+        may have missed our answers)."""
         key = (msg.episode, msg.step)
-        kind = classify_next(key, self.current)
+        try:
+            run_id, _ = C.observation_binding(msg)
+        except C.Rejected as err:
+            self.reject("observation", "invalid", f"episode {key[0]} step {key[1]}: {err}")
+            return None
+        new_run = run_id != self.run_id
+        kind = classify_next(key, None if new_run else self.current)
         if kind != "ok":
             self.reject("observation", kind, f"episode {key[0]} step {key[1]} (current: {self.current})")
             if kind == "duplicate" and on_duplicate is not None:
@@ -171,8 +186,20 @@ class RoundNode(Node):
         except C.Rejected as err:
             self.reject("observation", "invalid", f"episode {key[0]} step {key[1]}: {err}")
             return None
+        if new_run:
+            if self.run_id is not None:
+                self.run_changes += 1
+            self.get_logger().info(
+                f"following env run {run_id} from episode {key[0]} step {key[1]}"
+                + (f" (was run {self.run_id} at {self.current})" if self.run_id is not None else ""),
+                throttle_duration_sec=5.0)
+            self.run_id, self.current = run_id, None
+            self.on_new_run()
         self.hop["observation"].add(self.age(msg.header.stamp))
         return grid
+
+    def on_new_run(self) -> None:
+        """Drop what belongs to the env run followed before (subclasses extend); `self.current` is None."""
 
     def accept_answer(self, topic: str, msg, convert, *, answered: bool, last_key=None, state: str = "",
                       on_duplicate=None):
@@ -216,6 +243,8 @@ class RoundNode(Node):
             "ignored": dict(self.reject.counts),
             "publish_failures": self.publish_failures,
             "resent": self.resent,
+            "run_id": self.run_id,
+            "run_changes": self.run_changes,
             "hop_latency": {k: v.as_dict() for k, v in self.hop.items()},
             "compute": {k: v.as_dict() for k, v in self.compute.items()},
             "cpu_us_per_round": self._cpu_per_round(),

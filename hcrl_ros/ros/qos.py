@@ -8,6 +8,9 @@ ROUND_QOS     reliable, volatile, keep_last 100 -- the lock-step round topics (o
               KEEP_ALL would (docs/design.md §2). Volatile: a late joiner must not act on old rounds.
 LATCHED_QOS   reliable, transient_local, keep_last 1 -- the episode's instruction list: published once per
               episode, and a controller that starts (or restarts) mid-episode still receives the current one.
+LATCHED_READER_QOS  reliable, transient_local, keep_all -- how the meta controller reads `instructions`:
+              anyone can publish there, and a keep_last reader overwrites what its callback has not taken
+              yet (docs/design.md §6), so a burst of other publishers' lists could push out the env's.
 SUMMARY_QOS   reliable, transient_local, keep_last 100 -- episode summaries: a monitor or recorder that joins
               late still gets the last 100 episodes; a volatile subscriber (e.g. `ros2 topic echo`) simply
               gets new ones (transient_local publisher + volatile subscriber is compatible, the reverse not).
@@ -40,6 +43,11 @@ LATCHED_QOS = QoSProfile(
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
     history=HistoryPolicy.KEEP_LAST,
     depth=1,
+)
+LATCHED_READER_QOS = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    history=HistoryPolicy.KEEP_ALL,
 )
 SUMMARY_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
