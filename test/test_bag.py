@@ -23,6 +23,7 @@ from rclpy.serialization import serialize_message
 import hcrl_msgs.msg as M
 from hcrl_ros import bags as B
 from hcrl_ros.bags import format as F
+from hcrl_ros.protocol import instructions_digest
 from hcrl_ros.ros.qos import TOPICS, resolve_topic
 
 SEP = "=" * 80
@@ -35,6 +36,9 @@ class Rec(NamedTuple):
     msg: object
     log_time: int
     data: bytes  # serialized once: CDR padding bytes are not deterministic across serializations
+
+
+SYNTHETIC_RUN = "5a5a5a5a5a5a5a5a"  # the run id of synthetic_episodes' env
 
 
 def synthetic_episodes(episodes: int = 2, steps: int = 5, namespace: str = "/hcrl", t0: int = 1_700_000_000_000_000_000,
@@ -57,15 +61,18 @@ def synthetic_episodes(episodes: int = 2, steps: int = 5, namespace: str = "/hcr
 
     for episode in range(episodes):
         success = successes[episode % len(successes)]
-        add("instructions", M.InstructionList(episode=episode, split="train", kinds=[0, 1], objects=[0, 3],
-                                              texts=["Visit cow", "Pick up pig"], max_steps=steps + 10))
+        texts = ["Visit cow", "Pick up pig"]
+        add("instructions", M.InstructionList(run_id=SYNTHETIC_RUN, episode=episode, split="train", kinds=[0, 1],
+                                              objects=[0, 2], texts=texts, max_steps=steps + 10))
+        digest = instructions_digest("train", [0, 1], [0, 2], texts, steps + 10)
         for step in range(steps + 1):
             done = step == steps
             obs = M.Observation(episode=episode, step=step, channels=18, height=10, width=10, map_size=10,
                                 agent_row=step % 10, agent_col=episode % 10, reward=-0.1 if step else 0.0,
                                 episode_return=-0.1 * step, done=done, success=done and success,
                                 num_instructions=2, current_instruction=0,
-                                current_instruction_text="Visit cow")
+                                current_instruction_text="Visit cow", run_id=SYNTHETIC_RUN,
+                                instructions_digest=digest)
             grid = [0] * 1800
             grid[(step * 7) % 1800] = 1
             obs.grid = grid
@@ -397,7 +404,7 @@ def test_iter_episodes_groups_each_episode_and_flags_cut_ones(tmp_path):
     assert [e.summary.success for e in episodes] == [True, False, True]
     e = episodes[1]
     assert e.steps == [0, 1, 2, 3, 4] and sorted(e.actions) == [0, 1, 2, 3]
-    assert e.instructions.texts == ["Visit cow", "Pick up pig"] and len(e.observations[0].grid) == 1800
+    assert e.bound_instructions()[0].texts == ["Visit cow", "Pick up pig"] and len(e.observations[0].grid) == 1800
     # cut in the middle of the last episode: it comes last, without summary, not complete
     cut = write_bag(tmp_path / "cut", messages[:-5])
     episodes = list(B.iter_episodes(cut))
@@ -428,3 +435,36 @@ def test_iter_episodes_groups_each_episode_and_flags_cut_ones(tmp_path):
     gap = write_bag(tmp_path / "gap", [m for m in messages if not (m.topic.endswith("/observation")
                                                                   and m.msg.episode == 0 and m.msg.step == 2)])
     assert [e.complete for e in B.iter_episodes(gap)] == [False, True, True]
+
+
+def test_reader_takes_the_list_the_observations_name_and_counts_the_others(tmp_path):
+    """Anyone can publish on `instructions`: a bag holding spoofed lists (another list with the env's run id,
+    another run id, one for a far episode, one for an episode already handed out) still gives the episodes
+    with the env's lists; the others are counted, and an episode with only spoofed lists is skipped."""
+    messages = synthetic_episodes(episodes=4, steps=3)
+    by_episode = {m.msg.episode: k for k, m in reversed(list(enumerate(messages))) if m.topic.endswith("/instructions")}
+
+    def spoof(episode, run_id=SYNTHETIC_RUN, texts=("Visit pig",), kinds=(0,), objects=(2,)):
+        msg = M.InstructionList(run_id=run_id, episode=episode, split="train", kinds=list(kinds),
+                                objects=list(objects), texts=list(texts), max_steps=13)
+        return Rec(resolve_topic("instructions"), TOPICS["instructions"][0], msg, 0, serialize_message(msg))
+
+    spoofed = list(messages)
+    spoofed.insert(by_episode[1], spoof(1))                          # before the env's, same run id
+    spoofed.insert(by_episode[1] + 2, spoof(1, "0000000000000000"))  # after it, another run id
+    spoofed.insert(by_episode[1] + 3, spoof(99))                     # a far episode: must not end episode 1
+    spoofed.insert(by_episode[2] + 5, spoof(0))  # after observation (2, 0): episode 0 handed out, so it is late
+    spoofed = [m._replace(log_time=messages[0].log_time + i) for i, m in enumerate(spoofed)]
+    episodes, report = B.read_episodes(write_bag(tmp_path / "spoofed", spoofed))
+    assert [e.episode for e in episodes] == [0, 1, 2, 3]
+    assert all(e.instruction_texts == ("Visit cow", "Pick up pig") for e in episodes)
+    assert report.mismatched_lists == 2 and report.late == 1
+    assert dict(report.skipped) == {"not_recorded": 1}  # episode 99: a list only
+    assert "2 instruction lists not the episode's dropped" in report.line()
+    # the env's list of episode 2 lost, a spoofed one there: the episode is skipped, not trained on
+    lost = [m for k, m in enumerate(messages) if k != by_episode[2]]
+    lost.insert(by_episode[2], spoof(2))
+    lost = [m._replace(log_time=messages[0].log_time + i) for i, m in enumerate(lost)]
+    episodes, report = B.read_episodes(write_bag(tmp_path / "lost", lost))
+    assert [e.episode for e in episodes] == [0, 1, 3] and dict(report.skipped) == {"missing_instructions": 1}
+    assert "(1 other list(s) of the episode)" in report.details[0][3] and report.mismatched_lists == 1

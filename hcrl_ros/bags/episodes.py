@@ -45,6 +45,11 @@ Broken episodes are skipped and counted by reason (EpisodeReport.skipped), the r
     conflicting_duplicate  two different messages with the same (episode, step) on one topic
     invalid              a message that does not decode into a valid grid / ids
 
+The episode's instruction list is the one its observations name: the same run id, and the digest they carry
+(docs/design.md §2). Anyone on the domain can publish on `instructions`, so a bag may hold other lists for an
+episode (a spoofer's, another env's); they are dropped and counted (report.mismatched_lists). A recording made
+before observations carried the binding has one list per episode, which is used.
+
 Identical copies of a message (the env re-sends an observation that got no answer, and the controllers
 their answers) are expected and dropped (report.duplicates). An episode whose EpisodeSummary is missing but
 whose terminal observation is there is complete (the summary is only a cross-check) and counted in
@@ -62,6 +67,7 @@ from typing import Any, Iterable, Iterator
 
 import numpy as np
 
+from hcrl_ros.protocol import instructions_digest
 from hcrl_ros.world.experts import events_from_observations
 from hcrl_ros.world.objects import GRID_SIZE, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.world import subtask_done
@@ -100,7 +106,17 @@ def _content(part: str, msg) -> tuple:
         return (int(msg.action), round(float(msg.probability), 6))
     if part == "subtasks":
         return (int(msg.verb), int(msg.target))
+    if part == "instructions":
+        return (_run_id(msg), _list_digest(msg))
     return (int(msg.verb), int(msg.target), bool(msg.terminated))
+
+
+def _run_id(msg) -> str:
+    return str(getattr(msg, "run_id", ""))  # '' in bags recorded before messages carried it
+
+
+def _list_digest(msg) -> str:
+    return instructions_digest(msg.split, bytes(msg.kinds), bytes(msg.objects), msg.texts, msg.max_steps)
 
 
 @dataclass
@@ -111,7 +127,7 @@ class RecordedEpisode:
     conflict, named in `conflicts` (the first copy is kept)."""
     source: str
     episode: int
-    instructions: Any = None  # the (latest) InstructionList of the episode
+    instruction_lists: list = field(default_factory=list)  # every different InstructionList of the episode
     observations: dict = field(default_factory=dict)  # step -> Observation
     terminations: dict = field(default_factory=dict)  # step -> Termination
     subtasks: dict = field(default_factory=dict)      # step -> SubtaskArguments
@@ -126,7 +142,10 @@ class RecordedEpisode:
             self.summary = msg
             return
         if part == "instructions":
-            self.instructions = msg
+            if any(_content(part, held) == _content(part, msg) for held in self.instruction_lists):
+                self.duplicates += 1
+            else:
+                self.instruction_lists.append(msg)
             return
         table, step = getattr(self, part), int(msg.step)
         held = table.get(step)
@@ -145,10 +164,28 @@ class RecordedEpisode:
         return sorted(self.observations)
 
     @property
+    def bindings(self) -> set[tuple[str, str]]:
+        """{(run_id, instructions_digest)} of the episode's observations: one pair in a sound recording,
+        ('', '') in one made before observations carried them."""
+        return {(_run_id(o), str(getattr(o, "instructions_digest", ""))) for o in self.observations.values()}
+
+    def bound_instructions(self):
+        """(the InstructionList the observations name or None, the number of other lists of the episode)."""
+        bindings = self.bindings
+        if len(bindings) != 1:
+            return None, len(self.instruction_lists)
+        (run_id, digest), = bindings
+        if not digest:  # recorded before the binding: only an episode's single list can be told to be its own
+            found = self.instruction_lists if len(self.instruction_lists) == 1 else []
+        else:
+            found = [m for m in self.instruction_lists if _content("instructions", m) == (run_id, digest)]
+        return (found[0] if found else None), len(self.instruction_lists) - len(found)
+
+    @property
     def message_count(self) -> int:
         """Every message of the episode read from the bag, copies included."""
         return (sum(len(getattr(self, part)) for part in _ROUND_PARTS) + (self.summary is not None)
-                + (self.instructions is not None) + self.duplicates + len(self.conflicts))
+                + len(self.instruction_lists) + self.duplicates + len(self.conflicts))
 
     @property
     def complete(self) -> bool:
@@ -182,10 +219,12 @@ class EpisodeGrouping:
     def __iter__(self) -> Iterator[RecordedEpisode]:
         # Messages of different topics (and publishers) are received in slightly different orders than they
         # were sent: the summary before the last observation, the last action after the next episode's first
-        # observation (seen with `hcrl run`). So an episode is handed out only once its file has reached the
-        # episode after next, or at the end; a message that comes later still is dropped and counted.
+        # observation (seen with `hcrl run`). So an episode is handed out only once its file has observations
+        # of the episode after next, or at the end; a message that comes later still is dropped and counted.
+        # Only observations move on: anyone can publish an instruction list for any episode number.
         open_episodes: dict[tuple[str, int], RecordedEpisode] = {}
         handed_out: set[tuple[str, int]] = set()
+        observed: dict[str, int] = {}  # file -> the latest episode number of its observations
         for m in self.reader:
             part = _PART_OF_TYPE.get(m.type)
             if part is None or m.message is None:
@@ -199,12 +238,14 @@ class EpisodeGrouping:
                     log.warning("%s: a %s of episode %d came after the episode was handed out; dropped",
                                 m.file, m.type.rsplit("/", 1)[-1], number)
                     continue
+                ep = open_episodes[key] = RecordedEpisode(m.file, number)
+            ep.add(part, m.message)
+            if part == "observations" and number > observed.get(m.file, -1):
+                observed[m.file] = number
                 done = [k for k in open_episodes if k[0] == m.file and k[1] < number - 1]
                 for k in sorted(done, key=lambda k: k[1]):
                     handed_out.add(k)
                     yield open_episodes.pop(k)
-                ep = open_episodes[key] = RecordedEpisode(m.file, number)
-            ep.add(part, m.message)
         yield from sorted(open_episodes.values(), key=lambda e: (e.source, e.episode))
 
 
@@ -292,6 +333,7 @@ class EpisodeReport:
     skipped: Counter = field(default_factory=Counter)
     details: list = field(default_factory=list)  # (source, episode, reason, detail)
     duplicates: int = 0              # identical copies dropped
+    mismatched_lists: int = 0        # instruction lists not named by their episode's observations (dropped)
     without_summary: int = 0         # kept episodes that had no EpisodeSummary
     damage: list = field(default_factory=list)   # the bags' damage warnings (truncation, ...)
     late: int = 0                    # messages that came after their episode was handed out (dropped)
@@ -304,6 +346,7 @@ class EpisodeReport:
         return {"bags": list(self.bags), "messages": self.messages, "episodes": self.episodes,
                 "steps": self.steps, "successes": self.successes, "skipped": dict(self.skipped),
                 "skipped_total": self.skipped_total, "duplicates": self.duplicates,
+                "mismatched_lists": self.mismatched_lists,
                 "without_summary": self.without_summary, "late_messages": self.late,
                 "damage": list(self.damage), "details": [list(d) for d in self.details[:50]]}
 
@@ -312,6 +355,8 @@ class EpisodeReport:
         return (f"{self.episodes} episodes ({self.steps} steps, success {self.successes}/{self.episodes}) from "
                 f"{len(self.bags)} bag(s), {self.messages} messages; skipped: {skipped}"
                 + (f"; {self.duplicates} duplicate messages dropped" if self.duplicates else "")
+                + (f"; {self.mismatched_lists} instruction lists not the episode's dropped"
+                   if self.mismatched_lists else "")
                 + (f"; {len(self.damage)} damage warning(s)" if self.damage else ""))
 
 
@@ -368,6 +413,8 @@ class EpisodeReader:
     def _finish(self, source: str, group: RecordedEpisode, at_end: bool) -> Iterator[Episode]:
         self.report.duplicates += group.duplicates
         self.report.messages += group.message_count
+        if group.observations:  # without them (a latched list only) no list can be told to be the episode's
+            self.report.mismatched_lists += group.bound_instructions()[1]
         try:
             if group.conflicts:
                 raise _Broken("conflicting_duplicate", group.conflicts[0])
@@ -421,8 +468,14 @@ def _build(source: str, ep: RecordedEpisode, at_end: bool) -> Episode:
     gap("sub", ep.subtasks, T, "subtask")
     gap("act", ep.actions, T, "action")
     gap("term", ep.terminations, T, "termination")
-    if ep.instructions is None:
-        raise _Broken("missing_instructions", "no InstructionList for the episode")
+    if len(ep.bindings) > 1:
+        raise _Broken("inconsistent", "observations of different env runs or instruction digests: "
+                                      + ", ".join(f"run {r!r} digest {d!r}" for r, d in sorted(ep.bindings)))
+    instr, others = ep.bound_instructions()
+    if instr is None:
+        (run_id, digest), = ep.bindings
+        raise _Broken("missing_instructions", f"no InstructionList of run {run_id!r} with digest {digest!r}"
+                                              + (f" ({others} other list(s) of the episode)" if others else ""))
     beyond = [s for table in (ep.observations, ep.terminations, ep.subtasks, ep.actions) for s in table
               if s > T or (table is not ep.observations and s == T)]
     if beyond:
@@ -439,7 +492,6 @@ def _build(source: str, ep: RecordedEpisode, at_end: bool) -> Episode:
             raise ValueError("observation values are not binary")
         if not (grids[:, :GRID_SIZE * GRID_SIZE].sum(1) == 1).all():
             raise ValueError("an observation without exactly one agent cell")
-        instr = ep.instructions
         kinds = np.frombuffer(bytes(instr.kinds), dtype=np.uint8).astype(np.int64)
         objects = np.frombuffer(bytes(instr.objects), dtype=np.uint8).astype(np.int64)
         if len(kinds) != len(objects) or not len(kinds):
