@@ -4,7 +4,9 @@ separate processes, wait for N episode summaries, stop everything cleanly, print
 Each node runs as `python -m hcrl_ros.ros.<node> --ros-args -r __ns:=<namespace> -p ...`, in a session
 (process group) of its own, with its output in a log file under --log-dir (default: a new temporary
 directory); a node dies with `hcrl run` (PR_SET_PDEATHSIG) even if `hcrl run` is killed. The environment
-(ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE, ...) is passed on unchanged.
+(ROS_DOMAIN_ID, ...) is passed on unchanged, except that discovery is kept to this machine
+(ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) unless ROS_AUTOMATIC_DISCOVERY_RANGE or ROS_LOCALHOST_ONLY is set:
+anyone who can reach the nodes can publish to them (README.md, trust model).
 
 Stopping (after N summaries, on SIGINT / SIGTERM, on a timeout, or when a node exits early): SIGINT to the
 env and the controllers, SIGKILL after --stop-timeout seconds; then SIGINT to the recorder, which finishes
@@ -206,6 +208,8 @@ def main(args) -> int:
         stop["signal"] = signum
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    if "ROS_AUTOMATIC_DISCOVERY_RANGE" not in os.environ and "ROS_LOCALHOST_ONLY" not in os.environ:
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # for the nodes and this process's monitor
     monitor = Monitor(namespace)
     observers = 1 if bag else 0  # passive subscribers of every round topic
     env_params = {"split": args.split, "seed": args.seed, "episodes": args.episodes, "forgiving": args.forgiving,
@@ -245,8 +249,10 @@ def main(args) -> int:
             procs.append(NodeProcess(name, node_command(module, namespace, params), log_dir))
         if not args.json or args.progress:
             pids = ", ".join(f"{p.name} {p.popen.pid}" for p in procs)
-            print(f"hcrl run: {len(procs)} nodes in {namespace} (ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}; "
-                  f"pids: {pids}), logs in {log_dir}", file=sys.stderr, flush=True)
+            discovery = (os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE")
+                         or f"ROS_LOCALHOST_ONLY={os.environ.get('ROS_LOCALHOST_ONLY', '')}")
+            print(f"hcrl run: {len(procs)} nodes in {namespace} (ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}, "
+                  f"discovery {discovery}; pids: {pids}), logs in {log_dir}", file=sys.stderr, flush=True)
         while len(monitor.summaries) < args.episodes:
             if stop["signal"] is not None:
                 break
