@@ -29,14 +29,15 @@ from hcrl_ros.world import tasks as T
 # Field names and (rosidl) types, in order, exactly as the other packages code against them.
 EXPECTED_FIELDS = {
     "Observation": [
-        ("header", "std_msgs/Header"), ("episode", "uint32"), ("step", "uint32"), ("channels", "uint8"),
+        ("header", "std_msgs/Header"), ("run_id", "string"), ("episode", "uint32"), ("step", "uint32"), ("channels", "uint8"),
         ("height", "uint8"), ("width", "uint8"), ("grid", "sequence<uint8>"), ("map_size", "uint8"),
         ("agent_row", "uint8"), ("agent_col", "uint8"), ("reward", "float"), ("episode_return", "float"),
         ("done", "boolean"), ("success", "boolean"), ("instructions_completed", "uint8"),
         ("num_instructions", "uint8"), ("current_instruction", "uint8"), ("current_instruction_text", "string"),
+        ("instructions_digest", "string"),
     ],
     "InstructionList": [
-        ("header", "std_msgs/Header"), ("episode", "uint32"), ("split", "string"), ("kinds", "sequence<uint8>"),
+        ("header", "std_msgs/Header"), ("run_id", "string"), ("episode", "uint32"), ("split", "string"), ("kinds", "sequence<uint8>"),
         ("objects", "sequence<uint8>"), ("texts", "sequence<string>"), ("max_steps", "uint16"),
     ],
     "SubtaskArguments": [
@@ -78,11 +79,12 @@ def sample(name: str):
             episode=7, step=42, channels=W.NUM_CHANNELS, height=W.GRID_SIZE, width=W.GRID_SIZE,
             grid=grid.ravel().tobytes(), map_size=9, agent_row=3, agent_col=4, reward=-0.375,
             episode_return=-4.25, done=True, success=True, instructions_completed=2, num_instructions=4,
-            current_instruction=2, current_instruction_text="Pick up all milk"))
+            current_instruction=2, current_instruction_text="Pick up all milk", run_id="5f0c2a9e81d34b77",
+            instructions_digest="0123456789abcdef"))
     if name == "InstructionList":
         lst = [T.parse_instruction(t) for t in ("Visit cow", "Transform all pig", "Pick up wood")]
         return _header(M.InstructionList(
-            episode=7, split="test2", kinds=[i.kind for i in lst], objects=[i.obj for i in lst],
+            run_id="5f0c2a9e81d34b77", episode=7, split="test2", kinds=[i.kind for i in lst], objects=[i.obj for i in lst],
             texts=[i.text for i in lst], max_steps=250))
     if name == "SubtaskArguments":
         return _header(M.SubtaskArguments(
