@@ -120,9 +120,9 @@ def test_message_definition_matches_rosbag2_format_and_the_real_type_hash(make_n
     root = Path(F._msg_file("hcrl_msgs/msg/Observation")).read_text()
     assert text.startswith(root)
     assert text.count(SEP) == 2
-    assert f"\n{SEP}\nMSG: std_msgs/msg/Header\n" in text
-    assert f"\n{SEP}\nMSG: builtin_interfaces/msg/Time\n" in text
-    assert text.index("MSG: std_msgs/msg/Header") < text.index("MSG: builtin_interfaces/msg/Time")
+    assert f"\n{SEP}\nMSG: std_msgs/Header\n" in text
+    assert f"\n{SEP}\nMSG: builtin_interfaces/Time\n" in text
+    assert text.index("MSG: std_msgs/Header") < text.index("MSG: builtin_interfaces/Time")
     assert B.starts_with_header(text)
     assert not B.starts_with_header(Path(F._msg_file("builtin_interfaces/msg/Time")).read_text())
 
@@ -138,6 +138,32 @@ def test_message_definition_matches_rosbag2_format_and_the_real_type_hash(make_n
         node.create_subscription(cls, topic, lambda _m: None, 1)
         real = str(node.get_subscriptions_info_by_topic(topic)[0].topic_type_hash)
         assert store.hash_rihs01(type_name) == real, type_name
+
+
+def test_message_definition_is_the_text_rosbag2_writes(tmp_path):
+    """rosbag2_cpp's LocalMessageDefinitionSource::get_full_text: a message's dependencies in sorted order, each
+    spelled as its field spells it (an unqualified type: 'pkg/Type'), depth first, each once over the whole
+    text, appended as '\\n', 80 '=', 'MSG: <name>' and its text, with no newline added."""
+    def msg(type_name):
+        return Path(F._msg_file(type_name)).read_text()
+
+    header, time_ = msg("std_msgs/msg/Header"), msg("builtin_interfaces/msg/Time")
+    assert B.message_definition("sensor_msgs/msg/Image") == (
+        msg("sensor_msgs/msg/Image") + f"\n{SEP}\nMSG: std_msgs/Header\n" + header
+        + f"\n{SEP}\nMSG: builtin_interfaces/Time\n" + time_)
+
+    pkg = tmp_path / "demo_msgs" / "msg"
+    pkg.mkdir(parents=True)
+    outer = ("uint8 KIND=1  # constants and bounded strings name no dependency\nstring<=8 name\n"
+             "Zeta[] zetas\nstd_msgs/Header header\ndemo_msgs/Alpha[<=3] alphas\n")
+    (pkg / "Outer.msg").write_text(outer)
+    (pkg / "Alpha.msg").write_text("Zeta zeta")  # no final newline: none is added
+    (pkg / "Zeta.msg").write_text("builtin_interfaces/Time stamp\n")
+    assert B.message_definition("demo_msgs/msg/Outer", search=[tmp_path]) == (
+        outer + f"\n{SEP}\nMSG: demo_msgs/Alpha\n" + "Zeta zeta"
+        + f"\n{SEP}\nMSG: demo_msgs/Zeta\n" + "builtin_interfaces/Time stamp\n"
+        + f"\n{SEP}\nMSG: builtin_interfaces/Time\n" + time_
+        + f"\n{SEP}\nMSG: std_msgs/Header\n" + header)
 
 
 def test_qos_dicts_round_trip_and_old_formats():

@@ -5,7 +5,8 @@ A bag is what `ros2 bag record -s mcap` (Jazzy) leaves:
     BAG/metadata.yaml       rosbag2_bagfile_information, version 9, storage_identifier mcap
     BAG/<name>_0.mcap       profile ros2; channels: message_encoding cdr, metadata offered_qos_profiles
                             (+ topic_type_hash); schemas: encoding ros2msg, name pkg/msg/Type, data = the
-                            .msg text with every dependency appended after 80 '=' and 'MSG: <type>'
+                            .msg text with every dependency appended after 80 '=' and 'MSG: <type>', the
+                            type spelled as the field spells it (message_definition)
 
 `offered_qos_profiles` is the same YAML in metadata.yaml (a list, version 9) and in the channel metadata
 (that list dumped as a YAML string): rosbags returns no messages, silently, for a topic where the two differ.
@@ -40,6 +41,7 @@ DEFINITION_SEPARATOR = "=" * 80 + "\n"
 CUSTOM_COMPLETE = "hcrl_complete"  # custom_data: "false" until the writer has closed the bag
 CUSTOM_NAMESPACE = "hcrl_namespace"
 
+# rosbag2's list lacks wstring (it falls back to .idl for a message with one); rosidl has it as a primitive.
 _PRIMITIVES = {
     "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32", "uint32",
     "int64", "uint64", "string", "wstring",
@@ -101,25 +103,23 @@ def _field_types(msg_text: str) -> list[str]:
     return types
 
 
-def _base_type(token: str, package: str) -> str | None:
-    """'std_msgs/Header' -> 'std_msgs/msg/Header'; 'float32[]' / 'string<=5' -> None; 'Foo' -> pkg/msg/Foo."""
+def _dependency(token: str, package: str) -> str | None:
+    """The dependency a field type token names, spelled as rosbag2 spells it: 'std_msgs/Header[]' ->
+    'std_msgs/Header', 'Foo' (in package pkg) -> 'pkg/Foo'; None for a primitive ('float32[]', 'string<=5')."""
     base = re.sub(r"\[.*\]$", "", token)
     base = re.sub(r"<=\d+$", "", base)
     if base in _PRIMITIVES:
         return None
-    if base == "Header":  # ROS 1 shorthand, still accepted by rosidl
-        return "std_msgs/msg/Header"
-    if "/" in base:
-        pkg, _, name = split_type(base)
-        return f"{pkg}/msg/{name}"
-    return f"{package}/msg/{base}"
+    return base if "/" in base else f"{package}/{base}"
 
 
 def message_definition(type_name: str, search: Sequence[str | os.PathLike] = ()) -> str:
-    """The full ros2msg text of `type_name` ('pkg/msg/Type'), as rosbag2 stores it in an MCAP schema: the
-    .msg text, then for every dependency (depth first, each once) a line of 80 '=', a line
-    'MSG: pkg/msg/Type' and that type's .msg text. The .msg files are looked up under AMENT_PREFIX_PATH,
-    the venv's share/ and (for hcrl_msgs) the repository's msg_schemas/."""
+    """The full ros2msg text of `type_name` ('pkg/msg/Type') exactly as rosbag2 stores it in an MCAP schema
+    (rosbag2_cpp LocalMessageDefinitionSource::get_full_text): the .msg text, then for each dependency -- a
+    message's own in sorted order, depth first, each once -- '\n', a line of 80 '=', 'MSG: <the type as the
+    field spells it>' (e.g. 'MSG: std_msgs/Header'; Foxglove finds a field's type by that name) and the
+    dependency's full text. The .msg files are looked up under AMENT_PREFIX_PATH, the venv's share/ and (for
+    hcrl_msgs) the repository's msg_schemas/."""
     seen: set[str] = set()
 
     def text_of(name: str, depth: int) -> str:
@@ -128,25 +128,20 @@ def message_definition(type_name: str, search: Sequence[str | os.PathLike] = ())
         package, _, _ = split_type(name)
         text = _msg_file(name, search).read_text()
         result = text
-        for token in _field_types(text):
-            dep = _base_type(token, package)
-            if dep is None or dep in seen:
-                continue
-            seen.add(dep)
-            if not result.endswith("\n"):
-                result += "\n"
-            result += "\n" + DEFINITION_SEPARATOR + f"MSG: {dep}\n" + text_of(dep, depth + 1)
+        for dep in sorted({d for d in (_dependency(t, package) for t in _field_types(text)) if d}):
+            if dep not in seen:
+                seen.add(dep)
+                result += "\n" + DEFINITION_SEPARATOR + f"MSG: {dep}\n" + text_of(dep, depth + 1)
         return result
 
-    package, _, name = split_type(type_name)
-    return text_of(f"{package}/msg/{name}", 0)
+    return text_of(type_name, 0)
 
 
 def starts_with_header(definition: str) -> bool:
     """True when the first field of a (full) message definition is a std_msgs/Header."""
     root = definition.split(DEFINITION_SEPARATOR, 1)[0]
     types = _field_types(root)
-    return bool(types) and types[0] in ("std_msgs/Header", "std_msgs/msg/Header", "Header")
+    return bool(types) and types[0] in ("std_msgs/Header", "std_msgs/msg/Header")
 
 
 def header_stamp_ns(data: bytes | memoryview) -> int | None:
