@@ -29,6 +29,7 @@ from rclpy._rclpy_pybind11 import RCLError
 from rclpy.node import Node
 
 from hcrl_ros.ros import convert as C
+from hcrl_ros.ros.params import declare
 from hcrl_ros.ros.qos import DEFAULT_NAMESPACE, publish_with_retry, wait_for_subscribers
 
 REJECT_KINDS = ("stale", "duplicate", "out_of_order", "invalid")
@@ -114,7 +115,9 @@ class RoundNode(Node):
         self.compute = defaultdict(LatencyStats)  # what -> policy / world compute time
         self.publish_failures = 0
         self.resent = 0  # round messages published again (answers to a re-sent observation)
-        self.status_period = float(self.declare_parameter("status_period", 5.0).value)
+        self.status_period = declare(self, "status_period", 5.0,
+                                     "seconds between status lines (0: none); settable at run time",
+                                     read_only=False, minimum=0.0, on_change=self._set_status_period)
         self._next_status = time.monotonic() + self.status_period
         self._round_clock = self.get_clock()
         self.rounds = 0
@@ -201,6 +204,10 @@ class RoundNode(Node):
         return self._round_clock.now().nanoseconds * 1e-9 - (stamp.sec + stamp.nanosec * 1e-9)
 
     # -- status
+    def _set_status_period(self, seconds: float) -> None:
+        self.status_period = seconds
+        self._next_status = time.monotonic() + seconds
+
     def tick(self) -> None:
         """Called by the main loop between events; subclasses extend (call super().tick())."""
         if self.status_period > 0 and time.monotonic() >= self._next_status:
