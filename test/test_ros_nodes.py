@@ -45,7 +45,7 @@ def test_bad_parameters_exit_with_a_clear_message(process):
     assert "error: env: bad parameters: instruction 'Jump over moon': unknown verb 'jump'" in env.output()
     meta = _node(process, "meta_controller_node", "/hcrl_bad", policy="nope")
     assert meta.wait(30) == 2
-    assert "unknown meta controller policy 'nope' (known: learned, scripted)" in meta.output()
+    assert "error: parameter policy: 'nope' is not allowed: must be one of: learned, scripted" in meta.output()
 
 
 def test_killed_meta_controller_aborts_the_episode_and_a_restarted_one_runs_the_next(process, ros_context, make_node):

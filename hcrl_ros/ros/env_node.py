@@ -9,30 +9,11 @@ Publishes (relative names, under the node's namespace, default /hcrl):
 Subscribes:
   action           hcrl_msgs/Action           the answer to the current observation, (episode, step) keyed
 
-Parameters (read-only unless noted):
-  split (train)              task split: train, validation, test1..test4
-  seed (0)                   seed of the world (map, instruction lists, enemy)
-  episodes (0)               stop after this many episodes (0: run for ever); then the node idles
-  forgiving (false)          forgiving world (missing targets are placed again)
-  instructions ('')          an explicit list, e.g. "Visit cow; Pick up all milk" ('' = drawn from the
-                             split). Settable at run time: the value is parsed and checked (solvable in
-                             the world) in an on-set-parameters callback, a bad one is refused with the
-                             reason and the node keeps serving; a good one applies from the next episode
-  num_instructions (0)       list length (0: the split's maximum, Table 8)
-  max_steps (0)              step limit (0: the split's, Table 8)
-  action_timeout (3.0)       seconds to wait for an action; then the episode is aborted and the next starts
-  resend_period (0.5)        publish the current observation again after this many seconds without an
-                             action (0: never). Receivers drop the copy (same episode and step) but answer
-                             it again, so a message lost while discovery was still matching the endpoints
-                             (or on an overloaded machine) costs half a second, not the episode
-  observers (0)              passive subscribers of every round topic (a recorder, a monitor): the first
-                             round of an episode waits until `observation` has 2 + observers matched
-                             subscriptions (the two controllers and these)
-  peer_timeout (0.0)         log an error when peers are still missing after this many seconds (0: 30 s)
-  trajectory_log ('')        a file to append one JSON line per finished episode to: the actions the env
-                             applied, as they arrived, and the rewards ({"episode", "actions", "rewards",
-                             "steps", "episode_return", "success", "aborted"}); '' = off
-  status_period (5.0)        seconds between status lines
+Parameters: split, seed, episodes, forgiving, instructions, num_instructions, max_steps, action_timeout,
+resend_period, observers, peer_timeout, trajectory_log, status_period; `ros2 param describe /hcrl/env NAME`
+gives each one's type, range and meaning (declared in EnvNode.__init__, with its default). All are read-only
+but `instructions` (checked when set, a bad list refused with the reason; a good one applies from the next
+episode) and `status_period`.
 
 The world does everything: after a terminal step it has already reset itself; this node publishes the
 terminal observation (done=True), the EpisodeSummary, then the next episode's InstructionList and first
@@ -40,22 +21,26 @@ observation.
 """
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 
 import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, run_node
+from hcrl_ros.ros.params import declare
 from hcrl_ros.ros.qos import (
     ACTION_TOPIC, EPISODE_SUMMARY_TOPIC, INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS,
     SUBTASK_TOPIC, SUMMARY_QOS, TERMINATION_TOPIC,
 )
 from hcrl_ros.world.objects import AGENT_CHANNEL, GRID_SIZE
-from hcrl_ros.world.tasks import get_split, parse_instruction_list
+from hcrl_ros.world.tasks import MAX_INSTRUCTIONS, SPLITS, get_split, parse_instruction_list
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
+
+MAX_STEP_LIMIT = 2**16 - 1  # InstructionList.max_steps is a uint16
 
 
 def world_config(split: str, instructions: str = "", num_instructions: int = 0, max_steps: int = 0,
@@ -68,6 +53,15 @@ def world_config(split: str, instructions: str = "", num_instructions: int = 0, 
                        max_steps=int(max_steps) or None, forgiving=bool(forgiving))
 
 
+def _writable_file(path: str) -> str | None:
+    """What is wrong with `path` as a file to append to ('': none), or None."""
+    if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+        return "its directory does not exist"
+    if path and os.path.isdir(path):
+        return "it is a directory"
+    return None
+
+
 def check_config(config: WorldConfig, seed: int) -> None:
     """Generate one episode of `config` (raises ValueError for, e.g., an unsolvable instruction list)."""
     BatchedWorld(1, config, seed, pool_size=1).reset()
@@ -76,27 +70,38 @@ def check_config(config: WorldConfig, seed: int) -> None:
 class EnvNode(RoundNode):
     def __init__(self, **kwargs):
         super().__init__("env", **kwargs)
-        ro = ParameterDescriptor(read_only=True)
-        p = {name: self.declare_parameter(name, default, ro).value for name, default in (
-            ("split", "train"), ("seed", 0), ("episodes", 0), ("forgiving", False), ("num_instructions", 0),
-            ("max_steps", 0), ("action_timeout", 3.0), ("resend_period", 0.5), ("observers", 0),
-            ("peer_timeout", 0.0), ("trajectory_log", ""))}
-        instructions = self.declare_parameter(
-            "instructions", "", ParameterDescriptor(description="e.g. 'Visit cow; Pick up all milk'")).value
-        self.split, self.seed = str(p["split"]), int(p["seed"])
-        self.max_episodes, self.forgiving = int(p["episodes"]), bool(p["forgiving"])
-        self.num_instructions, self.max_steps = int(p["num_instructions"]), int(p["max_steps"])
-        self.action_timeout = float(p["action_timeout"])
-        self.resend_period = float(p["resend_period"])
-        self.min_subscribers = 2 + int(p["observers"])
-        self.peer_timeout = float(p["peer_timeout"]) or 30.0
-        self.trajectory_log = str(p["trajectory_log"])
+        self.split = declare(self, "split", "train", "task split the episodes are drawn from (Table 8)",
+                             choices=tuple(SPLITS))
+        self.seed = declare(self, "seed", 0, "seed of the world: maps, instruction lists, enemies", minimum=0)
+        self.max_episodes = declare(self, "episodes", 0, "stop after this many episodes and idle until shut "
+                                    "down (0: run until shut down)", minimum=0)
+        self.forgiving = declare(self, "forgiving", False, "forgiving world: missing targets are placed again")
+        instructions = declare(
+            self, "instructions", "", "an explicit instruction list, e.g. 'Visit cow; Pick up all milk' ('': "
+            "drawn from the split). Settable at run time: checked (solvable in the world), refused with the "
+            "reason, or applied from the next episode", read_only=False)
+        self.num_instructions = declare(self, "num_instructions", 0, "instructions per drawn list (0: the "
+                                        "split's maximum, Table 8)", minimum=0, maximum=MAX_INSTRUCTIONS)
+        self.max_steps = declare(self, "max_steps", 0, "step limit of an episode (0: the split's, Table 8)",
+                                 minimum=0, maximum=MAX_STEP_LIMIT)
+        self.action_timeout = declare(self, "action_timeout", 3.0, "seconds to wait for an action; then the "
+                                      "episode is aborted and the next one starts", above=0.0)
+        # A receiver drops the copy (same episode and step) but answers it again, so a message lost while
+        # discovery was still matching the endpoints (or on an overloaded machine) costs this, not the episode.
+        self.resend_period = declare(self, "resend_period", 0.5, "publish the current observation again after "
+                                     "this many seconds without an action (0: never)", minimum=0.0)
+        observers = declare(self, "observers", 0, "passive subscribers of every round topic (a recorder, a "
+                            "monitor): an episode's first round waits until observation has 2 + observers "
+                            "matched subscriptions", minimum=0)
+        self.min_subscribers = 2 + observers
+        self.peer_timeout = declare(self, "peer_timeout", 30.0, "log an error when peers are still missing "
+                                    "after this many seconds", above=0.0)
+        self.trajectory_log = declare(
+            self, "trajectory_log", "", "a file to append one JSON line per finished episode to: the actions "
+            "the env applied, as they arrived, and the rewards ({episode, actions, rewards, steps, "
+            "episode_return, success, aborted}); '': off", check=_writable_file)
         self._traj_actions: list[int] = []
         self._traj_rewards: list[float] = []
-        if self.seed < 0:
-            raise ValueError(f"parameter seed must be >= 0, got {self.seed}")
-        if self.action_timeout <= 0:
-            raise ValueError(f"parameter action_timeout must be > 0, got {self.action_timeout}")
         try:
             config = self._config(instructions)
             check_config(config, self.seed)

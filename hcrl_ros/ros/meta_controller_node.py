@@ -10,24 +10,20 @@ Subscribes (relative names, namespace default /hcrl):
 Publishes:
   subtask       hcrl_msgs/SubtaskArguments  g_t, once it holds s_t, b_t and the episode's instruction list
 
-Parameters: policy (scripted; see hcrl_ros/ros/policies.py), enemy_aware (true: the Near-Optimal expert's
-enemy interrupts; false: Shortest-Path), checkpoint ('' - for learned policies), observers (0: passive
-subscribers of every round topic, e.g. a recorder), match_timeout (2.0: the first answer of an episode
-waits up to this many seconds until `subtask` has 1 + observers matched subscribers), decide_early (true:
-a policy that ignores the termination, like `scripted`, decides when the observation arrives; the subtask is
-still published only once the termination has arrived), status_period (5.0: seconds between status lines).
+Parameters: policy, enemy_aware, checkpoint, match_timeout, observers, decide_early, status_period;
+`ros2 param describe /hcrl/meta_controller NAME` gives each one's type, range and meaning (declared in
+MetaControllerNode.__init__, with its default). All are read-only but `status_period`.
 """
 from __future__ import annotations
 
 import time
 
-from rcl_interfaces.msg import ParameterDescriptor
-
 import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, classify_next, run_node
-from hcrl_ros.ros.policies import make_meta_policy
+from hcrl_ros.ros.params import declare
+from hcrl_ros.ros.policies import META_POLICIES, make_meta_policy
 from hcrl_ros.ros.qos import (
     INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC,
 )
@@ -41,12 +37,19 @@ KEEP_PENDING = 4   # early terminations kept (by key)
 class MetaControllerNode(RoundNode):
     def __init__(self, **kwargs):
         super().__init__("meta_controller", **kwargs)
-        ro = ParameterDescriptor(read_only=True)
-        self.policy_name = str(self.declare_parameter("policy", "scripted", ro).value)
-        values = {"enemy_aware": self.declare_parameter("enemy_aware", True, ro).value,
-                  "checkpoint": self.declare_parameter("checkpoint", "", ro).value}
-        self.match_timeout = float(self.declare_parameter("match_timeout", 2.0, ro).value)
-        self.min_subscribers = 1 + int(self.declare_parameter("observers", 0, ro).value)
+        self.policy_name = declare(
+            self, "policy", "scripted", "scripted: follows the instruction list (see enemy_aware); learned: a "
+            "trained MetaController (see checkpoint); hcrl_ros/ros/policies.py", choices=sorted(META_POLICIES))
+        values = {"enemy_aware": declare(self, "enemy_aware", True, "scripted policy: interrupt for a nearby "
+                                         "enemy as the Near-Optimal expert does (false: Shortest-Path)"),
+                  "checkpoint": declare(self, "checkpoint", "", "policy learned: its MetaController "
+                                        "checkpoint file, e.g. models/meta_controller.pt")}
+        self.match_timeout = declare(self, "match_timeout", 2.0, "seconds an episode's first answer waits "
+                                     "until subtask has 1 + observers matched subscriptions", minimum=0.0)
+        self.min_subscribers = 1 + declare(self, "observers", 0, "passive subscribers of every round topic "
+                                           "(e.g. a recorder)", minimum=0)
+        decide_early = declare(self, "decide_early", True, "a policy that ignores the termination decides as "
+                               "soon as the observation arrives (published once the termination has)")
         self.policy = make_meta_policy(self.policy_name, values)
 
         self.subtask_pub = self.create_publisher(M.SubtaskArguments, SUBTASK_TOPIC, ROUND_QOS)
@@ -64,8 +67,7 @@ class MetaControllerNode(RoundNode):
         self.episodes = 0
         self._msg = M.SubtaskArguments()
         # decide before the termination arrives (only for a policy that ignores it)
-        self.early = (bool(self.declare_parameter("decide_early", True, ro).value)
-                      and not getattr(self.policy, "uses_termination", True))
+        self.early = decide_early and not getattr(self.policy, "uses_termination", True)
         self.decision: P.SubtaskDecision | None = None  # decided for the current round, not yet published
         self.get_logger().info(f"meta controller ready: policy={self.policy_name} "
                                f"enemy_aware={values['enemy_aware']}")

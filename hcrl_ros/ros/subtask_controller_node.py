@@ -9,23 +9,19 @@ Publishes:
   termination   hcrl_msgs/Termination       of the subtask in force (the one received last, g_{t-1})
   action        hcrl_msgs/Action            a_t for (s_t, g_t)
 
-Parameters: policy (expert; see hcrl_ros/ros/policies.py), checkpoint ('' - for learned policies),
-observers (0: passive subscribers of every round topic, e.g. a recorder), match_timeout (2.0: the first
-answer of an episode waits up to this many seconds until its topic has 1 + observers matched subscribers),
-compute_ahead (true: for a deterministic policy, compute the action for the subtask in force right after
-publishing the termination, while the meta controller decides; used when the meta keeps that subtask, which
-is exact because the policy is a pure function), status_period (5.0: seconds between status lines).
+Parameters: policy, checkpoint, match_timeout, observers, compute_ahead, status_period;
+`ros2 param describe /hcrl/subtask_controller NAME` gives each one's type, range and meaning (declared in
+SubtaskControllerNode.__init__, with its default). All are read-only but `status_period`.
 """
 from __future__ import annotations
 
 import time
 
-from rcl_interfaces.msg import ParameterDescriptor
-
 import hcrl_msgs.msg as M
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, run_node
-from hcrl_ros.ros.policies import make_subtask_policy
+from hcrl_ros.ros.params import declare
+from hcrl_ros.ros.policies import SUBTASK_POLICIES, make_subtask_policy
 from hcrl_ros.ros.qos import ACTION_TOPIC, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC
 from hcrl_ros.world.objects import ACTIONS
 from hcrl_ros.world.tasks import subtask_name
@@ -34,11 +30,18 @@ from hcrl_ros.world.tasks import subtask_name
 class SubtaskControllerNode(RoundNode):
     def __init__(self, **kwargs):
         super().__init__("subtask_controller", **kwargs)
-        ro = ParameterDescriptor(read_only=True)
-        self.policy_name = str(self.declare_parameter("policy", "expert", ro).value)
-        checkpoint = str(self.declare_parameter("checkpoint", "", ro).value)
-        self.match_timeout = float(self.declare_parameter("match_timeout", 2.0, ro).value)
-        self.min_subscribers = 1 + int(self.declare_parameter("observers", 0, ro).value)
+        self.policy_name = declare(
+            self, "policy", "expert", "expert: the subtask expert and the termination oracle; learned: a trained "
+            "SubtaskController (see checkpoint); hcrl_ros/ros/policies.py", choices=sorted(SUBTASK_POLICIES))
+        checkpoint = declare(self, "checkpoint", "", "policy learned: its SubtaskController checkpoint "
+                             "file, e.g. models/subtask_controller.pt")
+        self.match_timeout = declare(self, "match_timeout", 2.0, "seconds an episode's first answer waits "
+                                     "until its topic has 1 + observers matched subscriptions", minimum=0.0)
+        self.min_subscribers = 1 + declare(self, "observers", 0, "passive subscribers of every round topic "
+                                           "(e.g. a recorder)", minimum=0)
+        # Exact: the policy is a pure function, and the meta controller keeps the subtask in most rounds.
+        compute_ahead = declare(self, "compute_ahead", True, "a deterministic policy computes the action for "
+                                "the subtask in force while the meta controller decides, used if it keeps it")
         self.policy = make_subtask_policy(self.policy_name, {"checkpoint": checkpoint})
 
         self.termination_pub = self.create_publisher(M.Termination, TERMINATION_TOPIC, ROUND_QOS)
@@ -56,8 +59,7 @@ class SubtaskControllerNode(RoundNode):
         self.episodes = 0
         self._term_msg, self._action_msg = M.Termination(), M.Action()
         # (key, subtask, answer) computed ahead for the subtask in force (policy.deterministic only)
-        self.speculate = (bool(self.declare_parameter("compute_ahead", True, ro).value)
-                          and bool(getattr(self.policy, "deterministic", False)))
+        self.speculate = compute_ahead and bool(getattr(self.policy, "deterministic", False))
         self._ahead = None
         self.ahead_hits = self.ahead_misses = 0
         self.get_logger().info(f"subtask controller ready: policy={self.policy_name}")
