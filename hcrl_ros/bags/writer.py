@@ -20,6 +20,8 @@ from .format import (CUSTOM_COMPLETE, DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD, 
                      dump_qos_profiles, header_stamp_ns, message_definition, parse_qos_profiles, split_type,
                      starts_with_header, write_yaml_atomic)
 
+COMPRESSIONS = ("zstd", "lz4", "none")  # of the MCAP chunks (mcap's CompressionType, by name)
+
 
 class BagWriter:
     """Writes one rosbag2 bag directory (metadata.yaml + <name>_0.mcap), crash-safe (see the module doc).
@@ -39,6 +41,8 @@ class BagWriter:
                  overwrite: bool = False, fsync: bool = False):
         from mcap.writer import CompressionType, Writer
 
+        if compression not in COMPRESSIONS:  # before anything is created: a bad option leaves nothing behind
+            raise ValueError(f"unknown compression {compression!r} (one of: {', '.join(COMPRESSIONS)})")
         self.path = Path(path)
         if self.path.exists() and not self.path.is_dir():
             raise FileExistsError(f"{self.path} exists and is not a directory")
@@ -53,8 +57,7 @@ class BagWriter:
         self.metadata_period = float(metadata_period)
         self.fsync = fsync
         self.custom_data = {CUSTOM_COMPLETE: "false", **{k: str(v) for k, v in (custom_data or {}).items()}}
-        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE,
-                "": CompressionType.NONE}[compression.lower()]
+        comp = CompressionType[compression.upper()]
         self._stream = open(self.file_path, "wb")
         # Chunk boundaries are ours (flush()), so the writer's own size limit is set out of the way.
         self._writer = Writer(self._stream, chunk_size=2**62, compression=comp)

@@ -10,9 +10,10 @@ receive time (ns since the epoch, never decreasing), publish time = the header s
 time). A topic's channel is created on its first message, with the QoS its publishers offer (from
 discovery, as rosbag2 records them) and its type hash.
 
-Parameters: bag_path (default ./hcrl_bag_<UTC time>; must not exist or be empty), compression (zstd | lz4
-| none), chunk_size (bytes, default 256 KiB), flush_period and metadata_period (s), topics (names to record;
-default all), status_period (s; 0 = quiet).
+Parameters: bag_path, compression, chunk_size, flush_period, metadata_period, topics, status_period;
+`ros2 param describe /hcrl/recorder NAME` gives each one's type, range and meaning (declared in
+RecorderNode.__init__, with its default). All are read-only but `status_period`. A bad one (an existing bag
+path, an unknown compression or topic) exits with code 2 and one line, before anything is created.
 
 SIGINT / SIGTERM: drain what has arrived, write the summary section and the final metadata.yaml, exit 0.
 SIGKILL: the bag keeps every chunk already flushed (at most chunk_size bytes or flush_period seconds are
@@ -40,6 +41,8 @@ from rclpy.signals import SignalHandlerOptions
 from hcrl_ros.ros import qos as Q
 from hcrl_ros.bags import BagWriter, inspect_bag, message_definition, qos_to_dict
 from hcrl_ros.bags.format import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD, DEFAULT_METADATA_PERIOD
+from hcrl_ros.bags.writer import COMPRESSIONS
+from hcrl_ros.ros.params import declare
 
 NODE_NAME = "recorder"
 DEFAULT_NAMESPACE = "/hcrl"
@@ -80,6 +83,13 @@ def make_executor(context):
         return SingleThreadedExecutor(context=context)
 
 
+def _bag_path_problem(path: str) -> str | None:
+    """Why the recorder cannot create its bag at `path`, or None ('' is the default path)."""
+    if path and os.path.exists(path) and not (os.path.isdir(path) and not os.listdir(path)):
+        return "it exists and is not an empty directory"
+    return None
+
+
 def default_bag_path() -> str:
     return "hcrl_bag_" + datetime.now(timezone.utc).strftime("%Y_%m_%d-%H_%M_%S")
 
@@ -87,26 +97,29 @@ def default_bag_path() -> str:
 class RecorderNode(Node):
     """Records the hcrl topics of its namespace. Call close() (or stop the run loop) to finish the bag."""
 
-    def __init__(self, bag_path: str | None = None, *, context=None, namespace: str = DEFAULT_NAMESPACE,
-                 topics: list[str] | None = None, **writer_options):
-        super().__init__(NODE_NAME, namespace=namespace, context=context)
-        p = self.declare_parameter
-        bag_path = p("bag_path", bag_path or "").value or default_bag_path()
-        compression = p("compression", writer_options.pop("compression", "zstd")).value
-        chunk_size = p("chunk_size", writer_options.pop("chunk_size", DEFAULT_CHUNK_SIZE)).value
-        flush_period = p("flush_period", float(writer_options.pop("flush_period", DEFAULT_FLUSH_PERIOD))).value
-        metadata_period = p("metadata_period",
-                            float(writer_options.pop("metadata_period", DEFAULT_METADATA_PERIOD))).value
-        self.status_period = p("status_period", float(writer_options.pop("status_period", 0.0))).value
-        wanted = p("topics", topics or [""]).value
-        wanted = [t for t in (wanted or []) if t]
+    def __init__(self, *, context=None, namespace: str = DEFAULT_NAMESPACE, **kwargs):
+        super().__init__(NODE_NAME, namespace=namespace, context=context, **kwargs)
+        bag_path = declare(self, "bag_path", "", "bag directory to create; it must not exist, or be empty "
+                           "('': ./hcrl_bag_<UTC time>)", check=_bag_path_problem) or default_bag_path()
+        compression = declare(self, "compression", "zstd", "compression of the MCAP chunks",
+                              choices=COMPRESSIONS)
+        chunk_size = declare(self, "chunk_size", DEFAULT_CHUNK_SIZE, "bytes of messages per MCAP chunk; each "
+                             "finished chunk is flushed at once (a SIGKILL loses at most one)", minimum=1)
+        flush_period = declare(self, "flush_period", DEFAULT_FLUSH_PERIOD, "seconds after which a chunk in "
+                               "progress is finished and flushed (0: at every loop turn)", minimum=0.0)
+        metadata_period = declare(self, "metadata_period", DEFAULT_METADATA_PERIOD, "seconds between rewrites "
+                                  "of metadata.yaml while recording (0: at every loop turn)", minimum=0.0)
+        self.status_period = declare(self, "status_period", 0.0, "seconds between status lines (0: none); "
+                                     "settable at run time", read_only=False, minimum=0.0,
+                                     on_change=self._set_status_period)
+        wanted = declare(self, "topics", list(Q.TOPICS), "the topics to record, relative to the namespace or "
+                         "full names", check=self._unknown_topics)
 
         self.bag_path = Path(bag_path)
-        self.writer = BagWriter(self.bag_path, compression=compression, chunk_size=int(chunk_size),
-                                flush_period=float(flush_period), metadata_period=float(metadata_period),
+        self.writer = BagWriter(self.bag_path, compression=compression, chunk_size=chunk_size,
+                                flush_period=flush_period, metadata_period=metadata_period,
                                 custom_data={"hcrl_namespace": self.get_namespace(),
-                                             "hcrl_recorder": f"{self.get_namespace().rstrip('/')}/{NODE_NAME}"},
-                                **writer_options)
+                                             "hcrl_recorder": f"{self.get_namespace().rstrip('/')}/{NODE_NAME}"})
         self._types: dict[str, str] = {}
         self._table_qos: dict[str, QoSProfile] = {}
         self._definitions: dict[str, str] = {}
@@ -115,7 +128,7 @@ class RecorderNode(Node):
         self._recorder_subscriptions = []
         for name, (type_name, profile) in Q.TOPICS.items():
             resolved = self.resolve_topic_name(name)
-            if wanted and not any(w in (name, resolved, resolved.rsplit("/", 1)[-1]) for w in wanted):
+            if name not in wanted and resolved not in wanted:
                 continue
             self._types[resolved] = type_name
             self._table_qos[resolved] = profile
@@ -128,6 +141,18 @@ class RecorderNode(Node):
         self._last_status = self.started
         self.get_logger().info(
             f"recording {len(self._types)} topics ({', '.join(sorted(self._types))}) to {self.bag_path}")
+
+    def _unknown_topics(self, wanted: list[str]) -> str | None:
+        known = {n for name in Q.TOPICS for n in (name, self.resolve_topic_name(name))}
+        unknown = [w for w in wanted if w not in known]
+        if unknown:
+            return (f"unknown topic {', '.join(map(repr, unknown))} (known: {', '.join(Q.TOPICS)}, or their "
+                    f"full names under {self.get_namespace()})")
+        return None
+
+    def _set_status_period(self, seconds: float) -> None:
+        self.status_period = seconds
+        self._last_status = time.monotonic()
 
     # -- messages
     def _on_message(self, topic: str, data: bytes) -> None:
@@ -207,7 +232,11 @@ def main(argv: list[str] | None = None) -> int:
     context = rclpy.get_default_context()
     node = None
     try:
-        node = RecorderNode(context=context)
+        try:
+            node = RecorderNode(context=context)
+        except (ValueError, OSError) as err:  # a bad parameter (nothing created), or a bag it cannot create
+            print(f"error: {err}", file=sys.stderr, flush=True)
+            return 2
         executor = make_executor(context)
         executor.add_node(node)
         print(f"recorder: recording to {node.bag_path}", flush=True)
