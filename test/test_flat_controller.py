@@ -124,7 +124,7 @@ def test_short_training_run_brings_the_policy_towards_the_expert(tmp_path):
     torch.manual_seed(0)
     before = _expert_cross_entropy(FlatController(), small)
     options = FlatRunOptions(out_dir=str(tmp_path / "flat"), pretrain_iterations=40, imitation_iterations=0,
-                             num_envs=128, rollout_steps=1, eval_every=10_000, eval_episodes=4, checkpoint_every=10_000, log=False, bf16=False)
+                             num_envs=128, rollout_steps=1, eval_every=10_000, eval_episodes=4, checkpoint_every=10_000, log=False)
     train_flat(cfg, options)
     after = _expert_cross_entropy(FlatController.load(tmp_path / "flat" / "latest.pt"), small)
     assert after < before - 0.3, (before, after)

@@ -235,7 +235,7 @@ def test_short_offline_run_improves_imitation_and_success(process, tmp_path_fact
     # the network learned.
     before_success = evaluate_subtask(before_model, "seen", 500, seed=1, greedy=True)["success"]
     result = train_offline(None, OfflineOptions(out_dir=str(tmp_path / "run"), iterations=300, batch_size=256,
-                                                lr=3e-3, eval_every=0, checkpoint_every=10**9, log=False, bf16=False,
+                                                lr=3e-3, eval_every=0, checkpoint_every=10**9, log=False,
                                                 init=str(tmp_path / "init.pt")),
                            dataset=dataset)
     model = SubtaskController.load(result["best"])
@@ -255,7 +255,7 @@ def test_vtrace_phase_resumes_and_recorded_labels(process, tmp_path_factory, tmp
 
     bag = expert_bag(process, tmp_path_factory)
     out = tmp_path / "run"
-    opts = dict(out_dir=str(out), batch_size=64, eval_every=0, checkpoint_every=2, log=False, max_episodes=5, bf16=False)
+    opts = dict(out_dir=str(out), batch_size=64, eval_every=0, checkpoint_every=2, log=False, max_episodes=5)
     first = train_offline([bag], OfflineOptions(iterations=2, ac_iterations=2, **opts))
     assert first["iterations"] == 4 and first["reading"]["episodes"] == 5
     assert load_checkpoint(out / "latest.pt", "subtask_controller").extra["iteration"] == 4

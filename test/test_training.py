@@ -1,11 +1,14 @@
 """Short real training runs: distillation of the subtask controller and imitation by the meta controller
 measurably improve on a small world. The long learning checks (`-m slow`) train further and assert more."""
+import json
+
 import numpy as np
 import pytest
 import torch
 
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController
+from hcrl_ros.training.precision import resolve_precision
 from hcrl_ros.training.subtask import SubtaskRunOptions, evaluate_subtask, train_subtask
 
 SMALL = SubtaskTrainingConfig(curriculum_map_sizes=(5,), object_density=(0.1, 0.3))
@@ -15,7 +18,7 @@ def _subtask_run(tmp_path, iterations, num_envs=512, **kw):
     options = SubtaskRunOptions(out_dir=str(tmp_path / "run"), distillation_iterations=iterations,
                                 actor_critic_iterations=0, num_envs=num_envs, eval_every=10_000, eval_episodes=10,
                                 checkpoint_every=10_000, log=False, analogy_pretrain_steps=200,
-                                pool_stride=2, bf16=False, **kw)  # stride 2: 2.2x cheaper per sample, faster to start
+                                pool_stride=2, **kw)  # stride 2: 2.2x cheaper per sample, faster to start
     return train_subtask(SMALL, options)
 
 
@@ -60,6 +63,8 @@ def test_subtask_distillation_improves_success_and_resumes(tiny_distilled, tmp_p
     shutil.copytree(run, tmp_path / "run")
     _subtask_run(tmp_path, 305, init_checkpoint=str(run.parent / "init.pt"), **TINY_DISTILLATION)
     assert load_checkpoint(tmp_path / "run" / "latest.pt", "subtask_controller").extra["iteration"] == 305
+    # The run records the precision --precision auto resolved to on this CPU.
+    assert json.loads((run / "run.json").read_text())["options"]["precision"] == resolve_precision("auto")
 
 
 @pytest.mark.slow
@@ -91,7 +96,7 @@ def _termination_separation(model, seed=11):
     right (ROC AUC))."""
     from hcrl_ros.training.subtask import SubtaskRollout, subtask_world
     rollout = SubtaskRollout(subtask_world(SMALL, 256, seed=seed), model, torch.Generator().manual_seed(seed),
-                             bf16=False)
+                             resolve_precision("auto"))
     batch, terms = rollout.collect(12, with_teacher=False)
     flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
     with torch.no_grad():
@@ -157,7 +162,7 @@ def test_list_rollout_labels_each_step_by_the_termination_oracle():
     from hcrl_ros.world.world import BatchedWorld, WorldConfig
     model = SubtaskController.load("models/subtask_controller.pt")
     rollout = _ListRollout(BatchedWorld(64, WorldConfig(split="train"), seed=3), model,
-                           torch.Generator().manual_seed(0), bf16=False)
+                           torch.Generator().manual_seed(0), resolve_precision("auto"))
     steps = [rollout.collect() for _ in range(30)]
     label = torch.cat([s["label"] for s in steps])
     assert 0 < int(label.sum()) < len(label)
@@ -232,7 +237,7 @@ def test_meta_imitation_improves_success_on_one_instruction(tmp_path):
     before = score(MetaController())
     options = MetaRunOptions(out_dir=str(tmp_path / "meta"), imitation_iterations=30, num_envs=64,
                              rollout_steps=2, eval_every=10_000, eval_episodes=4, checkpoint_every=10_000,
-                             log=False, bf16=False)
+                             log=False)
     best = train_meta(cfg, options)
     after = score(MetaController.load(tmp_path / "meta" / "latest.pt"))
     assert after > before + 0.5, (before, after)  # seeds 0, 1 here: 0.03 -> 0.99, 0.04 -> 0.89
@@ -271,7 +276,7 @@ def test_meta_actor_critic_fits_the_baseline_alone_first_then_moves_the_policy(t
         options = MetaRunOptions(out_dir=str(tmp_path / "meta"), imitation_iterations=3, num_envs=32,
                                  actor_critic_iterations=actor_critic_iterations, actor_critic_num_envs=16,
                                  actor_critic_rollout_steps=4, eval_every=10_000, eval_episodes=2,
-                                 checkpoint_every=1, log=False, bf16=False, analogy=False)
+                                 checkpoint_every=1, log=False, analogy=False)
         train_meta(cfg, options)
         ckpt = load_checkpoint(tmp_path / "meta" / "latest.pt", "meta_controller")
         return ckpt.extra, MetaController.load(tmp_path / "meta" / "latest.pt").state_dict()
@@ -289,7 +294,7 @@ def _teachers_run(tmp_path, iterations, subtasks, num_envs):
     from hcrl_ros.training.teachers import TeacherRunOptions, train_teachers
     return train_teachers(SMALL, TeacherRunOptions(
         out_dir=str(tmp_path / "teachers"), subtasks=subtasks, iterations=iterations, num_envs=num_envs,
-        eval_every=10_000, eval_episodes=10, checkpoint_every=10_000, log=False, bf16=False))
+        eval_every=10_000, eval_episodes=10, checkpoint_every=10_000, log=False))
 
 
 def test_teachers_train_only_their_subtasks_resume_and_refuse_others(tmp_path):
@@ -432,3 +437,16 @@ def test_termination_in_lists_counts_missed_ends_and_false_alarms():
         head.bias.fill_(-10.0)
     never = termination_in_lists(model, "train", episodes=20, seed=2, batch=10)
     assert never["missed"] == never["ends"] and never["false_alarms"] == 0
+
+
+def test_precision_auto_follows_the_cpu_flags():
+    """--precision auto: bf16 only on a CPU with native bf16 (AMX or AVX512_BF16 in /proc/cpuinfo)."""
+    from hcrl_ros.training.precision import parse_cpuinfo
+    amx = parse_cpuinfo("processor\t: 0\nmodel name\t: Intel Xeon Platinum 8481C\nflags\t\t: fpu avx512f amx_bf16 "
+                        "amx_tile\n\nprocessor\t: 1\nmodel name\t: other\nflags\t\t: fpu\n")
+    assert amx == {"model": "Intel Xeon Platinum 8481C", "native_bf16_flags": ["amx_bf16"]}
+    assert parse_cpuinfo("model name\t: AMD EPYC 7B13\nflags\t\t: fpu avx2 avx512f\n")["native_bf16_flags"] == []
+    assert resolve_precision("fp32") == "fp32" and resolve_precision("bf16") == "bf16"
+    assert resolve_precision("auto") in ("fp32", "bf16")
+    with pytest.raises(ValueError, match="expected one of auto, fp32, bf16"):
+        resolve_precision("fp16")

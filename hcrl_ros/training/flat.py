@@ -32,7 +32,7 @@ from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.flat_controller import FlatAgent, FlatController, FlatControllerConfig
 from hcrl_ros.protocol import shift_towards
 from hcrl_ros.training.meta import MetaTrainingConfig, instruction_world
-from hcrl_ros.training.optim import (RecentEpisodes, bf16_autocast, log_scalars, normalized_gae, open_writer, resume,
+from hcrl_ros.training.optim import (RecentEpisodes, autocast, log_scalars, normalized_gae, open_writer, resume,
                                      start_run, update)
 from hcrl_ros.training.run_options import FlatRunOptions
 from hcrl_ros.world.experts import near_optimal_subtasks, subtask_expert
@@ -98,7 +98,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
                     "state": agent.state, "instructions": (world.instructions.copy(), world.num_instructions.copy())}
             if imitating:
                 step["teacher_actions"], step["teacher_shift"] = expert_labels(world, agent.state.pointer)
-            with torch.no_grad(), bf16_autocast(options.bf16):
+            with torch.no_grad(), autocast(options.precision):
                 out_, shift, action, nxt = model.decide((step["prev"], step["obs"]), agent.state, agent.memory,
                                                         agent.mask, generator=agent.generator)
                 if teacher_rows.any():
@@ -128,7 +128,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
         memory, mask = model.encode_instructions(np.concatenate([s["instructions"][0] for s in steps]),
                                                  np.concatenate([s["instructions"][1] for s in steps]))
         shift = cat("teacher_shift") if imitating else cat("shift")
-        with bf16_autocast(options.bf16):
+        with autocast(options.precision):
             out_ = model((cat("prev"), cat("obs")), state, memory, mask, shift=shift)
         logp = torch.log_softmax(out_.action_logits.float(), -1)                     # [T*B, 13]
         if imitating:
@@ -138,7 +138,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
         else:
             reward, done = torch.stack([s["reward"] for s in steps]), torch.stack([s["done"] for s in steps])
             values = torch.stack([s["value"] for s in steps])
-            with torch.no_grad(), bf16_autocast(options.bf16):
+            with torch.no_grad(), autocast(options.precision):
                 h, shift_logits = model.context((torch.from_numpy(agent.prev_obs), torch.from_numpy(world.obs)),
                                                 agent.state)
                 last = model.read_and_act(h, agent.state, shift_logits.argmax(-1), agent.memory, agent.mask)[3]
@@ -168,10 +168,10 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
             if res["success"] > best_score:
                 best_score = res["success"]
                 save_checkpoint(out / "best.pt", model, model_cfg, {"iteration": iteration, "eval": res,
-                                                                    "env_steps": env_steps})
+                                                                    "env_steps": env_steps, "precision": options.precision})
         if iteration % options.checkpoint_every == 0 or iteration == options.total:
             save_checkpoint(latest, model, model_cfg, {
-                "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
+                "iteration": iteration, "best_score": best_score, "env_steps": env_steps, "precision": options.precision,
                 "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()

@@ -38,7 +38,7 @@ from hcrl_ros.agents.hierarchical import HierarchicalAgent, ScriptedMetaAgent, h
 from hcrl_ros.agents.meta_controller import MetaController, MetaControllerConfig, MetaDecision
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.protocol import shift_towards
-from hcrl_ros.training.optim import (RecentEpisodes, bf16_autocast, log_scalars, normalized_gae, open_writer, resume,
+from hcrl_ros.training.optim import (RecentEpisodes, autocast, log_scalars, normalized_gae, open_writer, resume,
                                      start_run, update)
 from hcrl_ros.training.run_options import MetaRunOptions
 from hcrl_ros.world.experts import near_optimal_subtasks
@@ -84,8 +84,8 @@ class MetaTrainingConfig(_DictMixin):
 class _Driver:
     """Runs the hierarchical agent on a batched world, keeping what a training step needs."""
 
-    def __init__(self, world: BatchedWorld, meta: MetaController, subtask: SubtaskController, seed: int, bf16: bool):
-        self.world, self.meta, self.subtask, self.bf16 = world, meta, subtask, bf16
+    def __init__(self, world: BatchedWorld, meta: MetaController, subtask: SubtaskController, seed: int, precision: str):
+        self.world, self.meta, self.subtask, self.precision = world, meta, subtask, precision
         world.reset()
         self.agent = HierarchicalAgent(meta, subtask, world, greedy=False, seed=seed)
         self.generator = self.agent.generator
@@ -109,7 +109,7 @@ class _Driver:
         teacher = None if teacher_rows is None or label is None else (torch.from_numpy(teacher_rows), label)
         step = hierarchical_step(self.meta, self.subtask, torch.from_numpy(a.prev_obs), torch.from_numpy(obs), a.state,
                                  a.memory, a.mask, greedy=False, generator=self.generator, teacher=teacher,
-                                 subtask_precision=lambda: bf16_autocast(self.bf16))
+                                 subtask_precision=lambda: autocast(self.precision))
         record = {"obs": torch.from_numpy(obs.copy()), "termination": step.termination.float(), "state": a.state,
                   "memory_rows": (w.instructions.copy(), w.num_instructions.copy()), "label": label}
         a.state = step.state
@@ -179,7 +179,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
         rows = options.num_envs if imitation else options.actor_critic_num_envs
         world = instruction_world(cfg, rows, options.seed * 7919 + it, forgiving=False, lengths=lengths,
                                   max_objects_per_type=options.max_objects_per_type)
-        return _Driver(world, meta, subtask, options.seed + it, options.bf16)
+        return _Driver(world, meta, subtask, options.seed + it, options.precision)
 
     driver = make_driver(iteration)
     rng = np.random.default_rng(options.seed + iteration)
@@ -204,7 +204,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
         decision = MetaDecision(*(torch.cat([r["decision"][i] for r in records]) for i in range(4)))
         if imitation:
             label = MetaDecision(*(torch.cat([r["label"][i] for r in records]) for i in range(4)))
-            with bf16_autocast(options.bf16):
+            with autocast(options.precision):
                 out_ = meta(obs, term, state, memory, mask, shift=label.shift)
             upd = label.update.float()
             loss_update = F.binary_cross_entropy(out_.update_probability.float().clamp(1e-6, 1 - 1e-6), upd)
@@ -223,7 +223,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
                 last = meta(torch.from_numpy(driver.world.obs), torch.ones(B), driver.agent.state,
                             driver.agent.memory, driver.agent.mask).value.float()
             adv, returns = normalized_gae(reward, values.float(), done, last, cfg.gamma, cfg.gae_lambda)
-            with bf16_autocast(options.bf16):
+            with autocast(options.precision):
                 out_ = meta(obs, term, state, memory, mask, shift=decision.shift)
             logp_goal = (-F.cross_entropy(out_.verb_logits.float(), decision.verb, reduction="none")
                          - F.cross_entropy(out_.target_logits.float(), decision.target, reduction="none"))
@@ -264,12 +264,12 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
             if res["success"] > best_score:
                 best_score = res["success"]
                 save_checkpoint(out / "best.pt", meta, model_cfg, {"iteration": iteration, "eval": res,
-                                "eval_split": split, "env_steps": env_steps,
+                                "eval_split": split, "env_steps": env_steps, "precision": options.precision,
                                 "subtask_checkpoint": options.subtask_checkpoint})
         if iteration % options.checkpoint_every == 0 or iteration == total:
             save_checkpoint(latest, meta, model_cfg, {
                 "iteration": iteration, "best_score": best_score, "select_split": options.select_split,
-                "env_steps": env_steps, "optimizer": optimizer.state_dict()})
+                "env_steps": env_steps, "precision": options.precision, "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()
     return out / "best.pt"

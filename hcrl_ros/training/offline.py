@@ -37,7 +37,7 @@ the deterministic experts). Loss: -rho * (r + gamma v_{t+1} - V) log pi  (advant
 + 0.5 (V - v)^2 - entropy + alpha * termination + xi * L_AM, learning rate of the online actor-critic phase.
 
 Habits shared with the online trainer (hcrl_ros.training.subtask, whose helpers are reused): one torch thread,
-bf16 autocast, Adam, gradient clipping at 40, a one-line status every --log-every iterations, TensorBoard
+the run's precision (--precision), Adam, gradient clipping at 40, a one-line status every --log-every iterations, TensorBoard
 under OUT/tb, validation (the 6 validation subtasks) every --eval-every iterations keeping OUT/best.pt,
 and a resumable OUT/latest.pt (model, optimizer, iteration) from which a second run with the same --out
 continues.
@@ -66,7 +66,7 @@ from hcrl_ros.training.subtask import validate
 from hcrl_ros.world.objects import GRID_SIZE, LIST_DONE_REWARD, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS
 from hcrl_ros.world.world import subtask_done
-from hcrl_ros.training.optim import bf16_autocast, log_scalars, open_writer, start_run, update
+from hcrl_ros.training.optim import autocast, log_scalars, open_writer, start_run, update
 from hcrl_ros.training.run_options import OFFLINE_TARGETS, OfflineOptions
 
 _OBS_BITS = NUM_CHANNELS * GRID_SIZE * GRID_SIZE  # 1800 binary cells -> 225 bytes packed
@@ -394,7 +394,7 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
         extra_count = (B if dataset.labels == "recorded" else max(1, int(round(B * extra_share))))
         if distilling:
             i = rng.integers(0, dataset.num_steps, B)
-            with bf16_autocast(options.bf16):
+            with autocast(options.precision):
                 out_ = model(_pair(dataset, dataset.prev[i], dataset.cur[i]),
                              torch.from_numpy(dataset.verb[i]), torch.from_numpy(dataset.target[i]))
                 term = termination_loss(out_.termination_logit.float(),
@@ -410,7 +410,7 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
             starts = rng.integers(0, dataset.num_steps, max(1, B // H))
             idx, mask_np, last = dataset.windows(starts, H)
             flat = idx.reshape(-1)
-            with bf16_autocast(options.bf16):
+            with autocast(options.precision):
                 out_ = model(_pair(dataset, dataset.prev[flat], dataset.cur[flat]),
                              torch.from_numpy(dataset.verb[flat]), torch.from_numpy(dataset.target[flat]))
                 mflat = torch.from_numpy(mask_np.reshape(-1))
@@ -466,7 +466,7 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
             if score > best_score:
                 best_score = score
                 save_checkpoint(out / "best.pt", model, model_cfg, {
-                    "iteration": iteration, "validation": res, "samples": samples, "analogy": options.analogy,
+                    "iteration": iteration, "validation": res, "samples": samples, "precision": options.precision, "analogy": options.analogy,
                     "offline": True, "bags": [str(b) for b in bags] if bags else []})
         if iteration % options.checkpoint_every == 0 or iteration == total:
             save_checkpoint(latest, model, model_cfg, {
@@ -478,7 +478,7 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
     done_iterations = iteration - started_iteration
     if not (out / "best.pt").exists() or not options.eval_every:
         save_checkpoint(out / "best.pt", model, model_cfg, {
-            "iteration": iteration, "samples": samples, "analogy": options.analogy, "offline": True})
+            "iteration": iteration, "samples": samples, "precision": options.precision, "analogy": options.analogy, "offline": True})
     return {"best": str(out / "best.pt"), "latest": str(latest), "iterations": iteration,
             "train_seconds": round(elapsed, 1), "read_seconds": round(read_s, 1),
             "samples_per_s": round((samples - started_samples) / max(elapsed, 1e-6), 1) if done_iterations else None,

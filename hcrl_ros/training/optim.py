@@ -1,5 +1,5 @@
 """What every trainer shares: the actor-critic terms (GAE, A2C's losses), the update step (add the analogy
-regularizer, back-propagate, clip, step), bf16 autocast and resuming a run from its latest.pt."""
+regularizer, back-propagate, clip, step), the precision's autocast and resuming a run from its latest.pt."""
 from __future__ import annotations
 
 import math
@@ -9,13 +9,17 @@ import numpy as np
 import torch
 
 from hcrl_ros.agents.checkpoint import load_checkpoint
+from hcrl_ros.training.precision import describe_precision, resolve_precision
 
 GRAD_CLIP_NORM = 40.0  # ours (the paper gives none): a bound for rare spikes, far above typical norms
 
 
 def start_run(options) -> Path:
-    """What every trainer does first (the RunOptions skeleton): its torch threads, the run directory (where
-    latest.pt resumes from), the seed. Returns the run directory."""
+    """What every trainer does first (the RunOptions skeleton): its precision (`auto` resolved to what this CPU
+    runs fastest, printed, and kept in `options` so that run.json and the checkpoints record it), its torch
+    threads, the run directory (where latest.pt resumes from), the seed. Returns the run directory."""
+    print(describe_precision(options.precision), flush=True)
+    options.precision = resolve_precision(options.precision)
     torch.set_num_threads(options.threads)
     out = Path(options.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -61,10 +65,11 @@ class RecentEpisodes:
         return float(np.mean([r for r, _ in self.episodes])) if self.episodes else float("nan")
 
 
-def bf16_autocast(enabled: bool):
-    """bfloat16 autocast on the CPU, or nothing when disabled (faster only where the CPU has native bf16:
-    docs/design.md §6)."""
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+def autocast(precision: str):
+    """bfloat16 autocast on the CPU for 'bf16', nothing for 'fp32' (a resolved precision: start_run)."""
+    if precision not in ("fp32", "bf16"):
+        raise ValueError(f"autocast needs a resolved precision (fp32 or bf16), got {precision!r}")
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
 def update(model: torch.nn.Module, optimizer: torch.optim.Optimizer, loss: torch.Tensor, regularizer=None,

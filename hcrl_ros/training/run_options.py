@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from hcrl_ros.options import option
+from hcrl_ros.training.precision import PRECISIONS
 
 OFFLINE_TARGETS = ("subtask", "meta")
 
@@ -25,8 +26,9 @@ class RunOptions:
     eval_episodes: int = option(help="episodes per evaluation")
     checkpoint_every: int = option(help="iterations between resumable checkpoints (latest.pt)")
     threads: int = option(1, "torch threads")
-    bf16: bool = option(True, "no bfloat16 autocast (faster with AMX; several times slower on a CPU without "
-                                     "native bf16, as these 2-core machines: docs/design.md §6)")
+    precision: str = option("auto", "float precision of the networks: auto = bf16 autocast only where the CPU "
+                                    "runs bf16 natively (AMX / AVX512_BF16), else fp32 (docs/design.md §6)",
+                            choices=PRECISIONS)
     log: bool = option(True, "no periodic status line and no TensorBoard (RUN/tb)")
 
 

@@ -37,7 +37,7 @@ from hcrl_ros.world.objects import FIRST_MOVE, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 from hcrl_ros.training.evaluation import episode_quota
-from hcrl_ros.training.optim import (RecentEpisodes, actor_critic_terms, bf16_autocast, log_scalars, open_writer,
+from hcrl_ros.training.optim import (RecentEpisodes, actor_critic_terms, autocast, log_scalars, open_writer,
                                      start_run, update)
 from hcrl_ros.training.run_options import SubtaskRunOptions
 
@@ -52,10 +52,10 @@ def subtask_world(cfg: SubtaskTrainingConfig, num_envs: int, seed: int, subtasks
 class SubtaskRollout:
     """The student acting in a batch of subtask episodes; yields training batches of `steps` steps."""
 
-    def __init__(self, world: BatchedWorld, model, generator: torch.Generator, bf16: bool, teacher=None):
+    def __init__(self, world: BatchedWorld, model, generator: torch.Generator, precision: str, teacher=None):
         """`model`: the network that acts (a SubtaskController, or a TeacherBank being trained); `teacher`:
         a TeacherBank to distil from, or None for the subtask expert."""
-        self.world, self.model, self.generator, self.bf16, self.teacher = world, model, generator, bf16, teacher
+        self.world, self.model, self.generator, self.precision, self.teacher = world, model, generator, precision, teacher
         self.obs = world.reset().copy()
         self.prev = self.obs.copy()
         self.finished: list[tuple[float, bool]] = []  # (return, success) of episodes ended since last read
@@ -67,7 +67,7 @@ class SubtaskRollout:
         if self.teacher is None:
             action, optimal = subtask_expert(self.obs, verb.numpy(), target.numpy())
             return torch.from_numpy(optimal / optimal.sum(1, keepdims=True)).float(), torch.from_numpy(action)
-        with torch.no_grad(), bf16_autocast(self.bf16):
+        with torch.no_grad(), autocast(self.precision):
             logits = self.teacher((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, target).logits
         probs = torch.softmax(logits.float(), -1)
         return probs, torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
@@ -80,7 +80,7 @@ class SubtaskRollout:
         term = {"prev": [], "obs": [], "verb": [], "target": [], "label": []}
         for _ in range(steps):
             verb, target = (torch.as_tensor(x) for x in w.current_subtask())
-            with torch.no_grad(), bf16_autocast(self.bf16):
+            with torch.no_grad(), autocast(self.precision):
                 out = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, target)
             probs = torch.softmax(out.logits.float(), -1)
             action = torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
@@ -116,7 +116,7 @@ class SubtaskRollout:
             self.prev = np.where(done[:, None, None, None], next_obs, self.obs)  # a new episode repeats frame 0
             self.obs = next_obs.copy()
         verb, target = (torch.as_tensor(x) for x in w.current_subtask())
-        with torch.no_grad(), bf16_autocast(self.bf16):
+        with torch.no_grad(), autocast(self.precision):
             last_value = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, target).value.float()
         stacked = {k: torch.stack(v) for k, v in batch.items() if v}          # [T, B, ...]
         stacked["last_value"] = last_value
@@ -132,8 +132,8 @@ class _ListRollout:
     termination example, the pair (s_t, s_t+1) under g_t, labelled by whether the step accomplished g_t:
     what the hierarchical agent asks beta at t + 1."""
 
-    def __init__(self, world: BatchedWorld, model: SubtaskController, generator: torch.Generator, bf16: bool):
-        self.world, self.model, self.generator, self.bf16 = world, model, generator, bf16
+    def __init__(self, world: BatchedWorld, model: SubtaskController, generator: torch.Generator, precision: str):
+        self.world, self.model, self.generator, self.precision = world, model, generator, precision
         self.obs = world.reset().copy()
         self.prev = self.obs.copy()
         self.done = np.zeros(world.num_envs, dtype=bool)  # [B] which episodes the last step ended
@@ -141,7 +141,7 @@ class _ListRollout:
     def collect(self) -> dict[str, torch.Tensor]:
         w = self.world
         verb, target = near_optimal_subtasks(w)
-        with torch.no_grad(), bf16_autocast(self.bf16):
+        with torch.no_grad(), autocast(self.precision):
             logits = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), torch.from_numpy(verb),
                                 torch.from_numpy(target)).logits
         action = torch.multinomial(logits.float().softmax(-1), 1, generator=self.generator).squeeze(1)
@@ -238,14 +238,14 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     world = subtask_world(train_cfg, options.num_envs - list_envs, seed=options.seed * 1000 + iteration)
     list_world = WorldConfig(split="train", max_objects_per_type=0)  # no cap, as the meta controller's worlds
     lists = _ListRollout(BatchedWorld(list_envs, list_world, seed=options.seed * 1000 + iteration + 1),
-                         model, generator, options.bf16) if list_envs else None
+                         model, generator, options.precision) if list_envs else None
     teacher = None
     if options.teacher_checkpoint:
         teacher = TeacherBank.load(options.teacher_checkpoint).eval()
         for p in teacher.parameters():
             p.requires_grad_(False)
         origin["teacher_checkpoint"] = str(options.teacher_checkpoint)
-    rollout = SubtaskRollout(world, model, generator, options.bf16, teacher)
+    rollout = SubtaskRollout(world, model, generator, options.precision, teacher)
     writer = open_writer(options, out)
     meta = {"train_config": train_cfg.to_dict(), "options": asdict(options)}
     (out / "run.json").write_text(json.dumps(meta, indent=2))
@@ -269,7 +269,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
             terms = _concat_terms(terms, lists.collect())
             env_steps += list_envs
         flat = lambda x: x.reshape(T * B, *x.shape[2:])  # noqa: E731  [T, B, ...] -> [T*B, ...]
-        with bf16_autocast(options.bf16):
+        with autocast(options.precision):
             out_ = model((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]), flat(batch["target"]))
             term_loss = _termination_loss(model, out_.termination_logit.float(), terms,
                                           options.termination_positive_weight)
@@ -304,11 +304,11 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
             if score > best_score:
                 best_score = score
                 save_checkpoint(out / "best.pt", model, model_cfg, {
-                    "iteration": iteration, "validation": res, "env_steps": env_steps,
+                    "iteration": iteration, "validation": res, "env_steps": env_steps, "precision": options.precision,
                     "analogy": options.analogy, **origin})
         if iteration % options.checkpoint_every == 0 or iteration == total:
             save_checkpoint(latest, model, model_cfg, {
-                "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
+                "iteration": iteration, "best_score": best_score, "env_steps": env_steps, "precision": options.precision,
                 "analogy": options.analogy, **origin, "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()
@@ -406,7 +406,7 @@ def termination_in_lists(model: SubtaskController, split: str = "test4", episode
     (beta >= 0.5 on other steps) and "steps". A fixed number of episodes per row, as `evaluate` counts."""
     batch = min(batch, episodes)
     rollout = _ListRollout(BatchedWorld(batch, WorldConfig(split=split), seed=seed), model,
-                           torch.Generator().manual_seed(seed), bf16=False)
+                           torch.Generator().manual_seed(seed), precision="fp32")
     quota = episode_quota(episodes, batch)
     counted = np.zeros(batch, dtype=np.int64)
     columns = ("ends", "missed", "false_alarms", "steps")

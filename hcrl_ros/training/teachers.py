@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.config import SubtaskTrainingConfig, TeacherConfig
 from hcrl_ros.agents.subtask_controller import TeacherBank
-from hcrl_ros.training.optim import (RecentEpisodes, actor_critic_terms, bf16_autocast, log_scalars, open_writer,
+from hcrl_ros.training.optim import (RecentEpisodes, actor_critic_terms, autocast, log_scalars, open_writer,
                                      resume, start_run, update)
 from hcrl_ros.training.run_options import TeacherRunOptions
 from hcrl_ros.training.subtask import SubtaskRollout, subtask_world
@@ -49,7 +49,7 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                                              indent=2))
     generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
     world = subtask_world(train_cfg, options.num_envs, seed=options.seed * 1000 + iteration, subtasks=bank.subtasks)
-    rollout = SubtaskRollout(world, bank, generator, options.bf16)
+    rollout = SubtaskRollout(world, bank, generator, options.precision)
     writer = open_writer(options, out)
     started, started_iteration = time.time(), iteration
     recent = RecentEpisodes(1000)
@@ -58,7 +58,7 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         T, B = batch["action"].shape
         env_steps += T * B
         flat = lambda x: x.reshape(T * B, *x.shape[2:])  # noqa: E731  [T, B, ...] -> [T*B, ...]
-        with bf16_autocast(options.bf16):
+        with autocast(options.precision):
             out_ = bank((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]), flat(batch["target"]))
         logp_all = torch.log_softmax(out_.logits.float(), -1)                   # [T*B, 13]
         policy_loss, value_loss, entropy = actor_critic_terms(logp_all, out_.value.float(), batch, train_cfg)
@@ -83,10 +83,10 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
             if res["success"] > best_score:
                 best_score = res["success"]
                 save_checkpoint(out / "best.pt", bank, model_cfg, {
-                    **extra, "iteration": iteration, "eval": res, "env_steps": env_steps})
+                    **extra, "iteration": iteration, "eval": res, "env_steps": env_steps, "precision": options.precision})
         if iteration % options.checkpoint_every == 0 or iteration == options.iterations:
             save_checkpoint(latest, bank, model_cfg, {
-                **extra, "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
+                **extra, "iteration": iteration, "best_score": best_score, "env_steps": env_steps, "precision": options.precision,
                 "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()
