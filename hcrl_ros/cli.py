@@ -171,10 +171,12 @@ def add_render_arguments(parser):
     parser.add_argument("--fps", type=float, default=4.0, help="frames per second (default 4)")
 
 
-@command("bench", "hcrl_ros.bench", "throughput benchmarks with same-run baselines (targets: world, nodes, recorder)")
+@command("bench", "hcrl_ros.bench",
+         "throughput benchmarks with same-run baselines (targets: world, nodes, recorder, train)")
 def add_bench_arguments(parser):
     parser.add_argument("target", help="what to measure: world (batched world steps/s), nodes (lock-step rounds/s "
-                                       "through the ROS nodes), recorder (messages/s the recorder node writes)")
+                                       "through the ROS nodes), recorder (messages/s the recorder node writes), "
+                                       "train (each trainer's samples/s per precision beside its bare network's)")
     parser.add_argument("--seconds", type=float, default=1.0, help="least time per measured cell (default 1)")
     parser.add_argument("--batch-sizes", default="1,128,1024,8192", help="world: batch sizes (default 1,128,1024,8192)")
     parser.add_argument("--splits", default="train,test1", help="world: splits (default train,test1)")
@@ -188,6 +190,13 @@ def add_bench_arguments(parser):
                         help="recorder: pace the flood at this many msg/s (default 0: as fast as it goes)")
     parser.add_argument("--compression", default="zstd", help="recorder: zstd, lz4 or none (default zstd)")
     parser.add_argument("--keep", action="store_true", help="recorder: keep the bags (their directory is printed)")
+    parser.add_argument("--trainers", default="all",
+                        help="train: comma-separated subset of subtask_distillation, subtask_actor_critic, "
+                             "meta_imitation, meta_actor_critic, flat (default all)")
+    parser.add_argument("--precisions", default="fp32,bf16", help="train: precisions to time (default fp32,bf16)")
+    parser.add_argument("--batch", type=int, default=256, help="train: rows per update (default 256)")
+    parser.add_argument("--iterations", type=int, default=6,
+                        help="train: iterations per trainer cell, the first not timed (default 6)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 

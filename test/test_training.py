@@ -450,3 +450,37 @@ def test_precision_auto_follows_the_cpu_flags():
     assert resolve_precision("auto") in ("fp32", "bf16")
     with pytest.raises(ValueError, match="expected one of auto, fp32, bf16"):
         resolve_precision("fp16")
+
+
+def test_run_clock_keeps_the_first_iteration_and_evaluations_out_of_the_rate(monkeypatch):
+    """RunClock's samples/s: iterations 2.. over their own time, an evaluation inside that window subtracted."""
+    from hcrl_ros.training import optim
+    now = [100.0]
+    monkeypatch.setattr(optim.time, "perf_counter", lambda: now[0])
+    clock = optim.RunClock()
+    now[0] += 5.0                     # first iteration: 5 s of lazy start
+    clock.iteration_done(64)
+    for _ in range(4):                # then 4 iterations of 0.5 s, 64 rows each
+        now[0] += 0.5
+        clock.iteration_done(64)
+    with clock.evaluation():          # an evaluation of 3 s, then one more iteration
+        now[0] += 3.0
+    now[0] += 0.5
+    clock.iteration_done(64)
+    with clock.evaluation():          # an evaluation after the last iteration counts in no window
+        now[0] += 7.0
+    assert clock.first_iteration_s == 5.0 and clock.samples == 6 * 64
+    assert clock.samples_per_s() == 5 * 64 / 2.5
+    assert clock.as_dict()["eval_s"] == 10.0
+
+
+def test_bench_train_times_a_trainer_beside_its_bare_network():
+    """`hcrl bench train` on one tiny cell: the trainer's steady samples/s, its bare network's, their ratio."""
+    import argparse
+    from hcrl_ros.training.bench_train import bench_train
+    result = bench_train(argparse.Namespace(trainers="subtask_distillation", precisions="auto", batch=8,
+                                            iterations=3, json=True))
+    (cell,) = result["cells"]
+    assert cell["precision"] == resolve_precision("auto") == result["auto"]
+    assert cell["samples_per_s"] > 0 and cell["bare_samples_per_s"] > 0
+    assert cell["ratio"] == cell["samples_per_s"] / cell["bare_samples_per_s"]

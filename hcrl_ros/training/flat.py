@@ -20,7 +20,6 @@ from the observations alone when an instruction is done; the hierarchical agent 
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -32,8 +31,9 @@ from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.flat_controller import FlatAgent, FlatController, FlatControllerConfig
 from hcrl_ros.protocol import shift_towards
 from hcrl_ros.training.meta import MetaTrainingConfig, instruction_world
-from hcrl_ros.training.optim import (RecentEpisodes, autocast, log_scalars, normalized_gae, open_writer, resume,
-                                     start_run, update)
+from hcrl_ros.training.optim import (
+    RecentEpisodes, RunClock, autocast, log_scalars, normalized_gae, open_writer, resume, start_run, update
+)
 from hcrl_ros.training.run_options import FlatRunOptions
 from hcrl_ros.world.experts import near_optimal_subtasks, subtask_expert
 
@@ -76,7 +76,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
     phase = options.phase(iteration)
     agent = start_phase(phase, iteration)
     rng = np.random.default_rng(options.seed + iteration)
-    started, start_it = time.time(), iteration
+    clock = RunClock()
     recent = RecentEpisodes(500)
     while iteration < options.total:
         if options.phase(iteration) != phase:
@@ -152,29 +152,32 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
             loss = value_loss if warming else policy_loss + value_loss - cfg.entropy_weight * entropy
         update(model, optimizer, loss)
         iteration += 1
+        clock.iteration_done(T * B)
 
         if iteration % 10 == 0 and options.log:
-            rate = (iteration - start_it) * T * B / max(time.time() - started, 1e-6)
+            rate = clock.samples_per_s()
             succ, ret = recent.success, recent.mean_return
             print(f"[{phase}] it {iteration}/{options.total} env_steps {env_steps} loss {policy_loss.item():.3f} "
                   f"train_success {succ:.3f} return {ret:.2f} {rate:.0f} steps/s", flush=True)
             log_scalars(writer, iteration, {"loss/policy": policy_loss.item(), "train/success": succ,
                                             "train/return": ret})
         if iteration % options.eval_every == 0 or iteration == options.total:
-            res = evaluate_flat(model, "train", options.eval_episodes, seed=4242)
+            with clock.evaluation():
+                res = evaluate_flat(model, "train", options.eval_episodes, seed=4242)
             print(f"  train split (4 instructions, original world): reward {res['reward']:.2f} "
                   f"success {res['success']:.3f}", flush=True)
             log_scalars(writer, iteration, {"eval/train_success": res["success"], "eval/train_reward": res["reward"]})
             if res["success"] > best_score:
                 best_score = res["success"]
-                save_checkpoint(out / "best.pt", model, model_cfg, {"iteration": iteration, "eval": res,
-                                                                    "env_steps": env_steps, "precision": options.precision})
+                save_checkpoint(out / "best.pt", model, model_cfg, {
+                    "iteration": iteration, "eval": res, "env_steps": env_steps, "precision": options.precision})
         if iteration % options.checkpoint_every == 0 or iteration == options.total:
             save_checkpoint(latest, model, model_cfg, {
-                "iteration": iteration, "best_score": best_score, "env_steps": env_steps, "precision": options.precision,
-                "optimizer": optimizer.state_dict()})
+                "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
+                "precision": options.precision, "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()
+    clock.write(out)
     return out / "best.pt"
 
 

@@ -23,7 +23,6 @@ The instruction lists come from the seen instructions only (the `train` split); 
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -38,8 +37,9 @@ from hcrl_ros.agents.hierarchical import HierarchicalAgent, ScriptedMetaAgent, h
 from hcrl_ros.agents.meta_controller import MetaController, MetaControllerConfig, MetaDecision
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.protocol import shift_towards
-from hcrl_ros.training.optim import (RecentEpisodes, autocast, log_scalars, normalized_gae, open_writer, resume,
-                                     start_run, update)
+from hcrl_ros.training.optim import (
+    RecentEpisodes, RunClock, autocast, log_scalars, normalized_gae, open_writer, resume, start_run, update
+)
 from hcrl_ros.training.run_options import MetaRunOptions
 from hcrl_ros.world.experts import near_optimal_subtasks
 from hcrl_ros.world.tasks import get_split
@@ -84,7 +84,8 @@ class MetaTrainingConfig(_DictMixin):
 class _Driver:
     """Runs the hierarchical agent on a batched world, keeping what a training step needs."""
 
-    def __init__(self, world: BatchedWorld, meta: MetaController, subtask: SubtaskController, seed: int, precision: str):
+    def __init__(self, world: BatchedWorld, meta: MetaController, subtask: SubtaskController, seed: int,
+                 precision: str):
         self.world, self.meta, self.subtask, self.precision = world, meta, subtask, precision
         world.reset()
         self.agent = HierarchicalAgent(meta, subtask, world, greedy=False, seed=seed)
@@ -183,7 +184,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
 
     driver = make_driver(iteration)
     rng = np.random.default_rng(options.seed + iteration)
-    started, start_it = time.time(), iteration
+    clock = RunClock()
     recent = RecentEpisodes(500)
     while iteration < total:
         imitation = iteration < options.imitation_iterations
@@ -245,10 +246,11 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
             loss = value_loss if warming else pg + value_loss - cfg.entropy_weight * entropy
         am_terms = update(meta, optimizer, loss, regularizer)
         iteration += 1
+        clock.iteration_done(T * B)
 
         recent.take(driver)
         if iteration % 10 == 0 and options.log:
-            rate = (iteration - start_it) * T * B / max(time.time() - started, 1e-6)
+            rate = clock.samples_per_s()
             succ, ret = recent.success, recent.mean_return
             print(f"[{'imitation' if imitation else 'a2c'}] it {iteration}/{total} env_steps {env_steps} "
                   f"loss {policy_loss.item():.3f} train_success {succ:.3f} return {ret:.2f} {rate:.0f} steps/s",
@@ -257,7 +259,8 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
                                             "train/return": ret, **{f"analogy/{k}": v for k, v in am_terms.items()}})
         if iteration % options.eval_every == 0 or iteration == total:
             split = options.select_split
-            res = evaluate_meta(meta, subtask, split, options.eval_episodes, seed=4242)
+            with clock.evaluation():
+                res = evaluate_meta(meta, subtask, split, options.eval_episodes, seed=4242)
             print(f"  {split} split ({get_split(split).max_instructions} instructions, original world): "
                   f"reward {res['reward']:.2f} success {res['success']:.3f}", flush=True)
             log_scalars(writer, iteration, {f"eval/{split}_success": res["success"], f"eval/{split}_reward": res["reward"]})
@@ -272,6 +275,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
                 "env_steps": env_steps, "precision": options.precision, "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()
+    clock.write(out)
     return out / "best.pt"
 
 

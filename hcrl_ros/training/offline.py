@@ -37,8 +37,8 @@ the deterministic experts). Loss: -rho * (r + gamma v_{t+1} - V) log pi  (advant
 + 0.5 (V - v)^2 - entropy + alpha * termination + xi * L_AM, learning rate of the online actor-critic phase.
 
 Habits shared with the online trainer (hcrl_ros.training.subtask, whose helpers are reused): one torch thread,
-the run's precision (--precision), Adam, gradient clipping at 40, a one-line status every --log-every iterations, TensorBoard
-under OUT/tb, validation (the 6 validation subtasks) every --eval-every iterations keeping OUT/best.pt,
+the run's precision (--precision), Adam, gradient clipping at 40, a one-line status every --log-every iterations,
+TensorBoard under OUT/tb, validation (the 6 validation subtasks) every --eval-every iterations keeping OUT/best.pt,
 and a resumable OUT/latest.pt (model, optimizer, iteration) from which a second run with the same --out
 continues.
 
@@ -466,8 +466,8 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
             if score > best_score:
                 best_score = score
                 save_checkpoint(out / "best.pt", model, model_cfg, {
-                    "iteration": iteration, "validation": res, "samples": samples, "precision": options.precision, "analogy": options.analogy,
-                    "offline": True, "bags": [str(b) for b in bags] if bags else []})
+                    "iteration": iteration, "validation": res, "samples": samples, "precision": options.precision,
+                    "analogy": options.analogy, "offline": True, "bags": [str(b) for b in bags] if bags else []})
         if iteration % options.checkpoint_every == 0 or iteration == total:
             save_checkpoint(latest, model, model_cfg, {
                 "iteration": iteration, "best_score": best_score, "samples": samples,
@@ -478,7 +478,8 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
     done_iterations = iteration - started_iteration
     if not (out / "best.pt").exists() or not options.eval_every:
         save_checkpoint(out / "best.pt", model, model_cfg, {
-            "iteration": iteration, "samples": samples, "precision": options.precision, "analogy": options.analogy, "offline": True})
+            "iteration": iteration, "samples": samples, "precision": options.precision, "analogy": options.analogy,
+            "offline": True})
     return {"best": str(out / "best.pt"), "latest": str(latest), "iterations": iteration,
             "train_seconds": round(elapsed, 1), "read_seconds": round(read_s, 1),
             "samples_per_s": round((samples - started_samples) / max(elapsed, 1e-6), 1) if done_iterations else None,

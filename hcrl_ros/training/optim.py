@@ -2,7 +2,10 @@
 regularizer, back-propagate, clip, step), the precision's autocast and resuming a run from its latest.pt."""
 from __future__ import annotations
 
+import json
 import math
+import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +28,56 @@ def start_run(options) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(options.seed)
     return out
+
+
+class RunClock:
+    """Where a run's time goes: wall and CPU seconds of its training iterations and of its evaluations, and the
+    samples (environment steps) it trained on. The first iteration is kept apart (lazy initialisation), so
+    `samples_per_s` is the steady rate of iterations 2.. without evaluations. Written to RUN/timing.json at
+    the end of a run (`hcrl bench train` reads it)."""
+
+    def __init__(self):
+        self.started_wall, self.started_cpu = time.perf_counter(), time.process_time()
+        self.iterations = self.samples = self.steady_samples = 0
+        self.first_iteration_s: float | None = None
+        self.eval_s = self.steady_eval_s = 0.0
+        self._steady_from: float | None = None
+
+    def iteration_done(self, samples: int) -> None:
+        """Call after each iteration's update (an evaluation after it counts in the next one's window)."""
+        now = time.perf_counter()
+        self.iterations += 1
+        self.samples += samples
+        if self._steady_from is None:
+            self.first_iteration_s = now - self.started_wall - self.eval_s
+            self._steady_from, self._eval_before_steady = now, self.eval_s
+        else:
+            self.steady_samples += samples
+            self.steady_eval_s = self.eval_s - self._eval_before_steady
+        self._last = now
+
+    @contextmanager
+    def evaluation(self):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.eval_s += time.perf_counter() - start
+
+    def samples_per_s(self) -> float:
+        if self._steady_from is None or self.steady_samples == 0:
+            return float("nan")
+        return self.steady_samples / max(self._last - self._steady_from - self.steady_eval_s, 1e-9)
+
+    def as_dict(self) -> dict:
+        return {"iterations": self.iterations, "samples": self.samples,
+                "wall_s": round(time.perf_counter() - self.started_wall, 3),
+                "cpu_s": round(time.process_time() - self.started_cpu, 3),
+                "eval_s": round(self.eval_s, 3), "first_iteration_s": self.first_iteration_s,
+                "samples_per_s": self.samples_per_s()}
+
+    def write(self, out: Path) -> None:
+        (Path(out) / "timing.json").write_text(json.dumps(self.as_dict(), indent=2))
 
 
 def open_writer(options, out: Path):

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -37,8 +36,9 @@ from hcrl_ros.world.objects import FIRST_MOVE, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 from hcrl_ros.training.evaluation import episode_quota
-from hcrl_ros.training.optim import (RecentEpisodes, actor_critic_terms, autocast, log_scalars, open_writer,
-                                     start_run, update)
+from hcrl_ros.training.optim import (
+    RecentEpisodes, RunClock, actor_critic_terms, autocast, log_scalars, open_writer, start_run, update
+)
 from hcrl_ros.training.run_options import SubtaskRunOptions
 
 
@@ -55,7 +55,8 @@ class SubtaskRollout:
     def __init__(self, world: BatchedWorld, model, generator: torch.Generator, precision: str, teacher=None):
         """`model`: the network that acts (a SubtaskController, or a TeacherBank being trained); `teacher`:
         a TeacherBank to distil from, or None for the subtask expert."""
-        self.world, self.model, self.generator, self.precision, self.teacher = world, model, generator, precision, teacher
+        self.world, self.model, self.generator, self.teacher = world, model, generator, teacher
+        self.precision = precision
         self.obs = world.reset().copy()
         self.prev = self.obs.copy()
         self.finished: list[tuple[float, bool]] = []  # (return, success) of episodes ended since last read
@@ -251,7 +252,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     (out / "run.json").write_text(json.dumps(meta, indent=2))
 
     total = n_distill + n_ac
-    started, started_steps = time.time(), env_steps
+    clock = RunClock()
     recent = RecentEpisodes(500)
     while iteration < total:
         distilling = iteration < n_distill
@@ -287,10 +288,11 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         loss = loss + train_cfg.termination_weight * term_loss
         am_terms = update(trained, optimizer, loss, regularizer, embed_fns)
         iteration += 1
+        clock.iteration_done(T * B + (list_envs if lists is not None else 0))
 
         recent.take(rollout)
         if iteration % 20 == 0 and options.log:
-            rate = (env_steps - started_steps) / max(time.time() - started, 1e-6)
+            rate = clock.samples_per_s()
             succ = recent.success
             print(f"[{'distill' if distilling else 'a2c'}] it {iteration}/{total} env_steps {env_steps} "
                   f"policy {policy_loss.item():.3f} term {term_loss.item():.4f} "
@@ -300,7 +302,8 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                 "loss/policy": policy_loss.item(), "loss/termination": term_loss.item(), "loss/value": value_loss.item(),
                 "train/success": succ, "train/samples_per_s": rate, **{f"analogy/{k}": v for k, v in am_terms.items()}})
         if iteration % options.eval_every == 0 or iteration == total:
-            res, score = validate(model, options.eval_episodes, writer, iteration)
+            with clock.evaluation():
+                res, score = validate(model, options.eval_episodes, writer, iteration)
             if score > best_score:
                 best_score = score
                 save_checkpoint(out / "best.pt", model, model_cfg, {
@@ -308,10 +311,12 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                     "analogy": options.analogy, **origin})
         if iteration % options.checkpoint_every == 0 or iteration == total:
             save_checkpoint(latest, model, model_cfg, {
-                "iteration": iteration, "best_score": best_score, "env_steps": env_steps, "precision": options.precision,
-                "analogy": options.analogy, **origin, "optimizer": optimizer.state_dict()})
+                "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
+                "precision": options.precision, "analogy": options.analogy, **origin,
+                "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()
+    clock.write(out)
     return out / "best.pt"
 
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -25,8 +24,9 @@ import torch.nn.functional as F
 from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.config import SubtaskTrainingConfig, TeacherConfig
 from hcrl_ros.agents.subtask_controller import TeacherBank
-from hcrl_ros.training.optim import (RecentEpisodes, actor_critic_terms, autocast, log_scalars, open_writer,
-                                     resume, start_run, update)
+from hcrl_ros.training.optim import (
+    RecentEpisodes, RunClock, actor_critic_terms, autocast, log_scalars, open_writer, resume, start_run, update
+)
 from hcrl_ros.training.run_options import TeacherRunOptions
 from hcrl_ros.training.subtask import SubtaskRollout, subtask_world
 from hcrl_ros.world.tasks import SEEN_SUBTASKS
@@ -51,7 +51,7 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     world = subtask_world(train_cfg, options.num_envs, seed=options.seed * 1000 + iteration, subtasks=bank.subtasks)
     rollout = SubtaskRollout(world, bank, generator, options.precision)
     writer = open_writer(options, out)
-    started, started_iteration = time.time(), iteration
+    clock = RunClock()
     recent = RecentEpisodes(1000)
     while iteration < options.iterations:
         batch, _ = rollout.collect(options.rollout_steps, with_teacher=False)
@@ -64,10 +64,11 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         policy_loss, value_loss, entropy = actor_critic_terms(logp_all, out_.value.float(), batch, train_cfg)
         update(bank, optimizer, policy_loss + value_loss - train_cfg.entropy_at(iteration) * entropy)
         iteration += 1
+        clock.iteration_done(T * B)
 
         recent.take(rollout)
         if iteration % 20 == 0 and options.log:
-            rate = (iteration - started_iteration) * T * B / max(time.time() - started, 1e-6)
+            rate = clock.samples_per_s()
             succ, ret = recent.success, recent.mean_return
             print(f"[teachers] it {iteration}/{options.iterations} env_steps {env_steps} policy "
                   f"{policy_loss.item():.3f} value {value_loss.item():.3f} entropy {entropy.item():.2f} "
@@ -76,20 +77,23 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                                             "train/entropy": entropy.item(), "train/success": succ,
                                             "train/return": ret, "train/samples_per_s": rate})
         if iteration % options.eval_every == 0 or iteration == options.iterations:
-            res = evaluate_teachers(bank, options.eval_episodes)
+            with clock.evaluation():
+                res = evaluate_teachers(bank, options.eval_episodes)
             print(f"  its subtasks: success {res['success']:.3f} reward {res['reward']:.3f} "
                   f"(worst subtask {res['worst_success']:.3f})", flush=True)
             log_scalars(writer, iteration, {f"eval/{k}": res[k] for k in ("success", "reward", "worst_success")})
             if res["success"] > best_score:
                 best_score = res["success"]
                 save_checkpoint(out / "best.pt", bank, model_cfg, {
-                    **extra, "iteration": iteration, "eval": res, "env_steps": env_steps, "precision": options.precision})
+                    **extra, "iteration": iteration, "eval": res, "env_steps": env_steps,
+                    "precision": options.precision})
         if iteration % options.checkpoint_every == 0 or iteration == options.iterations:
             save_checkpoint(latest, bank, model_cfg, {
-                **extra, "iteration": iteration, "best_score": best_score, "env_steps": env_steps, "precision": options.precision,
-                "optimizer": optimizer.state_dict()})
+                **extra, "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
+                "precision": options.precision, "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()
+    clock.write(out)
     return out / "best.pt"
 
 

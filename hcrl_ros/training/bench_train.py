@@ -1,0 +1,153 @@
+"""`hcrl bench train`: samples/s of every trainer's iteration, in each precision, beside its bare network.
+
+A trainer's cell runs the real trainer (`train_subtask`, `train_meta`, `train_flat`) for a few iterations in a
+temporary run directory and reads the steady rate from its RUN/timing.json (RunClock: iterations 2.., without
+evaluations). Every trainer updates on `--batch` rows (environment steps) per iteration: num_envs x rollout
+steps. The bare network is the same model (loaded from that run's latest.pt) doing forward + backward + Adam
+on `--batch` rows of real observations and nothing else, timed in the same run and precision; the ratio
+trainer / bare is what the rest of the trainer costs (world stepping, experts, the frozen subtask controller,
+the analogy regulariser, logging). One torch thread (the trainers' default).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hcrl_ros.training.optim import autocast
+from hcrl_ros.training.precision import cpu_description, describe_precision, resolve_precision
+
+TRAINERS = ("subtask_distillation", "subtask_actor_critic", "meta_imitation", "meta_actor_critic", "flat")
+TARGET_RATIO = 0.8  # issue goal: a trainer at >= 0.8 of its bare network's rate
+
+
+def _train(trainer: str, precision: str, batch: int, iterations: int, out: str) -> Path:
+    """Run `trainer` for `iterations` iterations of `batch` rows each; returns its latest.pt."""
+    from hcrl_ros.training.run_options import FlatRunOptions, MetaRunOptions, SubtaskRunOptions
+    quiet = dict(out_dir=out, precision=precision, log=False, eval_every=10**9, eval_episodes=4,
+                 checkpoint_every=10**9)
+    if trainer.startswith("subtask"):
+        from hcrl_ros.agents.config import SubtaskTrainingConfig
+        from hcrl_ros.training.subtask import train_subtask
+        distill = trainer == "subtask_distillation"
+        steps = SubtaskRunOptions.distillation_rollout_steps if distill else SubtaskRunOptions.rollout_steps
+        train_subtask(SubtaskTrainingConfig(), SubtaskRunOptions(
+            **quiet, distillation_iterations=iterations if distill else 0,
+            actor_critic_iterations=0 if distill else iterations, num_envs=max(1, batch // steps),
+            analogy_pretrain_steps=0))
+    elif trainer.startswith("meta"):
+        from hcrl_ros.training.meta import train_meta
+        imitation = trainer == "meta_imitation"
+        train_meta(options=MetaRunOptions(
+            **quiet, imitation_iterations=iterations if imitation else 0,
+            actor_critic_iterations=0 if imitation else iterations,
+            num_envs=max(1, batch // MetaRunOptions.rollout_steps),
+            actor_critic_num_envs=max(1, batch // MetaRunOptions.actor_critic_rollout_steps)))
+    else:
+        from hcrl_ros.training.flat import train_flat
+        train_flat(options=FlatRunOptions(**quiet, pretrain_iterations=iterations, imitation_iterations=0,
+                                          num_envs=max(1, batch // FlatRunOptions.rollout_steps)))
+    return Path(out) / "latest.pt"
+
+
+def _bare_step(trainer: str, checkpoint: Path, batch: int, seed: int = 0):
+    """(model, one-step closure) for the trainer's network alone: forward + backward + Adam on `batch` rows."""
+    from hcrl_ros.world.world import BatchedWorld, WorldConfig
+    world = BatchedWorld(batch, WorldConfig(split="train"), seed=seed)
+    obs = torch.from_numpy(world.reset().copy())
+    if trainer.startswith("subtask"):
+        from hcrl_ros.agents.subtask_controller import SubtaskController
+        model = SubtaskController.load(checkpoint)
+        from hcrl_ros.world.tasks import KIND_VERB
+        kind, target = world.current_kind_and_object()
+        verb, target = torch.as_tensor(KIND_VERB[kind]), torch.as_tensor(target)
+
+        def forward():
+            out = model((obs, obs), verb, target)
+            return out.logits.float().mean() + out.value.float().mean() + out.termination_logit.float().mean()
+    else:
+        if trainer.startswith("meta"):
+            from hcrl_ros.agents.meta_controller import MetaController
+            model = MetaController.load(checkpoint)
+        else:
+            from hcrl_ros.agents.flat_controller import FlatController
+            model = FlatController.load(checkpoint)
+        instructions, lengths = torch.from_numpy(world.instructions), torch.from_numpy(world.num_instructions)
+        shift = torch.ones(batch, dtype=torch.long)
+        if trainer.startswith("meta"):
+            state, termination = model.initial_state(batch), torch.zeros(batch)
+
+            def forward():
+                memory, mask = model.encode_instructions(instructions, lengths)
+                out = model(obs, termination, state, memory, mask, shift=shift)
+                return sum(t.float().mean() for t in out[:5])
+        else:
+            def forward():
+                memory, mask = model.encode_instructions(instructions, lengths)
+                out = model((obs, obs), model.initial_state(memory), memory, mask, shift)
+                return out.shift_logits.mean() + out.action_logits.float().mean() + out.value.float().mean()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+    return forward, optimizer
+
+
+def _bare_rate(trainer: str, checkpoint: Path, precision: str, batch: int, repeats: int) -> float:
+    forward, optimizer = _bare_step(trainer, checkpoint, batch)
+    times = []
+    for i in range(repeats + 1):  # the first is warm-up
+        start = time.perf_counter()
+        with autocast(precision):
+            loss = forward()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if i:
+            times.append(time.perf_counter() - start)
+    return batch / float(np.median(times))
+
+
+def bench_train(args: argparse.Namespace) -> dict:
+    torch.set_num_threads(1)
+    trainers = TRAINERS if args.trainers == "all" else tuple(t.strip() for t in args.trainers.split(","))
+    unknown = [t for t in trainers if t not in TRAINERS]
+    if unknown:
+        raise SystemExit(f"hcrl bench train: unknown trainer(s) {', '.join(unknown)} (known: {', '.join(TRAINERS)})")
+    precisions = tuple(resolve_precision(p.strip()) for p in args.precisions.split(","))
+    cpu = cpu_description()
+    result = {"cpu": cpu, "auto": resolve_precision("auto"), "batch": args.batch, "iterations": args.iterations,
+              "cells": []}
+    if not args.json:
+        print(f"CPU {cpu['model']}, native bf16: {', '.join(cpu['native_bf16_flags']) or 'none'}; "
+              f"{describe_precision('auto')}; batch {args.batch} rows per update, {args.iterations} iterations "
+              f"per trainer cell (the first not timed), one thread")
+        print(f"{'trainer':<22} {'precision':<9} {'trainer samples/s':>18} {'bare samples/s':>15} {'ratio':>6}")
+    for trainer in trainers:
+        for precision in precisions:
+            with tempfile.TemporaryDirectory(prefix="hcrl-bench-train-") as out:
+                started = time.perf_counter()
+                latest = _train(trainer, precision, args.batch, args.iterations, out)
+                timing = json.loads((Path(out) / "timing.json").read_text())
+                bare = _bare_rate(trainer, latest, precision, args.batch, max(3, args.iterations - 1))
+            cell = {"trainer": trainer, "precision": precision, "samples_per_s": timing["samples_per_s"],
+                    "bare_samples_per_s": bare, "ratio": timing["samples_per_s"] / bare,
+                    "first_iteration_s": timing["first_iteration_s"], "eval_s": timing["eval_s"],
+                    "wall_s": round(time.perf_counter() - started, 1)}
+            result["cells"].append(cell)
+            if not args.json:
+                print(f"{trainer:<22} {precision:<9} {cell['samples_per_s']:>18.0f} {bare:>15.0f} "
+                      f"{cell['ratio']:>6.2f}", flush=True)
+    if not args.json:
+        for trainer in trainers:
+            cells = {c["precision"]: c for c in result["cells"] if c["trainer"] == trainer}
+            if len(cells) > 1:
+                fastest = max(cells, key=lambda p: cells[p]["samples_per_s"])
+                print(f"{trainer}: fastest here {fastest}; auto picks {result['auto']}"
+                      f"{'' if fastest == result['auto'] else ' (not the fastest)'}")
+        below = [c for c in result["cells"] if c["precision"] == result["auto"] and c["ratio"] < TARGET_RATIO]
+        print(f"trainers below {TARGET_RATIO} of their bare network in {result['auto']}: "
+              f"{', '.join(c['trainer'] for c in below) or 'none'}")
+    return result
