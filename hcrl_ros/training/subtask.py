@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -37,8 +36,9 @@ from hcrl_ros.world.objects import FIRST_MOVE, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 from hcrl_ros.training.evaluation import episode_quota
-from hcrl_ros.training.optim import (RecentEpisodes, actor_critic_terms, bf16_autocast, log_scalars, open_writer,
-                                     start_run, update)
+from hcrl_ros.training.optim import (
+    RecentEpisodes, RunClock, actor_critic_terms, autocast, log_scalars, open_writer, start_run, update
+)
 from hcrl_ros.training.run_options import SubtaskRunOptions
 
 
@@ -52,10 +52,11 @@ def subtask_world(cfg: SubtaskTrainingConfig, num_envs: int, seed: int, subtasks
 class SubtaskRollout:
     """The student acting in a batch of subtask episodes; yields training batches of `steps` steps."""
 
-    def __init__(self, world: BatchedWorld, model, generator: torch.Generator, bf16: bool, teacher=None):
+    def __init__(self, world: BatchedWorld, model, generator: torch.Generator, precision: str, teacher=None):
         """`model`: the network that acts (a SubtaskController, or a TeacherBank being trained); `teacher`:
         a TeacherBank to distil from, or None for the subtask expert."""
-        self.world, self.model, self.generator, self.bf16, self.teacher = world, model, generator, bf16, teacher
+        self.world, self.model, self.generator, self.teacher = world, model, generator, teacher
+        self.precision = precision
         self.obs = world.reset().copy()
         self.prev = self.obs.copy()
         self.finished: list[tuple[float, bool]] = []  # (return, success) of episodes ended since last read
@@ -67,7 +68,7 @@ class SubtaskRollout:
         if self.teacher is None:
             action, optimal = subtask_expert(self.obs, verb.numpy(), target.numpy())
             return torch.from_numpy(optimal / optimal.sum(1, keepdims=True)).float(), torch.from_numpy(action)
-        with torch.no_grad(), bf16_autocast(self.bf16):
+        with torch.no_grad(), autocast(self.precision):
             logits = self.teacher((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, target).logits
         probs = torch.softmax(logits.float(), -1)
         return probs, torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
@@ -80,7 +81,7 @@ class SubtaskRollout:
         term = {"prev": [], "obs": [], "verb": [], "target": [], "label": []}
         for _ in range(steps):
             verb, target = (torch.as_tensor(x) for x in w.current_subtask())
-            with torch.no_grad(), bf16_autocast(self.bf16):
+            with torch.no_grad(), autocast(self.precision):
                 out = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, target)
             probs = torch.softmax(out.logits.float(), -1)
             action = torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
@@ -116,7 +117,7 @@ class SubtaskRollout:
             self.prev = np.where(done[:, None, None, None], next_obs, self.obs)  # a new episode repeats frame 0
             self.obs = next_obs.copy()
         verb, target = (torch.as_tensor(x) for x in w.current_subtask())
-        with torch.no_grad(), bf16_autocast(self.bf16):
+        with torch.no_grad(), autocast(self.precision):
             last_value = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, target).value.float()
         stacked = {k: torch.stack(v) for k, v in batch.items() if v}          # [T, B, ...]
         stacked["last_value"] = last_value
@@ -132,8 +133,8 @@ class _ListRollout:
     termination example, the pair (s_t, s_t+1) under g_t, labelled by whether the step accomplished g_t:
     what the hierarchical agent asks beta at t + 1."""
 
-    def __init__(self, world: BatchedWorld, model: SubtaskController, generator: torch.Generator, bf16: bool):
-        self.world, self.model, self.generator, self.bf16 = world, model, generator, bf16
+    def __init__(self, world: BatchedWorld, model: SubtaskController, generator: torch.Generator, precision: str):
+        self.world, self.model, self.generator, self.precision = world, model, generator, precision
         self.obs = world.reset().copy()
         self.prev = self.obs.copy()
         self.done = np.zeros(world.num_envs, dtype=bool)  # [B] which episodes the last step ended
@@ -141,7 +142,7 @@ class _ListRollout:
     def collect(self) -> dict[str, torch.Tensor]:
         w = self.world
         verb, target = near_optimal_subtasks(w)
-        with torch.no_grad(), bf16_autocast(self.bf16):
+        with torch.no_grad(), autocast(self.precision):
             logits = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), torch.from_numpy(verb),
                                 torch.from_numpy(target)).logits
         action = torch.multinomial(logits.float().softmax(-1), 1, generator=self.generator).squeeze(1)
@@ -238,20 +239,20 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     world = subtask_world(train_cfg, options.num_envs - list_envs, seed=options.seed * 1000 + iteration)
     list_world = WorldConfig(split="train", max_objects_per_type=0)  # no cap, as the meta controller's worlds
     lists = _ListRollout(BatchedWorld(list_envs, list_world, seed=options.seed * 1000 + iteration + 1),
-                         model, generator, options.bf16) if list_envs else None
+                         model, generator, options.precision) if list_envs else None
     teacher = None
     if options.teacher_checkpoint:
         teacher = TeacherBank.load(options.teacher_checkpoint).eval()
         for p in teacher.parameters():
             p.requires_grad_(False)
         origin["teacher_checkpoint"] = str(options.teacher_checkpoint)
-    rollout = SubtaskRollout(world, model, generator, options.bf16, teacher)
+    rollout = SubtaskRollout(world, model, generator, options.precision, teacher)
     writer = open_writer(options, out)
     meta = {"train_config": train_cfg.to_dict(), "options": asdict(options)}
     (out / "run.json").write_text(json.dumps(meta, indent=2))
 
     total = n_distill + n_ac
-    started, started_steps = time.time(), env_steps
+    clock = RunClock()
     recent = RecentEpisodes(500)
     while iteration < total:
         distilling = iteration < n_distill
@@ -269,7 +270,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
             terms = _concat_terms(terms, lists.collect())
             env_steps += list_envs
         flat = lambda x: x.reshape(T * B, *x.shape[2:])  # noqa: E731  [T, B, ...] -> [T*B, ...]
-        with bf16_autocast(options.bf16):
+        with autocast(options.precision):
             out_ = model((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]), flat(batch["target"]))
             term_loss = _termination_loss(model, out_.termination_logit.float(), terms,
                                           options.termination_positive_weight)
@@ -287,10 +288,11 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         loss = loss + train_cfg.termination_weight * term_loss
         am_terms = update(trained, optimizer, loss, regularizer, embed_fns)
         iteration += 1
+        clock.iteration_done(T * B + (list_envs if lists is not None else 0))
 
         recent.take(rollout)
         if iteration % 20 == 0 and options.log:
-            rate = (env_steps - started_steps) / max(time.time() - started, 1e-6)
+            rate = clock.samples_per_s()
             succ = recent.success
             print(f"[{'distill' if distilling else 'a2c'}] it {iteration}/{total} env_steps {env_steps} "
                   f"policy {policy_loss.item():.3f} term {term_loss.item():.4f} "
@@ -300,18 +302,21 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                 "loss/policy": policy_loss.item(), "loss/termination": term_loss.item(), "loss/value": value_loss.item(),
                 "train/success": succ, "train/samples_per_s": rate, **{f"analogy/{k}": v for k, v in am_terms.items()}})
         if iteration % options.eval_every == 0 or iteration == total:
-            res, score = validate(model, options.eval_episodes, writer, iteration)
+            with clock.evaluation():
+                res, score = validate(model, options.eval_episodes, writer, iteration)
             if score > best_score:
                 best_score = score
                 save_checkpoint(out / "best.pt", model, model_cfg, {
-                    "iteration": iteration, "validation": res, "env_steps": env_steps,
+                    "iteration": iteration, "validation": res, "env_steps": env_steps, "precision": options.precision,
                     "analogy": options.analogy, **origin})
         if iteration % options.checkpoint_every == 0 or iteration == total:
             save_checkpoint(latest, model, model_cfg, {
                 "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
-                "analogy": options.analogy, **origin, "optimizer": optimizer.state_dict()})
+                "precision": options.precision, "analogy": options.analogy, **origin,
+                "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()
+    clock.write(out)
     return out / "best.pt"
 
 
@@ -406,7 +411,7 @@ def termination_in_lists(model: SubtaskController, split: str = "test4", episode
     (beta >= 0.5 on other steps) and "steps". A fixed number of episodes per row, as `evaluate` counts."""
     batch = min(batch, episodes)
     rollout = _ListRollout(BatchedWorld(batch, WorldConfig(split=split), seed=seed), model,
-                           torch.Generator().manual_seed(seed), bf16=False)
+                           torch.Generator().manual_seed(seed), precision="fp32")
     quota = episode_quota(episodes, batch)
     counted = np.zeros(batch, dtype=np.int64)
     columns = ("ends", "missed", "false_alarms", "steps")
