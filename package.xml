@@ -8,8 +8,16 @@
   <maintainer email="maintainers@hcrl-ros.dev">hcrl_ros maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- ROS packages the nodes import or whose interfaces they use (test/test_ament.py checks the imports) -->
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>hcrl_msgs</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>action_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
+  <!-- torch, mcap, gymnasium and the rest come from requirements.lock (pip), not from rosdep -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
 
