@@ -3,7 +3,7 @@ package out. `pip install -e` (a PEP 660 editable wheel) installs neither setup.
 launchers in setup.cfg's script_dir, so `ros2 pkg executables hcrl_ros` would find nothing; this puts:
 
   PREFIX/share/ament_index/resource_index/packages/hcrl_ros   the package marker, and the rest of
-  PREFIX/share/hcrl_ros/package.xml                            setup.py's data_files, linked to the checkout
+  PREFIX/share/hcrl_ros/{package.xml, config/*.yaml}           setup.py's data_files, linked to the checkout
                                                                (edits apply at once, like the editable code)
   PREFIX/lib/hcrl_ros/<console script>                         a link to PREFIX/bin/<console script>, where
                                                                ros2cli (`ros2 run`, `ros2 pkg executables`)
