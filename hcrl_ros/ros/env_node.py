@@ -8,6 +8,14 @@ Publishes (relative names, under the node's namespace, default /hcrl):
   episode_summary  hcrl_msgs/EpisodeSummary   latched (keep last 100), once per finished or aborted episode
 Subscribes:
   action           hcrl_msgs/Action           the answer to the current observation, (episode, step) keyed
+Serves the action:
+  execute_instructions  hcrl_msgs/ExecuteInstructions  give the agent a task (`hcrl send`, `ros2 action
+                   send_goal`): a goal ends the episode in progress (aborted, "preempted by goal") and runs one
+                   episode with its list, feedback after every step, the result at its end (reason success,
+                   step_limit, canceled or aborted: <why>). One goal at a time: a goal sent while one runs is
+                   rejected. A bad list (the `instructions` parameter's check) is accepted and finished at
+                   once with reason "invalid: <why>". Between goals the env runs as it does without
+                   them (lists drawn from the split, or the `instructions` parameter's)
 
 Parameters (read-only unless noted):
   split (train)              task split: train, validation, test1..test4
@@ -37,21 +45,32 @@ Parameters (read-only unless noted):
 The world does everything: after a terminal step it has already reset itself; this node publishes the
 terminal observation (done=True), the EpisodeSummary, then the next episode's InstructionList and first
 observation.
+
+A goal's episode runs on a world of its own (seeded seed + episode, as a list set through the parameter);
+the split's world is put back after it and goes on with its next episode. The goal stays ACCEPTED while its
+episode runs and is executed (EXECUTING, then its final state and result) from the episode's end: an execute
+callback that awaited the episode would keep rclpy 7.1.6's EventsExecutor.spin_once from waiting, a busy
+loop (docs/design.md §6).
 """
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy._rclpy_pybind11 import RCLError
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.action.server import ServerGoalHandle
 
 import hcrl_msgs.msg as M
+from hcrl_msgs.action import ExecuteInstructions
 from hcrl_ros import protocol as P
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, run_node
 from hcrl_ros.ros.qos import (
-    ACTION_TOPIC, EPISODE_SUMMARY_TOPIC, INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS,
-    SUBTASK_TOPIC, SUMMARY_QOS, TERMINATION_TOPIC,
+    ACTION_FEEDBACK_QOS, ACTION_TOPIC, EPISODE_SUMMARY_TOPIC, EXECUTE_INSTRUCTIONS_ACTION, INSTRUCTIONS_TOPIC,
+    LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, SUMMARY_QOS, TERMINATION_TOPIC,
 )
 from hcrl_ros.world.objects import AGENT_CHANNEL, GRID_SIZE
 from hcrl_ros.world.tasks import get_split, parse_instruction_list
@@ -71,6 +90,19 @@ def world_config(split: str, instructions: str = "", num_instructions: int = 0, 
 def check_config(config: WorldConfig, seed: int) -> None:
     """Generate one episode of `config` (raises ValueError for, e.g., an unsolvable instruction list)."""
     BatchedWorld(1, config, seed, pool_size=1).reset()
+
+
+PREEMPTED = "preempted by goal"  # abort_reason of the episode a goal ends
+CANCELED = "canceled"            # abort_reason of a canceled goal's episode, and its result's reason
+
+
+@dataclass
+class AcceptedGoal:
+    """An accepted execute_instructions goal, from its acceptance to its episode's end."""
+    handle: ServerGoalHandle
+    config: WorldConfig
+    episode: int | None = None     # the env episode it runs as, once started
+    cancel_requested: bool = False
 
 
 class EnvNode(RoundNode):
@@ -99,7 +131,6 @@ class EnvNode(RoundNode):
             raise ValueError(f"parameter action_timeout must be > 0, got {self.action_timeout}")
         try:
             config = self._config(instructions)
-            check_config(config, self.seed)
         except ValueError as err:
             raise ValueError(f"env: bad parameters: {err}") from None
         self.world = BatchedWorld(1, config, self.seed)
@@ -111,6 +142,7 @@ class EnvNode(RoundNode):
         self.instructions_pub = self.create_publisher(M.InstructionList, INSTRUCTIONS_TOPIC, LATCHED_QOS)
         self.summary_pub = self.create_publisher(M.EpisodeSummary, EPISODE_SUMMARY_TOPIC, SUMMARY_QOS)
         self.action_sub = self.create_subscription(M.Action, ACTION_TOPIC, self._on_action, ROUND_QOS)
+        self._start_action_server()
         self._obs_topic = self.obs_pub.topic_name
         self._action_topic = self.action_sub.topic_name
         self._subtask_topic = self.resolve_topic_name(SUBTASK_TOPIC)
@@ -138,8 +170,14 @@ class EnvNode(RoundNode):
             f"waiting for {self.min_subscribers} observation subscribers, an action and a subtask publisher")
 
     # ------------------------------------------------------------------ parameters
-    def _config(self, instructions: str) -> WorldConfig:
-        return world_config(self.split, instructions, self.num_instructions, self.max_steps, self.forgiving)
+    def _config(self, instructions: str, max_steps: int = 0) -> WorldConfig:
+        """The checked WorldConfig of an instruction list ('' = drawn from the split) with this node's parameters
+        (`max_steps` > 0 overrides the parameter's): ValueError with the reason (unknown verb or object, too
+        many instructions, unsolvable). The `instructions` parameter and goals both come through here."""
+        config = world_config(self.split, instructions, self.num_instructions, max_steps or self.max_steps,
+                              self.forgiving)
+        check_config(config, self.seed)
+        return config
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         for param in params:
@@ -150,7 +188,6 @@ class EnvNode(RoundNode):
                                                                     "'Visit cow; Pick up all milk'")
             try:
                 config = self._config(param.value)
-                check_config(config, self.seed)
             except ValueError as err:
                 self.get_logger().error(f"refused instructions {param.value!r}: {err}")
                 return SetParametersResult(successful=False, reason=str(err))
@@ -192,6 +229,7 @@ class EnvNode(RoundNode):
             self.world = BatchedWorld(1, self._pending_config, self.seed + self.episode)
             self.world.reset()
             self._pending_config = None
+        self._begin_goal_episode()
         w = self.world
         self._traj_actions, self._traj_rewards = [], []
         self._episode_instructions = w.instruction_list(0)
@@ -224,6 +262,8 @@ class EnvNode(RoundNode):
             episode=self.episode, steps=steps, episode_return=episode_return, success=success, aborted=aborted,
             abort_reason=reason, instructions_completed=completed, num_instructions=num, split=self.split,
             seed=self.seed, stamp=self.stamp()))
+        self._end_goal_episode(steps=steps, episode_return=episode_return, success=success, completed=completed,
+                               num=num, aborted=aborted, reason=reason)
         self.finished_episodes += 1
         self.aborted_episodes += aborted
         self.episode += 1
@@ -275,15 +315,123 @@ class EnvNode(RoundNode):
                 instructions_completed=completed, num_instructions=num, current_instruction=completed,
                 current_instruction_text=instr[completed].text if completed < num else "")
             self._publish_observation(grid, terminal)
+            self._publish_goal_feedback(terminal)
             self._end_episode(steps=terminal.step, episode_return=terminal.episode_return,
                               success=terminal.success, completed=completed, num=num)
         else:
             info1 = self._episode_info()
             info1.reward = float(reward[0])
             self._publish_observation(obs[0], info1)
+            self._publish_goal_feedback(info1)
+
+    # ------------------------------------------------------------------ goals (execute_instructions action)
+    def _start_action_server(self) -> None:
+        self._goal: AcceptedGoal | None = None  # the accepted goal whose episode waits to start or runs
+        self._goal_results: dict[bytes, ExecuteInstructions.Result] = {}  # finished goals, until reported
+        self._world_between_goals: BatchedWorld | None = None  # the split's world, while a goal's episode runs
+        self.action_server = ActionServer(
+            self, ExecuteInstructions, EXECUTE_INSTRUCTIONS_ACTION, self._report_goal,
+            goal_callback=self._on_goal_request, handle_accepted_callback=self._on_goal_accepted,
+            cancel_callback=self._on_cancel_request, feedback_pub_qos_profile=ACTION_FEEDBACK_QOS)
+
+    def _on_goal_request(self, request) -> GoalResponse:
+        if self._goal is not None:
+            self.get_logger().warning(f"goal {request.instructions!r} rejected: another goal runs (one at a time)")
+            return GoalResponse.REJECT
+        return GoalResponse.ACCEPT
+
+    def _on_goal_accepted(self, handle: ServerGoalHandle) -> None:
+        text = handle.request.instructions
+        try:
+            if not text.strip():  # '' means "drawn from the split" for the parameter only
+                raise ValueError("empty instruction list")
+            config = self._config(text, handle.request.max_steps)
+        except ValueError as err:
+            self._finish_goal(handle, ExecuteInstructions.Result(reason=f"invalid: {err}"))
+            return
+        self._goal = AcceptedGoal(handle, config)
+        if self.phase == "running":
+            self.abort(PREEMPTED)
+        if self.phase == "done":
+            self._enter_waiting()  # goals are served after the `episodes` limit too
+        self.get_logger().info(f"goal {text!r} accepted; it runs as episode {self.episode}")
+
+    def _on_cancel_request(self, handle: ServerGoalHandle) -> CancelResponse:
+        if self._goal is None or self._goal.handle != handle:
+            return CancelResponse.REJECT  # finished already
+        self._goal.cancel_requested = True  # served by tick(), once rclpy has moved the goal to CANCELING
+        return CancelResponse.ACCEPT
+
+    def _serve_cancel_request(self) -> None:
+        goal = self._goal
+        if goal is None or not goal.cancel_requested:
+            return
+        if goal.episode is None:  # still waiting for its episode to start: nothing ran
+            self._goal = None
+            self._finish_goal(goal.handle, ExecuteInstructions.Result(
+                reason=CANCELED, num_instructions=len(goal.config.instructions)))
+            if self.max_episodes and self.finished_episodes >= self.max_episodes:
+                self.phase = "done"  # it left the idle state for this goal only
+        else:
+            self.abort(CANCELED)
+
+    def _begin_goal_episode(self) -> None:
+        """Called as an episode starts: a goal waiting for it gets it, on a world of its own."""
+        goal = self._goal
+        if goal is None or goal.episode is not None:
+            return
+        goal.episode = self.episode
+        self._world_between_goals = self.world
+        self.world = BatchedWorld(1, goal.config, self.seed + self.episode, pool_size=1)
+        self.world.reset()
+
+    def _publish_goal_feedback(self, info: P.ObservationInfo) -> None:
+        goal = self._goal
+        if goal is None or goal.episode != info.episode:
+            return
+        try:
+            goal.handle.publish_feedback(ExecuteInstructions.Feedback(
+                episode=info.episode, step=info.step, current_instruction=info.current_instruction,
+                current_instruction_text=info.current_instruction_text,
+                instructions_completed=info.instructions_completed, episode_return=info.episode_return))
+        except RCLError as err:
+            self.publish_failures += 1
+            self.get_logger().error(f"failed to publish goal feedback: {err}")
+
+    def _end_goal_episode(self, *, steps, episode_return, success, completed, num, aborted, reason) -> None:
+        """Called as an episode ends (its summary published): the goal it ran finishes, with its result."""
+        goal = self._goal
+        if goal is None or goal.episode != self.episode:
+            return
+        self._goal = None
+        self.world, self._world_between_goals = self._world_between_goals, None
+        if aborted:
+            outcome = CANCELED if reason == CANCELED else f"aborted: {reason}"
+        else:
+            outcome = "success" if success else "step_limit"
+        self._finish_goal(goal.handle, ExecuteInstructions.Result(
+            success=success, episode_return=episode_return, steps=steps, instructions_completed=completed,
+            num_instructions=num, episode=self.episode, reason=outcome))
+
+    def _finish_goal(self, handle: ServerGoalHandle, result) -> None:
+        self.get_logger().info(f"goal {handle.request.instructions!r} finished: {result.reason}")
+        self._goal_results[bytes(handle.goal_id.uuid)] = result
+        handle.execute()  # the executor then runs _report_goal, which sends the result
+
+    def _report_goal(self, handle: ServerGoalHandle):
+        """The action's execute callback: a finished goal's final state and result."""
+        result = self._goal_results.pop(bytes(handle.goal_id.uuid))
+        if result.reason == CANCELED:
+            handle.canceled()
+        elif result.success:
+            handle.succeed()
+        else:
+            handle.abort()
+        return result
 
     # ------------------------------------------------------------------ main-loop hooks
     def tick(self) -> None:
+        self._serve_cancel_request()
         if self.phase == "running":
             now = time.monotonic()
             if not self.answered and now > self.deadline:

@@ -12,6 +12,10 @@ SUMMARY_QOS   reliable, transient_local, keep_last 100 -- episode summaries: a m
               late still gets the last 100 episodes; a volatile subscriber (e.g. `ros2 topic echo`) simply
               gets new ones (transient_local publisher + volatile subscriber is compatible, the reverse not).
 
+ACTION_FEEDBACK_QOS  reliable, volatile, keep_last 100 -- the execute_instructions action's feedback (one
+              message per step, so the depth of the round topics); its services and status topic keep
+              rclpy's standard action profiles, which every action client (`ros2 action`) expects.
+
 A subscriber must ask for no more than the publisher offers: transient_local subscriptions only match
 transient_local publishers, so subscribe to `instructions` with LATCHED_QOS.
 
@@ -47,6 +51,12 @@ SUMMARY_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=100,
 )
+ACTION_FEEDBACK_QOS = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=100,
+)
 
 # Topic names (docs/design.md §2), their message types and QoS: one place for nodes, recorder and replay.
 # Relative names: a node resolves them in its namespace (default /hcrl, `-r __ns:=/other` moves the whole
@@ -59,6 +69,8 @@ TERMINATION_TOPIC = "termination"
 SUBTASK_TOPIC = "subtask"
 ACTION_TOPIC = "action"
 EPISODE_SUMMARY_TOPIC = "episode_summary"
+# The env node's action (hcrl_msgs/action/ExecuteInstructions): give the agent a task (docs/design.md §2).
+EXECUTE_INSTRUCTIONS_ACTION = "execute_instructions"
 
 # topic -> (full message type name, QoS profile)
 TOPICS: dict[str, tuple[str, QoSProfile]] = {
@@ -143,6 +155,7 @@ __all__ = [
     "OBSERVATION_TOPIC", "INSTRUCTIONS_TOPIC", "TERMINATION_TOPIC", "SUBTASK_TOPIC", "ACTION_TOPIC",
     "EPISODE_SUMMARY_TOPIC", "wait_until", "wait_for_subscribers", "wait_for_publishers", "spin_until",
     "publish_with_retry", "qos_summary",
+    "ACTION_FEEDBACK_QOS", "EXECUTE_INSTRUCTIONS_ACTION",
 ]
 
 
