@@ -222,6 +222,15 @@ def add_run_arguments(parser):
     add_arguments(parser)
 
 
+@command("send", "hcrl_ros.ros.send",
+         "give the agent a task: one episode with an instruction list through the env node's action, "
+         "feedback every step")
+def add_send_arguments(parser):
+    from hcrl_ros.ros.send import add_arguments  # no rclpy import: send.py imports it only when running
+
+    add_arguments(parser)
+
+
 @command("train-meta", "hcrl_ros.training.meta_commands:train",
          "train the meta controller on a frozen subtask controller (imitation warm start, then actor-critic)")
 def add_train_meta_arguments(parser):

@@ -30,10 +30,16 @@ def readme_commands() -> list[list[str]]:
               if len(span.split()) > 2]  # `hcrl ship` alone names a command; it is not a command line
     commands = []
     for line in lines:
-        for part in line.split(";"):
-            words = shlex.split(part, comments=True)
-            if len(words) >= 2 and words[0] == "hcrl":
-                commands.append(words[1:])
+        # commands separated by ';' outside quotes (`hcrl send "Visit cow; Pick up all milk"` is one)
+        lexer = shlex.shlex(line, posix=True, punctuation_chars=";")
+        lexer.whitespace_split = True
+        parts = [[]]
+        for word in lexer:
+            if word == ";":
+                parts.append([])
+            else:
+                parts[-1].append(word)
+        commands += [words[1:] for words in parts if len(words) >= 2 and words[0] == "hcrl"]
     return commands
 
 
