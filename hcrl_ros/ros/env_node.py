@@ -20,7 +20,8 @@ Serves the action:
 Parameters (read-only unless noted):
   split (train)              task split: train, validation, test1..test4
   seed (0)                   seed of the world (map, instruction lists, enemy)
-  episodes (0)               stop after this many episodes (0: run for ever); then the node idles
+  episodes (0)               stop after this many episodes (0: run for ever); then the node idles, serving
+                             goals only
   forgiving (false)          forgiving world (missing targets are placed again)
   instructions ('')          an explicit list, e.g. "Visit cow; Pick up all milk" ('' = drawn from the
                              split). Settable at run time: the value is parsed and checked (solvable in
@@ -270,7 +271,8 @@ class EnvNode(RoundNode):
         self.current, self.answered = None, False
         if self.max_episodes and self.finished_episodes >= self.max_episodes:
             self.phase = "done"
-            self.get_logger().info(f"finished {self.finished_episodes} episodes; idle until shut down")
+            self.get_logger().info(f"finished {self.finished_episodes} episodes; idle until shut down (goals are "
+                                   "still served)")
         elif not aborted and self._peers_matched():
             self._start_episode()
         else:
