@@ -36,7 +36,7 @@ def _node(process, module, **params):
 
 
 def _run_id(env) -> str:
-    return env.wait_for_output(r"env ready: run ([0-9a-f]{16})", 60).group(1)
+    return env.wait_for_output(r"env ready: .* run_id=([0-9a-f]{16});", 60).group(1)
 
 
 def _trajectories(path) -> list[dict]:

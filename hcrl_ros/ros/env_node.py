@@ -172,11 +172,11 @@ class EnvNode(RoundNode):
         self._map_size = 0
         self.run_id = P.new_run_id()
         self.get_logger().info(
-            f"env ready: run {self.run_id} split={self.split} seed={self.seed} "
-            f"episodes={self.max_episodes or 'unlimited'} "
+            f"env ready: split={self.split} seed={self.seed} episodes={self.max_episodes or 'unlimited'} "
             f"forgiving={self.forgiving} step_limit={self.world.max_steps} "
             f"instructions={'; '.join(map(str, config.instructions)) if config.instructions else '(drawn)'}; "
-            f"waiting for {self.min_subscribers} observation subscribers, an action and a subtask publisher")
+            f"run_id={self.run_id}; waiting for {self.min_subscribers} observation subscribers, an action and a "
+            f"subtask publisher")
 
     # ------------------------------------------------------------------ parameters
     def _config(self, instructions: str, max_steps: int = 0) -> WorldConfig:
