@@ -12,9 +12,15 @@ discovery, as rosbag2 records them) and its type hash.
 
 Parameters: bag_path (default ./hcrl_bag_<UTC time>; must not exist or be empty), compression (zstd | lz4
 | none), chunk_size (bytes, default 256 KiB), flush_period and metadata_period (s), topics (names to record;
-default all), status_period (s; 0 = quiet).
+default all), status_period (s; 0 = quiet), drain_quiet (0.5 s) and drain_timeout (5 s): see below.
 
-SIGINT / SIGTERM: drain what has arrived, write the summary section and the final metadata.yaml, exit 0.
+SIGINT / SIGTERM: keep recording what DDS delivers until nothing has come for drain_quiet seconds (at most
+drain_timeout seconds after the signal; a second signal ends it at once), then write the summary section and
+the final metadata.yaml, exit 0. What a publisher has had acknowledged is in our readers' histories, though
+its process may be gone (hcrl run stops the recorder last) or still sending its last messages (a launch
+file's Ctrl-C reaches every node at once; the env's summary of the interrupted episode comes then).
+`ros2 bag record` instead stops its subscriptions and closes the bag at once (rosbag2_transport
+RecorderImpl::stop), losing what its executor had not yet taken.
 SIGKILL: the bag keeps every chunk already flushed (at most chunk_size bytes or flush_period seconds are
 lost); readers in hcrl_ros.bags read it, and `hcrl bag repair` makes it a complete bag again.
 
@@ -38,6 +44,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile
 from rclpy.signals import SignalHandlerOptions
 
 from hcrl_ros.ros import qos as Q
+from hcrl_ros.ros.params import declare
 from hcrl_ros.bags import BagWriter, inspect_bag, message_definition, qos_to_dict
 from hcrl_ros.bags.format import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD, DEFAULT_METADATA_PERIOD
 
@@ -100,6 +107,10 @@ class RecorderNode(Node):
         self.status_period = p("status_period", float(writer_options.pop("status_period", 0.0))).value
         wanted = p("topics", topics or [""]).value
         wanted = [t for t in (wanted or []) if t]
+        self.drain_quiet = declare(self, "drain_quiet", 0.5, "after SIGINT / SIGTERM, record until nothing has "
+                                   "come for this many seconds", minimum=0.0)
+        self.drain_timeout = declare(self, "drain_timeout", 5.0, "after SIGINT / SIGTERM, stop recording after "
+                                     "this many seconds at most", minimum=0.0)
 
         self.bag_path = Path(bag_path)
         self.writer = BagWriter(self.bag_path, compression=compression, chunk_size=int(chunk_size),
@@ -177,28 +188,36 @@ class RecorderNode(Node):
                 "seconds": elapsed, "span_s": span}
 
 
-def run(node: RecorderNode, executor, should_stop, poll: float = 0.05) -> None:
-    """Spin until should_stop() (or the context shuts down), then drain briefly."""
+def run(node: RecorderNode, executor, should_stop, give_up=lambda: False, poll: float = 0.05) -> dict:
+    """Spin until should_stop() (or the context shuts down), then drain: go on until nothing has come for
+    node.drain_quiet s, node.drain_timeout s have passed, or give_up(). Returns what the drain took:
+    {"messages", "seconds", "quiet"} (quiet: it ended because nothing more came)."""
     while not should_stop() and node.context.ok():
         executor.spin_once(timeout_sec=poll)
         node.tick()
-    # Drain what DDS already delivered to our readers (bounded).
-    deadline = time.monotonic() + 0.3
-    before = -1
-    while node.context.ok() and time.monotonic() < deadline and node.received != before:
-        before = node.received
-        for _ in range(200):
-            executor.spin_once(timeout_sec=0.01)
-            if node.received == before:
-                break
+    start = last = time.monotonic()
+    before = count = node.received
+    quiet = False
+    while node.context.ok() and not give_up():
+        now = time.monotonic()
+        if now - last >= node.drain_quiet:
+            quiet = True
+            break
+        if now - start >= node.drain_timeout:
+            break
+        executor.spin_once(timeout_sec=min(poll, node.drain_quiet))
+        if node.received != count:
+            count, last = node.received, time.monotonic()
+        node.tick()
+    return {"messages": node.received - before, "seconds": time.monotonic() - start, "quiet": quiet}
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv if argv is None else argv
-    stop = {"signal": None}
+    signals = []
 
     def on_signal(signum, frame):
-        stop["signal"] = signum
+        signals.append(signum)
 
     # Our own handlers: the bag must be finished before rclpy shuts the context down.
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
@@ -211,7 +230,11 @@ def main(argv: list[str] | None = None) -> int:
         executor = make_executor(context)
         executor.add_node(node)
         print(f"recorder: recording to {node.bag_path}", flush=True)
-        run(node, executor, lambda: stop["signal"] is not None)
+        drained = run(node, executor, lambda: bool(signals), lambda: len(signals) > 1)
+        why = (f"nothing more for {node.drain_quiet:g} s" if drained["quiet"] else
+               "a second signal" if len(signals) > 1 else f"drain_timeout={node.drain_timeout:g} s")
+        print(f"recorder: took {drained['messages']} messages after the stop signal, in {drained['seconds']:.2f} s "
+              f"(until {why})", flush=True)
         report = node.close()
         rate = report["messages"] / report["span_s"] if report["span_s"] > 0 else 0.0
         print(f"recorder: wrote {report['messages']} messages to {report['bag']} "
