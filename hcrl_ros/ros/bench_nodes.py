@@ -126,8 +126,7 @@ def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "
                   timeout: float = 300.0, ahead: bool = True) -> dict:
     """Run the nodes for about `rounds` rounds (whole episodes) and measure rounds/s."""
     from hcrl_ros.ros.convert import stamp_seconds
-    from hcrl_ros.ros.run import Monitor, NodeProcess, RECORDER_STOP_TIMEOUT, STOP_TIMEOUT, node_command, \
-        stop_processes
+    from hcrl_ros.ros.run import Monitor, NodeProcess, STOP_TIMEOUT, node_command, stop_system
 
     log_dir = Path(tempfile.mkdtemp(prefix="hcrl-bench-nodes-"))
     bag = log_dir / "bag" if recorder else None
@@ -156,8 +155,7 @@ def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "
                 error = f"timed out after {timeout} s"
                 break
     finally:
-        stop_processes([p for p in procs if p.name != "recorder"], STOP_TIMEOUT)
-        stop_processes([p for p in procs if p.name == "recorder"], RECORDER_STOP_TIMEOUT)
+        stop_system(procs, STOP_TIMEOUT)
         monitor.close()
     done = [monitor.summaries[e] for e in monitor.order]
     result = {"recorder": recorder, "ahead": ahead, "error": error, "log_dir": str(log_dir)}

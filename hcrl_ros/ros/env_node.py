@@ -6,6 +6,7 @@ Publishes (relative names, under the node's namespace, default /hcrl):
   instructions     hcrl_msgs/InstructionList  latched (transient local), once per episode
   observation      hcrl_msgs/Observation      after every reset and step (a round starts here)
   episode_summary  hcrl_msgs/EpisodeSummary   latched (keep last 100), once per finished or aborted episode
+                                              (abort_reason "shutdown" for the one in flight at SIGINT / SIGTERM)
 Subscribes:
   action           hcrl_msgs/Action           the answer to the current observation, (episode, step) keyed
 
@@ -283,6 +284,11 @@ class EnvNode(RoundNode):
             self._publish_observation(obs[0], info1)
 
     # ------------------------------------------------------------------ main-loop hooks
+    def on_stop(self) -> None:
+        # An episode cut by SIGINT / SIGTERM is closed like any other: readers of a bag count it as aborted.
+        if self.phase == "running":
+            self.abort("shutdown")
+
     def tick(self) -> None:
         if self.phase == "running":
             now = time.monotonic()

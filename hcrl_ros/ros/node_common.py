@@ -13,9 +13,12 @@ show in the periodic status line and the final statistics.
 
 Main loop. `rclpy.experimental.EventsExecutor.spin()` never returns after shutdown or SIGINT in rclpy 7.1.6
 (docs/design.md §6), so `run_node` drives it with `while rclpy.ok(): executor.spin_once(timeout_sec=...)`
-and calls the node's `tick()` between events (deadlines, status lines). SIGINT / SIGTERM shut the context
-set a flag (our handlers, not rclpy's), the loop ends, and the node logs its final statistics as one
-JSON line ('final stats {...}') before it is destroyed and rclpy is shut down.
+and calls the node's `tick()` between events (deadlines, status lines). SIGINT / SIGTERM set a flag (our
+handlers, not rclpy's), the loop ends, the node publishes its last messages (`on_stop`: the env's aborted
+summary of an episode in flight) and logs its final statistics as one JSON line ('final stats {...}') before
+it is destroyed and rclpy is shut down. (It does not wait for acknowledgements: with Fast DDS's synchronous
+publication they come with the writer's heartbeat, every 3 s; what a reader has received stays in its
+history after the writer's process is gone, measured.)
 """
 from __future__ import annotations
 
@@ -200,6 +203,11 @@ class RoundNode(Node):
         """Seconds from a message's header stamp to now: its hop's latency (one machine, one clock)."""
         return self._round_clock.now().nanoseconds * 1e-9 - (stamp.sec + stamp.nanosec * 1e-9)
 
+    # -- shutdown
+    def on_stop(self) -> None:
+        """Called once when the main loop ends (SIGINT / SIGTERM), the context still valid: a node's last
+        messages. Subclasses override."""
+
     # -- status
     def tick(self) -> None:
         """Called by the main loop between events; subclasses extend (call super().tick())."""
@@ -258,8 +266,8 @@ def spin(node: RoundNode, executor, stop=None, poll: float = 0.05) -> None:
 
 def run_node(make_node, args=None) -> int:
     """Console-script main: init rclpy (with ROS args from argv), build the node (a startup error such as a
-    bad parameter value exits with code 2 and one clear line), spin until SIGINT/SIGTERM, log final
-    statistics, clean up."""
+    bad parameter value exits with code 2 and one clear line), spin until SIGINT/SIGTERM, publish the last
+    messages (node.on_stop()), log final statistics, clean up."""
     import signal
 
     from rclpy.exceptions import ParameterException
@@ -279,6 +287,7 @@ def run_node(make_node, args=None) -> int:
         executor = EventsExecutor(context=node.context)
         executor.add_node(node)
         spin(node, executor, stop)
+        node.on_stop()
         node.get_logger().info("final stats " + json.dumps(node.stats()))
         executor.shutdown()
         return 0

@@ -6,10 +6,12 @@ Each node runs as `python -m hcrl_ros.ros.<node> --ros-args -r __ns:=<namespace>
 directory); a node dies with `hcrl run` (PR_SET_PDEATHSIG) even if `hcrl run` is killed. The environment
 (ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE, ...) is passed on unchanged.
 
-Stopping (after N summaries, on SIGINT / SIGTERM, on a timeout, or when a node exits early): SIGINT to the
-env and the controllers, SIGKILL after --stop-timeout seconds; then SIGINT to the recorder, which finishes
-its bag (with a longer grace period). Exit status: 0 done, 1 a node failed or the timeout passed, 130
-interrupted.
+Stopping (after N summaries, on SIGINT / SIGTERM, on a timeout, or when a node exits early): stop_system,
+node by node in the order that loses nothing (SIGINT, SIGKILL after --stop-timeout seconds): the env first
+(no new round starts; it publishes the aborted summary, reason "shutdown", of an episode in flight), then the
+controllers (their answers to its last observation are out), the recorder last (it drains what has arrived,
+then finishes its bag, with a longer grace period). The results include the interrupted episode. Exit
+status: 0 done, 1 a node failed or the timeout passed, 130 interrupted.
 
 This process also runs a small monitor node in the namespace that subscribes to `episode_summary`. With
 --trajectory the env node appends every episode's applied actions and rewards to <log dir>/trajectory.jsonl
@@ -112,6 +114,20 @@ def stop_processes(procs: list[NodeProcess], timeout: float) -> dict[str, int]:
     return codes
 
 
+def _stop_stage(name: str) -> int:
+    return {"env": 0, "recorder": 2}.get(name, 1)
+
+
+def stop_system(procs: list[NodeProcess], timeout: float) -> dict[str, int]:
+    """stop_processes stage by stage: the env, then the controllers, then the recorder (with
+    RECORDER_STOP_TIMEOUT), each stage once the one before has exited (see the module doc)."""
+    codes = {}
+    for stage in range(3):
+        group = [p for p in procs if _stop_stage(p.name) == stage]
+        codes.update(stop_processes(group, RECORDER_STOP_TIMEOUT if stage == 2 else timeout))
+    return codes
+
+
 class Monitor:
     """A node of this process: episode summaries (and, optionally, per-step actions and rewards)."""
 
@@ -143,6 +159,16 @@ class Monitor:
 
     def spin_once(self, timeout: float) -> None:
         self.executor.spin_once(timeout_sec=timeout)
+
+    def drain(self, quiet: float = 0.2) -> None:
+        """Take the summaries already received (the env's last one, after it was stopped), until none has come
+        for `quiet` s."""
+        count = -1
+        while count != len(self.summaries):
+            count = len(self.summaries)
+            deadline = time.monotonic() + quiet
+            while len(self.summaries) == count and time.monotonic() < deadline:
+                self.spin_once(0.02)
 
     def close(self):
         import rclpy
@@ -240,6 +266,15 @@ def main(args) -> int:
     start = time.monotonic()
     failure = None
     reported = 0
+
+    def report_progress():
+        nonlocal reported
+        while reported < min(len(monitor.order), args.episodes):
+            d = summary_to_dict(monitor.summaries[monitor.order[reported]])
+            if not args.json or args.progress:
+                print(f"hcrl run: {_summary_line(d)}", file=sys.stderr, flush=True)
+            reported += 1
+
     try:
         for name, module, params in specs:
             procs.append(NodeProcess(name, node_command(module, namespace, params), log_dir))
@@ -251,11 +286,7 @@ def main(args) -> int:
             if stop["signal"] is not None:
                 break
             monitor.spin_once(0.05)
-            while reported < len(monitor.order):
-                d = summary_to_dict(monitor.summaries[monitor.order[reported]])
-                if not args.json or args.progress:
-                    print(f"hcrl run: {_summary_line(d)}", file=sys.stderr, flush=True)
-                reported += 1
+            report_progress()
             dead = [p for p in procs if not p.running()]
             if dead:
                 p = dead[0]
@@ -265,12 +296,10 @@ def main(args) -> int:
                 failure = (f"timed out after {args.timeout:g} s with {len(monitor.summaries)}/{args.episodes} "
                            f"episode summaries (logs in {log_dir})")
                 break
-        # summaries that arrived with the last spin
-        monitor.spin_once(0.0)
     finally:
-        round_procs = [p for p in procs if p.name != "recorder"]
-        codes = stop_processes(round_procs, args.stop_timeout)
-        codes.update(stop_processes([p for p in procs if p.name == "recorder"], RECORDER_STOP_TIMEOUT))
+        codes = stop_system(procs, args.stop_timeout)
+        monitor.drain()  # the summaries of the last spin, and the env's of an interrupted episode
+        report_progress()
         monitor_data = (dict(monitor.summaries), list(monitor.order))
         trajectories = read_trajectories(trajectory_log) if args.trajectory else {}
         episodes = []
