@@ -360,6 +360,24 @@ def test_hcrl_bag_info_text_and_json_on_dir_and_bare_mcap(tmp_path):
     assert "mcap file" in text and "episodes:    4 finished" in text and "3/4 = 75.0 %" in text
     assert "/hcrl_x/episode_summary" in text and "INCOMPLETE" not in text
 
+    # a fifth episode cut by a shutdown after its step-1 round, closed by the env's aborted summary: counted
+    # apart, neither success nor failure; the offline reader skips it as aborted
+    fifth = synthetic_episodes(episodes=5, steps=3, namespace="/hcrl_x")[len(messages):]
+    cut = next(i for i, m in enumerate(fifth) if m.topic.endswith("/action") and m.msg.step == 1) + 1
+    aborted = M.EpisodeSummary(episode=4, steps=1, episode_return=-0.1, aborted=True, abort_reason="shutdown",
+                               num_instructions=2, split="train")
+    summary_topic = "/hcrl_x/episode_summary"
+    interrupted = messages + fifth[:cut] + [Rec(summary_topic, TOPICS["episode_summary"][0], aborted,
+                                                fifth[cut].log_time, serialize_message(aborted))]
+    bag = write_bag(tmp_path / "interrupted", interrupted, namespace="/hcrl_x")
+    report = json.loads(run("bag", "info", str(bag), "--json"))
+    assert (report["episodes"], report["aborted"], report["episodes_seen"]) == (4, 1, 5) and not report["warnings"]
+    assert (report["successes"], report["success_rate"], report["steps"]) == (3, 0.75, 12)
+    assert "episodes:    4 finished, 1 aborted (5 seen)" in run("bag", "info", str(bag))
+    episodes, read = B.read_episodes(bag)
+    assert len(episodes) == 4 and read.skipped == {"aborted": 1} and not read.damage
+    assert read.details == [(str(bag), 4, "aborted", "aborted at step 1: shutdown")]
+
     # without summaries: counted from the observations
     only_obs = [m for m in messages if m[0].endswith("/observation")]
     report = B.bag_report(write_bag(tmp_path / "obs", only_obs, namespace="/hcrl_x"))

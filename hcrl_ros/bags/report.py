@@ -134,7 +134,8 @@ def _qos_text(profiles: list[dict]) -> str:
 
 def bag_report(path: str | os.PathLike) -> dict:
     """What `hcrl bag info` prints: inspect_bag plus episode statistics decoded from EpisodeSummary
-    messages (one per finished episode) or, where a bag has none, from Observation messages."""
+    messages (one per finished or aborted episode; the aborted ones counted apart) or, where a bag has none,
+    from Observation messages."""
     summary = inspect_bag(path)
     summary_topics = [n for n, t in summary.topics.items() if t.type == "hcrl_msgs/msg/EpisodeSummary"]
     obs_topics = [n for n, t in summary.topics.items() if t.type == "hcrl_msgs/msg/Observation"]
@@ -160,14 +161,15 @@ def bag_report(path: str | os.PathLike) -> dict:
         episodes["source"] = "episode_summary"
     elif obs_topics:
         episodes["source"] = "observation"
-    if source:
-        episodes["episodes"] = len(source)
-        episodes["steps"] = int(sum(v[0] for v in source.values()))
-        episodes["successes"] = int(sum(v[1] for v in source.values()))
-        episodes["aborted"] = int(sum(v[3] for v in source.values()))
-        episodes["success_rate"] = episodes["successes"] / len(source)
-        returns = [v[2] for v in source.values()]
-        episodes["mean_return"] = sum(returns) / len(returns)
+    # Aborted episodes (a timeout, a shutdown) are counted apart: they neither succeed nor fail.
+    finished = [v for v in source.values() if not v[3]]
+    episodes["aborted"] = len(source) - len(finished)
+    if finished:
+        episodes["episodes"] = len(finished)
+        episodes["steps"] = int(sum(v[0] for v in finished))
+        episodes["successes"] = int(sum(v[1] for v in finished))
+        episodes["success_rate"] = episodes["successes"] / len(finished)
+        episodes["mean_return"] = sum(v[2] for v in finished) / len(finished)
     episodes["episodes_seen"] = seen if seen else len(source)
     episodes["observation_steps"] = obs_steps
     start = summary.start_time
@@ -217,11 +219,12 @@ def format_report(report: dict) -> str:
     if report["source"]:
         rate = report["success_rate"]
         lines.append(
-            f"episodes:    {report['episodes']} finished ({report['episodes_seen']} seen), "
-            f"steps {report['steps']}, success {report['successes']}/{report['episodes']}"
+            f"episodes:    {report['episodes']} finished"
+            + (f", {report['aborted']} aborted" if report["aborted"] else "")
+            + f" ({report['episodes_seen']} seen), steps {report['steps']}, success "
+            f"{report['successes']}/{report['episodes']}"
             + (f" = {100 * rate:.1f} %" if rate is not None else "")
             + (f", mean return {report['mean_return']:.2f}" if report["mean_return"] is not None else "")
-            + (f", aborted {report['aborted']}" if report["aborted"] else "")
             + f"  [from {report['source']}]")
     else:
         lines.append("episodes:    - (no EpisodeSummary or Observation topic)")
