@@ -1,6 +1,7 @@
 """The recorder node as a process, over real DDS: SIGINT -> a complete bag that rosbags and mcap_ros2 read;
 SIGKILL -> a bag readable up to its last flushed chunk; with the real system (`hcrl run --bag`) every
-episode's observations are consecutive steps."""
+episode's observations are consecutive steps, and a SIGINT under CPU load loses no round and closes the
+interrupted episode."""
 from __future__ import annotations
 
 import json
@@ -210,3 +211,52 @@ def test_hcrl_run_bag_has_every_episode_as_consecutive_steps(process, tmp_path):
     assert report["episodes"] == len(finished) and report["source"] == "episode_summary"
     assert len([e for e in B.iter_episodes(bag) if e.summary is not None]) == len(finished)
     assert result["completed_episodes"] <= report["episodes"]
+
+
+def test_sigint_under_load_leaves_every_round_complete_and_the_interrupted_episode_aborted(process, tmp_path):
+    """`hcrl run --bag` beside two CPU-bound processes (on this 2-core machine the nodes get a fraction of a
+    core), SIGINT mid-episode: in the bag every round has its observation, termination, subtask and action,
+    except at most the last one, and the interrupted episode has its aborted summary (reason "shutdown"),
+    which hcrl run reports and the readers count as aborted."""
+    busy = [process.python("-c", "while True: pass", name=f"busy{k}") for k in range(2)]
+    ns = _namespace("rec_load")
+    bag = tmp_path / "bag"
+    run = process([sys.executable, "-u", "-m", "hcrl_ros.cli", "run", "--episodes", "1000", "--namespace", ns,
+                   "--bag", str(bag), "--log-dir", str(tmp_path / "logs"), "--json", "--progress"], name="hcrl-run")
+    run.wait_for_output(r"episode 0: return", timeout=150)
+    time.sleep(0.5)  # into episode 1 (20-60 steps; a few rounds per 0.1 s here)
+    os.kill(run.pid, signal.SIGINT)
+    assert run.wait(120) == 130, run.output()[-3000:]
+    for proc in busy:
+        proc.stop()
+    result = json.loads(next(line for line in run.output().splitlines() if line.startswith("{")))
+
+    parts = {"observation": {}, "termination": set(), "subtask": set(), "action": set()}
+    summaries = {}
+    for m in B.BagReader(bag, on_damage="raise"):
+        part = m.topic.rsplit("/", 1)[-1]
+        key = (m.message.episode, m.message.step) if part in parts else None
+        if part == "observation":
+            parts[part][key] = m.message
+        elif part in parts:
+            parts[part].add(key)
+        elif part == "episode_summary":
+            summaries[m.message.episode] = m.message
+    acted = {key for key, obs in parts["observation"].items() if not obs.done}  # rounds that want answers
+    last = max(acted)
+    for part in ("termination", "subtask", "action"):
+        assert parts[part] <= acted, part  # (nothing answers a done observation)
+        assert acted - parts[part] <= {last}, (part, sorted(acted - parts[part])[:5], last)
+    interrupted = summaries[last[0]]
+    assert interrupted.aborted and interrupted.abort_reason == "shutdown" and interrupted.steps == last[1]
+    assert not any(s.aborted for e, s in summaries.items() if e != last[0])
+    assert set(summaries) == {e for e, _ in parts["observation"]}
+
+    assert result["interrupted"] and result["episodes"][-1]["episode"] == last[0]
+    assert result["episodes"][-1]["abort_reason"] == "shutdown" and result["aborted_episodes"] == 1
+    assert "took" in (tmp_path / "logs" / "recorder.log").read_text()
+    report = B.bag_report(bag)
+    assert report["complete"] and not report["warnings"] and report["aborted"] == 1
+    assert report["episodes"] == len(summaries) - 1
+    episodes, read = B.read_episodes(bag)
+    assert len(episodes) == report["episodes"] and read.skipped == {"aborted": 1}, read.line()
