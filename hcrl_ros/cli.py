@@ -1,4 +1,5 @@
-"""`hcrl`: the project's command line.
+"""`hcrl`: the project's command line: train and evaluate the subtask and meta controllers (and the flat
+baseline) beside the paper's tables, run the ROS system, record, inspect and replay its bags.
 
 A command's code is imported only when that command is used (run, or asked for its `--help`), so `hcrl
 --help` and `hcrl eval` never load rclpy and the trainers' `--help` never loads torch.
@@ -29,7 +30,8 @@ def command(name: str, module: str, help: str):
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The parser of every command, or, with `only`, one whose other commands have no arguments yet (what
     `main` uses: adding a command's arguments may import its module)."""
-    parser = argparse.ArgumentParser(prog="hcrl", description=__doc__.splitlines()[0])
+    # The docstring's first paragraph, however it is wrapped (its first line alone ended mid-sentence).
+    parser = argparse.ArgumentParser(prog="hcrl", description=" ".join(__doc__.split("\n\n")[0].split()))
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (_, help_text, add_arguments) in COMMANDS.items():
         command_parser = sub.add_parser(name, help=help_text, description=help_text)

@@ -45,6 +45,15 @@ def test_every_command_has_a_help(name, capsys):
     assert "usage: hcrl " + name in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("argv", [[], ["bag", "repair"]], ids=["hcrl", "hcrl bag repair"])
+def test_help_descriptions_are_whole_sentences(argv, capsys):
+    """The description under the usage line (taken from a docstring) is not cut at the docstring's line end."""
+    with pytest.raises(SystemExit):
+        main([*argv, "--help"])
+    description = " ".join(capsys.readouterr().out.split("\n\n")[1].split())
+    assert description.endswith("."), description
+
+
 def test_readme_has_hcrl_commands():
     names = {argv[0] for argv in readme_commands()}
     assert {"run", "eval", "train-subtask", "train-meta", "train-flat", "train-offline"} <= names, names

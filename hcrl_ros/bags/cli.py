@@ -17,7 +17,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     info.add_argument("bag", help="bag directory or .mcap file")
     info.add_argument("--json", action="store_true", help="print one JSON object")
     rep = sub.add_parser("repair", help="rewrite a killed/truncated bag's readable messages as a complete bag",
-                         description=repair_bag.__doc__.splitlines()[0])
+                         description="Rewrite the readable messages of a killed or truncated bag as a complete "
+                                     "bag, so that tools which need an indexed file (rosbags, ros2 bag) read it: "
+                                     "in place, the damaged file kept beside as <file>.damaged, or into --output.")
     rep.add_argument("bag", help="bag directory or .mcap file")
     rep.add_argument("--output", "-o", default=None, help="write a new bag directory here instead of in place")
 
