@@ -209,7 +209,8 @@ def add_bag_arguments(parser):
 
 
 @command("replay", "hcrl_ros.ros.replay",
-         "republish a bag with its recorded QoS and timing (--rate X, --fast), optionally in another namespace")
+         "republish a bag with its recorded QoS and timing (--rate X, --fast), optionally in another namespace, "
+         "--loop until Ctrl-C, with the recorded time on /clock (--clock HZ)")
 def add_replay_arguments(parser):
     from hcrl_ros.ros.replay import add_arguments
 

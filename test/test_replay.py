@@ -1,6 +1,6 @@
 """Replay: republishes a bag with the recorded QoS (latched topics stay transient_local), in order, in another
 namespace, fast (acknowledged windows) or at the recorded timing scaled by --rate; `hcrl replay` into the
-recorder gives the same messages back."""
+recorder gives the same messages back; --loop until Ctrl-C, and the recorded time on /clock."""
 from __future__ import annotations
 
 import re
@@ -152,3 +152,61 @@ def test_hcrl_replay_keeps_the_timing_scaled_by_rate_into_the_recorder(process, 
     for g in got:
         by_topic.setdefault(g.topic, []).append(deserialize_message(g.data, getattr(M, g.type.rsplit("/", 1)[-1])))
     assert by_topic == _expected(messages, ns)
+
+
+def test_hcrl_replay_loops_until_ctrl_c_and_publishes_the_recorded_time_on_clock(process, ros_context, make_node,
+                                                                                 tmp_path):
+    """--loop plays the bag again from its start until SIGINT (then exits 0, as that is how it ends); --clock
+    HZ publishes, as `ros2 bag play --clock HZ`, rosgraph_msgs/Clock on /clock (best effort, volatile) at HZ,
+    reading the recorded time of the playback: each message goes out when the clock reads its log time, the
+    clock advances at --rate x the wall time and jumps back at each pass, and a use_sim_time node follows it.
+    (/clock is one topic for the whole ROS domain: the session's own, conftest.py.)"""
+    from rclpy.parameter import Parameter
+    from rosgraph_msgs.msg import Clock
+
+    from hcrl_ros.ros.qos import CLOCK_QOS
+
+    messages = synthetic_episodes(episodes=2, steps=5, dt=40_000_000)  # 1.8 s recorded, 0.9 s a pass at rate 2
+    log_time = {(m.msg.episode, m.msg.step): m.log_time for m in messages if m.topic.endswith("/observation")}
+    first, last = min(log_time.values()), max(log_time.values())
+    bag = write_bag(tmp_path / "bag", messages, namespace="/hcrl")
+    ns = _namespace("rp_loop")
+    node = make_node("loop_listener", namespace=ns)
+    ticks, observations = [], []  # (wall s, recorded ns); (wall s, log time of the observation, latest tick)
+    node.create_subscription(Clock, "/clock", lambda m: ticks.append(
+        (time.monotonic(), m.clock.sec * 10**9 + m.clock.nanosec)), CLOCK_QOS)
+    node.create_subscription(M.Observation, "observation", lambda m: observations.append(
+        (time.monotonic(), log_time[(m.episode, m.step)], ticks[-1][1] if ticks else None)),
+        QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+    sim = make_node("sim_time_listener", parameter_overrides=[Parameter("use_sim_time", value=True)])
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(node)
+    executor.add_node(sim)
+    rep = process.python("-m", "hcrl_ros.cli", "replay", str(bag), "--loop", "--clock", "20", "--rate", "2",
+                         "--topics", "observation", "--namespace", ns, "--wait-timeout", "30", name="replay")
+    per_pass = len(log_time)
+    _spin_until(executor, lambda: len(observations) >= 3 * per_pass + 2, timeout=60)
+    assert len(observations) >= 3 * per_pass + 2, (len(observations), rep.output()[-2000:])
+    (info,) = node.get_publishers_info_by_topic("/clock")
+    assert (info.qos_profile.reliability, info.qos_profile.durability) == (ReliabilityPolicy.BEST_EFFORT,
+                                                                           DurabilityPolicy.VOLATILE)
+    sim_now = sim.get_clock().now().nanoseconds
+    rep.interrupt()
+    assert rep.wait(30) == 0, rep.output()
+    passes = int(re.search(r"; (\d+) whole passes", rep.output()).group(1))
+    assert passes >= 3 and "/clock messages at 20 Hz; interrupted" in rep.output(), rep.output()
+
+    assert first - 10**8 <= sim_now <= last + 2 * 10**8, (sim_now - first) / 1e9  # the node runs on the bag's time
+    outside = [(t - first) / 1e9 for _, t in ticks if not first <= t <= last + 2 * 10**8]
+    assert not outside, ((last - first) / 1e9, outside)  # within the bag's time (its end held between passes)
+    rate_hz = (len(ticks) - 1) / (ticks[-1][0] - ticks[0][0])
+    assert 12 <= rate_hz <= 26, rate_hz
+    # passes: the clock jumps back to the start; within one it runs at 2x the wall time
+    starts = [0] + [i for i in range(1, len(ticks)) if ticks[i][1] < ticks[i - 1][1]]
+    assert len(starts) >= 3 and all(ticks[i][1] - first < 2.5 * 10**8 for i in starts[1:]), starts
+    for a, b in zip(starts[1:], starts[2:]):  # whole passes
+        (w0, t0), (w1, t1) = ticks[a], ticks[b - 1]
+        assert 1.5 <= (t1 - t0) / 1e9 / (w1 - w0) <= 2.5, (t1 - t0, w1 - w0)
+    # each observation was published when the clock read its log time (the latest tick is <= 0.1 s behind)
+    lag = sorted(abs(tick - t) / 1e9 for _, t, tick in observations if tick is not None)
+    assert lag[len(lag) // 2] < 0.15, lag

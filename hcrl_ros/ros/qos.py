@@ -11,6 +11,7 @@ LATCHED_QOS   reliable, transient_local, keep_last 1 -- the episode's instructio
 SUMMARY_QOS   reliable, transient_local, keep_last 100 -- episode summaries: a monitor or recorder that joins
               late still gets the last 100 episodes; a volatile subscriber (e.g. `ros2 topic echo`) simply
               gets new ones (transient_local publisher + volatile subscriber is compatible, the reverse not).
+CLOCK_QOS     best effort, volatile, keep_last 1 -- `/clock` from `hcrl replay --clock`, as rosbag2 offers it.
 
 A subscriber must ask for no more than the publisher offers: transient_local subscriptions only match
 transient_local publishers, so subscribe to `instructions` with LATCHED_QOS.
@@ -46,6 +47,16 @@ SUMMARY_QOS = QoSProfile(
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
     history=HistoryPolicy.KEEP_LAST,
     depth=100,
+)
+
+# /clock as `ros2 bag play --clock` offers it (rclcpp::ClockQoS: the sensor-data profile with depth 1) and
+# rclpy's TimeSource subscribes to it. An absolute name: it stays /clock in any namespace.
+CLOCK_TOPIC = "/clock"
+CLOCK_QOS = QoSProfile(
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
 )
 
 # Topic names (docs/design.md §2), their message types and QoS: one place for nodes, recorder and replay.
@@ -139,7 +150,7 @@ def qos_summary(profile: QoSProfile) -> str:
 
 
 __all__ = [
-    "ROUND_QOS", "LATCHED_QOS", "SUMMARY_QOS", "TOPICS", "DEFAULT_NAMESPACE", "resolve_topic",
+    "ROUND_QOS", "LATCHED_QOS", "SUMMARY_QOS", "CLOCK_QOS", "CLOCK_TOPIC", "TOPICS", "DEFAULT_NAMESPACE", "resolve_topic",
     "OBSERVATION_TOPIC", "INSTRUCTIONS_TOPIC", "TERMINATION_TOPIC", "SUBTASK_TOPIC", "ACTION_TOPIC",
     "EPISODE_SUMMARY_TOPIC", "wait_until", "wait_for_subscribers", "wait_for_publishers", "spin_until",
     "publish_with_retry", "qos_summary",

@@ -1,6 +1,7 @@
 """Replay a bag: republish its messages with the QoS their publishers offered and their recorded timing.
 
-    hcrl replay BAG [--rate X | --fast] [--topics T ...] [--namespace NS] [--wait-subscribers N]
+    hcrl replay BAG [--rate X | --fast] [--loop] [--clock [HZ]] [--topics T ...] [--namespace NS]
+                    [--wait-subscribers N]
 
 - QoS: from each topic's recorded offered_qos_profiles (channel metadata, else metadata.yaml), adapted as
   rosbag2's playback does: when all recorded publishers offered the same compatibility policies, offer
@@ -14,18 +15,81 @@
 - Before the first message it waits until every publisher has matched N subscriptions (--wait-subscribers,
   default 1; 0 = do not wait), at most --wait-timeout seconds, and once one topic has them, one more second
   for the others (a node's endpoints are discovered together); topics left without are reported.
+- --loop plays the bag again from its start, until Ctrl-C (as `ros2 bag play --loop`); SIGINT / SIGTERM end
+  any replay after the message being published.
+- --clock [HZ] publishes the playback's recorded time on /clock (PlaybackClock), as `ros2 bag play --clock
+  [HZ]` does (40 Hz when no HZ is given), so nodes with use_sim_time follow the bag's time.
 - --namespace NS moves the topics from the recorded namespace (the recorder's, kept in the bag) to NS.
 - The bag may be damaged (killed recorder): its readable messages are replayed, with a warning.
 """
 from __future__ import annotations
 
+import math
+import signal
 import sys
+import threading
 import time
 
 from hcrl_ros.bags import BagReader, inspect_bag
 from hcrl_ros.ros.qos import qos_profile_from_dict
 
 _COMPAT_KEYS = ("reliability", "durability", "deadline", "liveliness", "liveliness_lease_duration")
+DEFAULT_CLOCK_HZ = 40.0  # `ros2 bag play --clock` without a value
+
+
+class PlaybackClock:
+    """/clock at `hz` for a replay, as rosbag2's player publishes it (`ros2 bag play --clock HZ`): a
+    rosgraph_msgs/Clock on the absolute /clock with the clock QoS (best effort, volatile, keep_last 1), from
+    a wall-clock timer, carrying the playback's recorded time (the bag's log times): at the recorded timing,
+    the pass's first log time plus the wall time since it x rate, set back to it at each --loop pass (the
+    player's clock jumps to the start); with --fast, the log time of the message last published. Between
+    the end of a pass and the next it holds the last message's log time. Published from a thread of its
+    own, from the first message on (nothing before playback starts)."""
+
+    def __init__(self, node, hz: float):
+        from rosgraph_msgs.msg import Clock
+
+        from hcrl_ros.ros.qos import CLOCK_QOS, CLOCK_TOPIC
+
+        self._publisher = node.create_publisher(Clock, CLOCK_TOPIC, CLOCK_QOS)
+        self._msg = Clock()
+        self._period = 1.0 / hz
+        self._origin = (0, 0.0, None)  # (recorded ns, monotonic s, rate or None: the time stands still)
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="replay_clock", daemon=True)
+        self.published = 0
+
+    def set(self, recorded_ns: int, rate: float | None = None) -> None:
+        """From now on the clock reads `recorded_ns`, advancing at `rate` x the wall time (None: stays)."""
+        self._origin = (recorded_ns, time.monotonic(), rate)  # one assignment: the thread reads it whole
+        if not self._thread.is_alive() and not self._done.is_set():
+            self._thread.start()
+
+    def now_ns(self) -> int:
+        recorded, since, rate = self._origin
+        return recorded if rate is None else recorded + int((time.monotonic() - since) * rate * 1e9)
+
+    def _run(self) -> None:
+        from rclpy._rclpy_pybind11 import RCLError
+
+        tick = time.monotonic()
+        while not self._done.is_set():
+            self._msg.clock.sec, self._msg.clock.nanosec = divmod(self.now_ns(), 10**9)
+            try:
+                self._publisher.publish(self._msg)
+                self.published += 1
+            except RCLError:  # best effort: a tick lost is replaced by the next one
+                pass
+            tick += self._period
+            late = time.monotonic() - tick
+            if late > 0:  # a loaded machine: skip the ticks missed, as an rcl timer does, instead of a burst
+                tick += math.ceil(late / self._period) * self._period
+            self._done.wait(max(0.0, tick - time.monotonic()))
+
+    def stop(self) -> None:
+        self._done.set()
+        if self._thread.is_alive():
+            self._thread.join(5.0)
 
 
 def adapted_qos(profiles: list[dict], default_depth: int):
@@ -66,11 +130,15 @@ def _selected(topic: str, old_ns: str | None, wanted: list[str] | None) -> bool:
     return any(w in (topic, rel, topic.rsplit("/", 1)[-1]) for w in wanted)
 
 
-def replay(bag: str, *, rate: float = 1.0, fast: bool = False, topics: list[str] | None = None,
-           namespace: str | None = None, wait_subscribers: int = 1, wait_timeout: float = 10.0,
-           window: int = 50, ack_timeout: float = 5.0, context=None, log=None) -> dict:
-    """Republish `bag` (a bag directory or .mcap). Needs an initialised rclpy context (default: the global
-    one). Returns {'published': {topic: n}, 'seconds', 'unmatched': [...], 'problems': [...], ...}.
+def replay(bag: str, *, rate: float = 1.0, fast: bool = False, loop: bool = False, clock_hz: float = 0.0,
+           topics: list[str] | None = None, namespace: str | None = None, wait_subscribers: int = 1,
+           wait_timeout: float = 10.0, window: int = 50, ack_timeout: float = 5.0, stop=None, context=None,
+           log=None) -> dict:
+    """Republish `bag` (a bag directory or .mcap), once or, with `loop`, again and again until `stop` (a
+    threading.Event) is set; `stop` also ends a single pass early. clock_hz > 0: /clock at that rate
+    (PlaybackClock). Needs an initialised rclpy context (default: the global one). Returns {'published':
+    {topic: n}, 'seconds', 'passes', 'interrupted', 'clock_messages', 'unmatched': [...], 'problems': [...],
+    ...}.
 
     Acknowledgements (Fast DDS, measured here): a reliable writer asks for acknowledgements with a
     heartbeat every 3 s, or at once when its keep_last history is full (and, in ASYNCHRONOUS publication
@@ -89,6 +157,9 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, topics: list[str]
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     if not fast and not rate > 0:
         raise ValueError("rate must be > 0")
+    if clock_hz < 0:
+        raise ValueError("clock_hz must be > 0 (or 0: no /clock)")
+    stop = stop if stop is not None else threading.Event()
     summary = inspect_bag(bag)
     for problem in summary.problems:
         log(f"replay: warning: {problem}")
@@ -100,6 +171,7 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, topics: list[str]
     node = Node("replay", namespace=node_ns, context=context)
     table_depth = {name: profile.depth for name, (_, profile) in Q.TOPICS.items()}
     publishers, remapped, reliable, windows = {}, {}, {}, {}
+    clock = None
     try:
         for name, info in chosen.items():
             target = remap_topic(name, old_ns, namespace)
@@ -115,6 +187,9 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, topics: list[str]
             reliable[name] = profile.reliability == ReliabilityPolicy.RELIABLE
             log(f"replay: {name} -> {target} ({info.type}, {info.message_count} msgs, "
                 f"{Q.qos_summary(profile)})")
+        if clock_hz > 0:
+            clock = PlaybackClock(node, clock_hz)
+            log(f"replay: {Q.CLOCK_TOPIC} at {clock_hz:g} Hz ({Q.qos_summary(Q.CLOCK_QOS)})")
 
         unmatched = []
         wait_started = time.monotonic()
@@ -123,7 +198,7 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, topics: list[str]
             graced = False
             while True:
                 missing = [n for n, p in publishers.items() if p.get_subscription_count() < wait_subscribers]
-                if not missing:
+                if not missing or stop.is_set():
                     break
                 now = time.monotonic()
                 if not graced and len(missing) < len(publishers):
@@ -142,57 +217,96 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, topics: list[str]
         max_lag = 0.0
         unacked = {name: 0 for name in publishers}
         slow_acks = 0
-        first_log = None
-        t0 = None
-        reader = BagReader(bag, topics=list(chosen), decode=False, on_damage="ignore")
-        for m in reader:
-            pub = publishers.get(m.topic)
-            if pub is None:
-                continue
-            if first_log is None:
-                first_log, t0 = m.log_time, time.monotonic()
-            if not fast:
-                due = t0 + (m.log_time - first_log) / 1e9 / rate
-                wait = due - time.monotonic()
-                if wait > 0:
-                    time.sleep(wait)
-                else:
-                    max_lag = max(max_lag, -wait)
-            give_up = time.monotonic() + 5.0
-            while True:
-                try:
-                    pub.publish(m.data)
-                    published[m.topic] += 1
+        started = None
+        passes = 0
+        problems = []
+        files = BagReader(bag).files  # (found once: a pass that reads metadata.yaml again starts later)
+        while not stop.is_set():
+            first_log = t0 = None
+            reader = BagReader(files, topics=list(chosen), decode=False, on_damage="ignore")
+            for m in reader:
+                pub = publishers.get(m.topic)
+                if pub is None:
+                    continue
+                if first_log is None:  # each pass is timed from its first message
+                    first_log, t0 = m.log_time, time.monotonic()
+                    started = started or t0
+                    if clock is not None:
+                        clock.set(first_log, None if fast else rate)
+                if not fast:
+                    due = t0 + (m.log_time - first_log) / 1e9 / rate
+                    wait = due - time.monotonic()
+                    if wait > 0:
+                        stop.wait(wait)
+                    else:
+                        max_lag = max(max_lag, -wait)
+                if stop.is_set():
                     break
-                except RCLError:
-                    if time.monotonic() > give_up:
-                        failures += 1
+                give_up = time.monotonic() + 5.0
+                while True:
+                    try:
+                        pub.publish(m.data)
+                        published[m.topic] += 1
                         break
-                    time.sleep(0.001)
-            if fast and reliable[m.topic]:
-                unacked[m.topic] += 1
-                if unacked[m.topic] >= windows[m.topic]:
-                    unacked[m.topic] = 0
-                    if not pub.wait_for_all_acked(Duration(seconds=ack_timeout)):
-                        slow_acks += 1
-        seconds = (time.monotonic() - t0) if t0 is not None else 0.0
+                    except RCLError:
+                        if time.monotonic() > give_up:
+                            failures += 1
+                            break
+                        time.sleep(0.001)
+                if clock is not None and fast:
+                    clock.set(m.log_time)
+                last_log = m.log_time
+                if fast and reliable[m.topic]:
+                    unacked[m.topic] += 1
+                    if unacked[m.topic] >= windows[m.topic]:
+                        unacked[m.topic] = 0
+                        if not pub.wait_for_all_acked(Duration(seconds=ack_timeout)):
+                            slow_acks += 1
+            else:
+                passes += first_log is not None
+                if clock is not None and first_log is not None:
+                    clock.set(last_log)  # the bag's time ends here, while the next pass opens
+            problems += [p for p in reader.problems if p not in problems]
+            if not loop or first_log is None:
+                break
+        interrupted = stop.is_set()
+        if clock is not None:
+            clock.stop()
+        seconds = (time.monotonic() - started) if started is not None else 0.0
         acked_started = time.monotonic()
-        for name, p in publishers.items():  # the last messages reach the readers before we go
-            if reliable[name] and not p.wait_for_all_acked(Duration(seconds=ack_timeout)):
+        for name, p in publishers.items():  # the last messages reach the readers before we go (unless Ctrl-C)
+            if reliable[name] and not interrupted and not p.wait_for_all_acked(Duration(seconds=ack_timeout)):
                 slow_acks += 1
         final_ack = time.monotonic() - acked_started
-        for problem in reader.problems:
+        for problem in problems:
             log(f"replay: warning: {problem}")
         result = {
             "bag": str(bag), "published": {remapped[n]: c for n, c in published.items()},
             "messages": sum(published.values()), "seconds": seconds, "waited_for_subscribers_s": waited,
             "recorded_seconds": summary.duration_ns / 1e9, "rate": None if fast else rate, "fast": fast,
-            "max_lag_s": max_lag, "publish_failures": failures, "ack_timeouts": slow_acks, "final_ack_s": final_ack, "unmatched": unmatched,
-            "problems": summary.problems + [p for p in reader.problems if p not in summary.problems],
+            "loop": loop, "passes": passes, "interrupted": interrupted,
+            "clock_hz": clock_hz or None, "clock_messages": clock.published if clock is not None else 0,
+            "max_lag_s": max_lag, "publish_failures": failures, "ack_timeouts": slow_acks,
+            "final_ack_s": final_ack, "unmatched": unmatched,
+            "problems": summary.problems + [p for p in problems if p not in summary.problems],
         }
         return result
     finally:
+        if clock is not None:
+            clock.stop()
         node.destroy_node()
+
+
+def _positive_float(text: str) -> float:
+    import argparse
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
 
 
 def add_arguments(parser) -> None:
@@ -201,6 +315,10 @@ def add_arguments(parser) -> None:
     speed.add_argument("--rate", type=float, default=1.0, help="speed factor on the recorded timing (default 1)")
     speed.add_argument("--fast", action="store_true",
                        help="as fast as the subscribers take it (acknowledged every --window messages)")
+    parser.add_argument("--loop", action="store_true", help="play the bag again from its start until Ctrl-C")
+    parser.add_argument("--clock", type=_positive_float, nargs="?", const=DEFAULT_CLOCK_HZ, default=0.0,
+                        metavar="HZ", help="publish the recorded time on /clock at HZ (default "
+                                           f"{DEFAULT_CLOCK_HZ:g} when HZ is left out), as ros2 bag play --clock")
     parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
                         help="only these topics (full names or relative to the recorded namespace)")
     parser.add_argument("--namespace", default=None, metavar="NS",
@@ -221,15 +339,22 @@ def main(args) -> int:
     # Fast acknowledgements (see replay()); the env var is read when the DDS participant is created.
     os.environ.setdefault("RMW_FASTRTPS_PUBLICATION_MODE", "ASYNCHRONOUS")
     import rclpy
+    from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init()
+    # Our handlers (not rclpy's, which would shut the context down under the publishers): Ctrl-C ends the
+    # replay after the message being published, and the result is still printed.
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda signum, frame: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     try:
-        result = replay(args.bag, rate=args.rate, fast=args.fast, topics=args.topics, namespace=args.namespace,
-                        wait_subscribers=args.wait_subscribers, wait_timeout=args.wait_timeout,
-                        window=args.window)
+        result = replay(args.bag, rate=args.rate, fast=args.fast, loop=args.loop, clock_hz=args.clock,
+                        topics=args.topics, namespace=args.namespace, wait_subscribers=args.wait_subscribers,
+                        wait_timeout=args.wait_timeout, window=args.window, stop=stop)
     finally:
         if rclpy.ok():
             rclpy.shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -237,10 +362,16 @@ def main(args) -> int:
         print(f"replayed {result['messages']} messages in {result['seconds']:.3f} s ({rate:.0f} msg/s; recorded "
               f"span {result['recorded_seconds']:.3f} s"
               + (f", {result['publish_failures']} publish failures" if result["publish_failures"] else "")
-              + f"; waited {result['waited_for_subscribers_s']:.2f} s for subscribers)")
+              + f"; waited {result['waited_for_subscribers_s']:.2f} s for subscribers)"
+              + (f"; {result['passes']} whole passes" if args.loop else "")
+              + (f"; {result['clock_messages']} /clock messages at {args.clock:g} Hz" if args.clock else "")
+              + ("; interrupted" if result["interrupted"] else ""))
         for topic, n in sorted(result["published"].items()):
             print(f"  {topic}: {n}")
-    return 0 if not result["publish_failures"] else 1
+    if result["publish_failures"]:
+        return 1
+    # Ctrl-C is how a looped replay ends; a single pass cut short says so.
+    return 130 if result["interrupted"] and not args.loop else 0
 
 
 if __name__ == "__main__":  # python -m hcrl_ros.ros.replay BAG ...
