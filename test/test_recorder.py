@@ -242,11 +242,12 @@ def test_sigint_under_load_leaves_every_round_complete_and_the_interrupted_episo
             parts[part].add(key)
         elif part == "episode_summary":
             summaries[m.message.episode] = m.message
-    acted = {key for key, obs in parts["observation"].items() if not obs.done}  # rounds that want answers
-    last = max(acted)
-    for part in ("termination", "subtask", "action"):
-        assert parts[part] <= acted, part  # (nothing answers a done observation)
-        assert acted - parts[part] <= {last}, (part, sorted(acted - parts[part])[:5], last)
+    done = {key for key, obs in parts["observation"].items() if obs.done}  # (no round answers these)
+    rounds = (set(parts["observation"]) - done).union(*(parts[p] for p in ("termination", "subtask", "action")))
+    last = max(rounds)
+    assert not rounds & done
+    for part in parts:
+        assert rounds - set(parts[part]) <= {last}, (part, sorted(rounds - set(parts[part]))[:5], last)
     interrupted = summaries[last[0]]
     assert interrupted.aborted and interrupted.abort_reason == "shutdown" and interrupted.steps == last[1]
     assert not any(s.aborted for e, s in summaries.items() if e != last[0])

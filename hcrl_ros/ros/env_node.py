@@ -285,9 +285,11 @@ class EnvNode(RoundNode):
 
     # ------------------------------------------------------------------ main-loop hooks
     def on_stop(self) -> None:
-        # An episode cut by SIGINT / SIGTERM is closed like any other: readers of a bag count it as aborted.
+        # An episode cut by SIGINT / SIGTERM is closed like any other (readers of a bag count it as aborted),
+        # and its summary and last observation must reach the recorder before this process is gone.
         if self.phase == "running":
             self.abort("shutdown")
+            self.wait_for_acknowledgements()
 
     def tick(self) -> None:
         if self.phase == "running":

@@ -16,9 +16,11 @@ Main loop. `rclpy.experimental.EventsExecutor.spin()` never returns after shutdo
 and calls the node's `tick()` between events (deadlines, status lines). SIGINT / SIGTERM set a flag (our
 handlers, not rclpy's), the loop ends, the node publishes its last messages (`on_stop`: the env's aborted
 summary of an episode in flight) and logs its final statistics as one JSON line ('final stats {...}') before
-it is destroyed and rclpy is shut down. (It does not wait for acknowledgements: with Fast DDS's synchronous
-publication they come with the writer's heartbeat, every 3 s; what a reader has received stays in its
-history after the writer's process is gone, measured.)
+it is destroyed and rclpy is shut down. A message that DDS failed to deliver (a reader's queue full on a
+loaded machine) is sent again only on the writer's heartbeat, every 3 s, which is also when acknowledgements
+come (Fast DDS, synchronous publication): so only a node whose last messages must arrive waits for them
+(`wait_for_acknowledgements`, the env after an interrupted episode's summary); what a reader has received
+stays in its history after the writer's process is gone.
 """
 from __future__ import annotations
 
@@ -35,6 +37,7 @@ from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.qos import DEFAULT_NAMESPACE, publish_with_retry, wait_for_subscribers
 
 REJECT_KINDS = ("stale", "duplicate", "out_of_order", "invalid")
+ACK_TIMEOUT = 3.5  # s: one heartbeat period of Fast DDS (3 s) and some
 
 
 def classify_next(key: tuple[int, int], current: tuple[int, int] | None) -> str:
@@ -207,6 +210,18 @@ class RoundNode(Node):
     def on_stop(self) -> None:
         """Called once when the main loop ends (SIGINT / SIGTERM), the context still valid: a node's last
         messages. Subclasses override."""
+
+    def wait_for_acknowledgements(self, timeout: float = ACK_TIMEOUT) -> bool:
+        """Wait, at most `timeout` s for all publishers together, until every reliable subscriber has
+        acknowledged what this node published (see the module doc); logs and returns False if not."""
+        from rclpy.duration import Duration
+
+        deadline = time.monotonic() + timeout
+        late = [pub.topic_name for pub in self.publishers
+                if not pub.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))]
+        if late:
+            self.get_logger().warning(f"not acknowledged by every subscriber within {timeout:g} s: {', '.join(late)}")
+        return not late
 
     # -- status
     def tick(self) -> None:

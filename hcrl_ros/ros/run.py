@@ -8,10 +8,11 @@ directory); a node dies with `hcrl run` (PR_SET_PDEATHSIG) even if `hcrl run` is
 
 Stopping (after N summaries, on SIGINT / SIGTERM, on a timeout, or when a node exits early): stop_system,
 node by node in the order that loses nothing (SIGINT, SIGKILL after --stop-timeout seconds): the env first
-(no new round starts; it publishes the aborted summary, reason "shutdown", of an episode in flight), then the
-controllers (their answers to its last observation are out), the recorder last (it drains what has arrived,
-then finishes its bag, with a longer grace period). The results include the interrupted episode. Exit
-status: 0 done, 1 a node failed or the timeout passed, 130 interrupted.
+(no new round starts; it publishes the aborted summary, reason "shutdown", of an episode in flight and
+waits for its acknowledgement), then the controllers (their answers to its last observation are out), the
+recorder last (it drains what has arrived, then finishes its bag, with a longer grace period). The results
+include the interrupted episode. Exit status: 0 done, 1 a node failed or the timeout passed, 130
+interrupted.
 
 This process also runs a small monitor node in the namespace that subscribes to `episode_summary`. With
 --trajectory the env node appends every episode's applied actions and rewards to <log dir>/trajectory.jsonl
@@ -33,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-STOP_TIMEOUT = 5.0
+STOP_TIMEOUT = 10.0  # the env may wait 3.5 s for acknowledgements of its last messages (node_common)
 RECORDER_STOP_TIMEOUT = 20.0
 
 
