@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import sys
 import time
@@ -122,6 +123,45 @@ def test_sigint_finishes_a_complete_bag_that_independent_readers_decode(process,
     with open(bag / "bag_0.mcap", "rb") as f:
         assert sum(1 for _ in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages()) == \
             len(messages)
+
+
+def test_after_sigint_the_recorder_records_until_nothing_more_comes(process, make_node, tmp_path):
+    """Messages published after the recorder's SIGINT (a launch file's Ctrl-C reaches every node at once, and
+    the env's summary of the interrupted episode comes then) are in the bag: it records until drain_quiet
+    (0.5 s) passes without a message."""
+    ns = _namespace("rec_drain")
+    bag = tmp_path / "bag"
+    messages = synthetic_episodes(episodes=2, steps=3, namespace=ns)
+    node = make_node("test_publisher", namespace=ns)
+    pubs = _publishers(node)
+    rec = _start_recorder(process, ns, bag)
+    for topic, pub in pubs.items():
+        assert wait_for_subscribers(pub, 1, timeout=20), topic
+    pubs[messages[0].topic].publish(messages[0].data)  # (the latched list, before the next one replaces it)
+    assert wait_until(lambda: _flushed_count(bag) == 1, timeout=20)
+    half = len(messages) // 2
+    for m in messages[1:half]:
+        pubs[m.topic].publish(m.data)
+    assert wait_until(lambda: _flushed_count(bag) == half, timeout=20), _flushed_count(bag)
+    rec.interrupt()
+    time.sleep(0.3)
+    for m in messages[half:]:  # 0.1 s apart: never 0.5 s quiet
+        pubs[m.topic].publish(m.data)
+        time.sleep(0.1)
+    assert rec.wait(30) == 0, rec.output()
+    after = int(re.search(r"took (\d+) messages after the stop signal", rec.output()).group(1))
+    assert 1 <= after <= len(messages) - half and "until nothing more for 0.5 s" in rec.output(), rec.output()
+    assert _by_topic(B.BagReader(bag)) == _by_topic(messages)
+
+
+def test_a_bad_drain_parameter_is_refused_in_one_line_before_any_bag_is_made(process, tmp_path):
+    bag = tmp_path / "bag"
+    rec = process.python("-m", "hcrl_ros.ros.recorder_node", "--ros-args", "-p", f"bag_path:={bag}",
+                         "-p", "drain_quiet:=-0.5", name="recorder")
+    assert rec.wait(30) == 2
+    assert rec.output().strip() == ("error: recorder: parameter drain_quiet: must be >= 0.0 (after SIGINT / SIGTERM, "
+                                    "record until nothing has come for this many seconds)")
+    assert not bag.exists()
 
 
 def test_sigkill_leaves_a_bag_readable_up_to_the_last_flushed_chunk(process, make_node, tmp_path):

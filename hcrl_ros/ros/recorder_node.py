@@ -39,6 +39,7 @@ from pathlib import Path
 
 import rclpy
 from rclpy.duration import Duration
+from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile
 from rclpy.signals import SignalHandlerOptions
@@ -226,7 +227,11 @@ def main(argv: list[str] | None = None) -> int:
     context = rclpy.get_default_context()
     node = None
     try:
-        node = RecorderNode(context=context)
+        try:
+            node = RecorderNode(context=context)
+        except (ValueError, ParameterException, FileExistsError) as err:  # a bad parameter, a bag_path in use
+            print(f"error: recorder: {err}", file=sys.stderr, flush=True)
+            return 2
         executor = make_executor(context)
         executor.add_node(node)
         print(f"recorder: recording to {node.bag_path}", flush=True)
