@@ -16,9 +16,10 @@ default all), status_period (s; 0 = quiet), drain_quiet (0.5 s) and drain_timeou
 
 SIGINT / SIGTERM: keep recording what DDS delivers until nothing has come for drain_quiet seconds (at most
 drain_timeout seconds after the signal; a second signal ends it at once), then write the summary section and
-the final metadata.yaml, exit 0. What a publisher has had acknowledged is in our readers' histories, though
-its process may be gone (hcrl run stops the recorder last) or still sending its last messages (a launch
-file's Ctrl-C reaches every node at once; the env's summary of the interrupted episode comes then).
+the final metadata.yaml, exit 0. What DDS has delivered stays in our readers' histories though its
+publisher's process may be gone (hcrl run stops the recorder last), and a publisher stopped with us may
+still be sending its last messages (a launch file's Ctrl-C reaches every node at once; the env's summary of
+the interrupted episode comes then).
 `ros2 bag record` instead stops its subscriptions and closes the bag at once (rosbag2_transport
 RecorderImpl::stop), losing what its executor had not yet taken.
 SIGKILL: the bag keeps every chunk already flushed (at most chunk_size bytes or flush_period seconds are
