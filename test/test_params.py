@@ -140,7 +140,8 @@ NODE_PARAMETERS = {
     "recorder": {"bag_path": T.PARAMETER_STRING, "compression": T.PARAMETER_STRING,
                  "chunk_size": T.PARAMETER_INTEGER, "flush_period": T.PARAMETER_DOUBLE,
                  "metadata_period": T.PARAMETER_DOUBLE, "topics": T.PARAMETER_STRING_ARRAY,
-                 "status_period": T.PARAMETER_DOUBLE},
+                 "status_period": T.PARAMETER_DOUBLE, "drain_quiet": T.PARAMETER_DOUBLE,
+                 "drain_timeout": T.PARAMETER_DOUBLE},
 }
 RCLPY_OWN = {"use_sim_time", "start_type_description_service"}
 

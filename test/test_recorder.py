@@ -1,10 +1,12 @@
 """The recorder node as a process, over real DDS: SIGINT -> a complete bag that rosbags and mcap_ros2 read;
 SIGKILL -> a bag readable up to its last flushed chunk; with the real system (`hcrl run --bag`) every
-episode's observations are consecutive steps."""
+episode's observations are consecutive steps, and a SIGINT under CPU load loses no round and closes the
+interrupted episode."""
 from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import sys
 import time
@@ -123,6 +125,44 @@ def test_sigint_finishes_a_complete_bag_that_independent_readers_decode(process,
             len(messages)
 
 
+def test_after_sigint_the_recorder_records_until_nothing_more_comes(process, make_node, tmp_path):
+    """Messages published after the recorder's SIGINT (a launch file's Ctrl-C reaches every node at once, and
+    the env's summary of the interrupted episode comes then) are in the bag: it records until drain_quiet
+    (0.5 s) passes without a message."""
+    ns = _namespace("rec_drain")
+    bag = tmp_path / "bag"
+    messages = synthetic_episodes(episodes=2, steps=3, namespace=ns)
+    node = make_node("test_publisher", namespace=ns)
+    pubs = _publishers(node)
+    rec = _start_recorder(process, ns, bag)
+    for topic, pub in pubs.items():
+        assert wait_for_subscribers(pub, 1, timeout=20), topic
+    pubs[messages[0].topic].publish(messages[0].data)  # (the latched list, before the next one replaces it)
+    assert wait_until(lambda: _flushed_count(bag) == 1, timeout=20)
+    half = len(messages) // 2
+    for m in messages[1:half]:
+        pubs[m.topic].publish(m.data)
+    assert wait_until(lambda: _flushed_count(bag) == half, timeout=20), _flushed_count(bag)
+    rec.interrupt()
+    time.sleep(0.3)
+    for m in messages[half:]:  # 0.1 s apart: never 0.5 s quiet
+        pubs[m.topic].publish(m.data)
+        time.sleep(0.1)
+    assert rec.wait(30) == 0, rec.output()
+    after = int(re.search(r"took (\d+) messages after the stop signal", rec.output()).group(1))
+    assert 1 <= after <= len(messages) - half and "until nothing more for 0.5 s" in rec.output(), rec.output()
+    assert _by_topic(B.BagReader(bag)) == _by_topic(messages)
+
+
+def test_a_bad_drain_parameter_is_refused_in_one_line_before_any_bag_is_made(process, tmp_path):
+    bag = tmp_path / "bag"
+    rec = process.python("-m", "hcrl_ros.ros.recorder_node", "--ros-args", "-p", f"bag_path:={bag}",
+                         "-p", "drain_quiet:=-0.5", name="recorder")
+    assert rec.wait(30) == 2
+    assert rec.output().strip() == "error: parameter drain_quiet: -0.5 is not allowed: must be >= 0"
+    assert not bag.exists()
+
+
 def test_sigkill_leaves_a_bag_readable_up_to_the_last_flushed_chunk(process, make_node, tmp_path):
     from mcap.records import Message
     from mcap.stream_reader import StreamReader
@@ -210,3 +250,53 @@ def test_hcrl_run_bag_has_every_episode_as_consecutive_steps(process, tmp_path):
     assert report["episodes"] == len(finished) and report["source"] == "episode_summary"
     assert len([e for e in B.iter_episodes(bag) if e.summary is not None]) == len(finished)
     assert result["completed_episodes"] <= report["episodes"]
+
+
+def test_sigint_under_load_leaves_every_round_complete_and_the_interrupted_episode_aborted(process, tmp_path):
+    """`hcrl run --bag` beside two CPU-bound processes (on this 2-core machine the nodes get a fraction of a
+    core), SIGINT mid-episode: in the bag every round has its observation, termination, subtask and action,
+    except at most the last one, and the interrupted episode has its aborted summary (reason "shutdown"),
+    which hcrl run reports and the readers count as aborted."""
+    busy = [process.python("-c", "while True: pass", name=f"busy{k}") for k in range(2)]
+    ns = _namespace("rec_load")
+    bag = tmp_path / "bag"
+    run = process([sys.executable, "-u", "-m", "hcrl_ros.cli", "run", "--episodes", "1000", "--namespace", ns,
+                   "--bag", str(bag), "--log-dir", str(tmp_path / "logs"), "--json", "--progress"], name="hcrl-run")
+    run.wait_for_output(r"episode 0: return", timeout=150)
+    time.sleep(0.5)  # into episode 1 (20-60 steps; a few rounds per 0.1 s here)
+    os.kill(run.pid, signal.SIGINT)
+    assert run.wait(120) == 130, run.output()[-3000:]
+    for proc in busy:
+        proc.stop()
+    result = json.loads(next(line for line in run.output().splitlines() if line.startswith("{")))
+
+    parts = {"observation": {}, "termination": set(), "subtask": set(), "action": set()}
+    summaries = {}
+    for m in B.BagReader(bag, on_damage="raise"):
+        part = m.topic.rsplit("/", 1)[-1]
+        key = (m.message.episode, m.message.step) if part in parts else None
+        if part == "observation":
+            parts[part][key] = m.message
+        elif part in parts:
+            parts[part].add(key)
+        elif part == "episode_summary":
+            summaries[m.message.episode] = m.message
+    done = {key for key, obs in parts["observation"].items() if obs.done}  # (no round answers these)
+    rounds = (set(parts["observation"]) - done).union(*(parts[p] for p in ("termination", "subtask", "action")))
+    last = max(rounds)
+    assert not rounds & done
+    for part in parts:
+        assert rounds - set(parts[part]) <= {last}, (part, sorted(rounds - set(parts[part]))[:5], last)
+    interrupted = summaries[last[0]]
+    assert interrupted.aborted and interrupted.abort_reason == "shutdown" and interrupted.steps == last[1]
+    assert not any(s.aborted for e, s in summaries.items() if e != last[0])
+    assert set(summaries) == {e for e, _ in parts["observation"]}
+
+    assert result["interrupted"] and result["episodes"][-1]["episode"] == last[0]
+    assert result["episodes"][-1]["abort_reason"] == "shutdown" and result["aborted_episodes"] == 1
+    assert "took" in (tmp_path / "logs" / "recorder.log").read_text()
+    report = B.bag_report(bag)
+    assert report["complete"] and not report["warnings"] and report["aborted"] == 1
+    assert report["episodes"] == len(summaries) - 1
+    episodes, read = B.read_episodes(bag)
+    assert len(episodes) == report["episodes"] and read.skipped == {"aborted": 1}, read.line()

@@ -7,6 +7,7 @@ Publishes (relative names, under the node's namespace, default /hcrl):
   observation      hcrl_msgs/Observation      after every reset and step (a round starts here), with the run
                                               id and the digest of the episode's list (docs/design.md §2)
   episode_summary  hcrl_msgs/EpisodeSummary   latched (keep last 100), once per finished or aborted episode
+                                              (abort_reason "shutdown" for the one in flight at SIGINT / SIGTERM)
 Subscribes:
   action           hcrl_msgs/Action           the answer to the current observation, (episode, step) keyed
 Serves the action:
@@ -441,6 +442,13 @@ class EnvNode(RoundNode):
         return result
 
     # ------------------------------------------------------------------ main-loop hooks
+    def on_stop(self) -> None:
+        # An episode cut by SIGINT / SIGTERM is closed like any other (readers of a bag count it as aborted),
+        # and its summary and last observation must reach the recorder before this process is gone.
+        if self.phase == "running":
+            self.abort("shutdown")
+            self.wait_for_acknowledgements()
+
     def tick(self) -> None:
         self._serve_cancel_request()
         if self.phase == "running":

@@ -19,9 +19,14 @@ as a node that has just started does (it joins at that observation).
 
 Main loop. `rclpy.experimental.EventsExecutor.spin()` never returns after shutdown or SIGINT in rclpy 7.1.6
 (docs/design.md §6), so `run_node` drives it with `while rclpy.ok(): executor.spin_once(timeout_sec=...)`
-and calls the node's `tick()` between events (deadlines, status lines). SIGINT / SIGTERM shut the context
-set a flag (our handlers, not rclpy's), the loop ends, and the node logs its final statistics as one
-JSON line ('final stats {...}') before it is destroyed and rclpy is shut down.
+and calls the node's `tick()` between events (deadlines, status lines). SIGINT / SIGTERM set a flag (our
+handlers, not rclpy's), the loop ends, the node publishes its last messages (`on_stop`: the env's aborted
+summary of an episode in flight) and logs its final statistics as one JSON line ('final stats {...}') before
+it is destroyed and rclpy is shut down. A message that DDS failed to deliver (a reader's queue full on a
+loaded machine) is sent again only on the writer's heartbeat, every 3 s, which is also when acknowledgements
+come (Fast DDS, synchronous publication): so only a node whose last messages must arrive waits for them
+(`wait_for_acknowledgements`, the env after an interrupted episode's summary); what a reader has received
+stays in its history after the writer's process is gone.
 """
 from __future__ import annotations
 
@@ -39,6 +44,7 @@ from hcrl_ros.ros.params import declare
 from hcrl_ros.ros.qos import DEFAULT_NAMESPACE, publish_with_retry, wait_for_subscribers
 
 REJECT_KINDS = ("stale", "duplicate", "out_of_order", "invalid", "mismatched")
+ACK_TIMEOUT = 3.5  # s: one heartbeat period of Fast DDS (3 s) and some
 
 
 def classify_next(key: tuple[int, int], current: tuple[int, int] | None) -> str:
@@ -230,6 +236,23 @@ class RoundNode(Node):
         """Seconds from a message's header stamp to now: its hop's latency (one machine, one clock)."""
         return self._round_clock.now().nanoseconds * 1e-9 - (stamp.sec + stamp.nanosec * 1e-9)
 
+    # -- shutdown
+    def on_stop(self) -> None:
+        """Called once when the main loop ends (SIGINT / SIGTERM), the context still valid: a node's last
+        messages. Subclasses override."""
+
+    def wait_for_acknowledgements(self, timeout: float = ACK_TIMEOUT) -> bool:
+        """Wait, at most `timeout` s for all publishers together, until every reliable subscriber has
+        acknowledged what this node published (see the module doc); logs and returns False if not."""
+        from rclpy.duration import Duration
+
+        deadline = time.monotonic() + timeout
+        late = [pub.topic_name for pub in self.publishers
+                if not pub.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))]
+        if late:
+            self.get_logger().warning(f"not acknowledged by every subscriber within {timeout:g} s: {', '.join(late)}")
+        return not late
+
     # -- status
     def _set_status_period(self, seconds: float) -> None:
         self.status_period = seconds
@@ -294,8 +317,8 @@ def spin(node: RoundNode, executor, stop=None, poll: float = 0.05) -> None:
 
 def run_node(make_node, args=None) -> int:
     """Console-script main: init rclpy (with ROS args from argv), build the node (a startup error such as a
-    bad parameter value exits with code 2 and one clear line), spin until SIGINT/SIGTERM, log final
-    statistics, clean up."""
+    bad parameter value exits with code 2 and one clear line), spin until SIGINT/SIGTERM, publish the last
+    messages (node.on_stop()), log final statistics, clean up."""
     import signal
 
     from rclpy.exceptions import ParameterException
@@ -315,6 +338,7 @@ def run_node(make_node, args=None) -> int:
         executor = EventsExecutor(context=node.context)
         executor.add_node(node)
         spin(node, executor, stop)
+        node.on_stop()
         node.get_logger().info("final stats " + json.dumps(node.stats()))
         executor.shutdown()
         return 0
