@@ -5,11 +5,13 @@
     frames, summary = play_episode(agent, world)         # batch-1 world; the last frame is the terminal state
 
 The picture is drawn from the observation channels (agent, block, water, 15 objects) plus the instruction
-list, current_instruction, step and return, gathered in a `Frame`; `frame_of(world, row)` reads a live world and
+list, current_instruction, step and return, gathered in a `Frame`; `frame_of(world, row)` reads a live world,
 `terminal_frame(...)` the final state of an episode that `step` has already reset (from
-`info.terminal_observation`). Each object type has its own colour and a two-letter label; blocks are dark,
-water blue with waves, the agent a navy ring (with an 'A' badge) around its cell. The side panel lists the
-instructions: done ones greyed and struck through, the current one highlighted with a marker.
+`info.terminal_observation`) and `observation_frame(msg, instructions, max_steps)` an Observation message (the
+env node's `view/image` and `hcrl render --bag` draw those). Each object type has its own colour and a
+two-letter label; blocks are dark, water blue with waves, the agent a navy ring (with an 'A' badge) around its
+cell. The side panel lists the instructions: done ones greyed and struck through, the current one highlighted
+with a marker.
 """
 from __future__ import annotations
 
@@ -132,6 +134,20 @@ def terminal_frame(world, row: int, info, instructions: Sequence[Instruction], l
                  max_steps=int(world.max_steps), episode_return=float(info.episode_return[row]),
                  last_reward=last_reward, outcome="success" if info.success[row] else "timeout",
                  map_size=int(map_size))
+
+
+def observation_frame(observation, instructions: Sequence[Instruction], max_steps: int) -> Frame:
+    """The state an Observation message shows (the env node's own, or one decoded from a bag: anything with
+    its fields), with its episode's instruction list and step limit. Rewards are read as the float32 the
+    message carries, so the env node's `view/image` and a drawing of the recorded message are the same."""
+    grid = np.frombuffer(bytes(observation.grid), np.uint8).reshape(
+        int(observation.channels), int(observation.height), int(observation.width))
+    step, done = int(observation.step), bool(observation.done)
+    return Frame(obs=grid, instructions=list(instructions), current_instruction=int(observation.current_instruction),
+                 step=step, max_steps=int(max_steps), episode_return=float(np.float32(observation.episode_return)),
+                 last_reward=None if step == 0 else float(np.float32(observation.reward)),
+                 outcome=("success" if observation.success else "timeout") if done else None,
+                 map_size=int(observation.map_size))
 
 
 def frame_to_world(frame: Frame, config=None):
@@ -271,11 +287,18 @@ def _draw_panel(draw: ImageDraw.ImageDraw, f: Frame, extra_text: Sequence[str]):
         draw.text((x, y + i * 18), str(line), font=font, fill=EXTRA_TEXT)
 
 
-def render_frame(frame: Frame, extra_text: Sequence[str] | None = None) -> np.ndarray:
+@lru_cache(maxsize=1)
+def _blank_with_legend() -> Image.Image:
+    """The background and the legend, the same in every picture: drawn once (a third of a frame's cost)."""
     image = Image.new("RGB", (WIDTH, HEIGHT), BACKGROUND)
+    _draw_legend(ImageDraw.Draw(image))
+    return image
+
+
+def render_frame(frame: Frame, extra_text: Sequence[str] | None = None) -> np.ndarray:
+    image = _blank_with_legend().copy()
     draw = ImageDraw.Draw(image)
     _draw_grid(draw, frame.obs)
-    _draw_legend(draw)
     _draw_panel(draw, frame, list(frame.extra_text) + list(extra_text or ()))
     return np.asarray(image)
 
