@@ -172,7 +172,8 @@ class EpisodeGrouping:
     `problems` lists the bags' damage (truncation, undecodable messages). topics: read only these."""
 
     def __init__(self, paths, *, on_damage: str = "warn", topics: Iterable[str] | None = None):
-        self.reader = BagReader(paths, topics=topics, decode=True, on_damage=on_damage)
+        # only the protocol's types are decoded: a bag's other topics (the env's view/image) are skipped
+        self.reader = BagReader(paths, topics=topics, types=_PART_OF_TYPE, decode=True, on_damage=on_damage)
         self.late = 0
 
     @property

@@ -73,14 +73,16 @@ class BagReader:
     order; files merged by log time). Each file is read record by record (no index needed, CRCs checked),
     so a file without summary (recorder killed) or truncated anywhere yields every message of its complete
     chunks, then a BagDamageWarning (on_damage='warn'; 'raise' -> BagDamageError, 'ignore'); the problems
-    are listed in `.problems` afterwards. topics: full names or last components ('observation');
-    decode=False skips decoding (message=None). start/end: log-time bounds (ns, end exclusive).
+    are listed in `.problems` afterwards. topics: full names or last components ('observation'); types:
+    message types ('hcrl_msgs/msg/Observation'), the others skipped undecoded; decode=False skips decoding
+    (message=None). start/end: log-time bounds (ns, end exclusive).
     """
 
-    def __init__(self, paths, topics: Iterable[str] | None = None, *, decode: bool = True,
-                 start: int | None = None, end: int | None = None, on_damage: str = "warn"):
+    def __init__(self, paths, topics: Iterable[str] | None = None, *, types: Iterable[str] | None = None,
+                 decode: bool = True, start: int | None = None, end: int | None = None, on_damage: str = "warn"):
         self.files = _expand(paths)
         self.wanted = set(topics) if topics is not None else None
+        self.types = set(types) if types is not None else None
         self.decode = decode
         self.start = start
         self.end = end
@@ -149,7 +151,9 @@ class BagReader:
                     if channel is None:
                         self._problem(f"{path}: message on unknown channel {record.channel_id}; skipped")
                         continue
-                    if not _topic_matches(channel.topic, self.wanted):
+                    schema = schemas.get(channel.schema_id)
+                    if not _topic_matches(channel.topic, self.wanted) or (
+                            self.types is not None and (schema is None or schema.name not in self.types)):
                         continue
                     if self.start is not None and record.log_time < self.start:
                         continue
@@ -160,7 +164,6 @@ class BagReader:
                         log.warning("%s: messages not stored in log-time order; order across files is "
                                     "approximate", path)
                     last_log = record.log_time if last_log is None else max(last_log, record.log_time)
-                    schema = schemas.get(channel.schema_id)
                     decoded = None
                     if factory is not None:
                         decoder = decoders.get(channel.id)
