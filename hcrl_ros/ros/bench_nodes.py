@@ -138,7 +138,8 @@ def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "
                                                             "decide_early": ahead}),
               ("subtask_controller", "subtask_controller_node", {"observers": observers, "status_period": 0.0,
                                                                  "compute_ahead": ahead}),
-              ("env", "env_node", {"seed": seed, "observers": observers, "status_period": 0.0})]
+              ("env", "env_node", {"seed": seed, "observers": observers, "status_period": 0.0,
+                                   "image_rate": 0.0})]  # the rounds, not the recorder's view/image
     procs = [NodeProcess(name, node_command(module, namespace, params), log_dir) for name, module, params in specs]
     error = None
     start = time.monotonic()

@@ -1,4 +1,5 @@
-"""hcrl_msgs messages <-> the protocol's plain values (hcrl_ros.protocol) and NumPy grids, with range checks.
+"""hcrl_msgs messages <-> the protocol's plain values (hcrl_ros.protocol) and NumPy grids, with range checks;
+and the env node's picture as a sensor_msgs/Image (`image_msg`).
 
 Every `*_from_msg` validates what a node is about to act on and raises `Rejected` (a ValueError) with a
 one-line reason naming the field, its value and the allowed range: out-of-range ids (action 99, verb 7,
@@ -15,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 import hcrl_msgs.msg as M
+from sensor_msgs.msg import Image
 from hcrl_ros.world.objects import ACTIONS, GRID_SIZE, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, OBJECTS, VERBS
 from hcrl_ros.protocol import InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo
 from hcrl_ros.world.tasks import KIND_TEXT, MAX_INSTRUCTIONS, NUM_KINDS
@@ -216,3 +218,16 @@ def summary_to_dict(msg) -> dict:
 
 def stamp_seconds(stamp) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
+
+
+# ---------------------------------------------------------------- view
+def image_msg(pixels: np.ndarray, stamp, frame_id: str = FRAME_ID) -> Image:
+    """sensor_msgs/Image (rgb8) of a uint8 [H, W, 3] picture (hcrl_ros.world.render)."""
+    pixels = np.ascontiguousarray(pixels, dtype=np.uint8)
+    if pixels.ndim != 3 or pixels.shape[2] != 3:
+        raise ValueError(f"picture shape {pixels.shape}, expected [H, W, 3]")
+    msg = Image(height=pixels.shape[0], width=pixels.shape[1], encoding="rgb8", is_bigendian=0,
+                step=3 * pixels.shape[1])
+    msg.header.stamp, msg.header.frame_id = stamp, frame_id
+    msg.data = pixels.tobytes()
+    return msg

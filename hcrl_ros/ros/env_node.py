@@ -6,6 +6,8 @@ Publishes (relative names, under the node's namespace, default /hcrl):
   instructions     hcrl_msgs/InstructionList  latched (transient local), once per episode
   observation      hcrl_msgs/Observation      after every reset and step (a round starts here)
   episode_summary  hcrl_msgs/EpisodeSummary   latched (keep last 100), once per finished or aborted episode
+  view/image       sensor_msgs/Image          the observation just published, drawn as `hcrl render` draws it
+                                              (rgb8, frame_id hcrl_grid, the observation's stamp); see image_rate
 Subscribes:
   action           hcrl_msgs/Action           the answer to the current observation, (episode, step) keyed
 
@@ -32,6 +34,11 @@ Parameters (read-only unless noted):
   trajectory_log ('')        a file to append one JSON line per finished episode to: the actions the env
                              applied, as they arrived, and the rewards ({"episode", "actions", "rewards",
                              "steps", "episode_return", "success", "aborted"}); '' = off
+  image_rate (10.0)          most view/image pictures per second (0: no such topic; hcrl_ros/ros/view.py).
+                             Wall-clock Hz, not "every step": a round takes ~3 ms and a picture ~15-25 ms, so
+                             drawing every step would set the pace of the lock-step run. Drawn only while the
+                             topic has subscribers; a rate above the round rate gives every observation its
+                             picture
   status_period (5.0)        seconds between status lines
 
 The world does everything: after a terminal step it has already reset itself; this node publishes the
@@ -49,10 +56,12 @@ import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, run_node
+from hcrl_ros.ros.params import declare
 from hcrl_ros.ros.qos import (
     ACTION_TOPIC, EPISODE_SUMMARY_TOPIC, INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS,
     SUBTASK_TOPIC, SUMMARY_QOS, TERMINATION_TOPIC,
 )
+from hcrl_ros.ros.view import ViewPublisher
 from hcrl_ros.world.objects import AGENT_CHANNEL, GRID_SIZE
 from hcrl_ros.world.tasks import get_split, parse_instruction_list
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
@@ -115,6 +124,8 @@ class EnvNode(RoundNode):
         self._action_topic = self.action_sub.topic_name
         self._subtask_topic = self.resolve_topic_name(SUBTASK_TOPIC)
         self._termination_topic = self.resolve_topic_name(TERMINATION_TOPIC)
+        image_rate = declare(self, "image_rate", 10.0, "most view/image pictures per second (0: off)", minimum=0.0)
+        self.view = ViewPublisher(self, image_rate) if image_rate > 0 else None
 
         self.episode = 0            # episode number (counts resets of this node's world, from 0)
         self.current: tuple[int, int] | None = None  # (episode, step) of the observation awaiting an action
@@ -210,6 +221,8 @@ class EnvNode(RoundNode):
         self.deadline = self._published_at + self.action_timeout
         self._resend_at = self._published_at + self.resend_period if self.resend_period > 0 else float("inf")
         self.publish(self.obs_pub, msg)
+        if self.view is not None:  # drawn while the controllers compute their answers
+            self.view.offer(msg, self._episode_instructions, self.world.max_steps)
 
     def _end_episode(self, *, steps, episode_return, success, completed, num, aborted=False, reason="") -> None:
         if self.trajectory_log:
@@ -297,7 +310,8 @@ class EnvNode(RoundNode):
                         f"{self.resend_period:g} s: observation re-sent (logged once; counted in the stats)")
                 self._resend(self.obs_pub, self._obs_msg)
         elif self.phase == "waiting_peers":
-            if self._peers_matched() and self._peers_in_graph():
+            if self._peers_matched() and self._peers_in_graph() and (
+                    self.view is None or self.view.matched(self.min_subscribers - 2)):
                 if self._wait_logged:
                     self.get_logger().info("peers matched; starting")
                 self._start_episode()
@@ -318,6 +332,11 @@ class EnvNode(RoundNode):
         d = super().stats()
         d.update(episodes=self.finished_episodes, aborted=self.aborted_episodes, rounds=self.rounds)
         return d
+
+    def destroy_node(self) -> None:
+        if self.view is not None:
+            self.view.close()
+        super().destroy_node()
 
 
 def main(args=None) -> int:

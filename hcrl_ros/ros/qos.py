@@ -11,6 +11,14 @@ LATCHED_QOS   reliable, transient_local, keep_last 1 -- the episode's instructio
 SUMMARY_QOS   reliable, transient_local, keep_last 100 -- episode summaries: a monitor or recorder that joins
               late still gets the last 100 episodes; a volatile subscriber (e.g. `ros2 topic echo`) simply
               gets new ones (transient_local publisher + volatile subscriber is compatible, the reverse not).
+VIEW_QOS      reliable, volatile, keep_last 5 -- the rendered picture (view/image, sensor_msgs/Image). Reliable,
+              because a reliable publisher matches every subscriber: reliable ones (image_transport's default,
+              so rqt_image_view; the recorder) and best-effort ones (`ros2 topic hz`'s sensor-data profile;
+              Foxglove adapts to the publisher), while a best-effort publisher would not match the former.
+              A 1.4 MB frame travels in many fragments, and best effort loses the frame with any one of them.
+              keep_last 5: a slow viewer never holds the env up (it misses frames; the recorder, a frame or
+              two behind at most, misses none). Volatile: a late joiner waits for the next frame, as with a
+              camera.
 
 A subscriber must ask for no more than the publisher offers: transient_local subscriptions only match
 transient_local publishers, so subscribe to `instructions` with LATCHED_QOS.
@@ -47,6 +55,12 @@ SUMMARY_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=100,
 )
+VIEW_QOS = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=5,
+)
 
 # Topic names (docs/design.md §2), their message types and QoS: one place for nodes, recorder and replay.
 # Relative names: a node resolves them in its namespace (default /hcrl, `-r __ns:=/other` moves the whole
@@ -59,6 +73,7 @@ TERMINATION_TOPIC = "termination"
 SUBTASK_TOPIC = "subtask"
 ACTION_TOPIC = "action"
 EPISODE_SUMMARY_TOPIC = "episode_summary"
+VIEW_IMAGE_TOPIC = "view/image"
 
 # topic -> (full message type name, QoS profile)
 TOPICS: dict[str, tuple[str, QoSProfile]] = {
@@ -69,6 +84,12 @@ TOPICS: dict[str, tuple[str, QoSProfile]] = {
     ACTION_TOPIC: ("hcrl_msgs/msg/Action", ROUND_QOS),
     EPISODE_SUMMARY_TOPIC: ("hcrl_msgs/msg/EpisodeSummary", SUMMARY_QOS),
 }
+# Views of the world for people (not part of the controllers' protocol): the env node's rendered picture.
+VIEW_TOPICS: dict[str, tuple[str, QoSProfile]] = {
+    VIEW_IMAGE_TOPIC: ("sensor_msgs/msg/Image", VIEW_QOS),
+}
+# What the recorder records and replay republishes.
+RECORDED_TOPICS: dict[str, tuple[str, QoSProfile]] = {**TOPICS, **VIEW_TOPICS}
 
 
 def resolve_topic(topic: str, namespace: str = DEFAULT_NAMESPACE) -> str:
@@ -139,10 +160,10 @@ def qos_summary(profile: QoSProfile) -> str:
 
 
 __all__ = [
-    "ROUND_QOS", "LATCHED_QOS", "SUMMARY_QOS", "TOPICS", "DEFAULT_NAMESPACE", "resolve_topic",
-    "OBSERVATION_TOPIC", "INSTRUCTIONS_TOPIC", "TERMINATION_TOPIC", "SUBTASK_TOPIC", "ACTION_TOPIC",
-    "EPISODE_SUMMARY_TOPIC", "wait_until", "wait_for_subscribers", "wait_for_publishers", "spin_until",
-    "publish_with_retry", "qos_summary",
+    "ROUND_QOS", "LATCHED_QOS", "SUMMARY_QOS", "VIEW_QOS", "TOPICS", "VIEW_TOPICS", "RECORDED_TOPICS",
+    "DEFAULT_NAMESPACE", "resolve_topic", "OBSERVATION_TOPIC", "INSTRUCTIONS_TOPIC", "TERMINATION_TOPIC",
+    "SUBTASK_TOPIC", "ACTION_TOPIC", "EPISODE_SUMMARY_TOPIC", "VIEW_IMAGE_TOPIC", "wait_until",
+    "wait_for_subscribers", "wait_for_publishers", "spin_until", "publish_with_retry", "qos_summary",
 ]
 
 

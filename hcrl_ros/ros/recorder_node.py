@@ -2,7 +2,8 @@
 
     python -m hcrl_ros.ros.recorder_node --ros-args -r __ns:=/hcrl -p bag_path:=out/run1
 
-Subscribes with raw (serialized) subscriptions to each topic of hcrl_ros.ros.qos.TOPICS, resolved under the
+Subscribes with raw (serialized) subscriptions to each topic of hcrl_ros.ros.qos.RECORDED_TOPICS (the six
+protocol topics and the env's `view/image` picture, when the env publishes it), resolved under the
 node's namespace (default /hcrl), with that topic's reliability and durability (transient_local for the
 latched ones, so a late recorder still gets the current instruction list and the last episode summaries)
 and a keep_all reader history (see _recorder_qos). Each message is written as received: log time =
@@ -113,7 +114,7 @@ class RecorderNode(Node):
         self._last_log_time = 0
         self.received = 0
         self._recorder_subscriptions = []
-        for name, (type_name, profile) in Q.TOPICS.items():
+        for name, (type_name, profile) in Q.RECORDED_TOPICS.items():
             resolved = self.resolve_topic_name(name)
             if wanted and not any(w in (name, resolved, resolved.rsplit("/", 1)[-1]) for w in wanted):
                 continue

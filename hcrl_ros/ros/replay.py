@@ -5,7 +5,7 @@
 - QoS: from each topic's recorded offered_qos_profiles (channel metadata, else metadata.yaml), adapted as
   rosbag2's playback does: when all recorded publishers offered the same compatibility policies, offer
   those (reliability, durability, deadline, liveliness); otherwise the default reliable/volatile. The
-  history depth, which discovery does not report, is the hcrl topic's own (qos.TOPICS) or 10.
+  history depth, which discovery does not report, is the hcrl topic's own (qos.RECORDED_TOPICS) or 10.
 - Timing: a message is published when (its log time - the first one's) / rate has passed. --fast publishes
   as fast as the subscribers take it: every `window` messages of a topic it waits until the reliable
   readers have acknowledged them (so a keep_last reader of depth >= window loses nothing). Acknowledged means
@@ -98,7 +98,7 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, topics: list[str]
         raise SystemExit(f"replay: none of {topics} in the bag (topics: {sorted(summary.topics)})")
     node_ns = _normalise_ns(namespace) if namespace else (old_ns or "/")
     node = Node("replay", namespace=node_ns, context=context)
-    table_depth = {name: profile.depth for name, (_, profile) in Q.TOPICS.items()}
+    table_depth = {name.rsplit('/', 1)[-1]: profile.depth for name, (_, profile) in Q.RECORDED_TOPICS.items()}
     publishers, remapped, reliable, windows = {}, {}, {}, {}
     try:
         for name, info in chosen.items():

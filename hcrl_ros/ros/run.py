@@ -190,6 +190,9 @@ def main(args) -> int:
     if args.episodes < 1:
         print("hcrl run: --episodes must be at least 1", file=sys.stderr)
         return 2
+    if args.image_rate < 0:
+        print("hcrl run: --image-rate must be >= 0 (0: no view/image)", file=sys.stderr)
+        return 2
     namespace = "/" + args.namespace.strip("/")
     log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="hcrl-run-"))
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -209,7 +212,7 @@ def main(args) -> int:
     monitor = Monitor(namespace)
     observers = 1 if bag else 0  # passive subscribers of every round topic
     env_params = {"split": args.split, "seed": args.seed, "episodes": args.episodes, "forgiving": args.forgiving,
-                  "action_timeout": args.action_timeout, "observers": observers}
+                  "action_timeout": args.action_timeout, "observers": observers, "image_rate": args.image_rate}
     trajectory_log = log_dir / "trajectory.jsonl"
     if args.trajectory:
         trajectory_log.unlink(missing_ok=True)
@@ -347,6 +350,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-steps", type=int, default=0, help="step limit (default: the split's)")
     parser.add_argument("--forgiving", action="store_true", help="the forgiving world")
     parser.add_argument("--bag", default=None, metavar="DIR", help="record every topic into this bag directory")
+    parser.add_argument("--image-rate", type=float, default=0.0, metavar="HZ",
+                        help="publish the rendered view on view/image at most HZ times a second (recorded with "
+                             "--bag; default 0: off, as each picture costs ~20 ms of the env's time and "
+                             "1.4 MB raw; `hcrl render --bag` draws any recorded episode without it)")
     parser.add_argument("--json", action="store_true", help="print one JSON object (progress: see --progress)")
     parser.add_argument("--progress", action="store_true", help="with --json: still print progress on stderr")
     parser.add_argument("--trajectory", action="store_true",
