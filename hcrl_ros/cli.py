@@ -154,8 +154,14 @@ def add_table1_arguments(parser):
     parser.add_argument("--json", action="store_true")
 
 
-@command("render", "hcrl_ros.training.render_commands", "play one episode with a batch-1 world and write an animated GIF")
+@command("render", "hcrl_ros.training.render_commands",
+         "play one episode with a batch-1 world (or draw one recorded in a bag: --bag) and write an animated GIF")
 def add_render_arguments(parser):
+    parser.add_argument("--bag", default=None, metavar="DIR",
+                        help="draw a recorded episode of this bag (directory or .mcap) from its observations "
+                             "instead of playing one (the agent and world flags are then not used)")
+    parser.add_argument("--episode", type=int, default=None, metavar="N",
+                        help="with --bag: the episode number to draw (default 0)")
     parser.add_argument("--agent", default="near-optimal", help="agent name, as for `hcrl eval` (default near-optimal)")
     parser.add_argument("--split", default="test1", help="task split (default test1)")
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")

@@ -1,7 +1,14 @@
-"""`hcrl render` and `hcrl demo`: play one episode of a registered agent and draw it (hcrl_ros.world.render).
+"""`hcrl render` and `hcrl demo`: play one episode of a registered agent and draw it (hcrl_ros.world.render);
+`hcrl render --bag DIR --episode N` draws a recorded episode instead.
 
 They live here, not in the world package, because they build agents through the evaluation registry
-(learned agents need torch and the agents package), and the world imports nothing above itself.
+(learned agents need torch and the agents package) and read bags, and the world imports nothing above itself.
+
+A recorded episode is drawn from its Observation messages (and its InstructionList), with the drawing the env
+node's `view/image` uses (render.observation_frame), whether or not the bag holds those pictures: every step is
+in the observations, while the pictures are rate-limited and optional. The extra text of a frame is what
+the controllers answered to that observation (SubtaskArguments, Termination, Action), as `hcrl render` shows
+a playing agent's decisions.
 """
 from __future__ import annotations
 
@@ -11,9 +18,10 @@ import sys
 import numpy as np
 from PIL import Image
 
+from hcrl_ros.bags import inspect_bag, iter_episodes
 from hcrl_ros.training.evaluation import make_agent
-from hcrl_ros.world.render import HEIGHT, WIDTH, ansi_of, play_episode, save_gif
-from hcrl_ros.world.tasks import parse_instruction_list
+from hcrl_ros.world.render import HEIGHT, WIDTH, ansi_of, observation_frame, play_episode, render_frame, save_gif
+from hcrl_ros.world.tasks import Instruction, parse_instruction_list
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 
 
@@ -32,16 +40,85 @@ def record_episode(agent_name: str = "near-optimal", split: str = "test1", seed:
     return play_episode(agent, world, max_steps=max_steps, reset=False) + (world,)
 
 
+# The recorded messages a drawing needs, by type (their topics are looked up in the bag: any namespace).
+_BAG_TYPES = ("hcrl_msgs/msg/Observation", "hcrl_msgs/msg/InstructionList", "hcrl_msgs/msg/SubtaskArguments",
+              "hcrl_msgs/msg/Termination", "hcrl_msgs/msg/Action", "hcrl_msgs/msg/EpisodeSummary")
+
+
+def _answers_text(subtask, termination, action) -> list[str]:
+    """The controllers' answers to one recorded observation, as lines under the instruction list."""
+    lines = []
+    if subtask is not None:
+        lines += [f"subtask: [{subtask.verb_name}, {subtask.target_name}]",
+                  f"pointer: {subtask.pointer + 1} {subtask.instruction_text or '(past the list)'}",
+                  f"update: {'yes' if subtask.update else 'no'} (c={subtask.update_probability:.2f})  "
+                  f"shift {subtask.shift:+d}"]
+    if termination is not None and termination.in_force:
+        lines.append(f"termination b_t: {int(termination.terminated)} (beta={termination.probability:.2f})")
+    if action is not None:
+        lines.append(f"action: {action.action_name}")
+    return lines
+
+
+def bag_episode(bag: str, episode: int):
+    """Draw episode `episode` of a recorded bag (directory or .mcap): (frames, summary), one frame per recorded
+    observation, s_0 .. s_T (T + 1 frames for an episode of T steps, as `play_episode` draws). An episode
+    cut short (aborted, or the recording ended) is drawn as far as it was recorded (summary['finished']
+    False). ValueError, naming the bag, for no such episode, a gap in its observations or no instruction list;
+    FileNotFoundError for no bag."""
+    recorded = inspect_bag(bag).topics
+    if not any(t.type == _BAG_TYPES[0] for t in recorded.values()):
+        raise ValueError(f"{bag}: no {_BAG_TYPES[0]} topic to draw from "
+                         f"(topics: {', '.join(sorted(recorded)) or 'none'})")
+    topics = [name for name, t in recorded.items() if t.type in _BAG_TYPES]
+    seen = []
+    for group in iter_episodes(bag, on_damage="ignore", topics=topics):
+        if group.observations:
+            if group.episode == episode:
+                break
+            seen.append(group.episode)
+    else:
+        held = (f"episodes {', '.join(map(str, seen[:10]))}{' ...' if len(seen) > 10 else ''}" if seen
+                else "no episode has observations")
+        raise ValueError(f"{bag}: no episode {episode} in the bag (recorded: {held})")
+    steps = group.steps
+    if steps != list(range(len(steps))):
+        missing = sorted(set(range(steps[-1] + 1)) - set(steps))
+        raise ValueError(f"{bag}: episode {episode} has no observation at step(s) "
+                         f"{', '.join(map(str, missing[:10]))}: it cannot be drawn step by step")
+    if group.instructions is None:
+        raise ValueError(f"{bag}: episode {episode} has no InstructionList in the bag")
+    listing = group.instructions
+    instructions = [Instruction(int(k), int(o)) for k, o in zip(listing.kinds, listing.objects)]
+    frames = [render_frame(observation_frame(group.observations[t], instructions, listing.max_steps),
+                           _answers_text(group.subtasks.get(t), group.terminations.get(t), group.actions.get(t)))
+              for t in steps]
+    last = group.observations[steps[-1]]
+    aborted = group.summary is not None and group.summary.aborted
+    summary = {"reward": float(last.episode_return), "success": bool(last.success), "steps": int(last.step),
+               "instructions_completed": int(last.instructions_completed), "num_instructions": len(instructions),
+               "finished": bool(last.done),
+               "note": "" if last.done else (f"aborted: {group.summary.abort_reason}" if aborted
+                                             else "the recording ends before the episode does")}
+    return frames, summary
+
+
 def main(args: argparse.Namespace) -> int:
     """`hcrl render` (and `hcrl demo`, registered on this module too)."""
     if getattr(args, "command", None) == "demo":
         return demo_main(args)
+    if args.episode is not None and not args.bag:
+        print("hcrl render: --episode needs --bag", file=sys.stderr)
+        return 2
     try:
-        frames, summary, last, _ = record_episode(
-            args.agent, args.split, args.seed, forgiving=args.world == "forgiving",
-            num_instructions=args.num_instructions, instructions=args.instructions, checkpoint=args.checkpoint,
-            max_steps=args.max_steps)
-    except ValueError as e:
+        if args.bag:
+            frames, summary = bag_episode(args.bag, 0 if args.episode is None else args.episode)
+        else:
+            frames, summary, last, _ = record_episode(
+                args.agent, args.split, args.seed, forgiving=args.world == "forgiving",
+                num_instructions=args.num_instructions, instructions=args.instructions, checkpoint=args.checkpoint,
+                max_steps=args.max_steps)
+    except (ValueError, FileNotFoundError) as e:
         print(f"hcrl render: {e}", file=sys.stderr)
         return 2
     path = save_gif(frames, args.out, fps=args.fps)
@@ -49,7 +126,8 @@ def main(args: argparse.Namespace) -> int:
         Image.fromarray(frames[-1]).save(args.png)
     print(f"{path}: {len(frames)} frames, {WIDTH}x{HEIGHT}; reward {summary['reward']:.2f}, "
           f"success {summary['success']}, steps {summary['steps']}, "
-          f"instructions {summary['instructions_completed']}/{summary['num_instructions']}")
+          f"instructions {summary['instructions_completed']}/{summary['num_instructions']}"
+          + (f" (not finished: {summary['note']})" if summary.get("note") else ""))
     return 0
 
 
