@@ -35,7 +35,7 @@ Parameters (read-only unless noted):
                              applied, as they arrived, and the rewards ({"episode", "actions", "rewards",
                              "steps", "episode_return", "success", "aborted"}); '' = off
   image_rate (10.0)          most view/image pictures per second (0: no such topic; hcrl_ros/ros/view.py).
-                             Wall-clock Hz, not "every step": a round takes ~3 ms and a picture ~15-25 ms, so
+                             Wall-clock Hz, not "every step": a round takes ~3 ms and a picture 10-40 ms, so
                              drawing every step would set the pace of the lock-step run. Drawn only while the
                              topic has subscribers; a rate above the round rate gives every observation its
                              picture

@@ -352,7 +352,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--bag", default=None, metavar="DIR", help="record every topic into this bag directory")
     parser.add_argument("--image-rate", type=float, default=0.0, metavar="HZ",
                         help="publish the rendered view on view/image at most HZ times a second (recorded with "
-                             "--bag; default 0: off, as each picture costs ~20 ms of the env's time and "
+                             "--bag; default 0: off, as each picture costs 10-40 ms of the env's time and "
                              "1.4 MB raw; `hcrl render --bag` draws any recorded episode without it)")
     parser.add_argument("--json", action="store_true", help="print one JSON object (progress: see --progress)")
     parser.add_argument("--progress", action="store_true", help="with --json: still print progress on stderr")
