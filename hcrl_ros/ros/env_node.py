@@ -8,6 +8,8 @@ Publishes (relative names, under the node's namespace, default /hcrl):
                                               id and the digest of the episode's list (docs/design.md §2)
   episode_summary  hcrl_msgs/EpisodeSummary   latched (keep last 100), once per finished or aborted episode
                                               (abort_reason "shutdown" for the one in flight at SIGINT / SIGTERM)
+  view/image       sensor_msgs/Image          the observation just published, drawn as `hcrl render` draws it
+                                              (rgb8, frame_id hcrl_grid, the observation's stamp); see image_rate
 Subscribes:
   action           hcrl_msgs/Action           the answer to the current observation, (episode, step) keyed
 Serves the action:
@@ -20,10 +22,12 @@ Serves the action:
                    them (lists drawn from the split, or the `instructions` parameter's)
 
 Parameters: split, seed, episodes, forgiving, instructions, num_instructions, max_steps, action_timeout,
-resend_period, observers, peer_timeout, trajectory_log, status_period; `ros2 param describe /hcrl/env NAME`
+resend_period, observers, peer_timeout, trajectory_log, image_rate, status_period; `ros2 param describe /hcrl/env NAME`
 gives each one's type, range and meaning (declared in EnvNode.__init__, with its default). All are read-only
 but `instructions` (checked when set, a bad list refused with the reason; a good one applies from the next
-episode) and `status_period`.
+episode) and `status_period`. `image_rate` is wall-clock Hz, not "every step": a round takes ~3 ms and a
+picture 10-40 ms, so drawing every step would set the pace of the lock-step run; pictures are drawn only while
+view/image has subscribers, and a rate above the round rate gives every observation its picture.
 
 The world does everything: after a terminal step it has already reset itself; this node publishes the
 terminal observation (done=True), the EpisodeSummary, then the next episode's InstructionList and first
@@ -57,6 +61,7 @@ from hcrl_ros.ros.qos import (
     ACTION_FEEDBACK_QOS, ACTION_TOPIC, EPISODE_SUMMARY_TOPIC, EXECUTE_INSTRUCTIONS_ACTION, INSTRUCTIONS_TOPIC,
     LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, SUMMARY_QOS, TERMINATION_TOPIC,
 )
+from hcrl_ros.ros.view import ViewPublisher
 from hcrl_ros.world.objects import AGENT_CHANNEL, GRID_SIZE
 from hcrl_ros.world.tasks import MAX_INSTRUCTIONS, SPLITS, get_split, parse_instruction_list
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
@@ -154,6 +159,8 @@ class EnvNode(RoundNode):
         self._action_topic = self.action_sub.topic_name
         self._subtask_topic = self.resolve_topic_name(SUBTASK_TOPIC)
         self._termination_topic = self.resolve_topic_name(TERMINATION_TOPIC)
+        image_rate = declare(self, "image_rate", 10.0, "most view/image pictures per second (0: off)", minimum=0.0)
+        self.view = ViewPublisher(self, image_rate) if image_rate > 0 else None
 
         self.episode = 0            # episode number (counts resets of this node's world, from 0)
         self.current: tuple[int, int] | None = None  # (episode, step) of the observation awaiting an action
@@ -258,6 +265,8 @@ class EnvNode(RoundNode):
         self.deadline = self._published_at + self.action_timeout
         self._resend_at = self._published_at + self.resend_period if self.resend_period > 0 else float("inf")
         self.publish(self.obs_pub, msg)
+        if self.view is not None:  # drawn while the controllers compute their answers
+            self.view.offer(msg, self._episode_instructions, self.world.max_steps)
 
     def _end_episode(self, *, steps, episode_return, success, completed, num, aborted=False, reason="") -> None:
         if self.trajectory_log:
@@ -464,7 +473,8 @@ class EnvNode(RoundNode):
                         f"{self.resend_period:g} s: observation re-sent (logged once; counted in the stats)")
                 self._resend(self.obs_pub, self._obs_msg)
         elif self.phase == "waiting_peers":
-            if self._peers_matched() and self._peers_in_graph():
+            if self._peers_matched() and self._peers_in_graph() and (
+                    self.view is None or self.view.matched(self.min_subscribers - 2)):
                 if self._wait_logged:
                     self.get_logger().info("peers matched; starting")
                 self._start_episode()
@@ -485,6 +495,11 @@ class EnvNode(RoundNode):
         d = super().stats()
         d.update(episodes=self.finished_episodes, aborted=self.aborted_episodes, rounds=self.rounds)
         return d
+
+    def destroy_node(self) -> None:
+        if self.view is not None:
+            self.view.close()
+        super().destroy_node()
 
 
 def main(args=None) -> int:

@@ -2,7 +2,8 @@
 
     python -m hcrl_ros.ros.recorder_node --ros-args -r __ns:=/hcrl -p bag_path:=out/run1
 
-Subscribes with raw (serialized) subscriptions to each topic of hcrl_ros.ros.qos.TOPICS, resolved under the
+Subscribes with raw (serialized) subscriptions to each topic of hcrl_ros.ros.qos.RECORDED_TOPICS (the six
+protocol topics and the env's `view/image` picture, when the env publishes it), resolved under the
 node's namespace (default /hcrl), with that topic's reliability and durability (transient_local for the
 latched ones, so a late recorder still gets the current instruction list and the last episode summaries)
 and a keep_all reader history (see _recorder_qos). Each message is written as received: log time =
@@ -120,7 +121,7 @@ class RecorderNode(Node):
         self.status_period = declare(self, "status_period", 0.0, "seconds between status lines (0: none); "
                                      "settable at run time", read_only=False, minimum=0.0,
                                      on_change=self._set_status_period)
-        wanted = declare(self, "topics", list(Q.TOPICS), "the topics to record, relative to the namespace or "
+        wanted = declare(self, "topics", list(Q.RECORDED_TOPICS), "the topics to record, relative to the namespace or "
                          "full names", check=self._unknown_topics)
         self.drain_quiet = declare(self, "drain_quiet", 0.5, "after SIGINT / SIGTERM, record until nothing has "
                                    "come for this many seconds", minimum=0.0)
@@ -138,7 +139,7 @@ class RecorderNode(Node):
         self._last_log_time = 0
         self.received = 0
         self._recorder_subscriptions = []
-        for name, (type_name, profile) in Q.TOPICS.items():
+        for name, (type_name, profile) in Q.RECORDED_TOPICS.items():
             resolved = self.resolve_topic_name(name)
             if name not in wanted and resolved not in wanted:
                 continue
@@ -155,10 +156,10 @@ class RecorderNode(Node):
             f"recording {len(self._types)} topics ({', '.join(sorted(self._types))}) to {self.bag_path}")
 
     def _unknown_topics(self, wanted: list[str]) -> str | None:
-        known = {n for name in Q.TOPICS for n in (name, self.resolve_topic_name(name))}
+        known = {n for name in Q.RECORDED_TOPICS for n in (name, self.resolve_topic_name(name))}
         unknown = [w for w in wanted if w not in known]
         if unknown:
-            return (f"unknown topic {', '.join(map(repr, unknown))} (known: {', '.join(Q.TOPICS)}, or their "
+            return (f"unknown topic {', '.join(map(repr, unknown))} (known: {', '.join(Q.RECORDED_TOPICS)}, or their "
                     f"full names under {self.get_namespace()})")
         return None
 
