@@ -106,7 +106,7 @@ def test_hcrl_render_bag_draws_the_recorded_episode(view_bag, tmp_path):
     with PILImage.open(tmp_path / "last.png") as png:
         np.testing.assert_array_equal(np.asarray(png.convert("RGB")), frames[-1])
     np.testing.assert_array_equal(frames[-1], _expected_picture(recorded.observations[episode["steps"]],
-                                                                recorded.instructions))
+                                                                recorded.bound_instructions()[0]))
 
 
 def test_hcrl_render_bag_refuses_what_it_cannot_draw(view_bag, tmp_path):
@@ -179,5 +179,4 @@ def test_bad_image_rate_is_refused_with_one_line(process):
     env = process.python("-m", "hcrl_ros.ros.env_node", "--ros-args", "-r", "__ns:=/view_bad", "-p",
                          "image_rate:=-1.0", name="env_node")
     assert env.wait(30) == 2
-    assert "error: parameter image_rate: must be >= 0.0 (most view/image pictures per second (0: off))" in \
-        env.output(), env.output()
+    assert env.output() == "error: parameter image_rate: -1.0 is not allowed: must be >= 0\n", env.output()

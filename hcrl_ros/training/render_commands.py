@@ -86,9 +86,9 @@ def bag_episode(bag: str, episode: int):
         missing = sorted(set(range(steps[-1] + 1)) - set(steps))
         raise ValueError(f"{bag}: episode {episode} has no observation at step(s) "
                          f"{', '.join(map(str, missing[:10]))}: it cannot be drawn step by step")
-    if group.instructions is None:
-        raise ValueError(f"{bag}: episode {episode} has no InstructionList in the bag")
-    listing = group.instructions
+    listing, _ = group.bound_instructions()
+    if listing is None:
+        raise ValueError(f"{bag}: episode {episode} has no InstructionList in the bag that its observations name")
     instructions = [Instruction(int(k), int(o)) for k, o in zip(listing.kinds, listing.objects)]
     frames = [render_frame(observation_frame(group.observations[t], instructions, listing.max_steps),
                            _answers_text(group.subtasks.get(t), group.terminations.get(t), group.actions.get(t)))
