@@ -1,7 +1,8 @@
-"""Foxglove decodes every message of our bags: a bag recorded by the real system (`hcrl run --learned --bag`)
-and a sensor_msgs/msg/Image bag, read with Foxglove's own TypeScript stack (test/foxglove/decode_bag.mjs:
+"""Foxglove decodes every message of our bags: a bag recorded by the real system (`hcrl run --learned
+--image-rate 20 --bag`: every topic, the view/image pictures too) and a sensor_msgs/msg/Image bag, read with Foxglove's own TypeScript stack (test/foxglove/decode_bag.mjs:
 @mcap/core with Foxglove's zstd / lz4 decompressors, @foxglove/rosmsg, @foxglove/rosmsg2-serialization) and
-compared, message by message and field by field, with what Python (mcap_ros2, through bags.BagReader) reads.
+compared, message by message and field by field, with what Python (mcap_ros2, through bags.BagReader) reads; rosbags decodes every message of
+the recorded bag to the same stamps and contents.
 The npm packages are installed from test/foxglove/package-lock.json into build/foxglove on first use and
 reused while the lock file is unchanged (docs/design.md §6)."""
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from hcrl_ros import bags as B
-from hcrl_ros.ros.qos import TOPICS
+from hcrl_ros.ros.qos import RECORDED_TOPICS
 
 ROOT = Path(__file__).resolve().parents[1]
 FOXGLOVE_SOURCE = ROOT / "test" / "foxglove"
@@ -119,13 +120,25 @@ def test_foxglove_decodes_every_message_of_an_hcrl_run_bag(process, tmp_path, fo
     ns = f"/fox_{uuid.uuid4().hex[:6]}"
     bag = tmp_path / "bag"
     run = process([sys.executable, "-u", "-m", "hcrl_ros.cli", "run", "--episodes", "2", "--learned",
-                   "--namespace", ns, "--bag", str(bag), "--log-dir", str(tmp_path / "logs")], name="hcrl-run")
+                   "--image-rate", "20", "--namespace", ns, "--bag", str(bag), "--log-dir", str(tmp_path / "logs")],
+                  name="hcrl-run")
     assert run.wait(240) == 0, run.output()
 
     ours, theirs = check_every_message_matches(foxglove, bag)
     counts = {t["topic_metadata"]["name"]: t["message_count"]
               for t in B.read_metadata(bag)["topics_with_message_count"]}
-    assert {f"{ns}/{name}" for name in TOPICS} <= set(counts), counts  # every topic of the system
+    assert {f"{ns}/{name}" for name in RECORDED_TOPICS} <= set(counts), counts  # every topic, the view too
+    assert counts[f"{ns}/view/image"] > 0, counts
+    # rosbags, a reader of its own, decodes every message of the same bag to the same values
+    from rosbags.highlevel import AnyReader
+    with AnyReader([bag]) as reader:
+        decoded = [(c.topic, reader.deserialize(raw, c.msgtype)) for c, _, raw in reader.messages()]
+    assert len(decoded) == len(ours)
+
+    def key(topic, msg):  # what identifies a message of the topic: its stamp and its content's essence
+        essence = hashlib.sha256(bytes(msg.data)).hexdigest() if topic.endswith("view/image") else msg.episode
+        return topic, msg.header.stamp.sec, msg.header.stamp.nanosec, essence
+    assert sorted(key(t, m) for t, m in decoded) == sorted(key(m.topic, m.message) for m in ours)
     assert {t: sum(1 for r in theirs.values() if r["topic"] == t) for t in counts} == counts
     # a few fields read by their meaning, beside the field-by-field equality above
     observations = [r["message"] for r in theirs.values() if r["topic"] == f"{ns}/observation"]
