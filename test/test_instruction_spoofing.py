@@ -7,9 +7,10 @@ nodes reproduce), the meta controller counts every rejection, and a restarted en
 """
 from __future__ import annotations
 
+from functools import partial
+
 import json
 import re
-import time
 
 import numpy as np
 from rclpy.duration import Duration
@@ -18,6 +19,7 @@ from rclpy.executors import SingleThreadedExecutor
 import hcrl_msgs.msg as M
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.bench_nodes import reference_episodes
+from hcrl_ros.ros.qos import spin_until as qos_spin_until
 from hcrl_ros.ros.qos import (
     ACTION_TOPIC, EPISODE_SUMMARY_TOPIC, INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS,
     SUBTASK_TOPIC, SUMMARY_QOS, TERMINATION_TOPIC,
@@ -64,11 +66,7 @@ def test_spoofed_instruction_lists_change_no_episode(process, ros_context, make_
     executor = SingleThreadedExecutor(context=ros_context)
     executor.add_node(spoofer)
 
-    def spin_until(predicate, timeout):
-        deadline = time.monotonic() + timeout
-        while not predicate() and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
-        return predicate()
+    spin_until = partial(qos_spin_until, executor)
 
     def spoof(instruction, episode, run_id=run_a, text=None):
         msg = C.instruction_list_msg([instruction], episode, "train", 60, run_id=run_id)

@@ -3,13 +3,15 @@
 processes, over real DDS on the session's private domain (conftest.py)."""
 from __future__ import annotations
 
+from functools import partial
+
 import os
 import re
 import signal
-import time
 
 import hcrl_msgs.msg as M
 from hcrl_msgs.action import ExecuteInstructions
+from hcrl_ros.ros.qos import spin_until as qos_spin_until
 from hcrl_ros.ros.qos import (
     ACTION_FEEDBACK_QOS, EPISODE_SUMMARY_TOPIC, EXECUTE_INSTRUCTIONS_ACTION, INSTRUCTIONS_TOPIC, LATCHED_QOS,
     SUMMARY_QOS,
@@ -55,11 +57,7 @@ def test_goals_run_one_episode_each_report_every_step_and_cancel_cleanly(process
     ex = SingleThreadedExecutor(context=ros_context)
     ex.add_node(node)
 
-    def spin_until(predicate, timeout):
-        deadline = time.monotonic() + timeout
-        while not predicate() and time.monotonic() < deadline:
-            ex.spin_once(timeout_sec=0.05)
-        return predicate()
+    spin_until = partial(qos_spin_until, ex)
 
     def send_goal(text, max_steps=0):
         feedback = []

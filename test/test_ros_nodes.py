@@ -4,16 +4,18 @@ SIGKILL at teardown); ROS traffic stays on the session's private domain (conftes
 """
 from __future__ import annotations
 
+from functools import partial
+
 import json
 import os
 import signal
 import subprocess
 import sys
-import time
 
 
 import hcrl_msgs.msg as M
 from hcrl_ros.ros.qos import EPISODE_SUMMARY_TOPIC, SUMMARY_QOS
+from hcrl_ros.ros.qos import spin_until as qos_spin_until
 
 
 def _ros_args(ns, **params):
@@ -58,11 +60,7 @@ def test_killed_meta_controller_aborts_the_episode_and_a_restarted_one_runs_the_
     ex = SingleThreadedExecutor(context=ros_context)
     ex.add_node(node)
 
-    def spin_until(pred, timeout):
-        deadline = time.monotonic() + timeout
-        while not pred() and time.monotonic() < deadline:
-            ex.spin_once(timeout_sec=0.05)
-        return pred()
+    spin_until = partial(qos_spin_until, ex)
 
     _node(process, "env_node", ns, action_timeout=1.0, status_period=0.0)
     _node(process, "subtask_controller_node", ns, status_period=0.0)
