@@ -73,17 +73,26 @@ class SubtaskRollout:
         probs = torch.softmax(logits.float(), -1)
         return probs, torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
 
-    def collect(self, steps: int, with_teacher: bool, teacher_action_prob: float = 0.0):
+    def collect(self, steps: int, with_teacher: bool, teacher_action_prob: float = 0.0, *,
+                differentiable: bool = False, bootstrap: bool = True):
+        """`steps` steps of every episode: ([T, B, ...] tensors, the terminal states for the termination loss
+        or None). `differentiable`: the acting forward passes keep their graph, and batch["output"] (a
+        SubtaskOutput over the T*B states, T-major) is what the update differentiates, instead of running
+        the network on the same states again. `bootstrap`: the value of the state after the last step
+        (batch["last_value"], for GAE; distillation needs none)."""
         w = self.world
         batch = {k: [] for k in ("prev", "obs", "verb", "target", "action", "teacher", "reward", "done",
                                  "value", "logp")}
         # Terminal states (for the termination loss only); every state in `batch` is non-terminal (label 0).
         term = {"prev": [], "obs": [], "verb": [], "target": [], "label": []}
+        outputs = []
         for _ in range(steps):
             verb, target = (torch.as_tensor(x) for x in w.current_subtask())
-            with torch.no_grad(), autocast(self.precision):
+            with torch.set_grad_enabled(differentiable), autocast(self.precision):
                 out = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, target)
-            probs = torch.softmax(out.logits.float(), -1)
+            if differentiable:
+                outputs.append(out)
+            probs = torch.softmax(out.logits.detach().float(), -1)
             action = torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
             if with_teacher:
                 teacher_probs, teacher_action = self._teacher(verb, target)
@@ -100,7 +109,7 @@ class SubtaskRollout:
             batch["verb"].append(verb)
             batch["target"].append(target)
             batch["action"].append(action)
-            batch["value"].append(out.value.float())
+            batch["value"].append(out.value.detach().float())
             batch["logp"].append(torch.log(probs.gather(1, action[:, None]).squeeze(1) + 1e-12))
             next_obs, reward, done, info = w.step(action.numpy())
             batch["reward"].append(torch.from_numpy(reward))
@@ -116,11 +125,14 @@ class SubtaskRollout:
                 self.finished += list(zip(info.episode_return[rows].tolist(), info.success[rows].tolist()))
             self.prev = np.where(done[:, None, None, None], next_obs, self.obs)  # a new episode repeats frame 0
             self.obs = next_obs.copy()
-        verb, target = (torch.as_tensor(x) for x in w.current_subtask())
-        with torch.no_grad(), autocast(self.precision):
-            last_value = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, target).value.float()
         stacked = {k: torch.stack(v) for k, v in batch.items() if v}          # [T, B, ...]
-        stacked["last_value"] = last_value
+        if bootstrap:
+            verb, target = (torch.as_tensor(x) for x in w.current_subtask())
+            with torch.no_grad(), autocast(self.precision):
+                stacked["last_value"] = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)),
+                                                   verb, target).value.float()
+        if differentiable:
+            stacked["output"] = type(outputs[0])(*(torch.cat(parts) for parts in zip(*outputs)))  # [T*B, ...]
         terms = {k: torch.cat(v) for k, v in term.items()} if term["label"] else None  # [N, ...]
         return stacked, terms
 
@@ -262,26 +274,28 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         if options.termination_only:
             mix = 0.0  # the policy alone: its own states are the ones to recognise the end of
         steps = options.distillation_rollout_steps if distilling else options.rollout_steps
-        batch, terms = rollout.collect(steps, with_teacher=distilling,
-                                       teacher_action_prob=mix if distilling else 0.0)
+        # The acting forward passes are the ones differentiated: the weights do not change during a rollout.
+        batch, terms = rollout.collect(steps, with_teacher=distilling, teacher_action_prob=mix if distilling else 0.0,
+                                       differentiable=True, bootstrap=not distilling)
         T, B = batch["action"].shape
         env_steps += T * B
         if lists is not None:
             terms = _concat_terms(terms, lists.collect())
             env_steps += list_envs
         flat = lambda x: x.reshape(T * B, *x.shape[2:])  # noqa: E731  [T, B, ...] -> [T*B, ...]
+        out_ = batch["output"]
         with autocast(options.precision):
-            out_ = model((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]), flat(batch["target"]))
             term_loss = _termination_loss(model, out_.termination_logit.float(), terms,
                                           options.termination_positive_weight)
         logp_all = torch.log_softmax(out_.logits.float(), -1)
-        policy_loss, value_loss, entropy = actor_critic_terms(logp_all, out_.value.float(), batch, train_cfg)
         if distilling:
             teacher = flat(batch["teacher"])
             policy_loss = -(teacher * logp_all).sum(-1).mean()  # KL(teacher || student) + const
             # No value loss here (Eq. 8 has none): on the shared trunk it slowed distillation several-fold.
+            value_loss = torch.zeros(())
             loss = policy_loss
         else:
+            policy_loss, value_loss, entropy = actor_critic_terms(logp_all, out_.value.float(), batch, train_cfg)
             loss = policy_loss + value_loss - train_cfg.entropy_at(iteration - n_distill) * entropy
         if options.termination_only:
             loss = 0.0  # the policy's losses stay diagnostics
