@@ -297,5 +297,14 @@ def add_train_offline_arguments(parser):
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
 
 
+@command("reproduce", "hcrl_ros.pipeline.reproduce",
+         "the declared pipeline (pipelines/reproduce.toml) from nothing to every shipped model and table: "
+         "resumable, skips what is done, several seeds, a report; on Ray with --workers / --ray-address")
+def add_reproduce_arguments(parser):
+    from hcrl_ros.pipeline.reproduce import add_arguments  # standard library only until it runs
+
+    add_arguments(parser)
+
+
 if __name__ == "__main__":
     sys.exit(main())

@@ -169,8 +169,8 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
     iteration, best_score, env_steps, extra = resume(latest, meta, optimizer)
     if extra.get("select_split", "train") != options.select_split:
         best_score = -float("inf")  # a score on another split does not compare
-    if regularizer is not None and iteration == 0 and options.init_checkpoint is None:
-        regularizer.pretrain(meta.embed, [meta.verb_embedding, meta.object_embedding])
+    if regularizer is not None and iteration == 0 and options.init_checkpoint is None and options.analogy_pretrain_steps:
+        regularizer.pretrain(meta.embed, [meta.verb_embedding, meta.object_embedding], options.analogy_pretrain_steps)
     (out / "run.json").write_text(json.dumps({"train_config": cfg.to_dict(), "options": asdict(options)}, indent=2))
     writer = open_writer(options, out)
 
@@ -272,7 +272,8 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
         if iteration % options.checkpoint_every == 0 or iteration == total:
             save_checkpoint(latest, meta, model_cfg, {
                 "iteration": iteration, "best_score": best_score, "select_split": options.select_split,
-                "env_steps": env_steps, "precision": options.precision, "optimizer": optimizer.state_dict()})
+                "env_steps": env_steps, "precision": options.precision,
+                "subtask_checkpoint": options.subtask_checkpoint, "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()
     clock.write(out)

@@ -100,6 +100,7 @@ class MetaRunOptions(RunOptions):
     update_scheme: str = option("hard", "update scheme: hard (Algorithm 1), soft (Algorithm 2), none (no temporal "
                                         "abstraction)", flag="--scheme", choices=("hard", "soft", "none"))
     analogy: bool = option(True, "train without the analogy-making regularizer")
+    analogy_pretrain_steps: int = option(1500, "steps fitting the subtask embedding to L_AM alone first (ours)")
     imitation_iterations: int = option(2800, "imitation iterations (the shipped hard model's; the ablations: 400)")
     actor_critic_iterations: int = option(0, "actor-critic iterations after imitation")
     num_envs: int = option(1024, "rows stepped together during imitation")
