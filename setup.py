@@ -11,6 +11,8 @@ setup(
         ("share/" + package_name, ["package.xml"]),
     ],
     install_requires=["setuptools"],
+    # `hcrl reproduce --workers N / --ray-address ADDR` (docs/design.md §7); not in requirements.lock
+    extras_require={"ray": ["ray==2.60.0"]},
     zip_safe=True,
     maintainer="hcrl_ros maintainers",
     maintainer_email="maintainers@hcrl-ros.dev",

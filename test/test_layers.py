@@ -19,6 +19,8 @@ ALLOWED = {
     "bags": {"world", "protocol"},
     "training": {"options", "world", "protocol", "agents", "bags"},
     "ros": {"options", "world", "protocol", "agents", "bags", "training"},
+    # `hcrl reproduce` drives the commands (it reads their parsers from cli.py); never the nodes
+    "pipeline": {"options", "world", "protocol", "agents", "bags", "training", "cli"},
 }
 
 

@@ -140,6 +140,28 @@ def test_the_digest_follows_arguments_and_input_contents_not_places(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- real runs
+def test_a_failed_phase_stops_what_needs_it_and_says_why(tmp_path):
+    """A phase whose command fails is recorded failed, its log's last lines are printed, what reads its
+    files is not run, the exit status is 1 and the report is written all the same."""
+    pipeline = tmp_path / "p.toml"
+    pipeline.write_text(
+        '[[phase]]\nname = "broken"\ncommand = "eval"\nargs = ["--agent", "hierarchical", "--json"]\n'
+        'stdout = "eval.json"\noutputs = ["eval.json"]\n'
+        '[[phase]]\nname = "after"\ncommand = "eval"\nargs = ["--agent", "flat", "--checkpoint", "{broken}/eval.json"]\n'
+        'outputs = ["x"]\n[scale.paper]\n')
+    res = hcrl("reproduce", "--pipeline", pipeline, "--run-dir", tmp_path / "run", timeout=300)
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert "broken_s0: failed in" in res.stdout and "| hcrl eval: agent 'hierarchical' needs --checkpoint" in res.stdout
+    assert "after_s0: not run: an input's phase failed" in res.stdout
+    record = json.loads((tmp_path / "run" / "broken_s0" / "phase.json").read_text())
+    assert record["status"] == "failed" and record["attempts"][0]["returncode"] == 2
+    assert "| broken_s0 | failed |" in (tmp_path / "run" / "report.md").read_text()
+    # run again: the failed run is tried again (same digest: in its directory), nothing else changes
+    again = hcrl("reproduce", "--pipeline", pipeline, "--run-dir", tmp_path / "run", timeout=300)
+    assert again.returncode == 1 and "broken_s0: start (resumes from its files)" in again.stdout
+    assert len(json.loads((tmp_path / "run" / "broken_s0" / "phase.json").read_text())["attempts"]) == 2
+
+
 def _wait_for(path: Path, proc, timeout: float):
     deadline = time.monotonic() + timeout
     while not path.exists():

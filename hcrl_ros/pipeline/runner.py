@@ -457,14 +457,14 @@ def execute(plan: Plan, selected: list[Run], executor, say=print) -> dict[str, s
 
     while pending or executor.running():
         for run in list(pending):
-            if failed or not executor.free():
-                break
             upstream = {p.key for name in run.phase.references() for p in producers(plan.pipeline, run, name)}
             upstream &= chosen
             if any(outcome.get(k) in ("failed", "blocked") for k in upstream):
                 outcome[run.key] = "blocked"
                 pending.remove(run)
                 say(f"{tag(run)}: not run: an input's phase failed")
+                continue
+            if failed or not executor.free():
                 continue
             if not all(outcome.get(k) in ("done", "skipped") for k in upstream):
                 continue
@@ -506,6 +506,8 @@ def execute(plan: Plan, selected: list[Run], executor, say=print) -> dict[str, s
         failed = failed or outcome[task.key] == "failed"
     for run in pending:
         outcome.setdefault(run.key, "not started")
+    if pending:
+        say(f"stopped at the first failure: {len(pending)} run(s) not started")
     return outcome
 
 
