@@ -139,6 +139,31 @@ def test_the_digest_follows_arguments_and_input_contents_not_places(tmp_path):
     assert plan_a.assess(_phase_run(plan_a, "termination_single_s0")).state == WAITING
 
 
+def test_the_report_gives_each_cell_over_seeds_with_the_best_half(tmp_path):
+    """Over three seeds a cell is mean ± std with the mean of the best (3 + 1) // 2 = 2 beside it, the
+    paper's figure beside that; Table 2's rows read the declared paper row (from the evaluations' --json)."""
+    from hcrl_ros.pipeline.report import write_report
+    plan = Plan(load_pipeline(), "toy", 3, tmp_path)
+    for seed, (success, hard) in enumerate(((0.99, 0.90), (0.97, 0.80), (0.95, 0.85))):
+        for key, name, data in (
+                (f"table1_s{seed}", "table1.json", {"table1": [
+                    {"agent": "w/ Analogy", "set": "unseen", "reward": 0.3, "success": success, "accuracy": 0.99,
+                     "paper": {"reward": 0.55, "success_pct": 99.8, "accuracy_pct": 99.6}}]}),
+                (f"table2_hard_s{seed}", "eval.json", {"results": [
+                    {"agent": "hierarchical", "world": "original", "split": "test1", "reward": -13.0,
+                     "success": hard, "paper_row": "Hierarchical-TA-Analogy"}]})):
+            (tmp_path / key).mkdir()
+            (tmp_path / key / name).write_text(json.dumps(data))
+            (tmp_path / key / "phase.json").write_text(json.dumps({"status": "done", "wall_s": 1.0, "attempts": [{}]}))
+    text = write_report(plan).read_text()
+    cell = json.loads((tmp_path / "report.json").read_text())["table1"]["w/ Analogy / unseen"]["success"]
+    assert cell["values"] == [0.99, 0.97, 0.95] and cell["best_half"] == pytest.approx(0.98)
+    assert cell["mean"] == pytest.approx(0.97) and cell["std"] == pytest.approx(0.02)
+    assert "| unseen, w/ Analogy | 0.30 ± 0.00 (best half 0.30) | 97.0 ± 2.0% (best half 98.0%) |" in text
+    assert "| Hierarchical-TA-Analogy (hard) | — | −13.00 ± 0.00 (best half −13.00) (85.0 ± 5.0% (best half " \
+           "87.5%)) [−11.30 (81.3%)] |" in text
+
+
 # ---------------------------------------------------------------------------------------------- real runs
 def test_a_failed_phase_stops_what_needs_it_and_says_why(tmp_path):
     """A phase whose command fails is recorded failed, its log's last lines are printed, what reads its

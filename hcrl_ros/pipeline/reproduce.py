@@ -3,6 +3,7 @@ directory; print the plan (`--dry-run`); write RUN/report.md and report.json; `-
 models through `hcrl ship` (docs/design.md §7)."""
 from __future__ import annotations
 
+import importlib.util
 import shlex
 import signal
 import subprocess
@@ -53,6 +54,8 @@ def main(args) -> int:
             raise PipelineError("--only and --from do not go together")
         if args.threads < 1 or (args.workers is not None and args.workers < 1):
             raise PipelineError("--threads and --workers must be >= 1")
+        if (args.workers or args.ray_address) and importlib.util.find_spec("ray") is None:
+            raise PipelineError("--workers and --ray-address need Ray: pip install '.[ray]'")
         run_dir = Path(args.run_dir or f"runs/reproduce-{args.scale}")
         plan = Plan(pipeline, args.scale, args.seeds, run_dir, threads=args.threads)
         selected = select(plan, _phases(args.only), args.start)

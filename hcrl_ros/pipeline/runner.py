@@ -177,7 +177,7 @@ def run_task(task: Task) -> dict:
     started = time.monotonic()
     with open(directory / LOG, "ab") as log:
         log.write(f"--- attempt {len(record['attempts'])}, {attempt['started']}: "
-                  f"{shlex.join(cmd[2:])}\n".encode())
+                  f"hcrl {shlex.join(cmd[3:])}\n".encode())
         log.flush()
         out = open(directory / task.stdout, "wb") if task.stdout else log
         try:
@@ -363,10 +363,7 @@ class RayExecutor:
     CPUs, or the cluster at `address`. The run directory must be one path that every node sees."""
 
     def __init__(self, workers: int | None, address: str | None, threads: int):
-        try:
-            import ray
-        except ImportError:
-            raise PipelineError("--workers and --ray-address need Ray: pip install '.[ray]'") from None
+        import ray   # the optional extra: `hcrl reproduce` checks that it is there first
         self.ray = ray
         if address:
             ray.init(address=address, log_to_driver=False, logging_level="WARNING")
