@@ -18,6 +18,9 @@ import sys
 
 # name -> (module with `main(args)`, help line, function that adds the command's arguments)
 COMMANDS: dict[str, tuple[str, str, callable]] = {}
+# Commands that run trained networks without training them: `--precision`, the trainers' rule (auto: bf16 only
+# on a CPU with native bf16; hcrl_ros/training/precision.py), applied to the whole command.
+INFERENCE_COMMANDS = ("eval", "eval-subtask", "table1", "table2", "figure4", "diagnose-meta", "render", "demo")
 
 
 def command(name: str, module: str, help: str):
@@ -37,6 +40,12 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         command_parser = sub.add_parser(name, help=help_text, description=help_text)
         if only is None or name == only:
             add_arguments(command_parser)
+            if name in INFERENCE_COMMANDS:
+                from hcrl_ros.training.precision import PRECISIONS
+                command_parser.add_argument(
+                    "--precision", default="auto", choices=PRECISIONS,
+                    help="float precision of the networks (default auto: bf16 autocast only where the CPU runs "
+                         "bf16 natively, else fp32; docs/design.md §6)")
     return parser
 
 
@@ -57,6 +66,10 @@ def main(argv: list[str] | None = None) -> int:
     module_name, _, function = COMMANDS[args.command][0].partition(":")
     run = getattr(importlib.import_module(module_name), function or "main")
     try:
+        if args.command in INFERENCE_COMMANDS:
+            from hcrl_ros.training.precision import autocast
+            with autocast(args.precision):
+                return int(run(args) or 0)
         return int(run(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

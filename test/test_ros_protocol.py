@@ -164,6 +164,37 @@ def test_learned_subtask_policy_plugs_into_the_registry(tmp_path):
     assert 0.0 <= prob <= 1.0 and done == (prob >= 0.5)
 
 
+def test_learned_policies_run_under_bf16_autocast():
+    """precision:=bf16 (what auto picks on a CPU with native bf16): the shipped controllers run under bf16
+    autocast and still give valid decisions, terminations and actions, and finish an episode's first lists."""
+    pytest.importorskip("torch")
+    meta = make_meta_policy("learned", {"checkpoint": "models/meta_controller.pt", "precision": "bf16"})
+    sub = make_subtask_policy("learned", {"checkpoint": "models/subtask_controller.pt", "precision": "bf16"})
+    world = BatchedWorld(1, WorldConfig(split="test1", num_instructions=(3,)), seed=3)
+    world.reset()
+    n = int(world.num_instructions[0])
+    listing = [Instruction(int(k), int(o)) for k, o in world.instructions[0, :n]]
+    instructions = P.InstructionList(episode=0, split="test1", kinds=np.array([i.kind for i in listing]),
+                                     objects=np.array([i.obj for i in listing]),
+                                     texts=tuple(i.text for i in listing), max_steps=int(world.max_steps))
+    prev, subtask, termination = None, None, P.TerminationInfo(0, 0, None, None, 0.0, False)
+    for step in range(60):
+        obs = world.obs[0].copy()
+        if subtask is not None:
+            probability, done = sub.termination(prev, obs, None, subtask)
+            assert 0.0 <= probability <= 1.0 and done == (probability >= 0.5)
+            termination = P.TerminationInfo(0, step, subtask[0], subtask[1], probability, done)
+        decision = meta.decide(obs, None, instructions, termination)
+        subtask = (decision.verb, decision.target)
+        action, p, probs = sub.act(prev, obs, subtask)
+        assert 0 <= action < 13 and p == pytest.approx(probs[action], rel=1e-5)
+        prev = obs
+        _, _, done, _ = world.step(np.array([action]))
+        if done[0]:
+            break
+    assert world.current_instruction[0] >= 1 or done[0]  # it gets on with the list
+
+
 # ---------------------------------------------------------------- nodes under crafted messages
 NS = "/hcrl_proto"
 

@@ -28,6 +28,7 @@ from hcrl_ros import protocol as P
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, classify_next, run_node
 from hcrl_ros.ros.params import declare
+from hcrl_ros.training.precision import PRECISIONS
 from hcrl_ros.ros.policies import META_POLICIES, make_meta_policy
 from hcrl_ros.ros.qos import (
     INSTRUCTIONS_TOPIC, LATCHED_READER_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC,
@@ -108,7 +109,10 @@ class MetaControllerNode(RoundNode):
         values = {"enemy_aware": declare(self, "enemy_aware", True, "scripted policy: interrupt for a nearby "
                                          "enemy as the Near-Optimal expert does (false: Shortest-Path)"),
                   "checkpoint": declare(self, "checkpoint", "", "policy learned: its MetaController "
-                                        "checkpoint file, e.g. models/meta_controller.pt")}
+                                        "checkpoint file, e.g. models/meta_controller.pt"),
+                  "precision": declare(self, "precision", "auto", "policy learned: float precision of its "
+                                       "network (auto: bf16 only where the CPU runs it natively, else fp32)",
+                                       choices=PRECISIONS)}
         self.match_timeout = declare(self, "match_timeout", 2.0, "seconds an episode's first answer waits "
                                      "until subtask has 1 + observers matched subscriptions", minimum=0.0)
         self.min_subscribers = 1 + declare(self, "observers", 0, "passive subscribers of every round topic "

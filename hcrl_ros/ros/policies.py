@@ -32,6 +32,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from hcrl_ros.protocol import InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo, shift_towards
+from hcrl_ros.training.precision import autocast
 from hcrl_ros.world.experts import (
     NEAR_OPTIMAL_ENEMY_RADIUS, NEAR_OPTIMAL_MIN_STEPS_LEFT, events_from_observations, scripted_subtasks,
     subtask_expert,
@@ -208,11 +209,12 @@ class LearnedSubtask:
     keeps the subtask."""
     deterministic = False
 
-    def __init__(self, model, seed: int = 0):
+    def __init__(self, model, seed: int = 0, precision: str = "fp32"):
         import torch
 
         self.torch = torch
         self.model = model.eval()
+        self.precision = precision  # hcrl_ros/training/precision.py
         self.generator = torch.Generator().manual_seed(seed)
         self._cache = None  # (prev_obs, obs, subtask, output) of the last forward pass
 
@@ -225,7 +227,7 @@ class LearnedSubtask:
             return c[3]
         torch = self.torch
         prev = obs if prev_obs is None else prev_obs
-        with torch.no_grad():  # np.array: writable copies (message buffers are read-only)
+        with torch.no_grad(), autocast(self.precision):  # np.array: writable copies (buffers are read-only)
             out = self.model((torch.from_numpy(np.array(prev[None])), torch.from_numpy(np.array(obs[None]))),
                              torch.tensor([subtask[0]]), torch.tensor([subtask[1]]))
         self._cache = (prev_obs, obs, subtask, out)
@@ -254,7 +256,8 @@ def _learned_subtask(params: PolicyParams) -> SubtaskPolicy:
 
     torch.set_num_threads(1)  # docs/design.md §6: one thread per process
     try:
-        return LearnedSubtask(SubtaskController.load(path), seed=int(params.get("seed", 0)))
+        return LearnedSubtask(SubtaskController.load(path), seed=int(params.get("seed", 0)),
+                              precision=params.get("precision", "auto"))
     except ValueError as err:  # CheckpointError names the file and what is wrong with it
         raise PolicyError(f"policy 'learned': {err}") from None
 
@@ -267,11 +270,12 @@ class LearnedMeta:
     force: an episode's first step)."""
     uses_termination = True
 
-    def __init__(self, model):
+    def __init__(self, model, precision: str = "fp32"):
         import torch
 
         self.torch = torch
         self.model = model.eval()
+        self.precision = precision  # hcrl_ros/training/precision.py
         self.state = self.memory = self.mask = None
 
     def reset(self, instructions: InstructionList) -> None:
@@ -279,7 +283,7 @@ class LearnedMeta:
         pairs = np.zeros((1, self.model.config.max_instructions, 2), dtype=np.int64)
         pairs[0, : len(instructions), 0] = instructions.kinds
         pairs[0, : len(instructions), 1] = instructions.objects
-        with torch.no_grad():
+        with torch.no_grad(), autocast(self.precision):
             self.memory, self.mask = self.model.encode_instructions(pairs, np.array([len(instructions)]))
         self.state = self.model.initial_state(1)
 
@@ -290,7 +294,7 @@ class LearnedMeta:
         if self.state is None:
             self.reset(instructions)
         b = torch.tensor([termination.terminated or not termination.in_force])
-        with torch.no_grad():
+        with torch.no_grad(), autocast(self.precision):
             out, decision, self.state = meta_decision(self.model, torch.from_numpy(np.array(obs[None])), b,
                                                       self.state, self.memory, self.mask, greedy=True)
         return subtask_decision(out, decision, self.state, 0, instructions.texts)
@@ -306,6 +310,6 @@ def _learned_meta(params: PolicyParams) -> MetaPolicy:
 
     torch.set_num_threads(1)
     try:
-        return LearnedMeta(MetaController.load(path))
+        return LearnedMeta(MetaController.load(path), precision=params.get("precision", "auto"))
     except ValueError as err:
         raise PolicyError(f"policy 'learned': {err}") from None

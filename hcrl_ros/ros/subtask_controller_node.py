@@ -21,6 +21,7 @@ import hcrl_msgs.msg as M
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, run_node
 from hcrl_ros.ros.params import declare
+from hcrl_ros.training.precision import PRECISIONS
 from hcrl_ros.ros.policies import SUBTASK_POLICIES, make_subtask_policy
 from hcrl_ros.ros.qos import ACTION_TOPIC, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC
 from hcrl_ros.world.objects import ACTIONS
@@ -42,7 +43,9 @@ class SubtaskControllerNode(RoundNode):
         # Exact: the policy is a pure function, and the meta controller keeps the subtask in most rounds.
         compute_ahead = declare(self, "compute_ahead", True, "a deterministic policy computes the action for "
                                 "the subtask in force while the meta controller decides, used if it keeps it")
-        self.policy = make_subtask_policy(self.policy_name, {"checkpoint": checkpoint})
+        precision = declare(self, "precision", "auto", "policy learned: float precision of its network (auto: "
+                            "bf16 only where the CPU runs it natively, else fp32)", choices=PRECISIONS)
+        self.policy = make_subtask_policy(self.policy_name, {"checkpoint": checkpoint, "precision": precision})
 
         self.termination_pub = self.create_publisher(M.Termination, TERMINATION_TOPIC, ROUND_QOS)
         self.action_pub = self.create_publisher(M.Action, ACTION_TOPIC, ROUND_QOS)

@@ -32,8 +32,9 @@ from hcrl_ros.agents.flat_controller import FlatAgent, FlatController, FlatContr
 from hcrl_ros.protocol import shift_towards
 from hcrl_ros.training.meta import MetaTrainingConfig, instruction_world
 from hcrl_ros.training.optim import (
-    RecentEpisodes, RunClock, autocast, log_scalars, normalized_gae, open_writer, resume, start_run, update
+    RecentEpisodes, RunClock, log_scalars, normalized_gae, open_writer, resume, start_run, update
 )
+from hcrl_ros.training.precision import autocast
 from hcrl_ros.training.run_options import FlatRunOptions
 from hcrl_ros.world.experts import near_optimal_subtasks, subtask_expert
 

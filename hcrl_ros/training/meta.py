@@ -38,8 +38,9 @@ from hcrl_ros.agents.meta_controller import MetaController, MetaControllerConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.protocol import shift_towards
 from hcrl_ros.training.optim import (
-    RecentEpisodes, RunClock, autocast, log_scalars, normalized_gae, open_writer, resume, start_run, update
+    RecentEpisodes, RunClock, log_scalars, normalized_gae, open_writer, resume, start_run, update
 )
+from hcrl_ros.training.precision import autocast
 from hcrl_ros.training.run_options import MetaRunOptions
 from hcrl_ros.world.experts import near_optimal_subtasks
 from hcrl_ros.world.tasks import get_split

@@ -66,7 +66,8 @@ from hcrl_ros.training.subtask import validate
 from hcrl_ros.world.objects import GRID_SIZE, LIST_DONE_REWARD, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS
 from hcrl_ros.world.tasks import SUBTASK_SETS
 from hcrl_ros.world.world import subtask_done
-from hcrl_ros.training.optim import autocast, log_scalars, open_writer, start_run, update
+from hcrl_ros.training.optim import log_scalars, open_writer, start_run, update
+from hcrl_ros.training.precision import autocast
 from hcrl_ros.training.run_options import OFFLINE_TARGETS, OfflineOptions
 
 _OBS_BITS = NUM_CHANNELS * GRID_SIZE * GRID_SIZE  # 1800 binary cells -> 225 bytes packed

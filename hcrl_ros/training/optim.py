@@ -1,5 +1,5 @@
 """What every trainer shares: the actor-critic terms (GAE, A2C's losses), the update step (add the analogy
-regularizer, back-propagate, clip, step), the precision's autocast and resuming a run from its latest.pt."""
+regularizer, back-propagate, clip, step), the run clock and resuming a run from its latest.pt."""
 from __future__ import annotations
 
 import json
@@ -116,13 +116,6 @@ class RecentEpisodes:
     @property
     def mean_return(self) -> float:
         return float(np.mean([r for r, _ in self.episodes])) if self.episodes else float("nan")
-
-
-def autocast(precision: str):
-    """bfloat16 autocast on the CPU for 'bf16', nothing for 'fp32' (a resolved precision: start_run)."""
-    if precision not in ("fp32", "bf16"):
-        raise ValueError(f"autocast needs a resolved precision (fp32 or bf16), got {precision!r}")
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
 def update(model: torch.nn.Module, optimizer: torch.optim.Optimizer, loss: torch.Tensor, regularizer=None,

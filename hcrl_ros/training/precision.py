@@ -3,10 +3,13 @@
 bfloat16 autocast pays only where the CPU has native bf16 arithmetic (AMX or AVX512_BF16); elsewhere torch
 emulates it and training is 2-4x slower than float32 (docs/design.md §6). `auto` reads the CPU's flags (Linux
 /proc/cpuinfo; any other system counts as without) and picks bf16 only with native support. Standard library
-only, so `hcrl bench train --help` and the option parsing stay light.
+only at import (torch is imported when an autocast is made), so option parsing and `--help` stay light.
+Trainers, evaluation commands (`hcrl eval ... --precision`) and the controller nodes (`precision` parameter)
+follow the same rule.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import platform
 
@@ -59,3 +62,12 @@ def describe_precision(choice: str) -> str:
         return f"precision {chosen} (asked for)"
     why = (f"has {'/'.join(cpu['native_bf16_flags'])}" if cpu["native_bf16_flags"] else "has no native bf16")
     return f"precision {chosen} (auto: {cpu['model']} {why})"
+
+
+def autocast(precision: str):
+    """The context the networks run in for a precision ('auto' resolved here): bfloat16 autocast on the CPU
+    for bf16, nothing for fp32 (so that an enclosing autocast, e.g. an evaluation command's, stays in force)."""
+    if resolve_precision(precision) == "fp32":
+        return contextlib.nullcontext()
+    import torch
+    return torch.autocast("cpu", dtype=torch.bfloat16)

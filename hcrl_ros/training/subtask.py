@@ -37,8 +37,9 @@ from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 from hcrl_ros.training.evaluation import episode_quota
 from hcrl_ros.training.optim import (
-    RecentEpisodes, RunClock, actor_critic_terms, autocast, log_scalars, open_writer, start_run, update
+    RecentEpisodes, RunClock, actor_critic_terms, log_scalars, open_writer, start_run, update
 )
+from hcrl_ros.training.precision import autocast
 from hcrl_ros.training.run_options import SubtaskRunOptions
 
 

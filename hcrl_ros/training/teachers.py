@@ -25,8 +25,9 @@ from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.config import SubtaskTrainingConfig, TeacherConfig
 from hcrl_ros.agents.subtask_controller import TeacherBank
 from hcrl_ros.training.optim import (
-    RecentEpisodes, RunClock, actor_critic_terms, autocast, log_scalars, open_writer, resume, start_run, update
+    RecentEpisodes, RunClock, actor_critic_terms, log_scalars, open_writer, resume, start_run, update
 )
+from hcrl_ros.training.precision import autocast
 from hcrl_ros.training.run_options import TeacherRunOptions
 from hcrl_ros.training.subtask import SubtaskRollout, subtask_world
 from hcrl_ros.world.tasks import SEEN_SUBTASKS
