@@ -1,5 +1,6 @@
 """The shipped models give the figures they gave when they were shipped: a short, seeded evaluation of each,
-pinned (the code paths are deterministic for a seed). A change that moves these numbers changed what the
+pinned (the code paths are deterministic for a seed), in float32 (what --precision auto picks on a CPU without
+native bf16, such as these machines; on one with it auto would pick bf16, whose figures differ). A change that moves these numbers changed what the
 models do: rerun the long figures of models/README.md before updating them."""
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ def _json_of(capsys, argv: list[str]) -> dict:
 
 def test_subtask_controller_on_unseen_subtasks_is_unchanged(capsys):
     got = _json_of(capsys, ["eval-subtask", "--checkpoint", "models/subtask_controller.pt", "--set", "unseen",
-                            "--episodes", "60", "--seed", "3", "--json"])
+                            "--episodes", "60", "--seed", "3", "--json", "--precision", "fp32"])
     assert (got["reward"], got["success"], got["accuracy"]) == (pytest.approx(0.32833333333333337, abs=1e-12),
                                                                   1.0, 1.0)
 
@@ -25,7 +26,7 @@ def test_subtask_controller_on_unseen_subtasks_is_unchanged(capsys):
 def test_meta_controller_on_test1_lists_is_unchanged(capsys):
     got = _json_of(capsys, ["eval", "--agent", "hierarchical", "--checkpoint", "models/meta_controller.pt",
                             "--split", "test1", "--episodes", "24", "--num-instructions", "5", "--seed", "3",
-                            "--json", "--no-progress"])
+                            "--json", "--no-progress", "--precision", "fp32"])
     assert got["reward"] == pytest.approx(-3.4958333333333367, abs=1e-9)
     assert (got["success"], got["steps"], got["instructions_completed"]) == (
         pytest.approx(23 / 24), pytest.approx(47.166666666666664), pytest.approx(4.875))
