@@ -512,3 +512,24 @@ def test_reader_takes_the_list_the_observations_name_and_counts_the_others(tmp_p
     episodes, report = B.read_episodes(write_bag(tmp_path / "lost", lost))
     assert [e.episode for e in episodes] == [0, 1, 3] and dict(report.skipped) == {"missing_instructions": 1}
     assert "(1 other list(s) of the episode)" in report.details[0][3] and report.mismatched_lists == 1
+
+
+def test_a_summary_that_reaches_the_recorder_episodes_late_still_counts(tmp_path):
+    """A recorder whose episode_summary subscription matched late receives the env's earlier summaries
+    (transient_local) after later episodes' observations: `hcrl bag info` still counts that episode's end,
+    and the offline reader still gives the episode (without its summary), nothing counted as lost."""
+    messages = synthetic_episodes(episodes=4, steps=3)
+    first = next(k for k, m in enumerate(messages) if m.topic.endswith("/episode_summary"))
+    summary = messages.pop(first)
+    at = next(k for k, m in enumerate(messages) if m.topic.endswith("/observation") and m.msg.episode == 3)
+    messages.insert(at + 1, summary)  # after observation (3, 0): episode 0 was handed out long before
+    messages = [m._replace(log_time=messages[0].log_time + i) for i, m in enumerate(messages)]
+    bag = write_bag(tmp_path / "late_summary", messages)
+    grouping = B.EpisodeGrouping(bag)
+    groups = list(grouping)
+    assert [g.episode for g in groups] == [0, 1, 2, 3] and groups[0].summary is None
+    assert [(int(s.episode), int(s.steps)) for _, s in grouping.late_summaries] == [(0, 3)] and grouping.late == 0
+    report = B.bag_report(bag)
+    assert report["episodes"] == 4 and report["aborted"] == 0
+    episodes, read = B.read_episodes(bag)
+    assert [e.episode for e in episodes] == [0, 1, 2, 3] and read.late == 0 and not read.skipped

@@ -205,13 +205,17 @@ class EpisodeGrouping:
     past it (its summary may be None if the recording was cut short). A recorder that joined late also gets
     up to 100 earlier summaries (transient_local): those come as episodes with a summary and no observations.
 
-    After iterating: `late` counts messages that came after their episode was handed out (dropped), and
-    `problems` lists the bags' damage (truncation, undecodable messages). topics: read only these."""
+    After iterating: `late` counts messages that came after their episode was handed out (dropped), except
+    summaries, which are kept in `late_summaries` ((file, EpisodeSummary) pairs): a recorder whose summary
+    subscription matched late receives the env's earlier ones (transient_local) episodes later, with the
+    log time of their arrival. `problems` lists the bags' damage (truncation, undecodable messages).
+    topics: read only these."""
 
     def __init__(self, paths, *, on_damage: str = "warn", topics: Iterable[str] | None = None):
         # only the protocol's types are decoded: a bag's other topics (the env's view/image) are skipped
         self.reader = BagReader(paths, topics=topics, types=_PART_OF_TYPE, decode=True, on_damage=on_damage)
         self.late = 0
+        self.late_summaries: list[tuple[str, object]] = []
 
     @property
     def problems(self) -> list[str]:
@@ -234,6 +238,9 @@ class EpisodeGrouping:
             key = (m.file, number)
             ep = open_episodes.get(key)
             if ep is None:
+                if key in handed_out and part == "summary":
+                    self.late_summaries.append((m.file, m.message))
+                    continue
                 if key in handed_out:
                     self.late += 1
                     log.warning("%s: a %s of episode %d came after the episode was handed out; dropped",

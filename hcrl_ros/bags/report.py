@@ -156,6 +156,8 @@ def bag_report(path: str | os.PathLike) -> dict:
             if ep.done_step is not None:
                 o = ep.observations[ep.done_step]
                 obs_ends[key] = (o.step, bool(o.success), float(o.episode_return), False)
+    for file, s in grouping.late_summaries:  # a summary that reached the recorder episodes late still counts
+        ends.setdefault((file, int(s.episode)), (s.steps, bool(s.success), float(s.episode_return), bool(s.aborted)))
     source = ends if ends else obs_ends
     if ends:
         episodes["source"] = "episode_summary"
