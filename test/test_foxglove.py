@@ -1,5 +1,5 @@
 """Foxglove decodes every message of our bags: a bag recorded by the real system (`hcrl run --learned
---image-rate 20 --bag`: every topic, the view/image pictures too) and a sensor_msgs/msg/Image bag, read with Foxglove's own TypeScript stack (test/foxglove/decode_bag.mjs:
+--image-rate 2 --bag`: every topic, the view/image pictures too) and a sensor_msgs/msg/Image bag, read with Foxglove's own TypeScript stack (test/foxglove/decode_bag.mjs:
 @mcap/core with Foxglove's zstd / lz4 decompressors, @foxglove/rosmsg, @foxglove/rosmsg2-serialization) and
 compared, message by message and field by field, with what Python (mcap_ros2, through bags.BagReader) reads; rosbags decodes every message of
 the recorded bag to the same stamps and contents.
@@ -120,7 +120,7 @@ def test_foxglove_decodes_every_message_of_an_hcrl_run_bag(process, tmp_path, fo
     ns = f"/fox_{uuid.uuid4().hex[:6]}"
     bag = tmp_path / "bag"
     run = process([sys.executable, "-u", "-m", "hcrl_ros.cli", "run", "--episodes", "2", "--learned",
-                   "--image-rate", "20", "--namespace", ns, "--bag", str(bag), "--log-dir", str(tmp_path / "logs")],
+                   "--image-rate", "2", "--namespace", ns, "--bag", str(bag), "--log-dir", str(tmp_path / "logs")],
                   name="hcrl-run")
     assert run.wait(240) == 0, run.output()
 

@@ -238,6 +238,7 @@ def test_a_cut_off_run_continues_and_then_nothing_runs(tmp_path, process):
     print(f"a run with nothing to do took {time.monotonic() - start:.1f} s")
 
 
+@pytest.mark.slow  # a local Ray instance takes 30-110 s to start and run two toy phases on these 2-core machines
 def test_independent_phases_run_at_once_on_two_ray_workers(tmp_path):
     """With --workers 2, the two toy trainers that need nothing run at the same time as Ray tasks, and the
     combine that reads both starts after both ended. (Skipped where Ray is not installed: pip install
