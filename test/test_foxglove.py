@@ -1,10 +1,11 @@
-"""Foxglove decodes every message of our bags: a bag recorded by the real system (`hcrl run --learned
---image-rate 2 --bag`: every topic, the view/image pictures too) and a sensor_msgs/msg/Image bag, read
-with Foxglove's own TypeScript stack (test/foxglove/decode_bag.mjs: @mcap/core with Foxglove's zstd / lz4 decompressors, @foxglove/rosmsg, @foxglove/rosmsg2-serialization) and
-compared, message by message and field by field, with what Python (mcap_ros2, through bags.BagReader) reads; rosbags decodes every message of
-the recorded bag to the same stamps and contents.
-The npm packages are installed from test/foxglove/package-lock.json into build/foxglove on first use and
-reused while the lock file is unchanged (docs/design.md §6)."""
+"""Foxglove decodes every message of our bags: a bag recorded by the real system (`hcrl run --learned --image-rate
+2 --bag`: every topic, the view/image pictures too) and a sensor_msgs/msg/Image bag, read with Foxglove's own
+TypeScript stack (test/foxglove/decode_bag.mjs: @mcap/core with Foxglove's zstd / lz4 decompressors,
+@foxglove/rosmsg, @foxglove/rosmsg2-serialization) and compared, message by message and field by field, with
+what Python (mcap_ros2, through bags.BagReader) reads; rosbags decodes every message of the recorded bag to the
+same stamps and contents.
+The npm packages are installed from test/foxglove/package-lock.json into build/foxglove on first use and reused
+while the lock file is unchanged (docs/design.md §6)."""
 from __future__ import annotations
 
 import fcntl
