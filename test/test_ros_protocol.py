@@ -111,6 +111,42 @@ def test_out_of_range_ids_are_rejected_with_a_clear_reason():
         C.observation_from_msg(M.Observation(channels=NUM_CHANNELS, height=10, width=10, grid=bytes(5)))
 
 
+def test_fields_beside_the_ids_are_checked():
+    """Names, probabilities and the observation's scalars: what a policy or a bag's reader may read."""
+    world = BatchedWorld(1, WorldConfig(split="train"), 0)
+    world.reset()
+    row, col = int(world.agent[0, 0]), int(world.agent[0, 1])
+    info = P.ObservationInfo(0, 3, 10, row, col, 0.0, 0.0, False, False, 1, 4, 1, "Visit cow")
+    for field, value, reason in (("agent_row", (row + 1) % 10, r"agent at \(\d+, \d+\), its grid's at"),
+                                 ("map_size", 11, "map_size 11 out of range 1..10"),
+                                 ("num_instructions", 0, "num_instructions 0 out of range"),
+                                 ("current_instruction", 5, "current_instruction 5 > num_instructions 4"),
+                                 ("reward", float("nan"), "reward nan is not finite")):
+        msg = C.observation_msg(world.obs[0], info)
+        setattr(msg, field, value)
+        with pytest.raises(C.Rejected, match=reason):
+            C.observation_from_msg(msg)
+    assert C.action_from_msg(M.Action(action=4)) == 4  # names left empty (ros2 topic pub with the ids): fine
+    with pytest.raises(C.Rejected, match=r"action_name 'move_north' does not match its id \('move_east'\)"):
+        C.action_from_msg(M.Action(action=4, action_name="move_north"))
+    with pytest.raises(C.Rejected, match="action probability nan outside 0..1"):
+        C.action_from_msg(M.Action(action=4, probability=float("nan")))
+    with pytest.raises(C.Rejected, match="action probabilities has 3 entries, expected 0 or 13"):
+        C.action_from_msg(M.Action(action=4, probabilities=[0.5, 0.25, 0.25]))
+    with pytest.raises(C.Rejected, match=r"action probabilities\[0\] inf outside"):
+        C.action_from_msg(M.Action(action=4, probabilities=[float("inf")] * 13))
+    with pytest.raises(C.Rejected, match="subtask target_name 'pig' does not match its id"):
+        C.subtask_from_msg(M.SubtaskArguments(verb=0, target=0, target_name="pig"))
+    with pytest.raises(C.Rejected, match="subtask update_probability 1.5 outside"):
+        C.subtask_from_msg(M.SubtaskArguments(verb=0, target=0, update_probability=1.5))
+    with pytest.raises(C.Rejected, match="subtask shift 5, expected -1, 0 or 1"):
+        C.subtask_from_msg(M.SubtaskArguments(verb=0, target=0, shift=5))
+    with pytest.raises(C.Rejected, match=r"subtask pointer_distribution\[1\] nan outside"):
+        C.subtask_from_msg(M.SubtaskArguments(verb=0, target=0, pointer_distribution=[1.0, float("nan")]))
+    with pytest.raises(C.Rejected, match="termination verb_name 'pick_up' does not match"):
+        C.termination_from_msg(M.Termination(in_force=True, verb=0, verb_name="pick_up"))
+
+
 def test_policy_registry_and_experts_match_the_world_owners_agent():
     with pytest.raises(PolicyError, match="unknown meta controller policy 'nope' \\(known: learned, scripted"):
         make_meta_policy("nope")
@@ -278,7 +314,7 @@ def test_env_node_ignores_stale_duplicate_out_of_order_and_invalid_actions(ros_c
     assert (got[0].episode, got[0].step) == (0, 0)
 
     def send(episode, step, action=1):
-        act.publish(M.Action(episode=episode, step=step, action=action, action_name="crafted"))
+        act.publish(M.Action(episode=episode, step=step, action=action))
 
     send(0, 0, 4)
     assert h.spin_until(lambda: len(got) == 2) and (got[1].episode, got[1].step) == (0, 1)

@@ -48,6 +48,28 @@ def _check_hex_id(what: str, value: str) -> str:
     return value
 
 
+def _check_probability(what: str, value: float) -> float:
+    value = float(value)
+    if not 0.0 <= value <= 1.0:  # NaN fails both comparisons
+        raise Rejected(f"{what} {value} outside 0..1")
+    return value
+
+
+def _check_probabilities(what: str, values, sizes: range) -> None:
+    if len(values) not in sizes:
+        raise Rejected(f"{what} has {len(values)} entries, expected {sizes.start}..{sizes.stop - 1}")
+    for i, p in enumerate(values):
+        _check_probability(f"{what}[{i}]", p)
+
+
+def _check_name(what: str, name: str, expected: str) -> None:
+    # the names beside the ids are what `ros2 topic echo` and a bag's reader show: they may be left empty
+    # (`ros2 topic pub` with the ids only), not say something else
+    if name and name != expected:
+        shown = name if len(name) <= 40 else f"{name[:40]}... ({len(name)} characters)"
+        raise Rejected(f"{what} {shown!r} does not match its id ({expected!r})")
+
+
 def _stamp(msg, stamp):
     if stamp is not None:
         msg.header.stamp = stamp
@@ -99,7 +121,25 @@ def observation_from_msg(msg) -> np.ndarray:
     grid = grid.reshape(NUM_CHANNELS, GRID_SIZE, GRID_SIZE)
     if int(grid[0].sum()) != 1:
         raise Rejected(f"observation has {int(grid[0].sum())} agent cells, expected 1")
+    _check_observation_fields(msg, grid)
     return grid
+
+
+def _check_observation_fields(msg, grid: np.ndarray) -> None:
+    """The scalar fields of an Observation agree with its grid and with each other: a policy may read them."""
+    if not 1 <= msg.map_size <= GRID_SIZE:
+        raise Rejected(f"observation map_size {msg.map_size} out of range 1..{GRID_SIZE}")
+    row, col = divmod(int(np.argmax(grid[0])), GRID_SIZE)
+    if (msg.agent_row, msg.agent_col) != (row, col):
+        raise Rejected(f"observation agent at ({msg.agent_row}, {msg.agent_col}), its grid's at ({row}, {col})")
+    if not 1 <= msg.num_instructions <= MAX_INSTRUCTIONS:
+        raise Rejected(f"observation num_instructions {msg.num_instructions} out of range 1..{MAX_INSTRUCTIONS}")
+    for name in ("current_instruction", "instructions_completed"):
+        if getattr(msg, name) > msg.num_instructions:
+            raise Rejected(f"observation {name} {getattr(msg, name)} > num_instructions {msg.num_instructions}")
+    for name in ("reward", "episode_return"):
+        if not np.isfinite(getattr(msg, name)):
+            raise Rejected(f"observation {name} {getattr(msg, name)} is not finite")
 
 
 def observation_info(msg) -> ObservationInfo:
@@ -173,9 +213,9 @@ def termination_from_msg(msg) -> TerminationInfo:
     else:
         verb = _check_id("termination verb", msg.verb, NUM_VERBS, VERBS)
         target = _check_id("termination target", msg.target, NUM_OBJECTS)
-    p = float(msg.probability)
-    if not 0.0 <= p <= 1.0:
-        raise Rejected(f"termination probability {p} outside 0..1")
+        _check_name("termination verb_name", msg.verb_name, VERBS[verb])
+        _check_name("termination target_name", msg.target_name, OBJECTS[target])
+    p = _check_probability("termination probability", msg.probability)
     return TerminationInfo(int(msg.episode), int(msg.step), verb, target, p, bool(msg.terminated))
 
 
@@ -194,9 +234,17 @@ def subtask_msg(episode: int, step: int, d: SubtaskDecision, stamp=None, msg=Non
 
 
 def subtask_from_msg(msg) -> tuple[int, int]:
-    """(verb, target) of a SubtaskArguments message."""
-    return (_check_id("subtask verb", msg.verb, NUM_VERBS, VERBS),
-            _check_id("subtask target object", msg.target, NUM_OBJECTS))
+    """(verb, target) of a SubtaskArguments message; its other fields are checked too (a bag's reader learns
+    from them)."""
+    verb = _check_id("subtask verb", msg.verb, NUM_VERBS, VERBS)
+    target = _check_id("subtask target object", msg.target, NUM_OBJECTS)
+    _check_name("subtask verb_name", msg.verb_name, VERBS[verb])
+    _check_name("subtask target_name", msg.target_name, OBJECTS[target])
+    _check_probability("subtask update_probability", msg.update_probability)
+    _check_probabilities("subtask pointer_distribution", msg.pointer_distribution, range(MAX_INSTRUCTIONS + 1))
+    if msg.shift not in (-1, 0, 1):
+        raise Rejected(f"subtask shift {msg.shift}, expected -1, 0 or 1")
+    return verb, target
 
 
 # ---------------------------------------------------------------- action
@@ -212,7 +260,15 @@ def action_msg(episode: int, step: int, action: int, probability: float = 1.0, p
 
 
 def action_from_msg(msg) -> int:
-    return _check_id("action", msg.action, NUM_ACTIONS)
+    """The action id of an Action message; its name and probabilities are checked too (a bag's reader learns
+    off-policy from them)."""
+    action = _check_id("action", msg.action, NUM_ACTIONS)
+    _check_name("action_name", msg.action_name, ACTIONS[action])
+    _check_probability("action probability", msg.probability)
+    if len(msg.probabilities) not in (0, NUM_ACTIONS):
+        raise Rejected(f"action probabilities has {len(msg.probabilities)} entries, expected 0 or {NUM_ACTIONS}")
+    _check_probabilities("action probabilities", msg.probabilities, range(NUM_ACTIONS + 1))
+    return action
 
 
 # ---------------------------------------------------------------- episode summary
