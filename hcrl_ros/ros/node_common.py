@@ -136,6 +136,7 @@ class RoundNode(Node):
         self._cpu_marks = None  # (rounds, process CPU s) at the first and the latest round
         self.run_id: str | None = None  # the env run whose observations this node follows
         self.run_changes = 0            # times the observations' run id changed (an env restarted)
+        self.episode_digest = ""        # instructions_digest of the episode of the observations followed
 
     def count_round(self) -> None:
         """One more round answered; keeps this process's CPU time per round (in stats())."""
@@ -179,12 +180,17 @@ class RoundNode(Node):
         may have missed our answers)."""
         key = (msg.episode, msg.step)
         try:
-            run_id, _ = C.observation_binding(msg)
+            run_id, digest = C.observation_binding(msg)
         except C.Rejected as err:
             self.reject("observation", "invalid", f"episode {key[0]} step {key[1]}: {err}")
             return None
         new_run = run_id != self.run_id
         kind = classify_next(key, None if new_run else self.current)
+        if kind == "ok" and not new_run and self.current is not None and key[0] == self.current[0] \
+                and digest != self.episode_digest:  # an episode keeps its list: another digest is not the env's
+            self.reject("observation", "mismatched", f"episode {key[0]} step {key[1]}: digest {digest}, the "
+                                                     f"episode's is {self.episode_digest}")
+            return None
         if kind != "ok":
             self.reject("observation", kind, f"episode {key[0]} step {key[1]} (current: {self.current})")
             if kind == "duplicate" and on_duplicate is not None:
@@ -204,6 +210,7 @@ class RoundNode(Node):
                 throttle_duration_sec=5.0)
             self.run_id, self.current = run_id, None
             self.on_new_run()
+        self.episode_digest = digest
         self.hop["observation"].add(self.age(msg.header.stamp))
         return grid
 
