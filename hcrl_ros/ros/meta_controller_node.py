@@ -191,7 +191,9 @@ class MetaControllerNode(RoundNode):
                 self.reject("instructions", kind, reason)
         self.done, self.answered = self.info.done, False
         self.termination = self.pending.pop(key, None)
-        self.pending = {k: v for k, v in self.pending.items() if k > key}
+        for early in [k for k in self.pending if k < key]:  # kept for a round that never came
+            del self.pending[early]
+            self.reject("termination", "stale", f"episode {early[0]} step {early[1]} (kept early; now {key})")
         self.decision = None
         self._try_answer()
 
@@ -213,6 +215,8 @@ class MetaControllerNode(RoundNode):
             self._try_answer()
             return
         kind = classify_next(key, self.current)
+        if kind == "ok" and self.current is not None and key[0] > self.current[0] + 1:
+            kind = "out_of_order"  # an early termination answers the next observation: (e, s + 1) or (e + 1, 0)
         if kind == "ok":  # ahead of its observation (topics are not ordered): keep it for that round
             if key in self.pending:
                 self.reject("termination", "duplicate", f"episode {key[0]} step {key[1]} (early)")
