@@ -151,8 +151,8 @@ def _rekey(msg, mutation: str, offset: int):
         msg.episode, msg.step = (e, s - offset) if s >= offset else (max(0, e - 1), s)
     elif mutation == "future_step":
         msg.step = s + FAR + offset
-    elif mutation == "future_episode":
-        msg.episode, msg.step = e + FAR + offset, 1 + offset  # step 0 of a later episode would start it
+    elif mutation == "future_episode":  # an observation of a later episode's step 0 would start it; an answer's
+        msg.episode, msg.step = e + FAR + offset, 1 + offset if isinstance(msg, M.Observation) else 0
     return msg
 
 
