@@ -48,9 +48,12 @@ def _check_hex_id(what: str, value: str) -> str:
     return value
 
 
+PROBABILITY_SLACK = 1e-5  # a learned pointer (float32 sums of products) may exceed 1 by an ulp or two
+
+
 def _check_probability(what: str, value: float) -> float:
     value = float(value)
-    if not 0.0 <= value <= 1.0:  # NaN fails both comparisons
+    if not 0.0 <= value <= 1.0 + PROBABILITY_SLACK:  # NaN fails both comparisons
         raise Rejected(f"{what} {value} outside 0..1")
     return value
 
