@@ -32,7 +32,7 @@ from hcrl_ros.bags import iter_messages
 from hcrl_ros.ros.bench_nodes import reference_episodes
 from hcrl_ros.ros.qos import spin_until as qos_spin_until
 from hcrl_ros.ros.qos import (
-    ACTION_TOPIC, EPISODE_SUMMARY_TOPIC, INSTRUCTIONS_TOPIC, OBSERVATION_TOPIC, ROUND_QOS,
+    ACTION_TOPIC, EPISODE_SUMMARY_TOPIC, INSTRUCTIONS_TOPIC, OBSERVATION_TOPIC,
     SUBTASK_TOPIC, SUMMARY_QOS, TERMINATION_TOPIC,
 )
 from hcrl_ros.world.objects import NUM_ACTIONS, NUM_OBJECTS
@@ -46,7 +46,9 @@ ROUND_TOPICS = {OBSERVATION_TOPIC: M.Observation, TERMINATION_TOPIC: M.Terminati
 # which node subscribes which fuzzed topic
 INPUTS = {"env": (ACTION_TOPIC,), "meta_controller": (OBSERVATION_TOPIC, INSTRUCTIONS_TOPIC, TERMINATION_TOPIC),
           "subtask_controller": (OBSERVATION_TOPIC, SUBTASK_TOPIC)}
-# deep enough that none of a burst is replaced before it is delivered. keep_last, not keep_all: with keep_all
+# The fuzzer's publishers and readers: deep enough that nothing is replaced before a reader that falls behind
+# has it (with the round topics' depth of 100, a reader sometimes lost 2-4 fuzzed observations, 20 kB each,
+# for good: gone from the publisher's history before it was acknowledged). keep_last, not keep_all: with keep_all
 # readers here the env counted ~120 more duplicate actions than were published or re-sent (probably
 # publish_with_retry's second copies, after a publish this slow reader had blocked)
 FUZZ_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
@@ -56,9 +58,7 @@ FUZZ_LIST_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=Du
 
 # ---------------------------------------------------------------- what to send (hypothesis strategies)
 BAD_FLOATS = st.sampled_from([math.nan, math.inf, -math.inf, -0.5, 1.5, 1e30])
-# bytes: ~1000 times a field's size. With 200 kB fields, 2 or 4 of ~77 fuzzed observations went uncounted by the
-# meta controller on a loaded machine (the subtask controller counted them all; cause not found)
-HUGE = 20_000
+HUGE = 20_000  # bytes: ~1000 times a field's size
 HUGE_TEXT = st.integers(1, HUGE).map(lambda n: "x" * n)
 BAD_HEX = st.one_of(st.text(max_size=40).filter(lambda s: not re.fullmatch(r"[0-9a-f]{16}", s)), HUGE_TEXT,
                     st.just("0123456789ABCDEF"))
@@ -200,7 +200,7 @@ def _bad_list(real, field: str, value, run_id: str):
         msg.run_id = value if value != run_id else "f" * 16
     elif field == "episode":  # the env's run, another (valid) list: mismatched, stale or waiting as a candidate
         msg.episode = max(0, msg.episode + value)
-        msg.texts, msg.kinds, msg.objects = ["Visit cow"], bytes([0]), bytes([6])
+        msg.texts, msg.kinds, msg.objects = ["Visit cow"], bytes([0]), bytes([0])
         if list(real.texts) == ["Visit cow"]:
             msg.texts, msg.objects = ["Visit pig"], bytes([2])
     else:
@@ -217,7 +217,7 @@ class Fuzzer:
         self.mutations: Counter = Counter()      # per (topic, mutation)
         self.last: dict = {}                     # topic -> the last real message
         self.summaries = []
-        self.pubs = {t: node.create_publisher(k, t, ROUND_QOS) for t, k in ROUND_TOPICS.items()}
+        self.pubs = {t: node.create_publisher(k, t, FUZZ_QOS) for t, k in ROUND_TOPICS.items()}
         self.pubs[INSTRUCTIONS_TOPIC] = node.create_publisher(M.InstructionList, INSTRUCTIONS_TOPIC, FUZZ_LIST_QOS)
         for topic, kind in ROUND_TOPICS.items():
             node.create_subscription(kind, topic, partial(self._on_message, topic), FUZZ_QOS)
