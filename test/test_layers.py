@@ -14,6 +14,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "hcrl_ros"
 ALLOWED = {
     "options": set(),  # the flag generator: dataclass fields -> argparse flags (standard library only)
     "world": set(),
+    "world3d": {"world"},  # the 3D block world: shares the 2D world's rewards and StepInfo
     "protocol": {"world"},
     "agents": {"world", "protocol"},
     "bags": {"world", "protocol"},

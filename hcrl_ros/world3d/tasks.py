@@ -1,0 +1,102 @@
+"""Instructions of the 3D world and its Table 3 splits (docs/design.md §8).
+
+An instruction is (verb, colour): `Visit X`, `Pick up X`, `Transform X`, with no `all` (paper §6.5). 3 verbs
+x 6 target colours = 18 instructions; 12 seen, 6 unseen, chosen as a Latin square so that every unseen
+pair's verb is seen with 4 other colours and its colour with the 2 other verbs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..world.objects import NUM_VERBS, VERBS
+from .blocks import COLOUR_ID, COLOURS, TARGET_COLOURS
+
+VERB_TEXT: tuple[str, ...] = ("Visit", "Pick up", "Transform")
+MAX_INSTRUCTIONS = 20
+
+
+@dataclass(frozen=True, order=True)
+class Instruction3D:
+    verb: int
+    colour: int
+
+    def __post_init__(self):
+        if not 0 <= self.verb < NUM_VERBS:
+            raise ValueError(f"verb id {self.verb} out of range 0..{NUM_VERBS - 1}")
+        if self.colour not in TARGET_COLOURS:
+            raise ValueError(f"colour id {self.colour} is no instruction target (targets: "
+                             f"{', '.join(COLOURS[c] for c in TARGET_COLOURS)})")
+
+    @property
+    def text(self) -> str:
+        return f"{VERB_TEXT[self.verb]} {COLOURS[self.colour]}"
+
+    def __str__(self) -> str:
+        return self.text
+
+
+def parse_instruction(text: str) -> Instruction3D:
+    """'Pick up red' -> Instruction3D(pick_up, red). Case and extra spaces are ignored."""
+    words = text.lower().replace("_", " ").split()
+    if not words:
+        raise ValueError("empty instruction")
+    for verb, head in enumerate(VERB_TEXT):
+        head = head.lower().split()
+        if words[: len(head)] == head:
+            rest = words[len(head):]
+            if len(rest) != 1:
+                raise ValueError(f"instruction {text!r}: expected one colour after {VERB_TEXT[verb]!r}, "
+                                 f"got {' '.join(rest)!r}")
+            targets = [COLOURS[c] for c in TARGET_COLOURS]
+            if rest[0] not in targets:
+                raise ValueError(f"instruction {text!r}: unknown colour {rest[0]!r} (known: {', '.join(targets)})")
+            return Instruction3D(verb, COLOUR_ID[rest[0]])
+    raise ValueError(f"instruction {text!r}: unknown verb {words[0]!r} (expected one of: {', '.join(VERB_TEXT)})")
+
+
+def parse_instruction_list(text: str) -> list[Instruction3D]:
+    """Instructions separated by ';' or newlines, e.g. 'Visit red; Transform blue'."""
+    parts = [p.strip() for p in text.replace("\n", ";").split(";") if p.strip()]
+    if not parts:
+        raise ValueError("empty instruction list")
+    return [parse_instruction(p) for p in parts]
+
+
+ALL_INSTRUCTIONS: tuple[Instruction3D, ...] = tuple(
+    Instruction3D(v, c) for v in range(NUM_VERBS) for c in TARGET_COLOURS)
+# Unseen: each verb with two colours, each colour with one verb (Latin square over verbs x colours).
+UNSEEN_INSTRUCTIONS: tuple[Instruction3D, ...] = tuple(sorted(
+    Instruction3D(VERBS.index(v), COLOUR_ID[c]) for v, c in (
+        ("visit", "red"), ("visit", "blue"), ("pick_up", "yellow"), ("pick_up", "brown"),
+        ("transform", "purple"), ("transform", "black"))))
+SEEN_INSTRUCTIONS: tuple[Instruction3D, ...] = tuple(i for i in ALL_INSTRUCTIONS if i not in set(UNSEEN_INSTRUCTIONS))
+
+
+@dataclass(frozen=True)
+class Split3D:
+    name: str
+    instructions: tuple[Instruction3D, ...]
+    max_instructions: int  # Table 3's "num of instructions"
+    max_steps: int
+
+    @property
+    def table(self) -> np.ndarray:
+        """[T, 2] int64 (verb, colour) of the split's instructions."""
+        return np.array([(i.verb, i.colour) for i in self.instructions], dtype=np.int64)
+
+
+# Step limits: 2D's Table 8 limits scaled by 2.5 for the turns a first-person agent needs (docs/design.md §8).
+SPLITS: dict[str, Split3D] = {s.name: s for s in (
+    Split3D("train", SEEN_INSTRUCTIONS, 4, 150),
+    Split3D("test1", SEEN_INSTRUCTIONS, 20, 625),
+    Split3D("test2", UNSEEN_INSTRUCTIONS, 20, 625),
+)}
+
+
+def get_split(name: str) -> Split3D:
+    try:
+        return SPLITS[name]
+    except KeyError:
+        raise ValueError(f"unknown 3D split {name!r} (known: {', '.join(SPLITS)})") from None

@@ -1,0 +1,287 @@
+"""The batched 3D block world: B first-person episodes stepped at once with NumPy array code
+(paper §6.5; docs/design.md §8 fixes what the paper leaves open).
+
+Rules:
+- 9 actions: no-op, look left / right (yaw -/+ 90 degrees), look up / down (pitch +/- 45 degrees, 3 levels),
+  move forward / backward one cell along the yaw, pick up (removes the block in front), transform (turns
+  the block in front black). "In front" is the cell next to the agent along its yaw, whatever the pitch.
+- Walls and blocks stop movement; walls cannot be picked up or transformed.
+- -0.1 every step, +0.9 for transforming the green block, +1 when the last instruction is done (the episode
+  ends); the episode also ends at the step limit (the 2D world's rewards).
+- The green block: at most one; while absent it appears on a random empty cell (not the agent's) with a
+  fixed probability per step, and vanishes after `green_lifetime` steps unless picked up or transformed.
+- Instructions advance strictly in order. `Visit X` is done while the agent faces an X (the block in front
+  after the step); `Pick up X` / `Transform X` when it picks up / transforms an X. After an instruction is
+  done, the following `Visit`s that already hold (the block faced) are done in the same step.
+
+Finished episodes are reset inside `step` from a pool of generated episodes; the observation is the
+first-person image [B, 3, 64, 64] uint8 from `render.BatchRenderer`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..world.world import StepInfo
+from . import generation
+from .blocks import (
+    BLACK, EMPTY, ENEMY_TRANSFORM_REWARD, FIRST_BLOCK, GREEN, GREEN_APPEAR_PROB, GREEN_LIFETIME, GRID_SIZE,
+    LIST_DONE_REWARD, LOOK_DOWN, LOOK_LEFT, LOOK_RIGHT, LOOK_UP, MOVE_BACKWARD, MOVE_FORWARD, NUM_ACTIONS,
+    PICK_UP, PICK_UP_ACTION, STEP_PENALTY, TRANSFORM, TRANSFORM_ACTION, VISIT, YAW_OFFSETS,
+)
+from .render import BatchRenderer, check_poses
+from .tasks import MAX_INSTRUCTIONS, Instruction3D, get_split
+
+G = GRID_SIZE
+
+
+@dataclass(frozen=True)
+class World3DConfig:
+    """What episodes look like: a split's lists, or one fixed list (`instructions`)."""
+    split: str = "train"
+    num_instructions: tuple[int, ...] | None = None  # lengths drawn uniformly; default: the split's maximum
+    instructions: tuple[Instruction3D, ...] | None = None
+    max_steps: int | None = None  # default: the split's limit
+    wall_density: tuple[float, float] = (0.0, 0.2)    # of the cells inside the outer ring
+    block_density: tuple[float, float] = (0.0, 0.1)  # extra blocks beyond the list's, ditto
+    max_blocks_per_colour: int = 2  # extra blocks of a colour beyond what the list needs
+    green_appear_prob: float = GREEN_APPEAR_PROB
+    green_lifetime: int = GREEN_LIFETIME
+
+    def __post_init__(self):
+        split = get_split(self.split)
+        for n in self.num_instructions or ():
+            if not 1 <= n <= split.max_instructions:
+                raise ValueError(f"num_instructions {n} outside 1..{split.max_instructions} of split {self.split!r}")
+        if self.instructions is not None and not 1 <= len(self.instructions) <= MAX_INSTRUCTIONS:
+            raise ValueError(f"an instruction list holds 1..{MAX_INSTRUCTIONS} instructions, got {len(self.instructions)}")
+        for name in ("wall_density", "block_density"):
+            lo, hi = getattr(self, name)
+            if not 0.0 <= lo <= hi <= 0.5:
+                raise ValueError(f"{name} {(lo, hi)} must satisfy 0 <= low <= high <= 0.5")
+        if not 0.0 <= self.green_appear_prob <= 1.0:
+            raise ValueError(f"green_appear_prob {self.green_appear_prob} outside 0..1")
+        if self.green_lifetime < 1:
+            raise ValueError(f"green_lifetime must be >= 1, got {self.green_lifetime}")
+
+    @property
+    def step_limit(self) -> int:
+        return self.max_steps if self.max_steps is not None else get_split(self.split).max_steps
+
+    @property
+    def lengths(self) -> tuple[int, ...]:
+        return self.num_instructions or (get_split(self.split).max_instructions,)
+
+
+class BatchedWorld3D:
+    """B episodes of the 3D block world. `reset()` once, then `step(actions)` forever (auto-reset)."""
+
+    def __init__(self, num_envs: int, config: World3DConfig = World3DConfig(), seed: int | None = 0,
+                 pool_size: int | None = None, renderer: BatchRenderer | None = None):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.num_envs = B = num_envs
+        self.config = config
+        self.rng = np.random.default_rng(seed)
+        self.max_steps = config.step_limit
+        self.renderer = renderer or BatchRenderer()
+        self._pool_size = pool_size or max(64, min(4 * B, 8192))
+        self._pool: generation.Episodes3D | None = None
+        self._pool_next = 0
+        self.cells = np.zeros((B, G, G), dtype=np.int8)
+        self.agent = np.zeros((B, 2), dtype=np.int64)
+        self.yaw = np.zeros(B, dtype=np.int64)
+        self.pitch = np.zeros(B, dtype=np.int64)
+        self.green_age = np.full(B, -1, dtype=np.int64)  # -1: no green block
+        self.green_pos = np.zeros((B, 2), dtype=np.int64)
+        self.instructions = np.zeros((B, MAX_INSTRUCTIONS, 2), dtype=np.int64)
+        self.num_instructions = np.zeros(B, dtype=np.int64)
+        self.current_instruction = np.zeros(B, dtype=np.int64)
+        self.steps = np.zeros(B, dtype=np.int64)
+        self.episode_return = np.zeros(B, dtype=np.float64)
+        self.episode_id = np.zeros(B, dtype=np.int64)
+        self.obs = np.zeros((B, 3, self.renderer.size, self.renderer.size), dtype=np.uint8)
+        self._terminal_obs = np.zeros_like(self.obs)
+        self._rows = np.arange(B)
+        self._fixed = None if config.instructions is None else np.array(
+            [(i.verb, i.colour) for i in config.instructions], dtype=np.int64)
+
+    # ------------------------------------------------------------------ episodes
+    def _draw(self, k: int) -> generation.Episodes3D:
+        parts = []
+        while k:
+            if self._pool is None or self._pool_next >= len(self._pool):
+                c = self.config
+                self._pool = generation.generate(
+                    self.rng, self._pool_size, split=get_split(c.split), lengths=c.lengths, fixed_list=self._fixed,
+                    wall_density=c.wall_density, block_density=c.block_density,
+                    max_blocks_per_colour=c.max_blocks_per_colour)
+                self._pool_next = 0
+            take = min(k, len(self._pool) - self._pool_next)
+            parts.append(self._pool.take(slice(self._pool_next, self._pool_next + take)))
+            self._pool_next += take
+            k -= take
+        return parts[0] if len(parts) == 1 else generation.Episodes3D.concatenate(parts)
+
+    def reset(self) -> np.ndarray:
+        """Start a fresh episode in every row; returns the observation buffer [B, 3, 64, 64] uint8."""
+        self._reset_rows(self._rows)
+        return self.obs
+
+    def load_episodes(self, episodes: generation.Episodes3D, rows=None) -> np.ndarray:
+        """Start the given episodes in `rows` (default: all) instead of generated ones."""
+        rows = self._rows if rows is None else np.atleast_1d(np.asarray(rows, dtype=np.int64))
+        if len(episodes) != len(rows):
+            raise ValueError(f"{len(episodes)} episodes for {len(rows)} rows")
+        if len(np.unique(rows)) != len(rows) or ((rows < 0) | (rows >= self.num_envs)).any():
+            raise ValueError(f"rows must be distinct and in 0..{self.num_envs - 1}, got {rows.tolist()}")
+        check_poses(episodes.cells, episodes.agent, episodes.yaw, np.zeros(len(rows), dtype=np.int64))
+        if ((episodes.cells == FIRST_BLOCK + GREEN).reshape(len(rows), -1).sum(1) > 1).any():
+            raise ValueError("at most one green block per episode")
+        self._reset_rows(rows, episodes)
+        return self.obs
+
+    def _reset_rows(self, rows: np.ndarray, ep: generation.Episodes3D | None = None):
+        ep = self._draw(len(rows)) if ep is None else ep
+        self.cells[rows] = ep.cells
+        self.agent[rows] = ep.agent
+        self.yaw[rows] = ep.yaw
+        self.pitch[rows] = 0
+        self.instructions[rows] = ep.instructions
+        self.num_instructions[rows] = ep.num_instructions
+        self.current_instruction[rows] = 0
+        self.steps[rows] = 0
+        self.episode_return[rows] = 0.0
+        self.episode_id[rows] += 1
+        green = np.argwhere(ep.cells == FIRST_BLOCK + GREEN)  # (row in ep, r, c); at most one per row
+        self.green_age[rows] = -1
+        self.green_age[rows[green[:, 0]]] = 0
+        self.green_pos[rows[green[:, 0]]] = green[:, 1:]
+        self.obs[rows] = self.renderer.render(self.cells[rows], self.agent[rows], self.yaw[rows], self.pitch[rows])
+
+    # ------------------------------------------------------------------ step
+    def check_actions(self, actions) -> np.ndarray:
+        a = np.asarray(actions)
+        if a.shape != (self.num_envs,):
+            raise ValueError(f"expected an action batch of shape ({self.num_envs},), got shape {a.shape}")
+        if not np.issubdtype(a.dtype, np.integer):
+            raise ValueError(f"actions must be integers, got dtype {a.dtype}")
+        bad = (a < 0) | (a >= NUM_ACTIONS)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"action {int(a[i])} (episode {i}) out of range 0..{NUM_ACTIONS - 1}")
+        return a.astype(np.int64, copy=False)
+
+    def front(self) -> tuple[np.ndarray, np.ndarray]:
+        """(row [B], column [B]) of the cell in front of each agent (inside the map: the ring is walls)."""
+        offset = YAW_OFFSETS[self.yaw]
+        return self.agent[:, 0] + offset[:, 0], self.agent[:, 1] + offset[:, 1]
+
+    def facing_colour(self) -> np.ndarray:
+        """int64 [B]: colour of the block in front, -1 for none."""
+        fr, fc = self.front()
+        code = self.cells[self._rows, fr, fc].astype(np.int64)
+        return np.where(code >= FIRST_BLOCK, code - FIRST_BLOCK, -1)
+
+    def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, StepInfo]:
+        """Apply one action per episode. Returns (obs [B,3,64,64] uint8, reward [B] float32, done [B] bool,
+        info). The obs buffer is the world's own: copy it to keep it. Rows that finished were already reset:
+        obs shows their next episode, info describes the one that ended (its last image in
+        info.terminal_observation)."""
+        a = self.check_actions(actions)
+        rows = self._rows
+        reward = np.full(self.num_envs, STEP_PENALTY)
+
+        self.yaw = (self.yaw + (a == LOOK_RIGHT) - (a == LOOK_LEFT)) % 4
+        self.pitch = np.clip(self.pitch + (a == LOOK_UP) - (a == LOOK_DOWN), -1, 1)
+        m = np.flatnonzero((a == MOVE_FORWARD) | (a == MOVE_BACKWARD))
+        if len(m):
+            sign = np.where(a[m] == MOVE_FORWARD, 1, -1)[:, None]
+            target = self.agent[m] + sign * YAW_OFFSETS[self.yaw[m]]
+            ok = self.cells[m, target[:, 0], target[:, 1]] == EMPTY
+            self.agent[m[ok]] = target[ok]
+
+        picked = np.full(self.num_envs, -1, dtype=np.int64)
+        transformed = np.full(self.num_envs, -1, dtype=np.int64)
+        k = np.flatnonzero((a == PICK_UP_ACTION) | (a == TRANSFORM_ACTION))
+        if len(k):
+            fr, fc = (x[k] for x in self.front())
+            code = self.cells[k, fr, fc].astype(np.int64)
+            ok = code >= FIRST_BLOCK
+            k, fr, fc, colour = k[ok], fr[ok], fc[ok], code[ok] - FIRST_BLOCK
+            is_transform = a[k] == TRANSFORM_ACTION
+            picked[k[~is_transform]] = colour[~is_transform]
+            transformed[k[is_transform]] = colour[is_transform]
+            self.cells[k, fr, fc] = np.where(is_transform, FIRST_BLOCK + BLACK, EMPTY)
+            was_green = colour == GREEN
+            self.green_age[k[was_green]] = -1
+            reward[k[is_transform & was_green]] += ENEMY_TRANSFORM_REWARD
+
+        self._step_green()
+        visited = self.facing_colour()
+
+        before = self.current_instruction.copy()
+        verb, colour = self.current_subtask()
+        event = np.where(verb == VISIT, visited, np.where(verb == PICK_UP, picked, transformed))
+        done_now = (self.current_instruction < self.num_instructions) & (event == colour)
+        self.current_instruction += done_now
+        if done_now.any():
+            self._cascade(rows[done_now], visited)
+
+        self.steps += 1
+        success = (self.current_instruction >= self.num_instructions) & (before < self.num_instructions)
+        reward[success] += LIST_DONE_REWARD
+        timeout = ~success & (self.steps >= self.max_steps)
+        done = success | timeout
+        self.episode_return += reward
+        info = StepInfo(success=success, timeout=timeout, steps=self.steps.copy(),
+                        episode_return=self.episode_return.copy(), instructions_completed=self.current_instruction.copy(),
+                        num_instructions=self.num_instructions.copy(), visited=visited, picked=picked,
+                        transformed=transformed)
+        self.obs[:] = self.renderer.render(self.cells, self.agent, self.yaw, self.pitch)
+        if done.any():
+            finished = rows[done]
+            self._terminal_obs[finished] = self.obs[finished]
+            info.terminal_observation = self._terminal_obs
+            self._reset_rows(finished)
+        return self.obs, reward.astype(np.float32), done, info
+
+    def current_subtask(self) -> tuple[np.ndarray, np.ndarray]:
+        """(verb [B], colour [B]) of each episode's current instruction (the last one once all are done)."""
+        i = np.minimum(self.current_instruction, np.maximum(self.num_instructions - 1, 0))
+        cur = self.instructions[self._rows, i]
+        return cur[:, 0], cur[:, 1]
+
+    def _cascade(self, rows, visited):
+        """After an instruction is done, the next `Visit`s of the colour faced are done too."""
+        while len(rows):
+            rows = rows[self.current_instruction[rows] < self.num_instructions[rows]]
+            cur = self.instructions[rows, self.current_instruction[rows]]
+            rows = rows[(cur[:, 0] == VISIT) & (cur[:, 1] == visited[rows])]
+            self.current_instruction[rows] += 1
+
+    def _step_green(self):
+        c = self.config
+        alive = np.flatnonzero(self.green_age >= 0)
+        if len(alive):
+            self.green_age[alive] += 1
+            old = alive[self.green_age[alive] >= c.green_lifetime]
+            self.cells[old, self.green_pos[old, 0], self.green_pos[old, 1]] = EMPTY
+            self.green_age[old] = -1
+        if c.green_appear_prob > 0:
+            absent = np.flatnonzero((self.green_age < 0) & (self.rng.random(self.num_envs) < c.green_appear_prob))
+            if len(absent):
+                free = self.cells[absent] == EMPTY
+                free[np.arange(len(absent)), self.agent[absent, 0], self.agent[absent, 1]] = False
+                cells = generation.pick_cells(self.rng, free)
+                ok = cells[:, 0] >= 0
+                absent, cells = absent[ok], cells[ok]
+                self.cells[absent, cells[:, 0], cells[:, 1]] = FIRST_BLOCK + GREEN
+                self.green_pos[absent] = cells
+                self.green_age[absent] = 0
+
+    # ------------------------------------------------------------------ views
+    def instruction_list(self, row: int) -> list[Instruction3D]:
+        return [Instruction3D(int(v), int(c)) for v, c in self.instructions[row, : self.num_instructions[row]]]
+
