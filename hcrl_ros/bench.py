@@ -9,6 +9,10 @@ episode generation, drawn from the world's pool, is included), on the train spli
 B = 1, 128, 1024, 8192. The baseline is a plain Python loop over single episodes: K separate
 `BatchedWorld(1)` objects stepped one after the other, measured in the same run (`speedup` = batched
 episode-steps/s over the loop's). NumPy runs with one thread (OMP/BLAS thread variables set to 1).
+
+`world --world 3d`: the 3D block world's first-person frames/s (docs/design.md §8) with random actions,
+resets included, at B = 256 by default: the batched world with its fast renderer, the reference ray caster
+rendering the same states, and the 2D world's steps/s at the same B, all in the same run.
 """
 from __future__ import annotations
 
@@ -34,6 +38,7 @@ BENCHMARKS: dict[str, str] = {
 }
 
 TARGET_STEPS_PER_S = 2_000_000  # at B = 1024 on one core (the issue's target)
+TARGET_FRAMES_PER_S_3D = 5_000   # 3D world, B >= 256, one core (issue 21)
 
 
 REPEATS = 5  # each cell is timed in this many slices; the best slice is reported (shared, noisy machines)
@@ -98,8 +103,89 @@ def measure_python_loop(split: str, k: int, min_seconds: float, seed: int = 0) -
     return {"split": split, "batch": 1, "worlds": k, **r, "us_per_episode_step": 1e6 / r["steps_per_s"]}
 
 
+def measure_world3d(split: str, batch: int, min_seconds: float, seed: int = 0) -> dict:
+    """3D world steps (= first-person frames) per second, random actions, resets included."""
+    from .world3d.blocks import NUM_ACTIONS
+    from .world3d.world import BatchedWorld3D, World3DConfig
+    world = BatchedWorld3D(batch, World3DConfig(split=split), seed=seed)
+    world.reset()
+    rng = np.random.default_rng(seed + 1)
+    chunk = max(4, min(64, 16_384 // batch))
+    actions = rng.integers(0, NUM_ACTIONS, (chunk, batch))
+    world.step(actions[0])  # warm-up
+
+    def chunk_run():
+        for row in actions:
+            world.step(row)
+
+    r = _time_slices(chunk_run, chunk * batch, min_seconds)
+    return {"split": split, "batch": batch, "frames_per_s": r["steps_per_s"],
+            "median_frames_per_s": r["median_steps_per_s"], "frames": r["episode_steps"], "seconds": r["seconds"]}
+
+
+def measure_reference_render(split: str, images: int, seed: int = 0) -> dict:
+    """The reference ray caster's frames/s on `images` generated states with random poses."""
+    from .world3d.render import reference_render
+    from .world3d.world import BatchedWorld3D, World3DConfig
+    world = BatchedWorld3D(images, World3DConfig(split=split), seed=seed)
+    world.reset()
+    rng = np.random.default_rng(seed + 1)
+    pitch = rng.integers(-1, 2, images)
+    start = time.perf_counter()
+    reference_render(world.cells, world.agent, world.yaw, pitch)
+    elapsed = time.perf_counter() - start
+    return {"split": split, "images": images, "frames_per_s": images / elapsed, "seconds": round(elapsed, 4)}
+
+
+def bench_world3d(args: argparse.Namespace) -> dict:
+    batches = [int(b) for b in str(args.batch_sizes or "256").split(",")]
+    splits = [s.strip() for s in str(args.splits).split(",")]
+    seconds = float(args.seconds)
+    rows = []
+    for split in splits:
+        reference = measure_reference_render(split, 16)
+        for b in batches:
+            r = measure_world3d(split, b, seconds)
+            two_d = measure_batched("train" if split == "train" else "test1", b, seconds)
+            r["reference_frames_per_s"] = reference["frames_per_s"]
+            r["speedup_vs_reference"] = r["frames_per_s"] / reference["frames_per_s"]
+            r["world2d_steps_per_s"] = two_d["steps_per_s"]
+            r["ratio_to_world2d"] = r["frames_per_s"] / two_d["steps_per_s"]
+            rows.append(r)
+    at_target = [r for r in rows if r["batch"] >= 256]
+    result = {
+        "benchmark": "world", "world": "3d", "actions": "uniformly random",
+        "resets": "included (finished episodes reset inside step from the world's pool of generated episodes)",
+        "image": "3x64x64 RGB uint8, fast renderer (per-pose ray classes)",
+        "baselines": "the reference ray caster on 16 states of the split, and the 2D world at the same B, same run",
+        "timing": f"best of {REPEATS} slices per cell (median also given)",
+        "threads": {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
+        "numpy": np.__version__, "python": platform.python_version(), "machine": platform.machine(),
+        "target_frames_per_s": TARGET_FRAMES_PER_S_3D,
+        "meets_target": {f"{r['split']}@{r['batch']}": r["frames_per_s"] >= TARGET_FRAMES_PER_S_3D for r in at_target}
+        or None,
+        "results": rows,
+    }
+    if not args.json:
+        print(f"3D world frames/s (64x64 RGB), random actions, resets included; numpy {np.__version__}, 1 thread; "
+              f">= {seconds:g} s per cell, best of {REPEATS} slices (median beside)")
+        print(f"{'split':<7} {'B':>6} {'frames/s':>10} {'(median)':>10} {'reference':>10} {'vs ref':>8} "
+              f"{'2D steps/s':>12} {'3D/2D':>7}")
+        for r in rows:
+            print(f"{r['split']:<7} {r['batch']:>6} {r['frames_per_s']:>10,.0f} {r['median_frames_per_s']:>10,.0f} "
+                  f"{r['reference_frames_per_s']:>10,.1f} {r['speedup_vs_reference']:>7.0f}x "
+                  f"{r['world2d_steps_per_s']:>12,.0f} {r['ratio_to_world2d']:>7.4f}")
+        for r in at_target:
+            verdict = "meets" if r["frames_per_s"] >= TARGET_FRAMES_PER_S_3D else "below"
+            print(f"B={r['batch']} {r['split']}: {r['frames_per_s']:,.0f} frames/s, {verdict} the "
+                  f"{TARGET_FRAMES_PER_S_3D:,} target")
+    return result
+
+
 def bench_world(args: argparse.Namespace) -> dict:
-    batches = [int(b) for b in str(args.batch_sizes).split(",")]
+    if getattr(args, "world", "2d") == "3d":
+        return bench_world3d(args)
+    batches = [int(b) for b in str(args.batch_sizes or "1,128,1024,8192").split(",")]
     splits = [s.strip() for s in str(args.splits).split(",")]
     seconds = float(args.seconds)
     rows, loops = [], {}

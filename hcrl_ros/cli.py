@@ -199,8 +199,11 @@ def add_bench_arguments(parser):
                                        "through the ROS nodes), recorder (messages/s the recorder node writes), "
                                        "train (each trainer's samples/s per precision beside its bare network's)")
     parser.add_argument("--seconds", type=float, default=1.0, help="least time per measured cell (default 1)")
-    parser.add_argument("--batch-sizes", default="1,128,1024,8192", help="world: batch sizes (default 1,128,1024,8192)")
-    parser.add_argument("--splits", default="train,test1", help="world: splits (default train,test1)")
+    parser.add_argument("--batch-sizes", default=None,
+                        help="world: batch sizes (default 1,128,1024,8192; with --world 3d: 256)")
+    parser.add_argument("--world", default="2d", choices=("2d", "3d"),
+                        help="world: the 2D grid world or the 3D block world (docs/design.md §8; default 2d)")
+    parser.add_argument("--splits", default="train,test1", help="world: splits (default train,test1; 3D: train, test1, test2)")
     parser.add_argument("--rounds", type=int, default=2000,
                         help="nodes: lock-step rounds measured per configuration (default 2000)")
     parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"),

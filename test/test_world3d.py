@@ -264,3 +264,14 @@ def test_a_block_in_front_fills_the_image_and_walls_occlude():
 """, 0, "Visit blue")
     red = (hidden.obs[0, 0] > 150) & (hidden.obs[0, 1] < 80) & (hidden.obs[0, 2] < 80)
     assert not red.any()  # the wall hides the red block
+
+
+def test_bench_world_3d_reports_frames_beside_the_reference_and_the_2d_world():
+    import argparse
+
+    from hcrl_ros.bench import bench_world
+    result = bench_world(argparse.Namespace(world="3d", batch_sizes="8", splits="train", seconds=0.01, json=True))
+    (row,) = result["results"]
+    assert result["world"] == "3d" and row["batch"] == 8
+    assert row["frames_per_s"] > 0 and row["reference_frames_per_s"] > 0 and row["world2d_steps_per_s"] > 0
+    assert row["speedup_vs_reference"] == pytest.approx(row["frames_per_s"] / row["reference_frames_per_s"])
