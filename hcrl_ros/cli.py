@@ -311,6 +311,14 @@ def add_table2_arguments(parser):
     parser.add_argument("--no-progress", action="store_true")
 
 
+@command("table3", "hcrl_ros.training.table3:main",
+         "Table 3: the 3D block world's Shortest-Path and Near-Optimal experts on its splits, beside the paper")
+def add_table3_arguments(parser):
+    parser.add_argument("--episodes", type=int, default=1000, help="episodes a cell (default 1000)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true")
+
+
 @command("figure4", "hcrl_ros.training.meta_commands:figure4",
          "Figure 4: reward, success, steps and instructions done against list length (seen and unseen), as PNG")
 def add_figure4_arguments(parser):

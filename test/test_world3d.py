@@ -3,6 +3,8 @@ on hand-made maps, invariants and reward bookkeeping over random steps, bad pose
 against the reference ray caster on every pose."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -275,3 +277,23 @@ def test_bench_world_3d_reports_frames_beside_the_reference_and_the_2d_world():
     assert result["world"] == "3d" and row["batch"] == 8
     assert row["frames_per_s"] > 0 and row["reference_frames_per_s"] > 0 and row["world2d_steps_per_s"] > 0
     assert row["speedup_vs_reference"] == pytest.approx(row["frames_per_s"] / row["reference_frames_per_s"])
+
+
+# ------------------------------------------------------------------ experts
+def test_experts_solve_the_train_split_and_near_optimal_takes_the_green_block():
+    from hcrl_ros.world3d.experts import evaluate
+    results = {agent: evaluate(agent, "train", 40, seed=1, batch=40) for agent in ("shortest_path", "near_optimal")}
+    assert all(r["success"] == 1.0 and r["episodes"] == 40 for r in results.values()), results
+    # The green block's +0.9 shows: Near-Optimal earns more than Shortest-Path.
+    assert results["near_optimal"]["reward"] > results["shortest_path"]["reward"]
+
+
+def test_hcrl_table3_prints_the_experts_beside_the_paper(capsys):
+    from hcrl_ros.cli import main
+    assert main(["table3", "--episodes", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)["table3"]
+    assert out["paper"]["Ours"]["seen_20"]["reward"] == -15.60
+    assert set(out["ours"]) == {"Shortest-Path", "Near-Optimal"}
+    assert out["ours"]["Shortest-Path"]["unseen_20"]["split"] == "test2"
+    assert all(cell["success"] == 1.0 and cell["episodes"] == 2 for row in out["ours"].values() for cell in row.values())
+    assert main(["table3", "--episodes", "0"]) == 2

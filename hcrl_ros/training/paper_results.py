@@ -2,7 +2,7 @@
 
 - Table 1: the subtask controller without / with analogy-making (train and unseen subtasks).
 - Table 2: the meta controller, every row, Forgiving and Original worlds, Train and Test #1-#4.
-- Table 3: the 3D (Minecraft) environment (for completeness; this project has no 3D world).
+- Table 3: the 3D (Minecraft) environment (`hcrl table3` prints it beside the 3D block world's experts).
 - Table 4: injecting prior knowledge through analogy-making ('Interact with X' subtasks).
 - Table 5: hard vs. soft architecture (Original world).
 

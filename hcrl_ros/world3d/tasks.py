@@ -87,11 +87,12 @@ class Split3D:
         return np.array([(i.verb, i.colour) for i in self.instructions], dtype=np.int64)
 
 
-# Step limits: 2D's Table 8 limits scaled by 2.5 for the turns a first-person agent needs (docs/design.md §8).
+# Step limits: Table 8's, since the experts here take about as many steps as the 2D experts do in the paper
+# (docs/design.md §8).
 SPLITS: dict[str, Split3D] = {s.name: s for s in (
-    Split3D("train", SEEN_INSTRUCTIONS, 4, 150),
-    Split3D("test1", SEEN_INSTRUCTIONS, 20, 625),
-    Split3D("test2", UNSEEN_INSTRUCTIONS, 20, 625),
+    Split3D("train", SEEN_INSTRUCTIONS, 4, 60),
+    Split3D("test1", SEEN_INSTRUCTIONS, 20, 250),
+    Split3D("test2", UNSEEN_INSTRUCTIONS, 20, 250),
 )}
 
 
