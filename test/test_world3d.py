@@ -20,8 +20,8 @@ from hcrl_ros.world3d.tasks import (
 )
 from hcrl_ros.world3d.world import BatchedWorld3D, World3DConfig
 
-_CODE = {"#": WALL, ".": EMPTY, "A": EMPTY, **{c[0] if c != "black" and c != "brown" else {"black": "k", "brown": "n"}[c]:
-         FIRST_BLOCK + i for c, i in COLOUR_ID.items()}}
+_LETTERS = {"r": "red", "b": "blue", "g": "green", "y": "yellow", "n": "brown", "p": "purple", "k": "black"}
+_CODE = {"#": WALL, ".": EMPTY, "A": EMPTY, **{ch: FIRST_BLOCK + COLOUR_ID[name] for ch, name in _LETTERS.items()}}
 
 
 def episode(layout: str, yaw: int, instructions: str) -> generation.Episodes3D:
@@ -160,8 +160,7 @@ def test_walls_cannot_be_picked_up_and_out_of_order_actions_do_not_advance():
     assert tuple(w.agent[0]) == (10, 5)
     _, _, _, info = w.step([PICK_UP_ACTION])
     assert w.cells[0, 11, 5] == WALL and info.picked[0] == -1
-    w2 = world_with(ROOM.replace("....r....." + "\n", "....r.....\n", 1).replace("....A.....", "....Ab....", 1), 1,
-                    "Pick up red")
+    w2 = world_with(ROOM.replace("....A.....", "....Ab....", 1), 1, "Pick up red")
     _, _, _, info = w2.step([PICK_UP_ACTION])  # picks the blue block: no progress
     assert info.picked[0] == COLOUR_ID["blue"] and w2.current_instruction[0] == 0 and w2.cells[0, 5, 6] == EMPTY
 
@@ -241,7 +240,8 @@ def test_fast_renderer_equals_the_reference_on_every_pose():
     ref = reference_render(cells, ep.agent, yaw, pitch)
     assert fast.shape == (36, 3, 64, 64) and fast.dtype == np.uint8
     for i in range(36):
-        assert np.array_equal(fast[i], ref[i]), f"pose yaw {yaw[i]} pitch {pitch[i]}: {(fast[i] != ref[i]).any(0).sum()} pixels differ"
+        differ = (fast[i] != ref[i]).any(0).sum()
+        assert not differ, f"pose yaw {yaw[i]} pitch {pitch[i]}: {differ} pixels differ"
     # Not blank: most images show several colours (one facing a wall or block close up shows only that).
     assert sum(np.unique(f.reshape(3, -1), axis=1).shape[1] >= 4 for f in fast) >= 20
 
@@ -295,5 +295,6 @@ def test_hcrl_table3_prints_the_experts_beside_the_paper(capsys):
     assert out["paper"]["Ours"]["seen_20"]["reward"] == -15.60
     assert set(out["ours"]) == {"Shortest-Path", "Near-Optimal"}
     assert out["ours"]["Shortest-Path"]["unseen_20"]["split"] == "test2"
-    assert all(cell["success"] == 1.0 and cell["episodes"] == 2 for row in out["ours"].values() for cell in row.values())
+    cells = [cell for row in out["ours"].values() for cell in row.values()]
+    assert len(cells) == 6 and all(cell["success"] == 1.0 and cell["episodes"] == 2 for cell in cells)
     assert main(["table3", "--episodes", "0"]) == 2

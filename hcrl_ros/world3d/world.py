@@ -28,7 +28,7 @@ from . import generation
 from .blocks import (
     BLACK, EMPTY, ENEMY_TRANSFORM_REWARD, FIRST_BLOCK, GREEN, GREEN_APPEAR_PROB, GREEN_LIFETIME, GRID_SIZE,
     LIST_DONE_REWARD, LOOK_DOWN, LOOK_LEFT, LOOK_RIGHT, LOOK_UP, MOVE_BACKWARD, MOVE_FORWARD, NUM_ACTIONS,
-    PICK_UP, PICK_UP_ACTION, STEP_PENALTY, TRANSFORM, TRANSFORM_ACTION, VISIT, YAW_OFFSETS,
+    PICK_UP, PICK_UP_ACTION, STEP_PENALTY, TRANSFORM_ACTION, VISIT, YAW_OFFSETS,
 )
 from .render import BatchRenderer, check_poses
 from .tasks import MAX_INSTRUCTIONS, Instruction3D, get_split
@@ -55,7 +55,8 @@ class World3DConfig:
             if not 1 <= n <= split.max_instructions:
                 raise ValueError(f"num_instructions {n} outside 1..{split.max_instructions} of split {self.split!r}")
         if self.instructions is not None and not 1 <= len(self.instructions) <= MAX_INSTRUCTIONS:
-            raise ValueError(f"an instruction list holds 1..{MAX_INSTRUCTIONS} instructions, got {len(self.instructions)}")
+            raise ValueError(f"an instruction list holds 1..{MAX_INSTRUCTIONS} instructions, "
+                             f"got {len(self.instructions)}")
         for name in ("wall_density", "block_density"):
             lo, hi = getattr(self, name)
             if not 0.0 <= lo <= hi <= 0.5:
@@ -236,7 +237,8 @@ class BatchedWorld3D:
         done = success | timeout
         self.episode_return += reward
         info = StepInfo(success=success, timeout=timeout, steps=self.steps.copy(),
-                        episode_return=self.episode_return.copy(), instructions_completed=self.current_instruction.copy(),
+                        episode_return=self.episode_return.copy(),
+                        instructions_completed=self.current_instruction.copy(),
                         num_instructions=self.num_instructions.copy(), visited=visited, picked=picked,
                         transformed=transformed)
         self.obs[:] = self.renderer.render(self.cells, self.agent, self.yaw, self.pitch)
