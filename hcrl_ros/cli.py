@@ -180,7 +180,9 @@ def add_render_arguments(parser):
     parser.add_argument("--agent", default="near-optimal", help="agent name, as for `hcrl eval` (default near-optimal)")
     parser.add_argument("--split", default="test1", help="task split (default test1)")
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    parser.add_argument("--world", default="original", choices=("original", "forgiving"))
+    parser.add_argument("--world", default="original", choices=("original", "forgiving", "3d"),
+                        help="the 2D world (original or forgiving) or the 3D block world (docs/design.md §8: "
+                             "first-person image, top-down view and list; experts only)")
     parser.add_argument("--num-instructions", type=int, default=None, metavar="K",
                         help="list length (default: the split's maximum)")
     parser.add_argument("--instructions", default=None, metavar="LIST",

@@ -298,3 +298,15 @@ def test_hcrl_table3_prints_the_experts_beside_the_paper(capsys):
     cells = [cell for row in out["ours"].values() for cell in row.values()]
     assert len(cells) == 6 and all(cell["success"] == 1.0 and cell["episodes"] == 2 for cell in cells)
     assert main(["table3", "--episodes", "0"]) == 2
+
+
+def test_hcrl_render_world_3d_writes_a_gif_of_an_expert(tmp_path, capsys):
+    from PIL import Image
+
+    from hcrl_ros.cli import main
+    out = tmp_path / "e.gif"
+    assert main(["render", "--world", "3d", "--split", "train", "--max-steps", "5", "--out", str(out)]) == 0
+    with Image.open(out) as gif:
+        assert gif.n_frames == 6 and gif.size == (620, 216)
+    assert main(["render", "--world", "3d", "--agent", "flat", "--out", str(out)]) == 2
+    assert "unknown agent 'flat'" in capsys.readouterr().err

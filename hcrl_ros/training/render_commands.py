@@ -110,6 +110,8 @@ def main(args: argparse.Namespace) -> int:
     if args.episode is not None and not args.bag:
         print("hcrl render: --episode needs --bag", file=sys.stderr)
         return 2
+    if args.world == "3d":
+        return render_3d(args)
     try:
         if args.bag:
             frames, summary = bag_episode(args.bag, 0 if args.episode is None else args.episode)
@@ -130,6 +132,37 @@ def main(args: argparse.Namespace) -> int:
           + (f" (not finished: {summary['note']})" if summary.get("note") else ""))
     return 0
 
+
+def render_3d(args: argparse.Namespace) -> int:
+    """`hcrl render --world 3d`: an expert's episode in the 3D block world, first person beside top-down."""
+    from hcrl_ros.world3d import picture
+    from hcrl_ros.world3d.experts import AGENTS, Expert3D
+    from hcrl_ros.world3d.tasks import parse_instruction_list as parse_3d
+    from hcrl_ros.world3d.world import BatchedWorld3D, World3DConfig
+    agent = args.agent.replace("-", "_")
+    try:
+        if args.bag or args.checkpoint:
+            raise ValueError("--world 3d draws the experts only (no --bag, no --checkpoint yet)")
+        if agent not in AGENTS:
+            raise ValueError(f"--world 3d: unknown agent {args.agent!r} (known: shortest-path, near-optimal)")
+        fixed = tuple(parse_3d(args.instructions)) if args.instructions else None
+        lengths = None if args.num_instructions is None or fixed else (int(args.num_instructions),)
+        config = World3DConfig(split=args.split, num_instructions=lengths, instructions=fixed)
+    except ValueError as e:
+        print(f"hcrl render: {e}", file=sys.stderr)
+        return 2
+    world = BatchedWorld3D(1, config, seed=args.seed)
+    world.reset()
+    frames, summary = picture.play_expert(world, Expert3D(world, near_optimal=agent == "near_optimal"),
+                                          max_frames=None if args.max_steps is None else args.max_steps + 1)
+    path = picture.save_gif(frames, args.out, fps=args.fps)
+    if args.png:
+        Image.fromarray(frames[-1]).save(args.png)
+    height, width = frames[0].shape[:2]
+    print(f"{path}: {len(frames)} frames, {width}x{height}; reward {summary['reward']:.2f}, "
+          f"success {summary['success']}, steps {summary['steps']}, "
+          f"instructions {summary['instructions_completed']}/{summary['num_instructions']}")
+    return 0
 
 
 def demo_main(args: argparse.Namespace) -> int:
