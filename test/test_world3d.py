@@ -307,6 +307,6 @@ def test_hcrl_render_world_3d_writes_a_gif_of_an_expert(tmp_path, capsys):
     out = tmp_path / "e.gif"
     assert main(["render", "--world", "3d", "--split", "train", "--max-steps", "5", "--out", str(out)]) == 0
     with Image.open(out) as gif:
-        assert gif.n_frames == 6 and gif.size == (620, 216)
+        assert gif.n_frames == 6 and gif.size == (620, 230)
     assert main(["render", "--world", "3d", "--agent", "flat", "--out", str(out)]) == 2
     assert "unknown agent 'flat'" in capsys.readouterr().err

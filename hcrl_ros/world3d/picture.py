@@ -45,14 +45,15 @@ def frame(image: np.ndarray, cells, agent, yaw, instructions: list[Instruction3D
     one marked)."""
     first_person = np.repeat(np.repeat(image.transpose(1, 2, 0), SCALE, 0), SCALE, 1)
     size = first_person.shape[0]
-    canvas = Image.new("RGB", (2 * size + TEXT_WIDTH + 16, size + 24), BACKGROUND)
+    canvas = Image.new("RGB", (2 * size + TEXT_WIDTH + 16, size + 38), BACKGROUND)
     canvas.paste(Image.fromarray(first_person), (4, 20))
     canvas.paste(Image.fromarray(top_down(cells, agent, yaw)), (size + 8, 20))
     draw = ImageDraw.Draw(canvas)
     small = _font(11)
-    draw.text((4, 4), f"first person   step {step}   return {episode_return:.1f}" + (f"   {outcome}" if outcome else ""),
-              fill=TEXT, font=small)
+    draw.text((4, 4), "first person", fill=TEXT, font=small)
     draw.text((size + 8, 4), "top-down", fill=TEXT, font=small)
+    draw.text((4, size + 23), f"step {step}   return {episode_return:.1f}" + (f"   {outcome}" if outcome else ""),
+              fill=TEXT, font=small)
     x, y = 2 * size + 14, 4
     for i, ins in enumerate(instructions):
         colour = DONE_TEXT if i < current else CURRENT if i == current else TEXT
