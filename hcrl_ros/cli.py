@@ -180,7 +180,9 @@ def add_render_arguments(parser):
     parser.add_argument("--agent", default="near-optimal", help="agent name, as for `hcrl eval` (default near-optimal)")
     parser.add_argument("--split", default="test1", help="task split (default test1)")
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    parser.add_argument("--world", default="original", choices=("original", "forgiving"))
+    parser.add_argument("--world", default="original", choices=("original", "forgiving", "3d"),
+                        help="the 2D world (original or forgiving) or the 3D block world (docs/design.md §8: "
+                             "first-person image, top-down view and list; experts only)")
     parser.add_argument("--num-instructions", type=int, default=None, metavar="K",
                         help="list length (default: the split's maximum)")
     parser.add_argument("--instructions", default=None, metavar="LIST",
@@ -199,8 +201,11 @@ def add_bench_arguments(parser):
                                        "through the ROS nodes), recorder (messages/s the recorder node writes), "
                                        "train (each trainer's samples/s per precision beside its bare network's)")
     parser.add_argument("--seconds", type=float, default=1.0, help="least time per measured cell (default 1)")
-    parser.add_argument("--batch-sizes", default="1,128,1024,8192", help="world: batch sizes (default 1,128,1024,8192)")
-    parser.add_argument("--splits", default="train,test1", help="world: splits (default train,test1)")
+    parser.add_argument("--batch-sizes", default=None,
+                        help="world: batch sizes (default 1,128,1024,8192; with --world 3d: 256)")
+    parser.add_argument("--world", default="2d", choices=("2d", "3d"),
+                        help="world: the 2D grid world or the 3D block world (docs/design.md §8; default 2d)")
+    parser.add_argument("--splits", default="train,test1", help="world: splits (default train,test1; 3D: train, test1, test2)")
     parser.add_argument("--rounds", type=int, default=2000,
                         help="nodes: lock-step rounds measured per configuration (default 2000)")
     parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"),
@@ -306,6 +311,14 @@ def add_table2_arguments(parser):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
+
+
+@command("table3", "hcrl_ros.training.table3:main",
+         "Table 3: the 3D block world's Shortest-Path and Near-Optimal experts on its splits, beside the paper")
+def add_table3_arguments(parser):
+    parser.add_argument("--episodes", type=int, default=1000, help="episodes a cell (default 1000)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true")
 
 
 @command("figure4", "hcrl_ros.training.meta_commands:figure4",

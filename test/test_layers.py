@@ -14,10 +14,11 @@ PACKAGE = Path(__file__).resolve().parent.parent / "hcrl_ros"
 ALLOWED = {
     "options": set(),  # the flag generator: dataclass fields -> argparse flags (standard library only)
     "world": set(),
+    "world3d": {"world"},  # the 3D block world: shares the 2D world's rewards and StepInfo
     "protocol": {"world"},
     "agents": {"world", "protocol"},
     "bags": {"world", "protocol"},
-    "training": {"options", "world", "protocol", "agents", "bags"},
+    "training": {"options", "world", "world3d", "protocol", "agents", "bags"},
     "ros": {"options", "world", "protocol", "agents", "bags", "training"},
     # `hcrl reproduce` drives the commands (it reads their parsers from cli.py); never the nodes
     "pipeline": {"options", "world", "protocol", "agents", "bags", "training", "cli"},
