@@ -84,12 +84,11 @@ def required_objects(instructions: np.ndarray, num_instructions: np.ndarray):
     return sim.required, feasible
 
 
-def _reachable(block: np.ndarray, agent: np.ndarray) -> np.ndarray:
-    """bool [N, G, G]: cells reachable from the agent through non-block cells (batched flood fill)."""
-    n = len(block)
-    open_ = ~block
-    reach = np.zeros_like(block)
-    reach[np.arange(n), agent[:, 0], agent[:, 1]] = True
+def reachable(open_: np.ndarray, agent: np.ndarray) -> np.ndarray:
+    """bool [N, H, W]: cells reachable from each agent [N, 2] through `open_` cells (batched flood fill; the
+    3D world's generation and experts use it too)."""
+    reach = np.zeros_like(open_)
+    reach[np.arange(len(open_)), agent[:, 0], agent[:, 1]] = True
     while True:
         grown = reach.copy()
         grown[:, 1:, :] |= reach[:, :-1, :]
@@ -175,7 +174,7 @@ def generate(rng: np.random.Generator, n: int, *, split: Split | None, lengths: 
         water[todo] = ~block[todo] & (rng.random((k, G, G)) < d_water[todo])
         agent[todo] = _pick_cells(rng, ~block[todo] & ~water[todo])
         placed = agent[todo, 0] >= 0
-        reach = _reachable(block[todo], np.maximum(agent[todo], 0))
+        reach = reachable(~block[todo], np.maximum(agent[todo], 0))
         open_cells = (~block[todo]).reshape(k, -1).sum(1)
         good = placed & (reach.reshape(k, -1).sum(1) * 4 >= open_cells * 3)
         block[todo[good]] |= ~reach[good]

@@ -47,6 +47,21 @@ _NEIGHBOUR = np.array([
     for r in range(G) for c in range(G) for dr, dc in DIRECTION_OFFSETS.tolist()], dtype=np.int64)
 
 
+def check_action_batch(actions, num_envs: int, num_actions: int) -> np.ndarray:
+    """`actions` as int64 [num_envs] ids in 0..num_actions-1, or ValueError saying what is wrong (the 2D and
+    the 3D world's step)."""
+    a = np.asarray(actions)
+    if a.shape != (num_envs,):
+        raise ValueError(f"expected an action batch of shape ({num_envs},), got shape {a.shape}")
+    if not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"actions must be integers, got dtype {a.dtype} (first value {a.flat[0].item()!r})")
+    bad = (a < 0) | (a >= num_actions)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"action {int(a[i])} (episode {i}) out of range 0..{num_actions - 1}")
+    return a.astype(np.int64, copy=False)
+
+
 @dataclass(frozen=True)
 class WorldConfig:
     """What episodes look like. Exactly one task source: `instructions` (a fixed list), `subtasks`
@@ -266,16 +281,7 @@ class BatchedWorld:
 
     # ------------------------------------------------------------------ step
     def check_actions(self, actions) -> np.ndarray:
-        a = np.asarray(actions)
-        if a.shape != (self.num_envs,):
-            raise ValueError(f"expected an action batch of shape ({self.num_envs},), got shape {a.shape}")
-        if not np.issubdtype(a.dtype, np.integer):
-            raise ValueError(f"actions must be integers, got dtype {a.dtype} (first value {a.flat[0].item()!r})")
-        bad = (a < 0) | (a >= NUM_ACTIONS)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"action {int(a[i])} (episode {i}) out of range 0..{NUM_ACTIONS - 1}")
-        return a.astype(np.int64, copy=False)
+        return check_action_batch(actions, self.num_envs, NUM_ACTIONS)
 
     def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, StepInfo]:
         """Apply one action per episode. Returns (obs [B,18,G,G] uint8, reward [B] float32, done [B] bool,
@@ -450,4 +456,5 @@ class BatchedWorld:
         return KIND_VERB[kind], obj
 
 
-__all__ = ["ACTIONS", "BatchedWorld", "StepInfo", "WorldConfig", "subtask_done", "TRANSFORM", "PICK_UP", "VISIT"]
+__all__ = ["ACTIONS", "BatchedWorld", "StepInfo", "WorldConfig", "check_action_batch", "subtask_done", "TRANSFORM", "PICK_UP",
+           "VISIT"]

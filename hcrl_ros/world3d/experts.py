@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..world.generation import reachable
 from .blocks import (
     EMPTY, FIRST_BLOCK, GREEN, GRID_SIZE, LOOK_LEFT, LOOK_RIGHT, MOVE_BACKWARD, MOVE_FORWARD, NO_OP, NUM_YAWS,
     PICK_UP, PICK_UP_ACTION, TRANSFORM, TRANSFORM_ACTION, VISIT, YAW_OFFSETS,
 )
-from .generation import neighbour_of, reachable
+from .generation import neighbour_of
 from .world import BatchedWorld3D
 
 G = GRID_SIZE

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..world.generation import reachable
 from .blocks import BLACK, EMPTY, FIRST_BLOCK, GRID_SIZE, NUM_COLOURS, TARGET_COLOURS, WALL
 from .tasks import MAX_INSTRUCTIONS, Split3D
 
@@ -56,22 +57,6 @@ def required_colours(instructions: np.ndarray, num_instructions: np.ndarray) -> 
         counts[rows, colour] -= used
         counts[rows[used & (verb == _TRANSFORM)], BLACK] += 1
     return required
-
-
-def reachable(open_: np.ndarray, agent: np.ndarray) -> np.ndarray:
-    """bool [N, G, G]: cells reachable from the agent through `open_` cells (batched flood fill)."""
-    reach = np.zeros_like(open_)
-    reach[np.arange(len(open_)), agent[:, 0], agent[:, 1]] = True
-    while True:
-        grown = reach.copy()
-        grown[:, 1:] |= reach[:, :-1]
-        grown[:, :-1] |= reach[:, 1:]
-        grown[:, :, 1:] |= reach[:, :, :-1]
-        grown[:, :, :-1] |= reach[:, :, 1:]
-        grown &= open_
-        if np.array_equal(grown, reach):
-            return reach
-        reach = grown
 
 
 def neighbour_of(mask: np.ndarray) -> np.ndarray:

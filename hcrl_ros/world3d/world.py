@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..world.world import StepInfo
+from ..world.world import StepInfo, check_action_batch
 from . import generation
 from .blocks import (
     BLACK, EMPTY, ENEMY_TRANSFORM_REWARD, FIRST_BLOCK, GREEN, GREEN_APPEAR_PROB, GREEN_LIFETIME, GRID_SIZE,
@@ -163,16 +163,7 @@ class BatchedWorld3D:
 
     # ------------------------------------------------------------------ step
     def check_actions(self, actions) -> np.ndarray:
-        a = np.asarray(actions)
-        if a.shape != (self.num_envs,):
-            raise ValueError(f"expected an action batch of shape ({self.num_envs},), got shape {a.shape}")
-        if not np.issubdtype(a.dtype, np.integer):
-            raise ValueError(f"actions must be integers, got dtype {a.dtype}")
-        bad = (a < 0) | (a >= NUM_ACTIONS)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"action {int(a[i])} (episode {i}) out of range 0..{NUM_ACTIONS - 1}")
-        return a.astype(np.int64, copy=False)
+        return check_action_batch(actions, self.num_envs, NUM_ACTIONS)
 
     def front(self) -> tuple[np.ndarray, np.ndarray]:
         """(row [B], column [B]) of the cell in front of each agent (inside the map: the ring is walls)."""
