@@ -456,5 +456,5 @@ class BatchedWorld:
         return KIND_VERB[kind], obj
 
 
-__all__ = ["ACTIONS", "BatchedWorld", "StepInfo", "WorldConfig", "check_action_batch", "subtask_done", "TRANSFORM", "PICK_UP",
-           "VISIT"]
+__all__ = ["ACTIONS", "BatchedWorld", "StepInfo", "WorldConfig", "check_action_batch", "subtask_done", "TRANSFORM",
+           "PICK_UP", "VISIT"]
