@@ -47,6 +47,17 @@ _NEIGHBOUR = np.array([
     for r in range(G) for c in range(G) for dr, dc in DIRECTION_OFFSETS.tolist()], dtype=np.int64)
 
 
+def load_rows(rows, num_episodes: int, num_envs: int) -> np.ndarray:
+    """The rows `load_episodes` starts `num_episodes` given episodes in (None: all `num_envs`), as int64, or
+    ValueError: one episode per row, distinct rows in range (the 2D and the 3D world)."""
+    rows = np.arange(num_envs) if rows is None else np.atleast_1d(np.asarray(rows, dtype=np.int64))
+    if num_episodes != len(rows):
+        raise ValueError(f"{num_episodes} episodes for {len(rows)} rows")
+    if len(np.unique(rows)) != len(rows) or ((rows < 0) | (rows >= num_envs)).any():
+        raise ValueError(f"rows must be distinct and in 0..{num_envs - 1}, got {rows.tolist()}")
+    return rows
+
+
 def check_action_batch(actions, num_envs: int, num_actions: int) -> np.ndarray:
     """`actions` as int64 [num_envs] ids in 0..num_actions-1, or ValueError saying what is wrong (the 2D and
     the 3D world's step)."""
@@ -208,11 +219,7 @@ class BatchedWorld:
         """Start the given episodes (e.g. hand-made maps, see `ansi.parse_layout`) in `rows` (default: all,
         one episode per row) instead of generated ones; later resets draw from the generator again.
         Returns the observation buffer."""
-        rows = self._rows if rows is None else np.atleast_1d(np.asarray(rows, dtype=np.int64))
-        if len(episodes) != len(rows):
-            raise ValueError(f"{len(episodes)} episodes for {len(rows)} rows")
-        if len(np.unique(rows)) != len(rows) or ((rows < 0) | (rows >= self.num_envs)).any():
-            raise ValueError(f"rows must be distinct and in 0..{self.num_envs - 1}, got {rows.tolist()}")
+        rows = load_rows(rows, len(episodes), self.num_envs)
         if ((episodes.objects == ENEMY).reshape(len(episodes), -1).sum(1) > 1).any():
             raise ValueError("at most one enemy per episode")
         self._reset_rows(rows, episodes)
@@ -456,5 +463,5 @@ class BatchedWorld:
         return KIND_VERB[kind], obj
 
 
-__all__ = ["ACTIONS", "BatchedWorld", "StepInfo", "WorldConfig", "check_action_batch", "subtask_done", "TRANSFORM",
-           "PICK_UP", "VISIT"]
+__all__ = ["ACTIONS", "BatchedWorld", "StepInfo", "WorldConfig", "check_action_batch", "load_rows", "subtask_done",
+           "TRANSFORM", "PICK_UP", "VISIT"]

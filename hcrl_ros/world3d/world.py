@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..world.world import StepInfo, check_action_batch
+from ..world.world import StepInfo, check_action_batch, load_rows
 from . import generation
 from .blocks import (
     BLACK, EMPTY, ENEMY_TRANSFORM_REWARD, FIRST_BLOCK, GREEN, GREEN_APPEAR_PROB, GREEN_LIFETIME, GRID_SIZE,
@@ -132,11 +132,7 @@ class BatchedWorld3D:
 
     def load_episodes(self, episodes: generation.Episodes3D, rows=None) -> np.ndarray:
         """Start the given episodes in `rows` (default: all) instead of generated ones."""
-        rows = self._rows if rows is None else np.atleast_1d(np.asarray(rows, dtype=np.int64))
-        if len(episodes) != len(rows):
-            raise ValueError(f"{len(episodes)} episodes for {len(rows)} rows")
-        if len(np.unique(rows)) != len(rows) or ((rows < 0) | (rows >= self.num_envs)).any():
-            raise ValueError(f"rows must be distinct and in 0..{self.num_envs - 1}, got {rows.tolist()}")
+        rows = load_rows(rows, len(episodes), self.num_envs)
         check_poses(episodes.cells, episodes.agent, episodes.yaw, np.zeros(len(rows), dtype=np.int64))
         if ((episodes.cells == FIRST_BLOCK + GREEN).reshape(len(rows), -1).sum(1) > 1).any():
             raise ValueError("at most one green block per episode")
