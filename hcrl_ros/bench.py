@@ -63,22 +63,27 @@ def _time_slices(run_chunk, chunk_work: int, min_seconds: float, repeats: int = 
             "seconds": round(total_s, 4)}
 
 
-def measure_batched(split: str, batch: int, min_seconds: float, seed: int = 0) -> dict:
-    from .world.objects import NUM_ACTIONS
-    from .world.world import BatchedWorld, WorldConfig
-    world = BatchedWorld(batch, WorldConfig(split=split), seed=seed)
+def _time_random_steps(world, num_actions: int, chunk: int, warmup: int, min_seconds: float, seed: int) -> dict:
+    """_time_slices of `world` (2D or 3D, reset here) stepped with `chunk` rows of uniformly random actions
+    (finished episodes reset inside `step`), after `warmup` of those steps."""
     world.reset()
     rng = np.random.default_rng(seed + 1)
-    chunk = max(1, min(256, 2_000_000 // batch))
-    actions = rng.integers(0, NUM_ACTIONS, (chunk, batch))
-    for i in range(min(chunk, 5)):  # warm-up
+    actions = rng.integers(0, num_actions, (chunk, world.num_envs))
+    for i in range(min(chunk, warmup)):
         world.step(actions[i])
 
     def chunk_run():
         for row in actions:
             world.step(row)
 
-    r = _time_slices(chunk_run, chunk * batch, min_seconds)
+    return _time_slices(chunk_run, chunk * world.num_envs, min_seconds)
+
+
+def measure_batched(split: str, batch: int, min_seconds: float, seed: int = 0) -> dict:
+    from .world.objects import NUM_ACTIONS
+    from .world.world import BatchedWorld, WorldConfig
+    world = BatchedWorld(batch, WorldConfig(split=split), seed=seed)
+    r = _time_random_steps(world, NUM_ACTIONS, max(1, min(256, 2_000_000 // batch)), 5, min_seconds, seed)
     return {"split": split, "batch": batch, **r, "us_per_episode_step": 1e6 / r["steps_per_s"],
             "us_per_call": 1e6 * batch / r["steps_per_s"]}
 
@@ -108,17 +113,7 @@ def measure_world3d(split: str, batch: int, min_seconds: float, seed: int = 0) -
     from .world3d.blocks import NUM_ACTIONS
     from .world3d.world import BatchedWorld3D, World3DConfig
     world = BatchedWorld3D(batch, World3DConfig(split=split), seed=seed)
-    world.reset()
-    rng = np.random.default_rng(seed + 1)
-    chunk = max(4, min(64, 16_384 // batch))
-    actions = rng.integers(0, NUM_ACTIONS, (chunk, batch))
-    world.step(actions[0])  # warm-up
-
-    def chunk_run():
-        for row in actions:
-            world.step(row)
-
-    r = _time_slices(chunk_run, chunk * batch, min_seconds)
+    r = _time_random_steps(world, NUM_ACTIONS, max(4, min(64, 16_384 // batch)), 1, min_seconds, seed)
     return {"split": split, "batch": batch, "frames_per_s": r["steps_per_s"],
             "median_frames_per_s": r["median_steps_per_s"], "frames": r["episode_steps"], "seconds": r["seconds"]}
 
