@@ -4,6 +4,7 @@ project(hcrl_msgs)
 find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
 find_package(std_msgs REQUIRED)
+find_package(sensor_msgs REQUIRED)
 find_package(action_msgs REQUIRED)
 
 # Work-around for ROS 2 installed from PyPI wheels (a no-op on a normal ROS install): the wheels' CMake
@@ -38,7 +39,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Action.msg"
   "msg/EpisodeSummary.msg"
   "action/ExecuteInstructions.action"
-  DEPENDENCIES std_msgs action_msgs
+  DEPENDENCIES std_msgs sensor_msgs action_msgs
 )
 
 ament_export_dependencies(rosidl_default_runtime)

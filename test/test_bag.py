@@ -126,10 +126,12 @@ def test_message_definition_matches_rosbag2_format_and_the_real_type_hash(make_n
     text = B.message_definition("hcrl_msgs/msg/Observation")
     root = Path(F._msg_file("hcrl_msgs/msg/Observation")).read_text()
     assert text.startswith(root)
-    assert text.count(SEP) == 2
-    assert f"\n{SEP}\nMSG: std_msgs/Header\n" in text
-    assert f"\n{SEP}\nMSG: builtin_interfaces/Time\n" in text
-    assert text.index("MSG: std_msgs/Header") < text.index("MSG: builtin_interfaces/Time")
+    # sorted, depth first, each once: sensor_msgs/Image (the camera field) brings Header and Time with it
+    assert text.count(SEP) == 3
+    for name in ("sensor_msgs/Image", "std_msgs/Header", "builtin_interfaces/Time"):
+        assert f"\n{SEP}\nMSG: {name}\n" in text
+    assert text.index("MSG: sensor_msgs/Image") < text.index("MSG: std_msgs/Header") < text.index(
+        "MSG: builtin_interfaces/Time")
     assert B.starts_with_header(text)
     assert not B.starts_with_header(Path(F._msg_file("builtin_interfaces/msg/Time")).read_text())
 

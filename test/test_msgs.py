@@ -29,9 +29,10 @@ from hcrl_ros.world import tasks as T
 # Field names and (rosidl) types, in order, exactly as the other packages code against them.
 EXPECTED_FIELDS = {
     "Observation": [
-        ("header", "std_msgs/Header"), ("run_id", "string"), ("episode", "uint32"), ("step", "uint32"), ("channels", "uint8"),
-        ("height", "uint8"), ("width", "uint8"), ("grid", "sequence<uint8>"), ("map_size", "uint8"),
-        ("agent_row", "uint8"), ("agent_col", "uint8"), ("reward", "float"), ("episode_return", "float"),
+        ("header", "std_msgs/Header"), ("run_id", "string"), ("world", "string"), ("episode", "uint32"),
+        ("step", "uint32"), ("channels", "uint8"), ("height", "uint8"), ("width", "uint8"), ("grid", "sequence<uint8>"),
+        ("map_size", "uint8"), ("agent_row", "uint8"), ("agent_col", "uint8"), ("agent_yaw", "uint8"),
+        ("agent_pitch", "int8"), ("camera", "sensor_msgs/Image"), ("reward", "float"), ("episode_return", "float"),
         ("done", "boolean"), ("success", "boolean"), ("instructions_completed", "uint8"),
         ("num_instructions", "uint8"), ("current_instruction", "uint8"), ("current_instruction_text", "string"),
         ("instructions_digest", "string"),
@@ -76,7 +77,7 @@ def sample(name: str):
     if name == "Observation":
         grid = (rng.random((W.NUM_CHANNELS, W.GRID_SIZE, W.GRID_SIZE)) < 0.2).astype(np.uint8)
         return _header(M.Observation(
-            episode=7, step=42, channels=W.NUM_CHANNELS, height=W.GRID_SIZE, width=W.GRID_SIZE,
+            world="original", episode=7, step=42, channels=W.NUM_CHANNELS, height=W.GRID_SIZE, width=W.GRID_SIZE,
             grid=grid.ravel().tobytes(), map_size=9, agent_row=3, agent_col=4, reward=-0.375,
             episode_return=-4.25, done=True, success=True, instructions_completed=2, num_instructions=4,
             current_instruction=2, current_instruction_text="Pick up all milk", run_id="5f0c2a9e81d34b77",

@@ -175,6 +175,7 @@ class EnvNode(RoundNode):
         self.aborted_episodes = 0
         self._published_at = 0.0
         self._obs_msg = M.Observation()
+        self._obs_msg.world = "forgiving" if self.forgiving else "original"
         self._episode_instructions = []
         self._episode_digest = ""
         self._map_size = 0
