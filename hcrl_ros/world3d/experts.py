@@ -7,7 +7,8 @@ Near-Optimal goes after the green block (transform) when it is within NEAR_OPTIM
 enough of the episode is left, unless the green block now cuts the floor apart or stands on the only cell
 from which some block can be faced: transformed, it would stay as a black block for good, where left alone
 it vanishes. Pitch is left level. A plan is recomputed only for rows whose map or goal
-changed since the last step.
+changed since the last step. Both halves, the choice of subtask (`GreenInterrupt`) and the
+plan for it (`SubtaskPlanner`), work on state arrays, so the ROS nodes run the same code at batch size 1.
 """
 from __future__ import annotations
 
@@ -58,53 +59,33 @@ def steps_to_face(cells: np.ndarray, colour: np.ndarray) -> np.ndarray:
         dist = new
 
 
-class Expert3D:
-    """Shortest-Path (`near_optimal=False`) or Near-Optimal on a BatchedWorld3D; `act()` gives actions [B]."""
+class SubtaskPlanner:
+    """Actions for given subtasks from state arrays: the shortest plan to face a block of the subtask's colour,
+    then no-op (`Visit`), pick up or transform. Keeps each row's plan while its map and colour stay the same.
+    One implementation for the batched experts and the ROS subtask expert (hcrl_ros/ros/policies.py)."""
 
-    def __init__(self, world: BatchedWorld3D, near_optimal: bool = False):
-        self.world = world
-        self.near_optimal = near_optimal
-        B = world.num_envs
-        self._dist = np.full((B, G, G, NUM_YAWS), UNREACHABLE, dtype=np.int32)
-        self._green_dist = np.full_like(self._dist, UNREACHABLE)
-        self._planned_cells = np.full((B, G, G), -1, dtype=np.int8)
-        self._planned_colour = np.full(B, -1, dtype=np.int64)
-        self._green_harmless = np.ones(B, dtype=bool)
+    def __init__(self, num_rows: int):
+        self._dist = np.full((num_rows, G, G, NUM_YAWS), UNREACHABLE, dtype=np.int32)
+        self._planned_cells = np.full((num_rows, G, G), -1, dtype=np.int8)
+        self._planned_colour = np.full(num_rows, -1, dtype=np.int64)
 
-    def _replan(self):
-        w = self.world
-        _, colour = w.current_subtask()
-        stale = (w.cells != self._planned_cells).reshape(w.num_envs, -1).any(1) | (colour != self._planned_colour)
+    def act(self, cells: np.ndarray, agent: np.ndarray, yaw: np.ndarray, verb: np.ndarray,
+            colour: np.ndarray) -> np.ndarray:
+        """Actions [B] for subtasks (verb [B], colour [B]) from maps [B, G, G], agent cells [B, 2], yaws [B]."""
+        stale = (cells != self._planned_cells).reshape(len(cells), -1).any(1) | (colour != self._planned_colour)
         rows = np.flatnonzero(stale)
         if len(rows):
-            self._dist[rows] = steps_to_face(w.cells[rows], colour[rows])
-            if self.near_optimal:
-                self._green_dist[rows] = steps_to_face(w.cells[rows], np.full(len(rows), GREEN))
-                floor = w.cells[rows] == EMPTY
-                reach = reachable(floor, w.agent[rows])
-                faceable = (w.cells[rows] < FIRST_BLOCK) | neighbour_of(reach)
-                self._green_harmless[rows] = ((reach == floor) & faceable).reshape(len(rows), -1).all(1)
-            self._planned_cells[rows] = w.cells[rows]
+            self._dist[rows] = steps_to_face(cells[rows], colour[rows])
+            self._planned_cells[rows] = cells[rows]
             self._planned_colour[rows] = colour[rows]
-
-    def act(self) -> np.ndarray:
-        w = self.world
-        self._replan()
-        verb, _ = w.current_subtask()
         dist = self._dist
-        rows, r, c, y = w._rows, w.agent[:, 0], w.agent[:, 1], w.yaw
-        if self.near_optimal:
-            here = self._green_dist[rows, r, c, y]
-            chase = (w.green_age >= 0) & self._green_harmless & (here <= NEAR_OPTIMAL_GREEN_RADIUS) & (
-                w.max_steps - w.steps >= NEAR_OPTIMAL_MIN_STEPS_LEFT)
-            dist = np.where(chase[:, None, None, None], self._green_dist, dist)
-            verb = np.where(chase, TRANSFORM, verb)
+        rows, r, c, y = np.arange(len(cells)), agent[:, 0], agent[:, 1], yaw
         off = YAW_OFFSETS[y]
         options = np.stack([
             dist[rows, r, c, (y - 1) % NUM_YAWS], dist[rows, r, c, (y + 1) % NUM_YAWS],
-            np.where(w.cells[rows, r + off[:, 0], c + off[:, 1]] == EMPTY, dist[rows, r + off[:, 0], c + off[:, 1], y],
+            np.where(cells[rows, r + off[:, 0], c + off[:, 1]] == EMPTY, dist[rows, r + off[:, 0], c + off[:, 1], y],
                      UNREACHABLE),
-            np.where(w.cells[rows, r - off[:, 0], c - off[:, 1]] == EMPTY, dist[rows, r - off[:, 0], c - off[:, 1], y],
+            np.where(cells[rows, r - off[:, 0], c - off[:, 1]] == EMPTY, dist[rows, r - off[:, 0], c - off[:, 1], y],
                      UNREACHABLE),
         ], 1)
         action = np.array([LOOK_LEFT, LOOK_RIGHT, MOVE_FORWARD, MOVE_BACKWARD])[options.argmin(1)]
@@ -113,6 +94,51 @@ class Expert3D:
         action = np.where(at_goal, np.where(verb == VISIT, NO_OP, act_there), action)
         # Cut off (a green block in a corridor): wait for it to vanish.
         return np.where(dist[rows, r, c, y] >= UNREACHABLE, NO_OP, action)
+
+
+class GreenInterrupt:
+    """Near-Optimal's choice of subtask: [transform, green] instead of the instruction's when the green block is
+    within NEAR_OPTIMAL_GREEN_RADIUS steps, enough of the episode is left, and transforming it harms nothing (see
+    the module doc). From state arrays; the batched expert and the ROS scripted meta controller use it."""
+
+    def __init__(self, num_rows: int, radius: int = NEAR_OPTIMAL_GREEN_RADIUS,
+                 min_steps_left: int = NEAR_OPTIMAL_MIN_STEPS_LEFT):
+        self.radius, self.min_steps_left = radius, min_steps_left
+        self._green_dist = np.full((num_rows, G, G, NUM_YAWS), UNREACHABLE, dtype=np.int32)
+        self._planned_cells = np.full((num_rows, G, G), -1, dtype=np.int8)
+        self._harmless = np.ones(num_rows, dtype=bool)
+
+    def choose(self, cells: np.ndarray, agent: np.ndarray, yaw: np.ndarray, steps_left: np.ndarray,
+               verb: np.ndarray, colour: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(verb [B], colour [B]): the given subtasks, or [transform, green] where Near-Optimal interrupts."""
+        rows = np.flatnonzero((cells != self._planned_cells).reshape(len(cells), -1).any(1))
+        if len(rows):
+            self._green_dist[rows] = steps_to_face(cells[rows], np.full(len(rows), GREEN))
+            floor = cells[rows] == EMPTY
+            reach = reachable(floor, agent[rows])
+            faceable = (cells[rows] < FIRST_BLOCK) | neighbour_of(reach)
+            self._harmless[rows] = ((reach == floor) & faceable).reshape(len(rows), -1).all(1)
+            self._planned_cells[rows] = cells[rows]
+        present = (cells == FIRST_BLOCK + GREEN).reshape(len(cells), -1).any(1)
+        here = self._green_dist[np.arange(len(cells)), agent[:, 0], agent[:, 1], yaw]
+        chase = present & self._harmless & (here <= self.radius) & (steps_left >= self.min_steps_left)
+        return np.where(chase, TRANSFORM, verb), np.where(chase, GREEN, colour)
+
+
+class Expert3D:
+    """Shortest-Path (`near_optimal=False`) or Near-Optimal on a BatchedWorld3D; `act()` gives actions [B]."""
+
+    def __init__(self, world: BatchedWorld3D, near_optimal: bool = False):
+        self.world = world
+        self.planner = SubtaskPlanner(world.num_envs)
+        self.interrupt = GreenInterrupt(world.num_envs) if near_optimal else None
+
+    def act(self) -> np.ndarray:
+        w = self.world
+        verb, colour = w.current_subtask()
+        if self.interrupt is not None:
+            verb, colour = self.interrupt.choose(w.cells, w.agent, w.yaw, w.max_steps - w.steps, verb, colour)
+        return self.planner.act(w.cells, w.agent, w.yaw, verb, colour)
 
 
 def evaluate(agent: str, split: str, episodes: int, seed: int = 0, batch: int = 250) -> dict:

@@ -33,6 +33,16 @@ class Instruction3D:
     def text(self) -> str:
         return f"{VERB_TEXT[self.verb]} {COLOURS[self.colour]}"
 
+    # The InstructionList message's names for the two ids (its `kinds` and `objects`), as the 2D Instruction's:
+    # a 3D kind is its verb (the 2D kinds of the same verbs), a 3D object its colour.
+    @property
+    def kind(self) -> int:
+        return self.verb
+
+    @property
+    def obj(self) -> int:
+        return self.colour
+
     def __str__(self) -> str:
         return self.text
 

@@ -15,7 +15,9 @@ Rules:
   done, the following `Visit`s that already hold (the block faced) are done in the same step.
 
 Finished episodes are reset inside `step` from a pool of generated episodes; the observation is the
-first-person image [B, 3, 64, 64] uint8 from `render.BatchRenderer`.
+first-person image [B, 3, 64, 64] uint8 from `render.BatchRenderer`. `top_down_grid` gives the map seen from
+above as binary channels (what the ROS Observation carries, docs/design.md §8), `state_from_top_down` reads it
+back, and `events_from_states` + `subtask_done` are the termination oracle on two such states.
 """
 from __future__ import annotations
 
@@ -28,12 +30,77 @@ from . import generation
 from .blocks import (
     BLACK, EMPTY, ENEMY_TRANSFORM_REWARD, FIRST_BLOCK, GREEN, GREEN_APPEAR_PROB, GREEN_LIFETIME, GRID_SIZE,
     LIST_DONE_REWARD, LOOK_DOWN, LOOK_LEFT, LOOK_RIGHT, LOOK_UP, MOVE_BACKWARD, MOVE_FORWARD, NUM_ACTIONS,
-    PICK_UP, PICK_UP_ACTION, STEP_PENALTY, TRANSFORM_ACTION, VISIT, YAW_OFFSETS,
+    NUM_COLOURS, PICK_UP, PICK_UP_ACTION, STEP_PENALTY, TRANSFORM_ACTION, VISIT, WALL, YAW_OFFSETS,
 )
 from .render import BatchRenderer, check_poses
 from .tasks import MAX_INSTRUCTIONS, Instruction3D, get_split
 
 G = GRID_SIZE
+# Channels of the top-down grid: wall, the block colours in COLOURS order, agent.
+TOP_DOWN_CHANNELS = 1 + NUM_COLOURS + 1
+AGENT_CHANNEL = TOP_DOWN_CHANNELS - 1
+
+
+def top_down_grid(cells: np.ndarray, agent: np.ndarray) -> np.ndarray:
+    """uint8 [B, 9, G, G]: the maps `cells` [B, G, G] from above, one binary channel per wall / colour, then the
+    agent's cell (`agent` [B, 2])."""
+    cells = np.asarray(cells)
+    codes = np.arange(WALL, FIRST_BLOCK + NUM_COLOURS)[None, :, None, None]  # WALL, then each colour's code
+    grid = np.zeros((len(cells), TOP_DOWN_CHANNELS, G, G), dtype=np.uint8)
+    grid[:, :AGENT_CHANNEL] = cells[:, None] == codes
+    grid[np.arange(len(cells)), AGENT_CHANNEL, agent[:, 0], agent[:, 1]] = 1
+    return grid
+
+
+def state_from_top_down(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(cells [G, G] int8, agent [2] int64) of one top-down grid [9, G, G]; ValueError when it is not one: a
+    value other than 0 / 1, a cell with two contents, not exactly one agent."""
+    grid = np.asarray(grid)
+    if grid.shape != (TOP_DOWN_CHANNELS, G, G):
+        raise ValueError(f"top-down grid shape {grid.shape}, expected {(TOP_DOWN_CHANNELS, G, G)}")
+    if grid.max(initial=0) > 1:
+        raise ValueError(f"top-down grid value {int(grid.max())} is not binary")
+    contents = grid[:AGENT_CHANNEL].sum(0)
+    if contents.max() > 1:
+        r, c = np.argwhere(contents > 1)[0]
+        raise ValueError(f"top-down grid cell ({r}, {c}) holds {int(contents[r, c])} walls or blocks")
+    agents = np.argwhere(grid[AGENT_CHANNEL])
+    if len(agents) != 1:
+        raise ValueError(f"top-down grid has {len(agents)} agent cells, expected 1")
+    codes = np.concatenate([[WALL], FIRST_BLOCK + np.arange(NUM_COLOURS)]).astype(np.int8)
+    cells = np.where(contents == 1, codes[grid[:AGENT_CHANNEL].argmax(0)], EMPTY).astype(np.int8)
+    return cells, agents[0].astype(np.int64)
+
+
+def front_cells(agent: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row [B], column [B]) of the cell in front of each agent (inside the map: the ring is walls)."""
+    offset = YAW_OFFSETS[yaw]
+    return agent[:, 0] + offset[:, 0], agent[:, 1] + offset[:, 1]
+
+
+def facing_colours(cells: np.ndarray, agent: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """int64 [B]: colour of the block in front of each agent, -1 for none."""
+    fr, fc = front_cells(agent, yaw)
+    code = cells[np.arange(len(cells)), fr, fc].astype(np.int64)
+    return np.where(code >= FIRST_BLOCK, code - FIRST_BLOCK, -1)
+
+
+def events_from_states(prev_cells, prev_agent, prev_yaw, actions, cells, agent, yaw):
+    """(visited, picked, transformed) [B] of the steps prev --actions--> now, by the world's rules: the colour
+    faced after the step; the colour of the block in front before a pick up / transform (either acts on any
+    block there); -1 for none. The states are maps [B, G, G], agent cells [B, 2] and yaws [B]."""
+    before = facing_colours(prev_cells, prev_agent, prev_yaw)
+    actions = np.asarray(actions)
+    picked = np.where(actions == PICK_UP_ACTION, before, -1)
+    transformed = np.where(actions == TRANSFORM_ACTION, before, -1)
+    return facing_colours(cells, agent, yaw), picked, transformed
+
+
+def subtask_done(verb, colour, visited, picked, transformed) -> np.ndarray:
+    """bool [B]: did the step accomplish subtask (verb, colour)? The termination oracle (as the 2D world's)."""
+    verb = np.asarray(verb)
+    event = np.where(verb == VISIT, visited, np.where(verb == PICK_UP, picked, transformed))
+    return event == np.asarray(colour)
 
 
 @dataclass(frozen=True)
@@ -104,6 +171,10 @@ class BatchedWorld3D:
         self.episode_id = np.zeros(B, dtype=np.int64)
         self.obs = np.zeros((B, 3, self.renderer.size, self.renderer.size), dtype=np.uint8)
         self._terminal_obs = np.zeros_like(self.obs)
+        # The state behind each terminal image (the map, the agent's cell, yaw and pitch), as _terminal_obs.
+        self.terminal_cells = np.zeros_like(self.cells)
+        self.terminal_agent, self.terminal_yaw = np.zeros_like(self.agent), np.zeros_like(self.yaw)
+        self.terminal_pitch = np.zeros_like(self.pitch)
         self._rows = np.arange(B)
         self._fixed = None if config.instructions is None else np.array(
             [(i.verb, i.colour) for i in config.instructions], dtype=np.int64)
@@ -163,14 +234,11 @@ class BatchedWorld3D:
 
     def front(self) -> tuple[np.ndarray, np.ndarray]:
         """(row [B], column [B]) of the cell in front of each agent (inside the map: the ring is walls)."""
-        offset = YAW_OFFSETS[self.yaw]
-        return self.agent[:, 0] + offset[:, 0], self.agent[:, 1] + offset[:, 1]
+        return front_cells(self.agent, self.yaw)
 
     def facing_colour(self) -> np.ndarray:
         """int64 [B]: colour of the block in front, -1 for none."""
-        fr, fc = self.front()
-        code = self.cells[self._rows, fr, fc].astype(np.int64)
-        return np.where(code >= FIRST_BLOCK, code - FIRST_BLOCK, -1)
+        return facing_colours(self.cells, self.agent, self.yaw)
 
     def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, StepInfo]:
         """Apply one action per episode. Returns (obs [B,3,64,64] uint8, reward [B] float32, done [B] bool,
@@ -211,8 +279,8 @@ class BatchedWorld3D:
 
         before = self.current_instruction.copy()
         verb, colour = self.current_subtask()
-        event = np.where(verb == VISIT, visited, np.where(verb == PICK_UP, picked, transformed))
-        done_now = (self.current_instruction < self.num_instructions) & (event == colour)
+        done_now = (self.current_instruction < self.num_instructions) & subtask_done(
+            verb, colour, visited, picked, transformed)
         self.current_instruction += done_now
         if done_now.any():
             self._cascade(rows[done_now], visited)
@@ -233,6 +301,8 @@ class BatchedWorld3D:
             finished = rows[done]
             self._terminal_obs[finished] = self.obs[finished]
             info.terminal_observation = self._terminal_obs
+            self.terminal_cells[finished], self.terminal_agent[finished] = self.cells[finished], self.agent[finished]
+            self.terminal_yaw[finished], self.terminal_pitch[finished] = self.yaw[finished], self.pitch[finished]
             self._reset_rows(finished)
         return self.obs, reward.astype(np.float32), done, info
 
