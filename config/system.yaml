@@ -10,7 +10,7 @@
     split: test1              # train, validation, test1 .. test4
     seed: 0
     episodes: 10              # then the env idles until shut down (0: run for ever)
-    forgiving: false
+    world: original           # original, forgiving (the 2D grid world) or 3d (the 3D block world, docs/design.md §8)
     action_timeout: 3.0       # seconds without an action before the episode is aborted
     observers: 1              # the recorder: each episode's first round waits until it is subscribed
 

@@ -79,20 +79,20 @@ def _time_random_steps(world, num_actions: int, chunk: int, warmup: int, min_sec
     return _time_slices(chunk_run, chunk * world.num_envs, min_seconds)
 
 
-def measure_batched(split: str, batch: int, min_seconds: float, seed: int = 0) -> dict:
+def measure_batched(split: str, batch: int, min_seconds: float, seed: int = 0, forgiving: bool = False) -> dict:
     from .world.objects import NUM_ACTIONS
     from .world.world import BatchedWorld, WorldConfig
-    world = BatchedWorld(batch, WorldConfig(split=split), seed=seed)
+    world = BatchedWorld(batch, WorldConfig(split=split, forgiving=forgiving), seed=seed)
     r = _time_random_steps(world, NUM_ACTIONS, max(1, min(256, 2_000_000 // batch)), 5, min_seconds, seed)
     return {"split": split, "batch": batch, **r, "us_per_episode_step": 1e6 / r["steps_per_s"],
             "us_per_call": 1e6 * batch / r["steps_per_s"]}
 
 
-def measure_python_loop(split: str, k: int, min_seconds: float, seed: int = 0) -> dict:
+def measure_python_loop(split: str, k: int, min_seconds: float, seed: int = 0, forgiving: bool = False) -> dict:
     """K separate BatchedWorld(1) objects, stepped in a Python loop (the per-episode reference)."""
     from .world.objects import NUM_ACTIONS
     from .world.world import BatchedWorld, WorldConfig
-    config = WorldConfig(split=split)
+    config = WorldConfig(split=split, forgiving=forgiving)
     worlds = [BatchedWorld(1, config, seed=seed + i) for i in range(k)]
     for w in worlds:
         w.reset()
@@ -178,22 +178,25 @@ def bench_world3d(args: argparse.Namespace) -> dict:
 
 
 def bench_world(args: argparse.Namespace) -> dict:
-    if getattr(args, "world", "2d") == "3d":
+    world = getattr(args, "world", "original")
+    if world == "3d":
         return bench_world3d(args)
+    forgiving = world == "forgiving"
     batches = [int(b) for b in str(args.batch_sizes or "1,128,1024,8192").split(",")]
     splits = [s.strip() for s in str(args.splits).split(",")]
     seconds = float(args.seconds)
     rows, loops = [], {}
     for split in splits:
-        loop = measure_python_loop(split, 16, seconds)
+        loop = measure_python_loop(split, 16, seconds, forgiving=forgiving)
         loops[split] = loop
         for b in batches:
-            r = measure_batched(split, b, seconds)
+            r = measure_batched(split, b, seconds, forgiving=forgiving)
             r["speedup_vs_python_loop"] = r["steps_per_s"] / loop["steps_per_s"]
             rows.append(r)
     at_target = [r for r in rows if r["batch"] == 1024]
     result = {
         "benchmark": "world",
+        "world": world,
         "actions": "uniformly random",
         "resets": "included (finished episodes reset inside step from the world's pool of generated episodes)",
         "baseline": "16 separate BatchedWorld(1) objects stepped in a Python loop, same run",

@@ -16,6 +16,8 @@ import importlib
 import os
 import sys
 
+from hcrl_ros.options import WORLDS, WORLDS_2D
+
 # name -> (module with `main(args)`, help line, function that adds the command's arguments)
 COMMANDS: dict[str, tuple[str, str, callable]] = {}
 # Commands that run trained networks without training them: `--precision`, the trainers' rule (auto: bf16 only
@@ -180,7 +182,7 @@ def add_render_arguments(parser):
     parser.add_argument("--agent", default="near-optimal", help="agent name, as for `hcrl eval` (default near-optimal)")
     parser.add_argument("--split", default="test1", help="task split (default test1)")
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    parser.add_argument("--world", default="original", choices=("original", "forgiving", "3d"),
+    parser.add_argument("--world", default="original", choices=WORLDS,
                         help="the 2D world (original or forgiving) or the 3D block world (docs/design.md §8: "
                              "first-person image, top-down view and list; experts only)")
     parser.add_argument("--num-instructions", type=int, default=None, metavar="K",
@@ -203,8 +205,9 @@ def add_bench_arguments(parser):
     parser.add_argument("--seconds", type=float, default=1.0, help="least time per measured cell (default 1)")
     parser.add_argument("--batch-sizes", default=None,
                         help="world: batch sizes (default 1,128,1024,8192; with --world 3d: 256)")
-    parser.add_argument("--world", default="2d", choices=("2d", "3d"),
-                        help="world: the 2D grid world or the 3D block world (docs/design.md §8; default 2d)")
+    parser.add_argument("--world", default="original", choices=WORLDS,
+                        help="world: original or forgiving, the 2D grid world; 3d, the 3D block world (docs/design.md "
+                             "§8; default original)")
     parser.add_argument("--splits", default="train,test1", help="world: splits (default train,test1; 3D: train, test1, test2)")
     parser.add_argument("--rounds", type=int, default=2000,
                         help="nodes: lock-step rounds measured per configuration (default 2000)")
@@ -295,7 +298,7 @@ def add_diagnose_meta_arguments(parser):
     parser.add_argument("--subtask-checkpoint", default=None, help="default: the one recorded in the checkpoint")
     parser.add_argument("--split", default="test1")
     parser.add_argument("--episodes", type=int, default=600)
-    parser.add_argument("--world", choices=("original", "forgiving"), default="original")
+    parser.add_argument("--world", choices=WORLDS_2D, default="original")
     parser.add_argument("--seed", type=int, default=0)
 
 
@@ -306,7 +309,7 @@ def add_table2_arguments(parser):
                         help="a meta (or flat) controller checkpoint and its Table 2 row, e.g. "
                              "'Hierarchical-TA-Analogy (hard)=models/meta_controller.pt' or "
                              "'Flat=models/flat_controller.pt' (repeatable)")
-    parser.add_argument("--world", default="original", choices=("original", "forgiving", "both"))
+    parser.add_argument("--world", default="original", choices=(*WORLDS_2D, "both"))
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true")

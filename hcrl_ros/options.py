@@ -17,6 +17,11 @@ import typing
 
 _MISSING = dataclasses.MISSING
 
+# The worlds, as every command's --world and the env node's `world` parameter name them: the 2D grid world,
+# unforgiving or forgiving (docs/design.md §3), and the 3D block world (§8).
+WORLDS = ("original", "forgiving", "3d")
+WORLDS_2D = WORLDS[:2]
+
 
 def option(default=_MISSING, help: str = "", *, flag: str | None = None, choices=None, metavar: str | None = None,
            cli: bool = True, default_factory=_MISSING):

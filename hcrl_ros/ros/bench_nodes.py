@@ -41,7 +41,7 @@ def reference_episodes(episodes: int, *, split: str = "train", seed: int = 0, en
                        forgiving: bool = False) -> list[dict]:
     """The first `episodes` episodes of BatchedWorld(1, the env node's config, seed) played in-process by
     ExpertAgent (Near-Optimal, or Shortest-Path without enemy_aware): actions, rewards, return, success."""
-    from hcrl_ros.ros.env_node import world_config
+    from hcrl_ros.ros.worlds import world_config
     from hcrl_ros.world.experts import ExpertAgent
     from hcrl_ros.world.world import BatchedWorld
 
@@ -69,7 +69,7 @@ def in_process_rate(rounds: int, seed: int = 0) -> dict:
     """Rounds/s of the same work in one process without ROS: ScriptedMeta + ExpertSubtask (termination and
     action) + world step, on batch-size-1 arrays, as the nodes compute them."""
     from hcrl_ros.protocol import InstructionList, ObservationInfo, TerminationInfo
-    from hcrl_ros.ros.env_node import world_config
+    from hcrl_ros.ros.worlds import world_config
     from hcrl_ros.ros.policies import make_meta_policy, make_subtask_policy
     from hcrl_ros.world.world import BatchedWorld
 

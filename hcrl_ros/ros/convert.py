@@ -11,22 +11,77 @@ Every `*_msg` builder fills the names beside the ids (verb_name, target_name, ac
 texts) so that `ros2 topic echo` is readable. Builders take an optional message to refill in place (saves
 constructing one per round) and a `stamp` (builtin_interfaces/Time); the header's frame_id is "hcrl_grid"
 on observations and empty elsewhere.
+
+The Observation's `world` fixes what the ids mean (docs/design.md §8): a `WorldSpec` (SPEC_2D for "original",
+"forgiving" and "" (messages from before the field existed), SPEC_3D for "3d") gives the grid's shape, the
+target names (2D objects or 3D colours) and the action names; the round builders and checks take one
+(`spec=`, default SPEC_2D). A 3D observation decodes into an `Observation3D` (top-down grid, map, pose and
+the first-person camera image), a 2D one into its grid.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 import hcrl_msgs.msg as M
 from sensor_msgs.msg import Image
-from hcrl_ros.world.objects import ACTIONS, GRID_SIZE, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, OBJECTS, VERBS
+from hcrl_ros.world.objects import ACTIONS, GRID_SIZE, NUM_CHANNELS, NUM_OBJECTS, OBJECTS, VERBS
 from hcrl_ros.protocol import (
     ID_HEX_DIGITS, InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo, is_hex_id,
 )
 from hcrl_ros.world.tasks import MAX_INSTRUCTIONS, NUM_KINDS, Instruction
+from hcrl_ros.world3d import blocks as B3
+from hcrl_ros.world3d.render import IMAGE_SIZE, check_poses
+from hcrl_ros.world3d.tasks import Instruction3D
+from hcrl_ros.world3d.world import TOP_DOWN_CHANNELS, state_from_top_down, top_down_grid
 
 NUM_VERBS = len(VERBS)
 GRID_CELLS = NUM_CHANNELS * GRID_SIZE * GRID_SIZE
 FRAME_ID = "hcrl_grid"
+CAMERA_FRAME_ID = "hcrl_camera"  # the 3D world's first-person image (Observation.camera, camera/image_raw)
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """What the ids of a world's round messages name: targets (SubtaskArguments / Termination.target,
+    InstructionList.objects) and actions (Action.action)."""
+    name: str
+    targets: tuple[str, ...]
+    actions: tuple[str, ...]
+
+
+SPEC_2D = WorldSpec("2d", OBJECTS, ACTIONS)
+SPEC_3D = WorldSpec("3d", B3.COLOURS, B3.ACTIONS)
+WORLD_3D = "3d"
+
+
+def subtask_text(verb: int, target: int, spec: WorldSpec = SPEC_2D) -> str:
+    """'[pick_up, milk]' (2D) or '[pick_up, red]' (3D), for logs."""
+    return f"[{VERBS[verb]}, {spec.targets[target]}]"
+
+
+def world_spec(world: str) -> WorldSpec:
+    """The WorldSpec of an Observation's `world` ("" is the 2D world: messages and bags from before the field)."""
+    if world in ("", "original", "forgiving"):
+        return SPEC_2D
+    if world == WORLD_3D:
+        return SPEC_3D
+    shown = world if len(world) <= 40 else f"{world[:40]}... ({len(world)} characters)"
+    raise Rejected(f"observation world {shown!r} unknown (known: original, forgiving, 3d)")
+
+
+@dataclass(frozen=True)
+class Observation3D:
+    """A 3D Observation as the controllers use it: the top-down grid [9, 12, 12] (read-only view of the
+    message), the map (cell codes, world3d/blocks.py) and pose it encodes, and the first-person image
+    [3, 64, 64] uint8 (for an image policy; the experts plan on the map)."""
+    grid: np.ndarray
+    cells: np.ndarray
+    agent: np.ndarray  # (row, column)
+    yaw: int
+    pitch: int
+    camera: np.ndarray
 
 
 class Rejected(ValueError):
@@ -88,12 +143,38 @@ def observation_msg(grid: np.ndarray, info: ObservationInfo, stamp=None, msg=Non
     """Observation from a [18, 10, 10] uint8 grid and its scalar fields."""
     msg = M.Observation() if msg is None else msg
     _stamp(msg, stamp)
-    msg.header.frame_id = FRAME_ID
     grid = np.ascontiguousarray(grid, dtype=np.uint8)
     if grid.shape != (NUM_CHANNELS, GRID_SIZE, GRID_SIZE):
         raise ValueError(f"observation grid shape {grid.shape}, expected {(NUM_CHANNELS, GRID_SIZE, GRID_SIZE)}")
+    _fill_observation(msg, grid, info)
+    return msg
+
+
+def observation_3d_msg(cells: np.ndarray, agent, yaw: int, pitch: int, image: np.ndarray, info: ObservationInfo,
+                       stamp=None, msg=None) -> M.Observation:
+    """3D Observation (world "3d") of a map [12, 12] (cell codes), the agent's cell, yaw and pitch, and its
+    first-person image [3, 64, 64] uint8: the top-down grid, the pose and `camera` (rgb8, frame_id hcrl_camera,
+    the observation's stamp)."""
+    msg = M.Observation() if msg is None else msg
+    _stamp(msg, stamp)
+    agent = np.asarray(agent, dtype=np.int64).reshape(1, 2)
+    _fill_observation(msg, top_down_grid(np.asarray(cells)[None], agent)[0], info)
+    msg.world, msg.agent_yaw, msg.agent_pitch = WORLD_3D, int(yaw), int(pitch)
+    image = np.asarray(image, dtype=np.uint8)
+    if image.shape != (3, IMAGE_SIZE, IMAGE_SIZE):
+        raise ValueError(f"camera image shape {image.shape}, expected {(3, IMAGE_SIZE, IMAGE_SIZE)}")
+    camera = msg.camera
+    camera.header.stamp, camera.header.frame_id = msg.header.stamp, CAMERA_FRAME_ID
+    camera.height = camera.width = IMAGE_SIZE
+    camera.encoding, camera.is_bigendian, camera.step = "rgb8", 0, 3 * IMAGE_SIZE
+    camera.data = np.ascontiguousarray(image.transpose(1, 2, 0)).tobytes()
+    return msg
+
+
+def _fill_observation(msg, grid: np.ndarray, info: ObservationInfo) -> None:
+    msg.header.frame_id = FRAME_ID
     msg.episode, msg.step = info.episode, info.step
-    msg.channels, msg.height, msg.width = NUM_CHANNELS, GRID_SIZE, GRID_SIZE
+    msg.channels, msg.height, msg.width = grid.shape
     msg.grid = grid.tobytes()
     msg.map_size, msg.agent_row, msg.agent_col = info.map_size, info.agent_row, info.agent_col
     msg.reward, msg.episode_return = float(info.reward), float(info.episode_return)
@@ -102,7 +183,6 @@ def observation_msg(grid: np.ndarray, info: ObservationInfo, stamp=None, msg=Non
     msg.current_instruction = info.current_instruction
     msg.current_instruction_text = info.current_instruction_text
     msg.run_id, msg.instructions_digest = info.run_id, info.instructions_digest
-    return msg
 
 
 def observation_binding(msg) -> tuple[str, str]:
@@ -111,8 +191,13 @@ def observation_binding(msg) -> tuple[str, str]:
             _check_hex_id("observation instructions_digest", msg.instructions_digest))
 
 
-def observation_from_msg(msg) -> np.ndarray:
-    """[18, 10, 10] uint8 grid of an Observation (a read-only view of the message's buffer)."""
+def observation_from_msg(msg):
+    """What a policy reads of an Observation: the [18, 10, 10] uint8 grid of a 2D one (a read-only view of the
+    message's buffer), an Observation3D of a 3D one."""
+    if world_spec(msg.world) is SPEC_3D:
+        return observation_3d_from_msg(msg)
+    if msg.camera.height or msg.camera.width or len(msg.camera.data):
+        raise Rejected(f"2D observation with a {msg.camera.height}x{msg.camera.width} camera image (must be empty)")
     if (msg.channels, msg.height, msg.width) != (NUM_CHANNELS, GRID_SIZE, GRID_SIZE):
         raise Rejected(f"observation shape {msg.channels}x{msg.height}x{msg.width}, "
                        f"expected {NUM_CHANNELS}x{GRID_SIZE}x{GRID_SIZE}")
@@ -128,13 +213,52 @@ def observation_from_msg(msg) -> np.ndarray:
     return grid
 
 
-def _check_observation_fields(msg, grid: np.ndarray) -> None:
-    """The scalar fields of an Observation agree with its grid and with each other: a policy may read them."""
-    if not 1 <= msg.map_size <= GRID_SIZE:
-        raise Rejected(f"observation map_size {msg.map_size} out of range 1..{GRID_SIZE}")
-    row, col = divmod(int(np.argmax(grid[0])), GRID_SIZE)
-    if (msg.agent_row, msg.agent_col) != (row, col):
-        raise Rejected(f"observation agent at ({msg.agent_row}, {msg.agent_col}), its grid's at ({row}, {col})")
+def camera_from_msg(image) -> np.ndarray:
+    """[3, 64, 64] uint8 of a 3D camera image (sensor_msgs/Image): Rejected unless it is 64 x 64 rgb8 with
+    every byte there."""
+    size = IMAGE_SIZE
+    if (image.height, image.width, image.encoding) != (size, size, "rgb8") or image.step != 3 * size:
+        raise Rejected(f"camera image {image.height}x{image.width} {image.encoding!r} (step {image.step}), "
+                       f"expected {size}x{size} 'rgb8' (step {3 * size})")
+    data = np.frombuffer(bytes(image.data), dtype=np.uint8)
+    if data.size != 3 * size * size:
+        raise Rejected(f"camera image has {data.size} bytes, expected {3 * size * size}")
+    return data.reshape(size, size, 3).transpose(2, 0, 1)
+
+
+def observation_3d_from_msg(msg) -> Observation3D:
+    """An Observation3D of a 3D Observation: the top-down grid (9 x 12 x 12, binary, one agent, at most one
+    wall or block a cell), a pose inside the map on a floor cell, yaw 0..3, pitch -1..1, the camera image."""
+    shape = (TOP_DOWN_CHANNELS, B3.GRID_SIZE, B3.GRID_SIZE)
+    if (msg.channels, msg.height, msg.width) != shape:
+        raise Rejected(f"3D observation shape {msg.channels}x{msg.height}x{msg.width}, expected {'x'.join(map(str, shape))}")
+    grid = np.frombuffer(msg.grid, dtype=np.uint8)
+    if grid.size != np.prod(shape):
+        raise Rejected(f"3D observation grid has {grid.size} cells, expected {int(np.prod(shape))}")
+    grid = grid.reshape(shape)
+    try:
+        cells, agent = state_from_top_down(grid)
+        check_poses(cells[None], agent[None], np.array([msg.agent_yaw]), np.array([msg.agent_pitch]))
+    except ValueError as err:
+        raise Rejected(f"3D observation: {str(err).removeprefix('episode 0: ')}") from None
+    if msg.map_size != B3.GRID_SIZE:
+        raise Rejected(f"3D observation map_size {msg.map_size}, expected {B3.GRID_SIZE}")
+    if (msg.agent_row, msg.agent_col) != tuple(agent):
+        raise Rejected(f"observation agent at ({msg.agent_row}, {msg.agent_col}), its grid's at {tuple(agent.tolist())}")
+    camera = camera_from_msg(msg.camera)
+    _check_observation_fields(msg, grid, check_map=False)
+    return Observation3D(grid, cells, agent, int(msg.agent_yaw), int(msg.agent_pitch), camera)
+
+
+def _check_observation_fields(msg, grid: np.ndarray, check_map: bool = True) -> None:
+    """The scalar fields of an Observation agree with its grid and with each other: a policy may read them
+    (`check_map`: the 2D grid's map size and agent cell; a 3D observation's are checked by its decoder)."""
+    if check_map:
+        if not 1 <= msg.map_size <= GRID_SIZE:
+            raise Rejected(f"observation map_size {msg.map_size} out of range 1..{GRID_SIZE}")
+        row, col = divmod(int(np.argmax(grid[0])), GRID_SIZE)
+        if (msg.agent_row, msg.agent_col) != (row, col):
+            raise Rejected(f"observation agent at ({msg.agent_row}, {msg.agent_col}), its grid's at ({row}, {col})")
     if not 1 <= msg.num_instructions <= MAX_INSTRUCTIONS:
         raise Rejected(f"observation num_instructions {msg.num_instructions} out of range 1..{MAX_INSTRUCTIONS}")
     for name in ("current_instruction", "instructions_completed"):
@@ -167,24 +291,37 @@ def instruction_list_msg(instructions, episode: int, split: str, max_steps: int,
     return msg
 
 
+def _is_3d_list(kinds, objects, texts) -> bool:
+    """Whether a list's texts are the 3D world's texts of its ids ('Visit red'): no 2D text names a colour, so
+    the words tell the worlds apart (the list has no world field; its digest binds it to the observations)."""
+    try:
+        return len(texts) == len(kinds) and all(
+            Instruction3D(int(k), int(o)).text == t for k, o, t in zip(kinds, objects, texts))
+    except ValueError:
+        return False
+
+
 def instruction_list_from_msg(msg) -> InstructionList:
+    """The InstructionList of a message, its ids and texts checked against the 2D world's, or the 3D world's
+    where its texts are 3D ones."""
     kinds = np.frombuffer(bytes(msg.kinds), dtype=np.uint8).astype(np.int64)
     objects = np.frombuffer(bytes(msg.objects), dtype=np.uint8).astype(np.int64)
     if len(kinds) != len(objects):
         raise Rejected(f"instruction list has {len(kinds)} kinds but {len(objects)} objects")
     if not 1 <= len(kinds) <= MAX_INSTRUCTIONS:
         raise Rejected(f"instruction list of length {len(kinds)}, expected 1..{MAX_INSTRUCTIONS}")
-    for i, (k, o) in enumerate(zip(kinds, objects)):
-        _check_id(f"instruction {i}: kind", k, NUM_KINDS)
-        _check_id(f"instruction {i}: object", o, NUM_OBJECTS)
     texts = tuple(str(t) for t in msg.texts)
-    if len(texts) != len(kinds):
-        raise Rejected(f"instruction list has {len(kinds)} kinds but {len(texts)} texts")
-    for i, (k, o, text) in enumerate(zip(kinds, objects, texts)):
-        # what a policy reads may be the ids or the words: a list whose words say something else is refused
-        expected = Instruction(int(k), int(o)).text
-        if text != expected:
-            raise Rejected(f"instruction {i}: text {text!r} does not match kind {k}, object {o} ({expected!r})")
+    if not _is_3d_list(kinds, objects, texts):
+        for i, (k, o) in enumerate(zip(kinds, objects)):
+            _check_id(f"instruction {i}: kind", k, NUM_KINDS)
+            _check_id(f"instruction {i}: object", o, NUM_OBJECTS)
+        if len(texts) != len(kinds):
+            raise Rejected(f"instruction list has {len(kinds)} kinds but {len(texts)} texts")
+        for i, (k, o, text) in enumerate(zip(kinds, objects, texts)):
+            # what a policy reads may be the ids or the words: a list whose words say something else is refused
+            expected = Instruction(int(k), int(o)).text
+            if text != expected:
+                raise Rejected(f"instruction {i}: text {text!r} does not match kind {k}, object {o} ({expected!r})")
     if msg.max_steps < 1:
         raise Rejected(f"instruction list max_steps {msg.max_steps}, expected >= 1")
     run_id = _check_hex_id("instruction list run_id", msg.run_id)
@@ -193,7 +330,7 @@ def instruction_list_from_msg(msg) -> InstructionList:
 
 # ---------------------------------------------------------------- termination
 def termination_msg(episode: int, step: int, verb: int | None, target: int | None, probability: float,
-                    terminated: bool, stamp=None, msg=None) -> M.Termination:
+                    terminated: bool, stamp=None, msg=None, spec: WorldSpec = SPEC_2D) -> M.Termination:
     """Termination of the subtask (verb, target) in force; verb None: no subtask in force yet (an episode's
     first step), sent with in_force false, verb and target 0 and empty names."""
     msg = M.Termination() if msg is None else msg
@@ -203,32 +340,33 @@ def termination_msg(episode: int, step: int, verb: int | None, target: int | Non
     if verb is None:
         msg.verb, msg.target, msg.verb_name, msg.target_name = 0, 0, "", ""
     else:
-        msg.verb, msg.target, msg.verb_name, msg.target_name = verb, target, VERBS[verb], OBJECTS[target]
+        msg.verb, msg.target, msg.verb_name, msg.target_name = verb, target, VERBS[verb], spec.targets[target]
     msg.probability, msg.terminated = float(probability), bool(terminated)
     return msg
 
 
-def termination_from_msg(msg) -> TerminationInfo:
+def termination_from_msg(msg, spec: WorldSpec = SPEC_2D) -> TerminationInfo:
     if not msg.in_force:
         if msg.verb or msg.target:
             raise Rejected(f"termination with no subtask in force names verb {msg.verb}, target {msg.target}")
         verb = target = None
     else:
         verb = _check_id("termination verb", msg.verb, NUM_VERBS, VERBS)
-        target = _check_id("termination target", msg.target, NUM_OBJECTS)
+        target = _check_id("termination target", msg.target, len(spec.targets))
         _check_name("termination verb_name", msg.verb_name, VERBS[verb])
-        _check_name("termination target_name", msg.target_name, OBJECTS[target])
+        _check_name("termination target_name", msg.target_name, spec.targets[target])
     p = _check_probability("termination probability", msg.probability)
     return TerminationInfo(int(msg.episode), int(msg.step), verb, target, p, bool(msg.terminated))
 
 
 # ---------------------------------------------------------------- subtask arguments
-def subtask_msg(episode: int, step: int, d: SubtaskDecision, stamp=None, msg=None) -> M.SubtaskArguments:
+def subtask_msg(episode: int, step: int, d: SubtaskDecision, stamp=None, msg=None,
+                spec: WorldSpec = SPEC_2D) -> M.SubtaskArguments:
     msg = M.SubtaskArguments() if msg is None else msg
     _stamp(msg, stamp)
     msg.episode, msg.step = episode, step
     msg.verb, msg.verb_name = d.verb, VERBS[d.verb]
-    msg.target, msg.target_name = d.target, OBJECTS[d.target]
+    msg.target, msg.target_name = d.target, spec.targets[d.target]
     msg.pointer = d.pointer
     msg.pointer_distribution = [float(x) for x in d.pointer_distribution]
     msg.update, msg.update_probability = bool(d.update), float(d.update_probability)
@@ -236,13 +374,14 @@ def subtask_msg(episode: int, step: int, d: SubtaskDecision, stamp=None, msg=Non
     return msg
 
 
-def subtask_from_msg(msg) -> tuple[int, int]:
+def subtask_from_msg(msg, spec: WorldSpec = SPEC_2D) -> tuple[int, int]:
     """(verb, target) of a SubtaskArguments message; its other fields are checked too (a bag's reader learns
     from them)."""
     verb = _check_id("subtask verb", msg.verb, NUM_VERBS, VERBS)
-    target = _check_id("subtask target object", msg.target, NUM_OBJECTS)
+    target = _check_id("subtask target object" if spec is SPEC_2D else "subtask target colour", msg.target,
+                       len(spec.targets))
     _check_name("subtask verb_name", msg.verb_name, VERBS[verb])
-    _check_name("subtask target_name", msg.target_name, OBJECTS[target])
+    _check_name("subtask target_name", msg.target_name, spec.targets[target])
     _check_probability("subtask update_probability", msg.update_probability)
     _check_probabilities("subtask pointer_distribution", msg.pointer_distribution, range(MAX_INSTRUCTIONS + 1))
     if msg.shift not in (-1, 0, 1):
@@ -252,25 +391,26 @@ def subtask_from_msg(msg) -> tuple[int, int]:
 
 # ---------------------------------------------------------------- action
 def action_msg(episode: int, step: int, action: int, probability: float = 1.0, probabilities=(),
-               stamp=None, msg=None) -> M.Action:
+               stamp=None, msg=None, spec: WorldSpec = SPEC_2D) -> M.Action:
     msg = M.Action() if msg is None else msg
     _stamp(msg, stamp)
     msg.episode, msg.step = episode, step
-    msg.action, msg.action_name = action, ACTIONS[action]
+    msg.action, msg.action_name = action, spec.actions[action]
     msg.probability = float(probability)
     msg.probabilities = [float(x) for x in probabilities]
     return msg
 
 
-def action_from_msg(msg) -> int:
+def action_from_msg(msg, spec: WorldSpec = SPEC_2D) -> int:
     """The action id of an Action message; its name and probabilities are checked too (a bag's reader learns
     off-policy from them)."""
-    action = _check_id("action", msg.action, NUM_ACTIONS)
-    _check_name("action_name", msg.action_name, ACTIONS[action])
+    n = len(spec.actions)
+    action = _check_id("action", msg.action, n)
+    _check_name("action_name", msg.action_name, spec.actions[action])
     _check_probability("action probability", msg.probability)
-    if len(msg.probabilities) not in (0, NUM_ACTIONS):
-        raise Rejected(f"action probabilities has {len(msg.probabilities)} entries, expected 0 or {NUM_ACTIONS}")
-    _check_probabilities("action probabilities", msg.probabilities, range(NUM_ACTIONS + 1))
+    if len(msg.probabilities) not in (0, n):
+        raise Rejected(f"action probabilities has {len(msg.probabilities)} entries, expected 0 or {n}")
+    _check_probabilities("action probabilities", msg.probabilities, range(n + 1))
     return action
 
 

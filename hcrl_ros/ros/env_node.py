@@ -10,6 +10,8 @@ Publishes (relative names, under the node's namespace, default /hcrl):
                                               (abort_reason "shutdown" for the one in flight at SIGINT / SIGTERM)
   view/image       sensor_msgs/Image          the observation just published, drawn as `hcrl render` draws it
                                               (rgb8, frame_id hcrl_grid, the observation's stamp); see image_rate
+  camera/image_raw sensor_msgs/Image          3D world: the first-person image of every observation (rgb8,
+                                              64 x 64, frame_id hcrl_camera, the observation's stamp)
 Subscribes:
   action           hcrl_msgs/Action           the answer to the current observation, (episode, step) keyed
 Serves the action:
@@ -21,7 +23,7 @@ Serves the action:
                    once with reason "invalid: <why>". Between goals the env runs as it does without
                    them (lists drawn from the split, or the `instructions` parameter's)
 
-Parameters: split, seed, episodes, forgiving, instructions, num_instructions, max_steps, action_timeout,
+Parameters: world, split, seed, episodes, instructions, num_instructions, max_steps, action_timeout,
 resend_period, observers, peer_timeout, trajectory_log, image_rate, status_period; `ros2 param describe /hcrl/env NAME`
 gives each one's type, range and meaning (declared in EnvNode.__init__, with its default). All are read-only
 but `instructions` (checked when set, a bad list refused with the reason; a good one applies from the next
@@ -29,6 +31,7 @@ episode) and `status_period`. `image_rate` is wall-clock Hz, not "every step": a
 picture 10-40 ms, so drawing every step would set the pace of the lock-step run; pictures are drawn only while
 view/image has subscribers, and a rate above the round rate gives every observation its picture.
 
+`world` chooses the world (original, forgiving, 3d; hcrl_ros/ros/worlds.py adapts each to the same rounds).
 The world does everything: after a terminal step it has already reset itself; this node publishes the
 terminal observation (done=True), the EpisodeSummary, then the next episode's InstructionList and first
 observation. The run id is drawn at start (protocol.new_run_id), so a restarted env is a new run.
@@ -41,6 +44,7 @@ loop (docs/design.md §6).
 """
 from __future__ import annotations
 
+import functools
 import os
 import time
 from dataclasses import dataclass
@@ -53,30 +57,23 @@ from rclpy.action.server import ServerGoalHandle
 
 import hcrl_msgs.msg as M
 from hcrl_msgs.action import ExecuteInstructions
+from sensor_msgs.msg import Image
 from hcrl_ros import protocol as P
+from hcrl_ros.options import WORLDS
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, run_node
 from hcrl_ros.ros.params import declare
 from hcrl_ros.ros.qos import (
-    ACTION_FEEDBACK_QOS, ACTION_TOPIC, EPISODE_SUMMARY_TOPIC, EXECUTE_INSTRUCTIONS_ACTION, INSTRUCTIONS_TOPIC,
-    LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, SUMMARY_QOS, TERMINATION_TOPIC,
+    ACTION_FEEDBACK_QOS, ACTION_TOPIC, CAMERA_IMAGE_TOPIC, CAMERA_QOS, EPISODE_SUMMARY_TOPIC,
+    EXECUTE_INSTRUCTIONS_ACTION, INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC,
+    SUMMARY_QOS, TERMINATION_TOPIC,
 )
 from hcrl_ros.ros.view import ViewPublisher
-from hcrl_ros.world.objects import AGENT_CHANNEL, GRID_SIZE
-from hcrl_ros.world.tasks import MAX_INSTRUCTIONS, SPLITS, get_split, parse_instruction_list
-from hcrl_ros.world.world import BatchedWorld, WorldConfig
+from hcrl_ros.ros.worlds import world_adapter
+from hcrl_ros.world.tasks import MAX_INSTRUCTIONS, SPLITS
+from hcrl_ros.world.world import WorldConfig
 
 MAX_STEP_LIMIT = 2**16 - 1  # InstructionList.max_steps is a uint16
-
-
-def world_config(split: str, instructions: str = "", num_instructions: int = 0, max_steps: int = 0,
-                 forgiving: bool = False) -> WorldConfig:
-    """The WorldConfig of the env node's parameters; ValueError with the reason when they don't make one."""
-    get_split(split)
-    fixed = tuple(parse_instruction_list(instructions)) if instructions.strip() else None
-    return WorldConfig(split=split, instructions=fixed,
-                       num_instructions=(int(num_instructions),) if num_instructions and fixed is None else None,
-                       max_steps=int(max_steps) or None, forgiving=bool(forgiving))
 
 
 def _writable_file(path: str) -> str | None:
@@ -88,11 +85,6 @@ def _writable_file(path: str) -> str | None:
     return None
 
 
-def check_config(config: WorldConfig, seed: int) -> None:
-    """Generate one episode of `config` (raises ValueError for, e.g., an unsolvable instruction list)."""
-    BatchedWorld(1, config, seed, pool_size=1).reset()
-
-
 PREEMPTED = "preempted by goal"  # abort_reason of the episode a goal ends
 CANCELED = "canceled"            # abort_reason of a canceled goal's episode, and its result's reason
 
@@ -101,7 +93,7 @@ CANCELED = "canceled"            # abort_reason of a canceled goal's episode, an
 class AcceptedGoal:
     """An accepted execute_instructions goal, from its acceptance to its episode's end."""
     handle: ServerGoalHandle
-    config: WorldConfig
+    config: WorldConfig  # (World3DConfig in the 3D world)
     episode: int | None = None     # the env episode it runs as, once started
     cancel_requested: bool = False
 
@@ -109,12 +101,15 @@ class AcceptedGoal:
 class EnvNode(RoundNode):
     def __init__(self, **kwargs):
         super().__init__("env", **kwargs)
-        self.split = declare(self, "split", "train", "task split the episodes are drawn from (Table 8)",
-                             choices=tuple(SPLITS))
+        self.world_name = declare(self, "world", "original", "original or forgiving: the 2D grid world (forgiving: "
+                                  "missing targets are placed again); 3d: the 3D block world (docs/design.md §8)",
+                                  choices=WORLDS)
+        self.adapter = world_adapter(self.world_name)
+        self.split = declare(self, "split", "train", "task split the episodes are drawn from (Table 8; 3D world: "
+                             "train, test1, test2, Table 3)", choices=tuple(SPLITS))
         self.seed = declare(self, "seed", 0, "seed of the world: maps, instruction lists, enemies", minimum=0)
         self.max_episodes = declare(self, "episodes", 0, "stop after this many episodes and idle until shut "
                                     "down (0: run until shut down)", minimum=0)
-        self.forgiving = declare(self, "forgiving", False, "forgiving world: missing targets are placed again")
         instructions = declare(
             self, "instructions", "", "an explicit instruction list, e.g. 'Visit cow; Pick up all milk' ('': "
             "drawn from the split). Settable at run time: checked (solvable in the world), refused with the "
@@ -145,7 +140,7 @@ class EnvNode(RoundNode):
             config = self._config(instructions)
         except ValueError as err:
             raise ValueError(f"env: bad parameters: {err}") from None
-        self.world = BatchedWorld(1, config, self.seed)
+        self.world = self.adapter.new_world(config, self.seed)
         self.world.reset()
         self._pending_config: WorldConfig | None = None
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -154,13 +149,16 @@ class EnvNode(RoundNode):
         self.instructions_pub = self.create_publisher(M.InstructionList, INSTRUCTIONS_TOPIC, LATCHED_QOS)
         self.summary_pub = self.create_publisher(M.EpisodeSummary, EPISODE_SUMMARY_TOPIC, SUMMARY_QOS)
         self.action_sub = self.create_subscription(M.Action, ACTION_TOPIC, self._on_action, ROUND_QOS)
+        self._action_from_msg = functools.partial(C.action_from_msg, spec=self.adapter.spec)
+        self.camera_pub = (self.create_publisher(Image, CAMERA_IMAGE_TOPIC, CAMERA_QOS) if self.adapter.camera
+                           else None)
         self._start_action_server()
         self._obs_topic = self.obs_pub.topic_name
         self._action_topic = self.action_sub.topic_name
         self._subtask_topic = self.resolve_topic_name(SUBTASK_TOPIC)
         self._termination_topic = self.resolve_topic_name(TERMINATION_TOPIC)
         image_rate = declare(self, "image_rate", 10.0, "most view/image pictures per second (0: off)", minimum=0.0)
-        self.view = ViewPublisher(self, image_rate) if image_rate > 0 else None
+        self.view = ViewPublisher(self, image_rate, self.adapter.draw) if image_rate > 0 else None
 
         self.episode = 0            # episode number (counts resets of this node's world, from 0)
         self.current: tuple[int, int] | None = None  # (episode, step) of the observation awaiting an action
@@ -175,14 +173,14 @@ class EnvNode(RoundNode):
         self.aborted_episodes = 0
         self._published_at = 0.0
         self._obs_msg = M.Observation()
-        self._obs_msg.world = "forgiving" if self.forgiving else "original"
+        self._obs_msg.world = self.world_name
         self._episode_instructions = []
         self._episode_digest = ""
         self._map_size = 0
         self.run_id = P.new_run_id()
         self.get_logger().info(
             f"env ready: split={self.split} seed={self.seed} episodes={self.max_episodes or 'unlimited'} "
-            f"forgiving={self.forgiving} step_limit={self.world.max_steps} "
+            f"world={self.world_name} step_limit={self.world.max_steps} "
             f"instructions={'; '.join(map(str, config.instructions)) if config.instructions else '(drawn)'}; "
             f"run_id={self.run_id}; waiting for {self.min_subscribers} observation subscribers, an action and a "
             f"subtask publisher")
@@ -192,9 +190,8 @@ class EnvNode(RoundNode):
         """The checked WorldConfig of an instruction list ('' = drawn from the split) with this node's parameters
         (`max_steps` > 0 overrides the parameter's): ValueError with the reason (unknown verb or object, too
         many instructions, unsolvable). The `instructions` parameter and goals both come through here."""
-        config = world_config(self.split, instructions, self.num_instructions, max_steps or self.max_steps,
-                              self.forgiving)
-        check_config(config, self.seed)
+        config = self.adapter.config(self.split, instructions, self.num_instructions, max_steps or self.max_steps)
+        self.adapter.new_world(config, self.seed, pool_size=1).reset()  # one episode: raises for an unsolvable list
         return config
 
     def _on_set_parameters(self, params) -> SetParametersResult:
@@ -242,7 +239,7 @@ class EnvNode(RoundNode):
 
     def _start_episode(self) -> None:
         if self._pending_config is not None:
-            self.world = BatchedWorld(1, self._pending_config, self.seed + self.episode)
+            self.world = self.adapter.new_world(self._pending_config, self.seed + self.episode)
             self.world.reset()
             self._pending_config = None
         self._begin_goal_episode()
@@ -251,21 +248,23 @@ class EnvNode(RoundNode):
         self._episode_instructions = instr = w.instruction_list(0)
         self._episode_digest = P.instructions_digest(self.split, [i.kind for i in instr], [i.obj for i in instr],
                                                      [i.text for i in instr], w.max_steps)
-        self._map_size = int(w.map_size[0])
+        self._map_size = self.adapter.map_size(w)
         self.publish(self.instructions_pub, C.instruction_list_msg(
             instr, self.episode, self.split, w.max_steps, run_id=self.run_id, stamp=self.stamp()))
         self.phase = "running"
-        self._publish_observation(w.obs[0], self._episode_info())
+        self._publish_observation(self.adapter.state(w), self._episode_info())
         self.get_logger().debug(f"episode {self.episode} started")
 
-    def _publish_observation(self, grid, info: P.ObservationInfo) -> None:
-        msg = C.observation_msg(grid, info, stamp=self.stamp(), msg=self._obs_msg)
+    def _publish_observation(self, state, info: P.ObservationInfo) -> None:
+        msg = self.adapter.observation_msg(state, info, self.stamp(), self._obs_msg)
         self.current = (info.episode, info.step)
         self.answered = info.done
         self._published_at = time.monotonic()
         self.deadline = self._published_at + self.action_timeout
         self._resend_at = self._published_at + self.resend_period if self.resend_period > 0 else float("inf")
         self.publish(self.obs_pub, msg)
+        if self.camera_pub is not None:  # the observation's own image, for image tools
+            self.publish(self.camera_pub, msg.camera)
         if self.view is not None:  # drawn while the controllers compute their answers
             self.view.offer(msg, self._episode_instructions, self.world.max_steps)
 
@@ -312,45 +311,45 @@ class EnvNode(RoundNode):
 
     # ------------------------------------------------------------------ rounds
     def _on_action(self, msg) -> None:
-        action = self.accept_answer("action", msg, C.action_from_msg, answered=self.answered, last_key=self.last_key)
+        action = self.accept_answer("action", msg, self._action_from_msg, answered=self.answered,
+                                    last_key=self.last_key)
         if action is None:
             return
         self.compute["round"].add(time.monotonic() - self._published_at)
         self.answered, self.last_key = True, (msg.episode, msg.step)
         self.count_round()
         t0 = time.perf_counter()
-        obs, reward, done, info = self.world.step(np.array([action]))
+        _, reward, done, info = self.world.step(np.array([action]))
         self.compute["world_step"].add(time.perf_counter() - t0)
         if self.trajectory_log:
             self._traj_actions.append(action)
             self._traj_rewards.append(float(reward[0]))
         if done[0]:
-            grid = info.terminal_observation[0]
-            agent = int(np.argmax(grid[AGENT_CHANNEL]))
+            state, (agent_row, agent_col) = self.adapter.terminal_state(self.world, info)
             completed, num = int(info.instructions_completed[0]), int(info.num_instructions[0])
             instr = self._episode_instructions
             terminal = P.ObservationInfo(
                 episode=self.episode, step=int(info.steps[0]), map_size=self._map_size,
-                agent_row=agent // GRID_SIZE, agent_col=agent % GRID_SIZE, reward=float(reward[0]),
+                agent_row=agent_row, agent_col=agent_col, reward=float(reward[0]),
                 episode_return=float(info.episode_return[0]), done=True, success=bool(info.success[0]),
                 instructions_completed=completed, num_instructions=num, current_instruction=completed,
                 current_instruction_text=instr[completed].text if completed < num else "", run_id=self.run_id,
                 instructions_digest=self._episode_digest)
-            self._publish_observation(grid, terminal)
+            self._publish_observation(state, terminal)
             self._publish_goal_feedback(terminal)
             self._end_episode(steps=terminal.step, episode_return=terminal.episode_return,
                               success=terminal.success, completed=completed, num=num)
         else:
             info1 = self._episode_info()
             info1.reward = float(reward[0])
-            self._publish_observation(obs[0], info1)
+            self._publish_observation(self.adapter.state(self.world), info1)
             self._publish_goal_feedback(info1)
 
     # ------------------------------------------------------------------ goals (execute_instructions action)
     def _start_action_server(self) -> None:
         self._goal: AcceptedGoal | None = None  # the accepted goal whose episode waits to start or runs
         self._goal_results: dict[bytes, ExecuteInstructions.Result] = {}  # finished goals, until reported
-        self._world_between_goals: BatchedWorld | None = None  # the split's world, while a goal's episode runs
+        self._world_between_goals = None  # the split's world, while a goal's episode runs
         self.action_server = ActionServer(
             self, ExecuteInstructions, EXECUTE_INSTRUCTIONS_ACTION, self._report_goal,
             goal_callback=self._on_goal_request, handle_accepted_callback=self._on_goal_accepted,
@@ -404,7 +403,7 @@ class EnvNode(RoundNode):
             return
         goal.episode = self.episode
         self._world_between_goals = self.world
-        self.world = BatchedWorld(1, goal.config, self.seed + self.episode, pool_size=1)
+        self.world = self.adapter.new_world(goal.config, self.seed + self.episode, pool_size=1)
         self.world.reset()
 
     def _publish_goal_feedback(self, info: P.ObservationInfo) -> None:

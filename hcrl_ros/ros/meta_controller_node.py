@@ -26,15 +26,14 @@ import time
 import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
 from hcrl_ros.ros import convert as C
-from hcrl_ros.ros.node_common import RoundNode, classify_next, run_node
+from hcrl_ros.ros.node_common import RoundNode, WorldPolicies, classify_next, run_node
 from hcrl_ros.ros.params import declare
 from hcrl_ros.training.precision import PRECISIONS
 from hcrl_ros.ros.policies import META_POLICIES, make_meta_policy
 from hcrl_ros.ros.qos import (
     INSTRUCTIONS_TOPIC, LATCHED_READER_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC,
 )
-from hcrl_ros.world.objects import NUM_OBJECTS, VERBS
-from hcrl_ros.world.tasks import subtask_name
+from hcrl_ros.world.objects import VERBS
 
 KEEP_LISTS = 8     # candidate instruction lists kept, not yet bound to an episode
 KEEP_PENDING = 4   # early terminations kept (by key)
@@ -119,7 +118,9 @@ class MetaControllerNode(RoundNode):
                                            "(e.g. a recorder)", minimum=0)
         decide_early = declare(self, "decide_early", True, "a policy that ignores the termination decides as "
                                "soon as the observation arrives (published once the termination has)")
-        self.policy = make_meta_policy(self.policy_name, values)
+        # one policy per world of the observations (Observation.world): the 2D one now, a 3D one when needed
+        self.world_policies = WorldPolicies(lambda world: make_meta_policy(self.policy_name, values, world))
+        self.policy = self.world_policies.get("original")
 
         self.subtask_pub = self.create_publisher(M.SubtaskArguments, SUBTASK_TOPIC, ROUND_QOS)
         self.create_subscription(M.InstructionList, INSTRUCTIONS_TOPIC, self._on_instructions, LATCHED_READER_QOS)
@@ -200,7 +201,7 @@ class MetaControllerNode(RoundNode):
     def _on_termination(self, msg) -> None:
         key = (msg.episode, msg.step)
         try:
-            term = C.termination_from_msg(msg)
+            term = C.termination_from_msg(msg, self.spec)
         except C.Rejected as err:
             self.reject("termination", "invalid", f"episode {key[0]} step {key[1]}: {err}")
             return
@@ -245,7 +246,7 @@ class MetaControllerNode(RoundNode):
             t0 = time.perf_counter()
             d = self.policy.decide(self.obs, self.info, lst, self.termination)
             self.compute["decide"].add(time.perf_counter() - t0)
-            if not (0 <= d.verb < len(VERBS) and 0 <= d.target < NUM_OBJECTS):
+            if not (0 <= d.verb < len(VERBS) and 0 <= d.target < len(self.spec.targets)):
                 self.get_logger().error(f"policy {self.policy_name} gave subtask ({d.verb}, {d.target}) out of range")
                 return
             self.decision = d
@@ -254,14 +255,15 @@ class MetaControllerNode(RoundNode):
         d = self.decision
         self.answered, self.last = True, d
         self.count_round()
-        self.publish_matched(self.subtask_pub, C.subtask_msg(episode, step, d, stamp=self.stamp(), msg=self._msg))
+        self.publish_matched(self.subtask_pub, C.subtask_msg(episode, step, d, stamp=self.stamp(), msg=self._msg,
+                                                             spec=self.spec))
 
     def status_line(self) -> str:
         waiting = "-"
         if self.current is not None and not (self.done or self.answered):
             waiting = ("instructions" if self.list is None
                        else "termination" if self.termination is None else "-")
-        sub = subtask_name(self.last.verb, self.last.target) if self.last else "none"
+        sub = C.subtask_text(self.last.verb, self.last.target, self.spec) if self.last else "none"
         return (f"episode {self.current[0] if self.current else '-'} step {self.current[1] if self.current else '-'}; "
                 f"episodes {self.episodes} rounds {self.rounds}; subtask {sub} "
                 f"(instruction {self.last.pointer if self.last else '-'}); waiting for {waiting}; "

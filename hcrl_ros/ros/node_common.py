@@ -117,6 +117,32 @@ class LatencyStats:
                 "max_us": round(1e6 * self.max, 1) if self.n else None}
 
 
+class WorldPolicies:
+    """A controller's policy for each world of the observations it follows (Observation.world): made by
+    `make(world)` on the first observation of that world (the 2D one at the node's start, so that a bad
+    parameter stops it); a world it has none for (a learned policy in the 3D world) rejects the observation
+    with the policy's reason."""
+
+    def __init__(self, make):
+        self.make = make
+        self._made: dict[str, object] = {}
+        self.get("original")
+
+    def get(self, world: str):
+        family = C.world_spec(world).name
+        if family not in self._made:
+            try:
+                self._made[family] = self.make(world)
+            except ValueError as err:  # PolicyError
+                if not self._made:
+                    raise  # at start: the node's parameters are wrong
+                self._made[family] = C.Rejected(str(err))
+        policy = self._made[family]
+        if isinstance(policy, C.Rejected):
+            raise policy
+        return policy
+
+
 class RoundNode(Node):
     """Base of the round nodes: rejection counters, stats, safe publishing, periodic status lines."""
 
@@ -137,6 +163,8 @@ class RoundNode(Node):
         self.run_id: str | None = None  # the env run whose observations this node follows
         self.run_changes = 0            # times the observations' run id changed (an env restarted)
         self.episode_digest = ""        # instructions_digest of the episode of the observations followed
+        self.spec = C.SPEC_2D           # the world of the observations followed: what the answers' ids name
+        self.world_policies: WorldPolicies | None = None  # a controller's: sets self.policy per observation
 
     def count_round(self) -> None:
         """One more round answered; keeps this process's CPU time per round (in stats())."""
@@ -198,9 +226,12 @@ class RoundNode(Node):
             return None
         try:
             grid = C.observation_from_msg(msg)
+            if self.world_policies is not None:
+                self.policy = self.world_policies.get(msg.world)
         except C.Rejected as err:
             self.reject("observation", "invalid", f"episode {key[0]} step {key[1]}: {err}")
             return None
+        self.spec = C.world_spec(msg.world)  # what the ids of this round's answers name
         if new_run:
             if self.run_id is not None:
                 self.run_changes += 1

@@ -12,15 +12,23 @@ Adding a policy is one function:
         model = load_checkpoint(params.require("checkpoint"))   # `checkpoint:=PATH` on the node
         return MyLearnedMeta(model)
 
-`PolicyParams` holds the node's policy parameters (`checkpoint`, `enemy_aware`, `seed`, ...); a factory reads
-what it needs and raises PolicyError (a ValueError) with a clear message when something is missing.
+`PolicyParams` holds the node's policy parameters (`checkpoint`, `enemy_aware`, `seed`, ...) and the world
+of the observations it is for (`world`: a node makes one policy per world it is shown, from the
+Observation's `world`); a factory reads what it needs and raises PolicyError (a ValueError) with a clear
+message when something is missing, or when it has nothing for that world.
+
+In the 3D world (docs/design.md §8) a policy's observation is a convert.Observation3D (top-down grid, map,
+pose, first-person image), the targets are colours and the actions world3d's; the scripted and expert
+policies run world3d/experts.py's GreenInterrupt and SubtaskPlanner at batch size 1. No learned 3D policy
+exists yet.
 
 Registered now:
   meta     scripted  follows the instruction list (the current instruction index comes from the
                      Observation), with enemy_aware=true interrupting for a nearby enemy as the Near-Optimal
-                     expert does (experts.scripted_subtasks)
+                     expert does (experts.scripted_subtasks; 3D: for the green block, GreenInterrupt)
   subtask  expert    actions from experts.subtask_expert; termination from experts.events_from_observations
-                     + world.subtask_done, probability 1.0 (the termination oracle)
+                     + world.subtask_done, probability 1.0 (the termination oracle); 3D: SubtaskPlanner, and
+                     world3d's events_from_states + subtask_done
            learned   a trained SubtaskController (checkpoint:=PATH): sampled actions, its termination signal
   meta     learned   a trained MetaController (checkpoint:=PATH): greedy decisions, as HierarchicalAgent
 """
@@ -38,6 +46,10 @@ from hcrl_ros.world.experts import (
     subtask_expert,
 )
 from hcrl_ros.world.world import subtask_done
+from hcrl_ros.world3d import world as world3d
+from hcrl_ros.world3d.experts import GreenInterrupt, SubtaskPlanner
+
+WORLD_3D = "3d"
 
 
 class PolicyError(ValueError):
@@ -49,6 +61,7 @@ class PolicyParams:
     """A node's policy parameters by name (values as ROS gives them)."""
     name: str
     values: dict = field(default_factory=dict)
+    world: str = "original"  # the Observation's world the policy is for
 
     def get(self, key, default=None):
         value = self.values.get(key, default)
@@ -112,20 +125,26 @@ def subtask_policy(name: str):
     return register
 
 
-def _make(table: dict, kind: str, name: str, values: dict | None):
+def _make(table: dict, kind: str, name: str, values: dict | None, world: str):
     try:
         factory = table[name]
     except KeyError:
         raise PolicyError(f"unknown {kind} policy {name!r} (known: {', '.join(sorted(table))})") from None
-    return factory(PolicyParams(name, dict(values or {})))
+    return factory(PolicyParams(name, dict(values or {}), world))
 
 
-def make_meta_policy(name: str, values: dict | None = None) -> MetaPolicy:
-    return _make(META_POLICIES, "meta controller", name, values)
+def make_meta_policy(name: str, values: dict | None = None, world: str = "original") -> MetaPolicy:
+    return _make(META_POLICIES, "meta controller", name, values, world)
 
 
-def make_subtask_policy(name: str, values: dict | None = None) -> SubtaskPolicy:
-    return _make(SUBTASK_POLICIES, "subtask controller", name, values)
+def make_subtask_policy(name: str, values: dict | None = None, world: str = "original") -> SubtaskPolicy:
+    return _make(SUBTASK_POLICIES, "subtask controller", name, values, world)
+
+
+def _no_learned_3d(params: PolicyParams) -> None:
+    if params.world == WORLD_3D:
+        raise PolicyError(f"policy {params.name!r}: no learned controller of the 3D world exists yet (use the "
+                          f"scripted meta controller and the subtask expert there)")
 
 
 # ---------------------------------------------------------------- scripted meta controller
@@ -152,10 +171,7 @@ class ScriptedMeta:
     def decide(self, obs, info, instructions, termination) -> SubtaskDecision:
         n = len(instructions)
         pointer = min(info.current_instruction, n - 1)
-        verb, target = scripted_subtasks(
-            obs[None], instructions.kinds[pointer:pointer + 1], instructions.objects[pointer:pointer + 1],
-            self.enemy_radius, np.array([instructions.max_steps - info.step]), self.min_steps_left)
-        subtask = (int(verb[0]), int(target[0]))
+        subtask = self._subtask(obs, info, instructions, pointer)
         update = subtask != self._last
         shift = int(shift_towards(self._pointer, pointer))
         self._last, self._pointer = subtask, pointer
@@ -163,10 +179,34 @@ class ScriptedMeta:
                                update_probability=1.0 if update else 0.0, shift=shift,
                                instruction_text=instructions.texts[pointer])
 
+    def _subtask(self, obs, info, instructions, pointer: int) -> tuple[int, int]:
+        verb, target = scripted_subtasks(
+            obs[None], instructions.kinds[pointer:pointer + 1], instructions.objects[pointer:pointer + 1],
+            self.enemy_radius, np.array([instructions.max_steps - info.step]), self.min_steps_left)
+        return int(verb[0]), int(target[0])
+
+
+class ScriptedMeta3D(ScriptedMeta):
+    """The 3D world's: the current instruction's (verb, colour); with `green_aware`, [transform, green] where
+    the Near-Optimal expert interrupts (world3d/experts.py GreenInterrupt), from the observation's map."""
+
+    def __init__(self, green_aware: bool):
+        super().__init__(None)
+        self.interrupt = GreenInterrupt(1) if green_aware else None
+
+    def _subtask(self, obs, info, instructions, pointer: int) -> tuple[int, int]:
+        verb, colour = instructions.kinds[pointer:pointer + 1], instructions.objects[pointer:pointer + 1]
+        if self.interrupt is not None:
+            verb, colour = self.interrupt.choose(obs.cells[None], obs.agent[None], np.array([obs.yaw]),
+                                                 np.array([instructions.max_steps - info.step]), verb, colour)
+        return int(verb[0]), int(colour[0])
+
 
 @meta_policy("scripted")
 def _scripted(params: PolicyParams) -> MetaPolicy:
     aware = _as_bool(params.get("enemy_aware", True))
+    if params.world == WORLD_3D:
+        return ScriptedMeta3D(aware)
     radius = int(params.get("enemy_radius", NEAR_OPTIMAL_ENEMY_RADIUS))
     return ScriptedMeta(radius if aware else None,
                         int(params.get("min_steps_left", NEAR_OPTIMAL_MIN_STEPS_LEFT)))
@@ -195,9 +235,34 @@ class ExpertSubtask:
         return int(action[0]), 1.0, ()
 
 
+class ExpertSubtask3D:
+    """The 3D world's: SubtaskPlanner's actions from the observation's map and pose; the termination oracle
+    (world3d events_from_states + subtask_done) on the last two observations and the action between them."""
+    deterministic = True
+
+    def __init__(self):
+        self.planner = SubtaskPlanner(1)
+
+    def reset(self) -> None:
+        pass
+
+    def termination(self, prev_obs, obs, prev_action, subtask) -> tuple[float, bool]:
+        if prev_obs is None or prev_action is None:
+            return 0.0, False
+        events = world3d.events_from_states(prev_obs.cells[None], prev_obs.agent[None], np.array([prev_obs.yaw]),
+                                            _ONE * prev_action, obs.cells[None], obs.agent[None], np.array([obs.yaw]))
+        done = bool(world3d.subtask_done(_ONE * subtask[0], _ONE * subtask[1], *events)[0])
+        return (1.0 if done else 0.0), done
+
+    def act(self, prev_obs, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
+        action = self.planner.act(obs.cells[None], obs.agent[None], np.array([obs.yaw]), _ONE * subtask[0],
+                                  _ONE * subtask[1])
+        return int(action[0]), 1.0, ()
+
+
 @subtask_policy("expert")
 def _expert(params: PolicyParams) -> SubtaskPolicy:
-    return ExpertSubtask()
+    return ExpertSubtask3D() if params.world == WORLD_3D else ExpertSubtask()
 
 
 # ---------------------------------------------------------------- learned subtask controller
@@ -249,6 +314,7 @@ class LearnedSubtask:
 @subtask_policy("learned")
 def _learned_subtask(params: PolicyParams) -> SubtaskPolicy:
     """policy:=learned checkpoint:=PATH (a SubtaskController checkpoint, e.g. from `hcrl train-subtask`)."""
+    _no_learned_3d(params)
     path = params.require("checkpoint")
     import torch
 
@@ -303,6 +369,7 @@ class LearnedMeta:
 @meta_policy("learned")
 def _learned_meta(params: PolicyParams) -> MetaPolicy:
     """policy:=learned checkpoint:=PATH (a MetaController checkpoint, e.g. from `hcrl train-meta`)."""
+    _no_learned_3d(params)
     path = params.require("checkpoint")
     import torch
 

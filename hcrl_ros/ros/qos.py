@@ -29,6 +29,11 @@ VIEW_QOS      reliable, volatile, keep_last 5 -- the rendered picture (view/imag
               two behind at most, misses none). Volatile: a late joiner waits for the next frame, as with a
               camera.
 
+CAMERA_QOS    reliable, volatile, keep_last 100 -- the 3D world's first-person image (camera/image_raw,
+              sensor_msgs/Image, 12 KiB), one per observation. Reliable for the reason of VIEW_QOS (it matches
+              `ros2 topic hz`'s best-effort subscription and reliable ones alike); the round topics' depth, so
+              the recorder, which keeps up with the observations, records every image.
+
 A subscriber must ask for no more than the publisher offers: transient_local subscriptions only match
 transient_local publishers, so subscribe to `instructions` with LATCHED_QOS.
 
@@ -92,6 +97,12 @@ VIEW_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=5,
 )
+CAMERA_QOS = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=100,
+)
 
 # Topic names (docs/design.md §2), their message types and QoS: one place for nodes, recorder and replay.
 # Relative names: a node resolves them in its namespace (default /hcrl, `-r __ns:=/other` moves the whole
@@ -105,6 +116,7 @@ SUBTASK_TOPIC = "subtask"
 ACTION_TOPIC = "action"
 EPISODE_SUMMARY_TOPIC = "episode_summary"
 VIEW_IMAGE_TOPIC = "view/image"
+CAMERA_IMAGE_TOPIC = "camera/image_raw"  # the 3D world's first-person image, as a camera driver names it
 # The env node's action (hcrl_msgs/action/ExecuteInstructions): give the agent a task (docs/design.md §2).
 EXECUTE_INSTRUCTIONS_ACTION = "execute_instructions"
 
@@ -121,8 +133,12 @@ TOPICS: dict[str, tuple[str, QoSProfile]] = {
 VIEW_TOPICS: dict[str, tuple[str, QoSProfile]] = {
     VIEW_IMAGE_TOPIC: ("sensor_msgs/msg/Image", VIEW_QOS),
 }
+# The 3D world's first-person image of every observation (the Observation's `camera`), for image tools.
+CAMERA_TOPICS: dict[str, tuple[str, QoSProfile]] = {
+    CAMERA_IMAGE_TOPIC: ("sensor_msgs/msg/Image", CAMERA_QOS),
+}
 # What the recorder records and replay republishes.
-RECORDED_TOPICS: dict[str, tuple[str, QoSProfile]] = {**TOPICS, **VIEW_TOPICS}
+RECORDED_TOPICS: dict[str, tuple[str, QoSProfile]] = {**TOPICS, **VIEW_TOPICS, **CAMERA_TOPICS}
 
 
 def resolve_topic(topic: str, namespace: str = DEFAULT_NAMESPACE) -> str:
@@ -193,7 +209,8 @@ def qos_summary(profile: QoSProfile) -> str:
 
 
 __all__ = [
-    "ROUND_QOS", "LATCHED_QOS", "SUMMARY_QOS", "VIEW_QOS", "CLOCK_QOS", "CLOCK_TOPIC", "TOPICS", "VIEW_TOPICS",
+    "ROUND_QOS", "LATCHED_QOS", "SUMMARY_QOS", "VIEW_QOS", "CAMERA_QOS", "CLOCK_QOS", "CLOCK_TOPIC", "TOPICS",
+    "VIEW_TOPICS", "CAMERA_TOPICS", "CAMERA_IMAGE_TOPIC",
     "RECORDED_TOPICS", "DEFAULT_NAMESPACE", "resolve_topic", "OBSERVATION_TOPIC", "INSTRUCTIONS_TOPIC",
     "TERMINATION_TOPIC", "SUBTASK_TOPIC", "ACTION_TOPIC", "EPISODE_SUMMARY_TOPIC", "VIEW_IMAGE_TOPIC", "wait_until",
     "wait_for_subscribers", "wait_for_publishers", "spin_until", "publish_with_retry", "qos_summary",

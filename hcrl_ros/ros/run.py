@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hcrl_ros.options import WORLDS
+
 STOP_TIMEOUT = 10.0  # the env may wait 3.5 s for acknowledgements of its last messages (node_common)
 RECORDER_STOP_TIMEOUT = 20.0
 
@@ -219,6 +221,10 @@ def main(args) -> int:
     if args.episodes < 1:
         print("hcrl run: --episodes must be at least 1", file=sys.stderr)
         return 2
+    if args.world == "3d" and (args.learned or "learned" in (args.meta_policy, args.subtask_policy)):
+        print("hcrl run: no learned controller of the 3D world exists yet (--world 3d runs the scripted meta "
+              "controller and the subtask expert)", file=sys.stderr)
+        return 2
     if args.image_rate < 0:
         print("hcrl run: --image-rate must be >= 0 (0: no view/image)", file=sys.stderr)
         return 2
@@ -242,7 +248,7 @@ def main(args) -> int:
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # for the nodes and this process's monitor
     monitor = Monitor(namespace)
     observers = 1 if bag else 0  # passive subscribers of every round topic
-    env_params = {"split": args.split, "seed": args.seed, "episodes": args.episodes, "forgiving": args.forgiving,
+    env_params = {"world": args.world, "split": args.split, "seed": args.seed, "episodes": args.episodes,
                   "action_timeout": args.action_timeout, "observers": observers, "image_rate": args.image_rate}
     trajectory_log = log_dir / "trajectory.jsonl"
     if args.trajectory:
@@ -384,7 +390,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--num-instructions", type=int, default=0, metavar="K",
                         help="list length (default: the split's maximum)")
     parser.add_argument("--max-steps", type=int, default=0, help="step limit (default: the split's)")
-    parser.add_argument("--forgiving", action="store_true", help="the forgiving world")
+    parser.add_argument("--world", default="original", choices=WORLDS,
+                        help="original or forgiving: the 2D grid world; 3d: the 3D block world, its first-person "
+                             "image on camera/image_raw (docs/design.md §8; splits train, test1, test2; the "
+                             "scripted meta controller and the subtask expert). Default original")
     parser.add_argument("--bag", default=None, metavar="DIR", help="record every topic into this bag directory")
     parser.add_argument("--image-rate", type=float, default=0.0, metavar="HZ",
                         help="publish the rendered view on view/image at most HZ times a second (recorded with "

@@ -19,13 +19,11 @@ import time
 
 import hcrl_msgs.msg as M
 from hcrl_ros.ros import convert as C
-from hcrl_ros.ros.node_common import RoundNode, run_node
+from hcrl_ros.ros.node_common import RoundNode, WorldPolicies, run_node
 from hcrl_ros.ros.params import declare
 from hcrl_ros.training.precision import PRECISIONS
 from hcrl_ros.ros.policies import SUBTASK_POLICIES, make_subtask_policy
 from hcrl_ros.ros.qos import ACTION_TOPIC, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC
-from hcrl_ros.world.objects import ACTIONS
-from hcrl_ros.world.tasks import subtask_name
 
 
 class SubtaskControllerNode(RoundNode):
@@ -45,7 +43,10 @@ class SubtaskControllerNode(RoundNode):
                                 "the subtask in force while the meta controller decides, used if it keeps it")
         precision = declare(self, "precision", "auto", "policy learned: float precision of its network (auto: "
                             "bf16 only where the CPU runs it natively, else fp32)", choices=PRECISIONS)
-        self.policy = make_subtask_policy(self.policy_name, {"checkpoint": checkpoint, "precision": precision})
+        values = {"checkpoint": checkpoint, "precision": precision}
+        # one policy per world of the observations (Observation.world): the 2D one now, a 3D one when needed
+        self.world_policies = WorldPolicies(lambda world: make_subtask_policy(self.policy_name, values, world))
+        self.policy = self.world_policies.get("original")
 
         self.termination_pub = self.create_publisher(M.Termination, TERMINATION_TOPIC, ROUND_QOS)
         self.action_pub = self.create_publisher(M.Action, ACTION_TOPIC, ROUND_QOS)
@@ -100,7 +101,8 @@ class SubtaskControllerNode(RoundNode):
             self.compute["termination"].add(time.perf_counter() - t0)
         verb, target = self.subtask if self.subtask is not None else (None, None)
         self.publish_matched(self.termination_pub, C.termination_msg(
-            key[0], key[1], verb, target, probability, terminated, stamp=self.stamp(), msg=self._term_msg))
+            key[0], key[1], verb, target, probability, terminated, stamp=self.stamp(), msg=self._term_msg,
+            spec=self.spec))
         if self.speculate and self.subtask is not None:
             # While the meta controller decides: the action for the subtask in force (most rounds keep it).
             t0 = time.perf_counter()
@@ -110,7 +112,7 @@ class SubtaskControllerNode(RoundNode):
     def _on_subtask(self, msg) -> None:
         key = (msg.episode, msg.step)
         subtask = self.accept_answer(
-            "subtask", msg, C.subtask_from_msg, answered=self.answered or self.done,
+            "subtask", msg, lambda m: C.subtask_from_msg(m, self.spec), answered=self.answered or self.done,
             state=f"{', answered' if self.answered else ''}{', done' if self.done else ''}",
             on_duplicate=self._resend_action)
         if subtask is None:
@@ -127,11 +129,12 @@ class SubtaskControllerNode(RoundNode):
         self.subtask, self.answered, self.last_action = subtask, True, action
         self.count_round()
         self.publish_matched(self.action_pub, C.action_msg(
-            key[0], key[1], action, probability, probabilities, stamp=self.stamp(), msg=self._action_msg))
+            key[0], key[1], action, probability, probabilities, stamp=self.stamp(), msg=self._action_msg,
+            spec=self.spec))
 
     def status_line(self) -> str:
-        sub = subtask_name(*self.subtask) if self.subtask else "none"
-        act = ACTIONS[self.last_action] if self.last_action is not None else "-"
+        sub = C.subtask_text(*self.subtask, self.spec) if self.subtask else "none"
+        act = self.spec.actions[self.last_action] if self.last_action is not None else "-"
         return (f"episode {self.current[0] if self.current else '-'} step {self.current[1] if self.current else '-'}; "
                 f"episodes {self.episodes} rounds {self.rounds}; subtask {sub} action {act}; "
                 f"computed ahead {self.ahead_hits}/{self.rounds}; ignored: {self.reject.summary()}")

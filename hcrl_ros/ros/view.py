@@ -1,5 +1,5 @@
-"""The env node's camera-like view: the observation just published, drawn as `hcrl render` draws it
-(hcrl_ros.world.render.observation_frame + render_frame), on `view/image` (sensor_msgs/Image, rgb8, frame_id
+"""The env node's camera-like view: the observation just published, drawn as `hcrl render` draws it (the world
+adapter's `draw`, hcrl_ros/ros/worlds.py: world/render.py in 2D, world3d/picture.py in 3D), on `view/image` (sensor_msgs/Image, rgb8, frame_id
 hcrl_grid, the observation's stamp), at most `rate` pictures per second and only while it has subscribers.
 
 The publisher lives in a DDS participant of its own (a second rclpy Context): 1.4 MB frames sent from the
@@ -18,7 +18,6 @@ from sensor_msgs.msg import Image
 
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.qos import VIEW_IMAGE_TOPIC, VIEW_QOS
-from hcrl_ros.world.render import observation_frame, render_frame
 
 MATCH_TIMEOUT = 10.0  # s: the most the env's first episode waits for the view's subscribers
 
@@ -26,10 +25,12 @@ MATCH_TIMEOUT = 10.0  # s: the most the env's first episode waits for the view's
 class ViewPublisher:
     """`view/image` of a RoundNode `owner` (the env node): its name with `_view`, its namespace and domain, the
     topic as the owner resolves it (so its remappings apply); publishing through the owner's retries, the
-    drawing time in owner.compute['render']. Call close() before the owner is destroyed."""
+    drawing time in owner.compute['render']; `draw(obs_msg, instructions, max_steps)` gives the picture [H, W, 3].
+    Call close() before the owner is destroyed."""
 
-    def __init__(self, owner, rate: float):
+    def __init__(self, owner, rate: float, draw):
         self.owner = owner
+        self.draw = draw
         self.period = 1.0 / rate
         self.topic = owner.resolve_topic_name(VIEW_IMAGE_TOPIC)
         self.context = Context()
@@ -64,7 +65,7 @@ class ViewPublisher:
             return False
         self._next_at = now + self.period
         t0 = time.perf_counter()
-        pixels = render_frame(observation_frame(obs_msg, instructions, max_steps))
+        pixels = self.draw(obs_msg, instructions, max_steps)
         self.owner.compute["render"].add(time.perf_counter() - t0)
         return self.owner.publish(self.publisher, C.image_msg(pixels, obs_msg.header.stamp))
 
