@@ -44,6 +44,8 @@ Broken episodes are skipped and counted by reason (EpisodeReport.skipped), the r
                          don't add up, a done flag before the last step, steps beyond the end)
     conflicting_duplicate  two different messages with the same (episode, step) on one topic
     invalid              a message that does not decode into a valid grid / ids
+    world_3d             an episode of the 3D block world (Observation.world "3d"): 3D episodes are not
+                         trainable offline yet (`hcrl bag info`, `hcrl render --bag` and `hcrl replay` read them)
 
 The episode's instruction list is the one its observations name: the same run id, and the digest they carry
 (docs/design.md §2). Anyone on the domain can publish on `instructions`, so a bag may hold other lists for an
@@ -82,7 +84,8 @@ _GRID_BYTES = NUM_CHANNELS * GRID_SIZE * GRID_SIZE
 WINDOW = 2
 
 SKIP_REASONS = ("aborted", "not_recorded", "incomplete_at_end", "missing_observation", "missing_action", "missing_subtask",
-                "missing_termination", "missing_instructions", "inconsistent", "conflicting_duplicate", "invalid")
+                "missing_termination", "missing_instructions", "inconsistent", "conflicting_duplicate", "invalid",
+                "world_3d")
 
 
 # ------------------------------------------------------------------------------------ grouping by episode
@@ -456,6 +459,8 @@ def _build(source: str, ep: RecordedEpisode, at_end: bool) -> Episode:
         raise _Broken("aborted", f"aborted at step {int(summary.steps)}: {summary.abort_reason or 'no reason given'}")
     if not (ep.observations or ep.terminations or ep.subtasks or ep.actions):
         raise _Broken("not_recorded", "no round messages (latched summary / instruction list only)")
+    if any(getattr(m, "world", "") == "3d" for m in ep.observations.values()):
+        raise _Broken("world_3d", "3D episodes are not trainable offline yet")
     T = ep.done_step
     if T is None:
         if at_end:

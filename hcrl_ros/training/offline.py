@@ -322,6 +322,9 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
             say(f"  skipped {d[0]} episode {d[1]}: {d[2]} ({d[3]})", flush=True)
     else:
         read_s = 0.0
+    if dataset.num_steps == 0 and report is not None and report.skipped["world_3d"]:
+        raise OfflineError(f"3D episodes are not trainable offline yet: the bags hold {report.skipped['world_3d']} "
+                           f"(the offline trainer learns the 2D subtask controller)")
     if dataset.num_steps == 0:
         raise OfflineError(f"no usable steps in the bags ({dataset.episodes} episodes read, "
                            f"{dataset.recorded_steps} steps, none with a subtask in set {options.subtasks!r})")

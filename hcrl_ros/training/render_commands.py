@@ -20,9 +20,10 @@ from PIL import Image
 
 from hcrl_ros.bags import inspect_bag, iter_episodes
 from hcrl_ros.training.evaluation import make_agent
-from hcrl_ros.world.render import HEIGHT, WIDTH, ansi_of, observation_frame, play_episode, render_frame, save_gif
+from hcrl_ros.world.render import ansi_of, observation_frame, play_episode, render_frame, save_gif
 from hcrl_ros.world.tasks import Instruction, parse_instruction_list
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
+from hcrl_ros.world3d.tasks import Instruction3D
 
 
 def record_episode(agent_name: str = "near-optimal", split: str = "test1", seed: int = 0, *, forgiving=False,
@@ -60,6 +61,25 @@ def _answers_text(subtask, termination, action) -> list[str]:
     return lines
 
 
+def _frame_3d(obs, instructions) -> np.ndarray:
+    """A recorded 3D Observation drawn as `hcrl render --world 3d` draws a step (world3d/picture.py): its camera
+    image beside the top-down view of its grid and the list. ValueError for a grid or image that is not one."""
+    from hcrl_ros.world3d.blocks import GRID_SIZE as G
+    from hcrl_ros.world3d.picture import frame
+    from hcrl_ros.world3d.render import IMAGE_SIZE
+    from hcrl_ros.world3d.world import TOP_DOWN_CHANNELS, state_from_top_down
+
+    grid = np.frombuffer(bytes(obs.grid), dtype=np.uint8)
+    image = np.frombuffer(bytes(obs.camera.data), dtype=np.uint8)
+    if grid.size != TOP_DOWN_CHANNELS * G * G or image.size != 3 * IMAGE_SIZE * IMAGE_SIZE:
+        raise ValueError(f"3D observation {obs.episode}/{obs.step}: grid of {grid.size} cells, camera image of "
+                         f"{image.size} bytes (expected {TOP_DOWN_CHANNELS * G * G} and {3 * IMAGE_SIZE ** 2})")
+    cells, agent = state_from_top_down(grid.reshape(TOP_DOWN_CHANNELS, G, G))
+    outcome = ("success" if obs.success else "timeout") if obs.done else None
+    return frame(image.reshape(IMAGE_SIZE, IMAGE_SIZE, 3).transpose(2, 0, 1), cells, agent, int(obs.agent_yaw),
+                 instructions, int(obs.current_instruction), int(obs.step), float(obs.episode_return), outcome)
+
+
 def bag_episode(bag: str, episode: int):
     """Draw episode `episode` of a recorded bag (directory or .mcap): (frames, summary), one frame per recorded
     observation, s_0 .. s_T (T + 1 frames for an episode of T steps, as `play_episode` draws). An episode
@@ -89,13 +109,17 @@ def bag_episode(bag: str, episode: int):
     listing, _ = group.bound_instructions()
     if listing is None:
         raise ValueError(f"{bag}: episode {episode} has no InstructionList in the bag that its observations name")
-    instructions = [Instruction(int(k), int(o)) for k, o in zip(listing.kinds, listing.objects)]
-    frames = [render_frame(observation_frame(group.observations[t], instructions, listing.max_steps),
-                           _answers_text(group.subtasks.get(t), group.terminations.get(t), group.actions.get(t)))
-              for t in steps]
+    if getattr(group.observations[0], "world", "") == "3d":
+        instructions = [Instruction3D(int(k), int(o)) for k, o in zip(listing.kinds, listing.objects)]
+        frames = [_frame_3d(group.observations[t], instructions) for t in steps]
+    else:
+        instructions = [Instruction(int(k), int(o)) for k, o in zip(listing.kinds, listing.objects)]
+        frames = [render_frame(observation_frame(group.observations[t], instructions, listing.max_steps),
+                               _answers_text(group.subtasks.get(t), group.terminations.get(t), group.actions.get(t)))
+                  for t in steps]
     last = group.observations[steps[-1]]
     aborted = group.summary is not None and group.summary.aborted
-    summary = {"reward": float(last.episode_return), "success": bool(last.success), "steps": int(last.step),
+    summary = {"world": "3d" if isinstance(instructions[0], Instruction3D) else "2d","reward": float(last.episode_return), "success": bool(last.success), "steps": int(last.step),
                "instructions_completed": int(last.instructions_completed), "num_instructions": len(instructions),
                "finished": bool(last.done),
                "note": "" if last.done else (f"aborted: {group.summary.abort_reason}" if aborted
@@ -110,7 +134,7 @@ def main(args: argparse.Namespace) -> int:
     if args.episode is not None and not args.bag:
         print("hcrl render: --episode needs --bag", file=sys.stderr)
         return 2
-    if args.world == "3d":
+    if args.world == "3d" and not args.bag:  # a bag's observations say their world
         return render_3d(args)
     try:
         if args.bag:
@@ -123,10 +147,15 @@ def main(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"hcrl render: {e}", file=sys.stderr)
         return 2
-    path = save_gif(frames, args.out, fps=args.fps)
+    if summary.get("world") == "3d":
+        from hcrl_ros.world3d.picture import save_gif as save_gif_3d
+        path = save_gif_3d(frames, args.out, fps=args.fps)
+    else:
+        path = save_gif(frames, args.out, fps=args.fps)
     if args.png:
         Image.fromarray(frames[-1]).save(args.png)
-    print(f"{path}: {len(frames)} frames, {WIDTH}x{HEIGHT}; reward {summary['reward']:.2f}, "
+    height, width = frames[0].shape[:2]
+    print(f"{path}: {len(frames)} frames, {width}x{height}; reward {summary['reward']:.2f}, "
           f"success {summary['success']}, steps {summary['steps']}, "
           f"instructions {summary['instructions_completed']}/{summary['num_instructions']}"
           + (f" (not finished: {summary['note']})" if summary.get("note") else ""))
@@ -141,8 +170,8 @@ def render_3d(args: argparse.Namespace) -> int:
     from hcrl_ros.world3d.world import BatchedWorld3D, World3DConfig
     agent = args.agent.replace("-", "_")
     try:
-        if args.bag or args.checkpoint:
-            raise ValueError("--world 3d draws the experts only (no --bag, no --checkpoint yet)")
+        if args.checkpoint:
+            raise ValueError("--world 3d plays the experts only (no --checkpoint yet)")
         if agent not in AGENTS:
             raise ValueError(f"--world 3d: unknown agent {args.agent!r} (known: shortest-path, near-optimal)")
         fixed = tuple(parse_3d(args.instructions)) if args.instructions else None
