@@ -182,3 +182,99 @@ def test_foxglove_decodes_a_sensor_msgs_image_bag(tmp_path, foxglove):
         got = record["message"]
         assert (got["height"], got["width"], got["encoding"], got["step"]) == (4, 5, "rgb8", 15)
         assert bytes(got["data"]) == bytes(image.data) and got["header"]["frame_id"] == "hcrl_view"
+
+
+def reference_episodes_3d(episodes: int, split: str, seed: int) -> list[dict]:
+    """The first `episodes` episodes of BatchedWorld3D(1, split, seed), the env node's world, played in-process
+    by the batched Near-Optimal expert: actions, rewards, success."""
+    import numpy as np
+
+    from hcrl_ros.world3d.experts import Expert3D
+    from hcrl_ros.world3d.world import BatchedWorld3D, World3DConfig
+
+    world = BatchedWorld3D(1, World3DConfig(split=split), seed)
+    world.reset()
+    expert, out, actions, rewards = Expert3D(world, near_optimal=True), [], [], []
+    while len(out) < episodes:
+        action = expert.act()
+        _, reward, done, info = world.step(action)
+        actions.append(int(action[0]))
+        rewards.append(float(np.float32(reward[0])))
+        if done[0]:
+            out.append({"actions": actions, "rewards": rewards, "success": bool(info.success[0])})
+            actions, rewards = [], []
+    return out
+
+
+@pytest.mark.slow  # ~40 s here; test_ros3d.py holds the fast checks of the same path
+def test_hcrl_run_world_3d_episodes_camera_rate_and_bag_in_every_reader(process, tmp_path, foxglove, make_node):
+    """`hcrl run --world 3d --episodes 3 --bag DIR` with the experts: every episode succeeds and is the batched
+    world's own for the seed; camera/image_raw is seen by a best-effort subscriber (what `ros2 topic hz` uses)
+    at the round rate; the bag decodes in Foxglove's stack, mcap_ros2 and rosbags alike, and `hcrl render
+    --bag` draws it, while the offline trainer's reader says 3D episodes are not trainable."""
+    import time
+
+    import numpy as np
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Image
+
+    from hcrl_ros.bags.episodes import read_episodes
+    from hcrl_ros.cli import main as hcrl
+
+    ns = f"/fox3d_{uuid.uuid4().hex[:6]}"
+    node = make_node("camera_hz", namespace=ns)
+    arrivals = []
+    node.create_subscription(Image, "camera/image_raw", lambda m: arrivals.append((time.monotonic(), m)),
+                             qos_profile_sensor_data)
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    bag = tmp_path / "bag"
+    run = process([sys.executable, "-u", "-m", "hcrl_ros.cli", "run", "--world", "3d", "--episodes", "3",
+                   "--seed", "4", "--image-rate", "5", "--json", "--trajectory", "--namespace", ns, "--bag", str(bag),
+                   "--log-dir", str(tmp_path / "logs")], name="hcrl-run-3d")
+    deadline = time.monotonic() + 240
+    while run.running() and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+    executor.shutdown()
+    assert run.wait(10) == 0, run.output()
+    result = json.loads(next(line for line in run.output().splitlines() if line.startswith("{")))
+    got, expected = result["episodes"], reference_episodes_3d(3, "train", 4)
+    assert [e["success"] for e in got] == [True] * 3 and not any(e["aborted"] for e in got)
+    for e, ref in zip(got, expected):
+        assert e["actions"] == ref["actions"] and np.float32(e["rewards"]).tolist() == ref["rewards"], e["episode"]
+    assert any(r == np.float32(0.8) for e in got for r in np.float32(e["rewards"]))  # a green block transformed
+
+    # the image topic, as image tools see it: 64 x 64 rgb8 frames of hcrl_camera at the rounds' rate
+    assert len(arrivals) >= 10, f"{len(arrivals)} camera images received"
+    rate = (len(arrivals) - 1) / (arrivals[-1][0] - arrivals[0][0])
+    print(f"camera/image_raw: {len(arrivals)} images at {rate:.0f} Hz (rounds/s {result['rounds_per_s']})")
+    image = arrivals[0][1]
+    assert (image.height, image.width, image.encoding, image.header.frame_id, len(image.data)) == (
+        64, 64, "rgb8", "hcrl_camera", 64 * 64 * 3)
+    assert rate > 5
+
+    ours, theirs = check_every_message_matches(foxglove, bag)  # Foxglove's stack == mcap_ros2, field by field
+    counts = {t["topic_metadata"]["name"]: t["message_count"]
+              for t in B.read_metadata(bag)["topics_with_message_count"]}
+    steps = sum(e["steps"] for e in got)
+    assert counts[f"{ns}/camera/image_raw"] == counts[f"{ns}/observation"] == steps + 3, counts
+    assert counts[f"{ns}/view/image"] > 0, counts
+    observations = [r["message"] for r in theirs.values() if r["topic"] == f"{ns}/observation"]
+    first = observations[0]
+    assert (first["world"], first["channels"], first["height"], first["width"], first["map_size"]) == (
+        "3d", 9, 12, 12, 12)
+    assert first["camera"]["encoding"] == "rgb8" and len(first["camera"]["data"]) == 64 * 64 * 3
+    assert first["camera"]["header"] == first["header"] | {"frame_id": "hcrl_camera"}
+    from rosbags.highlevel import AnyReader
+    with AnyReader([bag]) as reader:
+        decoded = [(c.topic, reader.deserialize(raw, c.msgtype)) for c, _, raw in reader.messages()]
+    assert len(decoded) == len(ours)
+    by_stamp = {(m.header.stamp.sec, m.header.stamp.nanosec): m for t, m in decoded if t == f"{ns}/observation"}
+    for m in (m.message for m in ours if m.topic == f"{ns}/camera/image_raw"):
+        obs = by_stamp[(m.header.stamp.sec, m.header.stamp.nanosec)]  # rosbags: the observation of that image
+        assert bytes(obs.camera.data) == bytes(m.data) and obs.world == "3d"
+
+    assert hcrl(["render", "--bag", str(bag), "--episode", "1", "--out", str(tmp_path / "ep1.gif")]) == 0
+    episodes, report = read_episodes(bag)
+    assert episodes == [] and report.skipped["world_3d"] == 3

@@ -19,7 +19,7 @@ ALLOWED = {
     "agents": {"world", "protocol"},
     "bags": {"world", "protocol"},
     "training": {"options", "world", "world3d", "protocol", "agents", "bags"},
-    "ros": {"options", "world", "protocol", "agents", "bags", "training"},
+    "ros": {"options", "world", "world3d", "protocol", "agents", "bags", "training"},
     # `hcrl reproduce` drives the commands (it reads their parsers from cli.py); never the nodes
     "pipeline": {"options", "world", "protocol", "agents", "bags", "training", "cli"},
 }

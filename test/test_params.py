@@ -108,8 +108,8 @@ def test_a_bad_parameter_exits_2_with_one_line_and_leaves_nothing_behind(process
          "parameter compression: 'nonsense' is not allowed: must be one of: zstd, lz4, none"),
         ("recorder_node", [f"bag_path:={tmp_path / 'topic'}", "topics:=[observation, nonsense]"],
          "parameter topics: ['observation', 'nonsense'] is not allowed: unknown topic 'nonsense' (known: "
-         "observation, instructions, termination, subtask, action, episode_summary, view/image, or their full "
-         "names under /hcrl_bad_params)"),
+         "observation, instructions, termination, subtask, action, episode_summary, view/image, camera/image_raw, or "
+         "their full names under /hcrl_bad_params)"),
     ]
     # all at once: each is mostly the start of a Python process with rclpy
     procs = [_node(process, module, "/hcrl_bad_params", *params, name=f"{i}-{module}")

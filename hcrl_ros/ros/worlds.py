@@ -75,16 +75,12 @@ class State3D(NamedTuple):
 
 
 class BlockWorld:
-    """The 3D block world (BatchedWorld3D); one renderer for every world the node makes (its ray tables are
-    built once)."""
+    """The 3D block world (BatchedWorld3D)."""
     spec = C.SPEC_3D
     camera = True
 
     def __init__(self, name: str = C.WORLD_3D):
-        from hcrl_ros.world3d.render import BatchRenderer
-
         self.name = name
-        self.renderer = BatchRenderer()
 
     def config(self, split: str, instructions: str, num_instructions: int, max_steps: int):
         from hcrl_ros.world3d.tasks import parse_instruction_list as parse_3d
@@ -98,7 +94,7 @@ class BlockWorld:
     def new_world(self, config, seed: int, pool_size: int | None = None):
         from hcrl_ros.world3d.world import BatchedWorld3D
 
-        return BatchedWorld3D(1, config, seed, pool_size=pool_size, renderer=self.renderer)
+        return BatchedWorld3D(1, config, seed, pool_size=pool_size)
 
     def map_size(self, world) -> int:
         return world.cells.shape[1]
