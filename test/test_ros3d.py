@@ -188,8 +188,8 @@ def test_learned_policies_refuse_the_3d_world(tmp_path):
     from hcrl_ros.ros.node_common import WorldPolicies
     from hcrl_ros.ros.policies import make_subtask_policy
 
-    policies = WorldPolicies(lambda world: make_subtask_policy("learned", {"checkpoint": "models/subtask_controller.pt"},
-                                                               world))
+    checkpoint = {"checkpoint": "models/subtask_controller.pt"}
+    policies = WorldPolicies(lambda world: make_subtask_policy("learned", checkpoint, world))
     with pytest.raises(C.Rejected, match="no learned controller of the 3D world exists yet"):
         policies.get("3d")
     assert policies.get("forgiving") is policies.get("original")

@@ -231,7 +231,8 @@ def observation_3d_from_msg(msg) -> Observation3D:
     wall or block a cell), a pose inside the map on a floor cell, yaw 0..3, pitch -1..1, the camera image."""
     shape = (TOP_DOWN_CHANNELS, B3.GRID_SIZE, B3.GRID_SIZE)
     if (msg.channels, msg.height, msg.width) != shape:
-        raise Rejected(f"3D observation shape {msg.channels}x{msg.height}x{msg.width}, expected {'x'.join(map(str, shape))}")
+        raise Rejected(f"3D observation shape {msg.channels}x{msg.height}x{msg.width}, "
+                       f"expected {'x'.join(map(str, shape))}")
     grid = np.frombuffer(msg.grid, dtype=np.uint8)
     if grid.size != np.prod(shape):
         raise Rejected(f"3D observation grid has {grid.size} cells, expected {int(np.prod(shape))}")
@@ -244,7 +245,8 @@ def observation_3d_from_msg(msg) -> Observation3D:
     if msg.map_size != B3.GRID_SIZE:
         raise Rejected(f"3D observation map_size {msg.map_size}, expected {B3.GRID_SIZE}")
     if (msg.agent_row, msg.agent_col) != tuple(agent):
-        raise Rejected(f"observation agent at ({msg.agent_row}, {msg.agent_col}), its grid's at {tuple(agent.tolist())}")
+        raise Rejected(f"observation agent at ({msg.agent_row}, {msg.agent_col}), "
+                       f"its grid's at {tuple(agent.tolist())}")
     camera = camera_from_msg(msg.camera)
     _check_observation_fields(msg, grid, check_map=False)
     return Observation3D(grid, cells, agent, int(msg.agent_yaw), int(msg.agent_pitch), camera)

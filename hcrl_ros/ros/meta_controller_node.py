@@ -106,7 +106,8 @@ class MetaControllerNode(RoundNode):
             self, "policy", "scripted", "scripted: follows the instruction list (see enemy_aware); learned: a "
             "trained MetaController (see checkpoint); hcrl_ros/ros/policies.py", choices=sorted(META_POLICIES))
         values = {"enemy_aware": declare(self, "enemy_aware", True, "scripted policy: interrupt for a nearby "
-                                         "enemy as the Near-Optimal expert does (false: Shortest-Path)"),
+                                         "enemy (3D: green block) as the Near-Optimal expert does (false: "
+                                         "Shortest-Path)"),
                   "checkpoint": declare(self, "checkpoint", "", "policy learned: its MetaController "
                                         "checkpoint file, e.g. models/meta_controller.pt"),
                   "precision": declare(self, "precision", "auto", "policy learned: float precision of its "

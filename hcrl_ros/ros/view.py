@@ -1,6 +1,7 @@
-"""The env node's camera-like view: the observation just published, drawn as `hcrl render` draws it (the world
-adapter's `draw`, hcrl_ros/ros/worlds.py: world/render.py in 2D, world3d/picture.py in 3D), on `view/image` (sensor_msgs/Image, rgb8, frame_id
-hcrl_grid, the observation's stamp), at most `rate` pictures per second and only while it has subscribers.
+"""The env node's camera-like view: the observation just published, drawn as `hcrl render` draws it (the
+world adapter's `draw`, hcrl_ros/ros/worlds.py: world/render.py in 2D, world3d/picture.py in 3D), on
+`view/image` (sensor_msgs/Image, rgb8, frame_id hcrl_grid, the observation's stamp), at most `rate` pictures
+per second and only while it has subscribers.
 
 The publisher lives in a DDS participant of its own (a second rclpy Context): 1.4 MB frames sent from the
 env's own participant at 20 Hz or more held its observations back (a median 0.3-0.6 s, against 1.4 ms with

@@ -119,7 +119,8 @@ def bag_episode(bag: str, episode: int):
                   for t in steps]
     last = group.observations[steps[-1]]
     aborted = group.summary is not None and group.summary.aborted
-    summary = {"world": "3d" if isinstance(instructions[0], Instruction3D) else "2d","reward": float(last.episode_return), "success": bool(last.success), "steps": int(last.step),
+    summary = {"world": "3d" if isinstance(instructions[0], Instruction3D) else "2d",
+               "reward": float(last.episode_return), "success": bool(last.success), "steps": int(last.step),
                "instructions_completed": int(last.instructions_completed), "num_instructions": len(instructions),
                "finished": bool(last.done),
                "note": "" if last.done else (f"aborted: {group.summary.abort_reason}" if aborted
