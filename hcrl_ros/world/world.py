@@ -18,6 +18,12 @@ Rules (paper section 6.1 and appendix D; docs/design.md §3 fixes what the paper
 
 Finished episodes are reset inside `step` from a pool of pre-generated episodes (see generation.py), so a
 caller only ever calls `step`. The observation buffer is updated in place, cell by cell.
+
+Batch size one (the ROS env node, the Gymnasium env) runs the same rules on Python scalars, `_step_one`: NumPy
+costs a microsecond or more per call on a 10 x 10 grid whatever the batch, so the array code spends most of
+a B = 1 step on call overhead. It reads the same tables and constants, shares the cell updates, the enemy's
+random draws (same generator, same order) and the resets, and test/test_world_fastpath.py checks it step
+for step against `step_batched` on random episodes (docs/design.md §3).
 """
 from __future__ import annotations
 
@@ -45,6 +51,11 @@ _OBJECT_IDS = np.arange(NUM_OBJECTS, dtype=np.int8)[None, :, None, None]
 _NEIGHBOUR = np.array([
     (r + dr) * G + (c + dc) if 0 <= r + dr < G and 0 <= c + dc < G else -1
     for r in range(G) for c in range(G) for dr, dc in DIRECTION_OFFSETS.tolist()], dtype=np.int64)
+# The same tables as Python lists, for the batch-size-one step (a list index costs a tenth of an array's).
+_NEIGHBOUR_LIST = _NEIGHBOUR.tolist()
+_TRANSFORM_RESULT_LIST = TRANSFORM_RESULT.tolist()
+_KIND_VERB_LIST = KIND_VERB.tolist()
+_KIND_IS_ALL_LIST = KIND_IS_ALL.tolist()
 
 
 def load_rows(rows, num_episodes: int, num_envs: int) -> np.ndarray:
@@ -64,8 +75,10 @@ def check_action_batch(actions, num_envs: int, num_actions: int) -> np.ndarray:
     a = np.asarray(actions)
     if a.shape != (num_envs,):
         raise ValueError(f"expected an action batch of shape ({num_envs},), got shape {a.shape}")
-    if not np.issubdtype(a.dtype, np.integer):
+    if a.dtype.kind not in "iu":  # np.issubdtype(a.dtype, np.integer), at a tenth of its cost
         raise ValueError(f"actions must be integers, got dtype {a.dtype} (first value {a.flat[0].item()!r})")
+    if num_envs == 1 and 0 <= a.item() < num_actions:  # the common batch-size-one case without array ops
+        return a.astype(np.int64, copy=False)
     bad = (a < 0) | (a >= num_actions)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
@@ -188,6 +201,10 @@ class BatchedWorld:
         self._row_obs = self._rows * (NUM_CHANNELS * GG)     # ... of its observation
         self._row_counts = self._rows * NUM_OBJECTS          # ... of its counts
         self._row_instructions = self._rows * (MAX_INSTRUCTIONS * 2)
+        # Flat views for `_step_one` (every buffer is updated in place, so they stay valid).
+        self._obs_flat, self._objects_flat = self.obs.reshape(-1), self.objects.reshape(-1)
+        self._block_flat, self._water_flat = self.block.reshape(-1), self.water.reshape(-1)
+        self._counts_flat = self.counts.reshape(-1)
 
     # ------------------------------------------------------------------ episodes
     def _draw(self, k: int) -> generation.Episodes:
@@ -295,6 +312,13 @@ class BatchedWorld:
         info). The obs buffer is the world's own, updated in place: copy it to keep it. Rows that finished
         were already reset: obs shows their next episode, info describes the one that ended."""
         a = self.check_actions(actions)
+        if self.num_envs == 1:
+            return self._step_one(int(a[0]))
+        return self.step_batched(a)
+
+    def step_batched(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, StepInfo]:
+        """`step` in array code for any B, on checked actions (`check_actions`): the training path, and the
+        reference `_step_one` is checked against."""
         rows = self._rows
         reward = np.full(self.num_envs, STEP_PENALTY)
         obs_f, objects_f = self.obs.reshape(-1), self.objects.reshape(-1)
@@ -367,6 +391,132 @@ class BatchedWorld:
             info.terminal_observation = self._terminal_obs
             self._reset_rows(finished)
         return self.obs, reward.astype(np.float32), done, info
+
+    def _step_one(self, action: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, StepInfo]:
+        """`step_batched` at B = 1 on Python scalars (see the module doc): the same rules, tables, random draws
+        and return values, statement for statement in the same order."""
+        c = self.config
+        obs_f, objects_f = self._obs_flat, self._objects_flat
+        agent = self.agent[0]
+        cell = int(agent[0]) * G + int(agent[1])
+        reward = STEP_PENALTY
+        picked = transformed = -1
+        if FIRST_MOVE <= action < FIRST_PICK_UP:
+            target = _NEIGHBOUR_LIST[cell * 4 + action - FIRST_MOVE]
+            if target >= 0 and not self._block_flat[target]:
+                obs_f[AGENT_CHANNEL * GG + cell] = 0
+                obs_f[AGENT_CHANNEL * GG + target] = 1
+                cell = target
+                agent[0], agent[1] = divmod(target, G)
+                if self._water_flat[target]:
+                    reward += WATER_PENALTY
+        elif action >= FIRST_PICK_UP:
+            target = _NEIGHBOUR_LIST[cell * 4 + (action - FIRST_PICK_UP) % 4]
+            obj = int(objects_f[target]) if target >= 0 else -1
+            if obj >= 0:
+                is_transform = action >= FIRST_TRANSFORM
+                if is_transform:
+                    transformed = obj
+                else:
+                    picked = obj
+                self._set_cell_one(target, _TRANSFORM_RESULT_LIST[obj] if is_transform else -1)
+                if obj == ENEMY:
+                    self.enemy_age[0] = -1
+                    if is_transform:
+                        reward += ENEMY_TRANSFORM_REWARD
+
+        self._step_enemy_one(cell)
+        visited = int(objects_f[cell])
+
+        # Instruction progress.
+        before = current = int(self.current_instruction[0])
+        n = int(self.num_instructions[0])
+        instructions = self.instructions[0]
+        if current < n:
+            kind, obj = int(instructions[current, 0]), int(instructions[current, 1])
+            verb = _KIND_VERB_LIST[kind]
+            if _KIND_IS_ALL_LIST[kind]:
+                done_now = self._counts_flat[obj] == 0
+            else:
+                done_now = (visited if verb == VISIT else picked if verb == PICK_UP else transformed) == obj
+            if done_now:  # the cascade: the next ones that already hold by state are done too
+                current += 1
+                while current < n:
+                    kind, obj = int(instructions[current, 0]), int(instructions[current, 1])
+                    if not (self._counts_flat[obj] == 0 if _KIND_IS_ALL_LIST[kind]
+                            else kind == _VISIT_KIND and objects_f[cell] == obj):
+                        break
+                    current += 1
+                self.current_instruction[0] = current
+        if c.forgiving and current < n:
+            kind, obj = int(instructions[current, 0]), int(instructions[current, 1])
+            if not _KIND_IS_ALL_LIST[kind] and self._counts_flat[obj] == 0:
+                self._regenerate_targets(self._rows)
+
+        steps = int(self.steps[0]) + 1
+        self.steps[0] = steps
+        success = current >= n > before
+        if success:
+            reward += LIST_DONE_REWARD
+        timeout = not success and steps >= self.max_steps
+        done = success or timeout
+        self.episode_return[0] += reward
+        info = StepInfo(success=np.array([success]), timeout=np.array([timeout]), steps=self.steps.copy(),
+                        episode_return=self.episode_return.copy(), instructions_completed=self.current_instruction.copy(),
+                        num_instructions=self.num_instructions.copy(), visited=np.array([visited]),
+                        picked=np.array([picked]), transformed=np.array([transformed]))
+        if done:
+            self._terminal_obs[0] = self.obs[0]
+            info.terminal_observation = self._terminal_obs
+            self._reset_rows(self._rows)
+        return self.obs, np.array([reward], dtype=np.float32), np.array([done]), info
+
+    def _set_cell_one(self, cell: int, new: int) -> None:
+        """`_set_cells` of row 0 of a one-episode world, on scalars."""
+        old = int(self._objects_flat[cell])
+        plane = FIRST_OBJECT_CHANNEL * GG + cell
+        if old >= 0:
+            self._obs_flat[plane + old * GG] = 0
+            self._counts_flat[old] -= 1
+        if new >= 0:
+            self._obs_flat[plane + new * GG] = 1
+            self._counts_flat[new] += 1
+        self._objects_flat[cell] = new
+
+    def _step_enemy_one(self, agent_cell: int) -> None:
+        """`_step_enemy` of a one-episode world, on scalars: the same draws from self.rng in the same order."""
+        c = self.config
+        age = int(self.enemy_age[0])
+        if age >= 0:
+            age += 1
+            pos = int(self.enemy_pos[0, 0]) * G + int(self.enemy_pos[0, 1])
+            if age >= c.enemy_lifetime:
+                self._set_cell_one(pos, -1)
+                age = -1
+            else:
+                keys = self.rng.random(4)  # drawn for every moving enemy, free neighbours or not
+                best, dest = -1.0, -1
+                if pos != agent_cell:  # an enemy the agent stands on is caught: it stays
+                    for d in range(4):
+                        nbr = _NEIGHBOUR_LIST[pos * 4 + d]
+                        if (nbr >= 0 and nbr != agent_cell and not self._block_flat[nbr]
+                                and self._objects_flat[nbr] < 0 and keys[d] > best):
+                            best, dest = keys[d], nbr
+                if dest >= 0:
+                    obs_f = self._obs_flat
+                    plane = (FIRST_OBJECT_CHANNEL + ENEMY) * GG
+                    obs_f[plane + pos] = 0
+                    obs_f[plane + dest] = 1
+                    self._objects_flat[pos] = -1
+                    self._objects_flat[dest] = ENEMY
+                    self.enemy_pos[0, 0], self.enemy_pos[0, 1] = divmod(dest, G)
+            self.enemy_age[0] = age
+        if c.enemy_appear_prob > 0 and self.rng.random() < c.enemy_appear_prob and age < 0:
+            cell = self._random_empty_cells(self._rows)[0]
+            if cell[0] >= 0:
+                self._set_cell_one(int(cell[0]) * G + int(cell[1]), ENEMY)
+                self.enemy_pos[0] = cell
+                self.enemy_age[0] = 0
 
     def current_kind_and_object(self) -> tuple[np.ndarray, np.ndarray]:
         """(kind [B], object [B]) of each episode's current instruction (the last one once all are done)."""
