@@ -462,7 +462,8 @@ class BatchedWorld:
         done = success or timeout
         self.episode_return[0] += reward
         info = StepInfo(success=np.array([success]), timeout=np.array([timeout]), steps=self.steps.copy(),
-                        episode_return=self.episode_return.copy(), instructions_completed=self.current_instruction.copy(),
+                        episode_return=self.episode_return.copy(),
+                        instructions_completed=self.current_instruction.copy(),
                         num_instructions=self.num_instructions.copy(), visited=np.array([visited]),
                         picked=np.array([picked]), transformed=np.array([transformed]))
         if done:
