@@ -36,6 +36,8 @@ SHIFTS = (-1, 0, 1)  # back, stay, forward: the pointer's moves (Eq. 7), index =
 
 def shift_towards(slot, wanted_slot):
     """The shift (of SHIFTS) that moves a pointer at `slot` towards `wanted_slot` (ints or arrays)."""
+    if isinstance(slot, int) and isinstance(wanted_slot, int):  # a node's one pointer: no array round trip
+        return max(-1, min(1, wanted_slot - slot))
     return np.clip(np.asarray(wanted_slot) - np.asarray(slot), -1, 1)
 
 

@@ -1,11 +1,14 @@
 """The batch-size-one fast path (docs/design.md §3) checked step for step against the batched code on random
-episodes: BatchedWorld(1).step (Python scalars) against step_batched (the array code) from the same seed."""
+episodes: BatchedWorld(1).step (Python scalars) against step_batched (the array code) from the same seed; the
+experts' cached and bounded planning against the full one."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from hcrl_ros.world.experts import ExpertAgent
+from hcrl_ros.world.experts import (
+    NEAR_OPTIMAL_ENEMY_RADIUS, CostToGoCache, ExpertAgent, cost_to_go, scripted_subtasks, subtask_expert,
+)
 from hcrl_ros.world.objects import NUM_ACTIONS
 from hcrl_ros.world.tasks import parse_instruction_list
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
@@ -72,3 +75,35 @@ def test_single_episode_step_checks_actions_as_the_batched_one():
         w.step(np.array([NUM_ACTIONS]))
     with pytest.raises(ValueError, match="shape"):
         w.step(np.array([1, 2]))
+
+
+def test_bounded_cost_to_go_is_exact_within_its_bound():
+    """max_cost=k (the Near-Optimal enemy check) agrees with the full relaxation on every "within k?"."""
+    w = BatchedWorld(64, WorldConfig(map_sizes=(5, 10), block_density=(0.1, 0.3), water_density=(0.1, 0.4)), seed=2)
+    w.reset()
+    goal = np.random.default_rng(3).random(w.block.shape) < 0.04
+    full = cost_to_go(w.block, w.water, goal)
+    for k in (1, 2, 3, 6):
+        bounded = cost_to_go(w.block, w.water, goal, max_cost=k)
+        within = full <= k
+        np.testing.assert_array_equal(bounded <= k, within)
+        np.testing.assert_array_equal(bounded[within], full[within])
+        assert (bounded[~within] > k).all()
+
+
+def test_expert_with_cached_plans_is_the_expert_step_for_step():
+    """The subtask expert on a CostToGoCache (the nodes' and ExpertAgent's at batch size one) gives the
+    uncached expert's action and optimal mask on every step of Near-Optimal episodes, with hits and misses."""
+    world = BatchedWorld(1, CONFIGS["all_on"], seed=4)
+    world.reset()
+    agent, cache = ExpertAgent("near-optimal"), CostToGoCache(size=2)
+    for t in range(300):
+        kind, obj = world.current_kind_and_object()
+        verb, target = scripted_subtasks(world.obs, kind, obj, NEAR_OPTIMAL_ENEMY_RADIUS, world.max_steps - world.steps)
+        reference = subtask_expert(world.obs, verb, target)
+        cached = subtask_expert(world.obs, verb, target, cache)
+        np.testing.assert_array_equal(cached[0], reference[0], err_msg=f"step {t}")
+        np.testing.assert_array_equal(cached[1], reference[1], err_msg=f"step {t}")
+        np.testing.assert_array_equal(agent.act(world), reference[0], err_msg=f"step {t}")
+        world.step(reference[0])
+    assert cache.hits > cache.misses > 0

@@ -34,8 +34,8 @@ import numpy as np
 from hcrl_ros.protocol import InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo, shift_towards
 from hcrl_ros.training.precision import autocast
 from hcrl_ros.world.experts import (
-    NEAR_OPTIMAL_ENEMY_RADIUS, NEAR_OPTIMAL_MIN_STEPS_LEFT, events_from_observations, scripted_subtasks,
-    subtask_expert,
+    NEAR_OPTIMAL_ENEMY_RADIUS, NEAR_OPTIMAL_MIN_STEPS_LEFT, CostToGoCache, events_from_observations,
+    scripted_subtasks, subtask_expert,
 )
 from hcrl_ros.world.world import subtask_done
 
@@ -177,11 +177,15 @@ _ONE = np.ones(1, dtype=np.int64)
 
 
 class ExpertSubtask:
-    """Shortest-path actions for the subtask; the termination oracle (probability 0 or 1)."""
+    """Shortest-path actions for the subtask; the termination oracle (probability 0 or 1). Its cost-to-go maps
+    are cached (an episode's map is fixed and its targets seldom move) and dropped at each episode."""
     deterministic = True
 
+    def __init__(self):
+        self.plan = CostToGoCache()
+
     def reset(self) -> None:
-        pass
+        self.plan = CostToGoCache()
 
     def termination(self, prev_obs, obs, prev_action, subtask) -> tuple[float, bool]:
         if prev_obs is None or prev_action is None:
@@ -191,7 +195,7 @@ class ExpertSubtask:
         return (1.0 if done else 0.0), done
 
     def act(self, prev_obs, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
-        action, _ = subtask_expert(obs[None], _ONE * subtask[0], _ONE * subtask[1])
+        action, _ = subtask_expert(obs[None], _ONE * subtask[0], _ONE * subtask[1], self.plan)
         return int(action[0]), 1.0, ()
 
 

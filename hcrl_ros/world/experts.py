@@ -11,80 +11,120 @@
 """
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import numpy as np
 
 from .objects import (
-    AGENT_CHANNEL, BLOCK_CHANNEL, DIRECTION_OFFSETS, ENEMY, FIRST_MOVE, FIRST_OBJECT_CHANNEL, FIRST_PICK_UP,
-    FIRST_TRANSFORM, GRID_SIZE, NO_OP, NUM_ACTIONS, PICK_UP, STEP_PENALTY, TRANSFORM, VISIT, WATER_CHANNEL,
-    WATER_PENALTY,
+    AGENT_CHANNEL, BLOCK_CHANNEL, ENEMY, FIRST_MOVE, FIRST_OBJECT_CHANNEL, FIRST_PICK_UP,
+    FIRST_TRANSFORM, GRID_SIZE, NEIGHBOUR, NO_OP, NUM_ACTIONS, NUM_OBJECTS, PICK_UP, STEP_PENALTY, TRANSFORM, VISIT,
+    WATER_CHANNEL, WATER_PENALTY,
 )
 from .tasks import KIND_VERB
 
 G = GRID_SIZE
+GG = G * G
 UNREACHABLE = np.iinfo(np.int32).max // 4
 WATER_COST = 1 + int(round(WATER_PENALTY / STEP_PENALTY))  # entering water costs 1 step + its penalty in steps
 NEAR_OPTIMAL_ENEMY_RADIUS = 2  # path cost within which Near-Optimal goes after the enemy (calibrated)
 NEAR_OPTIMAL_MIN_STEPS_LEFT = 30  # ... and only while this many steps of the episode's limit remain
 
 
-def _shift(a: np.ndarray, d: int, fill) -> np.ndarray:
-    """out[..., r, c] = a[..., r + dr, c + dc] for direction d (the value of the neighbour in direction d)."""
-    out = np.full_like(a, fill)
-    if d == 0:
-        out[:, 1:, :] = a[:, :-1, :]   # north neighbour
-    elif d == 1:
-        out[:, :-1, :] = a[:, 1:, :]   # south
-    elif d == 2:
-        out[:, :, 1:] = a[:, :, :-1]   # west
-    else:
-        out[:, :, :-1] = a[:, :, 1:]   # east
-    return out
+def cost_to_go(block: np.ndarray, water: np.ndarray, goal: np.ndarray, max_cost: int | None = None) -> np.ndarray:
+    """int32 [B, G, G]: least path cost from every cell to a goal cell (UNREACHABLE where none). With
+    `max_cost`, exact only where that cost is at most max_cost (above it elsewhere): a path of cost k has at
+    most k steps, so k rounds of relaxation find it, and a caller that only asks "within k?" stops there."""
+    b = len(block)
+    # Padded by one unreachable cell all round, so a cell's four neighbours are four slices of one array
+    # (no shifted copies per round: at B = 1 NumPy's per-call cost is the whole cost).
+    enter = np.full((b, G + 2, G + 2), UNREACHABLE, dtype=np.int32)
+    enter[:, 1:-1, 1:-1] = np.where(block, UNREACHABLE, np.where(water, WATER_COST, 1))
+    padded = np.full((b, G + 2, G + 2), UNREACHABLE, dtype=np.int32)
+    dist = padded[:, 1:-1, 1:-1]
+    dist[...] = np.where(goal & ~block, 0, UNREACHABLE)
+    via, best = np.empty_like(padded), np.empty_like(dist)
+    rounds = 0
+    while max_cost is None or rounds < max_cost:
+        rounds += 1
+        np.add(padded, enter, out=via)  # cost to go if you step into this cell (>= UNREACHABLE: never)
+        np.minimum(via[:, :-2, 1:-1], via[:, 2:, 1:-1], out=best)  # north, south
+        np.minimum(best, via[:, 1:-1, :-2], out=best)             # west
+        np.minimum(best, via[:, 1:-1, 2:], out=best)              # east
+        if not (best < dist).any():
+            break
+        np.minimum(dist, best, out=dist)
+    # A block's own entry never feeds a neighbour (entering it costs UNREACHABLE): set it once, at the end.
+    dist[block] = UNREACHABLE
+    return dist
 
 
-def cost_to_go(block: np.ndarray, water: np.ndarray, goal: np.ndarray) -> np.ndarray:
-    """int32 [B, G, G]: least path cost from every cell to a goal cell (UNREACHABLE where none)."""
-    enter = np.where(block, UNREACHABLE, np.where(water, WATER_COST, 1)).astype(np.int32)
-    dist = np.where(goal & ~block, 0, UNREACHABLE).astype(np.int32)
-    while True:
-        via = np.minimum(dist + enter, UNREACHABLE)  # cost to go if you step into this cell
-        best = np.minimum(np.minimum(_shift(via, 0, UNREACHABLE), _shift(via, 1, UNREACHABLE)),
-                          np.minimum(_shift(via, 2, UNREACHABLE), _shift(via, 3, UNREACHABLE)))
-        new = np.where(block, UNREACHABLE, np.minimum(dist, best))
-        if np.array_equal(new, dist):
-            return dist
-        dist = new
+class CostToGoCache:
+    """`cost_to_go` of the last `size` (block, water, goal) maps asked for, for a caller of batch size one (a
+    ROS node, the Gymnasium env): an episode's map never changes and its targets seldom move, so it plans
+    once per change instead of every step. Exact: the key is the whole input."""
+
+    def __init__(self, size: int = 8):
+        self.size = size
+        self.maps: OrderedDict[bytes, np.ndarray] = OrderedDict()
+        self.hits = self.misses = 0
+
+    def __call__(self, block: np.ndarray, water: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        key = block.tobytes() + water.tobytes() + goal.tobytes()
+        dist = self.maps.get(key)
+        if dist is None:
+            self.misses += 1
+            dist = self.maps[key] = cost_to_go(block, water, goal)
+            dist.flags.writeable = False  # shared by later calls
+            if len(self.maps) > self.size:
+                self.maps.popitem(last=False)
+        else:
+            self.hits += 1
+            self.maps.move_to_end(key)
+        return dist
+
+
+def _agent_cell(obs: np.ndarray) -> np.ndarray:
+    """[B] flat cell (r * G + c) of the agent in observations [B, 18, G, G]."""
+    return obs[:, AGENT_CHANNEL].reshape(len(obs), -1).argmax(1)
 
 
 def _unpack(obs):
     obs = np.asarray(obs)
     block = obs[:, BLOCK_CHANNEL].astype(bool)
     water = obs[:, WATER_CHANNEL].astype(bool)
-    agent_flat = obs[:, AGENT_CHANNEL].reshape(len(obs), -1).argmax(1)
+    agent_flat = _agent_cell(obs)
     return obs, block, water, agent_flat // G, agent_flat % G
 
 
 def _adjacent(mask: np.ndarray) -> np.ndarray:
-    return _shift(mask, 0, False) | _shift(mask, 1, False) | _shift(mask, 2, False) | _shift(mask, 3, False)
+    """[B, G, G] bool: the cells next to a cell of `mask` (four slices of a copy padded by one cell)."""
+    padded = np.zeros((len(mask), G + 2, G + 2), dtype=bool)
+    padded[:, 1:-1, 1:-1] = mask
+    return padded[:, :-2, 1:-1] | padded[:, 2:, 1:-1] | padded[:, 1:-1, :-2] | padded[:, 1:-1, 2:]
 
 
 def blocked_moves(obs) -> np.ndarray:
     """[B, 4] bool: which of the four moves (DIRECTIONS order) would run into a block or off the grid, from
     observations [B, 18, G, G]. Such a move leaves the agent where it is (a wasted step)."""
     obs, block, _, ar, ac = _unpack(obs)
-    rows = np.arange(len(obs))
-    blocked = np.zeros((len(obs), 4), dtype=bool)
-    for d, (dr, dc) in enumerate(DIRECTION_OFFSETS):
-        r, c = ar + dr, ac + dc
-        inside = (r >= 0) & (r < G) & (c >= 0) & (c < G)
-        blocked[:, d] = ~inside | block[rows, np.clip(r, 0, G - 1), np.clip(c, 0, G - 1)]
-    return blocked
+    inside, nbr = _neighbours(ar * G + ac)
+    return ~inside | block.reshape(-1)[nbr]
 
 
-def subtask_expert(obs, verb, obj) -> tuple[np.ndarray, np.ndarray]:
+def _neighbours(flat_cell: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(inside [B, 4] bool, index [B, 4]) of the four neighbours of each row's cell (r * G + c) in
+    DIRECTIONS order: `index` points into a [B, G * G] array raveled (0 of the row where off the grid)."""
+    nbr = NEIGHBOUR.reshape(GG, 4)[flat_cell]
+    inside = nbr >= 0
+    return inside, np.arange(len(flat_cell))[:, None] * GG + np.where(inside, nbr, 0)
+
+
+def subtask_expert(obs, verb, obj, plan=cost_to_go) -> tuple[np.ndarray, np.ndarray]:
     """Optimal actions for subtasks (verb [B], obj [B]) from observations [B, 18, G, G].
 
     Returns (action [B] — the first optimal action, deterministic; optimal [B, 13] bool mask of every
-    optimal action). Where the target is absent or already reached (visit), the answer is no-op.
+    optimal action). Where the target is absent or already reached (visit), the answer is no-op. `plan`:
+    what computes the cost-to-go maps (`cost_to_go`, or a CostToGoCache at batch size one).
     """
     obs, block, water, ar, ac = _unpack(obs)
     b = len(obs)
@@ -93,25 +133,18 @@ def subtask_expert(obs, verb, obj) -> tuple[np.ndarray, np.ndarray]:
     target = obs[rows, FIRST_OBJECT_CHANNEL + obj].astype(bool)  # [B, G, G]
     acts = verb != VISIT
     goal = np.where(acts[:, None, None], _adjacent(target), target)
-    dist = cost_to_go(block, water, goal)
+    dist = plan(block, water, goal)
     optimal = np.zeros((b, NUM_ACTIONS), dtype=bool)
     here = dist[rows, ar, ac]
     at_goal = here == 0
+    inside, nbr = _neighbours(ar * G + ac)
     # Act on an adjacent target.
     first = np.where(verb == TRANSFORM, FIRST_TRANSFORM, FIRST_PICK_UP)
-    for d, (dr, dc) in enumerate(DIRECTION_OFFSETS):
-        r, c = ar + dr, ac + dc
-        inside = (r >= 0) & (r < G) & (c >= 0) & (c < G)
-        has = inside & target[rows, np.clip(r, 0, G - 1), np.clip(c, 0, G - 1)]
-        optimal[rows, first + d] |= at_goal & acts & has
+    has = inside & target.reshape(-1)[nbr]
+    optimal[rows[:, None], first[:, None] + np.arange(4)] = (at_goal & acts)[:, None] & has
     # Otherwise move to a neighbour that lowers the cost to go the most.
-    enter = np.where(block, UNREACHABLE, np.where(water, WATER_COST, 1)).astype(np.int64)
-    via = np.full((b, 4), UNREACHABLE, dtype=np.int64)
-    for d, (dr, dc) in enumerate(DIRECTION_OFFSETS):
-        r, c = ar + dr, ac + dc
-        inside = (r >= 0) & (r < G) & (c >= 0) & (c < G)
-        rc, cc = np.clip(r, 0, G - 1), np.clip(c, 0, G - 1)
-        via[:, d] = np.where(inside & ~block[rows, rc, cc], dist[rows, rc, cc] + enter[rows, rc, cc], UNREACHABLE)
+    enter = np.where(water.reshape(-1)[nbr], WATER_COST, 1)
+    via = np.where(inside & ~block.reshape(-1)[nbr], dist.reshape(-1)[nbr].astype(np.int64) + enter, UNREACHABLE)
     moving = ~at_goal & (here < UNREACHABLE)
     # The enemy steps after the agent, so both moving keeps the parity of their distance: reaching it
     # takes an odd distance at decision time. At an even distance the expert waits a step instead.
@@ -123,11 +156,8 @@ def subtask_expert(obs, verb, obj) -> tuple[np.ndarray, np.ndarray]:
         # objects hem it in (then the agent would wait for ever).
         ch = np.flatnonzero(chasing)
         occupied = block[ch] | obs[ch, FIRST_OBJECT_CHANNEL:].any(1)
-        can_move = np.zeros(len(ch), dtype=bool)
-        for dr, dc in DIRECTION_OFFSETS:
-            r, c = er + dr, ec + dc
-            inside = (r >= 0) & (r < G) & (c >= 0) & (c < G)
-            can_move |= inside & ~occupied[np.arange(len(ch)), np.clip(r, 0, G - 1), np.clip(c, 0, G - 1)]
+        enemy_inside, enemy_nbr = _neighbours(er * G + ec)
+        can_move = (enemy_inside & ~occupied.reshape(-1)[enemy_nbr]).any(1)
         caught = (er == ar[ch]) & (ec == ac[ch])
         moving[ch[even & can_move & ~caught]] = False
     optimal[:, FIRST_MOVE:FIRST_PICK_UP] = moving[:, None] & (via == via.min(1, keepdims=True)) & (via < UNREACHABLE)
@@ -145,17 +175,12 @@ def events_from_observations(prev_obs, obs, action):
     b = len(obs)
     rows = np.arange(b)
     action = np.asarray(action, dtype=np.int64)
-    _, _, _, ar, ac = _unpack(obs)
-    objects_now = obs[:, FIRST_OBJECT_CHANNEL:]
-    under = objects_now[rows, :, ar, ac]  # [B, 15]
+    under = obs[:, FIRST_OBJECT_CHANNEL:].reshape(b, NUM_OBJECTS, GG)[rows, :, _agent_cell(obs)]  # [B, 15]
     visited = np.where(under.any(1), under.argmax(1), -1)
-    _, _, _, pr, pc = _unpack(prev_obs)
     acting = action >= FIRST_PICK_UP
-    off = DIRECTION_OFFSETS[np.where(acting, (action - FIRST_PICK_UP) % 4, 0)]
-    r, c = pr + off[:, 0], pc + off[:, 1]
-    inside = (r >= 0) & (r < G) & (c >= 0) & (c < G)
-    there = prev_obs[rows, FIRST_OBJECT_CHANNEL:, np.clip(r, 0, G - 1), np.clip(c, 0, G - 1)]  # [B, 15]
-    acted = np.where(acting & inside & there.any(1), there.argmax(1), -1)
+    cell = NEIGHBOUR[_agent_cell(prev_obs) * 4 + np.where(acting, (action - FIRST_PICK_UP) % 4, 0)]
+    there = prev_obs[:, FIRST_OBJECT_CHANNEL:].reshape(b, NUM_OBJECTS, GG)[rows, :, np.maximum(cell, 0)]  # [B, 15]
+    acted = np.where(acting & (cell >= 0) & there.any(1), there.argmax(1), -1)
     picked = np.where(action < FIRST_TRANSFORM, acted, -1)
     transformed = np.where(action >= FIRST_TRANSFORM, acted, -1)
     return visited, picked, transformed
@@ -178,7 +203,7 @@ def scripted_subtasks(obs, kind, obj, enemy_radius: int | None = None, steps_lef
         present = enemy.any((1, 2))
         if present.any():
             p = np.flatnonzero(present)
-            dist = cost_to_go(block[p], water[p], _adjacent(enemy[p]))
+            dist = cost_to_go(block[p], water[p], _adjacent(enemy[p]), max_cost=enemy_radius)
             close = dist[np.arange(len(p)), ar[p], ac[p]] <= enemy_radius
             if steps_left is not None:
                 close &= np.asarray(steps_left)[p] >= min_steps_left
@@ -210,6 +235,7 @@ class ExpertAgent:
         self.enemy_radius = enemy_radius if name == "near-optimal" else None
         self.min_steps_left = min_steps_left
         self.last_subtask: tuple[np.ndarray, np.ndarray] | None = None
+        self._plan = CostToGoCache()  # for a one-episode world (its maps repeat from step to step)
 
     def act(self, world) -> np.ndarray:
         if self.name == "random":
@@ -218,12 +244,11 @@ class ExpertAgent:
         verb, target = scripted_subtasks(world.obs, kind, obj, self.enemy_radius,
                                          world.max_steps - world.steps, self.min_steps_left)
         self.last_subtask = (verb, target)
-        return subtask_expert(world.obs, verb, target)[0]
+        return subtask_expert(world.obs, verb, target, self._plan if world.num_envs == 1 else cost_to_go)[0]
 
 
-__all__ = ["AGENTS", "ExpertAgent", "blocked_moves", "cost_to_go", "events_from_observations", "near_optimal_subtasks",
-           "scripted_subtasks",
-           "subtask_expert", "PICK_UP", "VISIT"]
+__all__ = ["AGENTS", "CostToGoCache", "ExpertAgent", "blocked_moves", "cost_to_go", "events_from_observations",
+           "near_optimal_subtasks", "scripted_subtasks", "subtask_expert", "PICK_UP", "VISIT"]
 
 # ENEMY_APPEAR_PROB and the Near-Optimal radius are calibrated against Table 2's gap between the two experts
 # (figures: docs/experiments.md §1).

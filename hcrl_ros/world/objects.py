@@ -47,6 +47,11 @@ ACTIONS: tuple[str, ...] = (
 NUM_ACTIONS = len(ACTIONS)
 NO_OP = 0
 FIRST_MOVE, FIRST_PICK_UP, FIRST_TRANSFORM = 1, 5, 9
+# NEIGHBOUR[cell * 4 + d]: the cell (r * G + c) next to `cell` in direction d, or -1 off the grid (the world's
+# and the experts' flat-index lookups).
+NEIGHBOUR = np.array([
+    (r + dr) * GRID_SIZE + (c + dc) if 0 <= r + dr < GRID_SIZE and 0 <= c + dc < GRID_SIZE else -1
+    for r in range(GRID_SIZE) for c in range(GRID_SIZE) for dr, dc in DIRECTION_OFFSETS.tolist()], dtype=np.int64)
 
 # Subtask verbs (the first subtask argument); the second argument is an object id.
 VERBS: tuple[str, ...] = ("visit", "pick_up", "transform")

@@ -33,9 +33,9 @@ import numpy as np
 
 from . import generation
 from .objects import (
-    ACTIONS, AGENT_CHANNEL, BLOCK_CHANNEL, DIRECTION_OFFSETS, ENEMY, ENEMY_APPEAR_PROB, ENEMY_LIFETIME,
+    ACTIONS, AGENT_CHANNEL, BLOCK_CHANNEL, ENEMY, ENEMY_APPEAR_PROB, ENEMY_LIFETIME,
     ENEMY_TRANSFORM_REWARD, FIRST_MOVE, FIRST_OBJECT_CHANNEL, FIRST_PICK_UP, FIRST_TRANSFORM, GRID_SIZE,
-    LIST_DONE_REWARD, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, PICK_UP, STEP_PENALTY, TRANSFORM,
+    LIST_DONE_REWARD, NEIGHBOUR, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, PICK_UP, STEP_PENALTY, TRANSFORM,
     TRANSFORM_RESULT, VISIT, WATER_CHANNEL, WATER_PENALTY,
 )
 from .tasks import KIND_IS_ALL, KIND_VERB, MAX_INSTRUCTIONS, SUBTASK_SETS, Instruction, get_split
@@ -45,14 +45,11 @@ SUBTASK_MAX_STEPS = 50  # step limit of single-subtask episodes (Table 8 gives l
 _VISIT_KIND, _PICK_UP_KIND, _TRANSFORM_KIND = 0, 1, 2
 GG = G * G
 _OBJECT_IDS = np.arange(NUM_OBJECTS, dtype=np.int8)[None, :, None, None]
-# _NEIGHBOUR[cell * 4 + d]: the cell (r * G + c) next to `cell` in direction d, or -1 off the grid. `step` works
-# on flat cell indices into raveled views of its arrays (one index array per lookup is much cheaper in NumPy
-# than several); an index base + (-1) lands on a valid element whose value is always masked out.
-_NEIGHBOUR = np.array([
-    (r + dr) * G + (c + dc) if 0 <= r + dr < G and 0 <= c + dc < G else -1
-    for r in range(G) for c in range(G) for dr, dc in DIRECTION_OFFSETS.tolist()], dtype=np.int64)
+# `step` works on flat cell indices (r * G + c) into raveled views of its arrays, with NEIGHBOUR (objects.py):
+# one index array per lookup is much cheaper in NumPy than several; an index base + (-1) (off the grid) lands
+# on a valid element whose value is always masked out.
 # The same tables as Python lists, for the batch-size-one step (a list index costs a tenth of an array's).
-_NEIGHBOUR_LIST = _NEIGHBOUR.tolist()
+_NEIGHBOUR_LIST = NEIGHBOUR.tolist()
 _TRANSFORM_RESULT_LIST = TRANSFORM_RESULT.tolist()
 _KIND_VERB_LIST = KIND_VERB.tolist()
 _KIND_IS_ALL_LIST = KIND_IS_ALL.tolist()
@@ -327,7 +324,7 @@ class BatchedWorld:
         # Moves.
         m = np.flatnonzero((a >= FIRST_MOVE) & (a < FIRST_PICK_UP))
         if len(m):
-            target = _NEIGHBOUR[agent_cell[m] * 4 + (a[m] - FIRST_MOVE)]
+            target = NEIGHBOUR[agent_cell[m] * 4 + (a[m] - FIRST_MOVE)]
             at = self._row_cells[m] + target
             ok = (target >= 0) & ~self.block.reshape(-1)[at]
             m, target, at = m[ok], target[ok], at[ok]
@@ -345,7 +342,7 @@ class BatchedWorld:
         k = np.flatnonzero(a >= FIRST_PICK_UP)
         if len(k):
             act = a[k]
-            target = _NEIGHBOUR[agent_cell[k] * 4 + (act - FIRST_PICK_UP) % 4]
+            target = NEIGHBOUR[agent_cell[k] * 4 + (act - FIRST_PICK_UP) % 4]
             obj = objects_f[self._row_cells[k] + target]
             ok = (target >= 0) & (obj >= 0)
             k, act, target, obj = k[ok], act[ok], target[ok], obj[ok].astype(np.int64)
@@ -552,7 +549,7 @@ class BatchedWorld:
             mover = alive[~expired]
             if len(mover):
                 pos = self.enemy_pos[mover, 0] * G + self.enemy_pos[mover, 1]
-                nbr = _NEIGHBOUR.reshape(GG, 4)[pos]  # [k, 4] cells, -1 off the grid
+                nbr = NEIGHBOUR.reshape(GG, 4)[pos]  # [k, 4] cells, -1 off the grid
                 at = self._row_cells[mover][:, None] + nbr
                 here = agent_cell[mover]
                 free = ((nbr >= 0) & ~self.block.reshape(-1)[at] & (self.objects.reshape(-1)[at] < 0)
