@@ -430,7 +430,7 @@ def test_subtask_controller_ignores_crafted_messages(ros_context, make_node, har
     obs_pub.publish(_obs_msg(world, 3, 9))
     obs_pub.publish(_obs_msg(world, 4, 5))
     sub_pub.publish(C.subtask_msg(4, 0, P.SubtaskDecision(0, 0)))
-    sub_pub.publish(C.subtask_msg(4, 1, P.SubtaskDecision(0, 0)))  # ahead of its observation
+    sub_pub.publish(C.subtask_msg(4, 2, P.SubtaskDecision(0, 0)))  # a round after the next one
     assert h.spin_until(lambda: node.reject.total() == 5)
     # the duplicate observation (a re-send by the env) is answered again: termination and action; the
     # duplicate subtask: the action again; all with the same key, nothing new
@@ -440,14 +440,18 @@ def test_subtask_controller_ignores_crafted_messages(ros_context, make_node, har
     terms.clear()
     actions.clear()
     world.step(np.array([expected]))
-    obs_pub.publish(_obs_msg(world, 4, 1))
-    assert h.spin_until(lambda: len(terms) == 1) and terms[0].verb_name == "visit" and terms[0].target_name == "cow"
+    # the next round's subtask before its observation (a meta controller that does not wait for the
+    # termination): a bad one refused, a good one kept and answered as soon as the observation comes
     bad = C.subtask_msg(4, 1, P.SubtaskDecision(0, 0))
     bad.verb = 7
     sub_pub.publish(bad)
     assert h.spin_until(lambda: node.reject.counts.get("subtask.invalid") == 1)
     sub_pub.publish(C.subtask_msg(4, 1, P.SubtaskDecision(0, 0)))
+    assert h.spin_until(lambda: (4, 1) in node.early)
+    obs_pub.publish(_obs_msg(world, 4, 1))
+    assert h.spin_until(lambda: len(terms) == 1) and terms[0].verb_name == "visit" and terms[0].target_name == "cow"
     assert h.spin_until(lambda: len(actions) == 1) and (actions[0].episode, actions[0].step) == (4, 1)
+    assert actions[0].action == int(subtask_expert(world.obs, np.array([0]), np.array([0]))[0][0])
     assert dict(node.reject.counts) == {"observation.duplicate": 1, "observation.stale": 1,
                                         "observation.out_of_order": 1, "subtask.duplicate": 1,
                                         "subtask.out_of_order": 1, "subtask.invalid": 1}
@@ -457,7 +461,9 @@ def test_subtask_controller_ignores_crafted_messages(ros_context, make_node, har
 def test_meta_controller_buffers_late_instructions_and_early_terminations(ros_context, make_node, harness):
     from hcrl_ros.ros.meta_controller_node import MetaControllerNode
 
-    node = MetaControllerNode(context=ros_context, namespace=NS, parameter_overrides=_overrides(status_period=0.0))
+    # decide_early off: the scripted policy then waits for the termination, as a learned one does
+    node = MetaControllerNode(context=ros_context, namespace=NS,
+                              parameter_overrides=_overrides(status_period=0.0, decide_early=False))
     h = harness(node)
     env, sc = h.add(make_node("fake_env", namespace=NS)), h.add(make_node("fake_sc", namespace=NS))
     subtasks = []
@@ -500,6 +506,36 @@ def test_meta_controller_buffers_late_instructions_and_early_terminations(ros_co
                                         "termination.out_of_order": 1, "observation.stale": 1,
                                         "termination.invalid": 1}
     assert len(subtasks) == 3 and node.resent == 1
+
+
+def test_meta_controller_that_ignores_the_termination_answers_without_it(ros_context, make_node, harness):
+    """decide_early (the default) with the scripted policy: the subtask goes out on the observation and the
+    list alone; the termination, when it comes, is taken (not counted as ignored), a second copy is a
+    duplicate and gets the answer again."""
+    from hcrl_ros.ros.meta_controller_node import MetaControllerNode
+
+    node = MetaControllerNode(context=ros_context, namespace=NS, parameter_overrides=_overrides(status_period=0.0))
+    h = harness(node)
+    env, sc = h.add(make_node("fake_env", namespace=NS)), h.add(make_node("fake_sc", namespace=NS))
+    subtasks = []
+    obs_pub = env.create_publisher(M.Observation, OBSERVATION_TOPIC, ROUND_QOS)
+    list_pub = env.create_publisher(M.InstructionList, INSTRUCTIONS_TOPIC, LATCHED_QOS)
+    term_pub = sc.create_publisher(M.Termination, TERMINATION_TOPIC, ROUND_QOS)
+    sc.create_subscription(M.SubtaskArguments, SUBTASK_TOPIC, subtasks.append, ROUND_QOS)
+    assert wait_until(lambda: obs_pub.get_subscription_count() and term_pub.get_subscription_count()
+                      and list_pub.get_subscription_count() and node.subtask_pub.get_subscription_count(), 10)
+    world = BatchedWorld(1, WorldConfig(instructions=(Instruction(2, 0),)), 2)  # Transform cow
+    world.reset()
+    lst = C.instruction_list_msg([Instruction(2, 0)], 0, "train", 60, run_id=RUN)
+    list_pub.publish(lst)
+    obs_pub.publish(_obs_msg(world, 0, 0, digest=C.instruction_list_from_msg(lst).digest))
+    assert h.spin_until(lambda: len(subtasks) == 1) and (subtasks[0].episode, subtasks[0].step) == (0, 0)
+    assert subtasks[0].verb_name == "transform" and subtasks[0].target_name == "cow"
+    term_pub.publish(C.termination_msg(0, 0, None, None, 0.0, False))
+    assert h.spin_until(lambda: node.hop["termination"].n == 1)
+    assert node.reject.total() == 0 and len(subtasks) == 1
+    term_pub.publish(C.termination_msg(0, 0, None, None, 0.0, False))
+    assert h.spin_until(lambda: len(subtasks) == 2) and node.reject.counts == {"termination.duplicate": 1}
 
 
 def test_meta_controller_uses_only_the_list_its_observations_name(ros_context, make_node, harness):

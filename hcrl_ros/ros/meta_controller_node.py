@@ -12,7 +12,9 @@ Subscribes (relative names, namespace default /hcrl):
   observation   hcrl_msgs/Observation       s_t
   termination   hcrl_msgs/Termination       b_t, from the subtask controller (may arrive before s_t: buffered)
 Publishes:
-  subtask       hcrl_msgs/SubtaskArguments  g_t, once it holds s_t, b_t and the episode's instruction list
+  subtask       hcrl_msgs/SubtaskArguments  g_t, once it holds s_t, b_t and the episode's instruction list (a
+                                            policy that ignores b_t, with decide_early: once it holds s_t and
+                                            the list)
 
 Parameters: policy, enemy_aware, checkpoint, match_timeout, observers, decide_early, status_period;
 `ros2 param describe /hcrl/meta_controller NAME` gives each one's type, range and meaning (declared in
@@ -117,8 +119,8 @@ class MetaControllerNode(RoundNode):
                                      "until subtask has 1 + observers matched subscriptions", minimum=0.0)
         self.min_subscribers = 1 + declare(self, "observers", 0, "passive subscribers of every round topic "
                                            "(e.g. a recorder)", minimum=0)
-        decide_early = declare(self, "decide_early", True, "a policy that ignores the termination decides as "
-                               "soon as the observation arrives (published once the termination has)")
+        decide_early = declare(self, "decide_early", True, "a policy that ignores the termination decides and "
+                               "publishes as soon as the observation arrives, without waiting for the termination")
         self.policy = make_meta_policy(self.policy_name, values)
 
         self.subtask_pub = self.create_publisher(M.SubtaskArguments, SUBTASK_TOPIC, ROUND_QOS)
@@ -136,9 +138,8 @@ class MetaControllerNode(RoundNode):
         self.last: P.SubtaskDecision | None = None
         self.episodes = 0
         self._msg = M.SubtaskArguments()
-        # decide before the termination arrives (only for a policy that ignores it)
+        # answer without the termination (only for a policy that ignores it): a hop off the round's critical path
         self.early = decide_early and not getattr(self.policy, "uses_termination", True)
-        self.decision: P.SubtaskDecision | None = None  # decided for the current round, not yet published
         self.get_logger().info(f"meta controller ready: policy={self.policy_name} "
                                f"enemy_aware={values['enemy_aware']}")
 
@@ -194,7 +195,6 @@ class MetaControllerNode(RoundNode):
         for early in [k for k in self.pending if k < key]:  # kept for a round that never came
             del self.pending[early]
             self.reject("termination", "stale", f"episode {early[0]} step {early[1]} (kept early; now {key})")
-        self.decision = None
         self._try_answer()
 
     def _on_termination(self, msg) -> None:
@@ -205,7 +205,8 @@ class MetaControllerNode(RoundNode):
             self.reject("termination", "invalid", f"episode {key[0]} step {key[1]}: {err}")
             return
         if key == self.current:
-            if self.termination is not None or self.answered or self.done:
+            # (answered without it is fine: an early answer does not wait for the termination)
+            if self.termination is not None or self.done or (self.answered and not self.early):
                 self.reject("termination", "duplicate", f"episode {key[0]} step {key[1]}")
                 if self.answered:
                     self._resend(self.subtask_pub, self._msg)
@@ -238,20 +239,15 @@ class MetaControllerNode(RoundNode):
         lst = self.list
         if lst is None:
             return  # the episode's InstructionList has not arrived yet: answer when it does
-        if self.decision is None:
-            if self.policy_list != list_key(lst):
-                self.policy.reset(lst)
-                self.policy_list = list_key(lst)
-            t0 = time.perf_counter()
-            d = self.policy.decide(self.obs, self.info, lst, self.termination)
-            self.compute["decide"].add(time.perf_counter() - t0)
-            if not (0 <= d.verb < len(VERBS) and 0 <= d.target < NUM_OBJECTS):
-                self.get_logger().error(f"policy {self.policy_name} gave subtask ({d.verb}, {d.target}) out of range")
-                return
-            self.decision = d
-        if self.termination is None:
-            return  # decided early (the policy ignores it); publish when the termination arrives
-        d = self.decision
+        if self.policy_list != list_key(lst):
+            self.policy.reset(lst)
+            self.policy_list = list_key(lst)
+        t0 = time.perf_counter()
+        d = self.policy.decide(self.obs, self.info, lst, self.termination)
+        self.compute["decide"].add(time.perf_counter() - t0)
+        if not (0 <= d.verb < len(VERBS) and 0 <= d.target < NUM_OBJECTS):
+            self.get_logger().error(f"policy {self.policy_name} gave subtask ({d.verb}, {d.target}) out of range")
+            return
         self.answered, self.last = True, d
         self.count_round()
         self.publish_matched(self.subtask_pub, C.subtask_msg(episode, step, d, stamp=self.stamp(), msg=self._msg))

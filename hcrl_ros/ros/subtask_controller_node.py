@@ -4,7 +4,9 @@
 
 Subscribes (relative names, namespace default /hcrl):
   observation   hcrl_msgs/Observation       s_t; answered with `termination` (not when done=True)
-  subtask       hcrl_msgs/SubtaskArguments  g_t from the meta controller; answered with `action`
+  subtask       hcrl_msgs/SubtaskArguments  g_t from the meta controller; answered with `action` (one that
+                                            comes before its observation s_t is kept until s_t arrives: a meta
+                                            controller that decides early does not wait for the termination)
 Publishes:
   termination   hcrl_msgs/Termination       of the subtask in force (the one received last, g_{t-1})
   action        hcrl_msgs/Action            a_t for (s_t, g_t)
@@ -19,13 +21,15 @@ import time
 
 import hcrl_msgs.msg as M
 from hcrl_ros.ros import convert as C
-from hcrl_ros.ros.node_common import RoundNode, run_node
+from hcrl_ros.ros.node_common import RoundNode, classify_next, run_node
 from hcrl_ros.ros.params import declare
 from hcrl_ros.training.precision import PRECISIONS
 from hcrl_ros.ros.policies import SUBTASK_POLICIES, make_subtask_policy
 from hcrl_ros.ros.qos import ACTION_TOPIC, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC
 from hcrl_ros.world.objects import ACTIONS
 from hcrl_ros.world.tasks import subtask_name
+
+KEEP_EARLY = 4  # subtasks kept that came before their observation (by key)
 
 
 class SubtaskControllerNode(RoundNode):
@@ -65,6 +69,7 @@ class SubtaskControllerNode(RoundNode):
         self.speculate = compute_ahead and bool(getattr(self.policy, "deterministic", False))
         self._ahead = None
         self.ahead_hits = self.ahead_misses = 0
+        self.early: dict[tuple[int, int], tuple[int, int]] = {}  # key -> subtask that came before its observation
         self.get_logger().info(f"subtask controller ready: policy={self.policy_name}")
 
     def _resend_action(self, key) -> None:
@@ -76,6 +81,9 @@ class SubtaskControllerNode(RoundNode):
             self._resend(self.termination_pub, self._term_msg)
             if self.answered:
                 self._resend(self.action_pub, self._action_msg)
+
+    def on_new_run(self) -> None:
+        self.early.clear()  # subtasks of the run followed before
 
     def _on_observation(self, msg) -> None:
         grid = self.accept_observation(msg, on_duplicate=self._resend_answers)
@@ -90,6 +98,9 @@ class SubtaskControllerNode(RoundNode):
             self.prev_obs, prev_action = self.obs, (self.last_action if self.answered else None)
         self.current, self.obs, self.done, self.answered = key, grid, bool(msg.done), False
         self.last_action = None
+        for stale in [k for k in self.early if k < key]:  # kept for a round that never came
+            del self.early[stale]
+            self.reject("subtask", "stale", f"episode {stale[0]} step {stale[1]} (kept early; now {key})")
         if self.done:
             return
         if self.subtask is None:
@@ -101,7 +112,10 @@ class SubtaskControllerNode(RoundNode):
         verb, target = self.subtask if self.subtask is not None else (None, None)
         self.publish_matched(self.termination_pub, C.termination_msg(
             key[0], key[1], verb, target, probability, terminated, stamp=self.stamp(), msg=self._term_msg))
-        if self.speculate and self.subtask is not None:
+        early = self.early.pop(key, None)
+        if early is not None:
+            self._act(key, early)
+        elif self.speculate and self.subtask is not None:
             # While the meta controller decides: the action for the subtask in force (most rounds keep it).
             t0 = time.perf_counter()
             self._ahead = (key, self.subtask, self.policy.act(self.prev_obs, grid, self.subtask))
@@ -109,12 +123,38 @@ class SubtaskControllerNode(RoundNode):
 
     def _on_subtask(self, msg) -> None:
         key = (msg.episode, msg.step)
+        if self._is_next_round(key):
+            self._keep_early(key, msg)
+            return
         subtask = self.accept_answer(
             "subtask", msg, C.subtask_from_msg, answered=self.answered or self.done,
             state=f"{', answered' if self.answered else ''}{', done' if self.done else ''}",
             on_duplicate=self._resend_action)
-        if subtask is None:
+        if subtask is not None:
+            self._act(key, subtask)
+
+    def _is_next_round(self, key) -> bool:
+        """Whether `key` is the round after the current one: (e, s + 1), or step 0 of the next episode."""
+        return (self.current is not None and classify_next(key, self.current) == "ok"
+                and key[0] <= self.current[0] + 1)
+
+    def _keep_early(self, key, msg) -> None:
+        """A subtask ahead of its observation (topics are not ordered): kept, at most KEEP_EARLY, for that round."""
+        try:
+            subtask = C.subtask_from_msg(msg)
+        except C.Rejected as err:
+            self.reject("subtask", "invalid", f"episode {key[0]} step {key[1]}: {err}")
             return
+        if key in self.early:
+            self.reject("subtask", "duplicate", f"episode {key[0]} step {key[1]} (early)")
+        elif len(self.early) >= KEEP_EARLY:
+            self.reject("subtask", "out_of_order", f"episode {key[0]} step {key[1]} (too many early)")
+        else:
+            self.hop["subtask"].add(self.age(msg.header.stamp))
+            self.early[key] = subtask
+
+    def _act(self, key, subtask) -> None:
+        """Answer the current round's subtask with an action (the one computed ahead if it was for it)."""
         ahead, self._ahead = self._ahead, None
         if ahead is not None and ahead[0] == key and ahead[1] == subtask:
             action, probability, probabilities = ahead[2]
