@@ -182,8 +182,10 @@ def breakdown(stats: dict) -> dict:
 
     parts = {
         "hop observation -> subtask controller": get("subtask_controller", "hop_latency", "observation"),
+        "hop observation -> meta": get("meta_controller", "hop_latency", "observation"),
         "subtask controller: termination": get("subtask_controller", "compute", "termination"),
-        "hop termination -> meta": get("meta_controller", "hop_latency", "termination"),
+        "hop termination -> meta (not waited for when the meta decides early)": get(
+            "meta_controller", "hop_latency", "termination"),
         "meta: decide": get("meta_controller", "compute", "decide"),
         "hop subtask -> subtask controller": get("subtask_controller", "hop_latency", "subtask"),
         "subtask controller: action (when not computed ahead)": get("subtask_controller", "compute", "action"),

@@ -110,12 +110,15 @@ class SubtaskControllerNode(RoundNode):
             probability, terminated = self.policy.termination(self.prev_obs, grid, prev_action, self.subtask)
             self.compute["termination"].add(time.perf_counter() - t0)
         verb, target = self.subtask if self.subtask is not None else (None, None)
-        self.publish_matched(self.termination_pub, C.termination_msg(
-            key[0], key[1], verb, target, probability, terminated, stamp=self.stamp(), msg=self._term_msg))
+        term_msg = C.termination_msg(key[0], key[1], verb, target, probability, terminated, stamp=self.stamp(),
+                                     msg=self._term_msg)
         early = self.early.pop(key, None)
-        if early is not None:
+        if early is not None:  # the round waits for the action only: it goes first (a publish blocks ~0.2 ms)
             self._act(key, early)
-        elif self.speculate and self.subtask is not None:
+            self.publish_matched(self.termination_pub, term_msg)
+            return
+        self.publish_matched(self.termination_pub, term_msg)
+        if self.speculate and self.subtask is not None:
             # While the meta controller decides: the action for the subtask in force (most rounds keep it).
             t0 = time.perf_counter()
             self._ahead = (key, self.subtask, self.policy.act(self.prev_obs, grid, self.subtask))
