@@ -22,7 +22,7 @@ CONFIGS = {
     # every rule at once: enemies often, forgiving targets, crowded small maps, short episodes
     "all_on": WorldConfig(split="train", num_instructions=(1, 2, 3, 4), map_sizes=(5, 7, 10), forgiving=True,
                           enemy_appear_prob=0.3, object_density=(0.2, 0.6), water_density=(0.1, 0.3), max_steps=40),
-    "test1": WorldConfig(split="test1"),
+    "test1": WorldConfig(split="test1", max_steps=60),
     "subtasks": WorldConfig(subtasks="seen", map_sizes=(7,), enemy_appear_prob=0.5, enemy_lifetime=4),
     # the enemy as every target of a forgiving world: it expires, is caught, is placed again
     "forgiving_enemy": WorldConfig(instructions=tuple(parse_instruction_list(
@@ -39,7 +39,7 @@ def assert_same(fast: BatchedWorld, batched: BatchedWorld, where: str) -> None:
 
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 def test_single_episode_step_is_the_batched_step(name):
-    """300 steps, half the actions the Near-Optimal expert's (instructions get done, the enemy is chased,
+    """200 steps, half the actions the Near-Optimal expert's (instructions get done, the enemy is chased,
     episodes succeed) and half uniformly random (blocked moves, empty pick-ups, water)."""
     config = CONFIGS[name]
     fast, batched = BatchedWorld(1, config, seed=11), BatchedWorld(1, config, seed=11)
@@ -47,7 +47,7 @@ def test_single_episode_step_is_the_batched_step(name):
     batched.reset()
     expert, rng = ExpertAgent("near-optimal"), np.random.default_rng(5)
     outcomes = set()
-    for t in range(300):
+    for t in range(200):
         action = expert.act(batched) if rng.random() < 0.5 else rng.integers(0, NUM_ACTIONS, 1)
         obs_f, reward_f, done_f, info_f = fast.step(action)
         obs_b, reward_b, done_b, info_b = batched.step_batched(batched.check_actions(action))

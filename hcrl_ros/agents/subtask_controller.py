@@ -207,6 +207,16 @@ class SubtaskController(_SubtaskConditioned):
             return self.termination_network(self._stacked(obs_pair), verb, target)
         return self(obs_pair, verb, target).termination_logit
 
+    def policy_logits(self, obs_pair: ObsInput, verb: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """The policy logits [B, num_actions] (float32) alone: with a separate termination network, without
+        running it (termination_logit's counterpart: a node computes the two at different times)."""
+        cfg = self.config
+        if not (cfg.separate_termination and cfg.architecture == "parameter_prediction"):
+            return self(obs_pair, verb, target).logits.float()
+        h = self._trunk(self._stacked(obs_pair), self.embed(verb, target), cfg)
+        with torch.autocast(h.device.type, enabled=False):  # as _heads
+            return self.policy_head(h.float())
+
     def _heads(self, h: torch.Tensor, termination_logit: torch.Tensor | None) -> SubtaskOutput:
         # The heads are tiny; run them in float32 even under bf16 autocast, so that log-softmax, the
         # termination cross-entropy and value regression always see float32 outputs.

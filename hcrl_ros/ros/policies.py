@@ -93,6 +93,9 @@ class SubtaskPolicy(Protocol):
         """(action, its probability, the full distribution or ()) for `subtask` in `obs` (`prev_obs`: the
         step before, None at an episode's first step)."""
 
+    # Optional, for a policy that is not deterministic: prepare(prev_obs, obs, subtask) does the pure part of
+    # act() ahead (no random draw), while the meta controller decides.
+
 
 META_POLICIES: dict[str, Callable[[PolicyParams], MetaPolicy]] = {}
 SUBTASK_POLICIES: dict[str, Callable[[PolicyParams], SubtaskPolicy]] = {}
@@ -209,8 +212,10 @@ class LearnedSubtask:
     """A trained hcrl_ros.agents.SubtaskController: the subtask controller's half of
     hcrl_ros.agents.hierarchical's step at batch size 1 (termination b_t = [beta >= 0.5], an action sampled
     from pi), on the last two observations (an episode's first step repeats its observation, as in
-    training). One forward pass per (observations, subtask), shared by termination and action when the meta
-    keeps the subtask."""
+    training). With a separate termination network the termination runs it alone, and the policy's logits
+    are computed by `prepare` (the node calls it while the meta controller decides) or at the action; they
+    are kept for the last (observations, subtask), so the action for a kept subtask only samples. Inputs go
+    through preallocated tensors, under torch.inference_mode."""
     deterministic = False
 
     def __init__(self, model, seed: int = 0, precision: str = "fp32"):
@@ -220,34 +225,55 @@ class LearnedSubtask:
         self.model = model.eval()
         self.precision = precision  # hcrl_ros/training/precision.py
         self.generator = torch.Generator().manual_seed(seed)
-        self._cache = None  # (prev_obs, obs, subtask, output) of the last forward pass
+        self._prev, self._obs = torch.zeros((1, 18, 10, 10), dtype=torch.uint8), torch.zeros((1, 18, 10, 10),
+                                                                                               dtype=torch.uint8)
+        self._verb, self._target = torch.zeros(1, dtype=torch.long), torch.zeros(1, dtype=torch.long)
+        self._logits = None  # ((prev_obs, obs, subtask), logits [1, 13] float32) of the last policy pass
 
     def reset(self) -> None:
-        self._cache = None
+        self._logits = None
 
-    def _forward(self, prev_obs, obs, subtask):
-        c = self._cache
-        if c is not None and c[0] is prev_obs and c[1] is obs and c[2] == subtask:
-            return c[3]
-        torch = self.torch
-        prev = obs if prev_obs is None else prev_obs
-        with torch.no_grad(), autocast(self.precision):  # np.array: writable copies (buffers are read-only)
-            out = self.model((torch.from_numpy(np.array(prev[None])), torch.from_numpy(np.array(obs[None]))),
-                             torch.tensor([subtask[0]]), torch.tensor([subtask[1]]))
-        self._cache = (prev_obs, obs, subtask, out)
-        return out
+    def _inputs(self, prev_obs, obs, subtask):
+        """The model's inputs, copied into the preallocated tensors (the grids are read-only message buffers)."""
+        self._prev.numpy()[0] = obs if prev_obs is None else prev_obs
+        self._obs.numpy()[0] = obs
+        self._verb[0], self._target[0] = subtask
+        return (self._prev, self._obs), self._verb, self._target
 
     def termination(self, prev_obs, obs, prev_action, subtask) -> tuple[float, bool]:
-        out = self._forward(prev_obs, obs, subtask)
-        return float(out.termination_prob[0]), bool(out.termination_logit[0] >= 0)
+        torch, model = self.torch, self.model
+        with torch.inference_mode(), autocast(self.precision):
+            inputs = self._inputs(prev_obs, obs, subtask)
+            if model.config.separate_termination:
+                logit = model.termination_logit(*inputs)
+            else:  # one pass gives both: keep its logits for the action
+                out = model(*inputs)
+                logit = out.termination_logit
+                self._logits = ((prev_obs, obs, subtask), out.logits.float())
+            return float(torch.sigmoid(logit.float())[0]), bool(logit[0] >= 0)
+
+    def prepare(self, prev_obs, obs, subtask) -> None:
+        """The policy's logits for `subtask` in `obs`, ahead of act() (a pure computation: no random draw)."""
+        self._policy_logits(prev_obs, obs, subtask)
+
+    def _policy_logits(self, prev_obs, obs, subtask):
+        if self._logits is not None:
+            (p, o, g), logits = self._logits
+            if p is prev_obs and o is obs and g == subtask:
+                return logits
+        with self.torch.inference_mode(), autocast(self.precision):
+            logits = self.model.policy_logits(*self._inputs(prev_obs, obs, subtask)).float()
+        self._logits = ((prev_obs, obs, subtask), logits)
+        return logits
 
     def act(self, prev_obs, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
         from hcrl_ros.agents.hierarchical import sample_action
 
-        logits = self._forward(prev_obs, obs, subtask).logits.float()
-        action = int(sample_action(logits, self.generator)[0])
-        probs = logits[0].softmax(-1)
-        return action, float(probs[action]), tuple(float(x) for x in probs)
+        logits = self._policy_logits(prev_obs, obs, subtask)
+        with self.torch.inference_mode():
+            action = int(sample_action(logits, self.generator)[0])
+            probs = logits[0].softmax(-1).tolist()
+        return action, probs[action], tuple(probs)
 
 
 @subtask_policy("learned")
@@ -281,13 +307,15 @@ class LearnedMeta:
         self.model = model.eval()
         self.precision = precision  # hcrl_ros/training/precision.py
         self.state = self.memory = self.mask = None
+        self._obs = torch.zeros((1, 18, 10, 10), dtype=torch.uint8)  # preallocated input (docs/design.md §6)
+        self._termination = torch.zeros(1, dtype=torch.bool)
 
     def reset(self, instructions: InstructionList) -> None:
         torch = self.torch
         pairs = np.zeros((1, self.model.config.max_instructions, 2), dtype=np.int64)
         pairs[0, : len(instructions), 0] = instructions.kinds
         pairs[0, : len(instructions), 1] = instructions.objects
-        with torch.no_grad(), autocast(self.precision):
+        with torch.inference_mode(), autocast(self.precision):
             self.memory, self.mask = self.model.encode_instructions(pairs, np.array([len(instructions)]))
         self.state = self.model.initial_state(1)
 
@@ -297,9 +325,10 @@ class LearnedMeta:
         torch = self.torch
         if self.state is None:
             self.reset(instructions)
-        b = torch.tensor([termination.terminated or not termination.in_force])
-        with torch.no_grad(), autocast(self.precision):
-            out, decision, self.state = meta_decision(self.model, torch.from_numpy(np.array(obs[None])), b,
+        self._termination[0] = termination.terminated or not termination.in_force
+        self._obs.numpy()[0] = obs
+        with torch.inference_mode(), autocast(self.precision):
+            out, decision, self.state = meta_decision(self.model, self._obs, self._termination,
                                                       self.state, self.memory, self.mask, greedy=True)
         return subtask_decision(out, decision, self.state, 0, instructions.texts)
 

@@ -45,8 +45,9 @@ class SubtaskControllerNode(RoundNode):
         self.min_subscribers = 1 + declare(self, "observers", 0, "passive subscribers of every round topic "
                                            "(e.g. a recorder)", minimum=0)
         # Exact: the policy is a pure function, and the meta controller keeps the subtask in most rounds.
-        compute_ahead = declare(self, "compute_ahead", True, "a deterministic policy computes the action for "
-                                "the subtask in force while the meta controller decides, used if it keeps it")
+        compute_ahead = declare(self, "compute_ahead", True, "while the meta controller decides, compute the "
+                                "action for the subtask in force (a sampling policy: its forward pass), used if "
+                                "it keeps it")
         precision = declare(self, "precision", "auto", "policy learned: float precision of its network (auto: "
                             "bf16 only where the CPU runs it natively, else fp32)", choices=PRECISIONS)
         self.policy = make_subtask_policy(self.policy_name, {"checkpoint": checkpoint, "precision": precision})
@@ -67,6 +68,8 @@ class SubtaskControllerNode(RoundNode):
         self._term_msg, self._action_msg = M.Termination(), M.Action()
         # (key, subtask, answer) computed ahead for the subtask in force (policy.deterministic only)
         self.speculate = compute_ahead and bool(getattr(self.policy, "deterministic", False))
+        # a sampling policy's pure part (a learned one's forward pass), for the subtask in force
+        self.prepare = getattr(self.policy, "prepare", None) if compute_ahead and not self.speculate else None
         self._ahead = None
         self.ahead_hits = self.ahead_misses = 0
         self.early: dict[tuple[int, int], tuple[int, int]] = {}  # key -> subtask that came before its observation
@@ -122,6 +125,10 @@ class SubtaskControllerNode(RoundNode):
             # While the meta controller decides: the action for the subtask in force (most rounds keep it).
             t0 = time.perf_counter()
             self._ahead = (key, self.subtask, self.policy.act(self.prev_obs, grid, self.subtask))
+            self.compute["action_ahead"].add(time.perf_counter() - t0)
+        elif self.prepare is not None and self.subtask is not None:
+            t0 = time.perf_counter()
+            self.prepare(self.prev_obs, grid, self.subtask)
             self.compute["action_ahead"].add(time.perf_counter() - t0)
 
     def _on_subtask(self, msg) -> None:
