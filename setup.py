@@ -15,7 +15,8 @@ setup(
     ],
     install_requires=["setuptools"],
     # `hcrl reproduce --workers N / --ray-address ADDR` (docs/design.md §7); not in requirements.lock
-    extras_require={"ray": ["ray==2.60.0"]},
+    # bench: Minigrid, which `hcrl bench world` times beside our Gymnasium env when it is installed
+    extras_require={"ray": ["ray==2.60.0"], "bench": ["minigrid==3.2.0"]},
     zip_safe=True,
     maintainer="hcrl_ros maintainers",
     maintainer_email="maintainers@hcrl-ros.dev",

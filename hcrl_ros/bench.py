@@ -10,6 +10,11 @@ B = 1, 128, 1024, 8192. The baseline is a plain Python loop over single episodes
 `BatchedWorld(1)` objects stepped one after the other, measured in the same run (`speedup` = batched
 episode-steps/s over the loop's). NumPy runs with one thread (OMP/BLAS thread variables set to 1).
 
+Beside them, one episode at a time as users of Gymnasium step it: `gymnasium.make` of our registered env
+(`hcrl_ros/InstructionGrid-v0`, the batch-size-one fast path, docs/design.md §3) and, when the optional
+`minigrid` package is installed (`pip install .[bench]`), Minigrid's `MiniGrid-DoorKey-8x8-v0`, both with
+uniformly random actions and a reset at each episode's end, in the same run ("not installed" otherwise).
+
 `world --world 3d`: the 3D block world's first-person frames/s (docs/design.md §8) with random actions,
 resets included, at B = 256 by default: the batched world with its fast renderer, the reference ray caster
 rendering the same states, and the 2D world's steps/s at the same B, all in the same run.
@@ -38,6 +43,7 @@ BENCHMARKS: dict[str, str] = {
 }
 
 TARGET_STEPS_PER_S = 2_000_000  # at B = 1024 on one core (the issue's target)
+MINIGRID_ENV_ID = "MiniGrid-DoorKey-8x8-v0"  # what users compare single-episode grid worlds with
 TARGET_FRAMES_PER_S_3D = 5_000   # 3D world, B >= 256, one core (issue 21)
 
 
@@ -106,6 +112,41 @@ def measure_python_loop(split: str, k: int, min_seconds: float, seed: int = 0) -
 
     r = _time_slices(chunk_run, len(actions) * k, min_seconds)
     return {"split": split, "batch": 1, "worlds": k, **r, "us_per_episode_step": 1e6 / r["steps_per_s"]}
+
+
+def measure_gym_env(env_id: str, min_seconds: float, seed: int = 0) -> dict:
+    """Single steps/s of a Gymnasium env made by id: uniformly random actions, reset() when an episode ends."""
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    env.reset(seed=seed)
+    actions = [env.action_space.sample() for _ in range(256)]
+
+    def chunk_run():
+        for a in actions:
+            _, _, terminated, truncated, _ = env.step(a)
+            if terminated or truncated:
+                env.reset()
+
+    r = _time_slices(chunk_run, len(actions), min_seconds)
+    env.close()
+    return {"env": env_id, **r, "us_per_step": 1e6 / r["steps_per_s"]}
+
+
+def measure_single_episode_envs(min_seconds: float) -> dict:
+    """Our registered env and (when installed) Minigrid's DoorKey-8x8, stepped as Gymnasium users do."""
+    from .world import ENV_ID, register_envs
+
+    register_envs()
+    ours = measure_gym_env(ENV_ID, min_seconds)
+    try:
+        import minigrid  # noqa: F401  (importing it registers its envs)
+    except ImportError:
+        return {"ours": ours, "minigrid": "not installed (pip install .[bench])"}
+    other = measure_gym_env(MINIGRID_ENV_ID, min_seconds)
+    other["minigrid_version"] = getattr(minigrid, "__version__", "?")
+    return {"ours": ours, "minigrid": other, "ratio_to_minigrid": ours["steps_per_s"] / other["steps_per_s"]}
 
 
 def measure_world3d(split: str, batch: int, min_seconds: float, seed: int = 0) -> dict:
@@ -192,6 +233,7 @@ def bench_world(args: argparse.Namespace) -> dict:
             r["speedup_vs_python_loop"] = r["steps_per_s"] / loop["steps_per_s"]
             rows.append(r)
     at_target = [r for r in rows if r["batch"] == 1024]
+    single = measure_single_episode_envs(seconds)
     result = {
         "benchmark": "world",
         "actions": "uniformly random",
@@ -204,6 +246,7 @@ def bench_world(args: argparse.Namespace) -> dict:
         "meets_target": {r["split"]: r["steps_per_s"] >= TARGET_STEPS_PER_S for r in at_target} or None,
         "python_loop": loops,
         "results": rows,
+        "single_episode_gym": single,
     }
     if not args.json:
         print(f"world steps/s, random actions, resets included; numpy {np.__version__}, 1 thread; "
@@ -222,6 +265,14 @@ def bench_world(args: argparse.Namespace) -> dict:
             verdict = "meets" if r["steps_per_s"] >= TARGET_STEPS_PER_S else "below"
             print(f"B=1024 {r['split']}: {r['steps_per_s'] / 1e6:.2f} M steps/s, {verdict} the "
                   f"{TARGET_STEPS_PER_S / 1e6:g} M target")
+        ours, other = single["ours"], single["minigrid"]
+        print(f"single episode through gymnasium.make, random actions, resets included: {ours['env']} "
+              f"{ours['steps_per_s']:,.0f} steps/s ({ours['us_per_step']:.1f} us/step)")
+        if isinstance(other, str):
+            print(f"  {MINIGRID_ENV_ID}: {other}")
+        else:
+            print(f"  {other['env']} (minigrid {other['minigrid_version']}) {other['steps_per_s']:,.0f} steps/s "
+                  f"({other['us_per_step']:.1f} us/step): ours {single['ratio_to_minigrid']:.2f}x Minigrid's")
     return result
 
 

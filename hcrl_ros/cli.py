@@ -210,6 +210,8 @@ def add_bench_arguments(parser):
                         help="nodes: lock-step rounds measured per configuration (default 2000)")
     parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"),
                         help="nodes: with the recorder node, without, or both (auto: both when it exists)")
+    parser.add_argument("--agents", default="experts,learned",
+                        help="nodes: the experts (scripted meta, subtask expert), the shipped learned agent, or both")
     parser.add_argument("--modes", default="acked,flood",
                         help="recorder: acked (a publisher that waits for acknowledgements: lossless), flood")
     parser.add_argument("--rate", type=float, default=0.0,

@@ -1,5 +1,8 @@
-"""`hcrl bench nodes`: lock-step rounds/s through the three nodes with the expert policies, recorder on and
-off, beside an in-process baseline (the same world and experts in one loop, no ROS) measured in the same run.
+"""`hcrl bench nodes`: lock-step rounds/s through the three nodes, recorder on and off, with the expert
+policies (scripted Near-Optimal meta controller, subtask expert) and with the shipped learned agent
+(`--agents`), each beside an in-process baseline (the same world and policies in one loop, no ROS) measured
+in the same run; the ratio of the two is the nodes' cost (issue 22: >= 0.85, and >= 1,000 rounds/s with the
+experts).
 
 Each configuration starts the env, meta controller and subtask controller (and the recorder) as processes,
 as `hcrl run` does, with the env on a fixed instruction-list-free train split; this process listens to the
@@ -16,7 +19,9 @@ with an idle receiver).
 
 Both controllers work ahead by default (`compute_ahead` on the subtask controller: the action for the
 subtask in force while the meta decides; `decide_early` on the meta controller: its decision as soon as the
-observation arrives, for policies that ignore the termination); `measure_nodes(ahead=False)` turns both off.
+observation arrives, for policies that ignore the termination, and publishes it without waiting for the
+termination); `measure_nodes(ahead=False)` turns both off. A learned subtask controller samples, so ahead
+it computes only its forward pass (`prepare`).
 
 `reference_episodes` (also used by test/test_ros_faithful.py): the same episodes in-process, with the
 world owner's ExpertAgent.
@@ -33,7 +38,18 @@ from pathlib import Path
 
 import numpy as np
 
-GOAL_ROUNDS_PER_S = 1000
+GOAL_ROUNDS_PER_S = 1000  # with the experts (issue 22)
+GOAL_RATIO = 0.85          # of the in-process rate, with the experts and with the learned agent
+AGENTS = ("experts", "learned")
+
+
+def policy_parameters(agent: str) -> tuple[dict, dict]:
+    """(meta controller, subtask controller) node parameters of an agent: the experts or the shipped models."""
+    if agent == "experts":
+        return {"policy": "scripted"}, {"policy": "expert"}
+    from hcrl_ros.ros.run import LEARNED_META_CHECKPOINT, LEARNED_SUBTASK_CHECKPOINT
+    return ({"policy": "learned", "checkpoint": LEARNED_META_CHECKPOINT},
+            {"policy": "learned", "checkpoint": LEARNED_SUBTASK_CHECKPOINT})
 
 
 def reference_episodes(episodes: int, *, split: str = "train", seed: int = 0, enemy_aware: bool = True,
@@ -65,9 +81,9 @@ def reference_episodes(episodes: int, *, split: str = "train", seed: int = 0, en
     return out
 
 
-def in_process_rate(rounds: int, seed: int = 0) -> dict:
-    """Rounds/s of the same work in one process without ROS: ScriptedMeta + ExpertSubtask (termination and
-    action) + world step, on batch-size-1 arrays, as the nodes compute them."""
+def in_process_rate(rounds: int, seed: int = 0, agent: str = "experts") -> dict:
+    """Rounds/s of the same work in one process without ROS: the agent's meta and subtask policies
+    (termination and action) + world step, on batch-size-1 arrays, as the nodes compute them."""
     from hcrl_ros.protocol import InstructionList, ObservationInfo, TerminationInfo
     from hcrl_ros.ros.env_node import world_config
     from hcrl_ros.ros.policies import make_meta_policy, make_subtask_policy
@@ -75,7 +91,9 @@ def in_process_rate(rounds: int, seed: int = 0) -> dict:
 
     world = BatchedWorld(1, world_config("train"), seed)
     world.reset()
-    meta, sub = make_meta_policy("scripted"), make_subtask_policy("expert")
+    (meta_params, sub_params) = policy_parameters(agent)
+    meta = make_meta_policy(meta_params.pop("policy"), meta_params)
+    sub = make_subtask_policy(sub_params.pop("policy"), sub_params)
     times = {"world_step": 0.0, "decide": 0.0, "termination": 0.0, "action": 0.0}
     prev, prev_action, subtask = None, None, None
     lst = None
@@ -123,7 +141,7 @@ def _final_stats(log: Path) -> dict | None:
 
 
 def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "/hcrl_bench",
-                  timeout: float = 300.0, ahead: bool = True) -> dict:
+                  timeout: float = 300.0, ahead: bool = True, agent: str = "experts") -> dict:
     """Run the nodes for about `rounds` rounds (whole episodes) and measure rounds/s."""
     from hcrl_ros.ros.convert import stamp_seconds
     from hcrl_ros.ros.run import Monitor, NodeProcess, STOP_TIMEOUT, node_command, stop_system
@@ -133,10 +151,11 @@ def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "
     observers = 1 if recorder else 0
     monitor = Monitor(namespace)
     specs = [("recorder", "recorder_node", {"bag_path": str(bag), "status_period": 0.0})] if recorder else []
+    meta_params, sub_params = policy_parameters(agent)
     specs += [("meta_controller", "meta_controller_node", {"observers": observers, "status_period": 0.0,
-                                                            "decide_early": ahead}),
+                                                            "decide_early": ahead, **meta_params}),
               ("subtask_controller", "subtask_controller_node", {"observers": observers, "status_period": 0.0,
-                                                                 "compute_ahead": ahead}),
+                                                                 "compute_ahead": ahead, **sub_params}),
               ("env", "env_node", {"seed": seed, "observers": observers, "status_period": 0.0,
                                    "image_rate": 0.0})]  # the rounds, not the recorder's view/image
     procs = [NodeProcess(name, node_command(module, namespace, params), log_dir) for name, module, params in specs]
@@ -159,7 +178,7 @@ def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "
         stop_system(procs, STOP_TIMEOUT)
         monitor.close()
     done = [monitor.summaries[e] for e in monitor.order]
-    result = {"recorder": recorder, "ahead": ahead, "error": error, "log_dir": str(log_dir)}
+    result = {"agent": agent, "recorder": recorder, "ahead": ahead, "error": error, "log_dir": str(log_dir)}
     if len(done) >= 2:
         dt = stamp_seconds(done[-1].header.stamp) - stamp_seconds(done[0].header.stamp)
         n = sum(int(m.steps) for m in done[1:])
@@ -293,6 +312,10 @@ def bench_nodes(args) -> dict:
 
     rounds = int(getattr(args, "rounds", 2000) or 2000)
     mode = getattr(args, "recorder", "auto")
+    agents = [a.strip() for a in str(getattr(args, "agents", None) or ",".join(AGENTS)).split(",")]
+    unknown = [a for a in agents if a not in AGENTS]
+    if unknown:
+        raise SystemExit(f"hcrl bench nodes: unknown agent {unknown[0]!r} (known: {', '.join(AGENTS)})")
     have_recorder = find_spec("hcrl_ros.ros.recorder_node") is not None
     if mode == "auto":
         mode = "both" if have_recorder else "off"
@@ -300,45 +323,52 @@ def bench_nodes(args) -> dict:
         raise SystemExit("hcrl bench nodes: the recorder node (hcrl_ros.ros.recorder_node) is not available")
     configs = {"off": [False], "on": [True], "both": [False, True]}[mode]
     load_before = os.getloadavg()[0]
-    baseline = in_process_rate(min(rounds, 1000))
+    # the learned agent's rounds are ~10x the experts': fewer of them take as long
+    agent_rounds = {"experts": rounds, "learned": max(200, rounds // 5)}
+    baselines = {agent: in_process_rate(min(agent_rounds[agent], 1000), agent=agent) for agent in agents}
     hop = ping_pong()
-    results = [measure_nodes(rounds, rec) for rec in configs]
+    results = [measure_nodes(agent_rounds[agent], rec, agent=agent) for agent in agents for rec in configs]
     out = {
         "benchmark": "nodes",
         "goal_rounds_per_s": GOAL_ROUNDS_PER_S,
-        "in_process": baseline,
+        "goal_ratio_to_in_process": GOAL_RATIO,
+        "in_process": baselines,
         "ping_pong": hop,
         "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)],
         "cpus": os.cpu_count(),
         "results": [{k: v for k, v in r.items() if k != "stats"} for r in results],
-        "node_stats": {("recorder_on" if r["recorder"] else "recorder_off"): r["stats"] for r in results},
+        "node_stats": {f"{r['agent']}_recorder_{'on' if r['recorder'] else 'off'}": r["stats"] for r in results},
     }
     for r in out["results"]:
         if r.get("rounds_per_s"):
-            r["ratio_to_in_process"] = round(r["rounds_per_s"] / baseline["rounds_per_s"], 3)
+            r["ratio_to_in_process"] = round(r["rounds_per_s"] / baselines[r["agent"]]["rounds_per_s"], 3)
     if not getattr(args, "json", False):
-        print(f"in-process (no ROS), same experts and world: {baseline['rounds_per_s']:.0f} rounds/s; compute per "
-              f"round (us): " + ", ".join(f"{k} {v}" for k, v in baseline["compute_us"].items()))
+        for agent, baseline in baselines.items():
+            print(f"in-process (no ROS), {agent}: {baseline['rounds_per_s']:.0f} rounds/s; compute per round (us): "
+                  + ", ".join(f"{k} {v}" for k, v in baseline["compute_us"].items()))
         if "hop_us" in hop:
-            print(f"ping-pong (Observation out, Action back, 2 processes): round trip median {hop['rtt_median_us']:.0f} "
-                  f"us (p90 {hop['rtt_p90_us']:.0f}): one hop ~{hop['hop_us']:.0f} us, so 4 hops/round bound "
-                  f"~{1e6 / (4 * hop['hop_us']):.0f} rounds/s before any compute")
+            print(f"ping-pong (Observation out, Action back, 2 processes): round trip median "
+                  f"{hop['rtt_median_us']:.0f} us (p90 {hop['rtt_p90_us']:.0f}): one hop ~{hop['hop_us']:.0f} us, so 3 hops/round (the "
+                  f"experts' critical path) bound ~{1e6 / (3 * hop['hop_us']):.0f} rounds/s before any compute")
         print(f"load average {out['load_average'][0]} -> {out['load_average'][1]} on {out['cpus']} CPUs")
         for r in out["results"]:
-            label = "recorder on " if r["recorder"] else "recorder off"
+            label = f"{r['agent']}, recorder {'on ' if r['recorder'] else 'off'}"
             if r.get("error"):
                 print(f"{label}: ERROR {r['error']}")
                 continue
+            ratio = r.get("ratio_to_in_process")
+            goals = f"goal >= {GOAL_RATIO} x"
+            if r["agent"] == "experts":
+                goals += f" and {GOAL_ROUNDS_PER_S} rounds/s"
             print(f"{label}: {r.get('rounds_per_s') or 0:.0f} rounds/s over {r.get('rounds')} rounds "
-                  f"({r.get('episodes')} episodes, {r.get('aborted')} aborted); "
-                  f"{r.get('ratio_to_in_process')} x in-process; goal {GOAL_ROUNDS_PER_S}")
+                  f"({r.get('episodes')} episodes, {r.get('aborted')} aborted); {ratio} x in-process; {goals}")
             if r.get("cpu_us_per_round"):
                 cpu = r["cpu_us_per_round"]
                 print("    CPU per round (us): " + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items())
                       + f"; total {sum(cpu.values()):.0f} of {1e6 / r['rounds_per_s']:.0f} us wall per round")
             for part, us in r["breakdown_us"].items():
                 unit = "" if isinstance(us, str) else " us"
-                print(f"    {part:<62} {us if us is not None else '-':>8}{unit}")
+                print(f"    {part:<70} {us if us is not None else '-':>8}{unit}")
     return out
 
 
@@ -358,5 +388,6 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=2000)
     parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"))
+    parser.add_argument("--agents", default=",".join(AGENTS))
     parser.add_argument("--json", action="store_true")
     sys.exit(main(parser.parse_args()))

@@ -75,22 +75,28 @@ class InstructionGridEnv(gym.Env):
         self.world: BatchedWorld | None = None
         self._ended = False  # the last step ended an episode; the world already holds the next one
         self._final: dict[str, Any] | None = None  # what render shows of the episode that ended
+        self._list_of = None  # (episode_id, table, length, texts) of the world's episode (see _list)
 
     # ------------------------------------------------------------------ observations
-    def _list(self) -> tuple[np.ndarray, int]:
+    def _list(self) -> tuple[np.ndarray, int, list[str]]:
+        """(table, length, texts) of the episode in the world, built once per episode (a text per step cost
+        more than the world's step)."""
         w = self.world
-        n = int(w.num_instructions[0])
-        table = np.full((MAX_INSTRUCTIONS, 2), -1, dtype=np.int64)
-        table[:n] = w.instructions[0, :n]
-        return table, n
+        episode_id = int(w.episode_id[0])
+        if self._list_of is None or self._list_of[0] != episode_id:
+            n = int(w.num_instructions[0])
+            table = np.full((MAX_INSTRUCTIONS, 2), -1, dtype=np.int64)
+            table[:n] = w.instructions[0, :n]
+            self._list_of = (episode_id, table, n, [Instruction(int(k), int(o)).text for k, o in table[:n]])
+        return self._list_of[1:]
 
     def _observation(self, grid, table, n, current_instruction) -> dict[str, Any]:
         return {"grid": np.array(grid, dtype=np.uint8), "instructions": table.copy(),
                 "num_instructions": np.int64(n), "current_instruction": np.int64(current_instruction)}
 
-    def _texts(self, table, n, current_instruction) -> dict[str, Any]:
-        texts = [Instruction(int(k), int(o)).text for k, o in table[:n]]
-        return {"instructions": texts, "current_instruction_text": texts[current_instruction] if current_instruction < n else None}
+    def _texts(self, texts, n, current_instruction) -> dict[str, Any]:
+        return {"instructions": list(texts),
+                "current_instruction_text": texts[current_instruction] if current_instruction < n else None}
 
     # ------------------------------------------------------------------ API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -99,6 +105,7 @@ class InstructionGridEnv(gym.Env):
         if seed is not None or self.world is None:
             world_seed = seed if seed is not None else int(self.np_random.integers(2**63))
             self.world = BatchedWorld(1, self.config, seed=world_seed)
+            self._list_of = None  # a new world counts its episodes from the start again
             if episodes is None:
                 self.world.reset()
         elif not self._ended and episodes is None:
@@ -106,8 +113,8 @@ class InstructionGridEnv(gym.Env):
         if episodes is not None:
             self.world.load_episodes(episodes)
         self._ended, self._final = False, None
-        table, n = self._list()
-        info = self._texts(table, n, 0)
+        table, n, texts = self._list()
+        info = self._texts(texts, n, 0)
         info.update(success=False, episode_id=int(self.world.episode_id[0]))
         return self._observation(self.world.obs[0], table, n, int(self.world.current_instruction[0])), info
 
@@ -118,7 +125,7 @@ class InstructionGridEnv(gym.Env):
         if a.ndim == 0:
             a = a.reshape(1)
         w = self.world
-        table, n = self._list()
+        table, n, texts = self._list()
         map_size, episode_id = int(w.map_size[0]), int(w.episode_id[0])
         _, reward, done, info = w.step(a)
         current_instruction = int(info.instructions_completed[0])
@@ -131,7 +138,7 @@ class InstructionGridEnv(gym.Env):
             grid = w.obs[0]
             self._final = None
         self._ended = bool(done[0])
-        out = self._texts(table, n, current_instruction)
+        out = self._texts(texts, n, current_instruction)
         out.update(success=bool(info.success[0]), timeout=bool(info.timeout[0]), steps=int(info.steps[0]),
                    episode_return=float(info.episode_return[0]),
                    instructions_completed=int(info.instructions_completed[0]),
