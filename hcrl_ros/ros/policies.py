@@ -32,7 +32,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from hcrl_ros.protocol import InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo, shift_towards
-from hcrl_ros.training.precision import autocast
+from hcrl_ros.training.precision import autocast, resolve_precision
 from hcrl_ros.world.experts import (
     NEAR_OPTIMAL_ENEMY_RADIUS, NEAR_OPTIMAL_MIN_STEPS_LEFT, CostToGoCache, events_from_observations,
     scripted_subtasks, subtask_expert,
@@ -215,7 +215,8 @@ class LearnedSubtask:
     training). With a separate termination network the termination runs it alone, and the policy's logits
     are computed by `prepare` (the node calls it while the meta controller decides) or at the action; they
     are kept for the last (observations, subtask), so the action for a kept subtask only samples. Inputs go
-    through preallocated tensors, under torch.inference_mode."""
+    through preallocated tensors, under torch.inference_mode; in float32 both passes run as TorchScript traces
+    (`_traced`)."""
     deterministic = False
 
     def __init__(self, model, seed: int = 0, precision: str = "fp32"):
@@ -229,6 +230,12 @@ class LearnedSubtask:
                                                                                                dtype=torch.uint8)
         self._verb, self._target = torch.zeros(1, dtype=torch.long), torch.zeros(1, dtype=torch.long)
         self._logits = None  # ((prev_obs, obs, subtask), logits [1, 13] float32) of the last policy pass
+        self._policy_pass, self._termination_pass = model.policy_logits, model.termination_logit
+        if resolve_precision(precision) == "fp32":  # a trace would fix bf16 autocast's casts in the graph
+            example = (self._prev, self._obs), self._verb, self._target
+            self._policy_pass = _traced(model, "policy_logits", example)
+            if model.config.separate_termination:
+                self._termination_pass = _traced(model, "termination_logit", example)
 
     def reset(self) -> None:
         self._logits = None
@@ -245,7 +252,7 @@ class LearnedSubtask:
         with torch.inference_mode(), autocast(self.precision):
             inputs = self._inputs(prev_obs, obs, subtask)
             if model.config.separate_termination:
-                logit = model.termination_logit(*inputs)
+                logit = self._termination_pass(*inputs)
             else:  # one pass gives both: keep its logits for the action
                 out = model(*inputs)
                 logit = out.termination_logit
@@ -262,7 +269,7 @@ class LearnedSubtask:
             if p is prev_obs and o is obs and g == subtask:
                 return logits
         with self.torch.inference_mode(), autocast(self.precision):
-            logits = self.model.policy_logits(*self._inputs(prev_obs, obs, subtask)).float()
+            logits = self._policy_pass(*self._inputs(prev_obs, obs, subtask)).float()
         self._logits = ((prev_obs, obs, subtask), logits)
         return logits
 
@@ -274,6 +281,31 @@ class LearnedSubtask:
             action = int(sample_action(logits, self.generator)[0])
             probs = logits[0].softmax(-1).tolist()
         return action, probs[action], tuple(probs)
+
+
+def _traced(model, method: str, example):
+    """model.method(obs_pair, verb, target) as a TorchScript trace with the same signature: at batch one on
+    this CPU, ~30% less time per pass than eager (docs/design.md §4). Its only branches are on shapes (batch
+    one, 18 channels: what the nodes always pass), so the trace is the method for every such input."""
+    import warnings
+
+    import torch
+
+    class Pass(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.model = model
+
+        def forward(self, prev, obs, verb, target):
+            return getattr(self.model, method)((prev, obs), verb, target)
+
+    (prev, obs), verb, target = example
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)  # the shape checks, constant here
+        traced = torch.jit.trace(Pass().eval(), (prev, obs, verb, target), check_trace=False)
+        for _ in range(3):  # the profiling executor optimises the graph on its first calls
+            traced(prev, obs, verb, target)
+    return lambda obs_pair, v, g: traced(obs_pair[0], obs_pair[1], v, g)
 
 
 @subtask_policy("learned")
@@ -307,7 +339,7 @@ class LearnedMeta:
         self.model = model.eval()
         self.precision = precision  # hcrl_ros/training/precision.py
         self.state = self.memory = self.mask = None
-        self._obs = torch.zeros((1, 18, 10, 10), dtype=torch.uint8)  # preallocated input (docs/design.md §6)
+        self._obs = torch.zeros((1, 18, 10, 10), dtype=torch.uint8)  # preallocated input (docs/design.md §4)
         self._termination = torch.zeros(1, dtype=torch.bool)
 
     def reset(self, instructions: InstructionList) -> None:
