@@ -40,10 +40,10 @@ from typing import Callable, Protocol
 import numpy as np
 
 from hcrl_ros.protocol import InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo, shift_towards
-from hcrl_ros.training.precision import autocast
+from hcrl_ros.training.precision import autocast, resolve_precision
 from hcrl_ros.world.experts import (
-    NEAR_OPTIMAL_ENEMY_RADIUS, NEAR_OPTIMAL_MIN_STEPS_LEFT, events_from_observations, scripted_subtasks,
-    subtask_expert,
+    NEAR_OPTIMAL_ENEMY_RADIUS, NEAR_OPTIMAL_MIN_STEPS_LEFT, CostToGoCache, events_from_observations,
+    scripted_subtasks, subtask_expert,
 )
 from hcrl_ros.world.world import subtask_done
 from hcrl_ros.world3d import world as world3d
@@ -105,6 +105,9 @@ class SubtaskPolicy(Protocol):
             subtask: tuple[int, int]) -> tuple[int, float, tuple[float, ...]]:
         """(action, its probability, the full distribution or ()) for `subtask` in `obs` (`prev_obs`: the
         step before, None at an episode's first step)."""
+
+    # Optional, for a policy that is not deterministic: prepare(prev_obs, obs, subtask) does the pure part of
+    # act() ahead (no random draw), while the meta controller decides.
 
 
 META_POLICIES: dict[str, Callable[[PolicyParams], MetaPolicy]] = {}
@@ -217,11 +220,15 @@ _ONE = np.ones(1, dtype=np.int64)
 
 
 class ExpertSubtask:
-    """Shortest-path actions for the subtask; the termination oracle (probability 0 or 1)."""
+    """Shortest-path actions for the subtask; the termination oracle (probability 0 or 1). Its cost-to-go maps
+    are cached (an episode's map is fixed and its targets seldom move) and dropped at each episode."""
     deterministic = True
 
+    def __init__(self):
+        self.plan = CostToGoCache()
+
     def reset(self) -> None:
-        pass
+        self.plan = CostToGoCache()
 
     def termination(self, prev_obs, obs, prev_action, subtask) -> tuple[float, bool]:
         if prev_obs is None or prev_action is None:
@@ -231,7 +238,7 @@ class ExpertSubtask:
         return (1.0 if done else 0.0), done
 
     def act(self, prev_obs, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
-        action, _ = subtask_expert(obs[None], _ONE * subtask[0], _ONE * subtask[1])
+        action, _ = subtask_expert(obs[None], _ONE * subtask[0], _ONE * subtask[1], self.plan)
         return int(action[0]), 1.0, ()
 
 
@@ -270,8 +277,11 @@ class LearnedSubtask:
     """A trained hcrl_ros.agents.SubtaskController: the subtask controller's half of
     hcrl_ros.agents.hierarchical's step at batch size 1 (termination b_t = [beta >= 0.5], an action sampled
     from pi), on the last two observations (an episode's first step repeats its observation, as in
-    training). One forward pass per (observations, subtask), shared by termination and action when the meta
-    keeps the subtask."""
+    training). With a separate termination network the termination runs it alone, and the policy's logits
+    are computed by `prepare` (the node calls it while the meta controller decides) or at the action; they
+    are kept for the last (observations, subtask), so the action for a kept subtask only samples. Inputs go
+    through preallocated tensors, under torch.inference_mode; in float32 both passes run as TorchScript traces
+    (`_traced`)."""
     deterministic = False
 
     def __init__(self, model, seed: int = 0, precision: str = "fp32"):
@@ -281,34 +291,86 @@ class LearnedSubtask:
         self.model = model.eval()
         self.precision = precision  # hcrl_ros/training/precision.py
         self.generator = torch.Generator().manual_seed(seed)
-        self._cache = None  # (prev_obs, obs, subtask, output) of the last forward pass
+        self._prev, self._obs = torch.zeros((1, 18, 10, 10), dtype=torch.uint8), torch.zeros((1, 18, 10, 10),
+                                                                                               dtype=torch.uint8)
+        self._verb, self._target = torch.zeros(1, dtype=torch.long), torch.zeros(1, dtype=torch.long)
+        self._logits = None  # ((prev_obs, obs, subtask), logits [1, 13] float32) of the last policy pass
+        self._policy_pass, self._termination_pass = model.policy_logits, model.termination_logit
+        if resolve_precision(precision) == "fp32":  # a trace would fix bf16 autocast's casts in the graph
+            example = (self._prev, self._obs), self._verb, self._target
+            self._policy_pass = _traced(model, "policy_logits", example)
+            if model.config.separate_termination:
+                self._termination_pass = _traced(model, "termination_logit", example)
 
     def reset(self) -> None:
-        self._cache = None
+        self._logits = None
 
-    def _forward(self, prev_obs, obs, subtask):
-        c = self._cache
-        if c is not None and c[0] is prev_obs and c[1] is obs and c[2] == subtask:
-            return c[3]
-        torch = self.torch
-        prev = obs if prev_obs is None else prev_obs
-        with torch.no_grad(), autocast(self.precision):  # np.array: writable copies (buffers are read-only)
-            out = self.model((torch.from_numpy(np.array(prev[None])), torch.from_numpy(np.array(obs[None]))),
-                             torch.tensor([subtask[0]]), torch.tensor([subtask[1]]))
-        self._cache = (prev_obs, obs, subtask, out)
-        return out
+    def _inputs(self, prev_obs, obs, subtask):
+        """The model's inputs, copied into the preallocated tensors (the grids are read-only message buffers)."""
+        self._prev.numpy()[0] = obs if prev_obs is None else prev_obs
+        self._obs.numpy()[0] = obs
+        self._verb[0], self._target[0] = subtask
+        return (self._prev, self._obs), self._verb, self._target
 
     def termination(self, prev_obs, obs, prev_action, subtask) -> tuple[float, bool]:
-        out = self._forward(prev_obs, obs, subtask)
-        return float(out.termination_prob[0]), bool(out.termination_logit[0] >= 0)
+        torch, model = self.torch, self.model
+        with torch.inference_mode(), autocast(self.precision):
+            inputs = self._inputs(prev_obs, obs, subtask)
+            if model.config.separate_termination:
+                logit = self._termination_pass(*inputs)
+            else:  # one pass gives both: keep its logits for the action
+                out = model(*inputs)
+                logit = out.termination_logit
+                self._logits = ((prev_obs, obs, subtask), out.logits.float())
+            return float(torch.sigmoid(logit.float())[0]), bool(logit[0] >= 0)
+
+    def prepare(self, prev_obs, obs, subtask) -> None:
+        """The policy's logits for `subtask` in `obs`, ahead of act() (a pure computation: no random draw)."""
+        self._policy_logits(prev_obs, obs, subtask)
+
+    def _policy_logits(self, prev_obs, obs, subtask):
+        if self._logits is not None:
+            (p, o, g), logits = self._logits
+            if p is prev_obs and o is obs and g == subtask:
+                return logits
+        with self.torch.inference_mode(), autocast(self.precision):
+            logits = self._policy_pass(*self._inputs(prev_obs, obs, subtask)).float()
+        self._logits = ((prev_obs, obs, subtask), logits)
+        return logits
 
     def act(self, prev_obs, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
         from hcrl_ros.agents.hierarchical import sample_action
 
-        logits = self._forward(prev_obs, obs, subtask).logits.float()
-        action = int(sample_action(logits, self.generator)[0])
-        probs = logits[0].softmax(-1)
-        return action, float(probs[action]), tuple(float(x) for x in probs)
+        logits = self._policy_logits(prev_obs, obs, subtask)
+        with self.torch.inference_mode():
+            action = int(sample_action(logits, self.generator)[0])
+            probs = logits[0].softmax(-1).tolist()
+        return action, probs[action], tuple(probs)
+
+
+def _traced(model, method: str, example):
+    """model.method(obs_pair, verb, target) as a TorchScript trace with the same signature: at batch one on
+    this CPU, ~30% less time per pass than eager (docs/design.md §4). Its only branches are on shapes (batch
+    one, 18 channels: what the nodes always pass), so the trace is the method for every such input."""
+    import warnings
+
+    import torch
+
+    class Pass(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.model = model
+
+        def forward(self, prev, obs, verb, target):
+            return getattr(self.model, method)((prev, obs), verb, target)
+
+    (prev, obs), verb, target = example
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)  # the shape checks, constant here
+        traced = torch.jit.trace(Pass().eval(), (prev, obs, verb, target), check_trace=False)
+        for _ in range(3):  # the profiling executor optimises the graph on its first calls
+            traced(prev, obs, verb, target)
+    return lambda obs_pair, v, g: traced(obs_pair[0], obs_pair[1], v, g)
 
 
 @subtask_policy("learned")
@@ -343,13 +405,15 @@ class LearnedMeta:
         self.model = model.eval()
         self.precision = precision  # hcrl_ros/training/precision.py
         self.state = self.memory = self.mask = None
+        self._obs = torch.zeros((1, 18, 10, 10), dtype=torch.uint8)  # preallocated input (docs/design.md §4)
+        self._termination = torch.zeros(1, dtype=torch.bool)
 
     def reset(self, instructions: InstructionList) -> None:
         torch = self.torch
         pairs = np.zeros((1, self.model.config.max_instructions, 2), dtype=np.int64)
         pairs[0, : len(instructions), 0] = instructions.kinds
         pairs[0, : len(instructions), 1] = instructions.objects
-        with torch.no_grad(), autocast(self.precision):
+        with torch.inference_mode(), autocast(self.precision):
             self.memory, self.mask = self.model.encode_instructions(pairs, np.array([len(instructions)]))
         self.state = self.model.initial_state(1)
 
@@ -359,9 +423,10 @@ class LearnedMeta:
         torch = self.torch
         if self.state is None:
             self.reset(instructions)
-        b = torch.tensor([termination.terminated or not termination.in_force])
-        with torch.no_grad(), autocast(self.precision):
-            out, decision, self.state = meta_decision(self.model, torch.from_numpy(np.array(obs[None])), b,
+        self._termination[0] = termination.terminated or not termination.in_force
+        self._obs.numpy()[0] = obs
+        with torch.inference_mode(), autocast(self.precision):
+            out, decision, self.state = meta_decision(self.model, self._obs, self._termination,
                                                       self.state, self.memory, self.mask, greedy=True)
         return subtask_decision(out, decision, self.state, 0, instructions.texts)
 
