@@ -164,6 +164,7 @@ class RoundNode(Node):
         self.run_changes = 0            # times the observations' run id changed (an env restarted)
         self.episode_digest = ""        # instructions_digest of the episode of the observations followed
         self.spec = C.SPEC_2D           # the world of the observations followed: what the answers' ids name
+        self._match_deadline = (None, 0.0)  # (episode, monotonic s): when its first answers stop waiting for peers
         self.world_policies: WorldPolicies | None = None  # a controller's: sets self.policy per observation
 
     def count_round(self) -> None:
@@ -191,10 +192,17 @@ class RoundNode(Node):
             return False
 
     def publish_matched(self, pub, msg) -> bool:
-        """Publish; at an episode's first step, first wait (up to `self.match_timeout`) for the topic's
-        `self.min_subscribers` peers, so that no peer misses the episode's first answer."""
-        if (msg.step == 0 and pub.get_subscription_count() < self.min_subscribers
-                and not wait_for_subscribers(pub, self.min_subscribers, self.match_timeout)):
+        """Publish; at an episode's first step, first wait for the topic's `self.min_subscribers` peers, so that
+        no peer misses the episode's first answer. The node's answers of that step share one `match_timeout`:
+        waits one after another (termination, then action) would add up past the env's action_timeout."""
+        if msg.step == 0 and pub.get_subscription_count() < self.min_subscribers:
+            if self._match_deadline[0] != msg.episode:
+                self._match_deadline = (msg.episode, time.monotonic() + self.match_timeout)
+            left = max(0.0, self._match_deadline[1] - time.monotonic())
+            matched = left > 0 and wait_for_subscribers(pub, self.min_subscribers, left)
+        else:
+            matched = True
+        if not matched:
             self.get_logger().warning(
                 f"{pub.topic_name} has {pub.get_subscription_count()}/{self.min_subscribers} subscribers after "
                 f"{self.match_timeout:g} s; publishing anyway")
