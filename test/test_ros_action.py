@@ -99,10 +99,18 @@ def test_goals_run_one_episode_each_report_every_step_and_cancel_cleanly(process
             (result.episode_return, 2, 2)
         assert [f.current_instruction_text for f in feedback[:1]] == ["Visit cow"]
 
+        # A list of 50, longer than any split's: the step limit is the env's split's (train: 60 for 4) scaled.
+        handle, feedback = send_goal("; ".join(["Visit cow"] * 25 + ["Visit pig"] * 25))
+        status, result = result_of(handle)
+        assert (status, result.reason, result.instructions_completed, result.num_instructions) == \
+            (GoalStatus.STATUS_SUCCEEDED, "success", 50, 50)
+        assert spin_until(lambda: result.episode in lists, 20)
+        assert (len(lists[result.episode].texts), lists[result.episode].max_steps) == (50, 750)
+
         # Bad goals are accepted, finished at once with the parse error, and run nothing.
         for text, error in (("Visit moon", "instruction 'Visit moon': unknown object 'moon'"),
                             ("  ", "empty instruction list"),
-                            ("; ".join(["Visit cow"] * 21), "an instruction list holds 1..20 instructions, got 21"),
+                            ("; ".join(["Visit cow"] * 51), "an instruction list holds 1..50 instructions, got 51"),
                             ("Transform all cow; Visit cow", "cannot be solved in the unforgiving world")):
             handle, _ = send_goal(text)
             assert handle.accepted

@@ -160,12 +160,13 @@ def test_lengths_are_drawn_from_num_instructions():
 
 
 @pytest.mark.parametrize("kwargs,match", [
-    (dict(num_instructions=(5,)), "num_instructions 5"),
+    (dict(num_instructions=(51,)), "num_instructions 51 outside 1..50"),
+    (dict(num_instructions=(0,)), "num_instructions 0"),
     (dict(split="test9"), "unknown split 'test9'"),
     (dict(subtasks="nonsense"), "unknown subtask set 'nonsense'"),
     (dict(map_sizes=(11,)), "map size 11"),
     (dict(map_sizes=(2,)), "map size 2"),
-    (dict(instructions=tuple(Instruction(0, 0) for _ in range(21))), "21"),
+    (dict(instructions=tuple(Instruction(0, 0) for _ in range(51))), "holds 1..50 instructions, got 51"),
 ])
 def test_config_validation(kwargs, match):
     with pytest.raises(ValueError, match=match):

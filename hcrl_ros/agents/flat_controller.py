@@ -30,7 +30,7 @@ from hcrl_ros.world.objects import NUM_ACTIONS
 from hcrl_ros.world.tasks import MAX_INSTRUCTIONS
 
 from .config import ConvTrunkConfig
-from .meta_controller import InstructionMemory, shift_pointer
+from .meta_controller import InstructionMemory, baseline_slots, shift_pointer
 from .subtask_controller import PredictedConvTrunk, stack_observations
 
 
@@ -116,7 +116,8 @@ class FlatController(InstructionMemory, PredictedConvTrunk):
         with torch.autocast(hidden.device.type, enabled=False):    # small heads in float32
             hidden = hidden.float()
             # No gradient from the baseline into the policy's layers, as in the meta controller (see there).
-            value = self.value_head(torch.cat([pointer, mask, hidden.detach()], 1)).squeeze(1)
+            slots = baseline_slots(pointer, mask, self.config.max_instructions)
+            value = self.value_head(torch.cat([slots, hidden.detach()], 1)).squeeze(1)
             return pointer, read, self.action_head(hidden), value
 
     def forward(self, obs_pair, state: FlatState, memory, mask, shift: torch.Tensor) -> FlatOutput:

@@ -116,7 +116,7 @@ class HierarchicalAgent:
         self.meta, self.subtask, self.greedy = meta.eval(), subtask.eval(), greedy
         self.world = world
         self.generator = torch.Generator().manual_seed(seed)
-        self.state = meta.initial_state(world.num_envs)
+        self.state = meta.initial_state(world.num_envs, world.instructions.shape[1])
         self.prev_obs = world.obs.copy()
         with torch.no_grad():
             self.memory, self.mask = meta.encode_instructions(world.instructions, world.num_instructions)

@@ -73,7 +73,7 @@ class MetaControllerConfig(_DictMixin):
     update_scheme: str = "hard"          # hard (Algorithm 1), soft (Algorithm 2), none (update every step)
     obs_channels: int = NUM_CHANNELS
     grid_size: int = GRID_SIZE
-    max_instructions: int = MAX_INSTRUCTIONS
+    max_instructions: int = MAX_INSTRUCTIONS  # the baseline's slots (baseline_slots); the memory takes any length
     word_dim: int = 256                  # BoW word embeddings (paper)
     subtask_embedding_dim: int = 128     # phi(g) = ReLU(W1 g1 * W2 g2), as in the subtask controller
     joint_dim: int = 256                 # one-layer MLP over [r_{t-1}, phi(g_{t-1}), b_t] (paper: size not given)
@@ -112,6 +112,18 @@ class MetaDecision(NamedTuple):
     shift: torch.Tensor      # [B] long index into SHIFTS
     verb: torch.Tensor       # [B] long
     target: torch.Tensor     # [B] long
+
+
+def baseline_slots(pointer: torch.Tensor, mask: torch.Tensor, slots: int) -> torch.Tensor:
+    """The baseline's view [B, 2 * slots] of pointer and memory mask [B, L] over its fixed `slots` inputs: a
+    shorter memory padded with empty slots, a longer one's slots from `slots` - 1 on merged into the last
+    (pointer mass summed, the mask's "any"), so a list longer than any training list still gets a value."""
+    L = pointer.shape[1]
+    if L <= slots:
+        return torch.cat([F.pad(pointer, (0, slots - L)), F.pad(mask, (0, slots - L))], 1)
+    head = slots - 1
+    return torch.cat([pointer[:, :head], pointer[:, head:].sum(1, keepdim=True),
+                      mask[:, :head], mask[:, head:].amax(1, keepdim=True)], 1)
 
 
 def shift_pointer(pointer: torch.Tensor, shift_probs: torch.Tensor) -> torch.Tensor:
@@ -180,9 +192,11 @@ class MetaController(InstructionMemory):
         """Subtask embedding phi(g) = ReLU(W1 g1 * W2 g2), [B] x [B] -> [B, E]; the analogy regularizer's input."""
         return F.relu(self.verb_embedding[verb] * self.object_embedding[target])
 
-    def initial_state(self, batch: int) -> MetaState:
+    def initial_state(self, batch: int, slots: int | None = None) -> MetaState:
+        """Pointer on the first of `slots` memory slots (the instruction memory's width; default
+        config.max_instructions)."""
         cfg = self.config
-        pointer = torch.zeros(batch, cfg.max_instructions)
+        pointer = torch.zeros(batch, slots or cfg.max_instructions)
         pointer[:, 0] = 1.0
         return MetaState(pointer, torch.zeros(batch, cfg.word_dim), torch.zeros(batch, dtype=torch.long),
                          torch.zeros(batch, dtype=torch.long), torch.zeros(batch, dtype=torch.bool))
@@ -208,7 +222,8 @@ class MetaController(InstructionMemory):
         goal = self.goal_hidden(torch.cat([read, h], 1))
         # The baseline does not back-propagate into phi_goal (ours): an untrained baseline's gradient otherwise
         # wrecks the imitated policy when actor-critic starts (docs/experiments.md §4.5).
-        value = self.value_head(torch.cat([candidate, mask, goal.detach()], 1)).squeeze(1)
+        slots = baseline_slots(candidate, mask, self.config.max_instructions)
+        value = self.value_head(torch.cat([slots, goal.detach()], 1)).squeeze(1)
         return candidate, read, self.verb_head(goal), self.obj_head(goal), value
 
     def forward(self, obs, termination, state: MetaState, memory, mask, shift=None) -> MetaOutput:
@@ -268,7 +283,7 @@ class MetaController(InstructionMemory):
 
     def reset_rows(self, state: MetaState, rows: torch.Tensor) -> MetaState:
         """Start new episodes in `rows` (bool [B] or indices)."""
-        fresh = self.initial_state(len(state.verb))
+        fresh = self.initial_state(len(state.verb), state.pointer.shape[1])
         pick = torch.zeros(len(state.verb), dtype=torch.bool)
         pick[rows] = True
         return MetaState(*(torch.where(pick.view(-1, *([1] * (a.dim() - 1))), f, a) for a, f in zip(state, fresh)))
@@ -279,5 +294,6 @@ class MetaController(InstructionMemory):
         return load_model(path, cls, map_location=map_location)
 
 
-__all__ = ["ALL_INSTRUCTIONS", "INSTRUCTION_KINDS", "InstructionMemory", "MetaController", "MetaControllerConfig", "MetaDecision",
-           "MetaOutput", "MetaState", "SHIFTS", "UPDATE_SCHEMES", "VOCABULARY", "sentence_word_ids", "shift_pointer"]
+__all__ = ["ALL_INSTRUCTIONS", "INSTRUCTION_KINDS", "InstructionMemory", "MetaController", "MetaControllerConfig",
+           "MetaDecision", "MetaOutput", "MetaState", "SHIFTS", "UPDATE_SCHEMES", "VOCABULARY", "baseline_slots",
+           "sentence_word_ids", "shift_pointer"]

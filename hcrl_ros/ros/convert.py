@@ -22,7 +22,7 @@ from hcrl_ros.world.objects import ACTIONS, GRID_SIZE, NUM_ACTIONS, NUM_CHANNELS
 from hcrl_ros.protocol import (
     ID_HEX_DIGITS, InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo, is_hex_id,
 )
-from hcrl_ros.world.tasks import MAX_INSTRUCTIONS, NUM_KINDS, Instruction
+from hcrl_ros.world.tasks import MAX_LIST_LENGTH, NUM_KINDS, Instruction
 
 NUM_VERBS = len(VERBS)
 GRID_CELLS = NUM_CHANNELS * GRID_SIZE * GRID_SIZE
@@ -135,8 +135,8 @@ def _check_observation_fields(msg, grid: np.ndarray) -> None:
     row, col = divmod(int(np.argmax(grid[0])), GRID_SIZE)
     if (msg.agent_row, msg.agent_col) != (row, col):
         raise Rejected(f"observation agent at ({msg.agent_row}, {msg.agent_col}), its grid's at ({row}, {col})")
-    if not 1 <= msg.num_instructions <= MAX_INSTRUCTIONS:
-        raise Rejected(f"observation num_instructions {msg.num_instructions} out of range 1..{MAX_INSTRUCTIONS}")
+    if not 1 <= msg.num_instructions <= MAX_LIST_LENGTH:
+        raise Rejected(f"observation num_instructions {msg.num_instructions} out of range 1..{MAX_LIST_LENGTH}")
     for name in ("current_instruction", "instructions_completed"):
         if getattr(msg, name) > msg.num_instructions:
             raise Rejected(f"observation {name} {getattr(msg, name)} > num_instructions {msg.num_instructions}")
@@ -172,8 +172,8 @@ def instruction_list_from_msg(msg) -> InstructionList:
     objects = np.frombuffer(bytes(msg.objects), dtype=np.uint8).astype(np.int64)
     if len(kinds) != len(objects):
         raise Rejected(f"instruction list has {len(kinds)} kinds but {len(objects)} objects")
-    if not 1 <= len(kinds) <= MAX_INSTRUCTIONS:
-        raise Rejected(f"instruction list of length {len(kinds)}, expected 1..{MAX_INSTRUCTIONS}")
+    if not 1 <= len(kinds) <= MAX_LIST_LENGTH:
+        raise Rejected(f"instruction list of length {len(kinds)}, expected 1..{MAX_LIST_LENGTH}")
     for i, (k, o) in enumerate(zip(kinds, objects)):
         _check_id(f"instruction {i}: kind", k, NUM_KINDS)
         _check_id(f"instruction {i}: object", o, NUM_OBJECTS)
@@ -244,7 +244,7 @@ def subtask_from_msg(msg) -> tuple[int, int]:
     _check_name("subtask verb_name", msg.verb_name, VERBS[verb])
     _check_name("subtask target_name", msg.target_name, OBJECTS[target])
     _check_probability("subtask update_probability", msg.update_probability)
-    _check_probabilities("subtask pointer_distribution", msg.pointer_distribution, range(MAX_INSTRUCTIONS + 1))
+    _check_probabilities("subtask pointer_distribution", msg.pointer_distribution, range(MAX_LIST_LENGTH + 1))
     if msg.shift not in (-1, 0, 1):
         raise Rejected(f"subtask shift {msg.shift}, expected -1, 0 or 1")
     return verb, target

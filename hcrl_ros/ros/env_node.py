@@ -63,7 +63,7 @@ from hcrl_ros.ros.qos import (
 )
 from hcrl_ros.ros.view import ViewPublisher
 from hcrl_ros.world.objects import AGENT_CHANNEL, GRID_SIZE
-from hcrl_ros.world.tasks import MAX_INSTRUCTIONS, SPLITS, get_split, parse_instruction_list
+from hcrl_ros.world.tasks import MAX_LIST_LENGTH, SPLITS, get_split, parse_instruction_list
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 
 MAX_STEP_LIMIT = 2**16 - 1  # InstructionList.max_steps is a uint16
@@ -120,8 +120,9 @@ class EnvNode(RoundNode):
             "drawn from the split). Settable at run time: checked (solvable in the world), refused with the "
             "reason, or applied from the next episode", read_only=False)
         self.num_instructions = declare(self, "num_instructions", 0, "instructions per drawn list (0: the "
-                                        "split's maximum, Table 8)", minimum=0, maximum=MAX_INSTRUCTIONS)
-        self.max_steps = declare(self, "max_steps", 0, "step limit of an episode (0: the split's, Table 8)",
+                                        "split's maximum, Table 8)", minimum=0, maximum=MAX_LIST_LENGTH)
+        self.max_steps = declare(self, "max_steps", 0, "step limit of an episode (0: the split's, Table 8, scaled "
+                                 "for longer lists)",
                                  minimum=0, maximum=MAX_STEP_LIMIT)
         self.action_timeout = declare(self, "action_timeout", 3.0, "seconds to wait for an action; then the "
                                       "episode is aborted and the next one starts", above=0.0)

@@ -280,12 +280,12 @@ class LearnedMeta:
 
     def reset(self, instructions: InstructionList) -> None:
         torch = self.torch
-        pairs = np.zeros((1, self.model.config.max_instructions, 2), dtype=np.int64)
+        pairs = np.zeros((1, max(self.model.config.max_instructions, len(instructions)), 2), dtype=np.int64)
         pairs[0, : len(instructions), 0] = instructions.kinds
         pairs[0, : len(instructions), 1] = instructions.objects
         with torch.no_grad(), autocast(self.precision):
             self.memory, self.mask = self.model.encode_instructions(pairs, np.array([len(instructions)]))
-        self.state = self.model.initial_state(1)
+        self.state = self.model.initial_state(1, pairs.shape[1])
 
     def decide(self, obs, info, instructions, termination) -> SubtaskDecision:
         from hcrl_ros.agents.hierarchical import meta_decision, subtask_decision

@@ -382,8 +382,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--instructions", default=None, metavar="LIST",
                         help="a fixed instruction list, e.g. 'Visit cow; Pick up all milk'")
     parser.add_argument("--num-instructions", type=int, default=0, metavar="K",
-                        help="list length (default: the split's maximum)")
-    parser.add_argument("--max-steps", type=int, default=0, help="step limit (default: the split's)")
+                        help="list length, 1..50 (default: the split's maximum)")
+    parser.add_argument("--max-steps", type=int, default=0,
+                        help="step limit (default: the split's, scaled for lists longer than its maximum)")
     parser.add_argument("--forgiving", action="store_true", help="the forgiving world")
     parser.add_argument("--bag", default=None, metavar="DIR", help="record every topic into this bag directory")
     parser.add_argument("--image-rate", type=float, default=0.0, metavar="HZ",

@@ -19,7 +19,7 @@ from .objects import (
     AGENT_CHANNEL, BLOCK_CHANNEL, ENEMY, FIRST_OBJECT_CHANNEL, GRID_SIZE, NUM_OBJECTS, OBJECT_ID, OBJECTS,
     WATER_CHANNEL,
 )
-from .tasks import MAX_INSTRUCTIONS, Instruction, parse_instruction, parse_instruction_list
+from .tasks import MAX_INSTRUCTIONS, MAX_LIST_LENGTH, Instruction, parse_instruction, parse_instruction_list
 
 AGENT_CHAR, BLOCK_CHAR, WATER_CHAR, EMPTY_CHAR = "@", "#", "~", "."
 OBJECT_CHARS: dict[str, str] = {
@@ -145,9 +145,9 @@ def parse_layout(layout: str | Sequence[str], instructions: str | Sequence[Instr
         ins = parse_instruction_list(instructions)
     else:
         ins = [i if isinstance(i, Instruction) else parse_instruction(i) for i in instructions]
-    if not 1 <= len(ins) <= MAX_INSTRUCTIONS:
-        raise ValueError(f"an instruction list holds 1..{MAX_INSTRUCTIONS} instructions, got {len(ins)}")
-    table = np.zeros((1, MAX_INSTRUCTIONS, 2), dtype=np.int64)
+    if not 1 <= len(ins) <= MAX_LIST_LENGTH:
+        raise ValueError(f"an instruction list holds 1..{MAX_LIST_LENGTH} instructions, got {len(ins)}")
+    table = np.zeros((1, max(MAX_INSTRUCTIONS, len(ins)), 2), dtype=np.int64)
     table[0, : len(ins)] = [(i.kind, i.obj) for i in ins]
     return Episodes(objects=objects[None], block=block[None], water=water_map[None],
                     agent=np.array([[ar, ac]], dtype=np.int64), instructions=table,

@@ -25,7 +25,8 @@ _PICK_UP, _TRANSFORM, _PICK_UP_ALL, _TRANSFORM_ALL = 1, 2, 3, 4
 
 @dataclass
 class Episodes:
-    """N freshly generated episodes. Shapes: N episodes, G = 10 grid, L = MAX_INSTRUCTIONS."""
+    """N freshly generated episodes. Shapes: N episodes, G = 10 grid, L list slots (MAX_INSTRUCTIONS, or the
+    longest list where that is longer)."""
     objects: np.ndarray        # int8 [N, G, G], object id or -1
     block: np.ndarray          # bool [N, G, G]; cells outside the map are blocks
     water: np.ndarray          # bool [N, G, G]
@@ -114,9 +115,30 @@ def _pick_cells(rng: np.random.Generator, allowed: np.ndarray) -> np.ndarray:
 def generate(rng: np.random.Generator, n: int, *, split: Split | None, lengths: tuple[int, ...],
              subtasks: np.ndarray | None, fixed_list: tuple[Instruction, ...] | None,
              map_sizes: tuple[int, ...], block_density, water_density, object_density,
-             max_per_type: int = 0) -> Episodes:
-    """Generate n episodes. Exactly one task source is used: a fixed list, single subtasks, or a split."""
-    instructions = np.zeros((n, MAX_INSTRUCTIONS, 2), dtype=np.int64)
+             max_per_type: int = 0, slots: int = MAX_INSTRUCTIONS) -> Episodes:
+    """Generate n episodes with instruction arrays of `slots` slots. Exactly one task source is used: a fixed
+    list, single subtasks, or a split. A drawn list whose targets do not fit on its map (long lists: more
+    objects to place than free cells) is drawn again with a new map; a fixed list gets a new map."""
+    kw = dict(split=split, lengths=lengths, subtasks=subtasks, fixed_list=fixed_list, map_sizes=map_sizes,
+              block_density=block_density, water_density=water_density, object_density=object_density,
+              max_per_type=max_per_type, slots=slots)
+    episodes, misfit = _generate_once(rng, n, **kw)
+    for _ in range(100):
+        if not misfit.any():
+            return episodes
+        rows = np.flatnonzero(misfit)
+        again, misfit_again = _generate_once(rng, len(rows), **kw)
+        for name, value in vars(again).items():
+            getattr(episodes, name)[rows] = value
+        misfit[rows] = misfit_again
+    raise RuntimeError(f"could not fit the objects of {max(lengths)}-instruction lists on their maps in 100 rounds")
+
+
+def _generate_once(rng, n, *, split, lengths, subtasks, fixed_list, map_sizes, block_density, water_density,
+                   object_density, max_per_type, slots) -> tuple[Episodes, np.ndarray]:
+    """n episodes and the rows (bool [n]) whose drawn list's objects did not fit on the map: those rows'
+    objects are not valid and must be drawn again."""
+    instructions = np.zeros((n, slots, 2), dtype=np.int64)
     num = np.zeros(n, dtype=np.int64)
 
     if fixed_list is not None:
@@ -126,6 +148,10 @@ def generate(rng: np.random.Generator, n: int, *, split: Split | None, lengths: 
         if not feasible.all():
             raise ValueError("instruction list " + "; ".join(map(str, fixed_list)) + " cannot be solved in the "
                              "unforgiving world: an `all` instruction removes a target needed later")
+        cells = max(map_sizes) ** 2 - 1  # beside the agent
+        if required[0].sum() > cells:
+            raise ValueError(f"instruction list needs {int(required[0].sum())} objects but a map of "
+                             f"{max(map_sizes)} x {max(map_sizes)} has only {cells} cells beside the agent")
     elif subtasks is not None:
         instructions[:, 0] = subtasks[rng.integers(0, len(subtasks), n)]  # verb ids equal kind ids 0..2
         num[:] = 1
@@ -189,16 +215,15 @@ def generate(rng: np.random.Generator, n: int, *, split: Split | None, lengths: 
     free[np.arange(n), agent[:, 0], agent[:, 1]] = False
     n_free = free.reshape(n, -1).sum(1)
     n_required = required.sum(1)
+    misfit = np.zeros(n, dtype=bool)
     if (n_required > n_free).any():
-        # Very dense small maps: drop water (then blocks) in those rows until the targets fit.
+        # Very dense small maps: drop water in those rows so that the targets fit.
         tight = n_required > n_free
         water[tight] = False
         free = ~block & ~water
         free[np.arange(n), agent[:, 0], agent[:, 1]] = False
         n_free = free.reshape(n, -1).sum(1)
-        if (n_required > n_free).any():
-            raise ValueError(f"instruction list needs {int(n_required.max())} objects but the map has only "
-                             f"{int(n_free[n_required > n_free].min())} free cells")
+        misfit = n_required > n_free
     n_density = np.rint(rng.uniform(*object_density, n) * inside.reshape(n, -1).sum(1)).astype(np.int64)
     n_total = np.clip(np.maximum(n_density, n_required), 0, n_free)
 
@@ -222,4 +247,4 @@ def generate(rng: np.random.Generator, n: int, *, split: Split | None, lengths: 
     objects = np.full((n, G * G), -1, dtype=np.int8)
     rows, cols = np.nonzero(obj_list >= 0)
     objects[rows, order[rows, cols]] = obj_list[rows, cols]
-    return Episodes(objects.reshape(n, G, G), block, water, agent, instructions, num, map_size)
+    return Episodes(objects.reshape(n, G, G), block, water, agent, instructions, num, map_size), misfit

@@ -37,7 +37,7 @@ from gymnasium import spaces
 
 from . import ansi
 from .objects import GRID_SIZE, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS
-from .tasks import MAX_INSTRUCTIONS, NUM_KINDS, Instruction
+from .tasks import NUM_KINDS, Instruction
 from .world import BatchedWorld, WorldConfig
 from . import ENV_ID, register_envs
 
@@ -65,12 +65,13 @@ class InstructionGridEnv(gym.Env):
         self.config = config
         self.render_mode = render_mode
         self.action_space = spaces.Discrete(NUM_ACTIONS)
-        high = np.broadcast_to(np.array([NUM_KINDS - 1, NUM_OBJECTS - 1], dtype=np.int64), (MAX_INSTRUCTIONS, 2))
+        slots = config.list_slots  # MAX_INSTRUCTIONS, or the longest list where that is longer
+        high = np.broadcast_to(np.array([NUM_KINDS - 1, NUM_OBJECTS - 1], dtype=np.int64), (slots, 2))
         self.observation_space = spaces.Dict({
             "grid": spaces.Box(0, 1, (NUM_CHANNELS, GRID_SIZE, GRID_SIZE), dtype=np.uint8),
-            "instructions": spaces.Box(-1, high, (MAX_INSTRUCTIONS, 2), dtype=np.int64),
-            "num_instructions": spaces.Discrete(MAX_INSTRUCTIONS, start=1),
-            "current_instruction": spaces.Discrete(MAX_INSTRUCTIONS + 1),
+            "instructions": spaces.Box(-1, high, (slots, 2), dtype=np.int64),
+            "num_instructions": spaces.Discrete(slots, start=1),
+            "current_instruction": spaces.Discrete(slots + 1),
         })
         self.world: BatchedWorld | None = None
         self._ended = False  # the last step ended an episode; the world already holds the next one
@@ -80,7 +81,7 @@ class InstructionGridEnv(gym.Env):
     def _list(self) -> tuple[np.ndarray, int]:
         w = self.world
         n = int(w.num_instructions[0])
-        table = np.full((MAX_INSTRUCTIONS, 2), -1, dtype=np.int64)
+        table = np.full((self.config.list_slots, 2), -1, dtype=np.int64)
         table[:n] = w.instructions[0, :n]
         return table, n
 

@@ -265,8 +265,10 @@ def _draw_panel(draw: ImageDraw.ImageDraw, f: Frame, extra_text: Sequence[str]):
     y += 22
     draw.text((x, y), f"Instructions: {min(f.current_instruction, n)} of {n} done", font=font, fill=TEXT)
     y += 22 + 10
-    for i, ins in enumerate(f.instructions):
-        yy = y + i * LINE
+    # A list longer than the panel's MAX_INSTRUCTIONS lines shows a window that keeps the current one in view.
+    first = min(max(0, f.current_instruction - 5), max(0, n - MAX_INSTRUCTIONS))
+    for i, ins in enumerate(f.instructions[first: first + MAX_INSTRUCTIONS], start=first):
+        yy = y + (i - first) * LINE
         number = f"{i + 1:>2}."
         if i < f.current_instruction:  # done
             draw.text((x + 18, yy), number, font=small, fill=DONE_TEXT)

@@ -134,6 +134,13 @@ class Split:
     max_instructions: int  # Table 8's "max num of instructions"; evaluation uses this many by default
     max_steps: int
 
+    def step_limit(self, length: int) -> int:
+        """The step limit of lists of `length` instructions: Table 8's up to the split's maximum length, beyond
+        it the split's budget per instruction times the length, rounded up (docs/design.md §3)."""
+        if length <= self.max_instructions:
+            return self.max_steps
+        return -(-self.max_steps * length // self.max_instructions)
+
     def sample_lists(self, rng: np.random.Generator, count: int, length: int | None = None) -> np.ndarray:
         """[count, length, 2] int64 array of (kind, object) drawn uniformly with replacement."""
         length = self.max_instructions if length is None else length
@@ -155,7 +162,10 @@ SPLITS: dict[str, Split] = {s.name: s for s in (
     Split("test3", _without_all(SEEN_INSTRUCTIONS), 20, 200),
     Split("test4", _without_all(UNSEEN_INSTRUCTIONS), 20, 200),
 )}
-MAX_INSTRUCTIONS = max(s.max_instructions for s in SPLITS.values())
+MAX_INSTRUCTIONS = max(s.max_instructions for s in SPLITS.values())  # the longest list of any split (Table 8)
+# The longest list the world takes, drawn or given (docs/design.md §3): Test #1's lists of 60 can no longer be
+# drawn solvable (their `all` instructions wipe out every object type), and 50 lists' objects fit on the map.
+MAX_LIST_LENGTH = 50
 
 
 def get_split(name: str) -> Split:

@@ -21,7 +21,7 @@ caller only ever calls `step`. The observation buffer is updated in place, cell 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -32,7 +32,7 @@ from .objects import (
     LIST_DONE_REWARD, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, PICK_UP, STEP_PENALTY, TRANSFORM,
     TRANSFORM_RESULT, VISIT, WATER_CHANNEL, WATER_PENALTY,
 )
-from .tasks import KIND_IS_ALL, KIND_VERB, MAX_INSTRUCTIONS, SUBTASK_SETS, Instruction, get_split
+from .tasks import KIND_IS_ALL, KIND_VERB, MAX_INSTRUCTIONS, MAX_LIST_LENGTH, SUBTASK_SETS, Instruction, get_split
 
 G = GRID_SIZE
 SUBTASK_MAX_STEPS = 50  # step limit of single-subtask episodes (Table 8 gives limits for lists only)
@@ -78,10 +78,12 @@ class WorldConfig:
     """What episodes look like. Exactly one task source: `instructions` (a fixed list), `subtasks`
     (single-subtask episodes drawn from these (verb, object) pairs or the name of a Table 6 set), or `split`."""
     split: str = "train"
-    num_instructions: tuple[int, ...] | None = None  # lengths drawn uniformly; default: the split's maximum
+    num_instructions: tuple[int, ...] | None = None  # lengths drawn uniformly (1..MAX_LIST_LENGTH); default:
+    # the split's maximum
     subtasks: tuple[tuple[int, int], ...] | str | None = None
     instructions: tuple[Instruction, ...] | None = None
-    max_steps: int | None = None  # default: the split's limit (Table 8), or SUBTASK_MAX_STEPS
+    max_steps: int | None = None  # default: the split's limit for the longest list (Split.step_limit), or
+    # SUBTASK_MAX_STEPS
     map_sizes: tuple[int, ...] = (10,)
     block_density: tuple[float, float] = (0.0, 0.1)
     water_density: tuple[float, float] = (0.0, 0.1)
@@ -94,15 +96,16 @@ class WorldConfig:
     enemy_lifetime: int = ENEMY_LIFETIME
 
     def __post_init__(self):
-        split = get_split(self.split)
+        get_split(self.split)
         if self.num_instructions is not None:
             for n in self.num_instructions:
-                if not 1 <= n <= split.max_instructions:
-                    raise ValueError(f"num_instructions {n} outside 1..{split.max_instructions} of split {self.split!r}")
+                if not 1 <= n <= MAX_LIST_LENGTH:
+                    raise ValueError(f"num_instructions {n} outside 1..{MAX_LIST_LENGTH}")
         if isinstance(self.subtasks, str) and self.subtasks not in SUBTASK_SETS:
             raise ValueError(f"unknown subtask set {self.subtasks!r} (known: {', '.join(SUBTASK_SETS)})")
-        if self.instructions is not None and not 1 <= len(self.instructions) <= MAX_INSTRUCTIONS:
-            raise ValueError(f"an instruction list holds 1..{MAX_INSTRUCTIONS} instructions, got {len(self.instructions)}")
+        if self.instructions is not None and not 1 <= len(self.instructions) <= MAX_LIST_LENGTH:
+            raise ValueError(f"an instruction list holds 1..{MAX_LIST_LENGTH} instructions, "
+                             f"got {len(self.instructions)}")
         for size in self.map_sizes:
             if not 3 <= size <= G:
                 raise ValueError(f"map size {size} outside 3..{G}")
@@ -111,11 +114,23 @@ class WorldConfig:
     def step_limit(self) -> int:
         if self.max_steps is not None:
             return self.max_steps
-        return SUBTASK_MAX_STEPS if self.subtasks is not None else get_split(self.split).max_steps
+        if self.subtasks is not None:
+            return SUBTASK_MAX_STEPS
+        return get_split(self.split).step_limit(self.longest_list)
 
     @property
     def lengths(self) -> tuple[int, ...]:
         return self.num_instructions or (get_split(self.split).max_instructions,)
+
+    @property
+    def longest_list(self) -> int:
+        return len(self.instructions) if self.instructions is not None else max(self.lengths)
+
+    @property
+    def list_slots(self) -> int:
+        """Width of the world's instruction arrays: the longest list, at least MAX_INSTRUCTIONS (so every
+        world of Table 8's splits has the same shape)."""
+        return max(MAX_INSTRUCTIONS, self.longest_list)
 
     @property
     def subtask_array(self) -> np.ndarray | None:
@@ -176,7 +191,7 @@ class BatchedWorld:
         self.counts = np.zeros((B, NUM_OBJECTS), dtype=np.int64)  # instances of each object type
         self.enemy_age = np.full(B, -1, dtype=np.int64)            # -1: no enemy
         self.enemy_pos = np.zeros((B, 2), dtype=np.int64)
-        self.instructions = np.zeros((B, MAX_INSTRUCTIONS, 2), dtype=np.int64)
+        self.instructions = np.zeros((B, config.list_slots, 2), dtype=np.int64)
         self.num_instructions = np.zeros(B, dtype=np.int64)
         self.current_instruction = np.zeros(B, dtype=np.int64)  # index of the current instruction
         self.map_size = np.zeros(B, dtype=np.int64)
@@ -187,7 +202,7 @@ class BatchedWorld:
         self._row_cells = self._rows * GG                    # flat offset of each row's grid
         self._row_obs = self._rows * (NUM_CHANNELS * GG)     # ... of its observation
         self._row_counts = self._rows * NUM_OBJECTS          # ... of its counts
-        self._row_instructions = self._rows * (MAX_INSTRUCTIONS * 2)
+        self._row_instructions = self._rows * (config.list_slots * 2)
 
     # ------------------------------------------------------------------ episodes
     def _draw(self, k: int) -> generation.Episodes:
@@ -200,7 +215,7 @@ class BatchedWorld:
                     self.rng, self._pool_size, split=split, lengths=c.lengths, subtasks=c.subtask_array,
                     fixed_list=c.instructions, map_sizes=c.map_sizes, block_density=c.block_density,
                     water_density=c.water_density, object_density=c.object_density,
-                    max_per_type=c.max_objects_per_type)
+                    max_per_type=c.max_objects_per_type, slots=c.list_slots)
                 self._pool_next = 0
             take = min(need, len(self._pool) - self._pool_next)
             parts.append(self._pool.take(slice(self._pool_next, self._pool_next + take)))
@@ -222,6 +237,13 @@ class BatchedWorld:
         rows = load_rows(rows, len(episodes), self.num_envs)
         if ((episodes.objects == ENEMY).reshape(len(episodes), -1).sum(1) > 1).any():
             raise ValueError("at most one enemy per episode")
+        width, slots = episodes.instructions.shape[1], self.instructions.shape[1]
+        if width > slots:
+            raise ValueError(f"the episodes' instruction arrays have {width} slots, the world's {slots} "
+                             "(WorldConfig.list_slots)")
+        if width < slots:
+            padded = np.pad(episodes.instructions, ((0, 0), (0, slots - width), (0, 0)))
+            episodes = replace(episodes, instructions=padded)
         self._reset_rows(rows, episodes)
         return self.obs
 
