@@ -325,7 +325,10 @@ def add_table3_arguments(parser):
          "Figure 4: reward, success, steps and instructions done against list length (seen and unseen), as PNG")
 def add_figure4_arguments(parser):
     parser.add_argument("--checkpoint", default="models/meta_controller.pt")
-    parser.add_argument("--episodes", type=int, default=2000, help="episodes per split, lengths 1-20 drawn uniformly")
+    parser.add_argument("--lengths", default="1,5,10,15,20,30,40,50",
+                        help="list lengths, each a point (K, A-B or a comma list; 1..50)")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes per length and split (default 100)")
+    parser.add_argument("--no-expert", action="store_true", help="leave out the Near-Optimal expert's curves")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="out/figure4.png")
     parser.add_argument("--no-progress", action="store_true")

@@ -373,11 +373,16 @@ def _fmt(x, spec: str, none: str = "—") -> str:
     return none if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
 
 
-def format_table(results: Sequence[EvalResult]) -> str:
+def format_table(results: Sequence[EvalResult], gaps: Sequence[tuple[float | None, float | None] | None] | None = None
+                 ) -> str:
+    """One line per result. `gaps` (parallel to results, `hcrl table2`): (ours, paper) reward minus the
+    Near-Optimal expert's, or None for a row without one, printed as two more columns."""
     head = (f"{'world':<9} {'agent':<14} {'split':<10} {'lists':>5} {'episodes':>8}  {'reward':>14} {'paper':>7}"
             f"  {'success':>7} {'paper':>6}  {'steps':>6}  {'instr. done':>12}  {'wall s':>6}")
+    if gaps is not None:
+        head += f"  {'gap':>6} {'paper':>6}"
     lines = [head, "-" * len(head)]
-    for r in results:
+    for i, r in enumerate(results):
         p = r.paper
         lens = r.num_instructions
         contiguous = lens is not None and list(lens) == list(range(lens[0], lens[-1] + 1))
@@ -392,8 +397,14 @@ def format_table(results: Sequence[EvalResult]) -> str:
             f"{_fmt(p and p.reward, '.2f'):>7}  {100 * r.success:>6.1f}% "
             f"{(_fmt(p and p.success_pct, '.1f') + ('%' if p else '')):>6}  {r.steps:>6.1f}  {done:>12}  "
             f"{r.wall_s:>6.1f}")
+        if gaps is not None:
+            ours, paper_gap = gaps[i] or (None, None)
+            lines[-1] += f"  {_fmt(ours, '+.2f'):>6} {_fmt(paper_gap, '+.2f'):>6}"
     lines.append("paper: Table 2 of Oh et al. for that agent, world and split ('—': none printed; the paper gives "
                  "figures only for each split's full list length, 10 best of 20 runs for learned agents)")
+    if gaps is not None:
+        lines.append("gap: the agent's reward minus the Near-Optimal expert's in the same world and split (negative: "
+                     "it trails the expert), ours and the paper's")
     return "\n".join(lines)
 
 

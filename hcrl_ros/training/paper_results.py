@@ -173,6 +173,13 @@ def table2(agent_or_row: str, world: str, split: str) -> Cell | None:
     return TABLE2[world].get(row, {}).get(split)
 
 
+def table2_gap(agent_or_row: str, world: str, split: str) -> float | None:
+    """The paper's reward of a Table 2 row minus its Near-Optimal expert's in the same world and split
+    (negative: the agent trails the expert); None where either figure is blank."""
+    agent, expert = table2(agent_or_row, world, split), table2("near-optimal", world, split)
+    return None if agent is None or expert is None else round(agent.reward - expert.reward, 2)
+
+
 def table2_rows(world: str) -> tuple[str, ...]:
     return tuple(TABLE2[world])
 
@@ -183,5 +190,5 @@ def table5(architecture: str, split: str) -> Cell | None:
 
 
 __all__ = ["AGENT_ROWS", "COLUMN_TITLES", "Cell", "SPLIT_COLUMNS", "SubtaskCell", "TABLE1", "TABLE2", "TABLE3",
-           "TABLE4", "TABLE5", "TABLE2_NUM_INSTRUCTIONS", "WORLDS", "table2", "table2_row_name", "table2_rows",
-           "table5"]
+           "TABLE4", "TABLE5", "TABLE2_NUM_INSTRUCTIONS", "WORLDS", "table2", "table2_gap", "table2_row_name",
+           "table2_rows", "table5"]
