@@ -334,6 +334,18 @@ def add_figure4_arguments(parser):
     parser.add_argument("--no-progress", action="store_true")
 
 
+@command("figure7", "hcrl_ros.training.figure7:main",
+         "Figure 7 (appendix A): the subtask controller's value for every agent position on a map, for seen and "
+         "unseen subtasks, as PNG")
+def add_figure7_arguments(parser):
+    parser.add_argument("--checkpoint", default="models/subtask_controller.pt", help="a subtask controller")
+    parser.add_argument("--subtasks", default=None,
+                        help="e.g. 'Visit cow; Pick up pig' (default: 2 seen and 2 unseen ones whose target is on "
+                             "the map)")
+    parser.add_argument("--seed", type=int, default=0, help="the map: a generated Test #1 episode (default 0)")
+    parser.add_argument("--out", default="out/figure7.png")
+
+
 @command("train-offline", "hcrl_ros.training.offline:main",
          "train from recorded bags: the subtask controller by distillation of the recorded actions, then "
          "off-policy actor-critic (V-trace) on the recorded rewards")
