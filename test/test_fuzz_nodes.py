@@ -36,7 +36,7 @@ from hcrl_ros.ros.qos import (
     SUBTASK_TOPIC, SUMMARY_QOS, TERMINATION_TOPIC,
 )
 from hcrl_ros.world.objects import NUM_ACTIONS, NUM_OBJECTS
-from hcrl_ros.world.tasks import MAX_INSTRUCTIONS, NUM_KINDS
+from hcrl_ros.world.tasks import MAX_LIST_LENGTH, NUM_KINDS
 
 NS = "/hcrl_fuzz"
 FUZZ = "fuzz"       # header.frame_id of every fuzzed message (the real ones have "hcrl_grid" or "")
@@ -87,7 +87,7 @@ SUBTASK_FIELDS = st.one_of(
     _field("verb", st.integers(3, 255)), _field("target", st.integers(NUM_OBJECTS, 255)),
     _field("verb_name", BAD_NAME), _field("target_name", BAD_NAME), _field("update_probability", BAD_FLOATS),
     _field("shift", st.integers(-128, 127).filter(lambda s: abs(s) > 1)),
-    _field("pointer_distribution", st.lists(BAD_FLOATS, min_size=1, max_size=2 * MAX_INSTRUCTIONS)),
+    _field("pointer_distribution", st.lists(BAD_FLOATS, min_size=1, max_size=2 * MAX_LIST_LENGTH)),
 )
 TERMINATION_FIELDS = st.one_of(
     _field("verb", st.integers(3, 255)), _field("target", st.integers(NUM_OBJECTS, 255)),
@@ -102,8 +102,8 @@ OBSERVATION_FIELDS = st.one_of(
     _field("run_id", BAD_HEX), _field("instructions_digest", BAD_HEX),
     _field("spoofed_digest", st.text("0123456789abcdef", min_size=16, max_size=16)),
     _field("map_size", st.integers(11, 255)), _field("agent_row", st.integers(0, 255)),
-    _field("num_instructions", st.sampled_from([0, MAX_INSTRUCTIONS + 1, 255])),
-    _field("current_instruction", st.integers(MAX_INSTRUCTIONS + 1, 255)),
+    _field("num_instructions", st.sampled_from([0, MAX_LIST_LENGTH + 1, 255])),
+    _field("current_instruction", st.integers(MAX_LIST_LENGTH + 1, 255)),
     _field("reward", BAD_FLOATS.filter(lambda x: not math.isfinite(x))),
 )
 INSTRUCTION_FIELDS = st.one_of(

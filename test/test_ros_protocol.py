@@ -120,6 +120,7 @@ def test_fields_beside_the_ids_are_checked():
     for field, value, reason in (("agent_row", (row + 1) % 10, r"agent at \(\d+, \d+\), its grid's at"),
                                  ("map_size", 11, "map_size 11 out of range 1..10"),
                                  ("num_instructions", 0, "num_instructions 0 out of range"),
+                                 ("num_instructions", 51, "num_instructions 51 out of range 1..50"),
                                  ("current_instruction", 5, "current_instruction 5 > num_instructions 4"),
                                  ("reward", float("nan"), "reward nan is not finite")):
         msg = C.observation_msg(world.obs[0], info)
