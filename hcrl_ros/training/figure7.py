@@ -117,7 +117,7 @@ def main(args) -> int:
     maps = [value_map(model, obs, v, o) for v, o in subtasks]
     finite = np.concatenate([m[np.isfinite(m)] for m in maps])
     low, high = float(finite.min()), float(finite.max())
-    fig, axes = plt.subplots(1, len(maps) + 1, figsize=(3.0 * (len(maps) + 1) + 1, 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(maps) + 1, figsize=(3.0 * (len(maps) + 1) + 1, 3.0), squeeze=False)
     axes = axes[0]
     _draw_map(axes[0], obs)
     axes[0].set_title("(a) map", fontsize=9)
@@ -133,7 +133,7 @@ def main(args) -> int:
                  f"{args.seed})", fontsize=10)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=130)
+    fig.savefig(out, dpi=130, bbox_inches="tight")
     plt.close(fig)
     out.with_suffix(".json").write_text(json.dumps(
         {"checkpoint": str(args.checkpoint), "seed": args.seed,
