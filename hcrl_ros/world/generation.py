@@ -131,7 +131,8 @@ def generate(rng: np.random.Generator, n: int, *, split: Split | None, lengths: 
         for name, value in vars(again).items():
             getattr(episodes, name)[rows] = value
         misfit[rows] = misfit_again
-    raise RuntimeError(f"could not fit the objects of {max(lengths)}-instruction lists on their maps in 100 rounds")
+    raise RuntimeError(f"could not fit the objects of {int(misfit.sum())} instruction lists on their maps "
+                       "in 100 rounds")
 
 
 def _generate_once(rng, n, *, split, lengths, subtasks, fixed_list, map_sizes, block_density, water_density,
