@@ -388,8 +388,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--instructions", default=None, metavar="LIST",
                         help="a fixed instruction list, e.g. 'Visit cow; Pick up all milk'")
     parser.add_argument("--num-instructions", type=int, default=0, metavar="K",
-                        help="list length (default: the split's maximum)")
-    parser.add_argument("--max-steps", type=int, default=0, help="step limit (default: the split's)")
+                        help="list length, 1..50 (default: the split's maximum)")
+    parser.add_argument("--max-steps", type=int, default=0,
+                        help="step limit (default: the split's, scaled for lists longer than its maximum)")
     parser.add_argument("--world", default="original", choices=WORLDS,
                         help="original or forgiving: the 2D grid world; 3d: the 3D block world, its first-person "
                              "image on camera/image_raw (docs/design.md §8; splits train, test1, test2; the "
