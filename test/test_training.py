@@ -484,3 +484,39 @@ def test_bench_train_times_a_trainer_beside_its_bare_network():
     assert cell["precision"] == resolve_precision("auto") == result["auto"]
     assert cell["samples_per_s"] > 0 and cell["bare_samples_per_s"] > 0
     assert cell["ratio"] == cell["samples_per_s"] / cell["bare_samples_per_s"]
+
+
+def test_soft_imitation_labels_are_the_teachers_own_and_the_pointer_loss_reaches_the_gate():
+    """Soft scheme: the shift and update labels follow the teacher's own progress (forward exactly where the
+    world's current instruction moved), whatever the agent's blended pointer; -log p_t[k] has a gradient on
+    the update gate. Labels from a diffuse pointer's argmax kept the pointer diffusing (docs/experiments.md §5)."""
+    from hcrl_ros.agents.meta_controller import MetaController, MetaControllerConfig
+    from hcrl_ros.training.meta import MetaTrainingConfig, _Driver, _soft_pointer_loss, instruction_world
+
+    torch.manual_seed(0)
+    meta = MetaController(MetaControllerConfig(update_scheme="soft"))
+    subtask = SubtaskController.load("models/subtask_controller.pt")
+    world = instruction_world(MetaTrainingConfig(), 64, 5, forgiving=False, lengths=(2, 3), max_objects_per_type=2)
+    driver = _Driver(world, meta, subtask, seed=0, precision="fp32")
+    driver.step(None, with_teacher=True)  # first decisions: every row updates
+    moved_rows = 0
+    for _ in range(12):
+        before = world.current_instruction.copy()
+        driver.step(None, with_teacher=True)
+        started = driver.agent.state.started.numpy()
+        diffuse = driver.agent.state._replace(pointer=torch.full_like(driver.agent.state.pointer, 0.05))
+        driver.agent.state, kept = diffuse, driver.agent.state
+        label = driver.teacher()
+        driver.agent.state = kept
+        moved = started & (world.current_instruction != before)
+        assert torch.equal(label.shift, torch.from_numpy(np.where(moved, 2, 1)))   # SHIFTS index: stay 1, forward 2
+        assert bool(label.update[torch.from_numpy(moved)].all())
+        moved_rows += int(moved.sum())
+    assert moved_rows > 0
+
+    records = [driver.step(None, with_teacher=True)]
+    state = records[0]["state"]
+    memory, mask = meta.encode_instructions(*records[0]["memory_rows"])
+    out = meta(records[0]["obs"], records[0]["termination"], state, memory, mask)
+    _soft_pointer_loss(out, state, records).backward()
+    assert meta.update_head.weight.grad.abs().sum() > 0

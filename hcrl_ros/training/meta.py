@@ -34,7 +34,7 @@ from hcrl_ros.agents.analogy import AnalogyRegularizer
 from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
 from hcrl_ros.agents.config import AnalogyConfig, _DictMixin
 from hcrl_ros.agents.hierarchical import HierarchicalAgent, ScriptedMetaAgent, hierarchical_step
-from hcrl_ros.agents.meta_controller import MetaController, MetaControllerConfig, MetaDecision
+from hcrl_ros.agents.meta_controller import MetaController, MetaControllerConfig, MetaDecision, MetaOutput, MetaState
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.protocol import shift_towards
 from hcrl_ros.training.optim import (
@@ -75,6 +75,7 @@ class MetaTrainingConfig(_DictMixin):
     curriculum_lengths: tuple[int, ...] = (1, 2, 3, 4)     # (paper); all from the start (DAgger needs no pacing)
     finetune_length: int = 4                 # (paper)
     lr_imitation: float = 1e-3               # imitation warm start (ours)
+    soft_pointer_weight: float = 1.0         # soft scheme: weight of -log p_t[current instruction] in imitation (ours)
     teacher_drive_iterations: int = 300      # iterations over which the teacher drives a decaying share of rows (ours)
     # Actor-critic (ours): the baseline alone is fitted first, so the policy gradient does not start from an
     # untrained baseline's noise.
@@ -92,13 +93,26 @@ class _Driver:
         self.agent = HierarchicalAgent(meta, subtask, world, greedy=False, seed=seed)
         self.generator = self.agent.generator
         self.finished: list[tuple[float, bool]] = []
+        self._last_teacher = (np.full(world.num_envs, -1), np.full(world.num_envs, -1), np.full(world.num_envs, -1))
 
     def teacher(self):
-        """The scripted Near-Optimal meta controller's decisions against the agent's current state."""
+        """The scripted Near-Optimal meta controller's decisions: against the agent's current state (hard, none),
+        or, for the shift, its own (soft: forward when the world's current instruction changed since the last step,
+        update then, when its subtask changed or differs from the agent's). A soft pointer is blended, so shift
+        labels computed from its argmax keep it diffuse (docs/experiments.md §5)."""
         w, st = self.world, self.agent.state
         verb_t, target_t = near_optimal_subtasks(w)
-        shift = shift_towards(st.pointer.argmax(1).numpy(), w.current_instruction) + 1   # index into SHIFTS
-        changed = (verb_t != st.verb.numpy()) | (target_t != st.target.numpy()) | (shift != 1) | ~st.started.numpy()
+        started = st.started.numpy()
+        if self.meta.config.update_scheme == "soft":
+            last_instruction, last_verb, last_target = self._last_teacher
+            moved = started & (w.current_instruction != last_instruction)
+            shift = np.where(moved, 2, 1)
+            changed = (moved | (verb_t != last_verb) | (target_t != last_target) | ~started
+                       | (verb_t != st.verb.numpy()) | (target_t != st.target.numpy()))
+            self._last_teacher = (w.current_instruction.copy(), verb_t, target_t)
+        else:
+            shift = shift_towards(st.pointer.argmax(1).numpy(), w.current_instruction) + 1   # index into SHIFTS
+            changed = (verb_t != st.verb.numpy()) | (target_t != st.target.numpy()) | (shift != 1) | ~started
         return MetaDecision(torch.from_numpy(changed), torch.from_numpy(shift), torch.from_numpy(verb_t),
                             torch.from_numpy(target_t))
 
@@ -113,7 +127,8 @@ class _Driver:
                                  a.memory, a.mask, greedy=False, generator=self.generator, teacher=teacher,
                                  subtask_precision=lambda: autocast(self.precision))
         record = {"obs": torch.from_numpy(obs.copy()), "termination": step.termination.float(), "state": a.state,
-                  "memory_rows": (w.instructions.copy(), w.num_instructions.copy()), "label": label}
+                  "memory_rows": (w.instructions.copy(), w.num_instructions.copy()), "label": label,
+                  "instruction": torch.from_numpy(w.current_instruction.copy())}
         a.state = step.state
         a.prev_obs = obs.copy()
         _, reward, done, info = w.step(step.action.numpy())
@@ -124,6 +139,15 @@ class _Driver:
         record.update(decision=step.decision, reward=torch.from_numpy(reward), done=torch.from_numpy(done),
                       value=step.out.value.detach())
         return record
+
+
+def _soft_pointer_loss(out: MetaOutput, state: MetaState, records) -> torch.Tensor:
+    """-log p_t[k] of Algorithm 2's blended pointer p_t = c p~_t + (1 - c) p_{t-1} at the world's current
+    instruction k."""
+    wanted = torch.cat([r["instruction"] for r in records]).clamp(max=state.pointer.shape[1] - 1)[:, None]
+    c = out.update_probability.float()[:, None]
+    pointer = c * out.candidate_pointer.float() + (1 - c) * state.pointer
+    return -pointer.gather(1, wanted).clamp(min=1e-6).log().mean()
 
 
 def _stack_states(records):
@@ -213,7 +237,12 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
             loss_shift = F.cross_entropy(out_.shift_logits.float(), label.shift)
             ce_goal = (F.cross_entropy(out_.verb_logits.float(), label.verb, reduction="none")
                        + F.cross_entropy(out_.target_logits.float(), label.target, reduction="none"))
-            loss_goal = (ce_goal * upd).sum() / upd.sum().clamp(min=1)
+            if options.update_scheme == "soft":
+                # g_t is drawn with probability c at every step, so the subtask is asked for at every step; Algorithm
+                # 2 is differentiable in c and l, so the blended pointer itself is asked to sit on the instruction
+                loss_goal = ce_goal.mean() + cfg.soft_pointer_weight * _soft_pointer_loss(out_, state, records)
+            else:
+                loss_goal = (ce_goal * upd).sum() / upd.sum().clamp(min=1)
             policy_loss = loss_goal + loss_shift + (loss_update if options.update_scheme != "none" else 0.0)
             value_loss = torch.zeros(())
             loss = policy_loss
