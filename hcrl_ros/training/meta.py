@@ -7,7 +7,8 @@ Two phases, both on batches of instruction-list episodes, one env step per meta 
    teacher) and, at every state it reaches, is pulled towards the decisions of the scripted Near-Optimal
    meta controller: the subtask it would send, the update decision (update when that subtask differs from
    the one running, or the pointer must move), and the pointer shift that brings the meta controller's own
-   pointer to the world's current instruction. Map sizes 7-10 and lists of 1-4 instructions (appendix F's
+   pointer to the world's current instruction (the soft scheme's labels are the teacher's own, with a loss on
+   its blended pointer: docs/experiments.md §5). Map sizes 7-10 and lists of 1-4 instructions (appendix F's
    curriculum, every length from the start), on the original world (object density [0, 0.3]; no cap on a
    type's copies by default: `MetaRunOptions.max_objects_per_type`).
 2. Actor-critic with GAE on the original world (Eq. 11): for the hard scheme the policy gradient of the
