@@ -100,7 +100,9 @@ def add_eval_arguments(parser):
                         help="train, validation, test1, test2, test3, test4, a comma list, or 'all' (default test1)")
     parser.add_argument("--episodes", type=int, default=1000, help="episodes per cell (default 1000)")
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    parser.add_argument("--world", default="original", help="original, forgiving, or 'both' (default original)")
+    parser.add_argument("--world", default="original", choices=(*WORLDS, "both"),
+                        help="original, forgiving, 'both' (the two 2D worlds), or 3d (the 3D block world's experts "
+                             "on its splits train, test1, test2; docs/design.md §8). Default original")
     parser.add_argument("--num-instructions", default=None, metavar="K",
                         help="list length K, a range A-B or a comma list, drawn uniformly "
                              "(default: the split's maximum, Table 8, as in the paper)")

@@ -300,6 +300,18 @@ def test_hcrl_table3_prints_the_experts_beside_the_paper(capsys):
     assert main(["table3", "--episodes", "0"]) == 2
 
 
+def test_hcrl_eval_world_3d_runs_its_experts_and_names_what_it_lacks(capsys):
+    from hcrl_ros.cli import main
+    assert main(["eval", "--world", "3d", "--agent", "shortest-path", "--split", "train", "--episodes", "3",
+                 "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert (result["agent"], result["split"], result["episodes"], result["success"]) == ("shortest_path", "train", 3, 1.0)
+    assert main(["eval", "--world", "3d", "--split", "test3"]) == 2
+    assert "unknown 3D split 'test3'" in capsys.readouterr().err
+    assert main(["eval", "--world", "3d", "--agent", "hierarchical"]) == 2
+    assert "unknown 3D agent 'hierarchical'" in capsys.readouterr().err
+
+
 def test_hcrl_render_world_3d_writes_a_gif_of_an_expert(tmp_path, capsys):
     from PIL import Image
 

@@ -408,7 +408,34 @@ def format_table(results: Sequence[EvalResult], gaps: Sequence[tuple[float | Non
     return "\n".join(lines)
 
 
+def _main_3d(args: argparse.Namespace) -> int:
+    """`hcrl eval --world 3d`: the 3D block world's experts (the only agents it has yet) on its splits."""
+    from hcrl_ros.world3d import experts as E3, tasks as T3
+    try:
+        agents = [a.replace("-", "_") for a in _choices(args.agent, tuple(a.replace("_", "-") for a in E3.AGENTS),
+                                                       "3D agent")]
+        splits = _choices(args.split, tuple(T3.SPLITS), "3D split", all_word="all")
+        if args.checkpoint or args.num_instructions or args.by_length:
+            raise ValueError("--checkpoint, --num-instructions and --by-length do not apply to the 3D world yet")
+    except ValueError as e:
+        print(f"hcrl eval: {e}", file=sys.stderr)
+        return 2
+    results = [E3.evaluate(a, split, args.episodes, args.seed, batch=min(args.batch_size, 250))
+               for a in agents for split in splits]
+    if args.json:
+        print(json.dumps(results[0] if len(results) == 1 else {"results": results}))
+        return 0
+    print(f"{'agent':<14} {'split':<6} {'episodes':>8} {'reward':>8} {'success':>8} {'steps':>6}  (3D world, seed "
+          f"{args.seed})")
+    for r in results:
+        print(f"{r['agent']:<14} {r['split']:<6} {r['episodes']:>8} {r['reward']:>8.2f} {100 * r['success']:>7.1f}% "
+              f"{r['steps']:>6.1f}")
+    return 0
+
+
 def main(args: argparse.Namespace) -> int:
+    if args.world == "3d":
+        return _main_3d(args)
     try:
         agents = _choices(args.agent, agent_names(), "agent")
         splits = _choices(args.split, tuple(SPLITS), "split", all_word="all")
