@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from hcrl_ros.bags import BagDamageWarning, BagReader, BagWriter, EpisodeReader, read_episodes
+from hcrl_ros.bags import BagDamageWarning, BagReader, BagWriter, read_episodes
 from hcrl_ros.world.experts import ExpertAgent
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 
@@ -255,7 +255,8 @@ def test_vtrace_phase_resumes_and_recorded_labels(process, tmp_path_factory, tmp
 
     bag = expert_bag(process, tmp_path_factory)
     out = tmp_path / "run"
-    opts = dict(out_dir=str(out), batch_size=64, eval_every=0, checkpoint_every=2, log=False, max_episodes=5)
+    opts = dict(out_dir=str(out), batch_size=64, eval_every=0, checkpoint_every=2, log=False, max_episodes=5,
+                analogy_pretrain_steps=0)
     first = train_offline([bag], OfflineOptions(iterations=2, ac_iterations=2, **opts))
     assert first["iterations"] == 4 and first["reading"]["episodes"] == 5
     assert load_checkpoint(out / "latest.pt", "subtask_controller").extra["iteration"] == 4
@@ -264,8 +265,74 @@ def test_vtrace_phase_resumes_and_recorded_labels(process, tmp_path_factory, tmp
     assert load_checkpoint(out / "latest.pt", "subtask_controller").extra["iteration"] == 6
 
 
-def test_cli_meta_target_is_a_clear_error(tmp_path, capsys):
+# ------------------------------------------------------------------------------------------- meta target
+TINY_META = dict(word_dim=32, subtask_embedding_dim=32, joint_dim=64, context_dim=64, fc1_factors=64,
+                 shift_hidden=64, goal_hidden=64)
+
+
+def test_meta_target_learns_the_recorded_decisions_and_resumes(process, tmp_path_factory, tmp_path):
+    """A quarter-width hard meta controller, 150 distillation iterations of 128 steps of the 40 recorded
+    expert episodes (a few seconds): its greedy decisions come to match the recorded ones far above chance;
+    then V-trace iterations resume the run from latest.pt, which records the frozen subtask controller."""
+    from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
+    from hcrl_ros.agents.meta_controller import MetaController, MetaControllerConfig
+    from hcrl_ros.training.offline import OfflineOptions, train_offline
+    from hcrl_ros.training.offline_meta import MetaDataset, decision_agreement
+
+    expert_bag(process, tmp_path_factory)
+    episodes = _BAG["episodes"]
+    ds = MetaDataset.from_episodes(episodes)
+    assert ds.num_steps == sum(e.steps for e in episodes) and ds.episodes == EPISODES
+    starts = ~ds.started
+    assert starts.sum() == EPISODES and ds.update[starts].all() and (ds.termination[starts] == 1).all()
+    # the scripted meta controller's labels: its own update decisions, plus where its pointer moved alone
+    recorded = np.concatenate([e.update for e in episodes])
+    assert (ds.update >= recorded).all() and ds.relabelled == int((ds.update & ~recorded).sum())
+    assert (ds.mu == 1.0).all()                        # deterministic decisions: rho = min(1, pi)
+    assert set(np.unique(ds.shift)) <= {1, 2}          # it only stays or moves forward
+
+    torch.manual_seed(0)
+    tiny = MetaController(MetaControllerConfig(**TINY_META))
+    save_checkpoint(tmp_path / "init.pt", tiny, tiny.config)
+    before = decision_agreement(tiny, ds)
+    out = tmp_path / "run"
+    opts = dict(target="meta", out_dir=str(out), batch_size=128, lr=3e-3, eval_every=0, checkpoint_every=10**9,
+                log=False, init=str(tmp_path / "init.pt"))
+    result = train_offline(None, OfflineOptions(iterations=150, **opts), dataset=ds)
+    model = MetaController.load(result["latest"])
+    assert model.config == tiny.config
+    after = decision_agreement(model, ds)
+    assert after["loss"] < 0.5 * before["loss"], (before, after)
+    assert after["goal_accuracy"] > 0.6, after          # chance: 1 in 45 subtasks
+    assert after["update_accuracy"] > max(before["update_accuracy"], 0.85), (before, after)
+    second = train_offline(None, OfflineOptions(iterations=150, ac_iterations=3, **opts), dataset=ds)
+    assert second["iterations"] == 153 and np.isfinite(second["last"]["value"])
+    latest = load_checkpoint(out / "latest.pt", "meta_controller")
+    assert latest.extra["iteration"] == 153 and latest.extra["subtask_checkpoint"] == "models/subtask_controller.pt"
+
+
+def test_meta_target_bad_input(process, tmp_path_factory, tmp_path, capsys):
+    """A bag without SubtaskArguments, a checkpoint of the wrong kind as the frozen subtask controller or as
+    --init: one line each, exit code 2."""
     from hcrl_ros.cli import main
 
-    code = main(["train-offline", "--bags", str(tmp_path), "--target", "meta", "--out", str(tmp_path / "o")])
-    assert code == 2 and "not implemented yet" in capsys.readouterr().out
+    bag = expert_bag(process, tmp_path_factory)
+
+    def without_subtasks(m):
+        if m.type == "hcrl_msgs/msg/SubtaskArguments" or getattr(m.message, "episode", 0) >= 3:
+            return []
+        return [(m.topic, m.data)]
+
+    stripped = rewrite(bag, tmp_path / "no_subtasks", without_subtasks)
+    base = ["train-offline", "--target", "meta", "--iterations", "1", "--eval-every", "0", "--no-log"]
+    assert main(base + ["--bags", str(stripped), "--out", str(tmp_path / "a")]) == 2
+    said = capsys.readouterr().out
+    assert "needs every step's SubtaskArguments" in said and "missing_subtask 3" in said, said
+    assert main(base + ["--bags", str(bag), "--out", str(tmp_path / "b"),
+                        "--subtask-checkpoint", "models/meta_controller.pt"]) == 2
+    said = capsys.readouterr().out
+    assert "wrong kind of checkpoint: holds 'meta_controller', expected 'subtask_controller'" in said, said
+    assert main(base + ["--bags", str(bag), "--out", str(tmp_path / "c"),
+                        "--init", "models/subtask_controller.pt"]) == 2
+    said = capsys.readouterr().out
+    assert "holds 'subtask_controller', expected 'meta_controller'" in said, said

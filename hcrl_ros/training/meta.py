@@ -34,7 +34,7 @@ from hcrl_ros.agents.analogy import AnalogyRegularizer
 from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
 from hcrl_ros.agents.config import AnalogyConfig, _DictMixin
 from hcrl_ros.agents.hierarchical import HierarchicalAgent, ScriptedMetaAgent, hierarchical_step
-from hcrl_ros.agents.meta_controller import MetaController, MetaControllerConfig, MetaDecision
+from hcrl_ros.agents.meta_controller import MetaController, MetaControllerConfig, MetaDecision, MetaOutput
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.protocol import shift_towards
 from hcrl_ros.training.optim import (
@@ -80,6 +80,38 @@ class MetaTrainingConfig(_DictMixin):
     # untrained baseline's noise.
     value_warmup_iterations: int = 50
     analogy: AnalogyConfig = field(default_factory=AnalogyConfig)
+
+
+def decision_imitation_loss(out: MetaOutput, label: MetaDecision, scheme: str):
+    """Imitation of a teacher's (or a recording's) decisions: BCE of the update decision (not in the scheme
+    `none`, which updates every step), cross-entropy of the pointer shift at every step and of the subtask
+    arguments where the label updates. Returns (loss, {"update", "shift", "goal"} detached parts)."""
+    upd = label.update.float()
+    loss_update = F.binary_cross_entropy(out.update_probability.float().clamp(1e-6, 1 - 1e-6), upd)
+    loss_shift = F.cross_entropy(out.shift_logits.float(), label.shift)
+    ce_goal = (F.cross_entropy(out.verb_logits.float(), label.verb, reduction="none")
+               + F.cross_entropy(out.target_logits.float(), label.target, reduction="none"))
+    loss_goal = (ce_goal * upd).sum() / upd.sum().clamp(min=1)
+    loss = loss_goal + loss_shift + (loss_update if scheme != "none" else 0.0)
+    return loss, {"update": loss_update.item(), "shift": loss_shift.item(), "goal": loss_goal.item()}
+
+
+def decision_log_probability(out: MetaOutput, decision: MetaDecision, scheme: str):
+    """log pi of a step's decisions as the policy gradient of Eq. 11 counts them, and the entropy of the
+    subtask arguments, both [B]. Hard: the update decision, plus the shift and the arguments where it updated;
+    soft: the arguments; none: the shift and the arguments."""
+    logp_goal = (-F.cross_entropy(out.verb_logits.float(), decision.verb, reduction="none")
+                 - F.cross_entropy(out.target_logits.float(), decision.target, reduction="none"))
+    logp_shift = -F.cross_entropy(out.shift_logits.float(), decision.shift, reduction="none")
+    entropy = (torch.distributions.Categorical(logits=out.verb_logits.float()).entropy()
+               + torch.distributions.Categorical(logits=out.target_logits.float()).entropy())
+    if scheme == "soft":
+        return logp_goal, entropy
+    if scheme == "hard":
+        c = decision.update.float()
+        prob = out.update_probability.float().clamp(1e-6, 1 - 1e-6)
+        return c * (logp_goal + logp_shift) + c * torch.log(prob) + (1 - c) * torch.log(1 - prob), entropy
+    return logp_goal + logp_shift, entropy
 
 
 class _Driver:
@@ -208,13 +240,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
             label = MetaDecision(*(torch.cat([r["label"][i] for r in records]) for i in range(4)))
             with autocast(options.precision):
                 out_ = meta(obs, term, state, memory, mask, shift=label.shift)
-            upd = label.update.float()
-            loss_update = F.binary_cross_entropy(out_.update_probability.float().clamp(1e-6, 1 - 1e-6), upd)
-            loss_shift = F.cross_entropy(out_.shift_logits.float(), label.shift)
-            ce_goal = (F.cross_entropy(out_.verb_logits.float(), label.verb, reduction="none")
-                       + F.cross_entropy(out_.target_logits.float(), label.target, reduction="none"))
-            loss_goal = (ce_goal * upd).sum() / upd.sum().clamp(min=1)
-            policy_loss = loss_goal + loss_shift + (loss_update if options.update_scheme != "none" else 0.0)
+            policy_loss, _ = decision_imitation_loss(out_, label, options.update_scheme)
             value_loss = torch.zeros(())
             loss = policy_loss
         else:
@@ -227,20 +253,11 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
             adv, returns = normalized_gae(reward, values.float(), done, last, cfg.gamma, cfg.gae_lambda)
             with autocast(options.precision):
                 out_ = meta(obs, term, state, memory, mask, shift=decision.shift)
-            logp_goal = (-F.cross_entropy(out_.verb_logits.float(), decision.verb, reduction="none")
-                         - F.cross_entropy(out_.target_logits.float(), decision.target, reduction="none"))
-            logp_shift = -F.cross_entropy(out_.shift_logits.float(), decision.shift, reduction="none")
-            c = decision.update.float()
-            prob = out_.update_probability.float().clamp(1e-6, 1 - 1e-6)
-            logp_update = c * torch.log(prob) + (1 - c) * torch.log(1 - prob)
-            entropy = (torch.distributions.Categorical(logits=out_.verb_logits.float()).entropy()
-                       + torch.distributions.Categorical(logits=out_.target_logits.float()).entropy()).mean()
-            if options.update_scheme == "soft":
-                pg = -(logp_goal * adv).mean()
-            elif options.update_scheme == "hard":
-                pg = -((c * (logp_goal + logp_shift) + logp_update) * adv).mean() + cfg.update_penalty * prob.mean()
-            else:
-                pg = -((logp_goal + logp_shift) * adv).mean()
+            logp, entropy = decision_log_probability(out_, decision, options.update_scheme)
+            pg = -(logp * adv).mean()
+            if options.update_scheme == "hard":
+                pg = pg + cfg.update_penalty * out_.update_probability.float().clamp(1e-6, 1 - 1e-6).mean()
+            entropy = entropy.mean()
             value_loss = 0.5 * (out_.value.float() - returns).pow(2).mean()
             policy_loss = pg
             warming = iteration - options.imitation_iterations < cfg.value_warmup_iterations

@@ -1,4 +1,5 @@
-"""The offline trainer: learning the subtask controller from recorded bags (`hcrl train-offline`).
+"""The offline trainer: learning a controller from recorded bags (`hcrl train-offline`), the subtask
+controller (--target subtask, this module) or the meta controller (--target meta, offline_meta.py).
 
     hcrl run --episodes 1000 --split train --bag bags/expert       # record the experts through the nodes
     hcrl train-offline --bags bags/expert --target subtask --out runs/offline --iterations 3000
@@ -42,7 +43,13 @@ TensorBoard under OUT/tb, validation (the 6 validation subtasks) every --eval-ev
 and a resumable OUT/latest.pt (model, optimizer, iteration) from which a second run with the same --out
 continues.
 
-The meta controller target (--target meta) is not implemented yet: it exits with a clear error.
+What the two targets share is here, written once: packing recorded steps (StepDataset: observations
+bit-packed once per episode, per-step index arrays, windows inside a segment), streaming bags into a
+dataset (read_dataset), V-trace and its losses (vtrace, vtrace_losses), and the run (train_offline: reading,
+a fresh, --init or resumed model, the analogy regularizer (a fresh model's embedding pre-trained to it first,
+--analogy-pretrain-steps, as online), Adam per phase, status lines, TensorBoard, validation keeping best.pt,
+latest.pt). A target (SubtaskTarget, offline_meta.MetaTarget) says what its dataset, model, losses and
+validation are.
 """
 from __future__ import annotations
 
@@ -80,35 +87,93 @@ class OfflineError(RuntimeError):
 
 
 # ---------------------------------------------------------------------------------------------- dataset
-class SubtaskDataset:
+class StepDataset:
+    """Recorded steps packed for training, built by `add(episode)` for each episode then `finalize()`:
+    `obs` uint8 [N_obs, 225] (np.packbits of the 18x10x10 grids, each stored once), and one array per name
+    of FIELDS (DTYPES: its dtype, int64 by default; SHAPES: the trailing shape of an empty one). A subclass
+    appends each episode's parts to `self._parts[name]`; `seg_end` (index of the last step of a step's
+    segment) is what `windows` keeps a window inside."""
+    FIELDS: tuple[str, ...] = ()
+    DTYPES: dict = {}
+    SHAPES: dict = {}
+
+    def __init__(self):
+        self._parts: dict[str, list] = {k: [] for k in ("obs",) + self.FIELDS}
+        self.num_obs = self.num_steps = 0
+        self.episodes = 0
+        self.recorded_steps = 0       # steps read (kept or not)
+
+    def _add_observations(self, observations: np.ndarray) -> int:
+        """Pack an episode's observations [n, 18, 10, 10]; returns the index of the first."""
+        base = self.num_obs
+        self._parts["obs"].append(np.packbits(observations.reshape(len(observations), -1), axis=1))
+        self.num_obs += len(observations)
+        return base
+
+    def finalize(self):
+        dtypes = {"obs": np.uint8, **self.DTYPES}
+        shapes = {"obs": (_OBS_BITS // 8,), **self.SHAPES}
+        for name, parts in self._parts.items():
+            dt = dtypes.get(name, np.int64)
+            arr = np.concatenate(parts).astype(dt, copy=False) if parts else np.zeros((0, *shapes.get(name, ())), dt)
+            setattr(self, name, arr)
+        self._parts = {}
+        return self
+
+    @classmethod
+    def from_episodes(cls, episodes, *args, **kwargs):
+        ds = cls(*args, **kwargs)
+        for ep in episodes:
+            ds.add(ep)
+        return ds.finalize()
+
+    def nbytes(self) -> int:
+        return sum(getattr(self, k).nbytes for k in ("obs",) + self.FIELDS)
+
+    def observations(self, index: np.ndarray) -> torch.Tensor:
+        """uint8 [len(index), 18, 10, 10] of observation indices."""
+        bits = np.unpackbits(self.obs[index], axis=1, count=_OBS_BITS)
+        return torch.from_numpy(bits.reshape(len(index), *_OBS_SHAPE))
+
+    def windows(self, starts: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Windows of up to `horizon` steps from each start, inside its segment: (index [H, B] (clipped),
+        mask [H, B] bool, last [B] index of each window's last step)."""
+        offs = np.arange(horizon)[:, None]
+        end = self.seg_end[starts]
+        idx = starts[None, :] + offs
+        mask = idx <= end[None, :]
+        last = np.minimum(starts + horizon - 1, end)
+        return np.minimum(idx, last[None, :]), mask, last
+
+
+class SubtaskDataset(StepDataset):
     """Steps of recorded episodes as subtask-controller samples (see the module docstring).
 
-    Per observation: `obs` uint8 [N_obs, 225] (np.packbits of the 18x10x10 grid). Per kept step i:
-    prev/cur/next observation indices, verb, target, action, mu (behaviour probability of the action),
-    dist_index (row of `dists`, -1: none recorded), label (termination of (prev, cur, g_t)), reward (the
-    subtask reward of the step), seg_end (index of the last step of its segment), seg_terminal (that segment
-    ends terminally). Extra termination samples (pairs labelled for g_{t-1}): term_prev, term_cur,
-    term_verb, term_obj, term_label.
+    Per kept step i: prev/cur/next observation indices, verb, target, action, mu (behaviour probability of
+    the action), dist_index (row of `dists`, -1: none recorded), label (termination of (prev, cur, g_t)),
+    reward (the subtask reward of the step), seg_end (index of the last step of its segment), seg_terminal
+    (that segment ends terminally). Extra termination samples (pairs labelled for g_{t-1}): term_prev,
+    term_cur, term_verb, term_obj, term_label.
     """
+    FIELDS = ("prev", "cur", "next", "verb", "target", "action", "mu", "dist_index", "label", "reward", "seg_end",
+              "seg_terminal", "term_prev", "term_cur", "term_verb", "term_obj", "term_label", "dists")
+    DTYPES = {"mu": np.float32, "reward": np.float32, "label": bool, "seg_terminal": bool, "term_label": bool,
+              "dists": np.float32}
+    SHAPES = {"dists": (NUM_ACTIONS,)}
 
     def __init__(self, subtasks: str = "seen", labels: str = "recomputed"):
         if subtasks != "all" and subtasks not in SUBTASK_SETS:
             raise OfflineError(f"unknown subtask set {subtasks!r} (known: all, {', '.join(SUBTASK_SETS)})")
         if labels not in ("recomputed", "recorded"):
             raise OfflineError(f"labels must be 'recomputed' or 'recorded', got {labels!r}")
+        super().__init__()
         self.subtasks, self.labels = subtasks, labels
         allowed = np.zeros((NUM_VERBS, NUM_OBJECTS), dtype=bool)
         for v, o in (SUBTASK_SETS["all"] if subtasks == "all" else SUBTASK_SETS[subtasks]):
             allowed[v, o] = True
         self._allowed = allowed
-        self._parts: dict[str, list] = {k: [] for k in (
-            "obs", "prev", "cur", "next", "verb", "target", "action", "mu", "dist_index", "label", "reward",
-            "seg_end", "seg_terminal", "term_prev", "term_cur", "term_verb", "term_obj", "term_label", "dists")}
-        self.num_obs = self.num_steps = self.num_dists = 0
-        self.episodes = 0
-        self.recorded_steps = 0       # steps read (kept or not)
+        self.num_dists = 0
         self.subtask_counts: dict[tuple[int, int], int] = {}
-        self._final = False
 
     def add(self, ep: Episode) -> None:
         T = ep.steps
@@ -152,9 +217,8 @@ class SubtaskDataset:
         reward += LIST_DONE_REWARD * done_g
         # Index maps into the kept arrays (whole segments are kept or dropped: one subtask each).
         kept_index = np.cumsum(keep) - 1 + self.num_steps
-        base = self.num_obs
+        base = self._add_observations(ep.observations)
         p = self._parts
-        p["obs"].append(np.packbits(ep.observations.reshape(T + 1, -1), axis=1))
         k = np.flatnonzero(keep)
         p["prev"].append(base + np.maximum(k - 1, 0))
         p["cur"].append(base + k)
@@ -183,46 +247,11 @@ class SubtaskDataset:
         p["term_label"].append(extra_label[e])
         for v, o in g[k].tolist():
             self.subtask_counts[(v, o)] = self.subtask_counts.get((v, o), 0) + 1
-        self.num_obs += T + 1
         self.num_steps += len(k)
-
-    def finalize(self) -> "SubtaskDataset":
-        dtypes = {"obs": np.uint8, "mu": np.float32, "reward": np.float32, "label": bool, "seg_terminal": bool,
-                  "term_label": bool, "dists": np.float32}
-        for name, parts in self._parts.items():
-            dt = dtypes.get(name, np.int64)
-            if name == "obs":
-                arr = np.concatenate(parts) if parts else np.zeros((0, _OBS_BITS // 8), np.uint8)
-            elif name == "dists":
-                arr = np.concatenate(parts) if parts else np.zeros((0, NUM_ACTIONS), np.float32)
-            else:
-                arr = np.concatenate(parts).astype(dt) if parts else np.zeros(0, dt)
-            setattr(self, name, arr)
-        self._parts = {}
-        self._final = True
-        return self
-
-    @classmethod
-    def from_episodes(cls, episodes, subtasks: str = "seen", labels: str = "recomputed") -> "SubtaskDataset":
-        ds = cls(subtasks, labels)
-        for ep in episodes:
-            ds.add(ep)
-        return ds.finalize()
 
     @property
     def num_term(self) -> int:
         return len(self.term_label)
-
-    def nbytes(self) -> int:
-        return sum(getattr(self, k).nbytes for k in ("obs", "prev", "cur", "next", "verb", "target", "action", "mu",
-                                                     "dist_index", "label", "reward", "seg_end", "seg_terminal",
-                                                     "term_prev", "term_cur", "term_verb", "term_obj",
-                                                     "term_label", "dists"))
-
-    def observations(self, index: np.ndarray) -> torch.Tensor:
-        """uint8 [len(index), 18, 10, 10] of observation indices."""
-        bits = np.unpackbits(self.obs[index], axis=1, count=_OBS_BITS)
-        return torch.from_numpy(bits.reshape(len(index), *_OBS_SHAPE))
 
     def action_distributions(self, i: np.ndarray) -> torch.Tensor:
         """float32 [len(i), 13]: the recorded distribution where there is one, else one-hot of the action."""
@@ -234,32 +263,20 @@ class SubtaskDataset:
             wanted[torch.from_numpy(has)] = dist / dist.sum(1, keepdim=True).clamp_min(1e-12)
         return wanted
 
-    def windows(self, starts: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Windows of up to `horizon` steps from each start, inside its segment: (index [H, B] (clipped),
-        mask [H, B] bool, last [B] index of each window's last step)."""
-        offs = np.arange(horizon)[:, None]
-        end = self.seg_end[starts]
-        idx = starts[None, :] + offs
-        mask = idx <= end[None, :]
-        last = np.minimum(starts + horizon - 1, end)
-        return np.minimum(idx, last[None, :]), mask, last
-
-
-def read_dataset(bags, subtasks: str = "seen", labels: str = "recomputed", max_episodes: int | None = None,
-                 on_damage: str = "warn", progress_every: float = 0.0) -> tuple[SubtaskDataset, EpisodeReport]:
-    """Stream the bags' episodes into a SubtaskDataset; with progress_every > 0, a status line that often (s)."""
+def read_dataset(bags, dataset: StepDataset, max_episodes: int | None = None, on_damage: str = "warn",
+                 progress_every: float = 0.0) -> tuple[StepDataset, EpisodeReport]:
+    """Stream the bags' episodes into `dataset` (finalized); with progress_every > 0, a status line that often (s)."""
     reader = EpisodeReader(bags, max_episodes=max_episodes, on_damage=on_damage)
-    ds = SubtaskDataset(subtasks, labels)
     started = last = time.time()
     for ep in reader:
-        ds.add(ep)
+        dataset.add(ep)
         now = time.time()
         if progress_every > 0 and now - last >= progress_every:
             last = now
             r = reader.report
             print(f"[offline] reading: {r.episodes} episodes, {r.steps} steps, {r.skipped_total} skipped, "
                   f"{r.messages / max(now - started, 1e-9):.0f} msg/s", flush=True)
-    return ds.finalize(), reader.report
+    return dataset.finalize(), reader.report
 
 
 # ---------------------------------------------------------------------------------------------- V-trace
@@ -292,28 +309,168 @@ def vtrace(log_rho: torch.Tensor, reward: torch.Tensor, value: torch.Tensor, boo
     return vs * mask, pg * mask
 
 
-# ---------------------------------------------------------------------------------------------- training
+def vtrace_losses(logp: torch.Tensor, log_mu: torch.Tensor, reward: torch.Tensor, value: torch.Tensor,
+                  bootstrap: torch.Tensor, mask: torch.Tensor, gamma: float, rho_bar: float, c_bar: float):
+    """The actor-critic terms on windows ([T, B] tensors; logp: log pi of the recorded decisions, with its
+    gradient; value: V with its gradient): -rho * A log pi with the V-trace advantages normalised (as online),
+    and 0.5 (V - vs)^2, each averaged over the valid steps. Returns (policy loss, value loss, mean) where
+    mean(x [T, B]) averages any other term over the same steps."""
+    vs, adv = vtrace(logp.detach() - log_mu, reward, value.detach(), bootstrap, mask, gamma, rho_bar, c_bar)
+    m = mask.float()
+    n = m.sum().clamp_min(1.0)
+
+    def mean(x):
+        return (x * m).sum() / n
+
+    adv_mean = mean(adv)
+    adv_n = (adv - adv_mean) / (mean((adv - adv_mean).pow(2)).sqrt() + 1e-8) * m
+    return -mean(logp * adv_n), 0.5 * mean((value - vs).pow(2)), mean
+
+
+# ---------------------------------------------------------------------------------------------- subtask target
 def _pair(ds: SubtaskDataset, prev: np.ndarray, cur: np.ndarray):
     return ds.observations(prev), ds.observations(cur)
 
 
-def train_offline(bags, options: OfflineOptions = OfflineOptions(),
-                  train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
-                  dataset: SubtaskDataset | None = None) -> dict:
-    """Read the bags (unless `dataset` is given), train, return a summary dict (paths, figures, report)."""
+class SubtaskTarget:
+    """--target subtask: the SubtaskController, distilled from the recorded actions and trained by V-trace on
+    the subtask rewards of its segments (the module docstring). The interface every target has:
+    `new_dataset()`, `new_model()`, `check_model(model)`, `embeddings(model)`, `distill(...)` and
+    `actor_critic(...)` -> (loss, stats, samples), `validate(...)`, `describe(dataset)`, `empty(dataset)`,
+    `record(dataset)`, `lr_distill` / `lr_ac` and `checkpoint_extra`."""
+    model_class = SubtaskController
+
+    def __init__(self, options: OfflineOptions, train_cfg: SubtaskTrainingConfig | None = None):
+        self.options, self.cfg = options, train_cfg or SubtaskTrainingConfig()
+        self.lr_distill = options.lr or self.cfg.lr_distillation
+        self.lr_ac = options.lr or self.cfg.lr_actor_critic
+        self.analogy_config = self.cfg.analogy
+        self.checkpoint_extra: dict = {}
+        self.new_dataset()  # a bad --subtasks or --labels fails before anything is read (as a bad --init)
+        self._init = SubtaskController.load(options.init) if options.init else None
+
+    def new_dataset(self) -> SubtaskDataset:
+        return SubtaskDataset(self.options.subtasks, self.options.labels)
+
+    def new_model(self) -> SubtaskController:
+        return self._init if self._init is not None else SubtaskController(SubtaskControllerConfig())
+
+    def check_model(self, model) -> None:
+        pass
+
+    def embeddings(self, model):
+        return model.embeddings()
+
+    def describe(self, ds: SubtaskDataset) -> str:
+        return (f"{ds.episodes} episodes, {ds.num_steps}/{ds.recorded_steps} steps (subtasks {ds.subtasks}: "
+                f"{len(ds.subtask_counts)} distinct), {ds.num_term} extra termination samples, labels {ds.labels}")
+
+    def empty(self, ds: SubtaskDataset) -> str:
+        return (f"no usable steps in the bags ({ds.episodes} episodes read, {ds.recorded_steps} steps, none with "
+                f"a subtask in set {ds.subtasks!r})")
+
+    def record(self, ds: SubtaskDataset) -> dict:
+        return {"episodes": ds.episodes, "steps": ds.num_steps, "recorded_steps": ds.recorded_steps,
+                "termination_samples": ds.num_term,
+                "subtasks": {f"{v},{o}": n for (v, o), n in sorted(ds.subtask_counts.items())}}
+
+    def _termination_loss(self, model, ds, rng, term_logits, labels, extra_count):
+        """BCE over the policy batch's own labels (recomputed mode) and `extra_count` extra samples."""
+        total = term_logits.new_zeros(())
+        count = 0
+        if ds.labels == "recomputed":
+            total = F.binary_cross_entropy_with_logits(term_logits, labels, reduction="sum")
+            count = labels.numel()
+        if extra_count and ds.num_term:
+            j = rng.integers(0, ds.num_term, extra_count)
+            out = model(_pair(ds, ds.term_prev[j], ds.term_cur[j]),
+                        torch.from_numpy(ds.term_verb[j]), torch.from_numpy(ds.term_obj[j]))
+            total = total + F.binary_cross_entropy_with_logits(
+                out.termination_logit.float(), torch.from_numpy(ds.term_label[j]).float(), reduction="sum")
+            count += extra_count
+        return total / max(count, 1)
+
+    def _extra_count(self, ds, B):
+        return B if ds.labels == "recorded" else max(1, int(round(B * ds.num_term / max(ds.num_steps, 1))))
+
+    def distill(self, model, ds: SubtaskDataset, rng, B: int):
+        i = rng.integers(0, ds.num_steps, B)
+        with autocast(self.options.precision):
+            out = model(_pair(ds, ds.prev[i], ds.cur[i]), torch.from_numpy(ds.verb[i]), torch.from_numpy(ds.target[i]))
+            term = self._termination_loss(model, ds, rng, out.termination_logit.float(),
+                                          torch.from_numpy(ds.label[i]).float(), self._extra_count(ds, B))
+        logp = torch.log_softmax(out.logits.float(), -1)
+        ce = -(ds.action_distributions(i) * logp).sum(-1).mean()       # cross-entropy (KL to the recorded + const)
+        accuracy = (logp.argmax(-1) == torch.from_numpy(ds.action[i])).float().mean()
+        return (ce + self.cfg.termination_weight * term,
+                {"ce": ce.item(), "termination": term.item(), "accuracy": accuracy.item()}, B)
+
+    def actor_critic(self, model, ds: SubtaskDataset, rng, B: int, H: int, ac_iteration: int):
+        starts = rng.integers(0, ds.num_steps, max(1, B // H))
+        idx, mask_np, last = ds.windows(starts, H)
+        flat = idx.reshape(-1)
+        with autocast(self.options.precision):
+            out = model(_pair(ds, ds.prev[flat], ds.cur[flat]), torch.from_numpy(ds.verb[flat]),
+                        torch.from_numpy(ds.target[flat]))
+            mflat = torch.from_numpy(mask_np.reshape(-1))
+            term = self._termination_loss(model, ds, rng, out.termination_logit.float()[mflat],
+                                          torch.from_numpy(ds.label[flat]).float()[mflat], self._extra_count(ds, B))
+            with torch.no_grad():
+                boot = model(_pair(ds, ds.cur[last], ds.next[last]), torch.from_numpy(ds.verb[last]),
+                             torch.from_numpy(ds.target[last])).value.float()
+        terminal = ds.seg_terminal[last] & (last == ds.seg_end[last])
+        boot = boot * torch.from_numpy(~terminal).float()
+        shape = idx.shape
+        logp_all = torch.log_softmax(out.logits.float(), -1)
+        a = torch.from_numpy(ds.action[flat])
+        logp = logp_all.gather(1, a[:, None]).squeeze(1).reshape(shape)
+        mu = torch.from_numpy(ds.mu[flat]).clamp_min(1e-6).reshape(shape)
+        mask = torch.from_numpy(mask_np)
+        policy_loss, value_loss, mean = vtrace_losses(
+            logp, mu.log(), torch.from_numpy(ds.reward[flat]).reshape(shape), out.value.float().reshape(shape),
+            boot, mask, self.cfg.gamma, self.options.rho_bar, self.options.c_bar)
+        entropy = mean(-(logp_all.exp() * logp_all).sum(-1).reshape(shape))
+        accuracy = mean((logp_all.argmax(-1).reshape(shape) == a.reshape(shape)).float())
+        loss = (policy_loss + value_loss - self.cfg.entropy_at(ac_iteration) * entropy
+                + self.cfg.termination_weight * term)
+        return loss, {"pg": policy_loss.item(), "value": value_loss.item(), "termination": term.item(),
+                      "accuracy": accuracy.item()}, int(mask_np.sum())
+
+    def validate(self, model, episodes: int, writer, iteration: int, log):
+        """The 6 validation subtasks: (result, score picking best.pt, what the run's history keeps)."""
+        res, score = validate(model, episodes, writer, iteration, log=log)
+        return res, score, {k: res[k] for k in ("success", "accuracy", "reward")}
+
+
+# ---------------------------------------------------------------------------------------------- the run
+def make_target(options: OfflineOptions, train_cfg=None):
+    """The target of `options.target` (its checkpoints, e.g. the meta target's frozen subtask controller, are
+    loaded here, so a bad one fails before the bags are read)."""
+    if options.target == "subtask":
+        return SubtaskTarget(options, train_cfg)
     if options.target == "meta":
-        raise OfflineError("--target meta is not implemented yet: the offline trainer learns the subtask "
-                           "controller only (hcrl_ros/agents/meta_controller.py has the model; its offline "
-                           "learning from the recorded SubtaskArguments/pointer decisions is future work)")
-    if options.target != "subtask":
-        raise OfflineError(f"unknown target {options.target!r} (known: {', '.join(TARGETS)})")
+        from hcrl_ros.training.offline_meta import MetaTarget   # (it builds on this module)
+        return MetaTarget(options, train_cfg)
+    raise OfflineError(f"unknown target {options.target!r} (known: {', '.join(TARGETS)})")
+
+
+def _tag(stat: str) -> str:
+    return f"train/{stat}" if stat.endswith("accuracy") else f"loss/{stat}"
+
+
+def train_offline(bags, options: OfflineOptions = OfflineOptions(), train_cfg=None,
+                  dataset: StepDataset | None = None) -> dict:
+    """Read the bags (unless `dataset` is given), train the target, return a summary dict (paths, figures,
+    report). `train_cfg`: the target's hyperparameters (SubtaskTrainingConfig, or MetaTrainingConfig for
+    --target meta; default: theirs)."""
+    target = make_target(options, train_cfg)
     out = start_run(options)
     say = print if options.log else (lambda *a, **k: None)
 
     t0 = time.time()
     report = None
     if dataset is None:
-        dataset, report = read_dataset(bags, options.subtasks, options.labels, options.max_episodes,
+        dataset, report = read_dataset(bags, target.new_dataset(), options.max_episodes,
                                        progress_every=10.0 if options.log else 0.0)
         read_s = time.time() - t0
         say(f"[offline] read {report.line()} in {read_s:.1f} s ({report.messages / max(read_s, 1e-9):.0f} msg/s)",
@@ -323,164 +480,94 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(),
     else:
         read_s = 0.0
     if dataset.num_steps == 0:
-        raise OfflineError(f"no usable steps in the bags ({dataset.episodes} episodes read, "
-                           f"{dataset.recorded_steps} steps, none with a subtask in set {options.subtasks!r})")
-    say(f"[offline] dataset: {dataset.episodes} episodes, {dataset.num_steps}/{dataset.recorded_steps} steps "
-        f"(subtasks {options.subtasks}: {len(dataset.subtask_counts)} distinct), {dataset.num_term} extra "
-        f"termination samples, labels {options.labels}, {dataset.nbytes() / 2**20:.1f} MiB", flush=True)
+        raise OfflineError(target.empty(dataset) + (f"; read: {report.line()}" if report else ""))
+    say(f"[offline] {options.target} dataset: {target.describe(dataset)}, {dataset.nbytes() / 2**20:.1f} MiB",
+        flush=True)
 
     # Model: a fresh one, or --init; a latest.pt in OUT resumes (and wins over --init).
     latest = out / "latest.pt"
-    if options.init and not latest.exists():
-        model = SubtaskController.load(options.init)
-    else:
-        model = SubtaskController(SubtaskControllerConfig())
+    cls = target.model_class
     n_distill, n_ac = int(options.iterations), int(options.ac_iterations)
     total = n_distill + n_ac
-    lr_distill = options.lr or train_cfg.lr_distillation
-    lr_ac = options.lr or train_cfg.lr_actor_critic
 
-    def make_optimizer(lr):
+    def make_optimizer(model, lr):
         return torch.optim.Adam(model.parameters(), lr=lr)
 
     iteration, best_score, samples = 0, -math.inf, 0
-    optimizer = make_optimizer(lr_distill if n_distill else lr_ac)
     if latest.exists():
-        ckpt = load_checkpoint(latest, SubtaskController.checkpoint_kind)
-        model = SubtaskController(SubtaskControllerConfig.from_dict(ckpt.config))
+        ckpt = load_checkpoint(latest, cls.checkpoint_kind)
+        model = cls(cls.config_class.from_dict(ckpt.config))
         ckpt.load_into(model)
         iteration = int(ckpt.extra["iteration"])
         best_score = float(ckpt.extra["best_score"])
         samples = int(ckpt.extra["samples"])
-        optimizer = make_optimizer(lr_distill if iteration < n_distill else lr_ac)
+        optimizer = make_optimizer(model, target.lr_distill if iteration < n_distill else target.lr_ac)
         optimizer.load_state_dict(ckpt.extra["optimizer"])
         say(f"[offline] resumed {latest} at iteration {iteration}", flush=True)
+    else:
+        model = target.new_model()
+        optimizer = make_optimizer(model, target.lr_distill if n_distill else target.lr_ac)
+    target.check_model(model)
     model_cfg = model.config
-    regularizer = AnalogyRegularizer(train_cfg.analogy, seed=options.seed + iteration) if options.analogy else None
+    regularizer = (AnalogyRegularizer(target.analogy_config, seed=options.seed + iteration) if options.analogy
+                   else None)
+    embeddings = target.embeddings(model)
+    if regularizer is not None and iteration == 0 and options.analogy_pretrain_steps and not options.init:
+        for embed, parameters in embeddings:
+            terms = regularizer.pretrain(embed, parameters, options.analogy_pretrain_steps)
+            say(f"[offline] analogy pre-training of the subtask embedding: {terms}", flush=True)
     rng = np.random.default_rng(options.seed * 1000 + iteration)
     writer = open_writer(options, out)
-    run_info = {"options": asdict(options), "bags": [str(b) for b in bags] if bags else None,
-                "train_config": train_cfg.to_dict(), "reading": report.as_dict() if report else None,
-                "dataset": {"episodes": dataset.episodes, "steps": dataset.num_steps,
-                            "recorded_steps": dataset.recorded_steps, "termination_samples": dataset.num_term,
-                            "subtasks": {f"{v},{o}": n for (v, o), n in sorted(dataset.subtask_counts.items())}}}
+    bag_names = [str(b) for b in bags] if bags else []
+    run_info = {"options": asdict(options), "bags": bag_names or None, "train_config": target.cfg.to_dict(),
+                "reading": report.as_dict() if report else None, "dataset": target.record(dataset)}
     (out / "run.json").write_text(json.dumps(run_info, indent=2))
-    extra_share = dataset.num_term / max(dataset.num_steps, 1)
     B = int(options.batch_size)
     H = max(1, int(options.horizon))
     started, started_iteration, started_samples = time.time(), iteration, samples
     history: list[dict] = []
     stats: dict = {}
-
-    def termination_loss(term_logits, labels, extra_count):
-        """BCE over the policy batch's own labels (recomputed mode) and `extra_count` extra samples."""
-        total_ = term_logits.new_zeros(())
-        count = 0
-        if dataset.labels == "recomputed":
-            total_ = F.binary_cross_entropy_with_logits(term_logits, labels, reduction="sum")
-            count = labels.numel()
-        if extra_count and dataset.num_term:
-            j = rng.integers(0, dataset.num_term, extra_count)
-            out_ = model(_pair(dataset, dataset.term_prev[j], dataset.term_cur[j]),
-                         torch.from_numpy(dataset.term_verb[j]), torch.from_numpy(dataset.term_obj[j]))
-            total_ = total_ + F.binary_cross_entropy_with_logits(
-                out_.termination_logit.float(), torch.from_numpy(dataset.term_label[j]).float(), reduction="sum")
-            count += extra_count
-        return total_ / max(count, 1)
+    extra = {"precision": options.precision, "analogy": options.analogy, "offline": True, **target.checkpoint_extra}
 
     while iteration < total:
         distilling = iteration < n_distill
-        if iteration == n_distill and optimizer.param_groups[0]["lr"] != lr_ac:
-            optimizer = make_optimizer(lr_ac)
-        extra_count = (B if dataset.labels == "recorded" else max(1, int(round(B * extra_share))))
+        if iteration == n_distill and optimizer.param_groups[0]["lr"] != target.lr_ac:
+            optimizer = make_optimizer(model, target.lr_ac)
         if distilling:
-            i = rng.integers(0, dataset.num_steps, B)
-            with autocast(options.precision):
-                out_ = model(_pair(dataset, dataset.prev[i], dataset.cur[i]),
-                             torch.from_numpy(dataset.verb[i]), torch.from_numpy(dataset.target[i]))
-                term = termination_loss(out_.termination_logit.float(),
-                                        torch.from_numpy(dataset.label[i]).float(), extra_count)
-            logp = torch.log_softmax(out_.logits.float(), -1)
-            wanted = dataset.action_distributions(i)
-            policy_loss = -(wanted * logp).sum(-1).mean()       # cross-entropy (KL to the recorded + const)
-            value_loss = torch.zeros(())
-            loss = policy_loss
-            accuracy = (logp.argmax(-1) == torch.from_numpy(dataset.action[i])).float().mean()
-            n_samples = B
+            loss, stats, n_samples = target.distill(model, dataset, rng, B)
         else:
-            starts = rng.integers(0, dataset.num_steps, max(1, B // H))
-            idx, mask_np, last = dataset.windows(starts, H)
-            flat = idx.reshape(-1)
-            with autocast(options.precision):
-                out_ = model(_pair(dataset, dataset.prev[flat], dataset.cur[flat]),
-                             torch.from_numpy(dataset.verb[flat]), torch.from_numpy(dataset.target[flat]))
-                mflat = torch.from_numpy(mask_np.reshape(-1))
-                term = termination_loss(out_.termination_logit.float()[mflat],
-                                        torch.from_numpy(dataset.label[flat]).float()[mflat], extra_count)
-                with torch.no_grad():
-                    boot = model(_pair(dataset, dataset.cur[last], dataset.next[last]),
-                                 torch.from_numpy(dataset.verb[last]), torch.from_numpy(dataset.target[last])).value.float()
-            terminal = dataset.seg_terminal[last] & (last == dataset.seg_end[last])
-            boot = boot * torch.from_numpy(~terminal).float()
-            shape = idx.shape
-            logp_all = torch.log_softmax(out_.logits.float(), -1)
-            a = torch.from_numpy(dataset.action[flat])
-            logp = logp_all.gather(1, a[:, None]).squeeze(1).reshape(shape)
-            mu = torch.from_numpy(dataset.mu[flat]).clamp_min(1e-6).reshape(shape)
-            value = out_.value.float().reshape(shape)
-            mask = torch.from_numpy(mask_np)
-            vs, adv = vtrace((logp.detach() - mu.log()), torch.from_numpy(dataset.reward[flat]).reshape(shape),
-                             value.detach(), boot, mask, train_cfg.gamma, options.rho_bar, options.c_bar)
-            m = mask.float()
-            n = m.sum().clamp_min(1.0)
-            adv_mean = (adv * m).sum() / n
-            adv_std = (((adv - adv_mean) * m).pow(2).sum() / n).sqrt()
-            adv_n = (adv - adv_mean) / (adv_std + 1e-8) * m
-            policy_loss = -(logp * adv_n).sum() / n
-            value_loss = 0.5 * ((value - vs).pow(2) * m).sum() / n
-            entropy = (-(logp_all.exp() * logp_all).sum(-1).reshape(shape) * m).sum() / n
-            loss = policy_loss + value_loss - train_cfg.entropy_at(iteration - n_distill) * entropy
-            accuracy = ((logp_all.argmax(-1).reshape(shape) == a.reshape(shape)).float() * m).sum() / n
-            n_samples = int(mask_np.sum())
-        loss = loss + train_cfg.termination_weight * term
-        am_terms = update(model, optimizer, loss, regularizer, [embed for embed, _ in model.embeddings()])
+            loss, stats, n_samples = target.actor_critic(model, dataset, rng, B, H, iteration - n_distill)
+        am_terms = update(model, optimizer, loss, regularizer, [embed for embed, _ in embeddings])
         iteration += 1
         samples += n_samples
-        stats = {"policy": policy_loss.item(), "termination": term.item(), "value": value_loss.item(),
-                 "accuracy": accuracy.item(), "am": float(am_terms.get("am", 0.0))}
+        stats["am"] = float(am_terms.get("am", 0.0))
 
         if iteration % options.log_every == 0 or iteration == total:
             now = time.time()
             rate = (samples - started_samples) / max(now - started, 1e-6)
-            phase = "distill" if distilling else "vtrace"
-            say(f"[offline {phase}] it {iteration}/{total} samples {samples} "
-                f"{'ce' if distilling else 'pg'} {stats['policy']:.4f} term {stats['termination']:.4f} "
-                + ("" if distilling else f"value {stats['value']:.4f} ")
-                + f"am {stats['am']:.3f} acc {stats['accuracy']:.3f} {rate:.0f} samples/s", flush=True)
-            log_scalars(writer, iteration, {
-                "loss/policy": stats["policy"], "loss/termination": stats["termination"], "loss/value": stats["value"],
-                "train/imitation_accuracy": stats["accuracy"], "train/samples_per_s": rate,
-                **{f"analogy/{k}": v for k, v in am_terms.items()}})
+            say(f"[offline {'distill' if distilling else 'vtrace'}] it {iteration}/{total} samples {samples} "
+                + " ".join(f"{k} {v:.4f}" for k, v in stats.items()) + f" {rate:.0f} samples/s", flush=True)
+            log_scalars(writer, iteration, {**{_tag(k): v for k, v in stats.items() if k != "am"},
+                                            "train/samples_per_s": rate,
+                                            **{f"analogy/{k}": v for k, v in am_terms.items()}})
         if options.eval_every and (iteration % options.eval_every == 0 or iteration == total):
-            res, score = validate(model, options.eval_episodes, writer, iteration, log=say)
-            history.append({"iteration": iteration, **{k: res[k] for k in ("success", "accuracy", "reward")}})
+            res, score, kept = target.validate(model, options.eval_episodes, writer, iteration, say)
+            history.append({"iteration": iteration, **kept})
             if score > best_score:
                 best_score = score
                 save_checkpoint(out / "best.pt", model, model_cfg, {
-                    "iteration": iteration, "validation": res, "samples": samples, "precision": options.precision,
-                    "analogy": options.analogy, "offline": True, "bags": [str(b) for b in bags] if bags else []})
+                    "iteration": iteration, "validation": res, "samples": samples, "bags": bag_names, **extra})
         if iteration % options.checkpoint_every == 0 or iteration == total:
             save_checkpoint(latest, model, model_cfg, {
                 "iteration": iteration, "best_score": best_score, "samples": samples,
-                "optimizer": optimizer.state_dict(), "analogy": options.analogy, "offline": True})
+                "optimizer": optimizer.state_dict(), **extra})
     if writer:
         writer.close()
     elapsed = time.time() - started
     done_iterations = iteration - started_iteration
     if not (out / "best.pt").exists() or not options.eval_every:
-        save_checkpoint(out / "best.pt", model, model_cfg, {
-            "iteration": iteration, "samples": samples, "precision": options.precision, "analogy": options.analogy,
-            "offline": True})
+        save_checkpoint(out / "best.pt", model, model_cfg, {"iteration": iteration, "samples": samples,
+                                                            "bags": bag_names, **extra})
     return {"best": str(out / "best.pt"), "latest": str(latest), "iterations": iteration,
             "train_seconds": round(elapsed, 1), "read_seconds": round(read_s, 1),
             "samples_per_s": round((samples - started_samples) / max(elapsed, 1e-6), 1) if done_iterations else None,
@@ -514,11 +601,11 @@ def main(args) -> int:
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"best checkpoint (by validation subtasks): {result['best']}; {result['iterations']} iterations, "
+        print(f"best checkpoint (by validation): {result['best']}; {result['iterations']} iterations, "
               f"{result['train_seconds']} s training ({result['samples_per_s']} samples/s), "
               f"{result['read_seconds']} s reading")
     return 0
 
 
-__all__ = ["OfflineError", "OfflineOptions", "SubtaskDataset", "imitation_loss", "read_dataset", "train_offline",
-           "vtrace"]
+__all__ = ["OfflineError", "OfflineOptions", "StepDataset", "SubtaskDataset", "SubtaskTarget", "imitation_loss",
+           "make_target", "read_dataset", "train_offline", "vtrace", "vtrace_losses"]

@@ -154,20 +154,28 @@ class FlatRunOptions(RunOptions):
 
 @dataclass(kw_only=True)
 class OfflineOptions(RunOptions):
-    """`hcrl train-offline`: the subtask controller from recorded bags (distillation, then V-trace)."""
+    """`hcrl train-offline`: the subtask or the meta controller from recorded bags (distillation, then V-trace)."""
     out_dir: str = "runs/offline"
-    target: str = option("subtask", "what to train (meta: not implemented yet)", choices=OFFLINE_TARGETS)
+    target: str = option("subtask", "what to train: the subtask controller, or the (hard) meta controller over "
+                                    "the frozen --subtask-checkpoint", choices=OFFLINE_TARGETS)
+    subtask_checkpoint: str = option("models/subtask_controller.pt",
+                                     "--target meta: the frozen subtask controller (validation; recorded in the "
+                                     "checkpoints for hcrl eval)")
     iterations: int = option(2000, "distillation iterations")
     ac_iterations: int = option(0, "V-trace actor-critic iterations after distillation")
     batch_size: int = option(512, "samples per iteration (actor-critic: batch-size // horizon windows)")
     horizon: int = option(8, "actor-critic window length (steps)")
-    init: str | None = option(None, "start from this subtask controller", metavar="CHECKPOINT")
-    subtasks: str = option("seen", "use the steps of these subtasks: seen, all, or another subtask set")
-    labels: str = option("recomputed", "termination labels: recomputed by the world's rules, or as recorded",
-                         choices=("recomputed", "recorded"))
+    init: str | None = option(None, "start from this checkpoint (of the target's controller)", metavar="CHECKPOINT")
+    subtasks: str = option("seen", "--target subtask: use the steps of these subtasks: seen, all, or another "
+                                   "subtask set")
+    labels: str = option("recomputed", "--target subtask: termination labels: recomputed by the world's rules, "
+                                       "or as recorded", choices=("recomputed", "recorded"))
     max_episodes: int | None = option(None, "read at most this many episodes")
     analogy: bool = option(True, "train without the analogy-making regularizer")
-    lr: float | None = option(None, "learning rate (default: the training config's, 1e-3 distillation, 1e-4 a-c)")
+    analogy_pretrain_steps: int = option(1500, "steps fitting a fresh model's subtask embedding to L_AM alone "
+                                               "first (ours, as the online trainers; not with --init)")
+    lr: float | None = option(None, "learning rate (default: the training config's: subtask 1e-3 distillation, "
+                                    "1e-4 actor-critic; meta 1e-3, 1e-5)")
     rho_bar: float = option(1.0, "V-trace truncation of the importance weights rho")
     c_bar: float = option(1.0, "V-trace truncation of the traces c")
     eval_every: int = option(500, "iterations between validations (the one that picks best.pt; 0: never)")
