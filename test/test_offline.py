@@ -1,6 +1,7 @@
 """Offline trainer: episodes rebuilt from a bag recorded through the nodes equal the in-process episodes step
 for step; truncated bags, dropped messages, aborted episodes and duplicates are handled (broken episodes
-skipped and counted by reason, the rest kept); V-trace; a short offline run improves imitation and success.
+skipped and counted by reason, the rest kept); V-trace; a short offline run improves imitation and success;
+the meta target learns the recorded decisions and refuses bad input.
 
 One bag of the experts (`hcrl run --episodes 40 --bag`) is recorded once per module (by the first test that
 needs it, through the conftest `process` fixture) and reused.

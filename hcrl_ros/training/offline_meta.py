@@ -147,14 +147,17 @@ def meta_forward(model: MetaController, ds: MetaDataset, i: np.ndarray, precisio
 @torch.no_grad()
 def decision_agreement(model: MetaController, ds: MetaDataset, count: int = 2000, seed: int = 0) -> dict:
     """On `count` fixed steps: the imitation loss, and how often the greedy decisions equal the labels: the
-    update decision, the shift, and the subtask arguments (both) where the label updates."""
+    update decision (also only where b_t = 1, after the first step: move on, or stay for more of an "all"
+    instruction's object), the shift, and the subtask arguments (both) where the label updates."""
     rng = np.random.default_rng(seed)
     i = rng.choice(ds.num_steps, min(count, ds.num_steps), replace=False)
     out, label = meta_forward(model, ds, i), ds.labels(i)
     loss, _ = decision_imitation_loss(out, label, model.config.update_scheme)
     goal = (out.verb_logits.argmax(-1) == label.verb) & (out.target_logits.argmax(-1) == label.target)
     update = (out.update_probability >= 0.5) == label.update
+    ended = torch.from_numpy((ds.termination[i] > 0) & ds.started[i])
     return {"loss": float(loss), "update_accuracy": float(update.float().mean()),
+            "update_accuracy_at_termination": float(update[ended].float().mean()),
             "shift_accuracy": float((out.shift_logits.argmax(-1) == label.shift).float().mean()),
             "goal_accuracy": float(goal[label.update].float().mean())}
 
