@@ -87,7 +87,8 @@ class MetaTrainingConfig(_DictMixin):
 def decision_imitation_loss(out: MetaOutput, label: MetaDecision, scheme: str):
     """Imitation of a teacher's (or a recording's) decisions: BCE of the update decision (not in the scheme
     `none`, which updates every step), cross-entropy of the pointer shift at every step and of the subtask
-    arguments where the label updates (soft: at every step). Returns (loss, {"update", "shift", "goal"} detached parts)."""
+    arguments where the label updates (soft: at every step).
+    Returns (loss, {"update", "shift", "goal"} detached parts)."""
     upd = label.update.float()
     loss_update = F.binary_cross_entropy(out.update_probability.float().clamp(1e-6, 1 - 1e-6), upd)
     loss_shift = F.cross_entropy(out.shift_logits.float(), label.shift)
@@ -268,7 +269,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
                 out_ = meta(obs, term, state, memory, mask, shift=label.shift)
             policy_loss, _ = decision_imitation_loss(out_, label, options.update_scheme)
             if options.update_scheme == "soft":
-                # Algorithm 2 is differentiable in c and l: the blended pointer itself is asked to sit on the instruction
+                # Algorithm 2 is differentiable in c and l: the blended pointer is asked to sit on the instruction
                 policy_loss = policy_loss + cfg.soft_pointer_weight * _soft_pointer_loss(out_, state, records)
             value_loss = torch.zeros(())
             loss = policy_loss
