@@ -459,12 +459,9 @@ def test_subtask_controller_ignores_crafted_messages(ros_context, make_node, har
     assert len(terms) == 1 and len(actions) == 1
 
 
-def test_meta_controller_buffers_late_instructions_and_early_terminations(ros_context, make_node, harness):
-    from hcrl_ros.ros.meta_controller_node import MetaControllerNode
-
-    # decide_early off: the scripted policy then waits for the termination, as a learned one does
-    node = MetaControllerNode(context=ros_context, namespace=NS,
-                              parameter_overrides=_overrides(status_period=0.0, decide_early=False))
+def _meta_rig(node, make_node, harness):
+    """A meta controller node between a fake env and a fake subtask controller, matched, and a one-instruction
+    world (Transform cow): (harness, observation / list / termination publishers, subtasks received, world)."""
     h = harness(node)
     env, sc = h.add(make_node("fake_env", namespace=NS)), h.add(make_node("fake_sc", namespace=NS))
     subtasks = []
@@ -474,8 +471,18 @@ def test_meta_controller_buffers_late_instructions_and_early_terminations(ros_co
     sc.create_subscription(M.SubtaskArguments, SUBTASK_TOPIC, subtasks.append, ROUND_QOS)
     assert wait_until(lambda: obs_pub.get_subscription_count() and term_pub.get_subscription_count()
                       and list_pub.get_subscription_count() and node.subtask_pub.get_subscription_count(), 10)
-    world = BatchedWorld(1, WorldConfig(instructions=(Instruction(2, 0),)), 2)  # Transform cow
+    world = BatchedWorld(1, WorldConfig(instructions=(Instruction(2, 0),)), 2)
     world.reset()
+    return h, obs_pub, list_pub, term_pub, subtasks, world
+
+
+def test_meta_controller_buffers_late_instructions_and_early_terminations(ros_context, make_node, harness):
+    from hcrl_ros.ros.meta_controller_node import MetaControllerNode
+
+    # decide_early off: the scripted policy then waits for the termination, as a learned one does
+    node = MetaControllerNode(context=ros_context, namespace=NS,
+                              parameter_overrides=_overrides(status_period=0.0, decide_early=False))
+    h, obs_pub, list_pub, term_pub, subtasks, world = _meta_rig(node, make_node, harness)
     good = C.instruction_list_msg([Instruction(2, 0)], 0, "train", 60, run_id=RUN)
     digest = C.instruction_list_from_msg(good).digest
     obs_pub.publish(_obs_msg(world, 0, 0, digest=digest))
@@ -516,17 +523,7 @@ def test_meta_controller_that_ignores_the_termination_answers_without_it(ros_con
     from hcrl_ros.ros.meta_controller_node import MetaControllerNode
 
     node = MetaControllerNode(context=ros_context, namespace=NS, parameter_overrides=_overrides(status_period=0.0))
-    h = harness(node)
-    env, sc = h.add(make_node("fake_env", namespace=NS)), h.add(make_node("fake_sc", namespace=NS))
-    subtasks = []
-    obs_pub = env.create_publisher(M.Observation, OBSERVATION_TOPIC, ROUND_QOS)
-    list_pub = env.create_publisher(M.InstructionList, INSTRUCTIONS_TOPIC, LATCHED_QOS)
-    term_pub = sc.create_publisher(M.Termination, TERMINATION_TOPIC, ROUND_QOS)
-    sc.create_subscription(M.SubtaskArguments, SUBTASK_TOPIC, subtasks.append, ROUND_QOS)
-    assert wait_until(lambda: obs_pub.get_subscription_count() and term_pub.get_subscription_count()
-                      and list_pub.get_subscription_count() and node.subtask_pub.get_subscription_count(), 10)
-    world = BatchedWorld(1, WorldConfig(instructions=(Instruction(2, 0),)), 2)  # Transform cow
-    world.reset()
+    h, obs_pub, list_pub, term_pub, subtasks, world = _meta_rig(node, make_node, harness)
     lst = C.instruction_list_msg([Instruction(2, 0)], 0, "train", 60, run_id=RUN)
     list_pub.publish(lst)
     obs_pub.publish(_obs_msg(world, 0, 0, digest=C.instruction_list_from_msg(lst).digest))
