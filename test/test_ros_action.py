@@ -12,8 +12,9 @@ import signal
 import hcrl_msgs.msg as M
 from hcrl_msgs.action import ExecuteInstructions
 from hcrl_ros.ros.qos import spin_until as qos_spin_until
+from hcrl_ros.ros.send import send_goal_with_feedback
 from hcrl_ros.ros.qos import (
-    ACTION_FEEDBACK_QOS, EPISODE_SUMMARY_TOPIC, EXECUTE_INSTRUCTIONS_ACTION, INSTRUCTIONS_TOPIC, LATCHED_QOS,
+    ACTION_FEEDBACK_QOS, EPISODE_SUMMARY_TOPIC, EXECUTE_INSTRUCTIONS_ACTION, INSTRUCTIONS_TOPIC, LATCHED_READER_QOS,
     SUMMARY_QOS,
 )
 
@@ -51,7 +52,7 @@ def test_goals_run_one_episode_each_report_every_step_and_cancel_cleanly(process
     node.create_subscription(M.EpisodeSummary, EPISODE_SUMMARY_TOPIC, lambda m: summaries.setdefault(m.episode, m),
                              SUMMARY_QOS)
     node.create_subscription(M.InstructionList, INSTRUCTIONS_TOPIC, lambda m: lists.setdefault(m.episode, m),
-                             LATCHED_QOS)
+                             LATCHED_READER_QOS)  # keep_all: the env runs several episodes between two spins
     client = ActionClient(node, ExecuteInstructions, EXECUTE_INSTRUCTIONS_ACTION,
                           feedback_sub_qos_profile=ACTION_FEEDBACK_QOS)
     ex = SingleThreadedExecutor(context=ros_context)
@@ -61,8 +62,9 @@ def test_goals_run_one_episode_each_report_every_step_and_cancel_cleanly(process
 
     def send_goal(text, max_steps=0):
         feedback = []
-        sent = client.send_goal_async(ExecuteInstructions.Goal(instructions=text, max_steps=max_steps),
-                                      feedback_callback=lambda m: feedback.append(m.feedback))
+        sent, _ = send_goal_with_feedback(node, client, ExecuteInstructions,
+                                          ExecuteInstructions.Goal(instructions=text, max_steps=max_steps),
+                                          feedback.append)
         assert spin_until(sent.done, 30), f"no answer to goal {text!r}"
         return sent.result(), feedback
 
@@ -85,7 +87,8 @@ def test_goals_run_one_episode_each_report_every_step_and_cancel_cleanly(process
         status, result = result_of(handle)
         assert (status, result.reason, result.success) == (GoalStatus.STATUS_SUCCEEDED, "success", True)
         e = result.episode
-        assert spin_until(lambda: e in summaries and e in lists and len(feedback) >= result.steps, 20)
+        assert spin_until(lambda: e in summaries and e in lists and len(feedback) >= result.steps, 20), (
+            e in summaries, e in lists, len(feedback), result.steps)
         summary = summaries[e]
         assert not summary.aborted and summary.success
         assert (summary.steps, summary.episode_return, summary.instructions_completed, summary.num_instructions) \

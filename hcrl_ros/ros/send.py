@@ -64,7 +64,7 @@ def main(args) -> int:
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     try:
-        return _send(args, server, client, executor, stop, ExecuteInstructions)
+        return _send(args, server, node, client, executor, stop, ExecuteInstructions)
     finally:
         client.destroy()
         executor.shutdown()
@@ -74,7 +74,30 @@ def main(args) -> int:
             signal.signal(sig, handler)
 
 
-def _send(args, server: str, client, executor, stop: dict, action) -> int:
+def send_goal_with_feedback(node, client, action, goal, on_feedback):
+    """client.send_goal_async(goal), its feedback delivered to on_feedback(feedback) by a subscription of our
+    own on the action's feedback topic: rclpy's ActionClient drops the feedback callback once the result has
+    come, so feedback still queued then (an episode of fast steps) would be lost. Returns (future, the
+    subscription, to destroy after the last feedback)."""
+    from uuid import uuid4
+
+    from unique_identifier_msgs.msg import UUID
+
+    from hcrl_ros.ros.qos import ACTION_FEEDBACK_QOS, EXECUTE_INSTRUCTIONS_ACTION
+
+    goal_uuid = UUID(uuid=list(uuid4().bytes))
+    wanted = bytes(goal_uuid.uuid)
+
+    def on_message(msg):
+        if bytes(msg.goal_id.uuid) == wanted:
+            on_feedback(msg.feedback)
+
+    sub = node.create_subscription(action.Impl.FeedbackMessage, f"{EXECUTE_INSTRUCTIONS_ACTION}/_action/feedback",
+                                   on_message, ACTION_FEEDBACK_QOS)
+    return client.send_goal_async(goal, goal_uuid=goal_uuid), sub
+
+
+def _send(args, server: str, node, client, executor, stop: dict, action) -> int:
     from action_msgs.msg import GoalStatus
 
     from hcrl_ros.ros.qos import wait_until
@@ -88,12 +111,12 @@ def _send(args, server: str, client, executor, stop: dict, action) -> int:
     start = time.monotonic()
     last_step = {"step": -1}
 
-    def on_feedback(msg):
-        last_step["step"] = msg.feedback.step
-        print(feedback_line(msg.feedback), flush=True)
+    def on_feedback(feedback):
+        last_step["step"] = feedback.step
+        print(feedback_line(feedback), flush=True)
 
     goal = action.Goal(instructions=args.instructions, max_steps=args.max_steps)
-    sent = client.send_goal_async(goal, feedback_callback=on_feedback)
+    sent, _ = send_goal_with_feedback(node, client, action, goal, on_feedback)
     if not _spin_until(executor, sent.done, client, server, args.server_timeout):
         return 1
     handle = sent.result()
