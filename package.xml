@@ -17,6 +17,7 @@
   <exec_depend>action_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>unique_identifier_msgs</exec_depend>
   <!-- torch, mcap, gymnasium and the rest come from requirements.lock (pip), not from rosdep -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
