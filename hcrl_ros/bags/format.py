@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 import re
+import struct
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -144,14 +145,15 @@ def starts_with_header(definition: str) -> bool:
     return bool(types) and types[0] in ("std_msgs/Header", "std_msgs/msg/Header")
 
 
+_STAMP = {True: struct.Struct("<iI"), False: struct.Struct(">iI")}  # by "little-endian CDR" (struct: the hot path)
+
+
 def header_stamp_ns(data: bytes | memoryview) -> int | None:
     """Stamp (ns) of a CDR-serialized message whose first field is std_msgs/Header: sec (int32) and nanosec
     (uint32) right after the 4-byte encapsulation header. None when unset (0) or unreadable."""
     if len(data) < 12:
         return None
-    order = "little" if data[1] & 1 else "big"
-    sec = int.from_bytes(data[4:8], order, signed=True)
-    nsec = int.from_bytes(data[8:12], "little" if order == "little" else "big")
+    sec, nsec = _STAMP[bool(data[1] & 1)].unpack_from(data, 4)
     if sec < 0 or nsec >= 1_000_000_000 or (sec == 0 and nsec == 0):
         return None
     return sec * 1_000_000_000 + nsec
