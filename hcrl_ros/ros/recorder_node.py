@@ -284,6 +284,9 @@ def main(argv: list[str] | None = None) -> int:
 
 # ---------------------------------------------------------------------------------------------- benchmark
 BENCH_MODES = ("acked", "flood")
+# Issue 22: the acked run's recorded rate with nothing lost. A batched env node publishes 4 messages per episode
+# step (observation, termination, subtask, action: docs/design.md §2), so this is 5,000 episode-steps/s recorded.
+TARGET_ACKED_MSG_S = 20_000
 
 
 def _bench_one(mode: str, seconds: float, rate: float, compression: str, namespace: str, tmp: Path, env: dict,
@@ -415,8 +418,12 @@ def bench_recorder(seconds: float = 3.0, rate: float = 0.0, compression: str = "
     finally:
         if not keep:
             shutil.rmtree(tmp, ignore_errors=True)
+    acked = [run for run in runs if run["mode"] == "acked"]
+    target_met = (all(run["lost"] == 0 and run["bag_complete"] and run["recorded_rate_msg_s"] >= TARGET_ACKED_MSG_S
+                      for run in acked) if acked else None)
     return {"seconds": seconds, "compression": compression, "message_bytes": len(payloads[0]),
-            "writer_only_rate_msg_s": writer_rate, "runs": runs, "cpus": os.cpu_count(),
+            "writer_only_rate_msg_s": writer_rate, "runs": runs, "target_acked_msg_s": TARGET_ACKED_MSG_S,
+            "target_met": target_met, "cpus": os.cpu_count(),
             "load_average_1min": os.getloadavg()[0], "work_dir": str(tmp) if keep else None}
 
 
@@ -439,6 +446,9 @@ def format_bench(r: dict) -> str:
                      + (f"  longest ack wait {run['max_ack_wait_s'] * 1e3:.0f} ms" if run["max_ack_wait_s"] else "")
                      + ("" if run["bag_complete"] else "  BAG INCOMPLETE"))
     lines.append(f"  bag writer alone (no DDS){'':<14}{r['writer_only_rate_msg_s']:>7.0f} msg/s")
+    if r["target_met"] is not None:
+        lines.append(f"  target: acked >= {r['target_acked_msg_s']:,} msg/s recorded, none lost: "
+                     + ("met" if r["target_met"] else "NOT met"))
     return "\n".join(lines)
 
 
