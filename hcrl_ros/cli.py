@@ -265,6 +265,15 @@ def add_run_arguments(parser):
     add_arguments(parser)
 
 
+@command("soak", "hcrl_ros.ros.soak",
+         "soak test: N episodes through the nodes and the recorder, each kind of node killed and restarted once, "
+         "then every recorded episode checked with rosbags")
+def add_soak_arguments(parser):
+    from hcrl_ros.ros.soak import add_arguments  # no rclpy import: soak.py imports it only when running
+
+    add_arguments(parser)
+
+
 @command("send", "hcrl_ros.ros.send",
          "give the agent a task: one episode with an instruction list through the env node's action, "
          "feedback every step")

@@ -110,6 +110,9 @@ class EnvNode(RoundNode):
         self.seed = declare(self, "seed", 0, "seed of the world: maps, instruction lists, enemies", minimum=0)
         self.max_episodes = declare(self, "episodes", 0, "stop after this many episodes and idle until shut "
                                     "down (0: run until shut down)", minimum=0)
+        self.first_episode = declare(self, "first_episode", 0, "number of this node's first episode (a restarted "
+                                     "env continues its predecessor's numbering, so that episodes stay unique in "
+                                     "a bag)", minimum=0, maximum=2**32 - 1)
         instructions = declare(
             self, "instructions", "", "an explicit instruction list, e.g. 'Visit cow; Pick up all milk' ('': "
             "drawn from the split). Settable at run time: checked (solvable in the world), refused with the "
@@ -161,7 +164,7 @@ class EnvNode(RoundNode):
         image_rate = declare(self, "image_rate", 10.0, "most view/image pictures per second (0: off)", minimum=0.0)
         self.view = ViewPublisher(self, image_rate, self.adapter.draw) if image_rate > 0 else None
 
-        self.episode = 0            # episode number (counts resets of this node's world, from 0)
+        self.episode = self.first_episode  # episode number (counts resets of this node's world)
         self.current: tuple[int, int] | None = None  # (episode, step) of the observation awaiting an action
         self.answered = False
         self.last_key: tuple[int, int] | None = None  # key of the last action applied

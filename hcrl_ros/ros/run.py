@@ -68,9 +68,12 @@ def node_command(module: str, namespace: str, params: dict) -> list[str]:
 
 
 class NodeProcess:
-    def __init__(self, name: str, cmd: list[str], log_dir: Path):
+    """A node's process; `name` picks its stop stage (stop_system), `log_name` its log file (default `name`: a
+    restarted node logs beside its predecessor)."""
+
+    def __init__(self, name: str, cmd: list[str], log_dir: Path, log_name: str | None = None):
         self.name, self.cmd = name, cmd
-        self.log_path = log_dir / f"{name}.log"
+        self.log_path = log_dir / f"{log_name or name}.log"
         self._log = open(self.log_path, "wb")
         self.popen = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
                                       start_new_session=True, preexec_fn=_die_with_parent)
@@ -133,8 +136,16 @@ def stop_system(procs: list[NodeProcess], timeout: float) -> dict[str, int]:
     return codes
 
 
+def keep_discovery_local() -> None:
+    """ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST for the nodes and this process's monitor, unless the user set
+    the range (README.md, trust model)."""
+    if "ROS_AUTOMATIC_DISCOVERY_RANGE" not in os.environ and "ROS_LOCALHOST_ONLY" not in os.environ:
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+
 class Monitor:
-    """A node of this process: episode summaries (and, optionally, per-step actions and rewards)."""
+    """A node of this process: episode summaries, the first copy of each, with the wall-clock time it came
+    (`received_at`, time.time())."""
 
     def __init__(self, namespace: str):
         import rclpy
@@ -150,6 +161,7 @@ class Monitor:
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         self.node = Node("run_monitor", namespace=namespace, context=self.context)
         self.summaries: dict[int, object] = {}
+        self.received_at: dict[int, float] = {}
         self.order: list[int] = []
         self.node.create_subscription(M.EpisodeSummary, Q.EPISODE_SUMMARY_TOPIC, self._on_summary, Q.SUMMARY_QOS)
         from rclpy.experimental import EventsExecutor
@@ -160,6 +172,7 @@ class Monitor:
     def _on_summary(self, msg):
         if msg.episode not in self.summaries:
             self.summaries[msg.episode] = msg
+            self.received_at[msg.episode] = time.time()
             self.order.append(msg.episode)
 
     def spin_once(self, timeout: float) -> None:
@@ -244,8 +257,7 @@ def main(args) -> int:
         stop["signal"] = signum
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    if "ROS_AUTOMATIC_DISCOVERY_RANGE" not in os.environ and "ROS_LOCALHOST_ONLY" not in os.environ:
-        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # for the nodes and this process's monitor
+    keep_discovery_local()
     monitor = Monitor(namespace)
     observers = 1 if bag else 0  # passive subscribers of every round topic
     env_params = {"world": args.world, "split": args.split, "seed": args.seed, "episodes": args.episodes,
