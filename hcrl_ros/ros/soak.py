@@ -284,6 +284,8 @@ def main(args) -> int:
     except RuntimeError as err:  # a restarted node never came back
         failure = str(err)
     finally:
+        # the end is a window too: the episode in flight when a run is cut short is aborted ("shutdown")
+        windows.append({"node": "stop", "killed_at": time.time(), "start": time.time(), "end": float("inf")})
         codes = stop_system(list(procs.values()), STOP_TIMEOUT)
         monitor.drain()
         received = dict(monitor.received_at)
@@ -303,13 +305,15 @@ def main(args) -> int:
 
     for s in segments[:-1]:  # a killed recorder's bag: its readable messages as a complete bag
         repair_bag(s)
-    figures = check_bags(segments, args.episodes, spans, windows)
+    # interrupted (or failed): the episodes up to the last summary are checked
+    expected = args.episodes if args.episodes - 1 in received else max(received, default=-1) + 1
+    figures = check_bags(segments, expected, spans, windows)
     restarted_env = next((w for w in windows if w["node"] == "env"), None)
     served_after_env_restart = sum(1 for e in received if restarted_env and e >= restarted_env["first_episode"])
     result = {**figures, "summaries": len(received), "wall_clock_s": round(run_seconds, 1),
               "episodes_per_s": round(len(received) / run_seconds, 2), "check_s": round(time.time() - check_start, 1),
               "kills": [{k: (round(v - start, 2) if k in ("start", "end", "killed_at") else v)
-                         for k, v in w.items()} for w in windows],
+                         for k, v in w.items()} for w in windows[:-1]],
               "served_after_env_restart": served_after_env_restart, "bags": [str(s) for s in segments],
               "repaired": repaired, "log_dir": str(log_dir), "exit_codes": codes, "error": failure}
     ok = (failure is None and stop["signal"] is None and not figures["lost"] and not figures["duplicated"]
