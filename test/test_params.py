@@ -125,6 +125,7 @@ def test_a_bad_parameter_exits_2_with_one_line_and_leaves_nothing_behind(process
 # Every parameter of each node, with its type (the ones rclpy declares itself are left out).
 NODE_PARAMETERS = {
     "env": {"split": T.PARAMETER_STRING, "seed": T.PARAMETER_INTEGER, "episodes": T.PARAMETER_INTEGER,
+            "first_episode": T.PARAMETER_INTEGER,
             "world": T.PARAMETER_STRING, "instructions": T.PARAMETER_STRING,
             "num_instructions": T.PARAMETER_INTEGER, "max_steps": T.PARAMETER_INTEGER,
             "action_timeout": T.PARAMETER_DOUBLE, "resend_period": T.PARAMETER_DOUBLE,
