@@ -11,19 +11,19 @@ controller, recorder, that node is SIGKILLed `KILL_DELAY` s into the next episod
 - the recorder into a new bag (`segment_<k>` under --bag: a bag directory never takes a second recorder);
   the killed one's bag is completed with `hcrl bag repair` (bags.repair_bag) so that rosbags reads it. The
   episodes in flight while no recorder ran are marked `killed: recorder`.
-A kill's *window* runs from `margin` s before the SIGKILL (for the recorder the chunk in progress, up to its
-flush period) to the moment the restarted node's endpoints are all in the graph again; an episode whose span
-(from the previous summary to its own, by the monitor's clock) meets a window is *hit* by that kill.
+A kill's *window* runs from KILL_MARGIN s before the SIGKILL (for the recorder its flush period more: the
+chunk in progress) to the moment the restarted node's endpoints are all in the graph again; an episode whose
+span (from the previous summary to its own, by the monitor's clock) meets a window is *hit* by that kill.
 
 The check (check_bags; rosbags only, not hcrl_ros.bags' reader): per episode, observations of steps 0..n, each
-once, of one env run, done only at the last; termination, subtask and action answering every step before the
-last (the last one too unless the episode was aborted: a controller killed there); the episode's instruction
-list; its summary once, its steps / return / success those of the last observation (the return also the sum
-of the recorded rewards), an aborted one with a reason. A second copy of a message is a re-send (the env's
-`resend_period`, and the controllers' answers to it) when it is byte-identical and came at least half a
-resend period later; any other copy is a duplicate. An episode that is not whole is *lost* unless a kill hit
-it; lost, duplicated and inconsistent must all be 0 (exit status 1 otherwise), and the env restarted must
-have served episodes to the end.
+once, of one env run, done only at the last; termination, subtask and action for every step but a done or
+aborted last one; the episode's instruction list; its summary, its steps / return / success those of the
+last observation (the return also the sum of the recorded rewards), an aborted one with a reason. Copies of
+one (topic, episode, step) are compared by content (_Copies): the same content received again is a re-send
+(the env's `resend_period`, and the controllers' answers to it), in a later bag the latched history, and
+anything else (other content, one receipt written twice) a duplicate. An episode that is not whole is *lost*
+unless a kill hit it; lost, duplicated and aborted_without_kill must all be 0 (exit status 1 otherwise),
+and the restarted env must have been served.
 """
 from __future__ import annotations
 
@@ -44,7 +44,6 @@ MODULES = {"env": "env_node", "meta_controller": "meta_controller_node",
            "subtask_controller": "subtask_controller_node", "recorder": "recorder_node"}
 KILL_DELAY = 0.05      # s after a summary: the kill lands inside the next episode, not between two
 KILL_MARGIN = 0.5      # s before a kill that its window starts (messages in flight)
-RESEND_PERIOD = 0.5    # the env node's default resend_period
 FLUSH_PERIOD = 1.0     # the recorder's default flush period: a SIGKILL loses the chunk in progress
 READY_TIMEOUT = 120.0  # s for a restarted node's endpoints to appear (a loaded machine)
 ANSWERS = ("termination", "subtask", "action")
