@@ -12,7 +12,8 @@ controller, recorder, that node is SIGKILLed `KILL_DELAY` s into the next episod
   the killed one's bag is completed with `hcrl bag repair` (bags.repair_bag) so that rosbags reads it. The
   episodes in flight while no recorder ran are marked `killed: recorder`.
 A kill's *window* runs from KILL_MARGIN s before the SIGKILL (for the recorder its flush period more: the
-chunk in progress) to the moment the restarted node's endpoints are all in the graph again; an episode whose
+chunk in progress) to the moment the restarted node's endpoints are all in the graph again (for the
+recorder: until its bag holds a message of each round topic, as it matches each publisher in turn); an episode whose
 span (from the previous summary to its own, by the monitor's clock) meets a window is *hit* by that kill.
 
 The check (check_bags; rosbags only, not hcrl_ros.bags' reader): per episode, observations of steps 0..n, each
@@ -193,6 +194,20 @@ def check_bags(bags: list[Path], expected: int, spans: dict[int, tuple[float, fl
             "problems": {str(e): p for e, p in list(examples.items())[:20]}}
 
 
+def first_receipts(bag: Path) -> float:
+    """Wall-clock s by which a restarted recorder had received each round topic once (inf: not all): its
+    endpoints in the graph are not yet matched with every publisher, so a kill's window ends here."""
+    from rosbags.highlevel import AnyReader
+
+    first: dict[str, int] = {}
+    with AnyReader([bag]) as reader:
+        for conn, t, _ in reader.messages():
+            first.setdefault(conn.topic.rsplit("/", 1)[-1], t)
+            if all(topic in first for topic in ("observation",) + ANSWERS):
+                return max(first[topic] for topic in ("observation",) + ANSWERS) / 1e9
+    return float("inf")
+
+
 # ---------------------------------------------------------------------------------------------- the run
 def _endpoints(monitor: Monitor, topics: list[str], node_name: str) -> set[bytes]:
     """Gids of `node_name`'s publishers and subscriptions on `topics`, as the monitor's graph shows them."""
@@ -304,6 +319,9 @@ def main(args) -> int:
 
     for s in segments[:-1]:  # a killed recorder's bag: its readable messages as a complete bag
         repair_bag(s)
+    recorder_kills = [w for w in windows if w["node"] == "recorder"]
+    for w, later in zip(recorder_kills, segments[1:]):
+        w["end"] = max(w["end"], first_receipts(later))
     # interrupted (or failed): the episodes up to the last summary are checked
     expected = args.episodes if args.episodes - 1 in received else max(received, default=-1) + 1
     figures = check_bags(segments, expected, spans, windows)
