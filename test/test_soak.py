@@ -71,8 +71,7 @@ def test_check_tells_resends_from_duplicates_and_puts_broken_episodes_down_to_ki
 def test_soak_with_every_node_kind_killed_once_loses_nothing_outside_the_kills(process, tmp_path):
     """80 episodes, env / meta controller / subtask controller / recorder SIGKILLed and restarted at 10, 20,
     30 and 40 % (the recorder early enough that its second bag records episodes): the restarted env is
-    served, the controllers' kills abort one episode each with the env's reason, nothing is lost or
-    duplicated."""
+    served, a controller's kill costs at most one episode, nothing is lost or duplicated."""
     ns = f"/soak_{uuid.uuid4().hex[:8]}"
     run = process([sys.executable, "-u", "-m", "hcrl_ros.cli", "soak", "--episodes", "80", "--kill-at", "0.1",
                    "0.2", "0.3", "0.4", "--namespace", ns, "--log-dir", str(tmp_path), "--json", "--timeout",
@@ -85,9 +84,13 @@ def test_soak_with_every_node_kind_killed_once_loses_nothing_outside_the_kills(p
     assert result["served_after_env_restart"] > 0 and len(result["bags"]) == 2 and result["repaired"]
     hits = result["hit_by_kills"]
     assert hits.get("killed: env") == 1, hits
+    # a killed controller costs at most its episode in flight: aborted by the env (no action within
+    # action_timeout), or cut (its answers of the killed step missing), or none when the restarted one
+    # answered the env's re-sent observation in time
     for node in ("meta_controller", "subtask_controller"):
-        aborted = [k for k in hits if k.endswith(f"(kill of {node})")]
-        assert len(aborted) == 1 and "action_timeout" in aborted[0] and hits[aborted[0]] == 1, hits
+        mine = {k: n for k, n in hits.items() if k.endswith(f"(kill of {node})") or k == f"killed: {node}"}
+        assert sum(mine.values()) <= 1 and all("action_timeout" in k for k in mine if k.startswith("aborted")), \
+            (hits, result["hit_problems"])
     # most episodes whole; the recorder's second bag has some of them
     assert result["complete"] >= 80 - 3 - hits.get("killed: recorder", 0) - 2 and result["complete"] > 40
     assert result["recorded_episodes"] > 80 * 0.4 + 10

@@ -166,7 +166,7 @@ def check_bags(bags: list[Path], expected: int, spans: dict[int, tuple[float, fl
     episodes, counts = read_bags(bags)
     by_state: Counter = Counter()
     hit: Counter = Counter()
-    lost, inconsistent, examples = [], [], {}
+    lost, inconsistent, examples, hit_problems = [], [], {}, {}
     copies, steps = Counter(), 0
     for e in sorted(set(range(expected)) | set(episodes)):
         state, problems, c = check_episode(episodes[e]) if e in episodes else ("broken", ["not recorded"], Counter())
@@ -180,6 +180,7 @@ def check_bags(bags: list[Path], expected: int, spans: dict[int, tuple[float, fl
                 hit[f"{state} (kill of {killer})" if killer else f"{state} (no kill)"] += 1
         elif killer:
             hit[f"killed: {killer}"] += 1
+            hit_problems.setdefault(str(e), problems)
         else:
             lost.append(e)
             examples.setdefault(e, problems)
@@ -191,7 +192,8 @@ def check_bags(bags: list[Path], expected: int, spans: dict[int, tuple[float, fl
             "messages_by_topic": counts, "hit_by_kills": dict(hit), "lost": len(lost),
             "lost_episodes": lost[:20], "aborted_without_kill": len(inconsistent),
             "duplicated": copies["duplicated"], "resent": copies["resent"], "latched_copies": copies["latched"],
-            "problems": {str(e): p for e, p in list(examples.items())[:20]}}
+            "problems": {str(e): p for e, p in list(examples.items())[:20]},
+            "hit_problems": dict(list(hit_problems.items())[:20])}
 
 
 def first_receipts(bag: Path) -> float:
