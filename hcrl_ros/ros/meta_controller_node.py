@@ -126,6 +126,7 @@ class MetaControllerNode(RoundNode):
         self.policy = self.world_policies.get("original")
 
         self.subtask_pub = self.create_publisher(M.SubtaskArguments, SUBTASK_TOPIC, ROUND_QOS)
+        self.round_publishers = (self.subtask_pub,)
         self.create_subscription(M.InstructionList, INSTRUCTIONS_TOPIC, self._on_instructions, LATCHED_READER_QOS)
         self.create_subscription(M.Observation, OBSERVATION_TOPIC, self._on_observation, ROUND_QOS)
         self.create_subscription(M.Termination, TERMINATION_TOPIC, self._on_termination, ROUND_QOS)

@@ -41,7 +41,7 @@ from rclpy.node import Node
 
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.params import declare
-from hcrl_ros.ros.qos import DEFAULT_NAMESPACE, publish_with_retry, wait_for_subscribers
+from hcrl_ros.ros.qos import DEFAULT_NAMESPACE, publish_with_retry, wait_until
 
 REJECT_KINDS = ("stale", "duplicate", "out_of_order", "invalid", "mismatched")
 ACK_TIMEOUT = 3.5  # s: one heartbeat period of Fast DDS (3 s) and some
@@ -164,7 +164,8 @@ class RoundNode(Node):
         self.run_changes = 0            # times the observations' run id changed (an env restarted)
         self.episode_digest = ""        # instructions_digest of the episode of the observations followed
         self.spec = C.SPEC_2D           # the world of the observations followed: what the answers' ids name
-        self._match_deadline = (None, 0.0)  # (episode, monotonic s): when its first answers stop waiting for peers
+        self._matched_episode = None  # the episode whose first answers waited for their peers
+        self.round_publishers: tuple = ()  # the node's answers' publishers (set by the node): matched together
         self.world_policies: WorldPolicies | None = None  # a controller's: sets self.policy per observation
 
     def count_round(self) -> None:
@@ -192,20 +193,19 @@ class RoundNode(Node):
             return False
 
     def publish_matched(self, pub, msg) -> bool:
-        """Publish; at an episode's first step, first wait for the topic's `self.min_subscribers` peers, so that
-        no peer misses the episode's first answer. The node's answers of that step share one `match_timeout`:
-        waits one after another (termination, then action) would add up past the env's action_timeout."""
-        if msg.step == 0 and pub.get_subscription_count() < self.min_subscribers:
-            if self._match_deadline[0] != msg.episode:
-                self._match_deadline = (msg.episode, time.monotonic() + self.match_timeout)
-            left = max(0.0, self._match_deadline[1] - time.monotonic())
-            matched = left > 0 and wait_for_subscribers(pub, self.min_subscribers, left)
-        else:
-            matched = True
-        if not matched:
-            self.get_logger().warning(
-                f"{pub.topic_name} has {pub.get_subscription_count()}/{self.min_subscribers} subscribers after "
-                f"{self.match_timeout:g} s; publishing anyway")
+        """Publish; at an episode's first step, first wait (up to `self.match_timeout`) until each of the node's
+        round publishers has its `self.min_subscribers` peers, so that no peer misses the episode's first
+        answers. All of them at once: waits one after another (termination, then action) would add up past the
+        env's action_timeout, and a late-matched action writer would lose a recorder the first actions."""
+        publishers = self.round_publishers or (pub,)
+        if msg.step == 0 and self._matched_episode != msg.episode:
+            self._matched_episode = msg.episode
+            if not wait_until(lambda: all(p.get_subscription_count() >= self.min_subscribers for p in publishers),
+                              self.match_timeout, 0.005):
+                short = [f"{p.topic_name} {p.get_subscription_count()}/{self.min_subscribers}" for p in publishers
+                         if p.get_subscription_count() < self.min_subscribers]
+                self.get_logger().warning(f"subscribers after {self.match_timeout:g} s: {', '.join(short)}; "
+                                          "publishing anyway")
         return self.publish(pub, msg)
 
     # -- receiving

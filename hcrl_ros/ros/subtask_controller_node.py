@@ -55,6 +55,7 @@ class SubtaskControllerNode(RoundNode):
 
         self.termination_pub = self.create_publisher(M.Termination, TERMINATION_TOPIC, ROUND_QOS)
         self.action_pub = self.create_publisher(M.Action, ACTION_TOPIC, ROUND_QOS)
+        self.round_publishers = (self.termination_pub, self.action_pub)
         self.create_subscription(M.Observation, OBSERVATION_TOPIC, self._on_observation, ROUND_QOS)
         self.create_subscription(M.SubtaskArguments, SUBTASK_TOPIC, self._on_subtask, ROUND_QOS)
 
