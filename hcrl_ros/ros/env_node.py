@@ -122,8 +122,9 @@ class EnvNode(RoundNode):
         self.max_steps = declare(self, "max_steps", 0, "step limit of an episode (0: the split's, Table 8, scaled "
                                  "for longer lists)",
                                  minimum=0, maximum=MAX_STEP_LIMIT)
-        self.action_timeout = declare(self, "action_timeout", 3.0, "seconds to wait for an action; then the "
-                                      "episode is aborted and the next one starts", above=0.0)
+        self.action_timeout = declare(self, "action_timeout", 3.0, "seconds to wait for an action (the run's first: "
+                                      "peer_timeout, if longer); then the episode is aborted and the next one "
+                                      "starts", above=0.0)
         # A receiver drops the copy (same episode and step) but answers it again, so a message lost while
         # discovery was still matching the endpoints (or on an overloaded machine) costs this, not the episode.
         self.resend_period = declare(self, "resend_period", 0.5, "publish the current observation again after "
@@ -133,7 +134,7 @@ class EnvNode(RoundNode):
                             "matched subscriptions", minimum=0)
         self.min_subscribers = 2 + observers
         self.peer_timeout = declare(self, "peer_timeout", 30.0, "log an error when peers are still missing "
-                                    "after this many seconds", above=0.0)
+                                    "after this many seconds; also the run's first round's action timeout", above=0.0)
         self.trajectory_log = declare(
             self, "trajectory_log", "", "a file to append one JSON line per finished episode to: the actions "
             "the env applied, as they arrived, and the rewards ({episode, actions, rewards, steps, "
@@ -264,7 +265,10 @@ class EnvNode(RoundNode):
         self.current = (info.episode, info.step)
         self.answered = info.done
         self._published_at = time.monotonic()
-        self.deadline = self._published_at + self.action_timeout
+        # The run's first round also waits for the controllers to discover each other (seconds on a loaded
+        # machine; the observation is re-sent meanwhile): action_timeout counts once answers have come.
+        self.deadline = self._published_at + (self.action_timeout if self.rounds else max(self.action_timeout,
+                                                                                           self.peer_timeout))
         self._resend_at = self._published_at + self.resend_period if self.resend_period > 0 else float("inf")
         self.publish(self.obs_pub, msg)
         if self.camera_pub is not None:  # the observation's own image, for image tools
@@ -467,8 +471,9 @@ class EnvNode(RoundNode):
         if self.phase == "running":
             now = time.monotonic()
             if not self.answered and now > self.deadline:
+                waited = self.action_timeout if self.rounds else max(self.action_timeout, self.peer_timeout)
                 self.abort(f"no action for episode {self.current[0]} step {self.current[1]} "
-                           f"within action_timeout={self.action_timeout:g} s")
+                           f"within {'action_timeout' if self.rounds else 'peer_timeout'}={waited:g} s")
             elif not self.answered and now > self._resend_at:
                 self._resend_at = now + self.resend_period
                 if self.resent == 0:
