@@ -8,8 +8,6 @@ Gymnasium when `hcrl_ros.world.gym_env` is imported, or at once if Gymnasium is 
 """
 from __future__ import annotations
 
-import sys
-
 from .ansi import parse_layout, render_ansi, render_observation
 from .experts import AGENTS, ExpertAgent, cost_to_go, events_from_observations, scripted_subtasks, subtask_expert
 from .generation import Episodes, generate, required_objects
@@ -19,31 +17,11 @@ from .tasks import (
     UNSEEN_INSTRUCTIONS, UNSEEN_SUBTASKS, VALIDATION_INSTRUCTIONS, VALIDATION_SUBTASKS, Instruction, Split,
     get_split, parse_instruction, parse_instruction_list,
 )
+from .gym_registration import gym_env_hooks
 from .world import BatchedWorld, StepInfo, WorldConfig, subtask_done
 
 ENV_ID = "hcrl_ros/InstructionGrid-v0"
-
-
-def register_envs() -> None:
-    """Register `hcrl_ros/InstructionGrid-v0` with Gymnasium (idempotent; imports gymnasium)."""
-    from gymnasium.envs.registration import register, registry
-
-    if ENV_ID not in registry:
-        register(id=ENV_ID, entry_point="hcrl_ros.world.gym_env:InstructionGridEnv")
-
-
-def __getattr__(name):  # lazy: only this name needs gymnasium
-    if name == "InstructionGridEnv":
-        from .gym_env import InstructionGridEnv
-        return InstructionGridEnv
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-if sys.modules.get("gymnasium") is not None:
-    try:
-        register_envs()
-    except ImportError:  # a broken gymnasium must not break the world
-        pass
+register_envs, __getattr__ = gym_env_hooks(ENV_ID, "hcrl_ros.world.gym_env", "InstructionGridEnv")
 
 __all__ = [
     "ACTIONS", "AGENTS", "ALL_INSTRUCTIONS", "ALL_SUBTASKS", "BatchedWorld", "CHANNELS", "ENV_ID", "Episodes",

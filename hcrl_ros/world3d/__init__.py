@@ -7,7 +7,7 @@ of that name and registered as the 2D one is (see `hcrl_ros.world`).
 """
 from __future__ import annotations
 
-import sys
+from hcrl_ros.world.gym_registration import gym_env_hooks
 
 from .blocks import ACTIONS, COLOURS, NUM_ACTIONS, TARGET_COLOURS
 from .generation import Episodes3D, generate
@@ -19,32 +19,11 @@ from .tasks import (
 from .world import BatchedWorld3D, World3DConfig
 
 ENV_ID = "hcrl_ros/InstructionBlocks3D-v0"
-
-
-def register_envs() -> None:
-    """Register `hcrl_ros/InstructionBlocks3D-v0` with Gymnasium (idempotent; imports gymnasium)."""
-    from gymnasium.envs.registration import register, registry
-
-    if ENV_ID not in registry:
-        register(id=ENV_ID, entry_point="hcrl_ros.world3d.gym_env:InstructionBlocks3DEnv")
-
-
-def __getattr__(name):  # lazy: only this name needs gymnasium
-    if name == "InstructionBlocks3DEnv":
-        from .gym_env import InstructionBlocks3DEnv
-        return InstructionBlocks3DEnv
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-if sys.modules.get("gymnasium") is not None:
-    try:
-        register_envs()
-    except ImportError:  # a broken gymnasium must not break the world
-        pass
+register_envs, __getattr__ = gym_env_hooks(ENV_ID, "hcrl_ros.world3d.gym_env", "InstructionBlocks3DEnv")
 
 __all__ = [
     "ACTIONS", "ALL_INSTRUCTIONS", "BatchRenderer", "BatchedWorld3D", "COLOURS", "ENV_ID", "Episodes3D",
     "IMAGE_SIZE", "Instruction3D", "InstructionBlocks3DEnv", "NUM_ACTIONS", "SEEN_INSTRUCTIONS", "SPLITS",
-    "Split3D", "TARGET_COLOURS", "UNSEEN_INSTRUCTIONS", "World3DConfig", "check_poses", "generate", "get_split", "parse_instruction",
-    "parse_instruction_list", "reference_render", "register_envs",
+    "Split3D", "TARGET_COLOURS", "UNSEEN_INSTRUCTIONS", "World3DConfig", "check_poses", "generate", "get_split",
+    "parse_instruction", "parse_instruction_list", "reference_render", "register_envs",
 ]
