@@ -1,7 +1,6 @@
 """Parameter-prediction layers, the subtask controller (both architectures), the teachers, and the config."""
 import dataclasses
 
-import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F

@@ -1,5 +1,4 @@
 """The meta controller's memory, pointer and update schemes (paper section 5, Algorithms 1-2, Eq. 7)."""
-import numpy as np
 import pytest
 import torch
 

@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.serialization import deserialize_message, serialize_message
 

@@ -222,7 +222,7 @@ def test_separate_termination_from_scratch_regularizes_both_embeddings(tmp_path)
 def test_meta_imitation_improves_success_on_one_instruction(tmp_path):
     """A few imitation iterations of the meta controller on the shipped subtask controller."""
     from hcrl_ros.agents.meta_controller import MetaController
-    from hcrl_ros.training.meta import MetaRunOptions, MetaTrainingConfig, evaluate_meta, train_meta
+    from hcrl_ros.training.meta import MetaRunOptions, MetaTrainingConfig, train_meta
 
     subtask = SubtaskController.load("models/subtask_controller.pt")
     cfg = MetaTrainingConfig(curriculum_lengths=(1,), teacher_drive_iterations=20)
