@@ -38,6 +38,10 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Termination.msg"
   "msg/Action.msg"
   "msg/EpisodeSummary.msg"
+  "msg/ObservationBatch.msg"
+  "msg/TerminationBatch.msg"
+  "msg/SubtaskArgumentsBatch.msg"
+  "msg/ActionBatch.msg"
   "action/ExecuteInstructions.action"
   DEPENDENCIES std_msgs sensor_msgs action_msgs
 )

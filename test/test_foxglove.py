@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from hcrl_ros import bags as B
-from hcrl_ros.ros.qos import CAMERA_TOPICS, RECORDED_TOPICS
+from hcrl_ros.ros.qos import BATCH_TOPICS, CAMERA_TOPICS, RECORDED_TOPICS
 
 ROOT = Path(__file__).resolve().parents[1]
 FOXGLOVE_SOURCE = ROOT / "test" / "foxglove"
@@ -128,7 +128,7 @@ def test_foxglove_decodes_every_message_of_an_hcrl_run_bag(process, tmp_path, fo
     ours, theirs = check_every_message_matches(foxglove, bag)
     counts = {t["topic_metadata"]["name"]: t["message_count"]
               for t in B.read_metadata(bag)["topics_with_message_count"]}
-    recorded_2d = set(RECORDED_TOPICS) - set(CAMERA_TOPICS)  # the camera is the 3D world's
+    recorded_2d = set(RECORDED_TOPICS) - set(CAMERA_TOPICS) - set(BATCH_TOPICS)  # 3D world, batched rounds
     assert {f"{ns}/{name}" for name in recorded_2d} <= set(counts), counts  # every topic, the view too
     assert counts[f"{ns}/view/image"] > 0, counts
     # rosbags, a reader of its own, decodes every message of the same bag to the same values

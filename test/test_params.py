@@ -108,7 +108,8 @@ def test_a_bad_parameter_exits_2_with_one_line_and_leaves_nothing_behind(process
          "parameter compression: 'nonsense' is not allowed: must be one of: zstd, lz4, none"),
         ("recorder_node", [f"bag_path:={tmp_path / 'topic'}", "topics:=[observation, nonsense]"],
          "parameter topics: ['observation', 'nonsense'] is not allowed: unknown topic 'nonsense' (known: "
-         "observation, instructions, termination, subtask, action, episode_summary, view/image, camera/image_raw, or "
+         "observation, instructions, termination, subtask, action, episode_summary, observation_batch, "
+         "termination_batch, subtask_batch, action_batch, view/image, camera/image_raw, or "
          "their full names under /hcrl_bad_params)"),
     ]
     # all at once: each is mostly the start of a Python process with rclpy
@@ -125,7 +126,7 @@ def test_a_bad_parameter_exits_2_with_one_line_and_leaves_nothing_behind(process
 # Every parameter of each node, with its type (the ones rclpy declares itself are left out).
 NODE_PARAMETERS = {
     "env": {"split": T.PARAMETER_STRING, "seed": T.PARAMETER_INTEGER, "episodes": T.PARAMETER_INTEGER,
-            "first_episode": T.PARAMETER_INTEGER,
+            "first_episode": T.PARAMETER_INTEGER, "batch": T.PARAMETER_INTEGER,
             "world": T.PARAMETER_STRING, "instructions": T.PARAMETER_STRING,
             "num_instructions": T.PARAMETER_INTEGER, "max_steps": T.PARAMETER_INTEGER,
             "action_timeout": T.PARAMETER_DOUBLE, "resend_period": T.PARAMETER_DOUBLE,
@@ -135,7 +136,7 @@ NODE_PARAMETERS = {
     "meta_controller": {"policy": T.PARAMETER_STRING, "enemy_aware": T.PARAMETER_BOOL,
                         "checkpoint": T.PARAMETER_STRING, "match_timeout": T.PARAMETER_DOUBLE,
                         "observers": T.PARAMETER_INTEGER, "decide_early": T.PARAMETER_BOOL,
-                        "precision": T.PARAMETER_STRING,
+                        "precision": T.PARAMETER_STRING, "max_batch": T.PARAMETER_INTEGER,
                         "status_period": T.PARAMETER_DOUBLE},
     "subtask_controller": {"policy": T.PARAMETER_STRING, "checkpoint": T.PARAMETER_STRING,
                            "match_timeout": T.PARAMETER_DOUBLE, "observers": T.PARAMETER_INTEGER,

@@ -52,6 +52,10 @@ The episode's instruction list is the one its observations name: the same run id
 episode (a spoofer's, another env's); they are dropped and counted (report.mismatched_lists). A recording made
 before observations carried the binding has one list per episode, which is used.
 
+A batched run's bag (the env's batch > 1: ObservationBatch, TerminationBatch, SubtaskArgumentsBatch, ActionBatch)
+is split back into the same per-episode messages: each element is grouped as the single message it is, so
+every reader here takes a batched bag as a single one.
+
 Identical copies of a message (the env re-sends an observation that got no answer, and the controllers
 their answers) are expected and dropped (report.duplicates). An episode whose EpisodeSummary is missing but
 whose terminal observation is there is complete (the summary is only a cross-check) and counted in
@@ -99,6 +103,14 @@ _PART_OF_TYPE = {
     "hcrl_msgs/msg/EpisodeSummary": "summary",
 }
 _ROUND_PARTS = ("observations", "terminations", "subtasks", "actions")
+# The batched rounds' messages (docs/design.md §2): each element is the single protocol's message, and is
+# grouped as one: the part it goes to and the fields that hold the elements.
+_BATCH_OF_TYPE = {
+    "hcrl_msgs/msg/ObservationBatch": ("observations", ("observations", "finished")),
+    "hcrl_msgs/msg/TerminationBatch": ("terminations", ("terminations",)),
+    "hcrl_msgs/msg/SubtaskArgumentsBatch": ("subtasks", ("subtasks",)),
+    "hcrl_msgs/msg/ActionBatch": ("actions", ("actions",)),
+}
 
 
 def _content(part: str, msg) -> tuple:
@@ -216,7 +228,8 @@ class EpisodeGrouping:
 
     def __init__(self, paths, *, on_damage: str = "warn", topics: Iterable[str] | None = None):
         # only the protocol's types are decoded: a bag's other topics (the env's view/image) are skipped
-        self.reader = BagReader(paths, topics=topics, types=_PART_OF_TYPE, decode=True, on_damage=on_damage)
+        self.reader = BagReader(paths, topics=topics, types={**_PART_OF_TYPE, **_BATCH_OF_TYPE}, decode=True,
+                                on_damage=on_damage)
         self.late = 0
         self.late_summaries: list[tuple[str, object]] = []
 
@@ -230,27 +243,35 @@ class EpisodeGrouping:
         # observation (seen with `hcrl run`). So an episode is handed out only once its file has observations
         # of the episode after next, or at the end; a message that comes later still is dropped and counted.
         # Only observations move on: anyone can publish an instruction list for any episode number.
+        # A batched run's episodes overlap (B in flight, numbers far apart): one of them is handed out once
+        # two observation batches of its file have come without it (it ended or was aborted).
         open_episodes: dict[tuple[str, int], RecordedEpisode] = {}
         handed_out: set[tuple[str, int]] = set()
         observed: dict[str, int] = {}  # file -> the latest episode number of its observations
+        batches: dict[str, int] = {}   # file -> observation batches read
+        last_batch: dict[tuple[str, int], int] = {}  # a batched episode -> the last batch that held it
         for m in self.reader:
+            if m.type in _BATCH_OF_TYPE and m.message is not None:
+                part, fields = _BATCH_OF_TYPE[m.type]
+                elements = [e for f in fields for e in getattr(m.message, f)]
+                if part == "observations":
+                    count = batches[m.file] = batches.get(m.file, 0) + 1
+                    last_batch.update(((m.file, int(e.episode)), count) for e in elements)
+                for e in elements:
+                    self._add(open_episodes, handed_out, m.file, m.type, part, e)
+                if part == "observations":
+                    gone = [k for k, c in last_batch.items() if k[0] == m.file and c <= count - 2]
+                    for k in sorted(gone, key=lambda k: k[1]):
+                        del last_batch[k]
+                        if k in open_episodes:
+                            handed_out.add(k)
+                            yield open_episodes.pop(k)
+                continue
             part = _PART_OF_TYPE.get(m.type)
             if part is None or m.message is None:
                 continue
+            self._add(open_episodes, handed_out, m.file, m.type, part, m.message)
             number = int(m.message.episode)
-            key = (m.file, number)
-            ep = open_episodes.get(key)
-            if ep is None:
-                if key in handed_out and part == "summary":
-                    self.late_summaries.append((m.file, m.message))
-                    continue
-                if key in handed_out:
-                    self.late += 1
-                    log.warning("%s: a %s of episode %d came after the episode was handed out; dropped",
-                                m.file, m.type.rsplit("/", 1)[-1], number)
-                    continue
-                ep = open_episodes[key] = RecordedEpisode(m.file, number)
-            ep.add(part, m.message)
             if part == "observations" and number > observed.get(m.file, -1):
                 observed[m.file] = number
                 done = [k for k in open_episodes if k[0] == m.file and k[1] < number - 1]
@@ -258,6 +279,24 @@ class EpisodeGrouping:
                     handed_out.add(k)
                     yield open_episodes.pop(k)
         yield from sorted(open_episodes.values(), key=lambda e: (e.source, e.episode))
+
+    def _add(self, open_episodes, handed_out, file: str, type_name: str, part: str, message):
+        """Put a message into its episode's group (one handed out already: a late message is dropped and
+        counted, a late summary kept)."""
+        number = int(message.episode)
+        key = (file, number)
+        ep = open_episodes.get(key)
+        if ep is None:
+            if key in handed_out and part == "summary":
+                self.late_summaries.append((file, message))
+                return
+            if key in handed_out:
+                self.late += 1
+                log.warning("%s: a %s of episode %d came after the episode was handed out; dropped",
+                            file, type_name.rsplit("/", 1)[-1], number)
+                return
+            ep = open_episodes[key] = RecordedEpisode(file, number)
+        ep.add(part, message)
 
 
 def iter_episodes(paths, *, on_damage: str = "warn", topics: Iterable[str] | None = None

@@ -54,31 +54,40 @@ def policy_parameters(agent: str) -> tuple[dict, dict]:
 
 def reference_episodes(episodes: int, *, split: str = "train", seed: int = 0, enemy_aware: bool = True,
                        instructions: str = "", num_instructions: int = 0, max_steps: int = 0,
-                       forgiving: bool = False) -> list[dict]:
-    """The first `episodes` episodes of BatchedWorld(1, the env node's config, seed) played in-process by
-    ExpertAgent (Near-Optimal, or Shortest-Path without enemy_aware): actions, rewards, return, success."""
+                       forgiving: bool = False, batch: int = 1) -> list[dict]:
+    """The first `episodes` episodes of BatchedWorld(batch, the env node's config, seed) played in-process by
+    ExpertAgent (Near-Optimal, or Shortest-Path without enemy_aware), numbered as the env node numbers them
+    (a row's next episode gets the next number, rows in order; once all have started, a row that finishes
+    idles on no-ops, as the env node's does): actions, rewards, return, success, in episode order."""
     from hcrl_ros.ros.worlds import world_config
     from hcrl_ros.world.experts import ExpertAgent
     from hcrl_ros.world.world import BatchedWorld
 
     config = world_config(split, instructions, num_instructions, max_steps, forgiving)
-    world = BatchedWorld(1, config, seed)
+    world = BatchedWorld(batch, config, seed)
     world.reset()
     agent = ExpertAgent("near-optimal" if enemy_aware else "shortest-path")
-    out = []
-    for _ in range(episodes):
-        actions, rewards = [], []
-        while True:
-            a = agent.act(world)
-            _, reward, done, info = world.step(a)
-            actions.append(int(a[0]))
-            rewards.append(float(reward[0]))
-            if done[0]:
-                out.append({"actions": actions, "rewards": rewards, "steps": int(info.steps[0]),
-                            "episode_return": float(info.episode_return[0]), "success": bool(info.success[0]),
-                            "instructions_completed": int(info.instructions_completed[0])})
-                break
-    return out
+    rows = list(range(min(batch, episodes))) + [-1] * max(0, batch - episodes)  # row -> episode (-1: idle)
+    started = len([e for e in rows if e >= 0])
+    steps = {e: ([], []) for e in rows if e >= 0}
+    out: dict[int, dict] = {}
+    while len(out) < episodes:
+        a = agent.act(world)
+        a[np.array(rows) < 0] = 0
+        _, reward, done, info = world.step(a)
+        for i, e in enumerate(rows):
+            if e < 0:
+                continue
+            steps[e][0].append(int(a[i]))
+            steps[e][1].append(float(reward[i]))
+            if done[i]:
+                out[e] = {"actions": steps[e][0], "rewards": steps[e][1], "steps": int(info.steps[i]),
+                          "episode_return": float(info.episode_return[i]), "success": bool(info.success[i]),
+                          "instructions_completed": int(info.instructions_completed[i])}
+                rows[i] = started if started < episodes else -1
+                if rows[i] >= 0:
+                    steps[started], started = ([], []), started + 1
+    return [out[e] for e in range(episodes)]
 
 
 def in_process_rate(rounds: int, seed: int = 0, agent: str = "experts") -> dict:

@@ -14,6 +14,8 @@ Publishes (relative names, under the node's namespace, default /hcrl):
                                               64 x 64, frame_id hcrl_camera, the observation's stamp)
 Subscribes:
   action           hcrl_msgs/Action           the answer to the current observation, (episode, step) keyed
+With batch B > 1 (hcrl_ros/ros/env_batch.py), observation_batch (ObservationBatch) and action_batch
+(ActionBatch) replace observation and action: B episodes a round, each with its own list and summary.
 Serves the action:
   execute_instructions  hcrl_msgs/ExecuteInstructions  give the agent a task (`hcrl send`, `ros2 action
                    send_goal`): a goal ends the episode in progress (aborted, "preempted by goal") and runs one
@@ -23,7 +25,7 @@ Serves the action:
                    once with reason "invalid: <why>". Between goals the env runs as it does without
                    them (lists drawn from the split, or the `instructions` parameter's)
 
-Parameters: world, split, seed, episodes, instructions, num_instructions, max_steps, action_timeout,
+Parameters: world, batch, split, seed, episodes, instructions, num_instructions, max_steps, action_timeout,
 resend_period, observers, peer_timeout, trajectory_log, image_rate, status_period; `ros2 param describe /hcrl/env NAME`
 gives each one's type, range and meaning (declared in EnvNode.__init__, with its default). All are read-only
 but `instructions` (checked when set, a bad list refused with the reason; a good one applies from the next
@@ -66,14 +68,16 @@ from hcrl_ros.ros.params import declare
 from hcrl_ros.ros.qos import (
     ACTION_FEEDBACK_QOS, ACTION_TOPIC, CAMERA_IMAGE_TOPIC, CAMERA_QOS, EPISODE_SUMMARY_TOPIC,
     EXECUTE_INSTRUCTIONS_ACTION, INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC,
-    SUMMARY_QOS, TERMINATION_TOPIC,
+    SUBTASK_BATCH_TOPIC, SUMMARY_QOS, TERMINATION_BATCH_TOPIC, TERMINATION_TOPIC, latched_qos,
 )
+from hcrl_ros.ros.env_batch import BatchRounds
 from hcrl_ros.ros.view import ViewPublisher
 from hcrl_ros.ros.worlds import world_adapter
 from hcrl_ros.world.tasks import MAX_LIST_LENGTH, SPLITS
 from hcrl_ros.world.world import WorldConfig
 
 MAX_STEP_LIMIT = 2**16 - 1  # InstructionList.max_steps is a uint16
+MAX_BATCH = 1024
 
 
 def _writable_file(path: str) -> str | None:
@@ -105,6 +109,9 @@ class EnvNode(RoundNode):
                                   "missing targets are placed again); 3d: the 3D block world (docs/design.md §8)",
                                   choices=WORLDS)
         self.adapter = world_adapter(self.world_name)
+        self.batch = declare(self, "batch", 1, "episodes stepped together: 1, the single protocol; B > 1, one "
+                             "ObservationBatch of B episodes per round on the batch topics (docs/design.md §2, "
+                             "'Batched rounds'; 2D worlds, no goals, no view)", minimum=1, maximum=MAX_BATCH)
         self.split = declare(self, "split", "train", "task split the episodes are drawn from (Table 8; 3D world: "
                              "train, test1, test2, Table 3)", choices=tuple(SPLITS))
         self.seed = declare(self, "seed", 0, "seed of the world: maps, instruction lists, enemies", minimum=0)
@@ -138,31 +145,43 @@ class EnvNode(RoundNode):
             self, "trajectory_log", "", "a file to append one JSON line per finished episode to: the actions "
             "the env applied, as they arrived, and the rewards ({episode, actions, rewards, steps, "
             "episode_return, success, aborted}); '': off", check=_writable_file)
+        if self.batch > 1 and (self.adapter.camera or self.trajectory_log):
+            raise ValueError(f"env: batch {self.batch} > 1 runs the 2D worlds only, without trajectory_log "
+                             f"(world={self.world_name!r}, trajectory_log={self.trajectory_log!r})")
         self._traj_actions: list[int] = []
         self._traj_rewards: list[float] = []
         try:
             config = self._config(instructions)
         except ValueError as err:
             raise ValueError(f"env: bad parameters: {err}") from None
-        self.world = self.adapter.new_world(config, self.seed)
+        self.world = (self.adapter.new_world(config, self.seed) if self.batch == 1
+                      else self.adapter.new_world(config, self.seed, batch=self.batch))
         self.world.reset()
         self._pending_config: WorldConfig | None = None
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
-        self.obs_pub = self.create_publisher(M.Observation, OBSERVATION_TOPIC, ROUND_QOS)
-        self.instructions_pub = self.create_publisher(M.InstructionList, INSTRUCTIONS_TOPIC, LATCHED_QOS)
+        self.instructions_pub = self.create_publisher(M.InstructionList, INSTRUCTIONS_TOPIC,
+                                                      LATCHED_QOS if self.batch == 1 else latched_qos(self.batch))
         self.summary_pub = self.create_publisher(M.EpisodeSummary, EPISODE_SUMMARY_TOPIC, SUMMARY_QOS)
-        self.action_sub = self.create_subscription(M.Action, ACTION_TOPIC, self._on_action, ROUND_QOS)
+        self.batch_rounds = BatchRounds(self, self.batch) if self.batch > 1 else None
+        if self.batch_rounds is None:
+            self.obs_pub = self.create_publisher(M.Observation, OBSERVATION_TOPIC, ROUND_QOS)
+            self.action_sub = self.create_subscription(M.Action, ACTION_TOPIC, self._on_action, ROUND_QOS)
+        else:  # the batch topics only (the peers' checks below read these)
+            self.obs_pub, self.action_sub = self.batch_rounds.obs_pub, self.batch_rounds.action_sub
         self._action_from_msg = functools.partial(C.action_from_msg, spec=self.adapter.spec)
         self.camera_pub = (self.create_publisher(Image, CAMERA_IMAGE_TOPIC, CAMERA_QOS) if self.adapter.camera
                            else None)
         self._start_action_server()
         self._obs_topic = self.obs_pub.topic_name
         self._action_topic = self.action_sub.topic_name
-        self._subtask_topic = self.resolve_topic_name(SUBTASK_TOPIC)
-        self._termination_topic = self.resolve_topic_name(TERMINATION_TOPIC)
-        image_rate = declare(self, "image_rate", 10.0, "most view/image pictures per second (0: off)", minimum=0.0)
-        self.view = ViewPublisher(self, image_rate, self.adapter.draw) if image_rate > 0 else None
+        self._subtask_topic = self.resolve_topic_name(SUBTASK_TOPIC if self.batch == 1 else SUBTASK_BATCH_TOPIC)
+        self._termination_topic = self.resolve_topic_name(TERMINATION_TOPIC if self.batch == 1
+                                                          else TERMINATION_BATCH_TOPIC)
+        image_rate = declare(self, "image_rate", 10.0, "most view/image pictures per second (0: off; no view "
+                             "at batch > 1)", minimum=0.0)
+        self.view = (ViewPublisher(self, image_rate, self.adapter.draw) if image_rate > 0 and self.batch == 1
+                     else None)
 
         self.episode = self.first_episode  # episode number (counts resets of this node's world)
         self.current: tuple[int, int] | None = None  # (episode, step) of the observation awaiting an action
@@ -184,6 +203,7 @@ class EnvNode(RoundNode):
         self.run_id = P.new_run_id()
         self.get_logger().info(
             f"env ready: split={self.split} seed={self.seed} episodes={self.max_episodes or 'unlimited'} "
+            f"batch={self.batch} "
             f"world={self.world_name} step_limit={self.world.max_steps} "
             f"instructions={'; '.join(map(str, config.instructions)) if config.instructions else '(drawn)'}; "
             f"run_id={self.run_id}; waiting for {self.min_subscribers} observation subscribers, an action and a "
@@ -202,6 +222,8 @@ class EnvNode(RoundNode):
         for param in params:
             if param.name != "instructions":
                 continue
+            if self.batch > 1:
+                return SetParametersResult(successful=False, reason="instructions cannot change at batch > 1")
             try:
                 config = self._config(param.value)
             except ValueError as err:
@@ -242,6 +264,9 @@ class EnvNode(RoundNode):
             instructions_digest=self._episode_digest)
 
     def _start_episode(self) -> None:
+        if self.batch_rounds is not None:
+            self.batch_rounds.start()
+            return
         if self._pending_config is not None:
             self.world = self.adapter.new_world(self._pending_config, self.seed + self.episode)
             self.world.reset()
@@ -363,6 +388,9 @@ class EnvNode(RoundNode):
         if self._goal is not None:
             self.get_logger().warning(f"goal {request.instructions!r} rejected: another goal runs (one at a time)")
             return GoalResponse.REJECT
+        if self.batch > 1:
+            self.get_logger().warning(f"goal {request.instructions!r} rejected: goals run at batch 1 only")
+            return GoalResponse.REJECT
         return GoalResponse.ACCEPT
 
     def _on_goal_accepted(self, handle: ServerGoalHandle) -> None:
@@ -459,12 +487,26 @@ class EnvNode(RoundNode):
         # An episode cut by SIGINT / SIGTERM is closed like any other (readers of a bag count it as aborted),
         # and its summary and last observation must reach the recorder before this process is gone.
         if self.phase == "running":
-            self.abort("shutdown")
+            if self.batch_rounds is not None:
+                self.batch_rounds.abort_all("shutdown")
+                self.phase = "done"
+            else:
+                self.abort("shutdown")
             self.wait_for_acknowledgements()
 
     def tick(self) -> None:
         self._serve_cancel_request()
-        if self.phase == "running":
+        if self.phase == "running" and self.batch_rounds is not None:
+            rounds, now = self.batch_rounds, time.monotonic()
+            if rounds.unanswered() and now > self.deadline:
+                rounds.abort_unanswered(f"no action within action_timeout={self.action_timeout:g} s")
+            elif rounds.unanswered() and now > self._resend_at:
+                self._resend_at = now + self.resend_period
+                if self.resent == 0:
+                    self.get_logger().warning(f"batch not answered after {self.resend_period:g} s: observations "
+                                              "re-sent (logged once; counted in the stats)")
+                rounds.resend()
+        elif self.phase == "running":
             now = time.monotonic()
             if not self.answered and now > self.deadline:
                 self.abort(f"no action for episode {self.current[0]} step {self.current[1]} "
@@ -491,6 +533,11 @@ class EnvNode(RoundNode):
         super().tick()
 
     def status_line(self) -> str:
+        if self.batch_rounds is not None:
+            return (f"batch {self.batch}: {self.batch_rounds.current_text()} ({self.phase}); episodes done "
+                    f"{self.finished_episodes} (aborted {self.aborted_episodes}); rounds {self.rounds}, steps "
+                    f"{self.batch_rounds.steps}; round mean {self.compute['round'].as_dict()['mean_us']} us; "
+                    f"ignored: {self.reject.summary()}")
         return (f"episode {self.episode} step {self.current[1] if self.current else '-'} ({self.phase}); "
                 f"episodes done {self.finished_episodes} (aborted {self.aborted_episodes}); rounds {self.rounds}; "
                 f"round mean {self.compute['round'].as_dict()['mean_us']} us; ignored: {self.reject.summary()}")
@@ -498,6 +545,8 @@ class EnvNode(RoundNode):
     def stats(self) -> dict:
         d = super().stats()
         d.update(episodes=self.finished_episodes, aborted=self.aborted_episodes, rounds=self.rounds)
+        if self.batch_rounds is not None:
+            d.update(batch=self.batch, steps=self.batch_rounds.steps)
         return d
 
     def destroy_node(self) -> None:

@@ -25,6 +25,8 @@ from __future__ import annotations
 import itertools
 import time
 
+import numpy as np
+
 import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
 from hcrl_ros.ros import convert as C
@@ -33,7 +35,8 @@ from hcrl_ros.ros.params import declare
 from hcrl_ros.training.precision import PRECISIONS
 from hcrl_ros.ros.policies import META_POLICIES, make_meta_policy
 from hcrl_ros.ros.qos import (
-    INSTRUCTIONS_TOPIC, LATCHED_READER_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC,
+    INSTRUCTIONS_TOPIC, LATCHED_READER_QOS, OBSERVATION_BATCH_TOPIC, OBSERVATION_TOPIC, ROUND_QOS,
+    SUBTASK_BATCH_TOPIC, SUBTASK_TOPIC, TERMINATION_BATCH_TOPIC, TERMINATION_TOPIC,
 )
 from hcrl_ros.world.objects import VERBS
 
@@ -117,6 +120,9 @@ class MetaControllerNode(RoundNode):
                                        choices=PRECISIONS)}
         self.match_timeout = declare(self, "match_timeout", 2.0, "seconds an episode's first answer waits "
                                      "until subtask has 1 + observers matched subscriptions", minimum=0.0)
+        max_batch = declare(self, "max_batch", 1, "the largest env batch served well: instruction lists not yet "
+                            f"bound to an episode are kept, {KEEP_LISTS} per episode of a batch this large "
+                            "(a batch's lists all come before its first observations)", minimum=1, maximum=4096)
         self.min_subscribers = 1 + declare(self, "observers", 0, "passive subscribers of every round topic "
                                            "(e.g. a recorder)", minimum=0)
         decide_early = declare(self, "decide_early", True, "a policy that ignores the termination decides and "
@@ -130,8 +136,14 @@ class MetaControllerNode(RoundNode):
         self.create_subscription(M.InstructionList, INSTRUCTIONS_TOPIC, self._on_instructions, LATCHED_READER_QOS)
         self.create_subscription(M.Observation, OBSERVATION_TOPIC, self._on_observation, ROUND_QOS)
         self.create_subscription(M.Termination, TERMINATION_TOPIC, self._on_termination, ROUND_QOS)
+        # a batched env's rounds (docs/design.md §2, "Batched rounds"): one answer message per batch
+        self.subtask_batch_pub = self.create_publisher(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, ROUND_QOS)
+        self.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, self._on_observation_batch, ROUND_QOS)
+        self.create_subscription(M.TerminationBatch, TERMINATION_BATCH_TOPIC, self._on_termination_batch, ROUND_QOS)
+        self.batch_pending: dict[tuple[int, int], P.TerminationInfo] = {}  # batch terminations before their round
+        self._batch_msg = M.SubtaskArgumentsBatch()
 
-        self.candidates = ListCandidates()
+        self.candidates = ListCandidates(KEEP_LISTS * max_batch)
         self.list: P.InstructionList | None = None  # the current episode's, bound by the observations
         self.pending: dict[tuple[int, int], P.TerminationInfo] = {}
         self.current: tuple[int, int] | None = None
@@ -163,8 +175,12 @@ class MetaControllerNode(RoundNode):
             dropped = self.candidates.add(lst, self.run_id, episode)
             if dropped is not None:
                 self.reject("instructions", "out_of_order",
-                            f"episode {dropped.episode} (run {dropped.run_id}): more than {KEEP_LISTS} lists "
-                            f"waiting for their episode")
+                            f"episode {dropped.episode} (run {dropped.run_id}): more than {self.candidates.limit} "
+                            f"lists waiting for their episode")
+            lane = self.lanes.get(lst.episode) if lst.run_id == self.run_id else None
+            if lane is not None and lane.list is None and dropped is not lst:  # a batch episode waited for it
+                self._bind_lanes([lane])
+                self._try_answer_batch()
         elif lst.episode < episode:
             self.reject("instructions", "stale", f"episode {lst.episode} (current episode {episode})")
         elif self.list is None and lst.digest == self.info.instructions_digest:
@@ -255,6 +271,109 @@ class MetaControllerNode(RoundNode):
         self.count_round()
         self.publish_matched(self.subtask_pub, C.subtask_msg(episode, step, d, stamp=self.stamp(), msg=self._msg,
                                                              spec=self.spec))
+
+    # ------------------------------------------------------------------ batched rounds
+    def _open_lane(self, lane) -> None:
+        lane.list = lane.obs = lane.info = lane.termination = None
+        lane.answered = False
+        self.episodes += 1
+
+    def _bind_lanes(self, lanes) -> None:
+        """Give episodes of the batch their lists from the candidates (in episode order: binding one rules out
+        the candidates of earlier episodes, which are all bound by then)."""
+        for lane in sorted(lanes, key=lambda lane: lane.episode):
+            if lane.list is None and (self.run_id, lane.episode, lane.digest) in self.candidates:
+                lane.list, ruled_out = self.candidates.bind(self.run_id, lane.episode, lane.digest)
+                for lst, kind, reason in ruled_out:
+                    self.reject("instructions", kind, reason)
+
+    def _resend_batch_answer(self) -> None:
+        if self._batch_msg.subtasks:
+            self._resend(self.subtask_batch_pub, self._batch_msg)
+
+    def _on_observation_batch(self, msg) -> None:
+        accepted = self.accept_observation_batch(msg, on_duplicate=self._resend_batch_answer,
+                                                 open_lane=self._open_lane)
+        if not accepted:
+            return
+        for lane, o, grid in accepted:
+            lane.obs, lane.info, lane.answered = grid, C.observation_info(o), False
+            lane.termination = self.batch_pending.pop(lane.current, None)
+        for lane, o, grid in accepted:  # the terminations kept for rounds that never came
+            for key in [k for k in self.batch_pending if k[0] == lane.episode and k < lane.current]:
+                del self.batch_pending[key]
+                self.reject("termination_batch", "stale", f"episode {key[0]} step {key[1]} (kept early)")
+        for key in [k for k in self.batch_pending if k[0] < self.lanes.max_episode and self.lanes.get(k[0]) is None]:
+            del self.batch_pending[key]
+            self.reject("termination_batch", "stale", f"episode {key[0]} step {key[1]} (kept early; episode over)")
+        self._bind_lanes([lane for lane, _, _ in accepted])
+        self._batch_msg = M.SubtaskArgumentsBatch()
+        self._try_answer_batch()
+
+    def _on_termination_batch(self, msg) -> None:
+        topic = "termination_batch"
+        for t in msg.terminations:
+            key = (t.episode, t.step)
+            try:
+                term = C.termination_from_msg(t, self.spec)
+            except C.Rejected as err:
+                self.reject(topic, "invalid", f"episode {key[0]} step {key[1]}: {err}")
+                continue
+            lane = self.lanes.get(t.episode)
+            if lane is not None and key == lane.current:
+                if lane.termination is not None or lane.answered:
+                    self.reject(topic, "duplicate", f"episode {key[0]} step {key[1]}")
+                    continue
+                self.hop[topic].add(self.age(t.header.stamp))
+                lane.termination = term
+                continue
+            # ahead of its observation batch (topics are not ordered): the next round of a known episode, or
+            # step 0 of a later one; kept for it (at most KEEP_PENDING per episode in flight)
+            ahead = (classify_next(key, lane.current) == "ok" and key[0] == lane.current[0] if lane is not None
+                     else t.step == 0 and t.episode > self.lanes.max_episode)
+            if not ahead:
+                current = lane.current if lane is not None else None
+                self.reject(topic, classify_next(key, current) if lane is not None else "stale"
+                            if t.episode <= self.lanes.max_episode else "out_of_order",
+                            f"episode {key[0]} step {key[1]} (current: {current})")
+            elif key in self.batch_pending:
+                self.reject(topic, "duplicate", f"episode {key[0]} step {key[1]} (early)")
+            elif len(self.batch_pending) >= KEEP_PENDING * max(1, len(self.lanes)):
+                self.reject(topic, "out_of_order", f"episode {key[0]} step {key[1]} (too many early)")
+            else:
+                self.hop[topic].add(self.age(t.header.stamp))
+                self.batch_pending[key] = term
+        self._try_answer_batch()
+
+    def _try_answer_batch(self) -> None:
+        """Answer, in one message, every episode of the batch that holds its observation, termination and list
+        and has no answer yet (all of them at once, unless some element was late or rejected)."""
+        ready = [lane for lane in self.lanes.by_episode.values()
+                 if lane.obs is not None and not lane.answered and lane.termination is not None
+                 and lane.list is not None]
+        if not ready:
+            return
+        policy = self.policy
+        t0 = time.perf_counter()
+        decisions = policy.decide_batch([lane.slot for lane in ready], np.stack([lane.obs for lane in ready]),
+                                        [lane.info for lane in ready], [lane.list for lane in ready],
+                                        [lane.termination for lane in ready], [lane.new for lane in ready])
+        self.compute["decide_batch"].add(time.perf_counter() - t0)
+        out = M.SubtaskArgumentsBatch()
+        stamp = self.stamp()
+        out.header.stamp = stamp
+        for lane, d in zip(ready, decisions):
+            if not (0 <= d.verb < len(VERBS) and 0 <= d.target < len(self.spec.targets)):
+                self.get_logger().error(f"policy {self.policy_name} gave subtask ({d.verb}, {d.target}) out of range")
+                continue
+            lane.answered, lane.new, self.last = True, False, d
+            out.subtasks.append(C.subtask_msg(*lane.current, d, stamp=stamp, spec=self.spec))
+        self._batch_msg.header.stamp = stamp
+        self._batch_msg.subtasks = list(self._batch_msg.subtasks) + list(out.subtasks)
+        self.count_round()
+        new = [lane.current for lane in ready if lane.current[1] == 0]
+        self.publish_matched(self.subtask_batch_pub, out, key=min(new) if new else (0, 1),
+                             publishers=(self.subtask_batch_pub,))
 
     def status_line(self) -> str:
         waiting = "-"

@@ -143,6 +143,56 @@ class WorldPolicies:
         return policy
 
 
+class Lane:
+    """A controller's state of one episode of a batched env (docs/design.md §2, "Batched rounds"): the key of its
+    round, its digest and policy slot; the controllers add their own per-episode fields."""
+
+    def __init__(self, episode: int, slot: int):
+        self.episode, self.slot = episode, slot
+        self.current: tuple[int, int] | None = None
+        self.digest = ""
+        self.new = True  # no round of it handled yet
+
+
+class Lanes:
+    """The episodes of the batched env run followed, by episode number; each holds a policy slot (the lowest
+    free one) while it runs."""
+
+    def __init__(self):
+        self.by_episode: dict[int, Lane] = {}
+        self._free: list[int] = []
+        self._slots = 0
+        self.max_episode = -1  # the highest episode seen in this run (the env numbers them in order)
+
+    def __len__(self):
+        return len(self.by_episode)
+
+    def get(self, episode: int) -> Lane | None:
+        return self.by_episode.get(episode)
+
+    def open(self, episode: int) -> Lane:
+        if self._free:
+            slot = self._free.pop()
+        else:
+            slot, self._slots = self._slots, self._slots + 1
+        lane = self.by_episode[episode] = Lane(episode, slot)
+        self.max_episode = max(self.max_episode, episode)
+        return lane
+
+    def close(self, episode: int) -> None:
+        lane = self.by_episode.pop(episode, None)
+        if lane is not None:
+            self._free.append(lane.slot)
+            self._free.sort(reverse=True)
+
+    def clear(self) -> None:
+        self.by_episode.clear()
+        self._free, self._slots, self.max_episode = [], 0, -1
+
+
+_NODE_CURRENT = object()  # accept_answer's default: the node's own current round
+
+
 class RoundNode(Node):
     """Base of the round nodes: rejection counters, stats, safe publishing, periodic status lines."""
 
@@ -167,6 +217,7 @@ class RoundNode(Node):
         self._matched_episode = None  # the episode whose first answers waited for their peers
         self.round_publishers: tuple = ()  # the node's answers' publishers (set by the node): matched together
         self.world_policies: WorldPolicies | None = None  # a controller's: sets self.policy per observation
+        self.lanes = Lanes()  # the episodes of a batched env (its ObservationBatch messages)
 
     def count_round(self) -> None:
         """One more round answered; keeps this process's CPU time per round (in stats())."""
@@ -192,14 +243,15 @@ class RoundNode(Node):
                 self.get_logger().error(f"failed to publish on {publisher.topic_name}: {err}")
             return False
 
-    def publish_matched(self, pub, msg) -> bool:
+    def publish_matched(self, pub, msg, key: tuple[int, int] | None = None, publishers=None) -> bool:
         """Publish; at an episode's first step, first wait (up to `self.match_timeout`) until each of the node's
         round publishers has its `self.min_subscribers` peers, so that no peer misses the episode's first
         answers. All of them at once: waits one after another (termination, then action) would add up past the
         env's action_timeout, and a late-matched action writer would lose a recorder the first actions."""
-        publishers = self.round_publishers or (pub,)
-        if msg.step == 0 and self._matched_episode != msg.episode:
-            self._matched_episode = msg.episode
+        publishers = publishers or self.round_publishers or (pub,)
+        episode, step = key if key is not None else (msg.episode, msg.step)  # key: a batch's first new episode
+        if step == 0 and self._matched_episode != episode:
+            self._matched_episode = episode
             if not wait_until(lambda: all(p.get_subscription_count() >= self.min_subscribers for p in publishers),
                               self.match_timeout, 0.005):
                 short = [f"{p.topic_name} {p.get_subscription_count()}/{self.min_subscribers}" for p in publishers
@@ -214,21 +266,36 @@ class RoundNode(Node):
         `self.current` is None and `on_new_run()` has been called); else None, the message rejected and
         counted (and `on_duplicate()` called for a copy of the current round: the env re-sent it, so a peer
         may have missed our answers)."""
+        checked = self._check_observation(msg, self.current, self.episode_digest, on_duplicate)
+        if checked is None:
+            return None
+        grid, run_id, digest = checked
+        if run_id != self.run_id:
+            self._follow_run(run_id, msg)
+        self.episode_digest = digest
+        return grid
+
+    def _check_observation(self, msg, current, episode_digest: str, on_duplicate=None, topic: str = "observation",
+                           kind: str | None = None):
+        """(grid, run id, digest) of an observation that starts the round after `current` (the round of the
+        episode of `episode_digest`; another run's joins anywhere), the policy of its world set; else None, the
+        message rejected and counted (`kind`: the caller's classification instead of classify_next's)."""
         key = (msg.episode, msg.step)
         try:
             run_id, digest = C.observation_binding(msg)
         except C.Rejected as err:
-            self.reject("observation", "invalid", f"episode {key[0]} step {key[1]}: {err}")
+            self.reject(topic, "invalid", f"episode {key[0]} step {key[1]}: {err}")
             return None
         new_run = run_id != self.run_id
-        kind = classify_next(key, None if new_run else self.current)
-        if kind == "ok" and not new_run and self.current is not None and key[0] == self.current[0] \
-                and digest != self.episode_digest:  # an episode keeps its list: another digest is not the env's
-            self.reject("observation", "mismatched", f"episode {key[0]} step {key[1]}: digest {digest}, the "
-                                                     f"episode's is {self.episode_digest}")
+        if kind is None:
+            kind = classify_next(key, None if new_run else current)
+        if kind == "ok" and not new_run and current is not None and key[0] == current[0] \
+                and digest != episode_digest:  # an episode keeps its list: another digest is not the env's
+            self.reject(topic, "mismatched", f"episode {key[0]} step {key[1]}: digest {digest}, the "
+                                             f"episode's is {episode_digest}")
             return None
         if kind != "ok":
-            self.reject("observation", kind, f"episode {key[0]} step {key[1]} (current: {self.current})")
+            self.reject(topic, kind, f"episode {key[0]} step {key[1]} (current: {current})")
             if kind == "duplicate" and on_duplicate is not None:
                 on_duplicate()
             return None
@@ -237,33 +304,96 @@ class RoundNode(Node):
             if self.world_policies is not None:
                 self.policy = self.world_policies.get(msg.world)
         except C.Rejected as err:
-            self.reject("observation", "invalid", f"episode {key[0]} step {key[1]}: {err}")
+            self.reject(topic, "invalid", f"episode {key[0]} step {key[1]}: {err}")
             return None
         self.spec = C.world_spec(msg.world)  # what the ids of this round's answers name
-        if new_run:
-            if self.run_id is not None:
-                self.run_changes += 1
-            self.get_logger().info(
-                f"following env run {run_id} from episode {key[0]} step {key[1]}"
-                + (f" (was run {self.run_id} at {self.current})" if self.run_id is not None else ""),
-                throttle_duration_sec=5.0)
-            self.run_id, self.current = run_id, None
-            self.on_new_run()
-        self.episode_digest = digest
-        self.hop["observation"].add(self.age(msg.header.stamp))
-        return grid
+        self.hop[topic].add(self.age(msg.header.stamp))
+        return grid, run_id, digest
+
+    def _follow_run(self, run_id: str, msg) -> None:
+        """Observations of another env run (a restarted env): forget the run followed so far."""
+        if self.run_id is not None:
+            self.run_changes += 1
+        self.get_logger().info(
+            f"following env run {run_id} from episode {msg.episode} step {msg.step}"
+            + (f" (was run {self.run_id} at {self.current})" if self.run_id is not None else ""),
+            throttle_duration_sec=5.0)
+        self.run_id, self.current = run_id, None
+        self.lanes.clear()
+        self.on_new_run()
+
+    def accept_observation_batch(self, msg, on_duplicate=None, open_lane=None, close_lane=None) -> list:
+        """[(lane, observation, grid)] of the ObservationBatch elements that start their episode's next round,
+        each checked as accept_observation checks an Observation (counted per kind on `observation_batch`). A
+        lane is opened (`open_lane(lane)`) for a new episode (step 0 of an episode after the last one seen, or
+        anything when this node joins) and closed (`close_lane(lane)`) at its terminal observation (`finished`)
+        or when an accepted batch no longer has it (aborted). A batch of copies only calls `on_duplicate()`."""
+        topic, accepted, duplicates, seen = "observation_batch", [], 0, set()
+        joining = not len(self.lanes)  # the first batch heard of a run: its episodes join at any step
+        for o in msg.observations:
+            key = (o.episode, o.step)
+            run_id = o.run_id
+            same_run = run_id == self.run_id
+            lane = self.lanes.get(o.episode) if same_run else None
+            kind = None
+            if o.done:
+                self.reject(topic, "invalid", f"episode {key[0]} step {key[1]}: a done observation among those "
+                                              "awaiting answers")
+                continue
+            if lane is None and same_run and not joining:
+                kind = ("ok" if o.step == 0 and o.episode > self.lanes.max_episode
+                        else "stale" if o.episode <= self.lanes.max_episode else "out_of_order")
+            elif lane is None:
+                kind = "ok"  # joining a run (the first batch heard, or an env restarted)
+            checked = self._check_observation(o, lane.current if lane else None, lane.digest if lane else "",
+                                              topic=topic, kind=kind)
+            if checked is None:
+                duplicates += lane is not None and key == lane.current
+                seen.add(o.episode)
+                continue
+            grid, run_id, digest = checked
+            if run_id != self.run_id:
+                self._follow_run(run_id, o)
+                accepted, seen, joining = [], set(), True
+            if lane is None:
+                lane = self.lanes.open(o.episode)
+                if open_lane is not None:
+                    open_lane(lane)
+            else:
+                lane.new = False
+            lane.current, lane.digest = key, digest
+            seen.add(o.episode)
+            accepted.append((lane, o, grid))
+        for o in msg.finished:
+            lane = self.lanes.get(o.episode) if o.run_id == self.run_id else None
+            if lane is not None and o.done and classify_next((o.episode, o.step), lane.current) == "ok":
+                seen.discard(o.episode)
+                self._close_lane(lane, close_lane)
+        if accepted:
+            for episode in [e for e in self.lanes.by_episode if e not in seen]:  # aborted by the env
+                self._close_lane(self.lanes.get(episode), close_lane)
+        elif duplicates and on_duplicate is not None:
+            on_duplicate()
+        return accepted
+
+    def _close_lane(self, lane: Lane, close_lane) -> None:
+        if close_lane is not None:
+            close_lane(lane)
+        self.lanes.close(lane.episode)
 
     def on_new_run(self) -> None:
         """Drop what belongs to the env run followed before (subclasses extend); `self.current` is None."""
 
     def accept_answer(self, topic: str, msg, convert, *, answered: bool, last_key=None, state: str = "",
-                      on_duplicate=None):
-        """`convert(msg)` if `msg` answers the current round (see classify_answer); else None, the message
-        rejected and counted (`state`: extra words for the log) and `on_duplicate(key)` called for a copy."""
+                      on_duplicate=None, current=_NODE_CURRENT):
+        """`convert(msg)` if `msg` answers the current round (see classify_answer; `current`: the round of a
+        batch's episode instead of the node's); else None, the message rejected and counted (`state`: extra
+        words for the log) and `on_duplicate(key)` called for a copy."""
         key = (msg.episode, msg.step)
-        kind = classify_answer(key, self.current, answered, last_key)
+        current = self.current if current is _NODE_CURRENT else current
+        kind = classify_answer(key, current, answered, last_key)
         if kind != "ok":
-            self.reject(topic, kind, f"episode {key[0]} step {key[1]} (current: {self.current}{state})")
+            self.reject(topic, kind, f"episode {key[0]} step {key[1]} (current: {current}{state})")
             if kind == "duplicate" and on_duplicate is not None:
                 on_duplicate(key)
             return None

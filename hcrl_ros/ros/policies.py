@@ -110,6 +110,18 @@ class SubtaskPolicy(Protocol):
     # act() ahead (no random draw), while the meta controller decides.
 
 
+# Batched rounds (the env's batch > 1, docs/design.md §2): the 2D policies also answer n episodes at once,
+# one forward pass (or one array computation) for all of them. Each episode has a *slot* (a small integer the
+# node gives it while the episode runs) that keys what the policy carries across its steps:
+#   meta     decide_batch(slots [n], obs [n, 18, 10, 10], infos, lists, terminations, new [n] bool)
+#                -> [SubtaskDecision] (new: the episode's first decision; its slot starts afresh)
+#   subtask  termination_batch(prev_obs [n], obs [n], prev_action [n] (-1: none), verb [n], target [n]
+#                (-1: no subtask in force)) -> (probability [n], terminated [n] bool)
+#            act_batch(prev_obs [n], obs [n], verb [n], target [n]) -> (action [n], probability [n],
+#                distributions [n, 13] or None)
+# (prev_obs: the previous observations, an episode's first step repeating its observation.)
+
+
 META_POLICIES: dict[str, Callable[[PolicyParams], MetaPolicy]] = {}
 SUBTASK_POLICIES: dict[str, Callable[[PolicyParams], SubtaskPolicy]] = {}
 
@@ -172,21 +184,43 @@ class ScriptedMeta:
         self._last, self._pointer = None, 0
 
     def decide(self, obs, info, instructions, termination) -> SubtaskDecision:
-        n = len(instructions)
-        pointer = min(info.current_instruction, n - 1)
+        pointer = min(info.current_instruction, len(instructions) - 1)
         subtask = self._subtask(obs, info, instructions, pointer)
-        update = subtask != self._last
-        shift = int(shift_towards(self._pointer, pointer))
-        self._last, self._pointer = subtask, pointer
-        return SubtaskDecision(verb=subtask[0], target=subtask[1], pointer=pointer, update=update,
-                               update_probability=1.0 if update else 0.0, shift=shift,
-                               instruction_text=instructions.texts[pointer])
+        d, self._last, self._pointer = _scripted_decision(subtask, pointer, instructions, self._last, self._pointer)
+        return d
+
+    def decide_batch(self, slots, obs, infos, lists, terminations, new) -> list[SubtaskDecision]:
+        """`decide` for n episodes (2D world), scripted_subtasks once for all; each slot's last decision kept."""
+        carried = self.__dict__.setdefault("_slots", {})  # slot -> (last subtask, pointer)
+        pointers = [min(info.current_instruction, len(lst) - 1) for info, lst in zip(infos, lists)]
+        verb, target = scripted_subtasks(
+            obs, np.array([lst.kinds[p] for lst, p in zip(lists, pointers)]),
+            np.array([lst.objects[p] for lst, p in zip(lists, pointers)]), self.enemy_radius,
+            np.array([lst.max_steps - info.step for lst, info in zip(lists, infos)]), self.min_steps_left)
+        out = []
+        for k, slot in enumerate(slots):
+            last, pointer = (None, 0) if new[k] else carried[slot]
+            d, last, pointer = _scripted_decision((int(verb[k]), int(target[k])), pointers[k], lists[k], last,
+                                                  pointer)
+            carried[slot] = (last, pointer)
+            out.append(d)
+        return out
 
     def _subtask(self, obs, info, instructions, pointer: int) -> tuple[int, int]:
         verb, target = scripted_subtasks(
             obs[None], instructions.kinds[pointer:pointer + 1], instructions.objects[pointer:pointer + 1],
             self.enemy_radius, np.array([instructions.max_steps - info.step]), self.min_steps_left)
         return int(verb[0]), int(target[0])
+
+
+def _scripted_decision(subtask, pointer: int, instructions, last, last_pointer):
+    """(SubtaskDecision, last subtask, pointer) of a scripted decision for `subtask` at `pointer`, after the
+    episode's previous one (`last`, `last_pointer`)."""
+    update = subtask != last
+    d = SubtaskDecision(verb=subtask[0], target=subtask[1], pointer=pointer, update=update,
+                        update_probability=1.0 if update else 0.0, shift=int(shift_towards(last_pointer, pointer)),
+                        instruction_text=instructions.texts[pointer])
+    return d, subtask, pointer
 
 
 class ScriptedMeta3D(ScriptedMeta):
@@ -240,6 +274,15 @@ class ExpertSubtask:
     def act(self, prev_obs, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
         action, _ = subtask_expert(obs[None], _ONE * subtask[0], _ONE * subtask[1], self.plan)
         return int(action[0]), 1.0, ()
+
+    def termination_batch(self, prev_obs, obs, prev_action, verb, target):
+        visited, picked, transformed = events_from_observations(prev_obs, obs, np.maximum(prev_action, 0))
+        done = subtask_done(verb, target, visited, picked, transformed) & (prev_action >= 0) & (verb >= 0)
+        return done.astype(np.float64), done
+
+    def act_batch(self, prev_obs, obs, verb, target):
+        action, _ = subtask_expert(obs, verb, target)  # the batched cost-to-go, for all at once
+        return action, np.ones(len(action)), None
 
 
 class ExpertSubtask3D:
@@ -338,6 +381,33 @@ class LearnedSubtask:
         self._logits = ((prev_obs, obs, subtask), logits)
         return logits
 
+    def _batch_inputs(self, prev_obs, obs, verb, target):
+        torch = self.torch
+        return ((torch.from_numpy(np.ascontiguousarray(prev_obs)), torch.from_numpy(np.ascontiguousarray(obs))),
+                torch.from_numpy(np.maximum(verb, 0)), torch.from_numpy(np.maximum(target, 0)))
+
+    def termination_batch(self, prev_obs, obs, prev_action, verb, target):
+        """One pass of the termination for n episodes (rows without a subtask in force: 0, not terminated)."""
+        torch = self.torch
+        with torch.inference_mode(), autocast(self.precision):
+            logit = self.model.termination_logit(*self._batch_inputs(prev_obs, obs, verb, target)).float()
+        in_force = torch.from_numpy(verb >= 0)
+        probability = torch.where(in_force, torch.sigmoid(logit), torch.zeros_like(logit))
+        return probability.numpy().astype(np.float64), (in_force & (logit >= 0)).numpy()
+
+    def act_batch(self, prev_obs, obs, verb, target):
+        """One policy pass for n episodes, actions sampled (as `act`)."""
+        from hcrl_ros.agents.hierarchical import sample_action
+
+        torch = self.torch
+        with torch.inference_mode(), autocast(self.precision):
+            logits = self.model.policy_logits(*self._batch_inputs(prev_obs, obs, verb, target)).float()
+        with torch.inference_mode():
+            action = sample_action(logits, self.generator)
+            probs = logits.softmax(-1)
+            chosen = probs.gather(1, action[:, None])[:, 0]
+        return action.numpy(), chosen.numpy().astype(np.float64), probs.numpy()
+
     def act(self, prev_obs, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
         from hcrl_ros.agents.hierarchical import sample_action
 
@@ -429,6 +499,51 @@ class LearnedMeta:
             out, decision, self.state = meta_decision(self.model, self._obs, self._termination,
                                                       self.state, self.memory, self.mask, greedy=True)
         return subtask_decision(out, decision, self.state, 0, instructions.texts)
+
+    def decide_batch(self, slots, obs, infos, lists, terminations, new) -> list[SubtaskDecision]:
+        """`decide` for n episodes in one pass: each slot's memory, mask and MetaState rows kept between calls
+        (a new episode's rows encoded from its list), gathered for the pass and written back."""
+        from hcrl_ros.agents.hierarchical import meta_decision, subtask_decision
+
+        torch, model = self.torch, self.model
+        slots_t = torch.as_tensor(np.asarray(slots, dtype=np.int64))
+        width = max([model.config.max_instructions] + [len(lst) for lst in lists])
+        self._grow_slots(int(max(slots)) + 1, width)
+        with torch.inference_mode(), autocast(self.precision):
+            fresh = [k for k in range(len(slots)) if new[k]]
+            if fresh:
+                pairs = np.zeros((len(fresh), self._slot_memory.shape[1], 2), dtype=np.int64)
+                for j, k in enumerate(fresh):
+                    pairs[j, : len(lists[k]), 0], pairs[j, : len(lists[k]), 1] = lists[k].kinds, lists[k].objects
+                memory, mask = model.encode_instructions(pairs, np.array([len(lists[k]) for k in fresh]))
+                rows = slots_t[fresh]
+                self._slot_memory[rows], self._slot_mask[rows] = memory.float(), mask
+                self._slot_state = model.reset_rows(self._slot_state, rows)
+            state = type(self._slot_state)(*(x[slots_t] for x in self._slot_state))
+            termination = torch.tensor([t.terminated or not t.in_force for t in terminations])
+            out, decision, nxt = meta_decision(model, torch.from_numpy(np.ascontiguousarray(obs)), termination, state,
+                                               self._slot_memory[slots_t], self._slot_mask[slots_t], greedy=True)
+            for whole, part in zip(self._slot_state, nxt):
+                whole[slots_t] = part.to(whole.dtype)
+        return [subtask_decision(out, decision, nxt, k, lists[k].texts) for k in range(len(slots))]
+
+    def _grow_slots(self, count: int, width: int) -> None:
+        """Room for `count` slots of memory `width` wide (widened with empty slots, which the mask hides)."""
+        torch, model = self.torch, self.model
+        have = getattr(self, "_slot_memory", None)
+        if have is not None and have.shape[0] >= count and have.shape[1] >= width:
+            return
+        n, w = max(count, 0 if have is None else have.shape[0]), max(width, 0 if have is None else have.shape[1])
+        memory, mask = torch.zeros(n, w, model.config.word_dim), torch.zeros(n, w)
+        state = model.initial_state(n, w)
+        if have is not None:
+            m, k = have.shape[:2]
+            memory[:m, :k], mask[:m, :k] = have, self._slot_mask
+            state.pointer[:m] = 0
+            state.pointer[:m, :k] = self._slot_state.pointer
+            for whole, old in zip(state[1:], self._slot_state[1:]):
+                whole[:m] = old
+        self._slot_memory, self._slot_mask, self._slot_state = memory, mask, state
 
 
 @meta_policy("learned")

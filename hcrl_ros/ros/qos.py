@@ -11,6 +11,9 @@ LATCHED_QOS   reliable, transient_local, keep_last 1 -- the episode's instructio
 LATCHED_READER_QOS  reliable, transient_local, keep_all -- how the meta controller reads `instructions`:
               anyone can publish there, and a keep_last reader overwrites what its callback has not taken
               yet (docs/design.md §6), so a burst of other publishers' lists could push out the env's.
+latched_qos(depth)  LATCHED_QOS with keep_last `depth`: the batched env's instruction lists (batch B: depth B, so
+              that the B lists of a first round, or of a round in which every row starts an episode, all reach
+              a reader that matched after they were published; docs/design.md §2, "Batched rounds").
 SUMMARY_QOS   reliable, transient_local, keep_last 100 -- episode summaries: a monitor or recorder that joins
               late still gets the last 100 episodes; a volatile subscriber (e.g. `ros2 topic echo`) simply
               gets new ones (transient_local publisher + volatile subscriber is compatible, the reverse not).
@@ -63,6 +66,14 @@ LATCHED_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=1,
 )
+
+
+def latched_qos(depth: int) -> QoSProfile:
+    """LATCHED_QOS `depth` deep (the env's instruction lists at batch `depth`; depth 1 is LATCHED_QOS)."""
+    return QoSProfile(reliability=LATCHED_QOS.reliability, durability=LATCHED_QOS.durability,
+                      history=LATCHED_QOS.history, depth=depth)
+
+
 LATCHED_READER_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
@@ -116,6 +127,11 @@ SUBTASK_TOPIC = "subtask"
 ACTION_TOPIC = "action"
 EPISODE_SUMMARY_TOPIC = "episode_summary"
 VIEW_IMAGE_TOPIC = "view/image"
+# The batched rounds (the env's batch > 1): one message per round carrying B episodes' messages.
+OBSERVATION_BATCH_TOPIC = "observation_batch"
+TERMINATION_BATCH_TOPIC = "termination_batch"
+SUBTASK_BATCH_TOPIC = "subtask_batch"
+ACTION_BATCH_TOPIC = "action_batch"
 CAMERA_IMAGE_TOPIC = "camera/image_raw"  # the 3D world's first-person image, as a camera driver names it
 # The env node's action (hcrl_msgs/action/ExecuteInstructions): give the agent a task (docs/design.md §2).
 EXECUTE_INSTRUCTIONS_ACTION = "execute_instructions"
@@ -129,6 +145,14 @@ TOPICS: dict[str, tuple[str, QoSProfile]] = {
     ACTION_TOPIC: ("hcrl_msgs/msg/Action", ROUND_QOS),
     EPISODE_SUMMARY_TOPIC: ("hcrl_msgs/msg/EpisodeSummary", SUMMARY_QOS),
 }
+# The batched rounds: each element is the single protocol's message; instruction lists and summaries stay on
+# `instructions` and `episode_summary`. The round QoS: a message per round, as the single protocol's.
+BATCH_TOPICS: dict[str, tuple[str, QoSProfile]] = {
+    OBSERVATION_BATCH_TOPIC: ("hcrl_msgs/msg/ObservationBatch", ROUND_QOS),
+    TERMINATION_BATCH_TOPIC: ("hcrl_msgs/msg/TerminationBatch", ROUND_QOS),
+    SUBTASK_BATCH_TOPIC: ("hcrl_msgs/msg/SubtaskArgumentsBatch", ROUND_QOS),
+    ACTION_BATCH_TOPIC: ("hcrl_msgs/msg/ActionBatch", ROUND_QOS),
+}
 # Views of the world for people (not part of the controllers' protocol): the env node's rendered picture.
 VIEW_TOPICS: dict[str, tuple[str, QoSProfile]] = {
     VIEW_IMAGE_TOPIC: ("sensor_msgs/msg/Image", VIEW_QOS),
@@ -138,7 +162,7 @@ CAMERA_TOPICS: dict[str, tuple[str, QoSProfile]] = {
     CAMERA_IMAGE_TOPIC: ("sensor_msgs/msg/Image", CAMERA_QOS),
 }
 # What the recorder records and replay republishes.
-RECORDED_TOPICS: dict[str, tuple[str, QoSProfile]] = {**TOPICS, **VIEW_TOPICS, **CAMERA_TOPICS}
+RECORDED_TOPICS: dict[str, tuple[str, QoSProfile]] = {**TOPICS, **BATCH_TOPICS, **VIEW_TOPICS, **CAMERA_TOPICS}
 
 
 def resolve_topic(topic: str, namespace: str = DEFAULT_NAMESPACE) -> str:
@@ -214,7 +238,8 @@ __all__ = [
     "RECORDED_TOPICS", "DEFAULT_NAMESPACE", "resolve_topic", "OBSERVATION_TOPIC", "INSTRUCTIONS_TOPIC",
     "TERMINATION_TOPIC", "SUBTASK_TOPIC", "ACTION_TOPIC", "EPISODE_SUMMARY_TOPIC", "VIEW_IMAGE_TOPIC", "wait_until",
     "wait_for_subscribers", "wait_for_publishers", "spin_until", "publish_with_retry", "qos_summary",
-    "ACTION_FEEDBACK_QOS", "EXECUTE_INSTRUCTIONS_ACTION",
+    "ACTION_FEEDBACK_QOS", "EXECUTE_INSTRUCTIONS_ACTION", "BATCH_TOPICS", "OBSERVATION_BATCH_TOPIC",
+    "TERMINATION_BATCH_TOPIC", "SUBTASK_BATCH_TOPIC", "ACTION_BATCH_TOPIC", "latched_qos",
 ]
 
 

@@ -238,6 +238,12 @@ def main(args) -> int:
         print("hcrl run: no learned controller of the 3D world exists yet (--world 3d runs the scripted meta "
               "controller and the subtask expert)", file=sys.stderr)
         return 2
+    if args.batch < 1:
+        print("hcrl run: --batch must be at least 1", file=sys.stderr)
+        return 2
+    if args.batch > 1 and (args.world == "3d" or args.trajectory):
+        print("hcrl run: --batch > 1 runs the 2D worlds only, without --trajectory", file=sys.stderr)
+        return 2
     if args.image_rate < 0:
         print("hcrl run: --image-rate must be >= 0 (0: no view/image)", file=sys.stderr)
         return 2
@@ -261,7 +267,8 @@ def main(args) -> int:
     monitor = Monitor(namespace)
     observers = 1 if bag else 0  # passive subscribers of every round topic
     env_params = {"world": args.world, "split": args.split, "seed": args.seed, "episodes": args.episodes,
-                  "action_timeout": args.action_timeout, "observers": observers, "image_rate": args.image_rate}
+                  "action_timeout": args.action_timeout, "observers": observers, "image_rate": args.image_rate,
+                  "batch": args.batch}
     trajectory_log = log_dir / "trajectory.jsonl"
     if args.trajectory:
         trajectory_log.unlink(missing_ok=True)
@@ -278,7 +285,8 @@ def main(args) -> int:
         args.meta_checkpoint = args.meta_checkpoint or LEARNED_META_CHECKPOINT
         args.subtask_checkpoint = args.subtask_checkpoint or LEARNED_SUBTASK_CHECKPOINT
     args.meta_policy, args.subtask_policy = args.meta_policy or "scripted", args.subtask_policy or "expert"
-    meta_params = {"policy": args.meta_policy, "enemy_aware": not args.shortest_path, "observers": observers}
+    meta_params = {"policy": args.meta_policy, "enemy_aware": not args.shortest_path, "observers": observers,
+                   "max_batch": args.batch}
     sub_params = {"policy": args.subtask_policy, "observers": observers}
     if args.meta_checkpoint:
         meta_params["checkpoint"] = args.meta_checkpoint
@@ -357,7 +365,8 @@ def main(args) -> int:
         "aborted_episodes": sum(d["aborted"] for d in episodes),
         "mean_return": round(float(np.mean([d["episode_return"] for d in finished])), 4) if finished else None,
         "success_rate": round(float(np.mean([d["success"] for d in finished])), 4) if finished else None,
-        "rounds_per_s": round(rate, 1) if rate else None,
+        "rounds_per_s": round(rate, 1) if rate else None,  # environment steps/s (every episode's, at any batch)
+        "batch": args.batch,
         "seconds": round(elapsed, 2),
         "bag": str(bag) if bag else None,
         "log_dir": str(log_dir),
@@ -377,7 +386,8 @@ def main(args) -> int:
         if finished:
             print(f"{len(episodes)} episodes: mean return {result['mean_return']:+.2f}, success "
                   f"{100 * result['success_rate']:.0f}%, aborted {result['aborted_episodes']}"
-                  + (f", {result['rounds_per_s']:.0f} rounds/s" if rate else "") + f", {elapsed:.1f} s")
+                  + (f", {result['rounds_per_s']:.0f} {'rounds' if args.batch == 1 else 'env steps'}/s" if rate
+                     else "") + f", {elapsed:.1f} s")
         print(f"bag: {bag}" if bag else "bag: none (use --bag DIR to record)")
         print(f"logs: {log_dir}")
     if failure:
@@ -407,6 +417,9 @@ def add_arguments(parser) -> None:
                         help="original or forgiving: the 2D grid world; 3d: the 3D block world, its first-person "
                              "image on camera/image_raw (docs/design.md §8; splits train, test1, test2; the "
                              "scripted meta controller and the subtask expert). Default original")
+    parser.add_argument("--batch", type=int, default=1, metavar="B",
+                        help="episodes the env steps together (default 1): B > 1 runs the batched rounds, one "
+                             "message per round carrying B episodes (docs/design.md §2; 2D worlds)")
     parser.add_argument("--bag", default=None, metavar="DIR", help="record every topic into this bag directory")
     parser.add_argument("--image-rate", type=float, default=0.0, metavar="HZ",
                         help="publish the rendered view on view/image at most HZ times a second (recorded with "

@@ -19,13 +19,18 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 import hcrl_msgs.msg as M
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, WorldPolicies, classify_next, run_node
 from hcrl_ros.ros.params import declare
 from hcrl_ros.training.precision import PRECISIONS
 from hcrl_ros.ros.policies import SUBTASK_POLICIES, make_subtask_policy
-from hcrl_ros.ros.qos import ACTION_TOPIC, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC
+from hcrl_ros.ros.qos import (
+    ACTION_BATCH_TOPIC, ACTION_TOPIC, OBSERVATION_BATCH_TOPIC, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_BATCH_TOPIC,
+    SUBTASK_TOPIC, TERMINATION_BATCH_TOPIC, TERMINATION_TOPIC,
+)
 
 KEEP_EARLY = 4  # subtasks kept that came before their observation (by key)
 
@@ -58,6 +63,12 @@ class SubtaskControllerNode(RoundNode):
         self.round_publishers = (self.termination_pub, self.action_pub)
         self.create_subscription(M.Observation, OBSERVATION_TOPIC, self._on_observation, ROUND_QOS)
         self.create_subscription(M.SubtaskArguments, SUBTASK_TOPIC, self._on_subtask, ROUND_QOS)
+        # a batched env's rounds (docs/design.md §2, "Batched rounds"): one answer message per batch
+        self.termination_batch_pub = self.create_publisher(M.TerminationBatch, TERMINATION_BATCH_TOPIC, ROUND_QOS)
+        self.action_batch_pub = self.create_publisher(M.ActionBatch, ACTION_BATCH_TOPIC, ROUND_QOS)
+        self.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, self._on_observation_batch, ROUND_QOS)
+        self.create_subscription(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, self._on_subtask_batch, ROUND_QOS)
+        self._term_batch, self._action_batch = M.TerminationBatch(), M.ActionBatch()
 
         self.current: tuple[int, int] | None = None
         self.obs = None
@@ -181,6 +192,88 @@ class SubtaskControllerNode(RoundNode):
         self.publish_matched(self.action_pub, C.action_msg(
             key[0], key[1], action, probability, probabilities, stamp=self.stamp(), msg=self._action_msg,
             spec=self.spec))
+
+    # ------------------------------------------------------------------ batched rounds
+    def _open_lane(self, lane) -> None:
+        lane.obs = lane.prev_obs = lane.subtask = lane.last_action = None
+        lane.answered = False
+        self.episodes += 1
+
+    def _resend_batch_answers(self) -> None:
+        self._resend(self.termination_batch_pub, self._term_batch)
+        if self._action_batch.actions:
+            self._resend(self.action_batch_pub, self._action_batch)
+
+    def _on_observation_batch(self, msg) -> None:
+        accepted = self.accept_observation_batch(msg, on_duplicate=self._resend_batch_answers,
+                                                 open_lane=self._open_lane)
+        if not accepted:
+            return
+        lanes = [lane for lane, _, _ in accepted]
+        for lane, _, grid in accepted:
+            lane.prev_obs = None if lane.new else lane.obs
+            prev_action = lane.last_action if (lane.answered and not lane.new) else None
+            lane.prev_action = -1 if prev_action is None else prev_action
+            lane.obs, lane.answered, lane.last_action = grid, False, None
+        obs = np.stack([lane.obs for lane in lanes])
+        prev = np.stack([lane.obs if lane.prev_obs is None else lane.prev_obs for lane in lanes])
+        in_force = [lane.subtask is not None for lane in lanes]
+        verb = np.array([lane.subtask[0] if f else -1 for lane, f in zip(lanes, in_force)], dtype=np.int64)
+        target = np.array([lane.subtask[1] if f else -1 for lane, f in zip(lanes, in_force)], dtype=np.int64)
+        prev_action = np.array([lane.prev_action for lane in lanes], dtype=np.int64)
+        t0 = time.perf_counter()
+        probability, terminated = self.policy.termination_batch(prev, obs, prev_action, verb, target)
+        self.compute["termination_batch"].add(time.perf_counter() - t0)
+        stamp = self.stamp()
+        out = self._term_batch = M.TerminationBatch()
+        out.header.stamp = stamp
+        out.terminations = [
+            C.termination_msg(*lane.current, int(verb[k]) if in_force[k] else None,
+                              int(target[k]) if in_force[k] else None, float(probability[k]), bool(terminated[k]),
+                              stamp=stamp, spec=self.spec)
+            for k, lane in enumerate(lanes)]
+        self._action_batch = M.ActionBatch()
+        new = [lane.current for lane in lanes if lane.current[1] == 0]
+        self.publish_matched(self.termination_batch_pub, out, key=min(new) if new else (0, 1),
+                             publishers=(self.termination_batch_pub, self.action_batch_pub))
+
+    def _on_subtask_batch(self, msg) -> None:
+        ready, resend = [], False
+        for m in msg.subtasks:
+            lane = self.lanes.get(m.episode)
+            subtask = self.accept_answer(
+                "subtask_batch", m, lambda x: C.subtask_from_msg(x, self.spec),
+                answered=lane is not None and lane.answered, current=lane.current if lane is not None else None,
+                on_duplicate=lambda key: None)
+            if subtask is None:
+                resend |= lane is not None and lane.answered and (m.episode, m.step) == lane.current
+                continue
+            ready.append((lane, subtask))
+        if resend and not ready and self._action_batch.actions:
+            self._resend(self.action_batch_pub, self._action_batch)
+        if not ready:
+            return
+        lanes = [lane for lane, _ in ready]
+        obs = np.stack([lane.obs for lane in lanes])
+        prev = np.stack([lane.obs if lane.prev_obs is None else lane.prev_obs for lane in lanes])
+        verb = np.array([g[0] for _, g in ready], dtype=np.int64)
+        target = np.array([g[1] for _, g in ready], dtype=np.int64)
+        t0 = time.perf_counter()
+        action, probability, distributions = self.policy.act_batch(prev, obs, verb, target)
+        self.compute["action_batch"].add(time.perf_counter() - t0)
+        stamp = self.stamp()
+        out = M.ActionBatch()
+        out.header.stamp = stamp
+        for k, (lane, subtask) in enumerate(ready):
+            lane.subtask, lane.answered, lane.last_action = subtask, True, int(action[k])
+            out.actions.append(C.action_msg(*lane.current, int(action[k]), float(probability[k]),
+                                            distributions[k] if distributions is not None else (), stamp=stamp,
+                                            spec=self.spec))
+        # answers to one batch may come in several messages (an element rejected, then sent again): all kept
+        self._action_batch.header.stamp = stamp
+        self._action_batch.actions = list(self._action_batch.actions) + list(out.actions)
+        self.count_round()
+        self.publish(self.action_batch_pub, out)  # (the termination batch waited for the peers of both)
 
     def status_line(self) -> str:
         sub = C.subtask_text(*self.subtask, self.spec) if self.subtask else "none"

@@ -42,18 +42,18 @@ class GridWorld:
     def config(self, split: str, instructions: str, num_instructions: int, max_steps: int) -> WorldConfig:
         return world_config(split, instructions, num_instructions, max_steps, self.forgiving)
 
-    def new_world(self, config: WorldConfig, seed: int, pool_size: int | None = None) -> BatchedWorld:
-        return BatchedWorld(1, config, seed, pool_size=pool_size)
+    def new_world(self, config: WorldConfig, seed: int, pool_size: int | None = None, batch: int = 1) -> BatchedWorld:
+        return BatchedWorld(batch, config, seed, pool_size=pool_size)
 
     def map_size(self, world) -> int:
         return int(world.map_size[0])
 
-    def state(self, world):
-        return world.obs[0]
+    def state(self, world, row: int = 0):
+        return world.obs[row]
 
-    def terminal_state(self, world, info):
-        """(state, (agent row, agent column)) of the episode that ended in the step just taken."""
-        grid = info.terminal_observation[0]
+    def terminal_state(self, world, info, row: int = 0):
+        """(state, (agent row, agent column)) of the episode that ended in row `row` in the step just taken."""
+        grid = info.terminal_observation[row]
         return grid, divmod(int(np.argmax(grid[AGENT_CHANNEL])), GRID_SIZE)
 
     def observation_msg(self, grid, info, stamp, msg):

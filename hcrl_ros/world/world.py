@@ -244,6 +244,11 @@ class BatchedWorld:
         self._reset_rows(self._rows)
         return self.obs
 
+    def reset_rows(self, rows) -> np.ndarray:
+        """Start a fresh episode in `rows` only (an env node aborting some episodes of its batch)."""
+        self._reset_rows(np.asarray(rows, dtype=np.int64))
+        return self.obs
+
     def load_episodes(self, episodes: generation.Episodes, rows=None) -> np.ndarray:
         """Start the given episodes (e.g. hand-made maps, see `ansi.parse_layout`) in `rows` (default: all,
         one episode per row) instead of generated ones; later resets draw from the generator again.
