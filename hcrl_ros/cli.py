@@ -215,6 +215,10 @@ def add_bench_arguments(parser):
                         help="nodes: lock-step rounds measured per configuration (default 2000)")
     parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"),
                         help="nodes: with the recorder node, without, or both (auto: both when it exists)")
+    parser.add_argument("--batch", default=None, metavar="B1,B2",
+                        help="nodes: environment steps/s at each of these batch sizes (the env's batch parameter; "
+                             "must include 1) and the ratio of the largest to 1, instead of the rounds benchmark; "
+                             "recorder off unless --recorder on")
     parser.add_argument("--agents", default="experts,learned",
                         help="nodes: the experts (scripted meta, subtask expert), the shipped learned agent, or both")
     parser.add_argument("--modes", default="acked,flood",

@@ -40,6 +40,7 @@ import numpy as np
 
 GOAL_ROUNDS_PER_S = 1000  # with the experts (issue 22)
 GOAL_RATIO = 0.85          # of the in-process rate, with the experts and with the learned agent
+GOAL_BATCH_RATIO = 30      # environment steps/s at batch 64 over batch 1, in one run (issue 22)
 AGENTS = ("experts", "learned")
 
 
@@ -150,8 +151,11 @@ def _final_stats(log: Path) -> dict | None:
 
 
 def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "/hcrl_bench",
-                  timeout: float = 300.0, ahead: bool = True, agent: str = "experts") -> dict:
-    """Run the nodes for about `rounds` rounds (whole episodes) and measure rounds/s."""
+                  timeout: float = 300.0, ahead: bool = True, agent: str = "experts", batch: int = 1) -> dict:
+    """Run the nodes for about `rounds` environment steps (whole episodes) and measure steps/s: at batch 1 the
+    rounds/s; at batch B > 1 (the env's batched rounds) B episodes a round, the steps of the episodes that
+    finished between the first summary and the last over that time (in a steady state the steps of the
+    episodes in flight at the start, counted, and at the end, not counted, even out)."""
     from hcrl_ros.ros.convert import stamp_seconds
     from hcrl_ros.ros.run import Monitor, NodeProcess, STOP_TIMEOUT, node_command, stop_system
 
@@ -162,10 +166,11 @@ def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "
     specs = [("recorder", "recorder_node", {"bag_path": str(bag), "status_period": 0.0})] if recorder else []
     meta_params, sub_params = policy_parameters(agent)
     specs += [("meta_controller", "meta_controller_node", {"observers": observers, "status_period": 0.0,
-                                                            "decide_early": ahead, **meta_params}),
+                                                            "decide_early": ahead, "max_batch": batch,
+                                                            **meta_params}),
               ("subtask_controller", "subtask_controller_node", {"observers": observers, "status_period": 0.0,
                                                                  "compute_ahead": ahead, **sub_params}),
-              ("env", "env_node", {"seed": seed, "observers": observers, "status_period": 0.0,
+              ("env", "env_node", {"seed": seed, "observers": observers, "status_period": 0.0, "batch": batch,
                                    "image_rate": 0.0})]  # the rounds, not the recorder's view/image
     procs = [NodeProcess(name, node_command(module, namespace, params), log_dir) for name, module, params in specs]
     error = None
@@ -187,7 +192,8 @@ def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "
         stop_system(procs, STOP_TIMEOUT)
         monitor.close()
     done = [monitor.summaries[e] for e in monitor.order]
-    result = {"agent": agent, "recorder": recorder, "ahead": ahead, "error": error, "log_dir": str(log_dir)}
+    result = {"agent": agent, "recorder": recorder, "ahead": ahead, "batch": batch, "error": error,
+              "log_dir": str(log_dir)}
     if len(done) >= 2:
         dt = stamp_seconds(done[-1].header.stamp) - stamp_seconds(done[0].header.stamp)
         n = sum(int(m.steps) for m in done[1:])
@@ -316,6 +322,37 @@ def ping_pong(count: int = 500, namespace: str = "/hcrl_bench_pp") -> dict:
             "hop_us": round(float(np.median(rtts)) / 2, 1)}
 
 
+def bench_batches(batches: list[int], agents: list[str], rounds: int, recorder: bool, json_out: bool) -> dict:
+    """`hcrl bench nodes --batch 1,64`: environment steps/s through the nodes at each batch size, one after the
+    other in this run, for each agent, and the ratio of the largest batch's to batch 1's (issue 22: >= 30 x)."""
+    load_before = os.getloadavg()[0]
+    agent_rounds = {"experts": rounds, "learned": max(200, rounds // 5)}
+    # B episodes a round make a round longer but far fewer of them: about as long a run for every batch size
+    results = [measure_nodes(agent_rounds[agent] * min(b, 16), recorder, agent=agent, batch=b,
+                             namespace=f"/hcrl_bench_b{b}") for agent in agents for b in batches]
+    out = {"benchmark": "nodes_batch", "goal_ratio": GOAL_BATCH_RATIO, "batches": batches, "cpus": os.cpu_count(),
+           "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)],
+           "results": [{k: v for k, v in r.items() if k != "stats"} for r in results]}
+    for agent in agents:
+        rate = {r["batch"]: r.get("rounds_per_s") for r in out["results"] if r["agent"] == agent}
+        if rate.get(1) and rate.get(max(batches)):
+            out.setdefault("ratio", {})[agent] = round(rate[max(batches)] / rate[1], 1)
+    if not json_out:
+        print(f"load average {out['load_average'][0]} -> {out['load_average'][1]} on {out['cpus']} CPUs")
+        for r in out["results"]:
+            label = f"{r['agent']}, batch {r['batch']}, recorder {'on' if r['recorder'] else 'off'}"
+            if r.get("error"):
+                print(f"{label}: ERROR {r['error']}")
+                continue
+            cpu = r.get("cpu_us_per_round") or {}
+            print(f"{label}: {r.get('rounds_per_s') or 0:.0f} env steps/s over {r.get('rounds')} steps "
+                  f"({r.get('episodes')} episodes, {r.get('aborted')} aborted); CPU per round (us): "
+                  + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items()))
+        for agent, ratio in out.get("ratio", {}).items():
+            print(f"{agent}: batch {max(batches)} / batch 1 = {ratio} x (goal >= {GOAL_BATCH_RATIO} x)")
+    return out
+
+
 def bench_nodes(args) -> dict:
     from importlib.util import find_spec
 
@@ -326,6 +363,15 @@ def bench_nodes(args) -> dict:
     if unknown:
         raise SystemExit(f"hcrl bench nodes: unknown agent {unknown[0]!r} (known: {', '.join(AGENTS)})")
     have_recorder = find_spec("hcrl_ros.ros.recorder_node") is not None
+    batches = getattr(args, "batch", None)
+    if batches:
+        try:
+            sizes = [int(b) for b in str(batches).split(",")]
+        except ValueError:
+            raise SystemExit(f"hcrl bench nodes: --batch takes batch sizes like 1,64, not {batches!r}") from None
+        if any(b < 1 for b in sizes) or 1 not in sizes:
+            raise SystemExit(f"hcrl bench nodes: --batch sizes must be >= 1 and include 1, got {batches!r}")
+        return bench_batches(sizes, agents, rounds, mode == "on", getattr(args, "json", False))
     if mode == "auto":
         mode = "both" if have_recorder else "off"
     if mode in ("on", "both") and not have_recorder:
@@ -398,5 +444,6 @@ if __name__ == "__main__":
     parser.add_argument("--rounds", type=int, default=2000)
     parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"))
     parser.add_argument("--agents", default=",".join(AGENTS))
+    parser.add_argument("--batch", default=None)
     parser.add_argument("--json", action="store_true")
     sys.exit(main(parser.parse_args()))

@@ -56,7 +56,14 @@ class BatchRounds:
         self.started = 0   # episodes started (the `episodes` limit counts these)
         self.steps = 0     # environment steps applied (rows stepped)
         self.msg = M.ObservationBatch()
+        # one Observation per row, filled again each round (a message's construction costs more than its filling)
+        self._row_msgs = [self._new_observation() for _ in range(batch)]
         self._actions = np.zeros(batch, dtype=np.int64)
+
+    def _new_observation(self) -> M.Observation:
+        msg = M.Observation()
+        msg.world = self.node.world_name
+        return msg
 
     # ------------------------------------------------------------------ episodes
     def _may_start(self) -> bool:
@@ -119,7 +126,7 @@ class BatchRounds:
         for i, row in enumerate(self.rows):
             if row.episode >= 0:
                 info = self._info(i, float(rewards[i]) if rewards is not None else 0.0)
-                obs.append(C.observation_msg(n.adapter.state(n.world, i), info, stamp=stamp))
+                obs.append(C.observation_msg(n.adapter.state(n.world, i), info, stamp=stamp, msg=self._row_msgs[i]))
         msg.observations, msg.finished = obs, finished
         self._rewards = None
         n._published_at = time.monotonic()
@@ -156,7 +163,7 @@ class BatchRounds:
             except C.Rejected as err:
                 n.reject("action", "invalid", f"episode {key[0]} step {key[1]}: {err}")
                 continue
-            n.hop["action"].add(n.age(a.header.stamp))
+        n.hop["action"].add(n.age(msg.header.stamp))  # once per batch message
         if all(r.action is not None for r in self.rows if r.episode >= 0):
             n.compute["round"].add(time.monotonic() - n._published_at)
             self._step()
@@ -189,7 +196,7 @@ class BatchRounds:
                 current_instruction=completed,
                 current_instruction_text=row.instructions[completed].text if completed < num else "",
                 run_id=n.run_id, instructions_digest=row.digest)
-            finished.append(C.observation_msg(grid, terminal, stamp=stamp))
+            finished.append(C.observation_msg(grid, terminal, stamp=stamp, msg=self._new_observation()))
             self._end_row(i, steps=terminal.step, episode_return=terminal.episode_return,
                           success=terminal.success, completed=completed, num=num)
             self._start_row(i)  # the world has reset the row: its next episode

@@ -274,6 +274,7 @@ class MetaControllerNode(RoundNode):
 
     # ------------------------------------------------------------------ batched rounds
     def _open_lane(self, lane) -> None:
+        lane.msg = M.SubtaskArguments()  # filled again each round
         lane.list = lane.obs = lane.info = lane.termination = None
         lane.answered = False
         self.episodes += 1
@@ -324,7 +325,6 @@ class MetaControllerNode(RoundNode):
                 if lane.termination is not None or lane.answered:
                     self.reject(topic, "duplicate", f"episode {key[0]} step {key[1]}")
                     continue
-                self.hop[topic].add(self.age(t.header.stamp))
                 lane.termination = term
                 continue
             # ahead of its observation batch (topics are not ordered): the next round of a known episode, or
@@ -341,8 +341,8 @@ class MetaControllerNode(RoundNode):
             elif len(self.batch_pending) >= KEEP_PENDING * max(1, len(self.lanes)):
                 self.reject(topic, "out_of_order", f"episode {key[0]} step {key[1]} (too many early)")
             else:
-                self.hop[topic].add(self.age(t.header.stamp))
                 self.batch_pending[key] = term
+        self.hop[topic].add(self.age(msg.header.stamp))  # once per batch message
         self._try_answer_batch()
 
     def _try_answer_batch(self) -> None:
@@ -367,7 +367,7 @@ class MetaControllerNode(RoundNode):
                 self.get_logger().error(f"policy {self.policy_name} gave subtask ({d.verb}, {d.target}) out of range")
                 continue
             lane.answered, lane.new, self.last = True, False, d
-            out.subtasks.append(C.subtask_msg(*lane.current, d, stamp=stamp, spec=self.spec))
+            out.subtasks.append(C.subtask_msg(*lane.current, d, stamp=stamp, msg=lane.msg, spec=self.spec))
         self._batch_msg.header.stamp = stamp
         self._batch_msg.subtasks = list(self._batch_msg.subtasks) + list(out.subtasks)
         self.count_round()

@@ -276,7 +276,7 @@ class RoundNode(Node):
         return grid
 
     def _check_observation(self, msg, current, episode_digest: str, on_duplicate=None, topic: str = "observation",
-                           kind: str | None = None):
+                           kind: str | None = None, hop: bool = True):
         """(grid, run id, digest) of an observation that starts the round after `current` (the round of the
         episode of `episode_digest`; another run's joins anywhere), the policy of its world set; else None, the
         message rejected and counted (`kind`: the caller's classification instead of classify_next's)."""
@@ -307,7 +307,8 @@ class RoundNode(Node):
             self.reject(topic, "invalid", f"episode {key[0]} step {key[1]}: {err}")
             return None
         self.spec = C.world_spec(msg.world)  # what the ids of this round's answers name
-        self.hop[topic].add(self.age(msg.header.stamp))
+        if hop:  # (a batch's: once per batch message)
+            self.hop[topic].add(self.age(msg.header.stamp))
         return grid, run_id, digest
 
     def _follow_run(self, run_id: str, msg) -> None:
@@ -346,7 +347,7 @@ class RoundNode(Node):
             elif lane is None:
                 kind = "ok"  # joining a run (the first batch heard, or an env restarted)
             checked = self._check_observation(o, lane.current if lane else None, lane.digest if lane else "",
-                                              topic=topic, kind=kind)
+                                              topic=topic, kind=kind, hop=False)
             if checked is None:
                 duplicates += lane is not None and key == lane.current
                 seen.add(o.episode)
@@ -370,6 +371,7 @@ class RoundNode(Node):
                 seen.discard(o.episode)
                 self._close_lane(lane, close_lane)
         if accepted:
+            self.hop[topic].add(self.age(msg.header.stamp))
             for episode in [e for e in self.lanes.by_episode if e not in seen]:  # aborted by the env
                 self._close_lane(self.lanes.get(episode), close_lane)
         elif duplicates and on_duplicate is not None:
@@ -385,7 +387,7 @@ class RoundNode(Node):
         """Drop what belongs to the env run followed before (subclasses extend); `self.current` is None."""
 
     def accept_answer(self, topic: str, msg, convert, *, answered: bool, last_key=None, state: str = "",
-                      on_duplicate=None, current=_NODE_CURRENT):
+                      on_duplicate=None, current=_NODE_CURRENT, hop: bool = True):
         """`convert(msg)` if `msg` answers the current round (see classify_answer; `current`: the round of a
         batch's episode instead of the node's); else None, the message rejected and counted (`state`: extra
         words for the log) and `on_duplicate(key)` called for a copy."""
@@ -402,7 +404,8 @@ class RoundNode(Node):
         except C.Rejected as err:
             self.reject(topic, "invalid", f"episode {key[0]} step {key[1]}: {err}")
             return None
-        self.hop[topic].add(self.age(msg.header.stamp))
+        if hop:  # (a batch's: once per batch message)
+            self.hop[topic].add(self.age(msg.header.stamp))
         return value
 
     def stamp(self):

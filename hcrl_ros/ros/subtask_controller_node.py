@@ -195,6 +195,7 @@ class SubtaskControllerNode(RoundNode):
 
     # ------------------------------------------------------------------ batched rounds
     def _open_lane(self, lane) -> None:
+        lane.term_msg, lane.action_msg = M.Termination(), M.Action()  # filled again each round
         lane.obs = lane.prev_obs = lane.subtask = lane.last_action = None
         lane.answered = False
         self.episodes += 1
@@ -230,7 +231,7 @@ class SubtaskControllerNode(RoundNode):
         out.terminations = [
             C.termination_msg(*lane.current, int(verb[k]) if in_force[k] else None,
                               int(target[k]) if in_force[k] else None, float(probability[k]), bool(terminated[k]),
-                              stamp=stamp, spec=self.spec)
+                              stamp=stamp, msg=lane.term_msg, spec=self.spec)
             for k, lane in enumerate(lanes)]
         self._action_batch = M.ActionBatch()
         new = [lane.current for lane in lanes if lane.current[1] == 0]
@@ -244,7 +245,7 @@ class SubtaskControllerNode(RoundNode):
             subtask = self.accept_answer(
                 "subtask_batch", m, lambda x: C.subtask_from_msg(x, self.spec),
                 answered=lane is not None and lane.answered, current=lane.current if lane is not None else None,
-                on_duplicate=lambda key: None)
+                on_duplicate=lambda key: None, hop=False)
             if subtask is None:
                 resend |= lane is not None and lane.answered and (m.episode, m.step) == lane.current
                 continue
@@ -253,6 +254,7 @@ class SubtaskControllerNode(RoundNode):
             self._resend(self.action_batch_pub, self._action_batch)
         if not ready:
             return
+        self.hop["subtask_batch"].add(self.age(msg.header.stamp))
         lanes = [lane for lane, _ in ready]
         obs = np.stack([lane.obs for lane in lanes])
         prev = np.stack([lane.obs if lane.prev_obs is None else lane.prev_obs for lane in lanes])
@@ -268,7 +270,7 @@ class SubtaskControllerNode(RoundNode):
             lane.subtask, lane.answered, lane.last_action = subtask, True, int(action[k])
             out.actions.append(C.action_msg(*lane.current, int(action[k]), float(probability[k]),
                                             distributions[k] if distributions is not None else (), stamp=stamp,
-                                            spec=self.spec))
+                                            msg=lane.action_msg, spec=self.spec))
         # answers to one batch may come in several messages (an element rejected, then sent again): all kept
         self._action_batch.header.stamp = stamp
         self._action_batch.actions = list(self._action_batch.actions) + list(out.actions)
