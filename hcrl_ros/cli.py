@@ -206,7 +206,9 @@ def add_bench_arguments(parser):
                                        "train (each trainer's samples/s per precision beside its bare network's)")
     parser.add_argument("--seconds", type=float, default=1.0, help="least time per measured cell (default 1)")
     parser.add_argument("--batch-sizes", default=None,
-                        help="world: batch sizes (default 1,128,1024,8192; with --world 3d: 256)")
+                        help="world: batch sizes (default 1,128,1024,8192; with --world 3d: 256); nodes: environment "
+                             "steps/s at each of these env batch sizes (e.g. 1,64; must include 1) and the ratio of "
+                             "the largest to 1, instead of the rounds benchmark (recorder off unless --recorder on)")
     parser.add_argument("--world", default="original", choices=WORLDS,
                         help="world: original or forgiving, the 2D grid world; 3d, the 3D block world (docs/design.md "
                              "§8; default original)")
@@ -215,10 +217,6 @@ def add_bench_arguments(parser):
                         help="nodes: lock-step rounds measured per configuration (default 2000)")
     parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"),
                         help="nodes: with the recorder node, without, or both (auto: both when it exists)")
-    parser.add_argument("--batch", default=None, metavar="B1,B2",
-                        help="nodes: environment steps/s at each of these batch sizes (the env's batch parameter; "
-                             "must include 1) and the ratio of the largest to 1, instead of the rounds benchmark; "
-                             "recorder off unless --recorder on")
     parser.add_argument("--agents", default="experts,learned",
                         help="nodes: the experts (scripted meta, subtask expert), the shipped learned agent, or both")
     parser.add_argument("--modes", default="acked,flood",

@@ -323,7 +323,7 @@ def ping_pong(count: int = 500, namespace: str = "/hcrl_bench_pp") -> dict:
 
 
 def bench_batches(batches: list[int], agents: list[str], rounds: int, recorder: bool, json_out: bool) -> dict:
-    """`hcrl bench nodes --batch 1,64`: environment steps/s through the nodes at each batch size, one after the
+    """`hcrl bench nodes --batch-sizes 1,64`: environment steps/s through the nodes at each batch size, one after the
     other in this run, for each agent, and the ratio of the largest batch's to batch 1's (issue 22: >= 30 x)."""
     load_before = os.getloadavg()[0]
     agent_rounds = {"experts": rounds, "learned": max(200, rounds // 5)}
@@ -363,14 +363,14 @@ def bench_nodes(args) -> dict:
     if unknown:
         raise SystemExit(f"hcrl bench nodes: unknown agent {unknown[0]!r} (known: {', '.join(AGENTS)})")
     have_recorder = find_spec("hcrl_ros.ros.recorder_node") is not None
-    batches = getattr(args, "batch", None)
+    batches = getattr(args, "batch_sizes", None)
     if batches:
         try:
             sizes = [int(b) for b in str(batches).split(",")]
         except ValueError:
-            raise SystemExit(f"hcrl bench nodes: --batch takes batch sizes like 1,64, not {batches!r}") from None
+            raise SystemExit(f"hcrl bench nodes: --batch-sizes takes sizes like 1,64, not {batches!r}") from None
         if any(b < 1 for b in sizes) or 1 not in sizes:
-            raise SystemExit(f"hcrl bench nodes: --batch sizes must be >= 1 and include 1, got {batches!r}")
+            raise SystemExit(f"hcrl bench nodes: --batch-sizes must be >= 1 and include 1, got {batches!r}")
         return bench_batches(sizes, agents, rounds, mode == "on", getattr(args, "json", False))
     if mode == "auto":
         mode = "both" if have_recorder else "off"
@@ -444,6 +444,6 @@ if __name__ == "__main__":
     parser.add_argument("--rounds", type=int, default=2000)
     parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"))
     parser.add_argument("--agents", default=",".join(AGENTS))
-    parser.add_argument("--batch", default=None)
+    parser.add_argument("--batch-sizes", default=None)
     parser.add_argument("--json", action="store_true")
     sys.exit(main(parser.parse_args()))
