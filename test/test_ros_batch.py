@@ -71,6 +71,15 @@ def test_batched_nodes_give_the_in_process_batched_episodes_and_their_bag_splits
     for topic in ("observation_batch", "termination_batch", "subtask_batch", "action_batch"):
         assert {(e, s) for t, e, s in keys if t == topic} == {(e, s) for e, ref in enumerate(expected)
                                                               for s in range(ref["steps"])}, topic
+    # `hcrl render --bag` draws one of them from its observations, `hcrl bag info` counts them
+    from hcrl_ros.bags import bag_report
+    from hcrl_ros.training.render_commands import bag_episode
+
+    frames, _ = bag_episode(str(bag), 3)
+    assert len(frames) == expected[3]["steps"] + 1
+    report = bag_report(bag)
+    assert report["episodes"] == report["episodes_seen"] == episodes and report["observation_steps"] == sum(
+        ref["steps"] for ref in expected)
     # and the offline trainer's reader takes them as steps
     dataset, report = read_dataset([bag], SubtaskDataset("all"))
     assert report.episodes == dataset.episodes == episodes

@@ -111,6 +111,8 @@ _BATCH_OF_TYPE = {
     "hcrl_msgs/msg/SubtaskArgumentsBatch": ("subtasks", ("subtasks",)),
     "hcrl_msgs/msg/ActionBatch": ("actions", ("actions",)),
 }
+OBSERVATION_TYPES = ("hcrl_msgs/msg/Observation", "hcrl_msgs/msg/ObservationBatch")  # what carries observations
+BATCH_TYPES = tuple(_BATCH_OF_TYPE)
 
 
 def _content(part: str, msg) -> tuple:

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
-from .episodes import EpisodeGrouping
+from .episodes import OBSERVATION_TYPES, EpisodeGrouping
 from .format import CUSTOM_COMPLETE, CUSTOM_NAMESPACE, METADATA_FILE, STORAGE_ID, TopicInfo, parse_qos_profiles, read_metadata
 from .reader import BagReader, bag_files
 from .writer import BagWriter
@@ -138,7 +138,7 @@ def bag_report(path: str | os.PathLike) -> dict:
     from Observation messages."""
     summary = inspect_bag(path)
     summary_topics = [n for n, t in summary.topics.items() if t.type == "hcrl_msgs/msg/EpisodeSummary"]
-    obs_topics = [n for n, t in summary.topics.items() if t.type == "hcrl_msgs/msg/Observation"]
+    obs_topics = [n for n, t in summary.topics.items() if t.type in OBSERVATION_TYPES]
     episodes = {"source": None, "episodes": 0, "steps": 0, "successes": 0, "success_rate": None,
                 "mean_return": None, "aborted": 0, "episodes_seen": 0}
     grouping = EpisodeGrouping(path, on_damage="ignore", topics=summary_topics + obs_topics)

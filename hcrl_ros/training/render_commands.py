@@ -19,6 +19,7 @@ import numpy as np
 from PIL import Image
 
 from hcrl_ros.bags import inspect_bag, iter_episodes
+from hcrl_ros.bags.episodes import BATCH_TYPES, OBSERVATION_TYPES
 from hcrl_ros.training.evaluation import make_agent
 from hcrl_ros.world.render import ansi_of, observation_frame, play_episode, render_frame, save_gif
 from hcrl_ros.world.tasks import Instruction, parse_instruction_list
@@ -42,8 +43,9 @@ def record_episode(agent_name: str = "near-optimal", split: str = "test1", seed:
 
 
 # The recorded messages a drawing needs, by type (their topics are looked up in the bag: any namespace).
+# (A batched run's messages are split back into these by iter_episodes.)
 _BAG_TYPES = ("hcrl_msgs/msg/Observation", "hcrl_msgs/msg/InstructionList", "hcrl_msgs/msg/SubtaskArguments",
-              "hcrl_msgs/msg/Termination", "hcrl_msgs/msg/Action", "hcrl_msgs/msg/EpisodeSummary")
+              "hcrl_msgs/msg/Termination", "hcrl_msgs/msg/Action", "hcrl_msgs/msg/EpisodeSummary", *BATCH_TYPES)
 
 
 def _answers_text(subtask, termination, action) -> list[str]:
@@ -87,8 +89,8 @@ def bag_episode(bag: str, episode: int):
     False). ValueError, naming the bag, for no such episode, a gap in its observations or no instruction list;
     FileNotFoundError for no bag."""
     recorded = inspect_bag(bag).topics
-    if not any(t.type == _BAG_TYPES[0] for t in recorded.values()):
-        raise ValueError(f"{bag}: no {_BAG_TYPES[0]} topic to draw from "
+    if not any(t.type in OBSERVATION_TYPES for t in recorded.values()):
+        raise ValueError(f"{bag}: no {' or '.join(OBSERVATION_TYPES)} topic to draw from "
                          f"(topics: {', '.join(sorted(recorded)) or 'none'})")
     topics = [name for name, t in recorded.items() if t.type in _BAG_TYPES]
     seen = []
