@@ -16,7 +16,11 @@ Publishes:
                                             policy that ignores b_t, with decide_early: once it holds s_t and
                                             the list)
 
-Parameters: policy, enemy_aware, checkpoint, match_timeout, observers, decide_early, status_period;
+A batched env (docs/design.md §2, "Batched rounds"): observation_batch + termination_batch are answered with one
+subtask_batch for the episodes that hold their observation, termination and list, the policy run once on them
+(it always waits for the termination there).
+
+Parameters: policy, enemy_aware, checkpoint, match_timeout, observers, max_batch, decide_early, status_period;
 `ros2 param describe /hcrl/meta_controller NAME` gives each one's type, range and meaning (declared in
 MetaControllerNode.__init__, with its default). All are read-only but `status_period`.
 """
@@ -332,10 +336,12 @@ class MetaControllerNode(RoundNode):
             ahead = (classify_next(key, lane.current) == "ok" and key[0] == lane.current[0] if lane is not None
                      else t.step == 0 and t.episode > self.lanes.max_episode)
             if not ahead:
-                current = lane.current if lane is not None else None
-                self.reject(topic, classify_next(key, current) if lane is not None else "stale"
-                            if t.episode <= self.lanes.max_episode else "out_of_order",
-                            f"episode {key[0]} step {key[1]} (current: {current})")
+                if lane is not None:  # an earlier step (stale) or one further ahead (out_of_order)
+                    kind = classify_next(key, lane.current)
+                else:  # an episode that has ended, or a later one's step > 0
+                    kind = "stale" if t.episode <= self.lanes.max_episode else "out_of_order"
+                self.reject(topic, kind, f"episode {key[0]} step {key[1]} "
+                                         f"(current: {lane.current if lane is not None else None})")
             elif key in self.batch_pending:
                 self.reject(topic, "duplicate", f"episode {key[0]} step {key[1]} (early)")
             elif len(self.batch_pending) >= KEEP_PENDING * max(1, len(self.lanes)):

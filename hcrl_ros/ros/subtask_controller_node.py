@@ -11,6 +11,9 @@ Publishes:
   termination   hcrl_msgs/Termination       of the subtask in force (the one received last, g_{t-1})
   action        hcrl_msgs/Action            a_t for (s_t, g_t)
 
+A batched env (docs/design.md §2, "Batched rounds"): observation_batch is answered with one termination_batch,
+subtask_batch with one action_batch, each element as above, the policy run once on the batch (no work ahead).
+
 Parameters: policy, checkpoint, match_timeout, observers, compute_ahead, status_period;
 `ros2 param describe /hcrl/subtask_controller NAME` gives each one's type, range and meaning (declared in
 SubtaskControllerNode.__init__, with its default). All are read-only but `status_period`.

@@ -90,7 +90,7 @@ def bag_episode(bag: str, episode: int):
     FileNotFoundError for no bag."""
     recorded = inspect_bag(bag).topics
     if not any(t.type in OBSERVATION_TYPES for t in recorded.values()):
-        raise ValueError(f"{bag}: no {' or '.join(OBSERVATION_TYPES)} topic to draw from "
+        raise ValueError(f"{bag}: no {OBSERVATION_TYPES[0]} topic to draw from (nor {OBSERVATION_TYPES[1]}) "
                          f"(topics: {', '.join(sorted(recorded)) or 'none'})")
     topics = [name for name, t in recorded.items() if t.type in _BAG_TYPES]
     seen = []
