@@ -212,3 +212,20 @@ def test_env_node_steps_its_batch_and_aborts_only_the_unanswered_row(ros_context
     assert h.spin_until(lambda: len(got) == 3)
     assert [(o.episode, o.step) for o in got[2].observations] == [(0, 2), (3, 1), (2, 2)]
     assert env.stats()["steps"] == 2 + 3
+
+
+def test_cost_to_go_cache_gives_cost_to_go_row_by_row():
+    """The subtask expert's batched plans (policies.ExpertSubtask.act_batch) come from a cache keyed by row:
+    the same maps as cost_to_go at any batch size, a row planned in a batch found again alone and back."""
+    from hcrl_ros.world.experts import CostToGoCache, cost_to_go
+
+    world = _batch_world(8, seed=5)
+    cache, rng = CostToGoCache(), np.random.default_rng(0)
+    for _ in range(30):
+        block, water = world.obs[:, 1].astype(bool), world.obs[:, 2].astype(bool)
+        goal = world.obs[:, 3 + rng.integers(0, 15, 8)].astype(bool)[np.arange(8), np.arange(8)]
+        for rows in (np.arange(8), np.arange(3), np.array([5])):
+            assert np.array_equal(cache(block[rows], water[rows], goal[rows]),
+                                  cost_to_go(block[rows], water[rows], goal[rows]))
+        world.step(rng.integers(0, 13, 8))
+    assert cache.hits > cache.misses > 0 and len(cache.maps) <= cache.size == 64

@@ -281,7 +281,9 @@ class ExpertSubtask:
         return done.astype(np.float64), done
 
     def act_batch(self, prev_obs, obs, verb, target):
-        action, _ = subtask_expert(obs, verb, target)  # the batched cost-to-go, for all at once
+        if not hasattr(self, "batch_plan"):
+            self.batch_plan = CostToGoCache()  # the batch's episodes' maps, row by row
+        action, _ = subtask_expert(obs, verb, target, self.batch_plan)
         return action, np.ones(len(action)), None
 
 

@@ -59,9 +59,10 @@ def cost_to_go(block: np.ndarray, water: np.ndarray, goal: np.ndarray, max_cost:
 
 
 class CostToGoCache:
-    """`cost_to_go` of the last `size` (block, water, goal) maps asked for, for a caller of batch size one (a
-    ROS node, the Gymnasium env): an episode's map never changes and its targets seldom move, so it plans
-    once per change instead of every step. Exact: the key is the whole input."""
+    """`cost_to_go` of the last `size` (block, water, goal) maps asked for, for a caller that plans the same
+    episodes step after step (a ROS node, the Gymnasium env; a batched env node's controller, row by row): an
+    episode's map never changes and its targets seldom move, so it plans once per change instead of every
+    step. Exact: the key is a row's whole input."""
 
     def __init__(self, size: int = 8):
         self.size = size
@@ -69,18 +70,24 @@ class CostToGoCache:
         self.hits = self.misses = 0
 
     def __call__(self, block: np.ndarray, water: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        key = block.tobytes() + water.tobytes() + goal.tobytes()
-        dist = self.maps.get(key)
-        if dist is None:
-            self.misses += 1
-            dist = self.maps[key] = cost_to_go(block, water, goal)
-            dist.flags.writeable = False  # shared by later calls
-            if len(self.maps) > self.size:
-                self.maps.popitem(last=False)
-        else:
-            self.hits += 1
-            self.maps.move_to_end(key)
-        return dist
+        """[B, G, G] as cost_to_go: each row's map looked up, the missing ones planned together (room is kept
+        for 8 maps a row)."""
+        self.size = max(self.size, 8 * len(block))
+        keys = [b.tobytes() + w.tobytes() + g.tobytes() for b, w, g in zip(block, water, goal)]
+        found = [self.maps.get(k) for k in keys]
+        missing = [i for i, d in enumerate(found) if d is None]
+        if missing:
+            fresh = cost_to_go(block[missing], water[missing], goal[missing])
+            fresh.flags.writeable = False  # shared by later calls
+            for j, i in enumerate(missing):
+                found[i] = self.maps[keys[i]] = fresh[j]
+        self.misses += len(missing)
+        self.hits += len(keys) - len(missing)
+        for k in keys:
+            self.maps.move_to_end(k)
+        while len(self.maps) > self.size:
+            self.maps.popitem(last=False)
+        return found[0][None] if len(found) == 1 else np.stack(found)
 
 
 def _agent_cell(obs: np.ndarray) -> np.ndarray:
