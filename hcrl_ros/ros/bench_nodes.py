@@ -40,6 +40,7 @@ import numpy as np
 
 GOAL_ROUNDS_PER_S = 1000  # with the experts (issue 22)
 GOAL_RATIO = 0.85          # of the in-process rate, with the experts and with the learned agent
+GOAL_BATCH_RATIO = 30      # environment steps/s at batch 64 over batch 1, in one run (issue 22)
 AGENTS = ("experts", "learned")
 
 
@@ -54,31 +55,40 @@ def policy_parameters(agent: str) -> tuple[dict, dict]:
 
 def reference_episodes(episodes: int, *, split: str = "train", seed: int = 0, enemy_aware: bool = True,
                        instructions: str = "", num_instructions: int = 0, max_steps: int = 0,
-                       forgiving: bool = False) -> list[dict]:
-    """The first `episodes` episodes of BatchedWorld(1, the env node's config, seed) played in-process by
-    ExpertAgent (Near-Optimal, or Shortest-Path without enemy_aware): actions, rewards, return, success."""
+                       forgiving: bool = False, batch: int = 1) -> list[dict]:
+    """The first `episodes` episodes of BatchedWorld(batch, the env node's config, seed) played in-process by
+    ExpertAgent (Near-Optimal, or Shortest-Path without enemy_aware), numbered as the env node numbers them
+    (a row's next episode gets the next number, rows in order; once all have started, a row that finishes
+    idles on no-ops, as the env node's does): actions, rewards, return, success, in episode order."""
     from hcrl_ros.ros.worlds import world_config
     from hcrl_ros.world.experts import ExpertAgent
     from hcrl_ros.world.world import BatchedWorld
 
     config = world_config(split, instructions, num_instructions, max_steps, forgiving)
-    world = BatchedWorld(1, config, seed)
+    world = BatchedWorld(batch, config, seed)
     world.reset()
     agent = ExpertAgent("near-optimal" if enemy_aware else "shortest-path")
-    out = []
-    for _ in range(episodes):
-        actions, rewards = [], []
-        while True:
-            a = agent.act(world)
-            _, reward, done, info = world.step(a)
-            actions.append(int(a[0]))
-            rewards.append(float(reward[0]))
-            if done[0]:
-                out.append({"actions": actions, "rewards": rewards, "steps": int(info.steps[0]),
-                            "episode_return": float(info.episode_return[0]), "success": bool(info.success[0]),
-                            "instructions_completed": int(info.instructions_completed[0])})
-                break
-    return out
+    rows = list(range(min(batch, episodes))) + [-1] * max(0, batch - episodes)  # row -> episode (-1: idle)
+    started = len([e for e in rows if e >= 0])
+    steps = {e: ([], []) for e in rows if e >= 0}
+    out: dict[int, dict] = {}
+    while len(out) < episodes:
+        a = agent.act(world)
+        a[np.array(rows) < 0] = 0
+        _, reward, done, info = world.step(a)
+        for i, e in enumerate(rows):
+            if e < 0:
+                continue
+            steps[e][0].append(int(a[i]))
+            steps[e][1].append(float(reward[i]))
+            if done[i]:
+                out[e] = {"actions": steps[e][0], "rewards": steps[e][1], "steps": int(info.steps[i]),
+                          "episode_return": float(info.episode_return[i]), "success": bool(info.success[i]),
+                          "instructions_completed": int(info.instructions_completed[i])}
+                rows[i] = started if started < episodes else -1
+                if rows[i] >= 0:
+                    steps[started], started = ([], []), started + 1
+    return [out[e] for e in range(episodes)]
 
 
 def in_process_rate(rounds: int, seed: int = 0, agent: str = "experts") -> dict:
@@ -141,8 +151,11 @@ def _final_stats(log: Path) -> dict | None:
 
 
 def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "/hcrl_bench",
-                  timeout: float = 300.0, ahead: bool = True, agent: str = "experts") -> dict:
-    """Run the nodes for about `rounds` rounds (whole episodes) and measure rounds/s."""
+                  timeout: float = 300.0, ahead: bool = True, agent: str = "experts", batch: int = 1) -> dict:
+    """Run the nodes for about `rounds` environment steps (whole episodes) and measure steps/s: at batch 1 the
+    rounds/s; at batch B > 1 (the env's batched rounds) B episodes a round, the steps of the episodes that
+    finished between the first summary and the last over that time (in a steady state the steps of the
+    episodes in flight at the start, counted, and at the end, not counted, even out)."""
     from hcrl_ros.ros.convert import stamp_seconds
     from hcrl_ros.ros.run import Monitor, NodeProcess, STOP_TIMEOUT, node_command, stop_system
 
@@ -153,10 +166,11 @@ def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "
     specs = [("recorder", "recorder_node", {"bag_path": str(bag), "status_period": 0.0})] if recorder else []
     meta_params, sub_params = policy_parameters(agent)
     specs += [("meta_controller", "meta_controller_node", {"observers": observers, "status_period": 0.0,
-                                                            "decide_early": ahead, **meta_params}),
+                                                            "decide_early": ahead, "max_batch": batch,
+                                                            **meta_params}),
               ("subtask_controller", "subtask_controller_node", {"observers": observers, "status_period": 0.0,
                                                                  "compute_ahead": ahead, **sub_params}),
-              ("env", "env_node", {"seed": seed, "observers": observers, "status_period": 0.0,
+              ("env", "env_node", {"seed": seed, "observers": observers, "status_period": 0.0, "batch": batch,
                                    "image_rate": 0.0})]  # the rounds, not the recorder's view/image
     procs = [NodeProcess(name, node_command(module, namespace, params), log_dir) for name, module, params in specs]
     error = None
@@ -178,7 +192,8 @@ def measure_nodes(rounds: int, recorder: bool, seed: int = 0, namespace: str = "
         stop_system(procs, STOP_TIMEOUT)
         monitor.close()
     done = [monitor.summaries[e] for e in monitor.order]
-    result = {"agent": agent, "recorder": recorder, "ahead": ahead, "error": error, "log_dir": str(log_dir)}
+    result = {"agent": agent, "recorder": recorder, "ahead": ahead, "batch": batch, "error": error,
+              "log_dir": str(log_dir)}
     if len(done) >= 2:
         dt = stamp_seconds(done[-1].header.stamp) - stamp_seconds(done[0].header.stamp)
         n = sum(int(m.steps) for m in done[1:])
@@ -307,6 +322,37 @@ def ping_pong(count: int = 500, namespace: str = "/hcrl_bench_pp") -> dict:
             "hop_us": round(float(np.median(rtts)) / 2, 1)}
 
 
+def bench_batches(batches: list[int], agents: list[str], rounds: int, recorder: bool, json_out: bool) -> dict:
+    """`hcrl bench nodes --batch-sizes 1,64`: environment steps/s through the nodes at each batch size, one after the
+    other in this run, for each agent, and the ratio of the largest batch's to batch 1's (issue 22: >= 30 x)."""
+    load_before = os.getloadavg()[0]
+    agent_rounds = {"experts": rounds, "learned": max(200, rounds // 5)}
+    # B episodes a round make a round longer but far fewer of them: about as long a run for every batch size
+    results = [measure_nodes(agent_rounds[agent] * min(b, 16), recorder, agent=agent, batch=b,
+                             namespace=f"/hcrl_bench_b{b}") for agent in agents for b in batches]
+    out = {"benchmark": "nodes_batch", "goal_ratio": GOAL_BATCH_RATIO, "batches": batches, "cpus": os.cpu_count(),
+           "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)],
+           "results": [{k: v for k, v in r.items() if k != "stats"} for r in results]}
+    for agent in agents:
+        rate = {r["batch"]: r.get("rounds_per_s") for r in out["results"] if r["agent"] == agent}
+        if rate.get(1) and rate.get(max(batches)):
+            out.setdefault("ratio", {})[agent] = round(rate[max(batches)] / rate[1], 1)
+    if not json_out:
+        print(f"load average {out['load_average'][0]} -> {out['load_average'][1]} on {out['cpus']} CPUs")
+        for r in out["results"]:
+            label = f"{r['agent']}, batch {r['batch']}, recorder {'on' if r['recorder'] else 'off'}"
+            if r.get("error"):
+                print(f"{label}: ERROR {r['error']}")
+                continue
+            cpu = r.get("cpu_us_per_round") or {}
+            print(f"{label}: {r.get('rounds_per_s') or 0:.0f} env steps/s over {r.get('rounds')} steps "
+                  f"({r.get('episodes')} episodes, {r.get('aborted')} aborted); CPU per round (us): "
+                  + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items()))
+        for agent, ratio in out.get("ratio", {}).items():
+            print(f"{agent}: batch {max(batches)} / batch 1 = {ratio} x (goal >= {GOAL_BATCH_RATIO} x)")
+    return out
+
+
 def bench_nodes(args) -> dict:
     from importlib.util import find_spec
 
@@ -317,6 +363,15 @@ def bench_nodes(args) -> dict:
     if unknown:
         raise SystemExit(f"hcrl bench nodes: unknown agent {unknown[0]!r} (known: {', '.join(AGENTS)})")
     have_recorder = find_spec("hcrl_ros.ros.recorder_node") is not None
+    batches = getattr(args, "batch_sizes", None)
+    if batches:
+        try:
+            sizes = [int(b) for b in str(batches).split(",")]
+        except ValueError:
+            raise SystemExit(f"hcrl bench nodes: --batch-sizes takes sizes like 1,64, not {batches!r}") from None
+        if any(b < 1 for b in sizes) or 1 not in sizes:
+            raise SystemExit(f"hcrl bench nodes: --batch-sizes must be >= 1 and include 1, got {batches!r}")
+        return bench_batches(sizes, agents, rounds, mode == "on", getattr(args, "json", False))
     if mode == "auto":
         mode = "both" if have_recorder else "off"
     if mode in ("on", "both") and not have_recorder:
@@ -389,5 +444,6 @@ if __name__ == "__main__":
     parser.add_argument("--rounds", type=int, default=2000)
     parser.add_argument("--recorder", default="auto", choices=("auto", "on", "off", "both"))
     parser.add_argument("--agents", default=",".join(AGENTS))
+    parser.add_argument("--batch-sizes", default=None)
     parser.add_argument("--json", action="store_true")
     sys.exit(main(parser.parse_args()))
