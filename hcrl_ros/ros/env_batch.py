@@ -130,7 +130,7 @@ class BatchRounds:
         msg.observations, msg.finished = obs, finished
         self._rewards = None
         n._published_at = time.monotonic()
-        n.deadline = n._published_at + n.action_timeout
+        n.deadline = n._published_at + n.action_wait()
         n._resend_at = n._published_at + n.resend_period if n.resend_period > 0 else float("inf")
         if not obs:
             n.publish(self.obs_pub, msg)  # the last episodes' terminal observations
@@ -164,6 +164,8 @@ class BatchRounds:
                 n.reject("action", "invalid", f"episode {key[0]} step {key[1]}: {err}")
                 continue
         n.hop["action"].add(n.age(msg.header.stamp))  # once per batch message
+        if any(r.action is not None for r in self.rows):  # the controllers are there: action_timeout counts
+            n.deadline = min(n.deadline, n._published_at + n.action_timeout)
         if all(r.action is not None for r in self.rows if r.episode >= 0):
             n.compute["round"].add(time.monotonic() - n._published_at)
             self._step()

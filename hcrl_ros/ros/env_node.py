@@ -285,15 +285,22 @@ class EnvNode(RoundNode):
         self._publish_observation(self.adapter.state(w), self._episode_info())
         self.get_logger().debug(f"episode {self.episode} started")
 
+    def action_wait(self) -> float:
+        """Seconds a round waits for its action. The run's first round also waits for the controllers to
+        discover each other (seconds on a loaded machine; the observation is re-sent meanwhile), until a first
+        answer shows they have (a batch's first action element)."""
+        return self.action_timeout if self.rounds else max(self.action_timeout, self.peer_timeout)
+
+    def _action_wait_name(self) -> str:
+        waited = self.deadline - self._published_at
+        return f"{'action_timeout' if waited <= self.action_timeout else 'peer_timeout'}={waited:g} s"
+
     def _publish_observation(self, state, info: P.ObservationInfo) -> None:
         msg = self.adapter.observation_msg(state, info, self.stamp(), self._obs_msg)
         self.current = (info.episode, info.step)
         self.answered = info.done
         self._published_at = time.monotonic()
-        # The run's first round also waits for the controllers to discover each other (seconds on a loaded
-        # machine; the observation is re-sent meanwhile): action_timeout counts once answers have come.
-        self.deadline = self._published_at + (self.action_timeout if self.rounds else max(self.action_timeout,
-                                                                                           self.peer_timeout))
+        self.deadline = self._published_at + self.action_wait()
         self._resend_at = self._published_at + self.resend_period if self.resend_period > 0 else float("inf")
         self.publish(self.obs_pub, msg)
         if self.camera_pub is not None:  # the observation's own image, for image tools
@@ -338,7 +345,8 @@ class EnvNode(RoundNode):
         w = self.world
         self.get_logger().warning(f"episode {self.episode} aborted at step {int(w.steps[0])}: {reason}")
         self._end_episode(steps=int(w.steps[0]), episode_return=float(w.episode_return[0]), success=False,
-                          completed=int(w.current_instruction[0]), num=int(w.num_instructions[0]), aborted=True, reason=reason)
+                          completed=int(w.current_instruction[0]), num=int(w.num_instructions[0]),
+                          aborted=True, reason=reason)
         if self.phase != "done":
             w.reset()  # the next episode (the world draws it)
 
@@ -503,7 +511,7 @@ class EnvNode(RoundNode):
         if self.phase == "running" and self.batch_rounds is not None:
             rounds, now = self.batch_rounds, time.monotonic()
             if rounds.unanswered() and now > self.deadline:
-                rounds.abort_unanswered(f"no action within action_timeout={self.action_timeout:g} s")
+                rounds.abort_unanswered(f"no action within {self._action_wait_name()}")
             elif rounds.unanswered() and now > self._resend_at:
                 self._resend_at = now + self.resend_period
                 if self.resent == 0:
@@ -513,9 +521,8 @@ class EnvNode(RoundNode):
         elif self.phase == "running":
             now = time.monotonic()
             if not self.answered and now > self.deadline:
-                waited = self.action_timeout if self.rounds else max(self.action_timeout, self.peer_timeout)
                 self.abort(f"no action for episode {self.current[0]} step {self.current[1]} "
-                           f"within {'action_timeout' if self.rounds else 'peer_timeout'}={waited:g} s")
+                           f"within {self._action_wait_name()}")
             elif not self.answered and now > self._resend_at:
                 self._resend_at = now + self.resend_period
                 if self.resent == 0:
