@@ -20,7 +20,7 @@ from .objects import (
     FIRST_TRANSFORM, GRID_SIZE, NEIGHBOUR, NO_OP, NUM_ACTIONS, NUM_OBJECTS, PICK_UP, STEP_PENALTY, TRANSFORM, VISIT,
     WATER_CHANNEL, WATER_PENALTY,
 )
-from .tasks import KIND_VERB
+from .tasks import KIND_VERB, world_verb
 
 G = GRID_SIZE
 GG = G * G
@@ -124,12 +124,13 @@ def subtask_expert(obs, verb, obj, plan=cost_to_go) -> tuple[np.ndarray, np.ndar
 
     Returns (action [B] — the first optimal action, deterministic; optimal [B, 13] bool mask of every
     optimal action). Where the target is absent or already reached (visit), the answer is no-op. `plan`:
-    what computes the cost-to-go maps (`cost_to_go`, or a CostToGoCache at batch size one).
+    what computes the cost-to-go maps (`cost_to_go`, or a CostToGoCache at batch size one). [interact, X]
+    (Table 4) is its group's verb.
     """
     obs, block, water, ar, ac = _unpack(obs)
     b = len(obs)
     rows = np.arange(b)
-    verb, obj = np.asarray(verb, dtype=np.int64), np.asarray(obj, dtype=np.int64)
+    verb, obj = world_verb(verb, obj), np.asarray(obj, dtype=np.int64)
     target = obs[rows, FIRST_OBJECT_CHANNEL + obj].astype(bool)  # [B, G, G]
     acts = verb != VISIT
     goal = np.where(acts[:, None, None], _adjacent(target), target)

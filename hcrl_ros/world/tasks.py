@@ -101,7 +101,47 @@ SUBTASK_SETS: dict[str, tuple[tuple[int, int], ...]] = {
 
 
 def subtask_name(verb: int, obj: int) -> str:
-    return f"[{VERBS[verb]}, {OBJECTS[obj]}]"
+    return f"[{TABLE4_VERBS[verb]}, {OBJECTS[obj]}]"
+
+
+# ---------------------------------------------------------------- Appendix B / Table 4: `Interact with X`
+# An opt-in fourth verb (the default world, the shipped models and the messages keep three): [interact, X]
+# is done by the event of [pick_up, X] for X of group A and of [transform, X] for X of group B. The paper
+# does not give its groups; ours (docs/design.md §3): B = what `transform` turns into something (the six
+# sources of TRANSFORMS) and the enemy (transforming it is the world's reward), A = the eight others (goods
+# one collects). Both actions act on every object (transform removes the ones it turns into nothing).
+INTERACT = NUM_VERBS
+TABLE4_VERBS: tuple[str, ...] = VERBS + ("interact",)
+TABLE4_NUM_VERBS = len(TABLE4_VERBS)
+INTERACT_GROUPS: dict[str, tuple[str, ...]] = {
+    "A": ("candy", "diamond", "milk", "pork", "wood", "egg", "heart", "stone"),
+    "B": ("cow", "enemy", "pig", "rock", "tree", "box", "duck"),
+}
+# The `Interact with X` subtasks seen in training, half of each group (rounded up); the others are Unseen.
+_INTERACT_TRAIN_OBJECTS = ("candy", "milk", "wood", "heart", "cow", "enemy", "rock", "duck")
+INTERACT_GROUP = np.array([0 if o in INTERACT_GROUPS["A"] else 1 for o in OBJECTS], dtype=np.int64)
+# INTERACT_AS[object id]: the verb whose event does [interact, object].
+INTERACT_AS = np.where(INTERACT_GROUP == 0, PICK_UP, TRANSFORM).astype(np.int64)
+_INTERACT = tuple((INTERACT, o) for o in range(NUM_OBJECTS))
+TABLE4_SUBTASK_SETS: dict[str, tuple[tuple[int, int], ...]] = {
+    # the paper: "the agent observes all target objects for the original subtasks"
+    "table4_train": ALL_SUBTASKS + tuple(s for s in _INTERACT if OBJECTS[s[1]] in _INTERACT_TRAIN_OBJECTS),
+    "table4_unseen": tuple(s for s in _INTERACT if OBJECTS[s[1]] not in _INTERACT_TRAIN_OBJECTS),
+    "table4_all": ALL_SUBTASKS + _INTERACT,  # the analogy sampler's universe
+}
+
+
+def world_verb(verb, obj) -> np.ndarray:
+    """The verb whose event accomplishes subtask (verb, obj) ([B] arrays): `verb`, or for [interact, X] the
+    verb of X's group. What the world, its termination oracle and the subtask expert act on."""
+    verb, obj = np.asarray(verb, dtype=np.int64), np.asarray(obj, dtype=np.int64)
+    return np.where(verb == INTERACT, INTERACT_AS[obj], verb)
+
+
+def same_interact_group(v1: int, v2: int, o1: int, o2: int) -> bool:
+    """Table 4's prior knowledge for the analogy regularizer (`AnalogyRegularizer(allow=...)`): only the
+    parallelograms between two objects of the same group."""
+    return bool(INTERACT_GROUP[o1] == INTERACT_GROUP[o2])
 
 
 # ---------------------------------------------------------------- Table 7: instructions

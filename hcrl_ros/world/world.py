@@ -38,7 +38,10 @@ from .objects import (
     LIST_DONE_REWARD, NEIGHBOUR, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, PICK_UP, STEP_PENALTY, TRANSFORM,
     TRANSFORM_RESULT, VISIT, WATER_CHANNEL, WATER_PENALTY,
 )
-from .tasks import KIND_IS_ALL, KIND_VERB, MAX_INSTRUCTIONS, MAX_LIST_LENGTH, SUBTASK_SETS, Instruction, get_split
+from .tasks import (
+    KIND_IS_ALL, KIND_VERB, MAX_INSTRUCTIONS, MAX_LIST_LENGTH, SUBTASK_SETS, TABLE4_SUBTASK_SETS, Instruction,
+    get_split, world_verb,
+)
 
 G = GRID_SIZE
 SUBTASK_MAX_STEPS = 50  # step limit of single-subtask episodes (Table 8 gives limits for lists only)
@@ -173,7 +176,9 @@ class StepInfo:
 
 
 def subtask_done(verb, obj, visited, picked, transformed) -> np.ndarray:
-    """bool [B]: did the last step accomplish subtask (verb, obj)? This is the termination oracle."""
+    """bool [B]: did the last step accomplish subtask (verb, obj)? This is the termination oracle. [interact, X]
+    (Table 4) is done by its group's verb's event."""
+    verb = world_verb(verb, obj)
     event = np.where(verb == VISIT, visited, np.where(verb == PICK_UP, picked, transformed))
     return event == obj
 
@@ -633,5 +638,54 @@ class BatchedWorld:
         return KIND_VERB[kind], obj
 
 
-__all__ = ["ACTIONS", "BatchedWorld", "StepInfo", "WorldConfig", "check_action_batch", "load_rows", "subtask_done",
-           "TRANSFORM", "PICK_UP", "VISIT"]
+class AskedSubtaskWorld:
+    """Single-subtask episodes of a task set whose subtasks the world runs as others: Table 4's, where the
+    controller is asked [interact, X] and the world runs [pick_up, X] or [transform, X] (`world_verb`).
+
+    The world draws each episode's run subtask uniformly from the set's run subtasks (one per asked one, so
+    repeats included); the asked one is then drawn uniformly among those that run as it. That is the same as
+    drawing the asked subtask uniformly from the set, and the map depends on the run subtask only. Everything
+    else (obs, step limit, ...) is the wrapped BatchedWorld's."""
+
+    def __init__(self, num_envs: int, subtasks: str | tuple[tuple[int, int], ...], config: WorldConfig = WorldConfig(),
+                 seed: int | None = 0):
+        if isinstance(subtasks, str):
+            if subtasks not in TABLE4_SUBTASK_SETS:
+                raise ValueError(f"unknown task set {subtasks!r} (known: {', '.join(TABLE4_SUBTASK_SETS)})")
+            subtasks = TABLE4_SUBTASK_SETS[subtasks]
+        asked = np.asarray(subtasks, dtype=np.int64).reshape(-1, 2)
+        run = np.stack([world_verb(asked[:, 0], asked[:, 1]), asked[:, 1]], 1)
+        self.world = BatchedWorld(num_envs, replace(config, subtasks=tuple(map(tuple, run.tolist()))), seed=seed)
+        self._asked_verbs = {(int(v), int(o)): asked[(run == (v, o)).all(1), 0] for v, o in np.unique(run, axis=0)}
+        self._rng = np.random.default_rng(None if seed is None else [seed, 4])  # its own stream: the world's
+        # draws stay those of a BatchedWorld with the same seed
+        self.verb = np.zeros(num_envs, dtype=np.int64)
+
+    def __getattr__(self, name):
+        return getattr(self.world, name)
+
+    def _ask(self, rows: np.ndarray) -> None:
+        verb, obj = self.world.current_subtask()
+        for r in rows:
+            choices = self._asked_verbs[int(verb[r]), int(obj[r])]
+            self.verb[r] = choices[self._rng.integers(len(choices))] if len(choices) > 1 else choices[0]
+
+    def reset(self) -> np.ndarray:
+        obs = self.world.reset()
+        self._ask(np.arange(self.world.num_envs))
+        return obs
+
+    def step(self, actions):
+        """BatchedWorld.step; the rows that finished are asked their next episode's subtask."""
+        out = self.world.step(actions)
+        if out[2].any():
+            self._ask(np.flatnonzero(out[2]))
+        return out
+
+    def current_subtask(self) -> tuple[np.ndarray, np.ndarray]:
+        """(asked verb [B], object [B]) of each episode."""
+        return self.verb.copy(), self.world.current_subtask()[1]
+
+
+__all__ = ["ACTIONS", "AskedSubtaskWorld", "BatchedWorld", "StepInfo", "WorldConfig", "check_action_batch", "load_rows",
+           "subtask_done", "TRANSFORM", "PICK_UP", "VISIT"]
