@@ -76,6 +76,9 @@ class SubtaskRunOptions(RunOptions):
         0.5, "distillation's behaviour policy: the teacher's action on this share of steps and a random one on "
              "as many, decayed to 0 over --teacher-action-iterations (ours)")
     teacher_action_iterations: int = option(2000, "iterations over which --teacher-action-prob decays to 0")
+    table4: bool = option(
+        False, "appendix B / Table 4's task set: a fourth verb `interact` (pick up for group A, transform for group "
+               "B), seen on half of each group's objects; analogy only within each group")
 
 
 @dataclass(kw_only=True)

@@ -33,8 +33,10 @@ from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfi
 from hcrl_ros.agents.subtask_controller import SubtaskController, TeacherBank
 from hcrl_ros.world.experts import blocked_moves, near_optimal_subtasks, subtask_expert
 from hcrl_ros.world.objects import FIRST_MOVE, NUM_OBJECTS, NUM_VERBS
-from hcrl_ros.world.tasks import SUBTASK_SETS, subtask_name
-from hcrl_ros.world.world import BatchedWorld, WorldConfig
+from hcrl_ros.world.tasks import (
+    SUBTASK_SETS, TABLE4_NUM_VERBS, TABLE4_SUBTASK_SETS, same_interact_group, subtask_name,
+)
+from hcrl_ros.world.world import AskedSubtaskWorld, BatchedWorld, WorldConfig
 from hcrl_ros.training.evaluation import episode_quota
 from hcrl_ros.training.optim import (
     RecentEpisodes, RunClock, actor_critic_terms, log_scalars, open_writer, start_run, update
@@ -44,10 +46,13 @@ from hcrl_ros.training.run_options import SubtaskRunOptions
 
 
 def subtask_world(cfg: SubtaskTrainingConfig, num_envs: int, seed: int, subtasks="seen",
-                  map_sizes=None) -> BatchedWorld:
-    return BatchedWorld(num_envs, WorldConfig(
-        subtasks=subtasks, map_sizes=map_sizes or cfg.curriculum_map_sizes, block_density=cfg.block_density,
-        water_density=cfg.water_density, object_density=cfg.object_density), seed=seed)
+                  map_sizes=None) -> BatchedWorld | AskedSubtaskWorld:
+    """Single-subtask episodes of a Table 6 set (or pairs), or of a Table 4 set (`TABLE4_SUBTASK_SETS`)."""
+    table4 = isinstance(subtasks, str) and subtasks in TABLE4_SUBTASK_SETS
+    config = WorldConfig(
+        subtasks=None if table4 else subtasks, map_sizes=map_sizes or cfg.curriculum_map_sizes,
+        block_density=cfg.block_density, water_density=cfg.water_density, object_density=cfg.object_density)
+    return AskedSubtaskWorld(num_envs, subtasks, config, seed) if table4 else BatchedWorld(num_envs, config, seed=seed)
 
 
 class SubtaskRollout:
@@ -202,8 +207,12 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     else:
         model_cfg = SubtaskControllerConfig(architecture=options.architecture, pool_stride=options.pool_stride,
                                             conv1_activation=options.conv1_activation,
-                                            separate_termination=options.separate_termination)
+                                            separate_termination=options.separate_termination,
+                                            **({"num_verbs": TABLE4_NUM_VERBS} if options.table4 else {}))
         model = SubtaskController(model_cfg)
+    if options.table4 and model_cfg.num_verbs != TABLE4_NUM_VERBS:
+        raise ValueError(f"table4 needs a controller of {TABLE4_NUM_VERBS} verbs, the initial one has "
+                         f"{model_cfg.num_verbs}")
     if options.termination_only and not model_cfg.separate_termination:
         raise ValueError("termination_only needs a controller with a separate termination network")
     if not 0.0 <= options.termination_list_share < 1.0:
@@ -218,7 +227,10 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         else train_cfg.distillation_iterations
     n_ac = options.actor_critic_iterations if options.actor_critic_iterations is not None \
         else train_cfg.actor_critic_iterations
-    regularizer = AnalogyRegularizer(train_cfg.analogy, seed=options.seed) if options.analogy else None
+    # Table 4: the sampler sees all 60 subtasks' arguments but asserts analogies within a group only.
+    analogy_set = dict(subtasks=TABLE4_SUBTASK_SETS["table4_all"], allow=same_interact_group) if options.table4 else {}
+    regularizer = AnalogyRegularizer(train_cfg.analogy, seed=options.seed, **analogy_set) if options.analogy else None
+    train_set, validation_set = ("table4_train", "table4_train") if options.table4 else ("seen", "validation")
 
     def make_optimizer(lr):
         if options.optimizer == "adam":
@@ -249,7 +261,8 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
 
     generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
     list_envs = int(round(options.num_envs * options.termination_list_share))
-    world = subtask_world(train_cfg, options.num_envs - list_envs, seed=options.seed * 1000 + iteration)
+    world = subtask_world(train_cfg, options.num_envs - list_envs, seed=options.seed * 1000 + iteration,
+                          subtasks=train_set)
     list_world = WorldConfig(split="train", max_objects_per_type=0)  # no cap, as the meta controller's worlds
     lists = _ListRollout(BatchedWorld(list_envs, list_world, seed=options.seed * 1000 + iteration + 1),
                          model, generator, options.precision) if list_envs else None
@@ -318,16 +331,16 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                 "train/success": succ, "train/samples_per_s": rate, **{f"analogy/{k}": v for k, v in am_terms.items()}})
         if iteration % options.eval_every == 0 or iteration == total:
             with clock.evaluation():
-                res, score = validate(model, options.eval_episodes, writer, iteration)
+                res, score = validate(model, options.eval_episodes, writer, iteration, subtask_set=validation_set)
             if score > best_score:
                 best_score = score
                 save_checkpoint(out / "best.pt", model, model_cfg, {
                     "iteration": iteration, "validation": res, "env_steps": env_steps, "precision": options.precision,
-                    "analogy": options.analogy, **origin})
+                    "analogy": options.analogy, "table4": options.table4, **origin})
         if iteration % options.checkpoint_every == 0 or iteration == total:
             save_checkpoint(latest, model, model_cfg, {
                 "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
-                "precision": options.precision, "analogy": options.analogy, **origin,
+                "precision": options.precision, "analogy": options.analogy, "table4": options.table4, **origin,
                 "optimizer": optimizer.state_dict()})
     if writer:
         writer.close()
@@ -335,10 +348,12 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     return out / "best.pt"
 
 
-def validate(model: SubtaskController, episodes: int, writer=None, iteration: int = 0, log=print):
-    """Evaluate on the 6 validation subtasks (fixed seed), log the figures; returns (result, score) with
-    score = success + termination accuracy (+ reward / 1000 to break ties), the number that picks `best.pt`."""
-    res = evaluate_subtask(model, "validation", episodes, seed=12345)
+def validate(model: SubtaskController, episodes: int, writer=None, iteration: int = 0, log=print,
+             subtask_set: str = "validation"):
+    """Evaluate on the 6 validation subtasks (fixed seed; a Table 4 run: on its training set, as its unseen
+    subtasks must not pick the model), log the figures; returns (result, score) with score = success +
+    termination accuracy (+ reward / 1000 to break ties), the number that picks `best.pt`."""
+    res = evaluate_subtask(model, subtask_set, episodes, seed=12345)
     log(f"  validation: success {res['success']:.3f} accuracy {res['accuracy']:.3f} reward {res['reward']:.3f}",
         flush=True)
     log_scalars(writer, iteration, {f"validation/{k}": res[k] for k in ("success", "accuracy", "reward")})
@@ -358,8 +373,9 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
     (beta < 0.5 in the state that accomplished the subtask). `action_quality=True` adds "action_quality":
     the policy's mean probability on the subtask expert's optimal actions and on moves into a block or off
     the grid, over every step taken (where its steps go, beside the reward)."""
-    if subtask_set not in SUBTASK_SETS:
-        raise ValueError(f"unknown subtask set {subtask_set!r} (known: {', '.join(SUBTASK_SETS)})")
+    if subtask_set not in SUBTASK_SETS and subtask_set not in TABLE4_SUBTASK_SETS:
+        raise ValueError(f"unknown subtask set {subtask_set!r} "
+                         f"(known: {', '.join([*SUBTASK_SETS, *TABLE4_SUBTASK_SETS])})")
     num_envs = min(num_envs, episodes)
     per_row = math.ceil(episodes / num_envs)
     world = subtask_world(train_cfg, num_envs, seed, subtasks=subtask_set, map_sizes=map_sizes)
