@@ -22,7 +22,8 @@ from hcrl_ros.options import WORLDS, WORLDS_2D
 COMMANDS: dict[str, tuple[str, str, callable]] = {}
 # Commands that run trained networks without training them: `--precision`, the trainers' rule (auto: bf16 only
 # on a CPU with native bf16; hcrl_ros/training/precision.py), applied to the whole command.
-INFERENCE_COMMANDS = ("eval", "eval-subtask", "table1", "table2", "figure4", "diagnose-meta", "render", "demo")
+INFERENCE_COMMANDS = ("eval", "eval-subtask", "table1", "table4", "table2", "figure4", "diagnose-meta", "render",
+                      "demo")
 
 
 def command(name: str, module: str, help: str):
@@ -146,7 +147,9 @@ def add_combine_subtask_arguments(parser):
          "evaluate a subtask controller checkpoint: reward, success, termination accuracy beside Table 1")
 def add_eval_subtask_arguments(parser):
     parser.add_argument("--checkpoint", required=True)
-    parser.add_argument("--set", default="seen", choices=("seen", "unseen", "validation", "all"))
+    parser.add_argument("--set", default="seen", choices=("seen", "unseen", "validation", "all", "table4_train",
+                                                          "table4_unseen", "table4_all"),
+                        help="subtask set (table4_*: a controller of `hcrl train-subtask --table4`)")
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--per-subtask", action="store_true",
@@ -169,6 +172,19 @@ def add_table1_arguments(parser):
                         help="train both variants first (into runs/table1/...), then evaluate those")
     _add_options(parser, "SubtaskRunOptions", only=("distillation_iterations",))
     parser.add_argument("--episodes", type=int, default=1000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true")
+
+
+@command("table4", "hcrl_ros.training.subtask_commands:table4",
+         "Table 4 (appendix B): the `interact` controllers with and without analogy on their Train and Unseen "
+         "subtasks")
+def add_table4_arguments(parser):
+    parser.add_argument("--with-analogy", default="models/subtask_controller_table4.pt",
+                        help="checkpoint (w/ analogy; hcrl train-subtask --table4)")
+    parser.add_argument("--without-analogy", default="models/subtask_controller_table4_no_analogy.pt",
+                        help="checkpoint (w/o analogy; hcrl train-subtask --table4 --no-analogy)")
+    parser.add_argument("--episodes", type=int, default=1000, help="episodes per column and agent")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true")
 

@@ -100,3 +100,74 @@ def test_analogy_mask_asserts_parallelograms_within_a_group_only():
     full = AnalogyRegularizer(subtasks=TABLE4_SUBTASK_SETS["table4_all"])
     assert len(full.sim_table) > len(reg.sim_table)
     assert OBJECTS[x] in INTERACT_GROUPS["A"] and OBJECTS[z] in INTERACT_GROUPS["B"]
+
+
+@pytest.fixture(scope="module")
+def tiny_table4(tmp_path_factory):
+    """A tiny 4-verb controller after a few Table 4 distillation iterations with analogy, and one without."""
+    import torch
+    from dataclasses import replace
+    from hcrl_ros.agents.checkpoint import save_checkpoint
+    from hcrl_ros.agents.subtask_controller import SubtaskController
+    from hcrl_ros.training.subtask import SubtaskRunOptions, train_subtask
+    from test_training import SMALL, TINY
+    root = tmp_path_factory.mktemp("table4")
+    torch.manual_seed(0)
+    init = SubtaskController(replace(TINY, num_verbs=4))
+    save_checkpoint(root / "init.pt", init, init.config)
+    runs = {}
+    for analogy in (True, False):
+        runs[analogy] = train_subtask(SMALL, SubtaskRunOptions(
+            out_dir=str(root / f"run_{analogy}"), table4=True, analogy=analogy, init_checkpoint=str(root / "init.pt"),
+            distillation_iterations=4, actor_critic_iterations=0, num_envs=32, eval_every=10_000, eval_episodes=8,
+            checkpoint_every=10_000, log=False, analogy_pretrain_steps=20))
+    return root, runs
+
+
+def test_table4_training_runs_and_records_its_task_set(tiny_table4):
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    _, runs = tiny_table4
+    for analogy, best in runs.items():
+        ckpt = load_checkpoint(best, "subtask_controller")
+        assert ckpt.extra["table4"] is True and ckpt.extra["analogy"] is analogy
+        assert ckpt.config["num_verbs"] == 4
+        assert ckpt.extra["validation"]["set"] == "table4_train"  # its unseen subtasks never pick the model
+
+
+def test_table4_training_refuses_a_three_verb_controller(tmp_path):
+    from hcrl_ros.agents.checkpoint import save_checkpoint
+    from hcrl_ros.agents.subtask_controller import SubtaskController
+    from hcrl_ros.training.subtask import SubtaskRunOptions, train_subtask
+    from test_training import TINY
+    save_checkpoint(tmp_path / "init.pt", SubtaskController(TINY), TINY)
+    with pytest.raises(ValueError, match="table4 needs a controller of 4 verbs"):
+        train_subtask(options=SubtaskRunOptions(out_dir=str(tmp_path / "run"), table4=True, log=False,
+                                                init_checkpoint=str(tmp_path / "init.pt")))
+
+
+def test_hcrl_table4_evaluates_train_and_unseen_beside_the_paper(tiny_table4, capsys):
+    import json
+    from hcrl_ros.cli import main
+    _, runs = tiny_table4
+    args = ["table4", "--with-analogy", str(runs[True]), "--without-analogy", str(runs[False]), "--episodes", "12"]
+    assert main([*args, "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["table4"]
+    assert [(r["agent"], r["set"]) for r in rows] == [
+        ("w/o Analogy", "table4_train"), ("w/o Analogy", "table4_unseen"),
+        ("w/ Analogy", "table4_train"), ("w/ Analogy", "table4_unseen")]
+    assert all(r["episodes"] == 12 and 0 <= r["success"] <= 1 and 0 <= r["accuracy"] <= 1 for r in rows)
+    assert rows[1]["paper"]["success_pct"] == 42.1 and rows[3]["paper"]["accuracy_pct"] == 99.6
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "table4_unseen" in text and "-3.23" in text
+
+
+def test_hcrl_table4_names_a_three_verb_checkpoint(tiny_table4, tmp_path):
+    from hcrl_ros.agents.checkpoint import save_checkpoint
+    from hcrl_ros.agents.subtask_controller import SubtaskController
+    from hcrl_ros.cli import main
+    from test_training import TINY
+    _, runs = tiny_table4
+    save_checkpoint(tmp_path / "three.pt", SubtaskController(TINY), TINY)
+    with pytest.raises(SystemExit, match="has 3 verbs"):
+        main(["table4", "--with-analogy", str(runs[True]), "--without-analogy", str(tmp_path / "three.pt")])

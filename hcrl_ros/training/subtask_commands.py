@@ -1,4 +1,5 @@
-"""`hcrl train-subtask`, `hcrl train-teachers`, `hcrl combine-subtask`, `hcrl eval-subtask`, `hcrl table1`."""
+"""`hcrl train-subtask`, `hcrl train-teachers`, `hcrl combine-subtask`, `hcrl eval-subtask`, `hcrl table1`,
+`hcrl table4`."""
 from __future__ import annotations
 
 import json
@@ -6,7 +7,7 @@ from pathlib import Path
 
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.options import from_args
-from hcrl_ros.training.paper_results import TABLE1
+from hcrl_ros.training.paper_results import TABLE1, TABLE4
 from hcrl_ros.training.run_options import SubtaskRunOptions, TeacherRunOptions
 from hcrl_ros.training.subtask import evaluate_subtask, termination_in_lists, train_subtask
 
@@ -35,10 +36,11 @@ def _line(name, res, paper):
     ours = f"{res['reward']:6.2f}  {100 * res['success']:5.1f}%  {100 * res['accuracy']:5.1f}%"
     theirs = (f"{paper['reward']:6.2f}  {paper['success_pct']:5.1f}%  {paper['accuracy_pct']:5.1f}%"
               if paper else "     —       —       —")
-    return f"{name:<14} {res['set']:<10} {ours}    {theirs}"
+    return f"{name:<14} {res['set']:<13} {ours}    {theirs}"
 
 
-HEADER = f"{'agent':<14} {'subtasks':<10} {'reward':>6}  {'success':>6}  {'accuracy':>6}    paper (reward, success, accuracy)"
+HEADER = (f"{'agent':<14} {'subtasks':<13} {'reward':>6}  {'success':>6}  {'accuracy':>6}    "
+          "paper (reward, success, accuracy)")
 
 
 def _evaluate_in_lists(model, args) -> int:
@@ -127,6 +129,29 @@ def table1(args) -> int:
             rows.append(res)
     if args.json:
         print(json.dumps({"table1": rows}))
+    else:
+        print(HEADER)
+        for res in rows:
+            print(_line(res["agent"], res, res["paper"]))
+    return 0
+
+
+def table4(args) -> int:
+    """Table 4 (appendix B): the two Table 4 controllers (`hcrl train-subtask --table4`, with and without
+    analogy) on the task set's Train and Unseen subtasks, beside the paper's figures."""
+    from hcrl_ros.world.tasks import TABLE4_NUM_VERBS
+    rows = []
+    for agent, path in (("w/o Analogy", Path(args.without_analogy)), ("w/ Analogy", Path(args.with_analogy))):
+        model = SubtaskController.load(path)
+        if model.config.num_verbs != TABLE4_NUM_VERBS:
+            raise SystemExit(f"hcrl table4: {path} has {model.config.num_verbs} verbs, a Table 4 controller "
+                             f"{TABLE4_NUM_VERBS} (train one with `hcrl train-subtask --table4`)")
+        for subtask_set, column in (("table4_train", "train"), ("table4_unseen", "unseen")):
+            res = evaluate_subtask(model, subtask_set, args.episodes, seed=args.seed)
+            res.update(agent=agent, column=column, checkpoint=str(path), paper=TABLE4[agent][column].as_dict())
+            rows.append(res)
+    if args.json:
+        print(json.dumps({"table4": rows}))
     else:
         print(HEADER)
         for res in rows:
