@@ -69,7 +69,7 @@ def test_dry_run_prints_the_plan_and_refuses_bad_input(tmp_path):
     assert re.search(r"^  subtask_policy_s0 +to run +hcrl train-subtask --out \S+/run/subtask_policy_s0 "
                      r"--distillation-iterations 3000 ", res.stdout, re.M), res.stdout
     assert re.search(r"^  meta_hard_s0 +waiting for inputs +hcrl train-meta ", res.stdout, re.M)
-    assert lines[-1].startswith("28 runs: 5 to run, 23 waiting for inputs"), lines[-1]
+    assert lines[-1].startswith("31 runs: 7 to run, 24 waiting for inputs"), lines[-1]
     assert not (tmp_path / "run").exists()   # a dry run writes nothing
     for argv, message in ((["--scale", "huge"], "no scale 'huge' (scales: paper, smoke, toy)"),
                           (["--only", "subtask_polcy"], "no phase 'subtask_polcy'"),
@@ -277,7 +277,7 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
     assert res.returncode == 0, res.stdout[-5000:] + res.stderr[-3000:]
     print(f"smoke scale, whole pipeline: {took:.0f} s")
     report = json.loads((run_dir / "report.json").read_text())
-    assert report["totals"]["done"] == report["totals"]["runs"] == 28
+    assert report["totals"]["done"] == report["totals"]["runs"] == 31
     assert {row["set"] for row in report["table1"].values()} == {"seen", "unseen"}
     assert set(report["table2"]) == {"original", "forgiving"}
     assert len(report["table2"]["original"]) == 9 and len(report["table2"]["forgiving"]) == 4 and report["figure4"] and report["episode"]["gif"]
@@ -296,4 +296,4 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
         str(models / "subtask_controller_no_analogy.pt")
     FlatController.load(models / "flat_controller.pt")
     again = hcrl("reproduce", "--scale", "smoke", "--run-dir", run_dir, timeout=600)
-    assert again.returncode == 0 and " start" not in again.stdout and "(runs: 28 skipped)" in again.stdout
+    assert again.returncode == 0 and " start" not in again.stdout and "(runs: 31 skipped)" in again.stdout
