@@ -171,3 +171,6 @@ def test_hcrl_table4_names_a_three_verb_checkpoint(tiny_table4, tmp_path):
     save_checkpoint(tmp_path / "three.pt", SubtaskController(TINY), TINY)
     with pytest.raises(SystemExit, match="has 3 verbs"):
         main(["table4", "--with-analogy", str(runs[True]), "--without-analogy", str(tmp_path / "three.pt")])
+    from hcrl_ros.training.subtask import evaluate_subtask
+    with pytest.raises(ValueError, match="asks the verb `interact`"):
+        evaluate_subtask(SubtaskController(TINY), "table4_unseen", episodes=4)

@@ -376,6 +376,9 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
     if subtask_set not in SUBTASK_SETS and subtask_set not in TABLE4_SUBTASK_SETS:
         raise ValueError(f"unknown subtask set {subtask_set!r} "
                          f"(known: {', '.join([*SUBTASK_SETS, *TABLE4_SUBTASK_SETS])})")
+    if subtask_set in TABLE4_SUBTASK_SETS and model.config.num_verbs < TABLE4_NUM_VERBS:
+        raise ValueError(f"subtask set {subtask_set!r} asks the verb `interact`: a controller of {TABLE4_NUM_VERBS} "
+                         f"verbs runs it (hcrl train-subtask --table4), this one has {model.config.num_verbs}")
     num_envs = min(num_envs, episodes)
     per_row = math.ceil(episodes / num_envs)
     world = subtask_world(train_cfg, num_envs, seed, subtasks=subtask_set, map_sizes=map_sizes)

@@ -662,6 +662,8 @@ class AskedSubtaskWorld:
         self.verb = np.zeros(num_envs, dtype=np.int64)
 
     def __getattr__(self, name):
+        if name == "world":  # not set yet (a copy being built): no recursion
+            raise AttributeError(name)
         return getattr(self.world, name)
 
     def _ask(self, rows: np.ndarray) -> None:
