@@ -127,8 +127,13 @@ def table1(args) -> int:
             res.update(agent="w/ Analogy" if analogy else "w/o Analogy", checkpoint=str(paths[analogy]),
                        paper=_paper(analogy, subtask_set))
             rows.append(res)
-    if args.json:
-        print(json.dumps({"table1": rows}))
+    return _print_table("table1", rows, args.json)
+
+
+def _print_table(name: str, rows: list[dict], as_json: bool) -> int:
+    """A subtask table's rows as JSON ({name: rows}) or as text beside the paper's."""
+    if as_json:
+        print(json.dumps({name: rows}))
     else:
         print(HEADER)
         for res in rows:
@@ -150,10 +155,4 @@ def table4(args) -> int:
             res = evaluate_subtask(model, subtask_set, args.episodes, seed=args.seed)
             res.update(agent=agent, column=column, checkpoint=str(path), paper=TABLE4[agent][column].as_dict())
             rows.append(res)
-    if args.json:
-        print(json.dumps({"table4": rows}))
-    else:
-        print(HEADER)
-        for res in rows:
-            print(_line(res["agent"], res, res["paper"]))
-    return 0
+    return _print_table("table4", rows, args.json)
