@@ -48,9 +48,11 @@ def test_the_declared_chain_is_the_model_cards():
         " --out RUN/subtask_controller_s0/subtask_controller.pt")
     assert "--scheme hard --imitation-iterations 2800 --subtask-checkpoint RUN/subtask_controller_s0/" \
            "subtask_controller.pt --seed 0" in argv["meta_hard_s0"]
-    for name, scheme in (("meta_hard_400", "hard"), ("meta_soft", "soft"), ("meta_no_ta", "none")):
+    for name, scheme in (("meta_hard_400", "hard"), ("meta_no_ta", "none")):
         assert f"--scheme {scheme} --imitation-iterations 400 --max-objects-per-type 2 --select-split train" \
                in argv[f"{name}_s0"]
+    assert "--scheme soft --imitation-iterations 1000 --max-objects-per-type 2 --select-split train --eval-every 50 " \
+           "--eval-episodes 200" in argv["meta_soft_s0"]
     assert "--scheme none --no-analogy" in argv["meta_plain_s0"] and "no_analogy_s0/best.pt" in argv["meta_plain_s0"]
     assert "--pretrain-iterations 800 --imitation-iterations 1700 --imitation-world forgiving " \
            "--max-objects-per-type 2" in argv["flat_s0"]
@@ -149,6 +151,9 @@ def test_the_report_gives_each_cell_over_seeds_with_the_best_half(tmp_path):
                 (f"table1_s{seed}", "table1.json", {"table1": [
                     {"agent": "w/ Analogy", "set": "unseen", "reward": 0.3, "success": success, "accuracy": 0.99,
                      "paper": {"reward": 0.55, "success_pct": 99.8, "accuracy_pct": 99.6}}]}),
+                (f"table4_s{seed}", "table4.json", {"table4": [
+                    {"agent": "w/ Analogy", "column": "unseen", "reward": 0.5, "success": success, "accuracy": 0.9,
+                     "paper": {"reward": 0.55, "success_pct": 99.8, "accuracy_pct": 99.6}}]}),
                 (f"table2_hard_s{seed}", "eval.json", {"results": [
                     {"agent": "hierarchical", "world": "original", "split": "test1", "reward": -13.0,
                      "success": hard, "paper_row": "Hierarchical-TA-Analogy"}]})):
@@ -160,6 +165,8 @@ def test_the_report_gives_each_cell_over_seeds_with_the_best_half(tmp_path):
     assert cell["values"] == [0.99, 0.97, 0.95] and cell["best_half"] == pytest.approx(0.98)
     assert cell["mean"] == pytest.approx(0.97) and cell["std"] == pytest.approx(0.02)
     assert "| unseen, w/ Analogy | 0.30 ± 0.00 (best half 0.30) | 97.0 ± 2.0% (best half 98.0%) |" in text
+    assert "## Table 4" in text and "| unseen, w/ Analogy | 0.50 ± 0.00 (best half 0.50) | 97.0 ± 2.0% (best half " \
+           "98.0%) | 90.0 ± 0.0% (best half 90.0%) | 0.55 / 99.8% / 99.6% |" in text
     assert "| Hierarchical-TA-Analogy (hard) | — | −13.00 ± 0.00 (best half −13.00) (85.0 ± 5.0% (best half " \
            "87.5%)) [−11.30 (81.3%)] |" in text
 
@@ -279,11 +286,12 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
     report = json.loads((run_dir / "report.json").read_text())
     assert report["totals"]["done"] == report["totals"]["runs"] == 31
     assert {row["set"] for row in report["table1"].values()} == {"seen", "unseen"}
+    assert {row["set"] for row in report["table4"].values()} == {"train", "unseen"}
     assert set(report["table2"]) == {"original", "forgiving"}
     assert len(report["table2"]["original"]) == 9 and len(report["table2"]["forgiving"]) == 4 and report["figure4"] and report["episode"]["gif"]
     assert (run_dir / "curves.png").exists() and (run_dir / report["figure4"]["png"]).exists()
     text = (run_dir / "report.md").read_text()
-    for heading in ("## Table 1", "## Table 2 (meta controller), original world", "forgiving world", "## Figure 4",
+    for heading in ("## Table 1", "## Table 4", "## Table 2 (meta controller), original world", "forgiving world", "## Figure 4",
                     "## Learning curves", "## Shipped"):
         assert heading in text, heading
     for name in ("subtask_controller", "subtask_controller_no_analogy"):

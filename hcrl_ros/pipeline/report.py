@@ -87,15 +87,18 @@ def _figures_text(figures: dict) -> str:
     return ""
 
 
-def _table1(c: _Collector) -> dict:
+def _subtask_table(c: _Collector, table: str) -> dict:
+    """Table 1 or 4 (`hcrl table1` / `table4 --json`): per agent and group of subtasks (Table 1's `set`,
+    Table 4's `column`), reward, success and termination accuracy over the seeds."""
     cells: dict[tuple[str, str], dict[str, list]] = {}
     paper = {}
-    for run, directory in c.done("table1"):
-        for row in (_read_json(directory / run.phase.stdout) or {}).get("table1", []):
-            cell = cells.setdefault((row["agent"], row["set"]), {"reward": [], "success": [], "accuracy": []})
+    for run, directory in c.done(table):
+        for row in (_read_json(directory / run.phase.stdout) or {}).get(table, []):
+            key = (row["agent"], row.get("column") or row["set"])
+            cell = cells.setdefault(key, {"reward": [], "success": [], "accuracy": []})
             for k in cell:
                 cell[k].append(row[k])
-            paper[(row["agent"], row["set"])] = row.get("paper")
+            paper[key] = row.get("paper")
     return {f"{agent} / {subtasks}": {"agent": agent, "set": subtasks, **{k: stat(v) for k, v in cell.items()},
                                       "paper": paper[(agent, subtasks)]}
             for (agent, subtasks), cell in cells.items()}
@@ -220,11 +223,13 @@ def _markdown(report: dict) -> str:
              f"{steps_text(report['totals']['env_steps'] or 0)} environment steps.", "",
              "Each cell over several seeds: mean ± standard deviation, then the mean of the best half (the paper's "
              "statistic: its 10 best of 20 runs). The paper's figure is in brackets.", ""]
-    t1 = report.get("table1")
-    if t1:
-        lines += ["## Table 1 (subtask controller)", "", "| subtasks | reward | success | termination accuracy | paper |",
+    for table, title in (("table1", "Table 1 (subtask controller)"),
+                         ("table4", "Table 4 (appendix B: prior knowledge through analogy)")):
+        if not report.get(table):
+            continue
+        lines += [f"## {title}", "", "| subtasks | reward | success | termination accuracy | paper |",
                   "| --- | --- | --- | --- | --- |"]
-        for cell in t1.values():
+        for cell in report[table].values():
             p = cell["paper"]
             paper = f"{p['reward']:.2f} / {p['success_pct']:.1f}% / {p['accuracy_pct']:.1f}%" if p else "—"
             lines.append(f"| {cell['set']}, {cell['agent']} | {_fmt(cell['reward'], digits=2)} | "
@@ -295,7 +300,8 @@ def write_report(plan: Plan, shipped: dict | None = None) -> Path:
         "totals": {"runs": len(runs), "done": len(done), "wall_s": sum(r["wall_s"] or 0 for r in runs),
                    "cpu_s": sum(r["cpu_s"] or 0 for r in runs),
                    "env_steps": sum(r["env_steps"] or 0 for r in runs)},
-        "table1": _table1(c), "lists": _lists(c), "table2": _table2(c), "figure4": _figure4(c),
+        "table1": _subtask_table(c, "table1"), "table4": _subtask_table(c, "table4"), "lists": _lists(c),
+        "table2": _table2(c), "figure4": _figure4(c),
         "episode": _episode(c), "curves": _learning_curves(c), "runs": runs, "shipped": shipped}
     (plan.run_dir / "report.json").write_text(json.dumps(report, indent=1, default=str))
     path = plan.run_dir / "report.md"
