@@ -20,7 +20,8 @@ A batched env (docs/design.md §2, "Batched rounds"): observation_batch + termin
 subtask_batch for the episodes that hold their observation, termination and list, the policy run once on them
 (it always waits for the termination there).
 
-Parameters: policy, enemy_aware, checkpoint, match_timeout, observers, max_batch, decide_early, status_period;
+Parameters: policy, enemy_aware, checkpoint, match_timeout, startup_match_timeout, observers, max_batch, decide_early,
+status_period;
 `ros2 param describe /hcrl/meta_controller NAME` gives each one's type, range and meaning (declared in
 MetaControllerNode.__init__, with its default). All are read-only but `status_period`.
 """
@@ -122,8 +123,7 @@ class MetaControllerNode(RoundNode):
                   "precision": declare(self, "precision", "auto", "policy learned: float precision of its "
                                        "network (auto: bf16 only where the CPU runs it natively, else fp32)",
                                        choices=PRECISIONS)}
-        self.match_timeout = declare(self, "match_timeout", 2.0, "seconds an episode's first answer waits "
-                                     "until subtask has 1 + observers matched subscriptions", minimum=0.0)
+        self.declare_match_timeouts()
         max_batch = declare(self, "max_batch", 1, "the largest env batch served well: instruction lists not yet "
                             f"bound to an episode are kept, {KEEP_LISTS} per episode of a batch this large "
                             "(a batch's lists all come before its first observations)", minimum=1, maximum=4096)

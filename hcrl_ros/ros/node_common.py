@@ -243,20 +243,33 @@ class RoundNode(Node):
                 self.get_logger().error(f"failed to publish on {publisher.topic_name}: {err}")
             return False
 
+    def declare_match_timeouts(self) -> None:
+        """A controller's parameters for the wait of `publish_matched`."""
+        self.match_timeout = declare(self, "match_timeout", 2.0, "seconds an episode's first answers wait until "
+                                     "each answer topic has 1 + observers matched subscriptions", minimum=0.0)
+        # Under load, discovery between freshly started nodes took over 2 s (a recorder lost a whole first
+        # episode's answers); the env's first round waits its peer_timeout (30 s) for them.
+        self.startup_match_timeout = declare(
+            self, "startup_match_timeout", 20.0, "the same wait for the node's first episode, while the "
+            "system's nodes may still be discovering each other (below the env's peer_timeout)", minimum=0.0)
+
     def publish_matched(self, pub, msg, key: tuple[int, int] | None = None, publishers=None) -> bool:
-        """Publish; at an episode's first step, first wait (up to `self.match_timeout`) until each of the node's
-        round publishers has its `self.min_subscribers` peers, so that no peer misses the episode's first
-        answers. All of them at once: waits one after another (termination, then action) would add up past the
-        env's action_timeout, and a late-matched action writer would lose a recorder the first actions."""
+        """Publish; at an episode's first step, first wait (up to `self.match_timeout`; the node's first episode,
+        `startup_match_timeout`) until each of the node's round publishers has its `self.min_subscribers` peers,
+        so that no peer misses the episode's first answers. All of them at once: waits one after another
+        (termination, then action) would add up past the env's action_timeout, and a late-matched action writer
+        would lose a recorder the first actions."""
         publishers = publishers or self.round_publishers or (pub,)
         episode, step = key if key is not None else (msg.episode, msg.step)  # key: a batch's first new episode
         if step == 0 and self._matched_episode != episode:
+            timeout = self.match_timeout if self._matched_episode is not None else max(
+                self.match_timeout, self.startup_match_timeout)
             self._matched_episode = episode
             if not wait_until(lambda: all(p.get_subscription_count() >= self.min_subscribers for p in publishers),
-                              self.match_timeout, 0.005):
+                              timeout, 0.005):
                 short = [f"{p.topic_name} {p.get_subscription_count()}/{self.min_subscribers}" for p in publishers
                          if p.get_subscription_count() < self.min_subscribers]
-                self.get_logger().warning(f"subscribers after {self.match_timeout:g} s: {', '.join(short)}; "
+                self.get_logger().warning(f"subscribers after {timeout:g} s: {', '.join(short)}; "
                                           "publishing anyway")
         return self.publish(pub, msg)
 

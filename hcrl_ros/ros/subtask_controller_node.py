@@ -14,7 +14,7 @@ Publishes:
 A batched env (docs/design.md §2, "Batched rounds"): observation_batch is answered with one termination_batch,
 subtask_batch with one action_batch, each element as above, the policy run once on the batch (no work ahead).
 
-Parameters: policy, checkpoint, match_timeout, observers, compute_ahead, status_period;
+Parameters: policy, checkpoint, match_timeout, startup_match_timeout, observers, compute_ahead, status_period;
 `ros2 param describe /hcrl/subtask_controller NAME` gives each one's type, range and meaning (declared in
 SubtaskControllerNode.__init__, with its default). All are read-only but `status_period`.
 """
@@ -46,8 +46,7 @@ class SubtaskControllerNode(RoundNode):
             "SubtaskController (see checkpoint); hcrl_ros/ros/policies.py", choices=sorted(SUBTASK_POLICIES))
         checkpoint = declare(self, "checkpoint", "", "policy learned: its SubtaskController checkpoint "
                              "file, e.g. models/subtask_controller.pt")
-        self.match_timeout = declare(self, "match_timeout", 2.0, "seconds an episode's first answer waits "
-                                     "until its topic has 1 + observers matched subscriptions", minimum=0.0)
+        self.declare_match_timeouts()
         self.min_subscribers = 1 + declare(self, "observers", 0, "passive subscribers of every round topic "
                                            "(e.g. a recorder)", minimum=0)
         # Exact: the policy is a pure function, and the meta controller keeps the subtask in most rounds.
