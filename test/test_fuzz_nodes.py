@@ -217,6 +217,7 @@ class Fuzzer:
         self.mutations: Counter = Counter()      # per (topic, mutation)
         self.last: dict = {}                     # topic -> the last real message
         self.summaries = []
+        self._ready = False
         self.pubs = {t: node.create_publisher(k, t, FUZZ_QOS) for t, k in ROUND_TOPICS.items()}
         self.pubs[INSTRUCTIONS_TOPIC] = node.create_publisher(M.InstructionList, INSTRUCTIONS_TOPIC, FUZZ_LIST_QOS)
         for topic, kind in ROUND_TOPICS.items():
@@ -229,10 +230,22 @@ class Fuzzer:
         if msg.header.frame_id == FUZZ:
             return
         self.last[topic] = msg
-        if topic == OBSERVATION_TOPIC and self.next_batch < len(self.plan):
+        if topic == OBSERVATION_TOPIC and self.next_batch < len(self.plan) and self._matched():
             batch, self.next_batch = self.plan[self.next_batch], self.next_batch + 1
             for topic_, spec, lead in batch:
                 self._send(topic_, *spec, lead)
+
+    def _matched(self) -> bool:
+        """Every reader of each fuzzed topic (the recorder among them) has matched our writer: a message sent
+        before a reader matched would be missing from its counts and from the bag (seen under load)."""
+        if self._ready:
+            return True
+        for topic, pub in self.pubs.items():
+            readers = self.node.get_subscriptions_info_by_topic(_topic(topic))
+            if not any(r.node_name == "recorder" for r in readers) or pub.get_subscription_count() < len(readers):
+                return False
+        self._ready = True
+        return True
 
     def _send(self, topic, mutation, value, lead):
         real = self.last.get(topic)
