@@ -119,10 +119,15 @@ def test_hcrl_run_prints_results_and_sigint_stops_every_process(process, tmp_pat
         counts = {t["name"].rsplit("/", 1)[-1]: t["message_count"] for t in info["topics"]}
         assert info["complete"] and info["namespace"] == "/hcrl_run2"
         assert counts["episode_summary"] >= result["completed_episodes"]
-        # every round is in the bag: the last one may have been cut by the SIGINT between its messages
-        rounds = [counts["termination"], counts["subtask"], counts["action"]]
-        assert min(rounds) > 0 and max(rounds) - min(rounds) <= 1, counts
-        assert counts["observation"] >= counts["action"] + counts["instructions"] - 1, counts
+        # every round is in the bag, counted by key (re-sent answers to a re-sent observation are copies): each
+        # finished episode complete; the one the SIGINT cut may lack the last round's later messages
+        from hcrl_ros.bags import iter_episodes
+        episodes = [e for e in iter_episodes(bag) if e.observations]
+        finished = [e for e in episodes if e.summary is not None and not e.summary.aborted]
+        assert len(finished) >= 2 and all(e.complete for e in finished), [(e.episode, e.complete) for e in finished]
+        for e in episodes:
+            rounds = [len(set(e.terminations)), len(set(e.subtasks)), len(set(e.actions))]
+            assert max(rounds) - min(rounds) <= 1, (e.episode, rounds)
 
 
 def _have(module: str) -> bool:
