@@ -377,9 +377,9 @@ class MetaControllerNode(RoundNode):
         self._batch_msg.header.stamp = stamp
         self._batch_msg.subtasks = list(self._batch_msg.subtasks) + list(out.subtasks)
         self.count_round()
-        new = [lane.current for lane in ready if lane.current[1] == 0]
-        self.publish_matched(self.subtask_batch_pub, out, key=min(new) if new else (0, 1),
-                             publishers=(self.subtask_batch_pub,))
+        new = [lane.episode for lane in ready if lane.current[1] == 0]
+        self.publish_matched(self.subtask_batch_pub, out, publishers=(self.subtask_batch_pub,),
+                             starts=min(new, default=None))
 
     def status_line(self) -> str:
         waiting = "-"

@@ -191,6 +191,7 @@ class Lanes:
 
 
 _NODE_CURRENT = object()  # accept_answer's default: the node's own current round
+_FROM_MSG = object()  # publish_matched's default: the answer's own episode and step
 
 
 class RoundNode(Node):
@@ -253,15 +254,16 @@ class RoundNode(Node):
             self, "startup_match_timeout", 20.0, "the same wait for the node's first episode, while the "
             "system's nodes may still be discovering each other (below the env's peer_timeout)", minimum=0.0)
 
-    def publish_matched(self, pub, msg, key: tuple[int, int] | None = None, publishers=None) -> bool:
+    def publish_matched(self, pub, msg, publishers=None, starts=_FROM_MSG) -> bool:
         """Publish; at an episode's first step, first wait (up to `self.match_timeout`; the node's first episode,
         `startup_match_timeout`) until each of the node's round publishers has its `self.min_subscribers` peers,
         so that no peer misses the episode's first answers. All of them at once: waits one after another
         (termination, then action) would add up past the env's action_timeout, and a late-matched action writer
-        would lose a recorder the first actions."""
+        would lose a recorder the first actions. `starts`: the episode whose first step `msg` answers (a batch's
+        first new one), or None; by default `msg`'s own episode at its step 0."""
         publishers = publishers or self.round_publishers or (pub,)
-        episode, step = key if key is not None else (msg.episode, msg.step)  # key: a batch's first new episode
-        if step == 0 and self._matched_episode != episode:
+        episode = (msg.episode if msg.step == 0 else None) if starts is _FROM_MSG else starts
+        if episode is not None and self._matched_episode != episode:
             timeout = self.match_timeout if self._matched_episode is not None else max(
                 self.match_timeout, self.startup_match_timeout)
             self._matched_episode = episode

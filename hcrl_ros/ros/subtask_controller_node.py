@@ -236,8 +236,8 @@ class SubtaskControllerNode(RoundNode):
                               stamp=stamp, msg=lane.term_msg, spec=self.spec)
             for k, lane in enumerate(lanes)]
         self._action_batch = M.ActionBatch()
-        new = [lane.current for lane in lanes if lane.current[1] == 0]
-        self.publish_matched(self.termination_batch_pub, out, key=min(new) if new else (0, 1),
+        new = [lane.episode for lane in lanes if lane.current[1] == 0]
+        self.publish_matched(self.termination_batch_pub, out, starts=min(new, default=None),
                              publishers=(self.termination_batch_pub, self.action_batch_pub))
 
     def _on_subtask_batch(self, msg) -> None:
