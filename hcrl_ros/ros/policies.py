@@ -179,6 +179,7 @@ class ScriptedMeta:
         self.min_steps_left = min_steps_left
         self._last: tuple[int, int] | None = None
         self._pointer = 0
+        self._slots: dict[int, tuple] = {}  # decide_batch: slot -> (last subtask, pointer)
 
     def reset(self, instructions: InstructionList) -> None:
         self._last, self._pointer = None, 0
@@ -191,7 +192,7 @@ class ScriptedMeta:
 
     def decide_batch(self, slots, obs, infos, lists, terminations, new) -> list[SubtaskDecision]:
         """`decide` for n episodes (2D world), scripted_subtasks once for all; each slot's last decision kept."""
-        carried = self.__dict__.setdefault("_slots", {})  # slot -> (last subtask, pointer)
+        carried = self._slots
         pointers = [min(info.current_instruction, len(lst) - 1) for info, lst in zip(infos, lists)]
         verb, target = scripted_subtasks(
             obs, np.array([lst.kinds[p] for lst, p in zip(lists, pointers)]),
@@ -260,6 +261,7 @@ class ExpertSubtask:
 
     def __init__(self):
         self.plan = CostToGoCache()
+        self.batch_plan = CostToGoCache()  # act_batch's: the batch's episodes' maps, row by row
 
     def reset(self) -> None:
         self.plan = CostToGoCache()
@@ -281,8 +283,6 @@ class ExpertSubtask:
         return done.astype(np.float64), done
 
     def act_batch(self, prev_obs, obs, verb, target):
-        if not hasattr(self, "batch_plan"):
-            self.batch_plan = CostToGoCache()  # the batch's episodes' maps, row by row
         action, _ = subtask_expert(obs, verb, target, self.batch_plan)
         return action, np.ones(len(action)), None
 
