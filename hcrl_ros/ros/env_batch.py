@@ -80,11 +80,8 @@ class BatchRounds:
         n.episode += 1
         self.started += 1
         self.by_episode[row.episode] = i
-        row.instructions = instr = w.instruction_list(i)
-        row.digest = P.instructions_digest(n.split, [x.kind for x in instr], [x.obj for x in instr],
-                                           [x.text for x in instr], w.max_steps)
-        n.publish(n.instructions_pub, C.instruction_list_msg(instr, row.episode, n.split, w.max_steps,
-                                                             run_id=n.run_id, stamp=n.stamp()))
+        row.instructions = w.instruction_list(i)
+        row.digest = n.announce_list(row.instructions, row.episode)
 
     def _info(self, i: int, reward: float = 0.0) -> P.ObservationInfo:
         w, row = self.node.world, self.rows[i]

@@ -275,15 +275,20 @@ class EnvNode(RoundNode):
         self._begin_goal_episode()
         w = self.world
         self._traj_actions, self._traj_rewards = [], []
-        self._episode_instructions = instr = w.instruction_list(0)
-        self._episode_digest = P.instructions_digest(self.split, [i.kind for i in instr], [i.obj for i in instr],
-                                                     [i.text for i in instr], w.max_steps)
+        self._episode_instructions = w.instruction_list(0)
+        self._episode_digest = self.announce_list(self._episode_instructions, self.episode)
         self._map_size = self.adapter.map_size(w)
-        self.publish(self.instructions_pub, C.instruction_list_msg(
-            instr, self.episode, self.split, w.max_steps, run_id=self.run_id, stamp=self.stamp()))
         self.phase = "running"
         self._publish_observation(self.adapter.state(w), self._episode_info())
         self.get_logger().debug(f"episode {self.episode} started")
+
+    def announce_list(self, instructions, episode: int) -> str:
+        """Publish an episode's InstructionList; returns its digest (what its observations carry)."""
+        max_steps = self.world.max_steps
+        self.publish(self.instructions_pub, C.instruction_list_msg(
+            instructions, episode, self.split, max_steps, run_id=self.run_id, stamp=self.stamp()))
+        return P.instructions_digest(self.split, [i.kind for i in instructions], [i.obj for i in instructions],
+                                     [i.text for i in instructions], max_steps)
 
     def action_wait(self) -> float:
         """Seconds a round waits for its action. The run's first round also waits for the controllers to
