@@ -73,6 +73,7 @@ from typing import Any, Iterable, Iterator
 
 import numpy as np
 
+from hcrl_ros.batches import BATCH_LAYOUTS, BatchShapeError
 from hcrl_ros.protocol import instructions_digest
 from hcrl_ros.world.experts import events_from_observations
 from hcrl_ros.world.objects import GRID_SIZE, NUM_ACTIONS, NUM_CHANNELS, NUM_OBJECTS, NUM_VERBS
@@ -104,13 +105,8 @@ _PART_OF_TYPE = {
 }
 _ROUND_PARTS = ("observations", "terminations", "subtasks", "actions")
 # The batched rounds' messages (docs/design.md §2): each element is the single protocol's message, and is
-# grouped as one: the part it goes to and the fields that hold the elements.
-_BATCH_OF_TYPE = {
-    "hcrl_msgs/msg/ObservationBatch": ("observations", ("observations", "finished")),
-    "hcrl_msgs/msg/TerminationBatch": ("terminations", ("terminations",)),
-    "hcrl_msgs/msg/SubtaskArgumentsBatch": ("subtasks", ("subtasks",)),
-    "hcrl_msgs/msg/ActionBatch": ("actions", ("actions",)),
-}
+# grouped as one: the part it goes to and how the message's arrays split into elements.
+_BATCH_OF_TYPE = {layout.type_name: (_PART_OF_TYPE[layout.element_type], layout) for layout in BATCH_LAYOUTS.values()}
 OBSERVATION_TYPES = ("hcrl_msgs/msg/Observation", "hcrl_msgs/msg/ObservationBatch")  # what carries observations
 BATCH_TYPES = tuple(_BATCH_OF_TYPE)
 
@@ -254,8 +250,12 @@ class EpisodeGrouping:
         last_batch: dict[tuple[str, int], int] = {}  # a batched episode -> the last batch that held it
         for m in self.reader:
             if m.type in _BATCH_OF_TYPE and m.message is not None:
-                part, fields = _BATCH_OF_TYPE[m.type]
-                elements = [e for f in fields for e in getattr(m.message, f)]
+                part, layout = _BATCH_OF_TYPE[m.type]
+                try:
+                    elements = layout.split(m.message)
+                except BatchShapeError as err:
+                    self.reader._problem(f"{m.file}: {err}")  # undecodable as a batch: its episodes lack it
+                    continue
                 if part == "observations":
                     count = batches[m.file] = batches.get(m.file, 0) + 1
                     last_batch.update(((m.file, int(e.episode)), count) for e in elements)

@@ -16,11 +16,13 @@ import numpy as np
 
 import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
+from hcrl_ros.batches import ACTION_BATCH, OBSERVATION_BATCH, BatchShapeError
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import classify_answer
 from hcrl_ros.ros.qos import (
     ACTION_BATCH_TOPIC, OBSERVATION_BATCH_TOPIC, ROUND_QOS, SUBTASK_BATCH_TOPIC, TERMINATION_BATCH_TOPIC,
 )
+from hcrl_ros.world.objects import GRID_SIZE, NUM_CHANNELS
 
 
 class Row:
@@ -93,12 +95,18 @@ class BatchRounds:
             current_instruction_text=row.instructions[current].text if current < num else "",
             run_id=self.node.run_id, instructions_digest=row.digest)
 
-    def _end_row(self, i: int, *, steps, episode_return, success, completed, num, aborted=False, reason="") -> None:
+    def _end_row(self, i: int, *, steps, episode_return, success, completed, num, aborted=False, reason="",
+                 later: list | None = None) -> None:
+        """Row i's episode ends: its summary is published (or put in `later`, to publish after the round's batch)."""
         n, row = self.node, self.rows[i]
-        n.publish(n.summary_pub, C.summary_msg(
+        summary = C.summary_msg(
             episode=row.episode, steps=steps, episode_return=episode_return, success=success, aborted=aborted,
             abort_reason=reason, instructions_completed=completed, num_instructions=num, split=n.split,
-            seed=n.seed, stamp=n.stamp()))
+            seed=n.seed, stamp=n.stamp())
+        if later is None:
+            n.publish(n.summary_pub, summary)
+        else:
+            later.append(summary)
         n.finished_episodes += 1
         n.aborted_episodes += aborted
         del self.by_episode[row.episode]
@@ -124,7 +132,8 @@ class BatchRounds:
             if row.episode >= 0:
                 info = self._info(i, float(rewards[i]) if rewards is not None else 0.0)
                 obs.append(C.observation_msg(n.adapter.state(n.world, i), info, stamp=stamp, msg=self._row_msgs[i]))
-        msg.observations, msg.finished = obs, finished
+        OBSERVATION_BATCH.pack(msg, obs + finished, run_id=n.run_id, world=n.world_name, channels=NUM_CHANNELS,
+                               height=GRID_SIZE, width=GRID_SIZE)
         self._rewards = None
         n._published_at = time.monotonic()
         n.deadline = n._published_at + n.action_wait()
@@ -143,7 +152,12 @@ class BatchRounds:
         n = self.node
         if n.phase != "running":
             return
-        for a in msg.actions:
+        try:
+            actions = ACTION_BATCH.split(msg)
+        except BatchShapeError as err:
+            n.reject("action", "invalid", str(err))
+            return
+        for a in actions:
             key = (a.episode, a.step)
             i = self.by_episode.get(a.episode)
             row = self.rows[i] if i is not None else None
@@ -179,7 +193,7 @@ class BatchRounds:
         _, reward, done, info = w.step(self._actions)
         n.compute["world_step"].add(time.perf_counter() - t0)
         self.steps += len(live)
-        finished = []
+        finished, summaries = [], []
         stamp = n.stamp()
         for i in live:
             row = self.rows[i]
@@ -197,7 +211,7 @@ class BatchRounds:
                 run_id=n.run_id, instructions_digest=row.digest)
             finished.append(C.observation_msg(grid, terminal, stamp=stamp, msg=self._new_observation()))
             self._end_row(i, steps=terminal.step, episode_return=terminal.episode_return,
-                          success=terminal.success, completed=completed, num=num)
+                          success=terminal.success, completed=completed, num=num, later=summaries)
             self._start_row(i)  # the world has reset the row: its next episode
         if aborted:
             w.reset_rows(np.asarray(aborted, dtype=np.int64))
@@ -206,6 +220,8 @@ class BatchRounds:
         self._rewards = np.where(done, 0.0, reward)  # a first observation's reward is 0
         self._rewards[list(aborted)] = 0.0
         self._publish(finished)
+        for summary in summaries:  # after the batch: no answer waits for them (a publish cost ~15% of the env's time)
+            n.publish(n.summary_pub, summary)
 
     def abort_unanswered(self, reason: str) -> None:
         """action_timeout passed: the rows without an action are aborted (each its own summary) and start their

@@ -34,6 +34,7 @@ import numpy as np
 
 import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
+from hcrl_ros.batches import SUBTASK_BATCH, TERMINATION_BATCH, BatchShapeError
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, WorldPolicies, classify_next, run_node
 from hcrl_ros.ros.params import declare
@@ -145,7 +146,7 @@ class MetaControllerNode(RoundNode):
         self.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, self._on_observation_batch, ROUND_QOS)
         self.create_subscription(M.TerminationBatch, TERMINATION_BATCH_TOPIC, self._on_termination_batch, ROUND_QOS)
         self.batch_pending: dict[tuple[int, int], P.TerminationInfo] = {}  # batch terminations before their round
-        self._batch_msg = M.SubtaskArgumentsBatch()
+        self._batch_msg, self._subtasks_sent = M.SubtaskArgumentsBatch(), []
 
         self.candidates = ListCandidates(KEEP_LISTS * max_batch)
         self.list: P.InstructionList | None = None  # the current episode's, bound by the observations
@@ -293,7 +294,7 @@ class MetaControllerNode(RoundNode):
                     self.reject("instructions", kind, reason)
 
     def _resend_batch_answer(self) -> None:
-        if self._batch_msg.subtasks:
+        if self._subtasks_sent:
             self._resend(self.subtask_batch_pub, self._batch_msg)
 
     def _on_observation_batch(self, msg) -> None:
@@ -312,12 +313,17 @@ class MetaControllerNode(RoundNode):
             del self.batch_pending[key]
             self.reject("termination_batch", "stale", f"episode {key[0]} step {key[1]} (kept early; episode over)")
         self._bind_lanes([lane for lane, _, _ in accepted])
-        self._batch_msg = M.SubtaskArgumentsBatch()
+        self._batch_msg, self._subtasks_sent = M.SubtaskArgumentsBatch(), []
         self._try_answer_batch()
 
     def _on_termination_batch(self, msg) -> None:
         topic = "termination_batch"
-        for t in msg.terminations:
+        try:
+            elements = TERMINATION_BATCH.split(msg)
+        except BatchShapeError as err:
+            self.reject(topic, "invalid", str(err))
+            return
+        for t in elements:
             key = (t.episode, t.step)
             try:
                 term = C.termination_from_msg(t, self.spec)
@@ -365,17 +371,21 @@ class MetaControllerNode(RoundNode):
                                         [lane.info for lane in ready], [lane.list for lane in ready],
                                         [lane.termination for lane in ready], [lane.new for lane in ready])
         self.compute["decide_batch"].add(time.perf_counter() - t0)
-        out = M.SubtaskArgumentsBatch()
         stamp = self.stamp()
-        out.header.stamp = stamp
+        answers = []
         for lane, d in zip(ready, decisions):
             if not (0 <= d.verb < len(VERBS) and 0 <= d.target < len(self.spec.targets)):
                 self.get_logger().error(f"policy {self.policy_name} gave subtask ({d.verb}, {d.target}) out of range")
                 continue
             lane.answered, lane.new, self.last = True, False, d
-            out.subtasks.append(C.subtask_msg(*lane.current, d, stamp=stamp, msg=lane.msg, spec=self.spec))
+            answers.append(C.subtask_msg(*lane.current, d, msg=lane.msg, spec=self.spec))
+        out = SUBTASK_BATCH.pack(M.SubtaskArgumentsBatch(), answers)
+        out.header.stamp = stamp
+        # all answers of this round, for a resend (most rounds have one answer message: that one)
+        self._batch_msg = out if not self._subtasks_sent else SUBTASK_BATCH.pack(
+            self._batch_msg, self._subtasks_sent + answers)
+        self._subtasks_sent += answers
         self._batch_msg.header.stamp = stamp
-        self._batch_msg.subtasks = list(self._batch_msg.subtasks) + list(out.subtasks)
         self.count_round()
         new = [lane.episode for lane in ready if lane.current[1] == 0]
         self.publish_matched(self.subtask_batch_pub, out, publishers=(self.subtask_batch_pub,),

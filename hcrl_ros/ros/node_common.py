@@ -39,6 +39,7 @@ import rclpy
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.node import Node
 
+from hcrl_ros.batches import OBSERVATION_BATCH, BatchShapeError
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.params import declare
 from hcrl_ros.ros.qos import DEFAULT_NAMESPACE, publish_with_retry, wait_until
@@ -339,23 +340,27 @@ class RoundNode(Node):
         self.on_new_run()
 
     def accept_observation_batch(self, msg, on_duplicate=None, open_lane=None, close_lane=None) -> list:
-        """[(lane, observation, grid)] of the ObservationBatch elements that start their episode's next round,
-        each checked as accept_observation checks an Observation (counted per kind on `observation_batch`). A
-        lane is opened (`open_lane(lane)`) for a new episode (step 0 of an episode after the last one seen, or
-        anything when this node joins) and closed (`close_lane(lane)`) at its terminal observation (`finished`)
-        or when an accepted batch no longer has it (aborted). A batch of copies only calls `on_duplicate()`."""
+        """[(lane, observation, grid)] of the ObservationBatch elements that start their episode's next round
+        (`observation`: the element, with an Observation's fields), each checked as accept_observation checks an
+        Observation (counted per kind on `observation_batch`). A lane is opened (`open_lane(lane)`) for a new
+        episode (step 0 of an episode after the last one seen, or anything when this node joins) and closed
+        (`close_lane(lane)`) at its terminal observation (an element with done) or when an accepted batch no
+        longer has it (aborted). A batch of copies only calls `on_duplicate()`."""
         topic, accepted, duplicates, seen = "observation_batch", [], 0, set()
+        try:
+            elements = OBSERVATION_BATCH.split(msg)
+        except BatchShapeError as err:
+            self.reject(topic, "invalid", str(err))
+            return accepted
         joining = not len(self.lanes)  # the first batch heard of a run: its episodes join at any step
-        for o in msg.observations:
+        for o in elements:
+            if o.done:
+                continue
             key = (o.episode, o.step)
             run_id = o.run_id
             same_run = run_id == self.run_id
             lane = self.lanes.get(o.episode) if same_run else None
             kind = None
-            if o.done:
-                self.reject(topic, "invalid", f"episode {key[0]} step {key[1]}: a done observation among those "
-                                              "awaiting answers")
-                continue
             if lane is None and same_run and not joining:
                 kind = ("ok" if o.step == 0 and o.episode > self.lanes.max_episode
                         else "stale" if o.episode <= self.lanes.max_episode else "out_of_order")
@@ -380,9 +385,11 @@ class RoundNode(Node):
             lane.current, lane.digest = key, digest
             seen.add(o.episode)
             accepted.append((lane, o, grid))
-        for o in msg.finished:
+        for o in elements:
+            if not o.done:
+                continue
             lane = self.lanes.get(o.episode) if o.run_id == self.run_id else None
-            if lane is not None and o.done and classify_next((o.episode, o.step), lane.current) == "ok":
+            if lane is not None and classify_next((o.episode, o.step), lane.current) == "ok":
                 seen.discard(o.episode)
                 self._close_lane(lane, close_lane)
         if accepted:

@@ -25,6 +25,7 @@ import time
 import numpy as np
 
 import hcrl_msgs.msg as M
+from hcrl_ros.batches import ACTION_BATCH, SUBTASK_BATCH, TERMINATION_BATCH, BatchShapeError
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, WorldPolicies, classify_next, run_node
 from hcrl_ros.ros.params import declare
@@ -71,6 +72,7 @@ class SubtaskControllerNode(RoundNode):
         self.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, self._on_observation_batch, ROUND_QOS)
         self.create_subscription(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, self._on_subtask_batch, ROUND_QOS)
         self._term_batch, self._action_batch = M.TerminationBatch(), M.ActionBatch()
+        self._actions_sent: list = []  # the Action elements of this round's ActionBatch answers, for a resend
 
         self.current: tuple[int, int] | None = None
         self.obs = None
@@ -204,7 +206,7 @@ class SubtaskControllerNode(RoundNode):
 
     def _resend_batch_answers(self) -> None:
         self._resend(self.termination_batch_pub, self._term_batch)
-        if self._action_batch.actions:
+        if self._actions_sent:
             self._resend(self.action_batch_pub, self._action_batch)
 
     def _on_observation_batch(self, msg) -> None:
@@ -228,21 +230,25 @@ class SubtaskControllerNode(RoundNode):
         probability, terminated = self.policy.termination_batch(prev, obs, prev_action, verb, target)
         self.compute["termination_batch"].add(time.perf_counter() - t0)
         stamp = self.stamp()
-        out = self._term_batch = M.TerminationBatch()
-        out.header.stamp = stamp
-        out.terminations = [
+        out = self._term_batch = TERMINATION_BATCH.pack(M.TerminationBatch(), [
             C.termination_msg(*lane.current, int(verb[k]) if in_force[k] else None,
                               int(target[k]) if in_force[k] else None, float(probability[k]), bool(terminated[k]),
-                              stamp=stamp, msg=lane.term_msg, spec=self.spec)
-            for k, lane in enumerate(lanes)]
-        self._action_batch = M.ActionBatch()
+                              msg=lane.term_msg, spec=self.spec)
+            for k, lane in enumerate(lanes)])
+        out.header.stamp = stamp
+        self._action_batch, self._actions_sent = M.ActionBatch(), []
         new = [lane.episode for lane in lanes if lane.current[1] == 0]
         self.publish_matched(self.termination_batch_pub, out, starts=min(new, default=None),
                              publishers=(self.termination_batch_pub, self.action_batch_pub))
 
     def _on_subtask_batch(self, msg) -> None:
         ready, resend = [], False
-        for m in msg.subtasks:
+        try:
+            elements = SUBTASK_BATCH.split(msg)
+        except BatchShapeError as err:
+            self.reject("subtask_batch", "invalid", str(err))
+            return
+        for m in elements:
             lane = self.lanes.get(m.episode)
             subtask = self.accept_answer(
                 "subtask_batch", m, lambda x: C.subtask_from_msg(x, self.spec),
@@ -252,7 +258,7 @@ class SubtaskControllerNode(RoundNode):
                 resend |= lane is not None and lane.answered and (m.episode, m.step) == lane.current
                 continue
             ready.append((lane, subtask))
-        if resend and not ready and self._action_batch.actions:
+        if resend and not ready and self._actions_sent:
             self._resend(self.action_batch_pub, self._action_batch)
         if not ready:
             return
@@ -266,16 +272,19 @@ class SubtaskControllerNode(RoundNode):
         action, probability, distributions = self.policy.act_batch(prev, obs, verb, target)
         self.compute["action_batch"].add(time.perf_counter() - t0)
         stamp = self.stamp()
-        out = M.ActionBatch()
-        out.header.stamp = stamp
+        answers = []
         for k, (lane, subtask) in enumerate(ready):
             lane.subtask, lane.answered, lane.last_action = subtask, True, int(action[k])
-            out.actions.append(C.action_msg(*lane.current, int(action[k]), float(probability[k]),
-                                            distributions[k] if distributions is not None else (), stamp=stamp,
-                                            msg=lane.action_msg, spec=self.spec))
+            answers.append(C.action_msg(*lane.current, int(action[k]), float(probability[k]),
+                                        distributions[k] if distributions is not None else (),
+                                        msg=lane.action_msg, spec=self.spec))
+        out = ACTION_BATCH.pack(M.ActionBatch(), answers)
+        out.header.stamp = stamp
         # answers to one batch may come in several messages (an element rejected, then sent again): all kept
+        self._action_batch = out if not self._actions_sent else ACTION_BATCH.pack(
+            self._action_batch, self._actions_sent + answers)
+        self._actions_sent += answers
         self._action_batch.header.stamp = stamp
-        self._action_batch.actions = list(self._action_batch.actions) + list(out.actions)
         self.count_round()
         self.publish(self.action_batch_pub, out)  # (the termination batch waited for the peers of both)
 

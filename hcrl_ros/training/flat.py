@@ -52,7 +52,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
     """Run (or resume) the three phases; returns the best checkpoint's path (by success on 4-instruction
     train lists in the original world)."""
     out = start_run(options)
-    model_cfg = FlatControllerConfig()
+    model_cfg = FlatControllerConfig(pool_stride=options.pool_stride, conv1_activation=options.conv1_activation)
     model = FlatController(model_cfg)
 
     def lr_at(iteration):

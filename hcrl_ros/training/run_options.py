@@ -33,7 +33,16 @@ class RunOptions:
 
 
 @dataclass(kw_only=True)
-class SubtaskRunOptions(RunOptions):
+class ConvTrunkOptions:
+    """The shape of a new run's conv trunk (`ConvTrunkConfig`) where it differs from older checkpoints'."""
+    pool_stride: int = option(1, "stride of Pool(2): 1 keeps the agent's position, 2 halves the map",
+                              choices=(1, 2))
+    conv1_activation: str = option("linear", "what follows the 3-channel Conv1 (under ReLU blocks went unseen)",
+                                   choices=("linear", "relu"))
+
+
+@dataclass(kw_only=True)
+class SubtaskRunOptions(ConvTrunkOptions, RunOptions):
     """`hcrl train-subtask`: distillation, then actor-critic, of the subtask controller."""
     out_dir: str = "runs/subtask"
     distillation_iterations: int | None = option(
@@ -50,10 +59,6 @@ class SubtaskRunOptions(RunOptions):
     analogy_pretrain_steps: int = option(1500, "steps fitting the embedding to L_AM alone first (ours)")
     architecture: str = option("parameter_prediction", "network: the paper's, or its 'Concat' baseline",
                                choices=("parameter_prediction", "concat"))
-    pool_stride: int = option(1, "stride of Pool(2): 1 keeps the agent's position, 2 halves the map",
-                              choices=(1, 2))
-    conv1_activation: str = option("linear", "what follows the 3-channel Conv1 (under ReLU blocks went unseen)",
-                                   choices=("linear", "relu"))
     separate_termination: bool = option(
         False, "beta from a termination network of its own (stride 2) instead of the policy's FC1")
     init_checkpoint: str | None = option(
@@ -124,7 +129,7 @@ class MetaRunOptions(RunOptions):
 
 
 @dataclass(kw_only=True)
-class FlatRunOptions(RunOptions):
+class FlatRunOptions(ConvTrunkOptions, RunOptions):
     """`hcrl train-flat`: the flat baseline (single instructions, then lists, then actor-critic)."""
     out_dir: str = "runs/flat"
     pretrain_iterations: int = option(800, "pre-training iterations on single instructions")
