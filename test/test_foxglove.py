@@ -157,6 +157,30 @@ def test_foxglove_decodes_every_message_of_an_hcrl_run_bag(process, tmp_path, fo
                for a in actions)  # the learned subtask controller sends its distribution
 
 
+def test_foxglove_decodes_the_batch_messages_of_a_batched_run(process, tmp_path, foxglove):
+    """`hcrl run --batch 3`: every batch message (arrays, one element per episode) decodes in Foxglove as in
+    Python, and its arrays split into the elements the episodes had."""
+    from hcrl_ros.batches import BATCH_LAYOUTS
+
+    ns = f"/fox_{uuid.uuid4().hex[:6]}"
+    bag = tmp_path / "bag"
+    run = process([sys.executable, "-u", "-m", "hcrl_ros.cli", "run", "--episodes", "4", "--batch", "3",
+                   "--namespace", ns, "--bag", str(bag), "--log-dir", str(tmp_path / "logs")], name="hcrl-run")
+    assert run.wait(240) == 0, run.output()
+    ours, theirs = check_every_message_matches(foxglove, bag)
+    batches = [r for r in theirs.values() if r["schema"] in BATCH_LAYOUTS]
+    assert {r["topic"] for r in batches} == {f"{ns}/{name}" for name in BATCH_TOPICS}
+    for r in batches:
+        layout, msg = BATCH_LAYOUTS[r["schema"]], r["message"]
+        assert all(len(msg[name]) == len(msg["episode"]) for name in layout.columns), r["topic"]
+        if layout.flat == "grid":
+            assert len(msg["grid"]) == len(msg["episode"]) * 1800 and msg["run_id"] and msg["world"] == "original"
+    steps = {(e, s) for r in batches if r["topic"] == f"{ns}/action_batch"
+             for e, s in zip(r["message"]["episode"], r["message"]["step"])}
+    summaries = [r["message"] for r in theirs.values() if r["topic"] == f"{ns}/episode_summary"]
+    assert len(summaries) == 4 and steps == {(s["episode"], k) for s in summaries for k in range(s["steps"])}
+
+
 def test_foxglove_decodes_a_sensor_msgs_image_bag(tmp_path, foxglove):
     from rclpy.qos import qos_profile_sensor_data
     from rclpy.serialization import serialize_message

@@ -16,12 +16,13 @@ ALLOWED = {
     "world": set(),
     "world3d": {"world"},  # the 3D block world: shares the 2D world's rewards and StepInfo
     "protocol": {"world"},
+    "batches": set(),  # the batch messages' arrays (NumPy only)
     "agents": {"world", "protocol"},
-    "bags": {"world", "protocol"},
-    "training": {"options", "world", "world3d", "protocol", "agents", "bags"},
-    "ros": {"options", "world", "world3d", "protocol", "agents", "bags", "training"},
+    "bags": {"world", "protocol", "batches"},
+    "training": {"options", "world", "world3d", "protocol", "batches", "agents", "bags"},
+    "ros": {"options", "world", "world3d", "protocol", "batches", "agents", "bags", "training"},
     # `hcrl reproduce` drives the commands (it reads their parsers from cli.py); never the nodes
-    "pipeline": {"options", "world", "protocol", "agents", "bags", "training", "cli"},
+    "pipeline": {"options", "world", "protocol", "batches", "agents", "bags", "training", "cli"},
 }
 
 

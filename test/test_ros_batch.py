@@ -12,6 +12,7 @@ import pytest
 
 import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
+from hcrl_ros.batches import ACTION_BATCH, OBSERVATION_BATCH, SUBTASK_BATCH, TERMINATION_BATCH
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.bench_nodes import reference_episodes
 from hcrl_ros.ros.qos import (
@@ -60,14 +61,18 @@ def test_batched_nodes_give_the_in_process_batched_episodes_and_their_bag_splits
         assert ep.actions.tolist() == ref["actions"], f"episode {ep.episode}"
         assert np.array_equal(ep.rewards, np.float32(ref["rewards"])) and ep.success == ref["success"]
         assert len(ep.observations) == ref["steps"] + 1
-    # rosbags (a reader of its own) decodes every batch message: one element per episode and step
+    # rosbags (a reader of its own) decodes every batch message: one element per episode and step (the
+    # observations' terminal elements aside), its grids end to end
+    keys = set()
     with AnyReader([bag]) as r:
-        keys = {(c.topic.rsplit("/", 1)[-1], e.episode, e.step)
-                for c, _, raw in r.messages() if c.topic.endswith("_batch")
-                for msg in [r.deserialize(raw, c.msgtype)]
-                for e in getattr(msg, {"ObservationBatch": "observations", "TerminationBatch": "terminations",
-                                       "SubtaskArgumentsBatch": "subtasks",
-                                       "ActionBatch": "actions"}[c.msgtype.rsplit("/", 1)[-1]])}
+        for c, _, raw in r.messages():
+            if c.topic.endswith("_batch"):
+                msg = r.deserialize(raw, c.msgtype)
+                awaiting = ~np.asarray(msg.done, bool) if c.topic.endswith("observation_batch") else None
+                if awaiting is not None:
+                    assert msg.grid.size == len(msg.episode) * C.GRID_CELLS
+                keys |= {(c.topic.rsplit("/", 1)[-1], int(e), int(s)) for k, (e, s)
+                         in enumerate(zip(msg.episode, msg.step)) if awaiting is None or awaiting[k]}
     for topic in ("observation_batch", "termination_batch", "subtask_batch", "action_batch"):
         assert {(e, s) for t, e, s in keys if t == topic} == {(e, s) for e, ref in enumerate(expected)
                                                               for s in range(ref["steps"])}, topic
@@ -101,16 +106,25 @@ def _lists(world, episodes):
     return out
 
 
-def _obs_batch(world, episodes, step=0):
-    msg = M.ObservationBatch()
+def _observations(world, episodes, step=0):
+    out = []
     for i, e in enumerate(episodes):
         instr = world.instruction_list(i)
         digest = P.instructions_digest("train", [x.kind for x in instr], [x.obj for x in instr],
                                        [x.text for x in instr], world.max_steps)
         info = P.ObservationInfo(e, step, int(world.map_size[i]), int(world.agent[i, 0]), int(world.agent[i, 1]),
                                  0.0, 0.0, False, False, 0, len(instr), 0, instr[0].text, RUN, digest)
-        msg.observations.append(C.observation_msg(world.obs[i], info))
-    return msg
+        out.append(C.observation_msg(world.obs[i], info))
+    return out
+
+
+def _obs_batch(observations):
+    return OBSERVATION_BATCH.pack(M.ObservationBatch(), observations, run_id=RUN, world="original",
+                                  channels=18, height=10, width=10)
+
+
+def _keys(layout, msg, done=None):
+    return [(e.episode, e.step) + (() if done is None else (e.done,)) for e in layout.split(msg)]
 
 
 def test_subtask_controller_answers_a_batch_and_counts_its_bad_elements(ros_context, make_node, harness):  # noqa: F811
@@ -128,18 +142,23 @@ def test_subtask_controller_answers_a_batch_and_counts_its_bad_elements(ros_cont
                       and node.action_batch_pub.get_subscription_count()
                       and node.termination_batch_pub.get_subscription_count(), 10)
     world = _batch_world()
-    batch = _obs_batch(world, [0, 1, 2])
-    batch.observations[1].agent_row = (batch.observations[1].agent_row + 1) % 10  # disagrees with its grid
-    obs_pub.publish(batch)
+    elements = _observations(world, [0, 1, 2])
+    elements[1].agent_row = (elements[1].agent_row + 1) % 10  # disagrees with its grid
+    malformed = _obs_batch(elements)
+    malformed.step = malformed.step[:2]  # arrays of different lengths: the whole message is refused
+    obs_pub.publish(malformed)
+    assert h.spin_until(lambda: node.reject.counts.get("observation_batch.invalid") == 1)
+    obs_pub.publish(_obs_batch(elements))
     assert h.spin_until(lambda: len(terms) == 1)
-    assert [(t.episode, t.step, t.in_force) for t in terms[0].terminations] == [(0, 0, False), (2, 0, False)]
-    assert node.reject.counts == {"observation_batch.invalid": 1}
+    assert [(t.episode, t.step, t.in_force) for t in TERMINATION_BATCH.split(terms[0])] == [(0, 0, False),
+                                                                                           (2, 0, False)]
+    assert node.reject.counts == {"observation_batch.invalid": 2}
     bad = C.subtask_msg(2, 0, P.SubtaskDecision(0, 0))
     bad.verb = 7
-    sub_pub.publish(M.SubtaskArgumentsBatch(subtasks=[C.subtask_msg(0, 0, P.SubtaskDecision(0, 1)), bad]))
+    sub_pub.publish(SUBTASK_BATCH.pack(M.SubtaskArgumentsBatch(), [C.subtask_msg(0, 0, P.SubtaskDecision(0, 1)), bad]))
     assert h.spin_until(lambda: len(actions) == 1)
     expected = int(subtask_expert(world.obs[:1], np.array([0]), np.array([1]))[0][0])
-    assert [(a.episode, a.step, a.action) for a in actions[0].actions] == [(0, 0, expected)]
+    assert [(a.episode, a.step, a.action) for a in ACTION_BATCH.split(actions[0])] == [(0, 0, expected)]
     assert h.spin_until(lambda: node.reject.counts.get("subtask_batch.invalid") == 1)
 
 
@@ -161,14 +180,14 @@ def test_meta_controller_answers_a_batch_and_counts_its_bad_elements(ros_context
     for lst in _lists(world, [0, 1, 2]):
         list_pub.publish(lst)
     assert h.spin_until(lambda: len(node.candidates) == 3)
-    obs_pub.publish(_obs_batch(world, [0, 1, 2]))
+    obs_pub.publish(_obs_batch(_observations(world, [0, 1, 2])))
     assert h.spin_until(lambda: len(node.lanes) == 3)
     bad = C.termination_msg(1, 0, None, None, 0.0, False)
     bad.verb = 2  # no subtask in force, yet a verb
-    term_pub.publish(M.TerminationBatch(terminations=[C.termination_msg(0, 0, None, None, 0.0, False), bad,
-                                                      C.termination_msg(2, 0, None, None, 0.0, False)]))
+    term_pub.publish(TERMINATION_BATCH.pack(M.TerminationBatch(), [
+        C.termination_msg(0, 0, None, None, 0.0, False), bad, C.termination_msg(2, 0, None, None, 0.0, False)]))
     assert h.spin_until(lambda: len(subtasks) == 1)
-    got = subtasks[0].subtasks
+    got = SUBTASK_BATCH.split(subtasks[0])
     assert sorted((s.episode, s.step) for s in got) == [(0, 0), (2, 0)]
     for s in got:  # the current instruction's subtask (or an interrupt for an enemy)
         assert s.instruction_text == world.instruction_list(s.episode)[0].text
@@ -193,24 +212,28 @@ def test_env_node_steps_its_batch_and_aborts_only_the_unanswered_row(ros_context
     meta.create_subscription(M.TerminationBatch, TERMINATION_BATCH_TOPIC, lambda m: None, ROUND_QOS)
     meta.create_publisher(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, ROUND_QOS)
     assert h.spin_until(lambda: len(got) == 1 and len(lists) == 3, 20), "the env never started its batch"
-    assert [(o.episode, o.step) for o in got[0].observations] == [(0, 0), (1, 0), (2, 0)]
-    assert [lst.episode for lst in lists] == [0, 1, 2] and not got[0].finished
+    assert _keys(OBSERVATION_BATCH, got[0], done=True) == [(0, 0, False), (1, 0, False), (2, 0, False)]
+    assert [lst.episode for lst in lists] == [0, 1, 2]
     # a bad action for episode 1 and a good one for episode 0: nothing steps yet (episode 2 and 1 wait)
     bad = C.action_msg(1, 0, 0)
     bad.action = 99
-    act_pub.publish(M.ActionBatch(actions=[C.action_msg(0, 0, 0), bad]))
+    act_pub.publish(ACTION_BATCH.pack(M.ActionBatch(), [C.action_msg(0, 0, 0), bad]))
     assert h.spin_until(lambda: env.reject.counts.get("action.invalid") == 1)
-    act_pub.publish(M.ActionBatch(actions=[C.action_msg(2, 0, 0), C.action_msg(0, 0, 0)]))  # 0 again: duplicate
+    malformed = ACTION_BATCH.pack(M.ActionBatch(), [C.action_msg(2, 0, 0)])
+    malformed.probabilities = [0.5, 0.5]  # 2 entries for 1 element: refused whole
+    act_pub.publish(malformed)
+    assert h.spin_until(lambda: env.reject.counts.get("action.invalid") == 2)
+    act_pub.publish(ACTION_BATCH.pack(M.ActionBatch(), [C.action_msg(2, 0, 0), C.action_msg(0, 0, 0)]))  # 0: duplicate
     assert h.spin_until(lambda: env.reject.counts.get("action.duplicate") == 1)
     assert len(got) == 1
     # episode 1 never gets its action: aborted alone after action_timeout, episodes 0 and 2 stepped
     assert h.spin_until(lambda: len(got) == 2 and len(summaries) == 1 and len(lists) == 4, 5)
     assert [(s.episode, s.aborted) for s in summaries] == [(1, True)] and "action_timeout" in summaries[0].abort_reason
-    assert [(o.episode, o.step) for o in got[1].observations] == [(0, 1), (3, 0), (2, 1)]
+    assert _keys(OBSERVATION_BATCH, got[1]) == [(0, 1), (3, 0), (2, 1)]
     assert [lst.episode for lst in lists] == [0, 1, 2, 3]
-    act_pub.publish(M.ActionBatch(actions=[C.action_msg(e, s, 0) for e, s in ((3, 0), (0, 1), (2, 1))]))
+    act_pub.publish(ACTION_BATCH.pack(M.ActionBatch(), [C.action_msg(e, s, 0) for e, s in ((3, 0), (0, 1), (2, 1))]))
     assert h.spin_until(lambda: len(got) == 3)
-    assert [(o.episode, o.step) for o in got[2].observations] == [(0, 2), (3, 1), (2, 2)]
+    assert _keys(OBSERVATION_BATCH, got[2]) == [(0, 2), (3, 1), (2, 2)]
     assert env.stats()["steps"] == 2 + 3
 
 
