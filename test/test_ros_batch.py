@@ -252,3 +252,28 @@ def test_cost_to_go_cache_gives_cost_to_go_row_by_row():
                                   cost_to_go(block[rows], water[rows], goal[rows]))
         world.step(rng.integers(0, 13, 8))
     assert cache.hits > cache.misses > 0 and len(cache.maps) <= cache.size == 64
+
+
+def test_env_node_waits_for_its_summary_subscribers(ros_context, make_node, harness):  # noqa: F811
+    """`summary_subscribers` (hcrl run: its monitor, and the recorder): no episode starts before episode_summary
+    has them, so a late-matched monitor misses no summary (at B = 64 over 100 summaries come in a second,
+    more than the topic's history holds: `hcrl run --batch 64 --episodes 2000` reported 1,761)."""
+    from hcrl_ros.ros.env_node import EnvNode
+
+    env = EnvNode(context=ros_context, namespace=NS, parameter_overrides=_overrides(
+        batch=2, seed=2, summary_subscribers=1, resend_period=0.0, status_period=0.0, image_rate=0.0))
+    h = harness(env)
+    sc, meta = h.add(make_node("fake_sc", namespace=NS)), h.add(make_node("fake_meta", namespace=NS))
+    got = []
+    sc.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, got.append, ROUND_QOS)
+    meta.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, lambda m: None, ROUND_QOS)
+    sc.create_publisher(M.ActionBatch, ACTION_BATCH_TOPIC, ROUND_QOS)
+    sc.create_subscription(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, lambda m: None, ROUND_QOS)
+    sc.create_publisher(M.TerminationBatch, TERMINATION_BATCH_TOPIC, ROUND_QOS)
+    meta.create_subscription(M.TerminationBatch, TERMINATION_BATCH_TOPIC, lambda m: None, ROUND_QOS)
+    meta.create_publisher(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, ROUND_QOS)
+    assert h.spin_until(lambda: env._peers_in_graph() and env.obs_pub.get_subscription_count() >= 2, 20)
+    assert not h.spin_until(lambda: got, 1.5), "the env started without its summary subscriber"
+    assert env.phase == "waiting_peers"
+    meta.create_subscription(M.EpisodeSummary, EPISODE_SUMMARY_TOPIC, lambda m: None, SUMMARY_QOS)
+    assert h.spin_until(lambda: got, 20), "the env never started once its summary subscriber came"

@@ -26,7 +26,7 @@ Serves the action:
                    them (lists drawn from the split, or the `instructions` parameter's)
 
 Parameters: world, batch, split, seed, episodes, instructions, num_instructions, max_steps, action_timeout,
-resend_period, observers, peer_timeout, trajectory_log, image_rate, status_period; `ros2 param describe /hcrl/env NAME`
+resend_period, observers, summary_subscribers, peer_timeout, trajectory_log, image_rate, status_period; `ros2 param describe /hcrl/env NAME`
 gives each one's type, range and meaning (declared in EnvNode.__init__, with its default). All are read-only
 but `instructions` (checked when set, a bad list refused with the reason; a good one applies from the next
 episode) and `status_period`. `image_rate` is wall-clock Hz, not "every step": a round takes ~3 ms and a
@@ -140,6 +140,10 @@ class EnvNode(RoundNode):
                             "monitor): an episode's first round waits until observation has 2 + observers "
                             "matched subscriptions", minimum=0)
         self.min_subscribers = 2 + observers
+        self.summary_subscribers = declare(
+            self, "summary_subscribers", 0, "the first round also waits until episode_summary has this many matched "
+            "subscriptions (`hcrl run`: its monitor and the recorder; its history holds only the last 100)",
+            minimum=0)
         self.peer_timeout = declare(self, "peer_timeout", 30.0, "log an error when peers are still missing "
                                     "after this many seconds; also the run's first round's action timeout", above=0.0)
         self.trajectory_log = declare(
@@ -237,7 +241,8 @@ class EnvNode(RoundNode):
     # ------------------------------------------------------------------ peers
     def _peers_matched(self) -> bool:
         return (self.obs_pub.get_subscription_count() >= self.min_subscribers
-                and self.action_sub.get_publisher_count() >= 1)
+                and self.action_sub.get_publisher_count() >= 1
+                and self.summary_pub.get_subscription_count() >= self.summary_subscribers)
 
     def _peers_in_graph(self) -> bool:
         """A node that publishes `action` and one that publishes `subtask` both subscribe `observation`, and
@@ -546,7 +551,9 @@ class EnvNode(RoundNode):
                 self.get_logger().error(
                     f"still waiting for peers after {self.peer_timeout:g} s: observation has "
                     f"{self.obs_pub.get_subscription_count()}/{self.min_subscribers} subscribers, action "
-                    f"{self.action_sub.get_publisher_count()} publishers; is a controller missing?")
+                    f"{self.action_sub.get_publisher_count()} publishers, episode_summary "
+                    f"{self.summary_pub.get_subscription_count()}/{self.summary_subscribers} subscribers; is a "
+                    "controller missing?")
         super().tick()
 
     def status_line(self) -> str:

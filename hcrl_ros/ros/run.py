@@ -268,7 +268,7 @@ def main(args) -> int:
     observers = 1 if bag else 0  # passive subscribers of every round topic
     env_params = {"world": args.world, "split": args.split, "seed": args.seed, "episodes": args.episodes,
                   "action_timeout": args.action_timeout, "observers": observers, "image_rate": args.image_rate,
-                  "batch": args.batch}
+                  "batch": args.batch, "summary_subscribers": 1 + observers}  # the monitor below (+ the recorder)
     trajectory_log = log_dir / "trajectory.jsonl"
     if args.trajectory:
         trajectory_log.unlink(missing_ok=True)
