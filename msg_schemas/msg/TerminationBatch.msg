@@ -1,5 +1,14 @@
-# The subtask controller's answer to an ObservationBatch: one Termination per observation it accepted, each
-# as in the single protocol (keyed by its own episode and step). Elements it rejected have none.
+# The subtask controller's answer to an ObservationBatch: one element per observation it accepted, each field
+# an array whose element k means what the Termination field of that name means for episode[k] (keyed by its
+# own episode and step). Elements it rejected have none.
 
 std_msgs/Header header
-Termination[] terminations
+uint32[] episode
+uint32[] step
+bool[] in_force
+uint8[] verb
+string[] verb_name
+uint8[] target
+string[] target_name
+float32[] probability
+bool[] terminated
