@@ -194,23 +194,31 @@ def test_meta_controller_answers_a_batch_and_counts_its_bad_elements(ros_context
     assert node.reject.counts == {"termination_batch.invalid": 1}
 
 
+def _fake_controllers(h, make_node):
+    """Two nodes with the controllers' batch endpoints: (subtask controller, meta controller, the observation
+    batches received, the action batch publisher)."""
+    sc, meta = h.add(make_node("fake_sc", namespace=NS)), h.add(make_node("fake_meta", namespace=NS))
+    got = []
+    sc.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, got.append, ROUND_QOS)
+    meta.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, lambda m: None, ROUND_QOS)
+    act_pub = sc.create_publisher(M.ActionBatch, ACTION_BATCH_TOPIC, ROUND_QOS)
+    sc.create_subscription(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, lambda m: None, ROUND_QOS)
+    sc.create_publisher(M.TerminationBatch, TERMINATION_BATCH_TOPIC, ROUND_QOS)
+    meta.create_subscription(M.TerminationBatch, TERMINATION_BATCH_TOPIC, lambda m: None, ROUND_QOS)
+    meta.create_publisher(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, ROUND_QOS)
+    return sc, meta, got, act_pub
+
+
 def test_env_node_steps_its_batch_and_aborts_only_the_unanswered_row(ros_context, make_node, harness):  # noqa: F811
     from hcrl_ros.ros.env_node import EnvNode
 
     env = EnvNode(context=ros_context, namespace=NS, parameter_overrides=_overrides(
         batch=3, seed=2, action_timeout=1.0, resend_period=0.0, status_period=0.0, image_rate=0.0))
     h = harness(env)
-    sc, meta = h.add(make_node("fake_sc", namespace=NS)), h.add(make_node("fake_meta", namespace=NS))
-    got, lists, summaries = [], [], []
-    sc.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, got.append, ROUND_QOS)
-    meta.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, lambda m: None, ROUND_QOS)
+    sc, meta, got, act_pub = _fake_controllers(h, make_node)
+    lists, summaries = [], []
     meta.create_subscription(M.InstructionList, INSTRUCTIONS_TOPIC, lists.append, LATCHED_READER_QOS)
     meta.create_subscription(M.EpisodeSummary, EPISODE_SUMMARY_TOPIC, summaries.append, SUMMARY_QOS)
-    act_pub = sc.create_publisher(M.ActionBatch, ACTION_BATCH_TOPIC, ROUND_QOS)
-    sc.create_subscription(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, lambda m: None, ROUND_QOS)
-    sc.create_publisher(M.TerminationBatch, TERMINATION_BATCH_TOPIC, ROUND_QOS)
-    meta.create_subscription(M.TerminationBatch, TERMINATION_BATCH_TOPIC, lambda m: None, ROUND_QOS)
-    meta.create_publisher(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, ROUND_QOS)
     assert h.spin_until(lambda: len(got) == 1 and len(lists) == 3, 20), "the env never started its batch"
     assert _keys(OBSERVATION_BATCH, got[0], done=True) == [(0, 0, False), (1, 0, False), (2, 0, False)]
     assert [lst.episode for lst in lists] == [0, 1, 2]
@@ -263,15 +271,7 @@ def test_env_node_waits_for_its_summary_subscribers(ros_context, make_node, harn
     env = EnvNode(context=ros_context, namespace=NS, parameter_overrides=_overrides(
         batch=2, seed=2, summary_subscribers=1, resend_period=0.0, status_period=0.0, image_rate=0.0))
     h = harness(env)
-    sc, meta = h.add(make_node("fake_sc", namespace=NS)), h.add(make_node("fake_meta", namespace=NS))
-    got = []
-    sc.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, got.append, ROUND_QOS)
-    meta.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, lambda m: None, ROUND_QOS)
-    sc.create_publisher(M.ActionBatch, ACTION_BATCH_TOPIC, ROUND_QOS)
-    sc.create_subscription(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, lambda m: None, ROUND_QOS)
-    sc.create_publisher(M.TerminationBatch, TERMINATION_BATCH_TOPIC, ROUND_QOS)
-    meta.create_subscription(M.TerminationBatch, TERMINATION_BATCH_TOPIC, lambda m: None, ROUND_QOS)
-    meta.create_publisher(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, ROUND_QOS)
+    sc, meta, got, _ = _fake_controllers(h, make_node)
     assert h.spin_until(lambda: env._peers_in_graph() and env.obs_pub.get_subscription_count() >= 2, 20)
     assert not h.spin_until(lambda: got, 1.5), "the env started without its summary subscriber"
     assert env.phase == "waiting_peers"

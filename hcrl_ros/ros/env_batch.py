@@ -16,7 +16,7 @@ import numpy as np
 
 import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
-from hcrl_ros.batches import ACTION_BATCH, OBSERVATION_BATCH, BatchShapeError
+from hcrl_ros.batches import ACTION_BATCH, OBSERVATION_BATCH
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import classify_answer
 from hcrl_ros.ros.qos import (
@@ -152,10 +152,8 @@ class BatchRounds:
         n = self.node
         if n.phase != "running":
             return
-        try:
-            actions = ACTION_BATCH.split(msg)
-        except BatchShapeError as err:
-            n.reject("action", "invalid", str(err))
+        actions = n.split_batch(ACTION_BATCH, msg, "action")
+        if actions is None:
             return
         for a in actions:
             key = (a.episode, a.step)

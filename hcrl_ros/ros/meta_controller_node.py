@@ -34,7 +34,7 @@ import numpy as np
 
 import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
-from hcrl_ros.batches import SUBTASK_BATCH, TERMINATION_BATCH, BatchShapeError
+from hcrl_ros.batches import SUBTASK_BATCH, TERMINATION_BATCH
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, WorldPolicies, classify_next, run_node
 from hcrl_ros.ros.params import declare
@@ -318,10 +318,8 @@ class MetaControllerNode(RoundNode):
 
     def _on_termination_batch(self, msg) -> None:
         topic = "termination_batch"
-        try:
-            elements = TERMINATION_BATCH.split(msg)
-        except BatchShapeError as err:
-            self.reject(topic, "invalid", str(err))
+        elements = self.split_batch(TERMINATION_BATCH, msg, topic)
+        if elements is None:
             return
         for t in elements:
             key = (t.episode, t.step)

@@ -347,10 +347,8 @@ class RoundNode(Node):
         (`close_lane(lane)`) at its terminal observation (an element with done) or when an accepted batch no
         longer has it (aborted). A batch of copies only calls `on_duplicate()`."""
         topic, accepted, duplicates, seen = "observation_batch", [], 0, set()
-        try:
-            elements = OBSERVATION_BATCH.split(msg)
-        except BatchShapeError as err:
-            self.reject(topic, "invalid", str(err))
+        elements = self.split_batch(OBSERVATION_BATCH, msg, topic)
+        if elements is None:
             return accepted
         joining = not len(self.lanes)  # the first batch heard of a run: its episodes join at any step
         for o in elements:
@@ -399,6 +397,15 @@ class RoundNode(Node):
         elif duplicates and on_duplicate is not None:
             on_duplicate()
         return accepted
+
+    def split_batch(self, layout, msg, topic: str) -> list | None:
+        """The elements of a batch message (hcrl_ros.batches), or None: its arrays disagree, and it is refused
+        whole (counted invalid on `topic`)."""
+        try:
+            return layout.split(msg)
+        except BatchShapeError as err:
+            self.reject(topic, "invalid", str(err))
+            return None
 
     def _close_lane(self, lane: Lane, close_lane) -> None:
         if close_lane is not None:

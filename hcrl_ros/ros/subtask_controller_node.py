@@ -25,7 +25,7 @@ import time
 import numpy as np
 
 import hcrl_msgs.msg as M
-from hcrl_ros.batches import ACTION_BATCH, SUBTASK_BATCH, TERMINATION_BATCH, BatchShapeError
+from hcrl_ros.batches import ACTION_BATCH, SUBTASK_BATCH, TERMINATION_BATCH
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, WorldPolicies, classify_next, run_node
 from hcrl_ros.ros.params import declare
@@ -243,12 +243,8 @@ class SubtaskControllerNode(RoundNode):
 
     def _on_subtask_batch(self, msg) -> None:
         ready, resend = [], False
-        try:
-            elements = SUBTASK_BATCH.split(msg)
-        except BatchShapeError as err:
-            self.reject("subtask_batch", "invalid", str(err))
-            return
-        for m in elements:
+        elements = self.split_batch(SUBTASK_BATCH, msg, "subtask_batch")
+        for m in elements or ():
             lane = self.lanes.get(m.episode)
             subtask = self.accept_answer(
                 "subtask_batch", m, lambda x: C.subtask_from_msg(x, self.spec),
