@@ -128,3 +128,23 @@ def test_short_training_run_brings_the_policy_towards_the_expert(tmp_path):
     train_flat(cfg, options)
     after = _expert_cross_entropy(FlatController.load(tmp_path / "flat" / "latest.pt"), small)
     assert after < before - 0.3, (before, after)
+
+
+def test_init_starts_from_a_checkpoint_with_its_shape(tmp_path):
+    """`hcrl train-flat --init FILE` (the shipped file predates the trunk options): the run's model has the
+    file's config and, before its first update, the file's weights; the trunk options do not apply."""
+    from hcrl_ros.training.flat import FlatRunOptions, train_flat
+    from hcrl_ros.training.meta import MetaTrainingConfig
+
+    torch.manual_seed(3)
+    source = FlatController(FlatControllerConfig(pool_stride=1, conv1_activation="relu"))
+    save_checkpoint(tmp_path / "source.pt", source, source.config, {})
+    options = FlatRunOptions(out_dir=str(tmp_path / "flat"), init_checkpoint=str(tmp_path / "source.pt"),
+                             pool_stride=2, conv1_activation="linear", pretrain_iterations=0, imitation_iterations=1,
+                             num_envs=8, rollout_steps=1, eval_every=10_000, eval_episodes=2, checkpoint_every=10_000,
+                             log=False)
+    train_flat(MetaTrainingConfig(curriculum_map_sizes=(5,)), options)
+    trained = FlatController.load(tmp_path / "flat" / "latest.pt")
+    assert trained.config == source.config
+    moved = [name for name, p in trained.state_dict().items() if not torch.equal(p, source.state_dict()[name])]
+    assert 0 < len(moved) < len(source.state_dict())  # one small update: some weights moved, from the file's

@@ -52,8 +52,12 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
     """Run (or resume) the three phases; returns the best checkpoint's path (by success on 4-instruction
     train lists in the original world)."""
     out = start_run(options)
-    model_cfg = FlatControllerConfig(pool_stride=options.pool_stride, conv1_activation=options.conv1_activation)
-    model = FlatController(model_cfg)
+    if options.init_checkpoint:  # e.g. the shipped file, trained before the trunk options (ReLU Conv1, stride 1)
+        model = FlatController.load(options.init_checkpoint).float()
+        model_cfg = model.config
+    else:
+        model_cfg = FlatControllerConfig(pool_stride=options.pool_stride, conv1_activation=options.conv1_activation)
+        model = FlatController(model_cfg)
 
     def lr_at(iteration):
         return cfg.lr_finetune if options.phase(iteration) == "actor_critic" else cfg.lr_imitation

@@ -142,6 +142,9 @@ class FlatRunOptions(ConvTrunkOptions, RunOptions):
         choices=("original", "forgiving"))
     max_objects_per_type: int = option(
         0, "training worlds: at most this many instances of a type beyond what the list needs (0: no cap)")
+    init_checkpoint: str | None = option(
+        None, "start from this flat controller (its weights and shape, so the trunk options do not apply; "
+              "iteration 0)", flag="--init", metavar="CHECKPOINT")
     eval_every: int = 100
     eval_episodes: int = 500
     checkpoint_every: int = 50
