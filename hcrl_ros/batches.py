@@ -41,7 +41,12 @@ class BatchLayout:
 
     def split(self, msg) -> list[BatchElement]:
         """The elements of `msg`, in order (BatchShapeError if its arrays disagree)."""
-        columns = [_values(getattr(msg, name)) for name in self.columns]
+        try:
+            columns = [_values(getattr(msg, name)) for name in self.columns]
+        except AttributeError:  # e.g. a bag's own definition of the nested layout (before 2026-12-22)
+            missing = next(name for name in self.columns if not hasattr(msg, name))
+            raise BatchShapeError(f"{self.short_name}: no {missing} array (a definition other than this "
+                                  "layout's: a batch of elements from before the arrays?)") from None
         n = len(columns[0])
         for name, values in zip(self.columns, columns):
             if len(values) != n:

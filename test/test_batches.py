@@ -119,3 +119,6 @@ def test_arrays_of_different_lengths_are_refused_whole():
     with pytest.raises(BatchShapeError, match="grid has 3601 entries"):
         OBSERVATION_BATCH.split(msg)
     assert OBSERVATION_BATCH.split(M.ObservationBatch()) == []
+    # a bag's own definition of another layout (the nested one of before: ActionBatch{actions: Action[]})
+    with pytest.raises(BatchShapeError, match="ActionBatch: no episode array"):
+        ACTION_BATCH.split(SimpleNamespace(header=None, actions=[C.action_msg(0, 0, 0)]))
