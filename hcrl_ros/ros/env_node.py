@@ -29,9 +29,10 @@ Parameters: world, batch, split, seed, episodes, instructions, num_instructions,
 resend_period, observers, summary_subscribers, peer_timeout, trajectory_log, image_rate, status_period;
 `ros2 param describe /hcrl/env NAME` gives each one's type, range and meaning (declared in EnvNode.__init__,
 with its default). All are read-only but `instructions` (checked when set, a bad list refused with the reason;
-a good one applies from the next episode) and `status_period`. `image_rate` is wall-clock Hz, not "every step": a round takes ~3 ms and a
-picture 10-40 ms, so drawing every step would set the pace of the lock-step run; pictures are drawn only while
-view/image has subscribers, and a rate above the round rate gives every observation its picture.
+a good one applies from the next episode) and `status_period`. `image_rate` is wall-clock Hz, not "every
+step": a round takes ~3 ms and a picture 10-40 ms, so drawing every step would set the pace of the lock-step
+run; pictures are drawn only while view/image has subscribers, and a rate above the round rate gives every
+observation its picture.
 
 `world` chooses the world (original, forgiving, 3d; hcrl_ros/ros/worlds.py adapts each to the same rounds).
 The world does everything: after a terminal step it has already reset itself; this node publishes the

@@ -36,7 +36,7 @@ import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
 from hcrl_ros.batches import SUBTASK_BATCH, TERMINATION_BATCH
 from hcrl_ros.ros import convert as C
-from hcrl_ros.ros.node_common import RoundNode, WorldPolicies, classify_next, run_node
+from hcrl_ros.ros.node_common import RoundAnswers, RoundNode, WorldPolicies, classify_next, run_node
 from hcrl_ros.ros.params import declare
 from hcrl_ros.training.precision import PRECISIONS
 from hcrl_ros.ros.policies import META_POLICIES, make_meta_policy
@@ -146,7 +146,7 @@ class MetaControllerNode(RoundNode):
         self.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, self._on_observation_batch, ROUND_QOS)
         self.create_subscription(M.TerminationBatch, TERMINATION_BATCH_TOPIC, self._on_termination_batch, ROUND_QOS)
         self.batch_pending: dict[tuple[int, int], P.TerminationInfo] = {}  # batch terminations before their round
-        self._batch_msg, self._subtasks_sent = M.SubtaskArgumentsBatch(), []
+        self._answers = RoundAnswers(SUBTASK_BATCH, M.SubtaskArgumentsBatch)
 
         self.candidates = ListCandidates(KEEP_LISTS * max_batch)
         self.list: P.InstructionList | None = None  # the current episode's, bound by the observations
@@ -294,8 +294,8 @@ class MetaControllerNode(RoundNode):
                     self.reject("instructions", kind, reason)
 
     def _resend_batch_answer(self) -> None:
-        if self._subtasks_sent:
-            self._resend(self.subtask_batch_pub, self._batch_msg)
+        if self._answers:
+            self._resend(self.subtask_batch_pub, self._answers.resend)
 
     def _on_observation_batch(self, msg) -> None:
         accepted = self.accept_observation_batch(msg, on_duplicate=self._resend_batch_answer,
@@ -313,7 +313,7 @@ class MetaControllerNode(RoundNode):
             del self.batch_pending[key]
             self.reject("termination_batch", "stale", f"episode {key[0]} step {key[1]} (kept early; episode over)")
         self._bind_lanes([lane for lane, _, _ in accepted])
-        self._batch_msg, self._subtasks_sent = M.SubtaskArgumentsBatch(), []
+        self._answers.start()
         self._try_answer_batch()
 
     def _on_termination_batch(self, msg) -> None:
@@ -377,13 +377,7 @@ class MetaControllerNode(RoundNode):
                 continue
             lane.answered, lane.new, self.last = True, False, d
             answers.append(C.subtask_msg(*lane.current, d, msg=lane.msg, spec=self.spec))
-        out = SUBTASK_BATCH.pack(M.SubtaskArgumentsBatch(), answers)
-        out.header.stamp = stamp
-        # all answers of this round, for a resend (most rounds have one answer message: that one)
-        self._batch_msg = out if not self._subtasks_sent else SUBTASK_BATCH.pack(
-            self._batch_msg, self._subtasks_sent + answers)
-        self._subtasks_sent += answers
-        self._batch_msg.header.stamp = stamp
+        out = self._answers.add(answers, stamp)
         self.count_round()
         new = [lane.episode for lane in ready if lane.current[1] == 0]
         self.publish_matched(self.subtask_batch_pub, out, publishers=(self.subtask_batch_pub,),

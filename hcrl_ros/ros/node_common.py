@@ -191,6 +191,32 @@ class Lanes:
         self._free, self._slots, self.max_episode = [], 0, -1
 
 
+class RoundAnswers:
+    """A controller's answers to the current round of a batched env: each answer message as it is sent, and
+    all of the round's elements in one batch message (`resend`) for when the env re-sends the round."""
+
+    def __init__(self, layout, message_type):
+        self.layout, self.message_type = layout, message_type
+        self.start()
+
+    def start(self) -> None:
+        """A new round: nothing answered yet."""
+        self.resend, self.elements = self.message_type(), []
+
+    def __bool__(self) -> bool:
+        return bool(self.elements)
+
+    def add(self, elements: list, stamp):
+        """The batch message of `elements` (single messages), stamped; the round's `resend` then holds them
+        too (most rounds have one answer message: that one)."""
+        out = self.layout.pack(self.message_type(), elements)
+        out.header.stamp = stamp
+        self.resend = out if not self.elements else self.layout.pack(self.resend, self.elements + elements)
+        self.resend.header.stamp = stamp
+        self.elements += elements
+        return out
+
+
 _NODE_CURRENT = object()  # accept_answer's default: the node's own current round
 _FROM_MSG = object()  # publish_matched's default: the answer's own episode and step
 

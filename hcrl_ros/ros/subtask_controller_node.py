@@ -27,7 +27,7 @@ import numpy as np
 import hcrl_msgs.msg as M
 from hcrl_ros.batches import ACTION_BATCH, SUBTASK_BATCH, TERMINATION_BATCH
 from hcrl_ros.ros import convert as C
-from hcrl_ros.ros.node_common import RoundNode, WorldPolicies, classify_next, run_node
+from hcrl_ros.ros.node_common import RoundAnswers, RoundNode, WorldPolicies, classify_next, run_node
 from hcrl_ros.ros.params import declare
 from hcrl_ros.training.precision import PRECISIONS
 from hcrl_ros.ros.policies import SUBTASK_POLICIES, make_subtask_policy
@@ -71,8 +71,8 @@ class SubtaskControllerNode(RoundNode):
         self.action_batch_pub = self.create_publisher(M.ActionBatch, ACTION_BATCH_TOPIC, ROUND_QOS)
         self.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, self._on_observation_batch, ROUND_QOS)
         self.create_subscription(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, self._on_subtask_batch, ROUND_QOS)
-        self._term_batch, self._action_batch = M.TerminationBatch(), M.ActionBatch()
-        self._actions_sent: list = []  # the Action elements of this round's ActionBatch answers, for a resend
+        self._term_batch = M.TerminationBatch()
+        self._actions = RoundAnswers(ACTION_BATCH, M.ActionBatch)
 
         self.current: tuple[int, int] | None = None
         self.obs = None
@@ -206,8 +206,8 @@ class SubtaskControllerNode(RoundNode):
 
     def _resend_batch_answers(self) -> None:
         self._resend(self.termination_batch_pub, self._term_batch)
-        if self._actions_sent:
-            self._resend(self.action_batch_pub, self._action_batch)
+        if self._actions:
+            self._resend(self.action_batch_pub, self._actions.resend)
 
     def _on_observation_batch(self, msg) -> None:
         accepted = self.accept_observation_batch(msg, on_duplicate=self._resend_batch_answers,
@@ -236,7 +236,7 @@ class SubtaskControllerNode(RoundNode):
                               msg=lane.term_msg, spec=self.spec)
             for k, lane in enumerate(lanes)])
         out.header.stamp = stamp
-        self._action_batch, self._actions_sent = M.ActionBatch(), []
+        self._actions.start()
         new = [lane.episode for lane in lanes if lane.current[1] == 0]
         self.publish_matched(self.termination_batch_pub, out, starts=min(new, default=None),
                              publishers=(self.termination_batch_pub, self.action_batch_pub))
@@ -244,7 +244,9 @@ class SubtaskControllerNode(RoundNode):
     def _on_subtask_batch(self, msg) -> None:
         ready, resend = [], False
         elements = self.split_batch(SUBTASK_BATCH, msg, "subtask_batch")
-        for m in elements or ():
+        if elements is None:
+            return
+        for m in elements:
             lane = self.lanes.get(m.episode)
             subtask = self.accept_answer(
                 "subtask_batch", m, lambda x: C.subtask_from_msg(x, self.spec),
@@ -254,8 +256,8 @@ class SubtaskControllerNode(RoundNode):
                 resend |= lane is not None and lane.answered and (m.episode, m.step) == lane.current
                 continue
             ready.append((lane, subtask))
-        if resend and not ready and self._actions_sent:
-            self._resend(self.action_batch_pub, self._action_batch)
+        if resend and not ready and self._actions:
+            self._resend(self.action_batch_pub, self._actions.resend)
         if not ready:
             return
         self.hop["subtask_batch"].add(self.age(msg.header.stamp))
@@ -274,13 +276,8 @@ class SubtaskControllerNode(RoundNode):
             answers.append(C.action_msg(*lane.current, int(action[k]), float(probability[k]),
                                         distributions[k] if distributions is not None else (),
                                         msg=lane.action_msg, spec=self.spec))
-        out = ACTION_BATCH.pack(M.ActionBatch(), answers)
-        out.header.stamp = stamp
         # answers to one batch may come in several messages (an element rejected, then sent again): all kept
-        self._action_batch = out if not self._actions_sent else ACTION_BATCH.pack(
-            self._action_batch, self._actions_sent + answers)
-        self._actions_sent += answers
-        self._action_batch.header.stamp = stamp
+        out = self._actions.add(answers, stamp)
         self.count_round()
         self.publish(self.action_batch_pub, out)  # (the termination batch waited for the peers of both)
 
