@@ -148,3 +148,14 @@ def test_init_starts_from_a_checkpoint_with_its_shape(tmp_path):
     assert trained.config == source.config
     moved = [name for name, p in trained.state_dict().items() if not torch.equal(p, source.state_dict()[name])]
     assert 0 < len(moved) < len(source.state_dict())  # one small update: some weights moved, from the file's
+
+
+def test_teacher_share_falls_to_its_floor_and_a_floor_above_the_start_is_refused():
+    """`hcrl train-flat --teacher-share-floor F`: DAgger's hand-over falls from 0.5 to F and stays there."""
+    from hcrl_ros.training.flat import FlatRunOptions
+    from hcrl_ros.training.meta import teacher_share
+
+    assert [teacher_share(i, 300) for i in (0, 150, 300, 1000)] == [0.5, 0.25, 0.0, 0.0]
+    assert [teacher_share(i, 300, 0.25) for i in (0, 150, 300, 1000)] == [0.5, 0.375, 0.25, 0.25]
+    with pytest.raises(ValueError, match="teacher_share_floor 0.7"):
+        FlatRunOptions(teacher_share_floor=0.7)

@@ -277,3 +277,13 @@ def test_env_node_waits_for_its_summary_subscribers(ros_context, make_node, harn
     assert env.phase == "waiting_peers"
     meta.create_subscription(M.EpisodeSummary, EPISODE_SUMMARY_TOPIC, lambda m: None, SUMMARY_QOS)
     assert h.spin_until(lambda: got, 20), "the env never started once its summary subscriber came"
+
+
+def test_the_in_process_batched_baseline_plays_the_experts_episodes():
+    """`hcrl bench nodes --batch-sizes`' compute floor calls the batch policies as the nodes do: the experts
+    complete their lists in it (a row's next episode starting with no subtask in force)."""
+    from hcrl_ros.ros.bench_nodes import in_process_batch_rate
+
+    result = in_process_batch_rate(4, 150, seed=2)
+    assert result["episodes"] >= 10 and result["successes"] >= 0.9 * result["episodes"], result
+    assert result["steps_per_s"] > 0 and set(result["compute_us"]) == {"world_step", "decide", "termination", "action"}

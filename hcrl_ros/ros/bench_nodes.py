@@ -94,16 +94,9 @@ def reference_episodes(episodes: int, *, split: str = "train", seed: int = 0, en
 def in_process_rate(rounds: int, seed: int = 0, agent: str = "experts") -> dict:
     """Rounds/s of the same work in one process without ROS: the agent's meta and subtask policies
     (termination and action) + world step, on batch-size-1 arrays, as the nodes compute them."""
-    from hcrl_ros.protocol import InstructionList, ObservationInfo, TerminationInfo
-    from hcrl_ros.ros.worlds import world_config
-    from hcrl_ros.ros.policies import make_meta_policy, make_subtask_policy
-    from hcrl_ros.world.world import BatchedWorld
+    from hcrl_ros.protocol import ObservationInfo, TerminationInfo
 
-    world = BatchedWorld(1, world_config("train"), seed)
-    world.reset()
-    (meta_params, sub_params) = policy_parameters(agent)
-    meta = make_meta_policy(meta_params.pop("policy"), meta_params)
-    sub = make_subtask_policy(sub_params.pop("policy"), sub_params)
+    world, meta, sub = _in_process_parts(1, seed, agent)
     times = {"world_step": 0.0, "decide": 0.0, "termination": 0.0, "action": 0.0}
     prev, prev_action, subtask = None, None, None
     lst = None
@@ -111,9 +104,7 @@ def in_process_rate(rounds: int, seed: int = 0, agent: str = "experts") -> dict:
     start = time.perf_counter()
     while n < rounds:
         if lst is None:
-            il = world.instruction_list(0)
-            lst = InstructionList(0, "train", np.array([i.kind for i in il]), np.array([i.obj for i in il]),
-                                  tuple(i.text for i in il), world.max_steps)
+            lst = _instruction_list(world, 0)
             meta.reset(lst)
             sub.reset()
             prev, prev_action, subtask = None, None, None
@@ -141,6 +132,73 @@ def in_process_rate(rounds: int, seed: int = 0, agent: str = "experts") -> dict:
     elapsed = time.perf_counter() - start
     return {"rounds": n, "rounds_per_s": round(n / elapsed, 1),
             "compute_us": {k: round(1e6 * v / n, 1) for k, v in times.items()}}
+
+
+def _in_process_parts(batch: int, seed: int, agent: str):
+    """(world, meta policy, subtask policy) as the env and controller nodes make them."""
+    from hcrl_ros.ros.policies import make_meta_policy, make_subtask_policy
+    from hcrl_ros.ros.worlds import world_config
+    from hcrl_ros.world.world import BatchedWorld
+
+    world = BatchedWorld(batch, world_config("train"), seed)
+    world.reset()
+    meta_params, sub_params = policy_parameters(agent)
+    return (world, make_meta_policy(meta_params.pop("policy"), meta_params),
+            make_subtask_policy(sub_params.pop("policy"), sub_params))
+
+
+def _instruction_list(world, row: int):
+    from hcrl_ros.protocol import InstructionList
+
+    il = world.instruction_list(row)
+    return InstructionList(row, "train", np.array([i.kind for i in il]), np.array([i.obj for i in il]),
+                           tuple(i.text for i in il), world.max_steps)
+
+
+def in_process_batch_rate(batch: int, rounds: int, seed: int = 0, agent: str = "experts") -> dict:
+    """Environment steps/s of a batched round's work in one process without ROS: the batch policies
+    (termination_batch, decide_batch, act_batch) + the world's step at `batch` rows, as the nodes call them.
+    The compute floor of `hcrl bench nodes --batch-sizes`: no transport makes the nodes faster than this."""
+    from hcrl_ros.protocol import ObservationInfo, TerminationInfo
+
+    world, meta, sub = _in_process_parts(batch, seed, agent)
+    rows = range(batch)
+    lists = [_instruction_list(world, i) for i in rows]
+    new = np.ones(batch, dtype=bool)
+    prev_obs, prev_action = world.obs.copy(), np.full(batch, -1)
+    verb, target = np.full(batch, -1), np.full(batch, -1)
+    times = {"world_step": 0.0, "decide": 0.0, "termination": 0.0, "action": 0.0}
+    episodes = successes = 0
+    start = time.perf_counter()
+    for _ in range(rounds):
+        obs = world.obs.copy()
+        t0 = time.perf_counter()
+        probability, terminated = sub.termination_batch(prev_obs, obs, prev_action, verb, target)
+        t1 = time.perf_counter()
+        infos = [ObservationInfo(i, int(world.steps[i]), 10, 0, 0, 0.0, 0.0, False, False,
+                                 int(world.current_instruction[i]), len(lists[i]), int(world.current_instruction[i]),
+                                 "") for i in rows]
+        terminations = [TerminationInfo(i, infos[i].step, None, None, float(probability[i]), bool(terminated[i]))
+                        for i in rows]
+        decisions = meta.decide_batch(list(rows), obs, infos, lists, terminations, new)
+        verb = np.array([d.verb for d in decisions])
+        target = np.array([d.target for d in decisions])
+        t2 = time.perf_counter()
+        action = sub.act_batch(prev_obs, obs, verb, target)[0]
+        t3 = time.perf_counter()
+        _, _, done, info = world.step(np.asarray(action))
+        t4 = time.perf_counter()
+        episodes, successes = episodes + int(done.sum()), successes + int(info.success[done].sum())
+        for key, dt in zip(times, (t4 - t3, t2 - t1, t1 - t0, t3 - t2)):
+            times[key] += dt
+        prev_obs, prev_action, new = obs, np.asarray(action).copy(), done.copy()
+        for i in np.flatnonzero(done):  # the row shows its next episode: no previous step, no subtask in force
+            lists[i], prev_obs[i] = _instruction_list(world, i), world.obs[i]
+            prev_action[i] = verb[i] = target[i] = -1
+    elapsed = time.perf_counter() - start
+    return {"batch": batch, "rounds": rounds, "steps_per_s": round(rounds * batch / elapsed, 1),
+            "episodes": episodes, "successes": successes,
+            "compute_us": {k: round(1e6 * v / rounds, 1) for k, v in times.items()}}
 
 
 def _final_stats(log: Path) -> dict | None:
@@ -324,19 +382,32 @@ def ping_pong(count: int = 500, namespace: str = "/hcrl_bench_pp") -> dict:
 
 def bench_batches(batches: list[int], agents: list[str], rounds: int, recorder: bool, json_out: bool) -> dict:
     """`hcrl bench nodes --batch-sizes 1,64`: environment steps/s through the nodes at each batch size, one after the
-    other in this run, for each agent, and the ratio of the largest batch's to batch 1's (issue 22: >= 30 x)."""
+    other in this run, for each agent, and the ratio of the largest batch's to batch 1's (issue 22: >= 30 x).
+    Beside it, what bounds that ratio in the same run: the largest batch's rounds in one process without ROS
+    (`in_process_batch_rate`) plus three one-way hops (`ping_pong`) a round."""
     load_before = os.getloadavg()[0]
     agent_rounds = {"experts": rounds, "learned": max(200, rounds // 5)}
+    largest = max(batches)
+    # the compute floor of the largest batch, and one hop's latency: what bounds its rate through the nodes
+    in_process = {agent: in_process_batch_rate(largest, max(10, agent_rounds[agent] // (10 if agent == "experts"
+                                                                                          else 20)), agent=agent)
+                  for agent in agents}
+    hop = ping_pong()
     # B episodes a round make a round longer but far fewer of them: about as long a run for every batch size
     results = [measure_nodes(agent_rounds[agent] * min(b, 16), recorder, agent=agent, batch=b,
                              namespace=f"/hcrl_bench_b{b}") for agent in agents for b in batches]
     out = {"benchmark": "nodes_batch", "goal_ratio": GOAL_BATCH_RATIO, "batches": batches, "cpus": os.cpu_count(),
            "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)],
+           "in_process": in_process, "ping_pong": hop,
            "results": [{k: v for k, v in r.items() if k != "stats"} for r in results]}
     for agent in agents:
         rate = {r["batch"]: r.get("rounds_per_s") for r in out["results"] if r["agent"] == agent}
-        if rate.get(1) and rate.get(max(batches)):
-            out.setdefault("ratio", {})[agent] = round(rate[max(batches)] / rate[1], 1)
+        if rate.get(1) and rate.get(largest):
+            out.setdefault("ratio", {})[agent] = round(rate[largest] / rate[1], 1)
+            # a round's compute, then its three hops (observations out, subtask arguments, actions back) one
+            # after the other; a batch message's hop is at least the single Observation's
+            round_s = largest / in_process[agent]["steps_per_s"] + 3 * hop.get("hop_us", 0.0) * 1e-6
+            out.setdefault("ratio_bound", {})[agent] = round(largest / round_s / rate[1], 1)
     if not json_out:
         print(f"load average {out['load_average'][0]} -> {out['load_average'][1]} on {out['cpus']} CPUs")
         for r in out["results"]:
@@ -348,8 +419,14 @@ def bench_batches(batches: list[int], agents: list[str], rounds: int, recorder: 
             print(f"{label}: {r.get('rounds_per_s') or 0:.0f} env steps/s over {r.get('rounds')} steps "
                   f"({r.get('episodes')} episodes, {r.get('aborted')} aborted); CPU per round (us): "
                   + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items()))
+        if "hop_us" in hop:
+            print(f"ping-pong (Observation out, Action back, 2 processes): one hop ~{hop['hop_us']:.0f} us")
         for agent, ratio in out.get("ratio", {}).items():
-            print(f"{agent}: batch {max(batches)} / batch 1 = {ratio} x (goal >= {GOAL_BATCH_RATIO} x)")
+            floor = in_process[agent]
+            print(f"{agent}: in-process (no ROS) at batch {largest}: {floor['steps_per_s']:.0f} env steps/s; "
+                  "compute per round (us): " + ", ".join(f"{k} {v:.0f}" for k, v in floor["compute_us"].items()))
+            print(f"{agent}: batch {largest} / batch 1 = {ratio} x (goal >= {GOAL_BATCH_RATIO} x); that compute and "
+                  f"3 hops per round bound it at {out['ratio_bound'][agent]} x")
     return out
 
 

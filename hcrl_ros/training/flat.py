@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.flat_controller import FlatAgent, FlatController, FlatControllerConfig
 from hcrl_ros.protocol import shift_towards
-from hcrl_ros.training.meta import MetaTrainingConfig, instruction_world
+from hcrl_ros.training.meta import MetaTrainingConfig, instruction_world, teacher_share
 from hcrl_ros.training.optim import (
     RecentEpisodes, RunClock, log_scalars, normalized_gae, open_writer, resume, start_run, update
 )
@@ -60,7 +60,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
         model = FlatController(model_cfg)
 
     def lr_at(iteration):
-        return cfg.lr_finetune if options.phase(iteration) == "actor_critic" else cfg.lr_imitation
+        return cfg.lr_finetune if options.phase(iteration) == "actor_critic" else (options.lr or cfg.lr_imitation)
 
     # One RMSprop throughout, its learning rate changed at the switch to actor-critic (a fresh one's first
     # steps are ~6x the learning rate on every parameter: see training/meta.py).
@@ -90,8 +90,8 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
             agent = start_phase(phase, iteration)
         imitating = phase != "actor_critic"
         world = agent.world
-        # DAgger's mixing: the expert drives a share of the rows, decaying over the first iterations.
-        share = 0.5 * max(0.0, 1.0 - iteration / max(cfg.teacher_drive_iterations, 1)) if imitating else 0.0
+        share = (teacher_share(iteration, cfg.teacher_drive_iterations, options.teacher_share_floor)
+                 if imitating else 0.0)
         teacher_rows = torch.from_numpy(rng.random(options.num_envs) < share)
 
         # ---- rollout: T steps of B rows

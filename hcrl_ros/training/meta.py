@@ -84,6 +84,11 @@ class MetaTrainingConfig(_DictMixin):
     analogy: AnalogyConfig = field(default_factory=AnalogyConfig)
 
 
+def teacher_share(iteration: int, drive_iterations: int, floor: float = 0.0) -> float:
+    """DAgger's mixing: the share of rows the teacher drives, falling from 0.5 to `floor` over `drive_iterations`."""
+    return floor + (0.5 - floor) * max(0.0, 1.0 - iteration / max(drive_iterations, 1))
+
+
 def decision_imitation_loss(out: MetaOutput, label: MetaDecision, scheme: str):
     """Imitation of a teacher's (or a recording's) decisions: BCE of the update decision (not in the scheme
     `none`, which updates every step), cross-entropy of the pointer shift at every step and of the subtask
@@ -251,7 +256,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
         if optimizer.param_groups[0]["lr"] != lr_at(iteration):   # the switch to actor-critic
             optimizer.param_groups[0]["lr"] = lr_at(iteration)
             driver = make_driver(iteration)
-        share = 0.5 * max(0.0, 1.0 - iteration / max(cfg.teacher_drive_iterations, 1)) if imitation else 0.0
+        share = teacher_share(iteration, cfg.teacher_drive_iterations) if imitation else 0.0
         B = driver.world.num_envs
         teacher_rows = rng.random(B) < share
         steps = options.rollout_steps if imitation else options.actor_critic_rollout_steps

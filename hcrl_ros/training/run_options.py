@@ -145,6 +145,11 @@ class FlatRunOptions(ConvTrunkOptions, RunOptions):
     init_checkpoint: str | None = option(
         None, "start from this flat controller (its weights and shape, so the trunk options do not apply; "
               "iteration 0)", flag="--init", metavar="CHECKPOINT")
+    lr: float | None = option(None, "learning rate of pre-training and imitation (default: the training config's "
+                                    "lr_imitation, 1e-3)")
+    teacher_share_floor: float = option(
+        0.0, "share of rows the expert drives in imitation after DAgger's hand-over (which falls from 0.5 to this "
+             "over the training config's teacher_drive_iterations)")
     eval_every: int = 100
     eval_episodes: int = 500
     checkpoint_every: int = 50
@@ -152,6 +157,9 @@ class FlatRunOptions(ConvTrunkOptions, RunOptions):
     def __post_init__(self):
         if self.imitation_world not in ("original", "forgiving"):
             raise ValueError(f"imitation_world {self.imitation_world!r}: expected 'original' or 'forgiving'")
+        if not 0.0 <= self.teacher_share_floor <= 0.5:
+            raise ValueError(f"teacher_share_floor {self.teacher_share_floor}: expected 0 to 0.5 "
+                             "(the hand-over's start)")
 
     @property
     def total(self) -> int:
