@@ -125,6 +125,12 @@ def test_hcrl_run_prints_results_and_sigint_stops_every_process(process, tmp_pat
         episodes = [e for e in iter_episodes(bag) if e.observations]
         finished = [e for e in episodes if e.summary is not None and not e.summary.aborted]
         assert len(finished) >= 2 and all(e.complete for e in finished), [(e.episode, e.complete) for e in finished]
+        # the results count the episode the SIGINT cut (aborted, reason "shutdown"): the bag has each of them
+        by_episode = {e.episode: e for e in episodes}
+        for e in result["episodes"]:
+            summary = by_episode[e["episode"]].summary
+            assert summary is not None and (summary.aborted, summary.steps) == (e["aborted"], e["steps"]), e
+        assert len(finished) == result["completed_episodes"] - result["aborted_episodes"]
         for e in episodes:
             rounds = [len(set(e.terminations)), len(set(e.subtasks)), len(set(e.actions))]
             assert max(rounds) - min(rounds) <= 1, (e.episode, rounds)
