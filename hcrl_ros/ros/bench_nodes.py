@@ -389,8 +389,7 @@ def bench_batches(batches: list[int], agents: list[str], rounds: int, recorder: 
     agent_rounds = {"experts": rounds, "learned": max(200, rounds // 5)}
     largest = max(batches)
     # the compute floor of the largest batch, and one hop's latency: what bounds its rate through the nodes
-    in_process = {agent: in_process_batch_rate(largest, max(10, agent_rounds[agent] // (10 if agent == "experts"
-                                                                                          else 20)), agent=agent)
+    in_process = {agent: in_process_batch_rate(largest, max(10, agent_rounds[agent] // 20), agent=agent)
                   for agent in agents}
     hop = ping_pong()
     # B episodes a round make a round longer but far fewer of them: about as long a run for every batch size

@@ -146,7 +146,7 @@ class FlatRunOptions(ConvTrunkOptions, RunOptions):
         None, "start from this flat controller (its weights and shape, so the trunk options do not apply; "
               "iteration 0)", flag="--init", metavar="CHECKPOINT")
     lr: float | None = option(None, "learning rate of pre-training and imitation (default: the training config's "
-                                    "lr_imitation, 1e-3)")
+                                    "lr_imitation)")
     teacher_share_floor: float = option(
         0.0, "share of rows the expert drives in imitation after DAgger's hand-over (which falls from 0.5 to this "
              "over the training config's teacher_drive_iterations)")
