@@ -114,6 +114,9 @@ def add_eval_arguments(parser):
     parser.add_argument("--batch-size", type=int, default=1000,
                         help="most episodes run in parallel (default 1000); results depend on it, like the seed")
     parser.add_argument("--by-length", action="store_true", help="also break results down by list length (Figure 4)")
+    parser.add_argument("--reward-parts", action="store_true",
+                        help="also split each cell's mean reward into its parts: steps, water, enemies transformed, "
+                             "lists done")
     parser.add_argument("--json", action="store_true",
                         help="print JSON: one object, or {\"results\": [...]} for several cells")
     parser.add_argument("--no-progress", action="store_true", help="no progress output on stderr")

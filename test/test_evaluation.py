@@ -213,3 +213,15 @@ def test_hierarchical_eval_over_another_subtask_controller(tmp_path):
     assert run(agent_options={"subtask_checkpoint": str(tmp_path / "fresh.pt")}).success < 0.2
     p = _hcrl("eval", "--agent", "near-optimal", "--episodes", "4", "--subtask-checkpoint", str(tmp_path / "fresh.pt"))
     assert p.returncode == 2 and "applies to the hierarchical agent" in p.stderr
+
+
+@pytest.mark.parametrize("agent", ["random", "near-optimal"])
+def test_reward_parts_add_up_to_each_episodes_return(agent):
+    """`hcrl eval --reward-parts`: steps, water, enemies and the list's reward, counted per episode from the
+    world's rules, add up to the mean reward; the random agent walks into water, the expert transforms enemies."""
+    r = evaluate(agent, "test1", 60, seed=5)
+    parts = r.reward_parts()
+    assert parts["steps"] + parts["water"] + parts["enemies"] + parts["lists_done"] == pytest.approx(r.reward, abs=1e-4)
+    assert r.as_dict()["reward_parts"] == parts
+    busy = parts["water_steps"] if agent == "random" else parts["enemies_transformed"]
+    assert busy > 0.5, parts

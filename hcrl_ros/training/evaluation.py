@@ -32,6 +32,7 @@ from typing import Any, Callable, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
+from ..world.objects import ENEMY, ENEMY_TRANSFORM_REWARD, LIST_DONE_REWARD, STEP_PENALTY, WATER_PENALTY
 from ..world.tasks import SPLITS, get_split
 from ..world.world import BatchedWorld, WorldConfig
 from . import paper_results
@@ -157,6 +158,8 @@ class EvalResult:
     episode_steps: np.ndarray = field(repr=False)
     completed: np.ndarray = field(repr=False)
     lengths: np.ndarray = field(repr=False)
+    water_steps: np.ndarray = field(repr=False)          # steps onto water, per episode
+    enemies_transformed: np.ndarray = field(repr=False)  # per episode
     paper: paper_results.Cell | None = None
     paper_row: str | None = None
 
@@ -179,6 +182,16 @@ class EvalResult:
                                    self.lengths[m])
         return out
 
+    def reward_parts(self) -> dict[str, float]:
+        """The mean reward as the world's rules add it up: the step penalty, the water penalty, the enemies'
+        reward and the list's (they sum to `reward`)."""
+        return {"steps": STEP_PENALTY * float(self.episode_steps.mean()),
+                "water": WATER_PENALTY * float(self.water_steps.mean()),
+                "enemies": ENEMY_TRANSFORM_REWARD * float(self.enemies_transformed.mean()),
+                "lists_done": LIST_DONE_REWARD * float(self.successes.mean()),
+                "water_steps": float(self.water_steps.mean()),
+                "enemies_transformed": float(self.enemies_transformed.mean())}
+
     def as_dict(self, breakdown: bool | None = None) -> dict[str, Any]:
         """JSON-ready figures. `breakdown` (default: when lengths vary) adds `by_num_instructions`."""
         d = {
@@ -193,6 +206,7 @@ class EvalResult:
             "env_steps_per_s": round(self.env_steps / self.wall_s, 1) if self.wall_s > 0 else None,
             "paper_row": self.paper_row,
             "paper": self.paper.as_dict() if self.paper is not None else None,
+            "reward_parts": self.reward_parts(),
         }
         if breakdown or (breakdown is None and len(np.unique(self.lengths)) > 1):
             d["by_num_instructions"] = {str(k): v for k, v in self.by_num_instructions().items()}
@@ -294,6 +308,8 @@ def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", ep
     steps = np.zeros(episodes, dtype=np.int64)
     completed = np.zeros(episodes, dtype=np.int64)
     num = np.zeros(episodes, dtype=np.int64)
+    water, enemies = np.zeros(episodes, dtype=np.int64), np.zeros(episodes, dtype=np.int64)
+    row_water, row_enemies = np.zeros(B, dtype=np.int64), np.zeros(B, dtype=np.int64)
 
     bar = _Progress(episodes, f"eval {name} {split} ({world_name})", progress)
     start = time.perf_counter()
@@ -301,13 +317,20 @@ def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", ep
     try:
         while (count < quota).any():
             actions = agent.act(world)
-            _, _, done, info = world.step(actions)
+            _, reward, done, info = world.step(actions)
             calls += 1
+            # the step's reward less its other parts is the water penalty's (docs/design.md §3)
+            enemy = info.transformed == ENEMY
+            rest = reward - STEP_PENALTY - ENEMY_TRANSFORM_REWARD * enemy - LIST_DONE_REWARD * (done & info.success)
+            row_water += np.rint(rest / WATER_PENALTY).astype(np.int64)
+            row_enemies += enemy
             if not done.any():
                 continue
             ended = np.flatnonzero(done)
             d = ended[count[ended] < quota[ended]]
             slot = offset[d] + count[d]
+            water[slot], enemies[slot] = row_water[d], row_enemies[d]
+            row_water[ended] = row_enemies[ended] = 0
             returns[slot] = info.episode_return[d]
             successes[slot] = info.success[d]
             steps[slot] = info.steps[d]
@@ -328,7 +351,7 @@ def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", ep
     return EvalResult(agent=name, split=split, world=world_name, episodes=episodes, seed=seed, batch_size=B,
                       num_instructions=lengths, max_steps=world.max_steps, wall_s=wall, env_steps=calls * B,
                       returns=returns, successes=successes, episode_steps=steps, completed=completed, lengths=num,
-                      paper=paper, paper_row=paper_row)
+                      water_steps=water, enemies_transformed=enemies, paper=paper, paper_row=paper_row)
 
 
 # ------------------------------------------------------------------------------------------ command line
@@ -478,6 +501,15 @@ def main(args: argparse.Namespace) -> int:
                               "wall_s": round(wall, 3)}))
         return 0
     print(format_table(results))
+    if args.reward_parts:
+        print("\nreward parts, means per episode (they add up to the reward):")
+        print(f"{'world':<9} {'agent':<18} {'split':<10} {'reward':>7} {'steps':>7} {'water':>6} {'enemies':>7} "
+              f"{'lists':>6}  {'water steps':>11} {'enemies transformed':>19}")
+        for r in results:
+            parts = r.reward_parts()
+            print(f"{r.world:<9} {r.agent:<18} {r.split:<10} {r.reward:>7.2f} {parts['steps']:>7.2f} "
+                  f"{parts['water']:>+6.2f} {parts['enemies']:>+7.2f} {parts['lists_done']:>+6.2f}  "
+                  f"{parts['water_steps']:>11.2f} {parts['enemies_transformed']:>19.2f}")
     if args.by_length:
         for r in results:
             print(f"\n{r.world} {r.agent} {r.split}, by number of instructions:")
