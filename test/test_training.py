@@ -209,25 +209,6 @@ def test_termination_positive_weight_scales_the_terminal_states_loss():
     assert torch.allclose(_termination_loss(model, none, terms, positive_weight=4.0), expected, atol=1e-6)
 
 
-def test_imitation_weights_scale_the_update_and_subtask_terms_of_their_steps():
-    """`hcrl train-meta --enemy-interrupt-weight W`: a weighted step counts W times in the update BCE and, where
-    the label updates, in the subtask cross-entropy; the shift term is unweighted."""
-    from hcrl_ros.agents.meta_controller import MetaDecision, MetaOutput
-    from hcrl_ros.training.meta import decision_imitation_loss
-
-    torch.manual_seed(0)
-    out = MetaOutput(torch.tensor([0.3, 0.8]), torch.randn(2, 3), torch.randn(2, 3), torch.randn(2, 15),
-                     torch.zeros(2), torch.zeros(2, 4))
-    label = MetaDecision(torch.tensor([True, False]), torch.tensor([1, 1]), torch.tensor([2, 0]),
-                         torch.tensor([5, 1]))
-    _, plain = decision_imitation_loss(out, label, "hard")
-    _, weighted = decision_imitation_loss(out, label, "hard", torch.tensor([3.0, 1.0]))
-    bce = [-torch.log(torch.tensor(0.3)), -torch.log(torch.tensor(0.2))]
-    assert weighted["update"] == pytest.approx(float((3 * bce[0] + bce[1]) / 4), rel=1e-5)
-    assert plain["update"] == pytest.approx(float((bce[0] + bce[1]) / 2), rel=1e-5)
-    assert weighted["goal"] == pytest.approx(plain["goal"]) and weighted["shift"] == pytest.approx(plain["shift"])
-
-
 def test_separate_termination_from_scratch_regularizes_both_embeddings(tmp_path):
     from hcrl_ros.agents.analogy import AnalogyRegularizer
     _subtask_run(tmp_path, 2, num_envs=64, separate_termination=True)

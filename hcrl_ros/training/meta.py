@@ -44,7 +44,6 @@ from hcrl_ros.training.optim import (
 from hcrl_ros.training.precision import autocast
 from hcrl_ros.training.run_options import MetaRunOptions
 from hcrl_ros.world.experts import near_optimal_subtasks
-from hcrl_ros.world.objects import ENEMY, TRANSFORM
 from hcrl_ros.world.tasks import get_split
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 
@@ -90,22 +89,18 @@ def teacher_share(iteration: int, drive_iterations: int, floor: float = 0.0) -> 
     return floor + (0.5 - floor) * max(0.0, 1.0 - iteration / max(drive_iterations, 1))
 
 
-def decision_imitation_loss(out: MetaOutput, label: MetaDecision, scheme: str, weight: torch.Tensor | None = None):
+def decision_imitation_loss(out: MetaOutput, label: MetaDecision, scheme: str):
     """Imitation of a teacher's (or a recording's) decisions: BCE of the update decision (not in the scheme
     `none`, which updates every step), cross-entropy of the pointer shift at every step and of the subtask
-    arguments where the label updates (soft: at every step). `weight` [B]: the steps' weights in the update and
-    subtask terms (default: all 1).
+    arguments where the label updates (soft: at every step).
     Returns (loss, {"update", "shift", "goal"} detached parts)."""
     upd = label.update.float()
-    w = torch.ones_like(upd) if weight is None else weight.float()
-    bce = F.binary_cross_entropy(out.update_probability.float().clamp(1e-6, 1 - 1e-6), upd, reduction="none")
-    loss_update = (w * bce).sum() / w.sum()
+    loss_update = F.binary_cross_entropy(out.update_probability.float().clamp(1e-6, 1 - 1e-6), upd)
     loss_shift = F.cross_entropy(out.shift_logits.float(), label.shift)
     ce_goal = (F.cross_entropy(out.verb_logits.float(), label.verb, reduction="none")
                + F.cross_entropy(out.target_logits.float(), label.target, reduction="none"))
     # soft: g_t is drawn with probability c at every step, so the subtask is asked for at every step
-    asked = w if scheme == "soft" else w * upd
-    loss_goal = (ce_goal * asked).sum() / asked.sum().clamp(min=1)
+    loss_goal = ce_goal.mean() if scheme == "soft" else (ce_goal * upd).sum() / upd.sum().clamp(min=1)
     loss = loss_goal + loss_shift + (loss_update if scheme != "none" else 0.0)
     return loss, {"update": loss_update.item(), "shift": loss_shift.item(), "goal": loss_goal.item()}
 
@@ -229,7 +224,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
     total = options.imitation_iterations + options.actor_critic_iterations
 
     def lr_at(iteration):
-        return (options.lr or cfg.lr_imitation) if iteration < options.imitation_iterations else cfg.lr_finetune
+        return cfg.lr_imitation if iteration < options.imitation_iterations else cfg.lr_finetune
 
     # One RMSprop for both phases, only its learning rate changed at the switch: a fresh one's first steps
     # (zero squared-gradient averages) are ~6x the learning rate on every parameter.
@@ -277,10 +272,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
             label = MetaDecision(*(torch.cat([r["label"][i] for r in records]) for i in range(4)))
             with autocast(options.precision):
                 out_ = meta(obs, term, state, memory, mask, shift=label.shift)
-            # the teacher's interrupts for an enemy: rare (~2% of the steps), +0.9 each (docs/experiments.md §4.9.1)
-            interrupt = label.update & (label.verb == TRANSFORM) & (label.target == ENEMY)
-            weight = 1.0 + (options.enemy_interrupt_weight - 1.0) * interrupt.float()
-            policy_loss, _ = decision_imitation_loss(out_, label, options.update_scheme, weight)
+            policy_loss, _ = decision_imitation_loss(out_, label, options.update_scheme)
             if options.update_scheme == "soft":
                 # Algorithm 2 is differentiable in c and l: the blended pointer is asked to sit on the instruction
                 policy_loss = policy_loss + cfg.soft_pointer_weight * _soft_pointer_loss(out_, state, records)

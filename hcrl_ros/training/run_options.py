@@ -126,10 +126,6 @@ class MetaRunOptions(RunOptions):
     checkpoint_every: int = 50
     init_checkpoint: str | None = option(
         None, "initialise from this meta controller checkpoint (e.g. hard from soft, as the paper)", flag="--init")
-    lr: float | None = option(None, "learning rate of imitation (default: the training config's lr_imitation)")
-    enemy_interrupt_weight: float = option(
-        1.0, "imitation: weight of the steps where the teacher interrupts for an enemy (its update to [transform, "
-             "enemy]) in the update and subtask losses (ours)", metavar="W")
 
 
 @dataclass(kw_only=True)
