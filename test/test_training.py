@@ -195,29 +195,6 @@ def test_termination_list_share_needs_termination_only_and_a_share_below_one(tmp
         _subtask_run(tmp_path, 1, termination_list_share=1.0, termination_only=True, separate_termination=True)
 
 
-def test_distillation_list_share_distils_the_policy_on_list_states_too(tmp_path, monkeypatch):
-    """`hcrl train-subtask --distillation-list-share S`: that share of the rows are instruction lists under the
-    scripted meta controller, stepped and distilled each iteration (policy and termination both trained);
-    refused beside the termination-only options."""
-    from hcrl_ros.training import subtask as S
-
-    seen = []
-    collect = S._ListRollout.collect
-    monkeypatch.setattr(S._ListRollout, "collect", lambda self, with_teacher=False: seen.append(with_teacher)
-                        or collect(self, with_teacher))
-    _subtask_run(tmp_path, 2, num_envs=64, init_checkpoint="models/subtask_controller.pt", distillation_list_share=0.5)
-    from hcrl_ros.agents.checkpoint import load_checkpoint
-    assert load_checkpoint(tmp_path / "run" / "latest.pt", "subtask_controller").extra["env_steps"] == 2 * 64
-    assert seen == [True, True]
-    old = SubtaskController.load("models/subtask_controller.pt").state_dict()
-    new = SubtaskController.load(tmp_path / "run" / "latest.pt").state_dict()
-    changed = {k for k in old if not torch.equal(old[k], new[k])}
-    assert any(k.startswith("termination_network.") for k in changed) and any(
-        not k.startswith("termination_network.") for k in changed), changed
-    with pytest.raises(ValueError, match="distillation_list_share"):
-        _subtask_run(tmp_path / "x", 1, distillation_list_share=0.5, termination_only=True, separate_termination=True)
-
-
 def test_termination_positive_weight_scales_the_terminal_states_loss():
     from hcrl_ros.training.subtask import _termination_loss
     torch.manual_seed(0)

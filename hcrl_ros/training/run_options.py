@@ -69,10 +69,6 @@ class SubtaskRunOptions(ConvTrunkOptions, RunOptions):
     termination_list_share: float = option(
         0.0, "with --termination-only: this share of the episodes are instruction lists of the train split, "
              "subtasks chosen by the scripted Near-Optimal meta controller", metavar="SHARE")
-    distillation_list_share: float = option(
-        0.0, "distillation: this share of the episodes are instruction lists of the train split, subtasks chosen "
-             "by the scripted Near-Optimal meta controller; the policy is distilled on their states too, and their "
-             "steps train the termination", metavar="SHARE")
     termination_positive_weight: float = option(
         1.0, "weight of the terminal states in the termination loss (a missed end stalls a hard meta "
              "controller, a false alarm only makes it decide again)", metavar="W")

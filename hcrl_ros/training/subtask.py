@@ -14,9 +14,7 @@ to the batch for the termination loss only.
 
 A termination-only run (`termination_only`: the policy frozen, only a separate termination network trained)
 can give part of its batch to instruction lists of seen instructions (`termination_list_share`), the scripted
-meta controller choosing the subtask: there every step is a labelled example (`_ListRollout`). A distillation
-can do the same (`distillation_list_share`): the policy is then also distilled on the states of those lists,
-where a meta controller puts it (maps with other instructions' objects left around, enemies to interrupt for).
+meta controller choosing the subtask: there every step is a labelled example (`_ListRollout`).
 """
 from __future__ import annotations
 
@@ -159,21 +157,13 @@ class _ListRollout:
         self.prev = self.obs.copy()
         self.done = np.zeros(world.num_envs, dtype=bool)  # [B] which episodes the last step ended
 
-    def collect(self, with_teacher: bool = False) -> dict[str, torch.Tensor]:
-        """One step of every list: its termination example and, `with_teacher`, the policy's inputs at s_t
-        ("policy_prev", "policy_obs") and the subtask expert's distribution there ("teacher" [B, 13])."""
+    def collect(self) -> dict[str, torch.Tensor]:
         w = self.world
         verb, target = near_optimal_subtasks(w)
         with torch.no_grad(), autocast(self.precision):
             logits = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), torch.from_numpy(verb),
                                 torch.from_numpy(target)).logits
         action = torch.multinomial(logits.float().softmax(-1), 1, generator=self.generator).squeeze(1)
-        policy = {}
-        if with_teacher:
-            optimal = subtask_expert(self.obs, verb, target)[1]
-            policy = {"policy_prev": torch.from_numpy(self.prev.copy()),
-                      "policy_obs": torch.from_numpy(self.obs.copy()),
-                      "teacher": torch.from_numpy(optimal / optimal.sum(1, keepdims=True)).float()}
         before = self.obs.copy()
         next_obs, _, done, info = w.step(action.numpy())
         after = np.where(done[:, None, None, None], info.terminal_observation, next_obs) if done.any() \
@@ -183,7 +173,7 @@ class _ListRollout:
         self.obs = next_obs.copy()
         self.done = done
         return {"prev": torch.from_numpy(before), "obs": torch.from_numpy(after), "verb": torch.from_numpy(verb),
-                "target": torch.from_numpy(target), "label": torch.from_numpy(label).float(), **policy}
+                "target": torch.from_numpy(target), "label": torch.from_numpy(label).float()}
 
 
 def _concat_terms(terms: dict | None, more: dict) -> dict:
@@ -229,11 +219,6 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         raise ValueError(f"termination_list_share must be in [0, 1), got {options.termination_list_share}")
     if options.termination_list_share and not options.termination_only:
         raise ValueError("termination_list_share applies to termination_only runs (the policy is frozen there)")
-    if not 0.0 <= options.distillation_list_share < 1.0:
-        raise ValueError(f"distillation_list_share must be in [0, 1), got {options.distillation_list_share}")
-    if options.distillation_list_share and (options.termination_only or options.termination_list_share):
-        raise ValueError("distillation_list_share trains the policy: not with termination_only or "
-                         "termination_list_share")
     # What is trained: everything, or the termination network alone (its embedding the only one regularized).
     trained = model.termination_network if options.termination_only else model
     embeddings = model.embeddings()[-1:] if options.termination_only else model.embeddings()
@@ -275,7 +260,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
             print(f"analogy pre-training of the subtask embedding: {terms}", flush=True)
 
     generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
-    list_envs = int(round(options.num_envs * (options.termination_list_share or options.distillation_list_share)))
+    list_envs = int(round(options.num_envs * options.termination_list_share))
     world = subtask_world(train_cfg, options.num_envs - list_envs, seed=options.seed * 1000 + iteration,
                           subtasks=train_set)
     list_world = WorldConfig(split="train", max_objects_per_type=0)  # no cap, as the meta controller's worlds
@@ -308,10 +293,8 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                                        differentiable=True, bootstrap=not distilling)
         T, B = batch["action"].shape
         env_steps += T * B
-        list_step = None
-        if lists is not None and (distilling or options.termination_only):
-            list_step = lists.collect(with_teacher=distilling and bool(options.distillation_list_share))
-            terms = _concat_terms(terms, {k: list_step[k] for k in ("prev", "obs", "verb", "target", "label")})
+        if lists is not None:
+            terms = _concat_terms(terms, lists.collect())
             env_steps += list_envs
         flat = lambda x: x.reshape(T * B, *x.shape[2:])  # noqa: E731  [T, B, ...] -> [T*B, ...]
         out_ = batch["output"]
@@ -321,14 +304,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         logp_all = torch.log_softmax(out_.logits.float(), -1)
         if distilling:
             teacher = flat(batch["teacher"])
-            cross_entropy = -(teacher * logp_all).sum(-1)  # KL(teacher || student) + const, [T*B]
-            if list_step is not None and "teacher" in list_step:
-                with autocast(options.precision):
-                    list_logits = model((list_step["policy_prev"], list_step["policy_obs"]), list_step["verb"],
-                                        list_step["target"]).logits
-                list_logp = torch.log_softmax(list_logits.float(), -1)
-                cross_entropy = torch.cat([cross_entropy, -(list_step["teacher"] * list_logp).sum(-1)])
-            policy_loss = cross_entropy.mean()
+            policy_loss = -(teacher * logp_all).sum(-1).mean()  # KL(teacher || student) + const
             # No value loss here (Eq. 8 has none): on the shared trunk it slowed distillation several-fold.
             value_loss = torch.zeros(())
             loss = policy_loss
@@ -340,7 +316,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         loss = loss + train_cfg.termination_weight * term_loss
         am_terms = update(trained, optimizer, loss, regularizer, embed_fns)
         iteration += 1
-        clock.iteration_done(T * B + (list_envs if list_step is not None else 0))
+        clock.iteration_done(T * B + (list_envs if lists is not None else 0))
 
         recent.take(rollout)
         if iteration % 20 == 0 and options.log:
