@@ -58,6 +58,8 @@ def test_the_declared_chain_is_the_model_cards():
            "--max-objects-per-type 2 --conv1-activation relu" in argv["flat_s0"]
     assert "--init " in argv["flat_original_s0"] and "flat_s0/best.pt --pretrain-iterations 0 " \
            "--imitation-iterations 1000" in argv["flat_original_s0"]
+    assert "flat_original_s0/best.pt --pretrain-iterations 0 --imitation-iterations 1400 " in argv["flat_dagger_s0"] \
+        and "--lr 3e-4 --teacher-share-floor 0.25" in argv["flat_dagger_s0"]
     assert "--episodes 4000 --json" in argv["table1_s0"]
     # Seeds: the learned phases and what reads them run per seed; the experts' evaluation once.
     two = expand(plan.pipeline, 2)
@@ -73,7 +75,7 @@ def test_dry_run_prints_the_plan_and_refuses_bad_input(tmp_path):
     assert re.search(r"^  subtask_policy_s0 +to run +hcrl train-subtask --out \S+/run/subtask_policy_s0 "
                      r"--distillation-iterations 3000 ", res.stdout, re.M), res.stdout
     assert re.search(r"^  meta_hard_s0 +waiting for inputs +hcrl train-meta ", res.stdout, re.M)
-    assert lines[-1].startswith("32 runs: 7 to run, 25 waiting for inputs"), lines[-1]
+    assert lines[-1].startswith("33 runs: 7 to run, 26 waiting for inputs"), lines[-1]
     assert not (tmp_path / "run").exists()   # a dry run writes nothing
     for argv, message in ((["--scale", "huge"], "no scale 'huge' (scales: paper, smoke, toy)"),
                           (["--only", "subtask_polcy"], "no phase 'subtask_polcy'"),
@@ -286,7 +288,7 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
     assert res.returncode == 0, res.stdout[-5000:] + res.stderr[-3000:]
     print(f"smoke scale, whole pipeline: {took:.0f} s")
     report = json.loads((run_dir / "report.json").read_text())
-    assert report["totals"]["done"] == report["totals"]["runs"] == 32
+    assert report["totals"]["done"] == report["totals"]["runs"] == 33
     assert {row["set"] for row in report["table1"].values()} == {"seen", "unseen"}
     assert {row["set"] for row in report["table4"].values()} == {"train", "unseen"}
     assert set(report["table2"]) == {"original", "forgiving"}
@@ -306,4 +308,4 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
         str(models / "subtask_controller_no_analogy.pt")
     FlatController.load(models / "flat_controller.pt")
     again = hcrl("reproduce", "--scale", "smoke", "--run-dir", run_dir, timeout=600)
-    assert again.returncode == 0 and " start" not in again.stdout and "(runs: 32 skipped)" in again.stdout
+    assert again.returncode == 0 and " start" not in again.stdout and "(runs: 33 skipped)" in again.stdout
