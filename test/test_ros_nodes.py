@@ -122,11 +122,12 @@ def test_hcrl_run_prints_results_and_sigint_stops_every_process(process, tmp_pat
         # every round is in the bag, counted by key (re-sent answers to a re-sent observation are copies): each
         # finished episode complete; the one the SIGINT cut may lack the last round's later messages
         from hcrl_ros.bags import iter_episodes
-        episodes = [e for e in iter_episodes(bag) if e.observations]
+        read = list(iter_episodes(bag))
+        episodes = [e for e in read if e.observations]
         finished = [e for e in episodes if e.summary is not None and not e.summary.aborted]
         assert len(finished) >= 2 and all(e.complete for e in finished), [(e.episode, e.complete) for e in finished]
         # the results count the episode the SIGINT cut (aborted, reason "shutdown"): the bag has each of them
-        by_episode = {e.episode: e for e in episodes}
+        by_episode = {e.episode: e for e in read}
         for e in result["episodes"]:
             summary = by_episode[e["episode"]].summary
             assert summary is not None and (summary.aborted, summary.steps) == (e["aborted"], e["steps"]), e
