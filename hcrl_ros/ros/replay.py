@@ -14,7 +14,8 @@
   list) whose callback is slower than the replay keeps only the latest message, which is what latching is.
 - Before the first message it waits until every publisher has matched N subscriptions (--wait-subscribers,
   default 1; 0 = do not wait), at most --wait-timeout seconds, and once one topic has them, one more second
-  for the others (a node's endpoints are discovered together); topics left without are reported.
+  for the others (a node's endpoints are discovered together); topics left without are reported. When all
+  have them it waits MATCH_SETTLE_S more, for the readers to match the replay's writers in turn.
 - --loop plays the bag again from its start, until Ctrl-C (as `ros2 bag play --loop`); SIGINT / SIGTERM end
   any replay after the message being published.
 - --clock [HZ] publishes the playback's recorded time on /clock (PlaybackClock), as `ros2 bag play --clock
@@ -35,6 +36,10 @@ from hcrl_ros.ros.qos import qos_profile_from_dict
 
 _COMPAT_KEYS = ("reliability", "durability", "deadline", "liveliness", "liveliness_lease_duration")
 DEFAULT_CLOCK_HZ = 40.0  # `ros2 bag play --clock` without a value
+# A writer counts a reader as matched before the reader has matched the writer (each side discovers the other):
+# samples sent in between reach it only with the writer's next heartbeat, up to 3 s later (docs/design.md §6), and
+# a recorder then stamps them late. Once every topic has its subscribers, the replay waits this long first.
+MATCH_SETTLE_S = 0.5
 
 
 class PlaybackClock:
@@ -210,6 +215,8 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, loop: bool = Fals
                         "going on")
                     break
                 time.sleep(0.01)
+            if not unmatched:
+                stop.wait(MATCH_SETTLE_S)
 
         waited = time.monotonic() - wait_started
         published = {name: 0 for name in publishers}
