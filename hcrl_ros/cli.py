@@ -143,7 +143,8 @@ def add_combine_subtask_arguments(parser):
                         help="controller whose termination network (its own, or else its termination head, trunk "
                              "and embedding) becomes the termination network; several: their weights averaged")
     parser.add_argument("--out", required=True)
-    parser.add_argument("--eval-episodes", type=int, default=300, help="validation episodes recorded in the file")
+    parser.add_argument("--eval-episodes", type=int, default=300,
+                        help="validation episodes recorded in the file (0: none)")
 
 
 @command("eval-subtask", "hcrl_ros.training.subtask_commands:evaluate",

@@ -270,3 +270,28 @@ def test_termination_network_keeps_its_own_conv1_activation():
     obs, verb, obj = _obs(3), torch.tensor([0, 1, 2]), torch.tensor([1, 4, 8])
     torch.testing.assert_close(model(obs, verb, obj).termination_logit, terminator(obs, verb, obj).termination_logit)
     torch.testing.assert_close(model(obs, verb, obj).logits, actor(obs, verb, obj).logits)
+
+
+def test_hcrl_combine_subtask_writes_the_combined_file_and_refuses_a_negative_episode_count(tmp_path):
+    """`hcrl combine-subtask --eval-episodes 0` records no validation (it divided by zero before); a
+    negative count is refused before anything is loaded or written."""
+    from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
+    from hcrl_ros.cli import main
+    torch.manual_seed(0)
+    actor = SubtaskController(SubtaskControllerConfig(pool_stride=1))
+    terminator = SubtaskController(SubtaskControllerConfig(pool_stride=2))
+    save_checkpoint(tmp_path / "actor.pt", actor, extra={"analogy": True})
+    save_checkpoint(tmp_path / "terminator.pt", terminator, extra={"analogy": True})
+    argv = ["combine-subtask", "--actions", str(tmp_path / "actor.pt"), "--termination",
+            str(tmp_path / "terminator.pt"), "--out", str(tmp_path / "combined.pt")]
+    with pytest.raises(SystemExit, match="--eval-episodes must be 0 .* got -1"):
+        main([*argv, "--eval-episodes", "-1"])
+    assert not (tmp_path / "combined.pt").exists()
+    assert main([*argv, "--eval-episodes", "0"]) == 0
+    combined = SubtaskController.load(tmp_path / "combined.pt")
+    extra = load_checkpoint(tmp_path / "combined.pt", SubtaskController.checkpoint_kind).extra
+    assert extra["validation"] is None and extra["actions"]["checkpoint"] == str(tmp_path / "actor.pt")
+    obs, verb, obj = _obs(4), torch.tensor([0, 1, 2, 1]), torch.tensor([1, 4, 8, 12])
+    torch.testing.assert_close(combined(obs, verb, obj).logits, actor(obs, verb, obj).logits)
+    torch.testing.assert_close(combined(obs, verb, obj).termination_logit,
+                               terminator(obs, verb, obj).termination_logit)

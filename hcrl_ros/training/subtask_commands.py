@@ -89,6 +89,9 @@ def evaluate(args) -> int:
 def combine(args) -> int:
     """`hcrl combine-subtask`: one controller acting as --actions and terminating as --termination (the
     average of several)."""
+    if args.eval_episodes < 0:
+        raise SystemExit(f"hcrl combine-subtask: --eval-episodes must be 0 (no validation) or more, "
+                         f"got {args.eval_episodes}")
     from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
     from hcrl_ros.training.subtask import validate
     model = SubtaskController.with_termination_network(SubtaskController.load(args.actions),
@@ -98,7 +101,7 @@ def combine(args) -> int:
         extra = load_checkpoint(path, SubtaskController.checkpoint_kind).extra
         return {"checkpoint": str(path), **{k: v for k, v in extra.items() if k != "optimizer"}}
     actions, termination = record(args.actions), [record(p) for p in args.termination]
-    res, _ = validate(model, args.eval_episodes)
+    res = validate(model, args.eval_episodes)[0] if args.eval_episodes else None
     out = save_checkpoint(args.out, model, extra={
         "actions": actions, "termination": termination[0] if len(termination) == 1 else termination,
         "validation": res, "analogy": all(r.get("analogy", True) for r in [actions, *termination])})
