@@ -60,7 +60,16 @@ def test_the_declared_chain_is_the_model_cards():
            "--imitation-iterations 1000" in argv["flat_original_s0"]
     assert "flat_original_s0/best.pt --pretrain-iterations 0 --imitation-iterations 1400 " in argv["flat_dagger_s0"] \
         and "--lr 3e-4 --teacher-share-floor 0.25" in argv["flat_dagger_s0"]
+    assert "flat_dagger_s0/best.pt --pretrain-iterations 0 --imitation-iterations 1000 " in argv["flat_low_lr_s0"] \
+        and "--lr 1.5e-4 --teacher-share-floor 0.25" in argv["flat_low_lr_s0"]
+    assert "flat_low_lr_s0/best.pt" in argv["table2_flat_s0"]
     assert "--episodes 4000 --json" in argv["table1_s0"]
+    for group in ("table4_analogy", "table4_no_analogy"):
+        assert f"{group}_s0/best.pt --num-envs 256 --distillation-iterations 4000 " in argv[f"{group}_more_s0"] \
+            and "--lr 3e-4" in argv[f"{group}_more_s0"]
+        assert f"{group}_more_s0/best.pt --distillation-iterations 0 --actor-critic-iterations 600" \
+            in argv[f"{group}_ac_s0"]
+    assert "table4_analogy_ac_s0/best.pt --without-analogy " in argv["table4_s0"]
     # Seeds: the learned phases and what reads them run per seed; the experts' evaluation once.
     two = expand(plan.pipeline, 2)
     assert len(two) == 2 * len(plan.runs) - 1
@@ -75,7 +84,7 @@ def test_dry_run_prints_the_plan_and_refuses_bad_input(tmp_path):
     assert re.search(r"^  subtask_policy_s0 +to run +hcrl train-subtask --out \S+/run/subtask_policy_s0 "
                      r"--distillation-iterations 3000 ", res.stdout, re.M), res.stdout
     assert re.search(r"^  meta_hard_s0 +waiting for inputs +hcrl train-meta ", res.stdout, re.M)
-    assert lines[-1].startswith("33 runs: 7 to run, 26 waiting for inputs"), lines[-1]
+    assert lines[-1].startswith("38 runs: 7 to run, 31 waiting for inputs"), lines[-1]
     assert not (tmp_path / "run").exists()   # a dry run writes nothing
     for argv, message in ((["--scale", "huge"], "no scale 'huge' (scales: paper, smoke, toy)"),
                           (["--only", "subtask_polcy"], "no phase 'subtask_polcy'"),
