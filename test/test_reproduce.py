@@ -297,7 +297,7 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
     assert res.returncode == 0, res.stdout[-5000:] + res.stderr[-3000:]
     print(f"smoke scale, whole pipeline: {took:.0f} s")
     report = json.loads((run_dir / "report.json").read_text())
-    assert report["totals"]["done"] == report["totals"]["runs"] == 33
+    assert report["totals"]["done"] == report["totals"]["runs"] == 38
     assert {row["set"] for row in report["table1"].values()} == {"seen", "unseen"}
     assert {row["set"] for row in report["table4"].values()} == {"train", "unseen"}
     assert set(report["table2"]) == {"original", "forgiving"}
@@ -317,4 +317,4 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
         str(models / "subtask_controller_no_analogy.pt")
     FlatController.load(models / "flat_controller.pt")
     again = hcrl("reproduce", "--scale", "smoke", "--run-dir", run_dir, timeout=600)
-    assert again.returncode == 0 and " start" not in again.stdout and "(runs: 33 skipped)" in again.stdout
+    assert again.returncode == 0 and " start" not in again.stdout and "(runs: 38 skipped)" in again.stdout
