@@ -115,8 +115,8 @@ def test_fast_replay_in_process_with_recorded_qos_namespace_and_topic_filter(ros
 
 
 def test_hcrl_replay_keeps_the_timing_scaled_by_rate_into_the_recorder(process, tmp_path):
-    messages = synthetic_episodes(episodes=2, steps=5, dt=20_000_000)  # 20 ms apart
-    span = (messages[-1].log_time - messages[0].log_time) / 1e9  # about 1 s
+    messages = synthetic_episodes(episodes=2, steps=5, dt=100_000_000)  # 100 ms apart
+    span = (messages[-1].log_time - messages[0].log_time) / 1e9  # 4.5 s
     bag = write_bag(tmp_path / "bag", messages, namespace="/hcrl")
     ns = _namespace("rp_rate")
     out = tmp_path / "recorded"
@@ -136,7 +136,9 @@ def test_hcrl_replay_keeps_the_timing_scaled_by_rate_into_the_recorder(process, 
     got = list(B.BagReader(out))
     assert len(got) == len(messages)
     recorded_span = (got[-1].log_time - got[0].log_time) / 1e9
-    assert span / 2 - 0.05 <= recorded_span <= span / 2 + 0.5, (recorded_span, span)
+    # The recorder stamps on receipt. Its reader can match the replay's writers after the first samples went
+    # out; those then arrive together when it does (0.16 s of them under CI load), which shortens the span.
+    assert span / 2 - 0.3 <= recorded_span <= span / 2 + 0.5, (recorded_span, span)
     # each message's delay from the first, halved, within a few tens of ms
     recorded, original = {}, {}
     for g in got:
