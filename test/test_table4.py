@@ -134,15 +134,39 @@ def test_table4_training_runs_and_records_its_task_set(tiny_table4):
         assert ckpt.extra["validation"]["set"] == "table4_train"  # its unseen subtasks never pick the model
 
 
-def test_table4_training_refuses_a_three_verb_controller(tmp_path):
-    from hcrl_ros.agents.checkpoint import save_checkpoint
+def test_table4_training_widens_a_three_verb_controller_and_refuses_other_counts(tmp_path):
+    """A 3-verb controller (Table 1's) starts a Table 4 run with an `interact` row at the mean of pick up's and
+    transform's; what it learned for the original verbs is copied. Another verb count is refused."""
+    import torch
+    from dataclasses import replace
+    from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
     from hcrl_ros.agents.subtask_controller import SubtaskController
     from hcrl_ros.training.subtask import SubtaskRunOptions, train_subtask
-    from test_training import TINY
-    save_checkpoint(tmp_path / "init.pt", SubtaskController(TINY), TINY)
+    from test_training import SMALL, TINY
+    torch.manual_seed(0)
+    three = SubtaskController(replace(TINY, separate_termination=True))
+    save_checkpoint(tmp_path / "three.pt", three, three.config)
+    widened = SubtaskController.with_verbs(three, [(PICK_UP, TRANSFORM)])
+    for old, new in ((three.verb_embedding, widened.verb_embedding),
+                     (three.termination_network.verb_embedding, widened.termination_network.verb_embedding)):
+        assert new.shape[0] == 4 and torch.equal(new[:3], old)
+        assert torch.allclose(new[3], (old[PICK_UP] + old[TRANSFORM]) / 2)
+    obs, verb, target = torch.rand(5, 36, 10, 10), torch.tensor([0, 1, 2, 1, 0]), torch.arange(5)
+    with torch.no_grad():
+        a, b = three(obs, verb, target), widened(obs, verb, target)
+    assert torch.allclose(a.logits, b.logits) and torch.allclose(a.termination_logit, b.termination_logit)
+    best = train_subtask(SMALL, SubtaskRunOptions(
+        out_dir=str(tmp_path / "run"), table4=True, init_checkpoint=str(tmp_path / "three.pt"),
+        distillation_iterations=2, actor_critic_iterations=0, num_envs=16, eval_every=10_000, eval_episodes=4,
+        checkpoint_every=10_000, log=False))
+    ckpt = load_checkpoint(best, "subtask_controller")
+    assert ckpt.config["num_verbs"] == 4 and ckpt.extra["widened_to_verbs"] == 4
+    with pytest.raises(ValueError, match="start from verbs 0-2"):
+        SubtaskController.with_verbs(three, [(3,)])
+    save_checkpoint(tmp_path / "five.pt", SubtaskController(replace(TINY, num_verbs=5)), replace(TINY, num_verbs=5))
     with pytest.raises(ValueError, match="table4 needs a controller of 4 verbs"):
-        train_subtask(options=SubtaskRunOptions(out_dir=str(tmp_path / "run"), table4=True, log=False,
-                                                init_checkpoint=str(tmp_path / "init.pt")))
+        train_subtask(options=SubtaskRunOptions(out_dir=str(tmp_path / "run5"), table4=True, log=False,
+                                                init_checkpoint=str(tmp_path / "five.pt")))
 
 
 def test_hcrl_table4_evaluates_train_and_unseen_beside_the_paper(tiny_table4, capsys):

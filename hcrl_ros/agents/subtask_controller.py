@@ -263,6 +263,24 @@ class SubtaskController(_SubtaskConditioned):
         return model
 
     @classmethod
+    def with_verbs(cls, trained: "SubtaskController", new_rows: Sequence[Sequence[int]]) -> "SubtaskController":
+        """`trained` with one verb more per entry of `new_rows`, in every subtask embedding (the policy's
+        and a separate termination network's). New verb k's row starts at the mean of the trained rows
+        `new_rows[k]` (e.g. the verbs it stands for); every other weight is copied."""
+        if not new_rows or any(not rows for rows in new_rows):
+            raise ValueError("with_verbs needs, for each new verb, the trained verbs its row starts from")
+        known = trained.config.num_verbs
+        if any(not 0 <= v < known for rows in new_rows for v in rows):
+            raise ValueError(f"with_verbs: a new verb's row must start from verbs 0-{known - 1}")
+        model = cls(replace(trained.config, num_verbs=known + len(new_rows)))
+        state = dict(trained.state_dict())
+        for key in [k for k in state if k.endswith("verb_embedding")]:
+            old = state[key].float()                                            # [known, E]
+            state[key] = torch.cat([old, torch.stack([old[list(rows)].mean(0) for rows in new_rows])])
+        model.load_state_dict(state)
+        return model
+
+    @classmethod
     def load(cls, path, map_location="cpu") -> "SubtaskController":
         from .checkpoint import load_model
         return load_model(path, cls, map_location=map_location)

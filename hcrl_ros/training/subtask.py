@@ -32,7 +32,7 @@ from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController, TeacherBank
 from hcrl_ros.world.experts import blocked_moves, near_optimal_subtasks, subtask_expert
-from hcrl_ros.world.objects import FIRST_MOVE, NUM_OBJECTS, NUM_VERBS
+from hcrl_ros.world.objects import FIRST_MOVE, NUM_OBJECTS, NUM_VERBS, PICK_UP, TRANSFORM
 from hcrl_ros.world.tasks import (
     SUBTASK_SETS, TABLE4_NUM_VERBS, TABLE4_SUBTASK_SETS, same_interact_group, subtask_name,
 )
@@ -210,6 +210,12 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                                             separate_termination=options.separate_termination,
                                             **({"num_verbs": TABLE4_NUM_VERBS} if options.table4 else {}))
         model = SubtaskController(model_cfg)
+    if options.table4 and options.init_checkpoint and model_cfg.num_verbs == NUM_VERBS:
+        # A 3-verb controller (e.g. Table 1's) gets an `interact` row, starting at the mean of the two
+        # verbs it stands for; the weights it learned for the original subtasks carry over.
+        model = SubtaskController.with_verbs(model, [(PICK_UP, TRANSFORM)])
+        model_cfg = model.config
+        origin["widened_to_verbs"] = TABLE4_NUM_VERBS
     if options.table4 and model_cfg.num_verbs != TABLE4_NUM_VERBS:
         raise ValueError(f"table4 needs a controller of {TABLE4_NUM_VERBS} verbs, the initial one has "
                          f"{model_cfg.num_verbs}")
