@@ -218,10 +218,13 @@ def test_hierarchical_eval_over_another_subtask_controller(tmp_path):
 @pytest.mark.parametrize("agent", ["random", "near-optimal"])
 def test_reward_parts_add_up_to_each_episodes_return(agent):
     """`hcrl eval --reward-parts`: steps, water, enemies and the list's reward, counted per episode from the
-    world's rules, add up to the mean reward; the random agent walks into water, the expert transforms enemies."""
+    world's rules, add up to the mean reward; the random agent walks into water and blocks, the expert transforms
+    enemies and never moves into a block."""
     r = evaluate(agent, "test1", 60, seed=5)
     parts = r.reward_parts()
     assert parts["steps"] + parts["water"] + parts["enemies"] + parts["lists_done"] == pytest.approx(r.reward, abs=1e-4)
     assert r.as_dict()["reward_parts"] == parts
     busy = parts["water_steps"] if agent == "random" else parts["enemies_transformed"]
     assert busy > 0.5, parts
+    # moves into a block or off the grid: the random agent's are wasted steps, the expert makes none
+    assert (parts["blocked_steps"] > 1.0) if agent == "random" else (parts["blocked_steps"] == 0.0), parts

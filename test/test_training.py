@@ -195,6 +195,60 @@ def test_termination_list_share_needs_termination_only_and_a_share_below_one(tmp
         _subtask_run(tmp_path, 1, termination_list_share=1.0, termination_only=True, separate_termination=True)
 
 
+def test_list_subtasks_pay_each_asked_subtask_as_a_single_subtask_episode():
+    """`ListSubtasks` over the world's own steps (a twin world, same seed and actions): its rewards are the
+    world's with the list's +1 moved to every accomplished subtask, and a subtask episode ends exactly when
+    the scripted meta controller's subtask is done, changes, or the list ends."""
+    from hcrl_ros.training.subtask import ListSubtasks
+    from hcrl_ros.world.experts import near_optimal_subtasks, subtask_expert
+    from hcrl_ros.world.objects import LIST_DONE_REWARD
+    from hcrl_ros.world.world import BatchedWorld, WorldConfig
+    lists, twin = ListSubtasks(BatchedWorld(32, WorldConfig(split="train"), seed=4)), BatchedWorld(
+        32, WorldConfig(split="train"), seed=4)
+    obs = lists.reset()
+    assert np.array_equal(obs, twin.reset())
+    rng = np.random.default_rng(0)
+    returns = np.zeros(32)
+    ends = switches = 0
+    for _ in range(150):
+        verb, target = lists.current_subtask()
+        assert all(np.array_equal(a, b) for a, b in zip((verb, target), near_optimal_subtasks(twin)))
+        action = subtask_expert(lists.world.obs, verb, target)[0]
+        action = np.where(rng.random(32) < 0.2, rng.integers(0, 13, 32), action)   # some detours
+        _, reward, ended, info = lists.step(action)
+        _, world_reward, list_done, world_info = twin.step(action)
+        accomplished = world_info.subtask_done(verb, target)
+        assert np.array_equal(info.success, accomplished) and np.array_equal(info.list_done, list_done)
+        moved = accomplished * 1.0 - (list_done & world_info.success)   # the list's +1 moved to each subtask
+        assert np.allclose(reward, world_reward + LIST_DONE_REWARD * moved)
+        switched = ~accomplished & ~list_done & ended
+        assert np.array_equal(ended, accomplished | list_done | switched)
+        returns += reward
+        assert np.allclose(info.episode_return[ended], returns[ended])
+        returns[ended] = 0.0
+        ends, switches = ends + accomplished.sum(), switches + switched.sum()
+    assert ends > 100 and switches > 0   # the expert accomplishes subtasks; enemies interrupt some
+
+
+def test_actor_critic_with_list_rows_trains_on_both_and_counts_their_steps(tmp_path):
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    from hcrl_ros.training.subtask import SubtaskRunOptions, train_subtask
+    options = SubtaskRunOptions(out_dir=str(tmp_path / "run"), init_checkpoint="models/subtask_controller.pt",
+                                distillation_iterations=0, actor_critic_iterations=2, num_envs=64,
+                                actor_critic_list_share=0.25, eval_every=10_000, eval_episodes=4,
+                                checkpoint_every=10_000, log=False)
+    train_subtask(SMALL, options)
+    ckpt = load_checkpoint(tmp_path / "run" / "latest.pt", "subtask_controller")
+    assert ckpt.extra["env_steps"] == 2 * options.rollout_steps * 64   # 48 single-subtask rows, 16 list rows
+    old = SubtaskController.load("models/subtask_controller.pt").state_dict()
+    new = SubtaskController.load(tmp_path / "run" / "latest.pt").state_dict()
+    assert not torch.equal(old["policy_head.weight"], new["policy_head.weight"])
+    for bad, match in (({"actor_critic_list_share": 1.0}, "actor_critic_list_share must be"),
+                       ({"actor_critic_list_share": 0.5, "table4": True}, "not with termination_only or table4")):
+        with pytest.raises(ValueError, match=match):
+            train_subtask(SMALL, SubtaskRunOptions(out_dir=str(tmp_path / "bad"), log=False, **bad))
+
+
 def test_termination_positive_weight_scales_the_terminal_states_loss():
     from hcrl_ros.training.subtask import _termination_loss
     torch.manual_seed(0)

@@ -32,7 +32,10 @@ from typing import Any, Callable, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from ..world.objects import ENEMY, ENEMY_TRANSFORM_REWARD, LIST_DONE_REWARD, STEP_PENALTY, WATER_PENALTY
+from ..world.experts import blocked_moves
+from ..world.objects import (
+    ENEMY, ENEMY_TRANSFORM_REWARD, FIRST_MOVE, LIST_DONE_REWARD, STEP_PENALTY, WATER_PENALTY,
+)
 from ..world.tasks import SPLITS, get_split
 from ..world.world import BatchedWorld, WorldConfig
 from . import paper_results
@@ -160,6 +163,7 @@ class EvalResult:
     lengths: np.ndarray = field(repr=False)
     water_steps: np.ndarray = field(repr=False)          # steps onto water, per episode
     enemies_transformed: np.ndarray = field(repr=False)  # per episode
+    blocked_steps: np.ndarray = field(repr=False)        # moves into a block or off the grid, per episode
     paper: paper_results.Cell | None = None
     paper_row: str | None = None
 
@@ -190,7 +194,8 @@ class EvalResult:
                 "enemies": ENEMY_TRANSFORM_REWARD * float(self.enemies_transformed.mean()),
                 "lists_done": LIST_DONE_REWARD * float(self.successes.mean()),
                 "water_steps": float(self.water_steps.mean()),
-                "enemies_transformed": float(self.enemies_transformed.mean())}
+                "enemies_transformed": float(self.enemies_transformed.mean()),
+                "blocked_steps": float(self.blocked_steps.mean())}
 
     def as_dict(self, breakdown: bool | None = None) -> dict[str, Any]:
         """JSON-ready figures. `breakdown` (default: when lengths vary) adds `by_num_instructions`."""
@@ -308,8 +313,8 @@ def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", ep
     steps = np.zeros(episodes, dtype=np.int64)
     completed = np.zeros(episodes, dtype=np.int64)
     num = np.zeros(episodes, dtype=np.int64)
-    water, enemies = np.zeros(episodes, dtype=np.int64), np.zeros(episodes, dtype=np.int64)
-    row_water, row_enemies = np.zeros(B, dtype=np.int64), np.zeros(B, dtype=np.int64)
+    water, enemies, blocked = (np.zeros(episodes, dtype=np.int64) for _ in range(3))
+    row_water, row_enemies, row_blocked = (np.zeros(B, dtype=np.int64) for _ in range(3))
 
     bar = _Progress(episodes, f"eval {name} {split} ({world_name})", progress)
     start = time.perf_counter()
@@ -317,6 +322,9 @@ def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", ep
     try:
         while (count < quota).any():
             actions = agent.act(world)
+            move = np.asarray(actions, dtype=np.int64) - FIRST_MOVE        # [B] the four moves are 0-3
+            is_move = (move >= 0) & (move < 4)
+            row_blocked += is_move & blocked_moves(world.obs)[rows, np.where(is_move, move, 0)]  # a wasted step
             _, reward, done, info = world.step(actions)
             calls += 1
             # the step's reward less its other parts is the water penalty's (docs/design.md §3)
@@ -329,8 +337,8 @@ def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", ep
             ended = np.flatnonzero(done)
             d = ended[count[ended] < quota[ended]]
             slot = offset[d] + count[d]
-            water[slot], enemies[slot] = row_water[d], row_enemies[d]
-            row_water[ended] = row_enemies[ended] = 0
+            water[slot], enemies[slot], blocked[slot] = row_water[d], row_enemies[d], row_blocked[d]
+            row_water[ended] = row_enemies[ended] = row_blocked[ended] = 0
             returns[slot] = info.episode_return[d]
             successes[slot] = info.success[d]
             steps[slot] = info.steps[d]
@@ -351,7 +359,8 @@ def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", ep
     return EvalResult(agent=name, split=split, world=world_name, episodes=episodes, seed=seed, batch_size=B,
                       num_instructions=lengths, max_steps=world.max_steps, wall_s=wall, env_steps=calls * B,
                       returns=returns, successes=successes, episode_steps=steps, completed=completed, lengths=num,
-                      water_steps=water, enemies_transformed=enemies, paper=paper, paper_row=paper_row)
+                      water_steps=water, enemies_transformed=enemies, blocked_steps=blocked, paper=paper,
+                      paper_row=paper_row)
 
 
 # ------------------------------------------------------------------------------------------ command line
@@ -504,12 +513,13 @@ def main(args: argparse.Namespace) -> int:
     if args.reward_parts:
         print("\nreward parts, means per episode (they add up to the reward):")
         print(f"{'world':<9} {'agent':<18} {'split':<10} {'reward':>7} {'steps':>7} {'water':>6} {'enemies':>7} "
-              f"{'lists':>6}  {'water steps':>11} {'enemies transformed':>19}")
+              f"{'lists':>6}  {'water steps':>11} {'enemies transformed':>19} {'blocked moves':>13}")
         for r in results:
             parts = r.reward_parts()
             print(f"{r.world:<9} {r.agent:<18} {r.split:<10} {r.reward:>7.2f} {parts['steps']:>7.2f} "
                   f"{parts['water']:>+6.2f} {parts['enemies']:>+7.2f} {parts['lists_done']:>+6.2f}  "
-                  f"{parts['water_steps']:>11.2f} {parts['enemies_transformed']:>19.2f}")
+                  f"{parts['water_steps']:>11.2f} {parts['enemies_transformed']:>19.2f} "
+                  f"{parts['blocked_steps']:>13.2f}")
     if args.by_length:
         for r in results:
             print(f"\n{r.world} {r.agent} {r.split}, by number of instructions:")

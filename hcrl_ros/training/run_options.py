@@ -69,6 +69,10 @@ class SubtaskRunOptions(ConvTrunkOptions, RunOptions):
     termination_list_share: float = option(
         0.0, "with --termination-only: this share of the episodes are instruction lists of the train split, "
              "subtasks chosen by the scripted Near-Optimal meta controller", metavar="SHARE")
+    actor_critic_list_share: float = option(
+        0.0, "in actor-critic, this share of the rows are instruction lists of the train split, each subtask the "
+             "scripted Near-Optimal meta controller asks an episode (the single-subtask batch is that much smaller "
+             "throughout)", metavar="SHARE")
     termination_positive_weight: float = option(
         1.0, "weight of the terminal states in the termination loss (a missed end stalls a hard meta "
              "controller, a false alarm only makes it decide again)", metavar="W")

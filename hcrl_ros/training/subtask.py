@@ -12,15 +12,17 @@ Termination labels come from the world's rules: the transition into a state acco
 episode ends when its subtask is done, so the terminal observation is the one state labelled 1 and is added
 to the batch for the termination loss only.
 
-A termination-only run (`termination_only`: the policy frozen, only a separate termination network trained)
-can give part of its batch to instruction lists of seen instructions (`termination_list_share`), the scripted
-meta controller choosing the subtask: there every step is a labelled example (`_ListRollout`).
+Instruction lists of seen instructions, the scripted meta controller choosing the subtask (`ListSubtasks`),
+can take part of the batch: in a termination-only run (`termination_only`: the policy frozen, only a separate
+termination network trained; `termination_list_share`), where every step is a labelled example
+(`_ListRollout`), or in actor-critic (`actor_critic_list_share`), where each subtask the scripted controller
+asks is an episode paying what a single-subtask episode pays.
 """
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +34,7 @@ from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController, TeacherBank
 from hcrl_ros.world.experts import blocked_moves, near_optimal_subtasks, subtask_expert
-from hcrl_ros.world.objects import FIRST_MOVE, NUM_OBJECTS, NUM_VERBS, PICK_UP, TRANSFORM
+from hcrl_ros.world.objects import FIRST_MOVE, LIST_DONE_REWARD, NUM_OBJECTS, NUM_VERBS, PICK_UP, TRANSFORM
 from hcrl_ros.world.tasks import (
     SUBTASK_SETS, TABLE4_NUM_VERBS, TABLE4_SUBTASK_SETS, same_interact_group, subtask_name,
 )
@@ -129,7 +131,9 @@ class SubtaskRollout:
                 term["target"].append(target[rows])
                 term["label"].append(torch.from_numpy(info.success[rows]).float())
                 self.finished += list(zip(info.episode_return[rows].tolist(), info.success[rows].tolist()))
-            self.prev = np.where(done[:, None, None, None], next_obs, self.obs)  # a new episode repeats frame 0
+            # A new episode repeats its frame 0; a subtask that follows another in a list sees the real last one.
+            restarted = info.list_done if isinstance(info, ListSubtaskInfo) else done
+            self.prev = np.where(restarted[:, None, None, None], next_obs, self.obs)
             self.obs = next_obs.copy()
         stacked = {k: torch.stack(v) for k, v in batch.items() if v}          # [T, B, ...]
         if bootstrap:
@@ -143,37 +147,81 @@ class SubtaskRollout:
         return stacked, terms
 
 
+@dataclass
+class ListSubtaskInfo:
+    """What `ListSubtasks.step` tells of each row's subtask episode ([B] arrays, as StepInfo's)."""
+    success: np.ndarray               # bool: the step accomplished the row's subtask g_t
+    terminal_observation: np.ndarray  # [B, 18, G, G]: the state the step led to (before a finished list's reset)
+    episode_return: np.ndarray        # float: the subtask episode's return so far (final for ended rows)
+    list_done: np.ndarray             # bool: the instruction list's episode ended (the world reset the row)
+
+
+class ListSubtasks:
+    """Instruction-list worlds as a stream of subtask episodes, for the subtask controller: the scripted
+    Near-Optimal meta controller chooses each row's subtask g_t every step (the current instruction's, or
+    [transform, enemy] when an enemy comes close), as a meta controller puts the subtask controller through
+    them, with instructions following one another on one map and other instructions' objects left around.
+
+    It has the interface SubtaskRollout steps (`reset`, `current_subtask`, `step`): a row's subtask episode
+    ends when g_t is accomplished, when the scripted controller switches to another subtask, or when the
+    list ends. Its reward is the world's, with the list's +1 moved to each accomplished subtask (what a
+    single-subtask episode pays)."""
+
+    def __init__(self, world: BatchedWorld):
+        self.world, self.num_envs = world, world.num_envs
+        self.subtask = None
+        self.episode_return = np.zeros(world.num_envs)
+
+    def reset(self) -> np.ndarray:
+        obs = self.world.reset()
+        self.subtask = near_optimal_subtasks(self.world)
+        self.episode_return[:] = 0.0
+        return obs
+
+    def current_subtask(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.subtask
+
+    def step(self, action: np.ndarray):
+        verb, target = self.subtask
+        obs, reward, list_done, info = self.world.step(action)
+        accomplished = info.subtask_done(verb, target)
+        reward = reward + LIST_DONE_REWARD * (accomplished.astype(np.float32) - (list_done & info.success))
+        self.subtask = near_optimal_subtasks(self.world)
+        switched = (self.subtask[0] != verb) | (self.subtask[1] != target)
+        ended = accomplished | switched | list_done
+        self.episode_return += reward
+        terminal = np.where(list_done[:, None, None, None], info.terminal_observation, obs) if list_done.any() \
+            else obs.copy()
+        out = ListSubtaskInfo(accomplished, terminal, self.episode_return.copy(), list_done)
+        self.episode_return[ended] = 0.0
+        return obs, reward.astype(np.float32), ended, out
+
+
 class _ListRollout:
-    """The (frozen) policy acting in instruction-list worlds, the scripted Near-Optimal meta controller
-    choosing its subtask g_t each step (the current instruction's, or [transform, enemy] when an enemy comes
-    close): the state sequences a meta controller puts the subtask controller through, where instructions
-    follow one another on one map and objects of other instructions are left around. Each step gives one
-    termination example, the pair (s_t, s_t+1) under g_t, labelled by whether the step accomplished g_t:
-    what the hierarchical agent asks beta at t + 1."""
+    """The (frozen) policy acting in `ListSubtasks`, one step a call: each step gives one termination example,
+    the pair (s_t, s_t+1) under g_t, labelled by whether the step accomplished g_t: what the hierarchical
+    agent asks beta at t + 1."""
 
     def __init__(self, world: BatchedWorld, model: SubtaskController, generator: torch.Generator, precision: str):
-        self.world, self.model, self.generator, self.precision = world, model, generator, precision
-        self.obs = world.reset().copy()
+        self.lists, self.model, self.generator, self.precision = ListSubtasks(world), model, generator, precision
+        self.obs = self.lists.reset().copy()
         self.prev = self.obs.copy()
-        self.done = np.zeros(world.num_envs, dtype=bool)  # [B] which episodes the last step ended
+        self.done = np.zeros(world.num_envs, dtype=bool)  # [B] which list episodes the last step ended
 
     def collect(self) -> dict[str, torch.Tensor]:
-        w = self.world
-        verb, target = near_optimal_subtasks(w)
+        verb, target = self.lists.current_subtask()
         with torch.no_grad(), autocast(self.precision):
             logits = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), torch.from_numpy(verb),
                                 torch.from_numpy(target)).logits
         action = torch.multinomial(logits.float().softmax(-1), 1, generator=self.generator).squeeze(1)
         before = self.obs.copy()
-        next_obs, _, done, info = w.step(action.numpy())
-        after = np.where(done[:, None, None, None], info.terminal_observation, next_obs) if done.any() \
-            else next_obs.copy()
-        label = info.subtask_done(verb, target)
-        self.prev = np.where(done[:, None, None, None], next_obs, before)
+        next_obs, _, _, info = self.lists.step(action.numpy())
+        self.prev = np.where(info.list_done[:, None, None, None], next_obs, before)
         self.obs = next_obs.copy()
-        self.done = done
-        return {"prev": torch.from_numpy(before), "obs": torch.from_numpy(after), "verb": torch.from_numpy(verb),
-                "target": torch.from_numpy(target), "label": torch.from_numpy(label).float()}
+        self.done = info.list_done
+        return {"prev": torch.from_numpy(before), "obs": torch.from_numpy(info.terminal_observation),
+                "verb": torch.from_numpy(verb), "target": torch.from_numpy(target),
+                "label": torch.from_numpy(info.success).float()}
 
 
 def _concat_terms(terms: dict | None, more: dict) -> dict:
@@ -225,6 +273,11 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         raise ValueError(f"termination_list_share must be in [0, 1), got {options.termination_list_share}")
     if options.termination_list_share and not options.termination_only:
         raise ValueError("termination_list_share applies to termination_only runs (the policy is frozen there)")
+    if not 0.0 <= options.actor_critic_list_share < 1.0:
+        raise ValueError(f"actor_critic_list_share must be in [0, 1), got {options.actor_critic_list_share}")
+    if options.actor_critic_list_share and (options.termination_only or options.table4):
+        raise ValueError("actor_critic_list_share trains the policy on the 3-verb train split's lists: not with "
+                         "termination_only or table4")
     # What is trained: everything, or the termination network alone (its embedding the only one regularized).
     trained = model.termination_network if options.termination_only else model
     embeddings = model.embeddings()[-1:] if options.termination_only else model.embeddings()
@@ -267,11 +320,15 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
 
     generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
     list_envs = int(round(options.num_envs * options.termination_list_share))
-    world = subtask_world(train_cfg, options.num_envs - list_envs, seed=options.seed * 1000 + iteration,
-                          subtasks=train_set)
+    ac_list_envs = int(round(options.num_envs * options.actor_critic_list_share))
+    world = subtask_world(train_cfg, options.num_envs - list_envs - ac_list_envs,
+                          seed=options.seed * 1000 + iteration, subtasks=train_set)
     list_world = WorldConfig(split="train", max_objects_per_type=0)  # no cap, as the meta controller's worlds
     lists = _ListRollout(BatchedWorld(list_envs, list_world, seed=options.seed * 1000 + iteration + 1),
                          model, generator, options.precision) if list_envs else None
+    ac_lists = SubtaskRollout(
+        ListSubtasks(BatchedWorld(ac_list_envs, list_world, seed=options.seed * 1000 + iteration + 2)),
+        model, generator, options.precision) if ac_list_envs else None
     teacher = None
     if options.teacher_checkpoint:
         teacher = TeacherBank.load(options.teacher_checkpoint).eval()
@@ -316,13 +373,28 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
             loss = policy_loss
         else:
             policy_loss, value_loss, entropy = actor_critic_terms(logp_all, out_.value.float(), batch, train_cfg)
+            if ac_lists is not None:
+                # The list rows' terms, weighted by their share of the rows.
+                list_batch, list_terms = ac_lists.collect(steps, with_teacher=False, differentiable=True)
+                list_out = list_batch["output"]
+                list_ac = actor_critic_terms(torch.log_softmax(list_out.logits.float(), -1), list_out.value.float(),
+                                             list_batch, train_cfg)
+                with autocast(options.precision):
+                    list_term_loss = _termination_loss(model, list_out.termination_logit.float(), list_terms,
+                                                       options.termination_positive_weight)
+                w = ac_list_envs / options.num_envs
+                policy_loss, value_loss, entropy = ((1 - w) * a + w * b for a, b in
+                                                    zip((policy_loss, value_loss, entropy), list_ac))
+                term_loss = (1 - w) * term_loss + w * list_term_loss
+                env_steps += steps * ac_list_envs
             loss = policy_loss + value_loss - train_cfg.entropy_at(iteration - n_distill) * entropy
         if options.termination_only:
             loss = 0.0  # the policy's losses stay diagnostics
         loss = loss + train_cfg.termination_weight * term_loss
         am_terms = update(trained, optimizer, loss, regularizer, embed_fns)
         iteration += 1
-        clock.iteration_done(T * B + (list_envs if lists is not None else 0))
+        clock.iteration_done(T * B + (list_envs if lists is not None else 0)
+                             + (steps * ac_list_envs if ac_lists is not None and not distilling else 0))
 
         recent.take(rollout)
         if iteration % 20 == 0 and options.log:
