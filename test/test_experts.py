@@ -9,7 +9,8 @@ import pytest
 
 from hcrl_ros.world.ansi import parse_layout
 from hcrl_ros.world.experts import (
-    ExpertAgent, blocked_moves, cost_to_go, events_from_observations, scripted_subtasks, subtask_expert,
+    ExpertAgent, blocked_moves, cost_to_go, detour_states, events_from_observations, scripted_subtasks,
+    subtask_expert,
 )
 from hcrl_ros.world.objects import (
     ACTIONS, DIRECTION_OFFSETS, ENEMY, FIRST_MOVE, FIRST_PICK_UP, FIRST_TRANSFORM, GRID_SIZE as G, NO_OP,
@@ -349,6 +350,23 @@ def test_random_agent_and_unknown_name():
     assert a.shape == (8,) and ((a >= 0) & (a < NUM_ACTIONS)).all()
     with pytest.raises(ValueError, match="unknown expert agent 'oracle'"):
         ExpertAgent("oracle")
+
+
+def test_detour_states_are_where_every_move_closer_to_the_target_is_blocked():
+    heart = OBJECT_ID["heart"]
+
+    def detour(layout, verb=VISIT):
+        return bool(detour_states(make(layout).obs, np.array([verb]), np.array([heart]))[0])
+
+    assert detour(["@#.h", "....", "...."])             # the one closer move is blocked
+    assert not detour(["@..h", "....", "...."])         # the way is free
+    assert not detour(["@#..", "...h", "...."])         # south also comes closer, and is free
+    assert detour(["@#..", "#..h", "...."])             # both closer moves blocked
+    assert not detour(["@h..", "....", "...."], PICK_UP)  # next to its target: nothing to move for
+    assert detour(["@#h.", "....", "...."], PICK_UP)     # one cell off its goal, a block in between
+    assert not detour(["@#..", "....", "...."])          # no target on the map
+    # Two hearts: closer to either counts, so a free way to the nearer one is no detour.
+    assert not detour(["h.@#h", ".....", "....."])
 
 
 def test_blocked_moves_are_blocks_and_the_grid_edge_not_water_or_objects():

@@ -466,10 +466,13 @@ def test_action_quality_of_the_expert_and_of_a_uniform_policy():
             return SubtaskOutput(torch.zeros(len(verb), 13), torch.zeros(len(verb)), torch.zeros(len(verb)))
 
     expert = evaluate_subtask(Expert(), "seen", episodes=40, seed=2, map_sizes=(6,), action_quality=True)
-    assert expert["action_quality"] == {"optimal_mass": pytest.approx(1.0), "blocked_mass": 0.0}
+    q = expert["action_quality"]
+    assert q["optimal_mass"] == pytest.approx(1.0) and q["blocked_mass"] == q["detour_blocked_mass"] == 0.0, q
     uniform = evaluate_subtask(Uniform(), "seen", episodes=40, seed=2, map_sizes=(6,), action_quality=True)
     q = uniform["action_quality"]
     assert 1 / 13 - 1e-6 <= q["optimal_mass"] < 0.5 and 0 < q["blocked_mass"] <= 4 / 13 + 1e-6, q
+    # Where the way closer is blocked, a uniform policy runs into it with at least 1/13 of its mass.
+    assert 0 < q["detour_share"] < 0.5 and q["detour_blocked_mass"] >= 1 / 13 - 1e-6, q
 
 
 def test_termination_in_lists_counts_missed_ends_and_false_alarms():

@@ -33,7 +33,7 @@ from hcrl_ros.agents.analogy import AnalogyRegularizer
 from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController, TeacherBank
-from hcrl_ros.world.experts import blocked_moves, near_optimal_subtasks, subtask_expert
+from hcrl_ros.world.experts import blocked_moves, detour_states, near_optimal_subtasks, subtask_expert
 from hcrl_ros.world.objects import FIRST_MOVE, LIST_DONE_REWARD, NUM_OBJECTS, NUM_VERBS, PICK_UP, TRANSFORM
 from hcrl_ros.world.tasks import (
     SUBTASK_SETS, TABLE4_NUM_VERBS, TABLE4_SUBTASK_SETS, same_interact_group, subtask_name,
@@ -450,7 +450,8 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
     the two ways termination goes wrong — a false alarm (beta >= 0.5 before the end) and a missed end
     (beta < 0.5 in the state that accomplished the subtask). `action_quality=True` adds "action_quality":
     the policy's mean probability on the subtask expert's optimal actions and on moves into a block or off
-    the grid, over every step taken (where its steps go, beside the reward)."""
+    the grid, over every step taken (where its steps go, beside the reward), and that second figure split by
+    `detour_states` (the shortest path goes round a block) and the other steps."""
     if subtask_set not in SUBTASK_SETS and subtask_set not in TABLE4_SUBTASK_SETS:
         raise ValueError(f"unknown subtask set {subtask_set!r} "
                          f"(known: {', '.join([*SUBTASK_SETS, *TABLE4_SUBTASK_SETS])})")
@@ -468,6 +469,7 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
     results = []  # (reward, success, accurate, false alarm, missed end, verb, object)
     optimal_mass: list[np.ndarray] = []   # per step [num_envs], with action_quality
     blocked_mass: list[np.ndarray] = []
+    detour: list[np.ndarray] = []         # per step [num_envs] bool: detour_states
     while (done_count < per_row).any():
         verb, target = (torch.as_tensor(x) for x in world.current_subtask())
         out = model((torch.from_numpy(prev), torch.from_numpy(obs)), verb, target)
@@ -476,6 +478,7 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
             probs = out.logits.float().softmax(-1).numpy()
             optimal_mass.append((probs * subtask_expert(obs, verb.numpy(), target.numpy())[1]).sum(1))
             blocked_mass.append((probs[:, FIRST_MOVE:FIRST_MOVE + 4] * blocked_moves(obs)).sum(1))
+            detour.append(detour_states(obs, verb.numpy(), target.numpy()))
         if greedy:
             action = out.logits.argmax(-1).numpy()
         else:
@@ -500,8 +503,12 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
     summary = {"set": subtask_set, "episodes": len(arr), "reward": float(arr[:, 0].mean()),
                "success": float(arr[:, 1].mean()), "accuracy": float(arr[:, 2].mean())}
     if action_quality:
+        blocked, detour = np.concatenate(blocked_mass), np.concatenate(detour)
         summary["action_quality"] = {"optimal_mass": float(np.concatenate(optimal_mass).mean()),
-                                     "blocked_mass": float(np.concatenate(blocked_mass).mean())}
+                                     "blocked_mass": float(blocked.mean()),
+                                     "detour_share": float(detour.mean()),
+                                     "detour_blocked_mass": float(blocked[detour].mean()) if detour.any() else 0.0,
+                                     "other_blocked_mass": float(blocked[~detour].mean()) if not detour.all() else 0.0}
     if per_subtask:
         summary["per_subtask"] = []
         for v, o in sorted({(int(v), int(o)) for v, o in arr[:, 5:7]}):

@@ -82,7 +82,9 @@ def evaluate(args) -> int:
         if args.action_quality:
             q = res["action_quality"]
             print(f"\naction probability on the subtask expert's optimal actions {100 * q['optimal_mass']:.1f}%, "
-                  f"on moves into a block or off the grid {100 * q['blocked_mass']:.1f}% (mean over steps)")
+                  f"on moves into a block or off the grid {100 * q['blocked_mass']:.1f}% (mean over steps); the "
+                  f"latter {100 * q['detour_blocked_mass']:.1f}% on the {100 * q['detour_share']:.1f}% of steps whose "
+                  f"shortest path goes round a block, {100 * q['other_blocked_mass']:.1f}% on the others")
     return 0
 
 

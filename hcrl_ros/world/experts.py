@@ -118,6 +118,25 @@ def blocked_moves(obs) -> np.ndarray:
     return ~inside | block.reshape(-1)[nbr]
 
 
+def detour_states(obs, verb, obj) -> np.ndarray:
+    """[B] bool: rows where the agent still has to move towards a target of its subtask (verb [B], obj [B])
+    and every move that would bring it closer by Manhattan distance runs into a block: the shortest path
+    goes round. Heading straight for the target, a policy wastes its steps exactly here."""
+    obs, block, _, ar, ac = _unpack(obs)
+    rows = np.arange(len(obs))
+    obj = np.asarray(obj, dtype=np.int64)
+    target = obs[rows, FIRST_OBJECT_CHANNEL + obj].reshape(len(obs), GG).astype(bool)   # [B, GG]
+    inside, nbr = _neighbours(ar * G + ac)
+    cells = np.concatenate([(ar * G + ac)[:, None], nbr % GG], 1)                     # [B, 5]: here, then 4 moves
+    r, c = np.divmod(np.arange(GG), G)
+    dist = np.abs(r[cells][..., None] - r) + np.abs(c[cells][..., None] - c)         # [B, 5, GG]
+    nearest = np.where(target[:, None], dist, UNREACHABLE).min(2)                     # [B, 5]
+    arrive = np.where(world_verb(verb, obj) == VISIT, 0, 1)
+    closer = inside & (nearest[:, 1:] < nearest[:, :1])
+    must_move = target.any(1) & (nearest[:, 0] > arrive)
+    return must_move & closer.any(1) & ~(closer & ~block.reshape(-1)[nbr]).any(1)
+
+
 def _neighbours(flat_cell: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(inside [B, 4] bool, index [B, 4]) of the four neighbours of each row's cell (r * G + c) in
     DIRECTIONS order: `index` points into a [B, G * G] array raveled (0 of the row where off the grid)."""
