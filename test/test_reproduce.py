@@ -54,13 +54,11 @@ def test_the_declared_chain_is_the_model_cards():
     assert "--scheme soft --imitation-iterations 1000 --max-objects-per-type 2 --select-split train --eval-every 50 " \
            "--eval-episodes 200" in argv["meta_soft_s0"]
     assert "--scheme none --no-analogy" in argv["meta_plain_s0"] and "no_analogy_s0/best.pt" in argv["meta_plain_s0"]
-    assert "--pretrain-iterations 800 --imitation-iterations 1700 --imitation-world forgiving " \
-           "--max-objects-per-type 2 --conv1-activation relu" in argv["flat_s0"]
-    assert "--init " in argv["flat_original_s0"] and "flat_s0/best.pt --pretrain-iterations 0 " \
-           "--imitation-iterations 1000" in argv["flat_original_s0"]
-    assert "flat_original_s0/best.pt --pretrain-iterations 0 --imitation-iterations 1400 " in argv["flat_dagger_s0"] \
+    assert "--pretrain-iterations 800 --imitation-iterations 1000 --max-objects-per-type 2 " in argv["flat_s0"] \
+        and "--conv1-activation" not in argv["flat_s0"]   # train-flat's default: linear
+    assert "flat_s0/best.pt --pretrain-iterations 0 --imitation-iterations 1000 " in argv["flat_dagger_s0"] \
         and "--lr 3e-4 --teacher-share-floor 0.25" in argv["flat_dagger_s0"]
-    assert "flat_dagger_s0/best.pt --pretrain-iterations 0 --imitation-iterations 1000 " in argv["flat_low_lr_s0"] \
+    assert "flat_dagger_s0/best.pt --pretrain-iterations 0 --imitation-iterations 400 " in argv["flat_low_lr_s0"] \
         and "--lr 1.5e-4 --teacher-share-floor 0.25" in argv["flat_low_lr_s0"]
     assert "flat_low_lr_s0/best.pt" in argv["table2_flat_s0"]
     assert "--episodes 4000 --json" in argv["table1_s0"]
@@ -84,7 +82,7 @@ def test_dry_run_prints_the_plan_and_refuses_bad_input(tmp_path):
     assert re.search(r"^  subtask_policy_s0 +to run +hcrl train-subtask --out \S+/run/subtask_policy_s0 "
                      r"--distillation-iterations 3000 ", res.stdout, re.M), res.stdout
     assert re.search(r"^  meta_hard_s0 +waiting for inputs +hcrl train-meta ", res.stdout, re.M)
-    assert lines[-1].startswith("38 runs: 7 to run, 31 waiting for inputs"), lines[-1]
+    assert lines[-1].startswith("37 runs: 7 to run, 30 waiting for inputs"), lines[-1]
     assert not (tmp_path / "run").exists()   # a dry run writes nothing
     for argv, message in ((["--scale", "huge"], "no scale 'huge' (scales: paper, smoke, toy)"),
                           (["--only", "subtask_polcy"], "no phase 'subtask_polcy'"),
@@ -297,7 +295,7 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
     assert res.returncode == 0, res.stdout[-5000:] + res.stderr[-3000:]
     print(f"smoke scale, whole pipeline: {took:.0f} s")
     report = json.loads((run_dir / "report.json").read_text())
-    assert report["totals"]["done"] == report["totals"]["runs"] == 38
+    assert report["totals"]["done"] == report["totals"]["runs"] == 37
     assert {row["set"] for row in report["table1"].values()} == {"seen", "unseen"}
     assert {row["set"] for row in report["table4"].values()} == {"train", "unseen"}
     assert set(report["table2"]) == {"original", "forgiving"}
@@ -317,4 +315,4 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
         str(models / "subtask_controller_no_analogy.pt")
     FlatController.load(models / "flat_controller.pt")
     again = hcrl("reproduce", "--scale", "smoke", "--run-dir", run_dir, timeout=600)
-    assert again.returncode == 0 and " start" not in again.stdout and "(runs: 38 skipped)" in again.stdout
+    assert again.returncode == 0 and " start" not in again.stdout and "(runs: 37 skipped)" in again.stdout

@@ -8,7 +8,7 @@ controller no others). Three phases, all on batches of episodes, one env step pe
    throughout the episode).
 2. Fine-tuning with the instruction memory on lists of 1-4 seen instructions.
    Both in `FlatRunOptions.imitation_world`: the original world by default, as the meta controller's
-   imitation (the paper's curriculum, and the shipped flat_controller.pt: the forgiving one).
+   imitation and the shipped flat_controller.pt (the paper's curriculum: the forgiving one).
 3. Actor-critic with GAE on the original world, lists of 4.
 
 Phases 1 and 2 are imitation (ours, to fit a 2-core machine, as the meta controller's warm start; the paper
@@ -52,7 +52,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
     """Run (or resume) the three phases; returns the best checkpoint's path (by success on 4-instruction
     train lists in the original world)."""
     out = start_run(options)
-    if options.init_checkpoint:  # e.g. the shipped file, trained before the trunk options (ReLU Conv1, stride 1)
+    if options.init_checkpoint:  # its own trunk shape (older files: ReLU Conv1), not the trunk options
         model = FlatController.load(options.init_checkpoint).float()
         model_cfg = model.config
     else:

@@ -143,7 +143,7 @@ class FlatRunOptions(ConvTrunkOptions, RunOptions):
     rollout_steps: int = option(2, "steps per row per update")
     imitation_world: str = option(
         "original",
-        "world of pre-training and imitation (shipped flat_controller.pt: forgiving in its first run, then original)",
+        "world of pre-training and imitation (the shipped flat_controller.pt: original)",
         choices=("original", "forgiving"))
     max_objects_per_type: int = option(
         0, "training worlds: at most this many instances of a type beyond what the list needs (0: no cap)")
