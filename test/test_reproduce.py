@@ -48,6 +48,9 @@ def test_the_declared_chain_is_the_model_cards():
         " --out RUN/subtask_controller_s0/subtask_controller.pt")
     assert "--scheme hard --imitation-iterations 2800 --subtask-checkpoint RUN/subtask_controller_s0/" \
            "subtask_controller.pt --seed 0" in argv["meta_hard_s0"]
+    assert "--init RUN/meta_hard_s0/latest.pt --imitation-iterations 0 --actor-critic-iterations 400 " \
+        in argv["meta_hard_ac_s0"] and "--select-metric reward" in argv["meta_hard_ac_s0"]
+    assert "RUN/meta_hard_ac_s0/best.pt" in argv["table2_hard_ac_s0"]
     for name, scheme in (("meta_hard_400", "hard"), ("meta_no_ta", "none")):
         assert f"--scheme {scheme} --imitation-iterations 400 --max-objects-per-type 2 --select-split train" \
                in argv[f"{name}_s0"]
@@ -84,7 +87,7 @@ def test_dry_run_prints_the_plan_and_refuses_bad_input(tmp_path):
     assert re.search(r"^  subtask_policy_s0 +to run +hcrl train-subtask --out \S+/run/subtask_policy_s0 "
                      r"--distillation-iterations 3000 ", res.stdout, re.M), res.stdout
     assert re.search(r"^  meta_hard_s0 +waiting for inputs +hcrl train-meta ", res.stdout, re.M)
-    assert lines[-1].startswith("35 runs: 7 to run, 28 waiting for inputs"), lines[-1]
+    assert lines[-1].startswith("37 runs: 7 to run, 30 waiting for inputs"), lines[-1]
     assert not (tmp_path / "run").exists()   # a dry run writes nothing
     for argv, message in ((["--scale", "huge"], "no scale 'huge' (scales: paper, smoke, toy)"),
                           (["--only", "subtask_polcy"], "no phase 'subtask_polcy'"),
@@ -297,7 +300,7 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
     assert res.returncode == 0, res.stdout[-5000:] + res.stderr[-3000:]
     print(f"smoke scale, whole pipeline: {took:.0f} s")
     report = json.loads((run_dir / "report.json").read_text())
-    assert report["totals"]["done"] == report["totals"]["runs"] == 35
+    assert report["totals"]["done"] == report["totals"]["runs"] == 37
     assert {row["set"] for row in report["table1"].values()} == {"seen", "unseen"}
     assert {row["set"] for row in report["table4"].values()} == {"train", "unseen"}
     assert set(report["table2"]) == {"original", "forgiving"}
@@ -317,4 +320,4 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
         str(models / "subtask_controller_no_analogy.pt")
     FlatController.load(models / "flat_controller.pt")
     again = hcrl("reproduce", "--scale", "smoke", "--run-dir", run_dir, timeout=600)
-    assert again.returncode == 0 and " start" not in again.stdout and "(runs: 35 skipped)" in again.stdout
+    assert again.returncode == 0 and " start" not in again.stdout and "(runs: 37 skipped)" in again.stdout

@@ -344,6 +344,34 @@ def test_meta_actor_critic_fits_the_baseline_alone_first_then_moves_the_policy(t
     assert not torch.equal(tuned["verb_head.weight"], warmed["verb_head.weight"])
 
 
+def test_meta_best_checkpoint_by_reward_is_the_evaluation_with_the_highest_reward(tmp_path, monkeypatch):
+    """`select_metric="reward"`: best.pt is the evaluation with the highest mean reward on the select split
+    (the real evaluations, watched), and a resumed run with the other metric starts its record afresh."""
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    from hcrl_ros.training import meta as meta_training
+    seen = []
+    real = meta_training.evaluate_meta
+
+    def watched(*args, **kwargs):
+        res = real(*args, **kwargs)
+        seen.append(res)
+        return res
+    monkeypatch.setattr(meta_training, "evaluate_meta", watched)
+    cfg = meta_training.MetaTrainingConfig(value_warmup_iterations=1, teacher_drive_iterations=2)
+    options = dict(out_dir=str(tmp_path / "meta"), imitation_iterations=3, num_envs=32, actor_critic_iterations=3,
+                   actor_critic_num_envs=16, actor_critic_rollout_steps=4, eval_every=1, eval_episodes=8,
+                   checkpoint_every=1, log=False, analogy=False, select_split="train")
+    meta_training.train_meta(cfg, meta_training.MetaRunOptions(select_metric="reward", **options))
+    best = load_checkpoint(tmp_path / "meta" / "best.pt", "meta_controller").extra
+    rewards = [r["reward"] for r in seen]
+    assert len(seen) == 6 and best["iteration"] == 1 + rewards.index(max(rewards))
+    assert load_checkpoint(tmp_path / "meta" / "latest.pt", "meta_controller").extra["select_metric"] == "reward"
+    seen.clear()
+    meta_training.train_meta(cfg, meta_training.MetaRunOptions(select_metric="success", **{
+        **options, "actor_critic_iterations": 4}))
+    assert len(seen) == 1 and load_checkpoint(tmp_path / "meta" / "best.pt", "meta_controller").extra["iteration"] == 7
+
+
 def _teachers_run(tmp_path, iterations, subtasks, num_envs):
     from hcrl_ros.training.teachers import TeacherRunOptions, train_teachers
     return train_teachers(SMALL, TeacherRunOptions(

@@ -17,7 +17,7 @@ Two phases, both on batches of instruction-list episodes, one env step per meta 
    the analogy regularizer on the meta controller's subtask embedding throughout (reused from the subtask
    controller's, not copied). One RMSprop across both phases, a small learning rate, the baseline fitted
    alone first, 256 rows x 8 steps per update: what kept the imitated policy from collapsing
-   (docs/experiments.md). Keep `best.pt` (greedy success on `MetaRunOptions.select_split`).
+   (docs/experiments.md). Keep `best.pt` (greedy success, or reward, on `MetaRunOptions.select_split`).
 
 The instruction lists come from the seen instructions only (the `train` split); Test #2/#4 stay unseen.
 """
@@ -232,8 +232,9 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
 
     latest = out / "latest.pt"
     iteration, best_score, env_steps, extra = resume(latest, meta, optimizer)
-    if extra.get("select_split", "train") != options.select_split:
-        best_score = -float("inf")  # a score on another split does not compare
+    if (extra.get("select_split", "train"), extra.get("select_metric", "success")) != \
+            (options.select_split, options.select_metric):
+        best_score = -float("inf")  # a score on another split, or of another metric, does not compare
     if regularizer is not None and iteration == 0 and options.init_checkpoint is None and options.analogy_pretrain_steps:
         regularizer.pretrain(meta.embed, [meta.verb_embedding, meta.object_embedding], options.analogy_pretrain_steps)
     (out / "run.json").write_text(json.dumps({"train_config": cfg.to_dict(), "options": asdict(options)}, indent=2))
@@ -317,14 +318,15 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
             print(f"  {split} split ({get_split(split).max_instructions} instructions, original world): "
                   f"reward {res['reward']:.2f} success {res['success']:.3f}", flush=True)
             log_scalars(writer, iteration, {f"eval/{split}_success": res["success"], f"eval/{split}_reward": res["reward"]})
-            if res["success"] > best_score:
-                best_score = res["success"]
+            if res[options.select_metric] > best_score:
+                best_score = res[options.select_metric]
                 save_checkpoint(out / "best.pt", meta, model_cfg, {"iteration": iteration, "eval": res,
                                 "eval_split": split, "env_steps": env_steps, "precision": options.precision,
                                 "subtask_checkpoint": options.subtask_checkpoint})
         if iteration % options.checkpoint_every == 0 or iteration == total:
             save_checkpoint(latest, meta, model_cfg, {
                 "iteration": iteration, "best_score": best_score, "select_split": options.select_split,
+                "select_metric": options.select_metric,
                 "env_steps": env_steps, "precision": options.precision,
                 "subtask_checkpoint": options.subtask_checkpoint, "optimizer": optimizer.state_dict()})
     if writer:

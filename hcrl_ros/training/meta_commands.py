@@ -20,7 +20,8 @@ def train(args) -> int:
     from hcrl_ros.training.meta import MetaTrainingConfig, train_meta
     options = from_args(MetaRunOptions, args)
     best = train_meta(MetaTrainingConfig(), options)
-    print(f"best checkpoint (by greedy success on the {options.select_split} split): {best}")
+    by = "greedy success" if options.select_metric == "success" else "reward"
+    print(f"best checkpoint (by {by} on the {options.select_split} split): {best}")
     return 0
 
 

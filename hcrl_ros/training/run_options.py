@@ -127,6 +127,9 @@ class MetaRunOptions(RunOptions):
     select_split: str = option(
         "validation", "split whose greedy success picks best.pt (the ablation files were picked on train)",
         choices=("validation", "train"))
+    select_metric: str = option(
+        "success", "what on --select-split picks best.pt: greedy success, or mean reward (for actor-critic on "
+                   "reward)", choices=("success", "reward"))
     checkpoint_every: int = 50
     init_checkpoint: str | None = option(
         None, "initialise from this meta controller checkpoint (e.g. hard from soft, as the paper)", flag="--init")

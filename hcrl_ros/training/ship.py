@@ -11,7 +11,7 @@ from hcrl_ros.agents.meta_controller import MetaController
 from hcrl_ros.agents.subtask_controller import SubtaskController
 
 MODEL_CLASSES = {cls.checkpoint_kind: cls for cls in (SubtaskController, MetaController, FlatController)}
-TRAINING_ONLY = ("optimizer", "optimizer_phase", "phase", "best_score", "select_split")
+TRAINING_ONLY = ("optimizer", "optimizer_phase", "phase", "best_score", "select_split", "select_metric")
 
 
 def ship_checkpoint(src, dst, subtask_checkpoint: str | None = None) -> Path:
