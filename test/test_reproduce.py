@@ -304,7 +304,7 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
     assert {row["set"] for row in report["table1"].values()} == {"seen", "unseen"}
     assert {row["set"] for row in report["table4"].values()} == {"train", "unseen"}
     assert set(report["table2"]) == {"original", "forgiving"}
-    assert len(report["table2"]["original"]) == 9 and len(report["table2"]["forgiving"]) == 4 and report["figure4"] and report["episode"]["gif"]
+    assert len(report["table2"]["original"]) == 10 and len(report["table2"]["forgiving"]) == 4 and report["figure4"] and report["episode"]["gif"]
     assert (run_dir / "curves.png").exists() and (run_dir / report["figure4"]["png"]).exists()
     text = (run_dir / "report.md").read_text()
     for heading in ("## Table 1", "## Table 4", "## Table 2 (meta controller), original world", "forgiving world", "## Figure 4",
@@ -312,7 +312,7 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
         assert heading in text, heading
     for name in ("subtask_controller", "subtask_controller_no_analogy"):
         SubtaskController.load(models / f"{name}.pt")
-    for name in ("meta_controller", "meta_controller_400", "meta_controller_soft", "meta_controller_no_ta"):
+    for name in ("meta_controller", "meta_controller_ac", "meta_controller_400", "meta_controller_soft", "meta_controller_no_ta"):
         MetaController.load(models / f"{name}.pt")
         assert load_checkpoint(models / f"{name}.pt", None).extra["subtask_checkpoint"] == \
             str(models / "subtask_controller.pt")
