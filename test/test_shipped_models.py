@@ -23,10 +23,14 @@ def test_subtask_controller_on_unseen_subtasks_is_unchanged(capsys):
                                                                   1.0, 1.0)
 
 
-def test_meta_controller_on_test1_lists_is_unchanged(capsys):
-    got = _json_of(capsys, ["eval", "--agent", "hierarchical", "--checkpoint", "models/meta_controller.pt",
+@pytest.mark.parametrize("checkpoint, reward, steps", [
+    ("models/meta_controller.pt", -3.4958333333333367, 47.166666666666664),
+    ("models/meta_controller_ac.pt", -3.258333333333337, 49.791666666666664),
+])
+def test_meta_controller_on_test1_lists_is_unchanged(capsys, checkpoint, reward, steps):
+    got = _json_of(capsys, ["eval", "--agent", "hierarchical", "--checkpoint", checkpoint,
                             "--split", "test1", "--episodes", "24", "--num-instructions", "5", "--seed", "3",
                             "--json", "--no-progress", "--precision", "fp32"])
-    assert got["reward"] == pytest.approx(-3.4958333333333367, abs=1e-9)
+    assert got["reward"] == pytest.approx(reward, abs=1e-9)
     assert (got["success"], got["steps"], got["instructions_completed"]) == (
-        pytest.approx(23 / 24), pytest.approx(47.166666666666664), pytest.approx(4.875))
+        pytest.approx(23 / 24), pytest.approx(steps), pytest.approx(4.875))
