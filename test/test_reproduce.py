@@ -312,7 +312,8 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
         assert heading in text, heading
     for name in ("subtask_controller", "subtask_controller_no_analogy"):
         SubtaskController.load(models / f"{name}.pt")
-    for name in ("meta_controller", "meta_controller_ac", "meta_controller_400", "meta_controller_soft", "meta_controller_no_ta"):
+    for name in ("meta_controller", "meta_controller_ac", "meta_controller_400", "meta_controller_soft",
+                 "meta_controller_no_ta"):
         MetaController.load(models / f"{name}.pt")
         assert load_checkpoint(models / f"{name}.pt", None).extra["subtask_checkpoint"] == \
             str(models / "subtask_controller.pt")

@@ -125,7 +125,8 @@ class MetaRunOptions(RunOptions):
     eval_every: int = 100
     eval_episodes: int = 500
     select_split: str = option(
-        "validation", "split whose greedy success picks best.pt (the ablation files were picked on train)",
+        "validation", "split whose evaluation (--select-metric) picks best.pt (the ablation files were picked on "
+                      "train)",
         choices=("validation", "train"))
     select_metric: str = option(
         "success", "what on --select-split picks best.pt: greedy success, or mean reward (for actor-critic on "
