@@ -36,6 +36,7 @@ class Rec(NamedTuple):
     msg: object
     log_time: int
     data: bytes  # serialized once: CDR padding bytes are not deterministic across serializations
+    publish_time: int | None = None  # None: the writer's default (the header stamp)
 
 
 SYNTHETIC_RUN = "5a5a5a5a5a5a5a5a"  # the run id of synthetic_episodes' env
@@ -100,7 +101,7 @@ def write_bag(path: Path, messages, namespace: str = "/hcrl", **kwargs) -> Path:
             if rec.topic not in writer.topics:
                 profile = TOPICS[rec.topic.rsplit("/", 1)[-1]][1]
                 writer.add_topic(rec.topic, rec.type, [B.qos_to_dict(profile)])
-            writer.write(rec.topic, rec.data, rec.log_time)
+            writer.write(rec.topic, rec.data, rec.log_time, rec.publish_time)
     return path
 
 
@@ -514,6 +515,35 @@ def test_reader_takes_the_list_the_observations_name_and_counts_the_others(tmp_p
     episodes, report = B.read_episodes(write_bag(tmp_path / "lost", lost))
     assert [e.episode for e in episodes] == [0, 1, 3] and dict(report.skipped) == {"missing_instructions": 1}
     assert "(1 other list(s) of the episode)" in report.details[0][3] and report.mismatched_lists == 1
+
+
+def test_answers_resent_late_by_a_reliable_writer_take_their_place_by_publish_time(tmp_path):
+    """A writer that matched the recorder's reader before the reader matched it resends its first samples once
+    the reader catches up: they come after later episodes' observations, with their own publish times. Up to
+    REORDER_WINDOW_NS late they are grouped in their episode again; later than that they are dropped and
+    counted, as any message that comes after its episode was handed out."""
+    from hcrl_ros.bags.episodes import REORDER_WINDOW_NS
+
+    def resent_late(dt):
+        messages = synthetic_episodes(episodes=4, steps=3, dt=dt)
+        messages = [m._replace(publish_time=m.log_time) for m in messages]
+        first = [m for m in messages if m.topic.endswith("/subtask") and m.msg.episode == 0]
+        rest = [m for m in messages if not (m.topic.endswith("/subtask") and m.msg.episode == 0)]
+        at = next(k for k, m in enumerate(rest) if m.topic.endswith("/observation") and m.msg.episode == 3)
+        caught_up = rest[at].log_time
+        late = [m._replace(log_time=caught_up + k) for k, m in enumerate(first, 1)]
+        return rest[:at + 1] + late + [m._replace(log_time=m.log_time + 10) for m in rest[at + 1:]], caught_up
+
+    messages, caught_up = resent_late(dt=10_000_000)  # 10 ms a message: the first answer ~0.5 s late
+    assert caught_up - messages[0].log_time < REORDER_WINDOW_NS
+    episodes, report = B.read_episodes(write_bag(tmp_path / "resent", messages))
+    assert [e.episode for e in episodes] == [0, 1, 2, 3] and report.late == 0 and not report.skipped
+    assert episodes[0].subtasks.tolist() == [[0, 0]] * 3
+    messages, caught_up = resent_late(dt=200_000_000)  # 200 ms a message: ~10 s late
+    assert caught_up - messages[0].log_time > REORDER_WINDOW_NS
+    episodes, report = B.read_episodes(write_bag(tmp_path / "too_late", messages))
+    assert [e.episode for e in episodes] == [1, 2, 3] and report.late == 3
+    assert dict(report.skipped) == {"missing_subtask": 1}
 
 
 def test_a_summary_that_reaches_the_recorder_episodes_late_still_counts(tmp_path):

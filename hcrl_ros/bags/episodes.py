@@ -63,6 +63,7 @@ report.without_summary.
 """
 from __future__ import annotations
 
+import heapq
 import logging
 import math
 import os
@@ -87,6 +88,10 @@ _GRID_BYTES = NUM_CHANNELS * GRID_SIZE * GRID_SIZE
 # An episode still incomplete when observations of an episode this many numbers later arrive is given up
 # (its missing messages will not come: the recorder receives each round within milliseconds).
 WINDOW = 2
+# Messages are grouped in publish-time order within this much log time: a reliable writer that matched the
+# recorder's reader before the reader matched it resends its first samples once the reader catches up,
+# with their publish times but later receive times (seen once: a run's first 20 answers read late).
+REORDER_WINDOW_NS = 2_000_000_000
 
 SKIP_REASONS = ("aborted", "not_recorded", "incomplete_at_end", "missing_observation", "missing_action", "missing_subtask",
                 "missing_termination", "missing_instructions", "inconsistent", "conflicting_duplicate", "invalid",
@@ -248,7 +253,7 @@ class EpisodeGrouping:
         observed: dict[str, int] = {}  # file -> the latest episode number of its observations
         batches: dict[str, int] = {}   # file -> observation batches read
         last_batch: dict[tuple[str, int], int] = {}  # a batched episode -> the last batch that held it
-        for m in self.reader:
+        for m in in_publish_order(self.reader, REORDER_WINDOW_NS):
             if m.type in _BATCH_OF_TYPE and m.message is not None:
                 part, layout = _BATCH_OF_TYPE[m.type]
                 try:
@@ -299,6 +304,21 @@ class EpisodeGrouping:
                 return
             ep = open_episodes[key] = RecordedEpisode(file, number)
         ep.add(part, message)
+
+
+def in_publish_order(messages: Iterable, window_ns: int) -> Iterator:
+    """The messages (in log-time order) in publish-time order, ties in arrival order: each is held until a
+    message logged window_ns after its publish time has come, so one received up to window_ns late takes its
+    place again. A publish time outside [log time - window_ns, log time] is another clock (a header stamp in
+    sim time, a bag writer's default) and keeps the message where it was logged."""
+    held: list = []  # heap of (order key, arrival, message)
+    for arrival, m in enumerate(messages):
+        key = m.publish_time if m.log_time - window_ns <= m.publish_time <= m.log_time else m.log_time
+        heapq.heappush(held, (key, arrival, m))
+        while held and held[0][0] <= m.log_time - window_ns:
+            yield heapq.heappop(held)[2]
+    while held:
+        yield heapq.heappop(held)[2]
 
 
 def iter_episodes(paths, *, on_damage: str = "warn", topics: Iterable[str] | None = None
