@@ -496,11 +496,15 @@ def test_action_quality_of_the_expert_and_of_a_uniform_policy():
     expert = evaluate_subtask(Expert(), "seen", episodes=40, seed=2, map_sizes=(6,), action_quality=True)
     q = expert["action_quality"]
     assert q["optimal_mass"] == pytest.approx(1.0) and q["blocked_mass"] == q["detour_blocked_mass"] == 0.0, q
+    assert 0 < q["detour_episode_share"] < 0.5 and q["detour_episode_success"] == q["other_episode_success"] == 1.0, q
     uniform = evaluate_subtask(Uniform(), "seen", episodes=40, seed=2, map_sizes=(6,), action_quality=True)
     q = uniform["action_quality"]
     assert 1 / 13 - 1e-6 <= q["optimal_mass"] < 0.5 and 0 < q["blocked_mass"] <= 4 / 13 + 1e-6, q
     # Where the way closer is blocked, a uniform policy runs into it with at least 1/13 of its mass.
     assert 0 < q["detour_share"] < 0.5 and q["detour_blocked_mass"] >= 1 / 13 - 1e-6, q
+    # More of its episodes meet a detour than the expert's: it wanders, the expert goes the shortest way.
+    assert q["detour_episode_share"] > expert["action_quality"]["detour_episode_share"], q
+    assert 0 <= q["detour_episode_success"] <= 1 and 0 <= q["other_episode_success"] <= 1, q
 
 
 def test_termination_in_lists_counts_missed_ends_and_false_alarms():

@@ -451,7 +451,8 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
     (beta < 0.5 in the state that accomplished the subtask). `action_quality=True` adds "action_quality":
     the policy's mean probability on the subtask expert's optimal actions and on moves into a block or off
     the grid, over every step taken (where its steps go, beside the reward), and that second figure split by
-    `detour_states` (the shortest path goes round a block) and the other steps."""
+    `detour_states` (the shortest path goes round a block) and the other steps; and the share of episodes that
+    meet a detour state, with the success rate of those and of the others."""
     if subtask_set not in SUBTASK_SETS and subtask_set not in TABLE4_SUBTASK_SETS:
         raise ValueError(f"unknown subtask set {subtask_set!r} "
                          f"(known: {', '.join([*SUBTASK_SETS, *TABLE4_SUBTASK_SETS])})")
@@ -466,7 +467,8 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
     prev = obs.copy()
     no_false_alarm = np.ones(num_envs, dtype=bool)
     done_count = np.zeros(num_envs, dtype=np.int64)
-    results = []  # (reward, success, accurate, false alarm, missed end, verb, object)
+    results = []  # (reward, success, accurate, false alarm, missed end, verb, object, met a detour state)
+    met_detour = np.zeros(num_envs, dtype=bool)
     optimal_mass: list[np.ndarray] = []   # per step [num_envs], with action_quality
     blocked_mass: list[np.ndarray] = []
     detour: list[np.ndarray] = []         # per step [num_envs] bool: detour_states
@@ -479,6 +481,7 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
             optimal_mass.append((probs * subtask_expert(obs, verb.numpy(), target.numpy())[1]).sum(1))
             blocked_mass.append((probs[:, FIRST_MOVE:FIRST_MOVE + 4] * blocked_moves(obs)).sum(1))
             detour.append(detour_states(obs, verb.numpy(), target.numpy()))
+            met_detour |= detour[-1]
         if greedy:
             action = out.logits.argmax(-1).numpy()
         else:
@@ -494,9 +497,9 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
                     success = bool(info.success[r])
                     results.append((info.episode_return[r], success,
                                     no_false_alarm[r] and says_done[i] == success, not no_false_alarm[r],
-                                    success and not says_done[i], int(verb[r]), int(target[r])))
+                                    success and not says_done[i], int(verb[r]), int(target[r]), met_detour[r]))
                 done_count[r] += 1
-            no_false_alarm[rows] = True
+            no_false_alarm[rows], met_detour[rows] = True, False
         prev = np.where(done[:, None, None, None], next_obs, obs)
         obs = next_obs.copy()
     arr = np.array(results, dtype=np.float64)  # num_envs * ceil(episodes / num_envs) episodes
@@ -508,7 +511,8 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
                                      "blocked_mass": float(blocked.mean()),
                                      "detour_share": float(detour.mean()),
                                      "detour_blocked_mass": float(blocked[detour].mean()) if detour.any() else 0.0,
-                                     "other_blocked_mass": float(blocked[~detour].mean()) if not detour.all() else 0.0}
+                                     "other_blocked_mass": float(blocked[~detour].mean()) if not detour.all() else 0.0,
+                                     **_success_by_detour(arr)}
     if per_subtask:
         summary["per_subtask"] = []
         for v, o in sorted({(int(v), int(o)) for v, o in arr[:, 5:7]}):
@@ -518,6 +522,15 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
                 "success": float(sub[:, 1].mean()), "accuracy": float(sub[:, 2].mean()),
                 "false_alarm": float(sub[:, 3].mean()), "missed_end": float(sub[:, 4].mean())})
     return summary
+
+
+def _success_by_detour(arr: np.ndarray) -> dict:
+    """evaluate_subtask's episodes (success column 1, met-a-detour column 7): the share that met a detour state,
+    and the success rate of those and of the others (NaN where there are none)."""
+    met, success = arr[:, 7] > 0, arr[:, 1]
+    return {"detour_episode_share": float(met.mean()),
+            "detour_episode_success": float(success[met].mean()) if met.any() else math.nan,
+            "other_episode_success": float(success[~met].mean()) if not met.all() else math.nan}
 
 
 @torch.no_grad()

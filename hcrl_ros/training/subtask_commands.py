@@ -84,7 +84,9 @@ def evaluate(args) -> int:
             print(f"\naction probability on the subtask expert's optimal actions {100 * q['optimal_mass']:.1f}%, "
                   f"on moves into a block or off the grid {100 * q['blocked_mass']:.1f}% (mean over steps); the "
                   f"latter {100 * q['detour_blocked_mass']:.1f}% on the {100 * q['detour_share']:.1f}% of steps whose "
-                  f"shortest path goes round a block, {100 * q['other_blocked_mass']:.1f}% on the others")
+                  f"shortest path goes round a block, {100 * q['other_blocked_mass']:.1f}% on the others; "
+                  f"{100 * q['detour_episode_share']:.1f}% of the episodes meet such a step: success "
+                  f"{100 * q['detour_episode_success']:.1f}% there, {100 * q['other_episode_success']:.1f}% in the others")
     return 0
 
 
