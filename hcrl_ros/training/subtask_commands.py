@@ -86,7 +86,8 @@ def evaluate(args) -> int:
                   f"latter {100 * q['detour_blocked_mass']:.1f}% on the {100 * q['detour_share']:.1f}% of steps whose "
                   f"shortest path goes round a block, {100 * q['other_blocked_mass']:.1f}% on the others; "
                   f"{100 * q['detour_episode_share']:.1f}% of the episodes meet such a step: success "
-                  f"{100 * q['detour_episode_success']:.1f}% there, {100 * q['other_episode_success']:.1f}% in the others")
+                  f"{100 * q['detour_episode_success']:.1f}% there, "
+                  f"{100 * q['other_episode_success']:.1f}% in the others")
     return 0
 
 
