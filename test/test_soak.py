@@ -69,11 +69,12 @@ def test_check_tells_resends_from_duplicates_and_puts_broken_episodes_down_to_ki
 
 @pytest.mark.slow
 def test_soak_with_every_node_kind_killed_once_loses_nothing_outside_the_kills(process, tmp_path):
-    """80 episodes, env / meta controller / subtask controller / recorder SIGKILLed and restarted at 10, 20,
-    30 and 40 % (the recorder early enough that its second bag records episodes): the restarted env is
+    """400 episodes, env / meta controller / subtask controller / recorder SIGKILLed and restarted at 10, 20,
+    30 and 40 % or, where a restart took longer, once the last kill's window is over (the recorder early enough
+    that its second bag records episodes): the restarted env is
     served, a controller's kill costs at most one episode, nothing is lost or duplicated."""
     ns = f"/soak_{uuid.uuid4().hex[:8]}"
-    run = process([sys.executable, "-u", "-m", "hcrl_ros.cli", "soak", "--episodes", "80", "--kill-at", "0.1",
+    run = process([sys.executable, "-u", "-m", "hcrl_ros.cli", "soak", "--episodes", "400", "--kill-at", "0.1",
                    "0.2", "0.3", "0.4", "--namespace", ns, "--log-dir", str(tmp_path), "--json", "--timeout",
                    "240"], name="hcrl-soak")
     code = run.wait(300)

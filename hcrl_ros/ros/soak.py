@@ -14,7 +14,9 @@ controller, recorder, that node is SIGKILLed `KILL_DELAY` s into the next episod
 A kill's *window* runs from KILL_MARGIN s before the SIGKILL (for the recorder its flush period more: the
 chunk in progress) to the moment the restarted node's endpoints are all in the graph again (for the
 recorder: until its bag holds a message of each round topic, as it matches each publisher in turn); an episode whose
-span (from the previous summary to its own, by the monitor's clock) meets a window is *hit* by that kill.
+span (from the previous summary to its own, by the monitor's clock) meets a window is *hit* by that kill. A
+kill waits until the last one's window is over, so windows never share an episode; a run that ends before
+all its kills fails.
 
 The check (check_bags; rosbags only, not hcrl_ros.bags' reader): per episode, observations of steps 0..n, each
 once, of one env run, done only at the last; termination, subtask and action for every step but a done or
@@ -262,7 +264,10 @@ def main(args) -> int:
     keep_discovery_local()
     monitor = Monitor(namespace)
     params = {
+        # the env's first round waits for the recorder (observers) and for this monitor's summary subscription:
+        # a monitor matched late gets the latched summaries all at once, after the kills were due
         "env": {"split": args.split, "seed": args.seed, "episodes": args.episodes, "observers": 1,
+                "summary_subscribers": 2,
                 "action_timeout": args.action_timeout, "image_rate": 0.0, "status_period": 0.0},
         "meta_controller": {"policy": "scripted", "observers": 1, "status_period": 0.0},
         "subtask_controller": {"policy": "expert", "observers": 1, "status_period": 0.0},
@@ -282,7 +287,10 @@ def main(args) -> int:
         next_report = time.time() + 30
         while args.episodes - 1 not in monitor.summaries and stop["signal"] is None:
             monitor.spin_once(0.05)
-            if kills and len(monitor.summaries) >= kills[0][0]:
+            # a kill waits for the last one's window to be over (with the next window's lead): windows that
+            # overlap would share the episodes they hit (a fast machine: ~12 episodes/s, restarts of 2-4 s)
+            settled = not windows or time.time() > windows[-1]["end"] + KILL_MARGIN + FLUSH_PERIOD
+            if kills and len(monitor.summaries) >= kills[0][0] and settled:
                 _, name = kills.pop(0)
                 windows.append(_kill_and_restart(name, procs, params, monitor, segments, log_dir, namespace, args))
                 say(f"{name} killed after {windows[-1]['after_summaries']} summaries, served again after "
@@ -297,7 +305,10 @@ def main(args) -> int:
             if time.time() > next_report:
                 next_report += 30
                 say(f"{len(monitor.summaries)}/{args.episodes} summaries, {time.time() - start:.0f} s")
-    except RuntimeError as err:  # a restarted node never came back
+        if kills and failure is None and stop["signal"] is None:
+            failure = (f"the run ended before the kill of {', '.join(n for _, n in kills)} (each waits for the "
+                       f"last one's window to be over): more --episodes")
+    except RuntimeError as err:  # a restarted node never came back, or the env had nothing left to run
         failure = str(err)
     finally:
         # the end is a window too: the episode in flight when a run is cut short is aborted ("shutdown")
@@ -382,6 +393,9 @@ def _kill_and_restart(name: str, procs: dict, params: dict, monitor: Monitor, se
     if name == "env":  # numbering goes on after the episodes it started (the one in flight included)
         monitor.drain(0.5)
         first = max(monitor.summaries, default=-1) + 2
+        if first >= args.episodes:  # 0 would mean no limit
+            raise RuntimeError(f"the env had started all {args.episodes} episodes before its kill: nothing "
+                               f"left for a restarted one (more --episodes, or an earlier --kill-at)")
         restart.update(first_episode=first, episodes=args.episodes - first, seed=args.seed + first)
         window["first_episode"] = first
     if name == "recorder":
