@@ -362,7 +362,7 @@ def add_table3_arguments(parser):
 @command("figure4", "hcrl_ros.training.meta_commands:figure4",
          "Figure 4: reward, success, steps and instructions done against list length (seen and unseen), as PNG")
 def add_figure4_arguments(parser):
-    parser.add_argument("--checkpoint", default="models/meta_controller.pt")
+    parser.add_argument("--checkpoint", default="models/meta_controller_ac.pt")
     parser.add_argument("--lengths", default="1,5,10,15,20,30,40,50",
                         help="list lengths, each a point (K, A-B or a comma list; 1..50)")
     parser.add_argument("--episodes", type=int, default=100, help="episodes per length and split (default 100)")

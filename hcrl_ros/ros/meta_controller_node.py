@@ -120,7 +120,7 @@ class MetaControllerNode(RoundNode):
                                          "enemy (3D: green block) as the Near-Optimal expert does (false: "
                                          "Shortest-Path)"),
                   "checkpoint": declare(self, "checkpoint", "", "policy learned: its MetaController "
-                                        "checkpoint file, e.g. models/meta_controller.pt"),
+                                        "checkpoint file, e.g. models/meta_controller_ac.pt"),
                   "precision": declare(self, "precision", "auto", "policy learned: float precision of its "
                                        "network (auto: bf16 only where the CPU runs it natively, else fp32)",
                                        choices=PRECISIONS)}

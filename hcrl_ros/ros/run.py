@@ -399,7 +399,7 @@ def main(args) -> int:
     return 0
 
 
-LEARNED_META_CHECKPOINT = "models/meta_controller.pt"
+LEARNED_META_CHECKPOINT = "models/meta_controller_ac.pt"  # the best on reward (models/README.md)
 LEARNED_SUBTASK_CHECKPOINT = "models/subtask_controller.pt"
 
 
