@@ -1,5 +1,6 @@
 """Short real training runs: distillation of the subtask controller and imitation by the meta controller
 measurably improve on a small world. The long learning checks (`-m slow`) train further and assert more."""
+import dataclasses
 import json
 
 import numpy as np
@@ -247,6 +248,26 @@ def test_actor_critic_with_list_rows_trains_on_both_and_counts_their_steps(tmp_p
                        ({"actor_critic_list_share": 0.5, "table4": True}, "not with termination_only or table4")):
         with pytest.raises(ValueError, match=match):
             train_subtask(SMALL, SubtaskRunOptions(out_dir=str(tmp_path / "bad"), log=False, **bad))
+
+
+def test_max_block_density_draws_the_training_worlds_up_to_it_and_is_recorded(tmp_path):
+    """--max-block-density: the run's worlds draw their blocks' share from [0, SHARE] (run.json's train config,
+    which the training world is built from); the world then has more blocks than appendix F's 0-10%; a share
+    out of range is refused before anything runs."""
+    from hcrl_ros.training.subtask import subtask_world
+    options = SubtaskRunOptions(out_dir=str(tmp_path / "run"), init_checkpoint="models/subtask_controller.pt",
+                                distillation_iterations=0, actor_critic_iterations=1, num_envs=16,
+                                max_block_density=0.3, eval_every=10_000, eval_episodes=4,
+                                checkpoint_every=10_000, log=False)
+    train_subtask(SMALL, options)
+    recorded = json.loads((tmp_path / "run" / "run.json").read_text())["train_config"]
+    assert recorded["block_density"] == [0.0, 0.3]
+    blocks = lambda cfg: subtask_world(cfg, 200, seed=3, map_sizes=(10,)).reset()[:, 1].mean()  # noqa: E731 (channel 1)
+    dense = dataclasses.replace(SMALL, block_density=tuple(recorded["block_density"]))
+    assert blocks(dense) > 2 * blocks(SMALL)
+    for bad in (0.6, -0.1):
+        with pytest.raises(ValueError, match="max_block_density must be in"):
+            train_subtask(SMALL, SubtaskRunOptions(out_dir=str(tmp_path / "bad"), log=False, max_block_density=bad))
 
 
 def test_termination_positive_weight_scales_the_terminal_states_loss():

@@ -73,6 +73,10 @@ class SubtaskRunOptions(ConvTrunkOptions, RunOptions):
         0.0, "in actor-critic, this share of the rows are instruction lists of the train split, each subtask the "
              "scripted Near-Optimal meta controller asks an episode (the single-subtask batch is that much smaller "
              "throughout)", metavar="SHARE")
+    max_block_density: float | None = option(
+        None, "upper end of the share of cells that are blocks in the training worlds, drawn per world from 0 "
+              "to it (default: appendix F's 0.1; validation keeps 0.1): more worlds whose way goes round a block",
+        metavar="SHARE")
     termination_positive_weight: float = option(
         1.0, "weight of the terminal states in the termination loss (a missed end stalls a hard meta "
              "controller, a false alarm only makes it decide again)", metavar="W")

@@ -20,6 +20,7 @@ asks is an episode paying what a single-subtask episode pays.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import asdict, dataclass
@@ -245,6 +246,12 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                   options: SubtaskRunOptions = SubtaskRunOptions()) -> Path:
     """Run (or resume) both phases; returns the path of the best checkpoint."""
     out = start_run(options)
+    if options.max_block_density is not None:
+        if not train_cfg.block_density[0] <= options.max_block_density <= 0.5:  # denser maps are rarely connected
+            raise ValueError(f"max_block_density must be in [{train_cfg.block_density[0]}, 0.5], got "
+                             f"{options.max_block_density}")
+        train_cfg = dataclasses.replace(train_cfg,
+                                        block_density=(train_cfg.block_density[0], options.max_block_density))
     origin = {}  # where the weights started, kept in best.pt and latest.pt
     if options.init_checkpoint:
         model = SubtaskController.load(options.init_checkpoint)
