@@ -71,7 +71,10 @@ def test_the_declared_chain_is_the_model_cards():
     for group in ("table4_analogy", "table4_no_analogy"):
         assert f"--init RUN/{group}_s0/best.pt --distillation-iterations 0 --actor-critic-iterations 1500 " \
             in argv[f"{group}_ac_s0"]
-    assert "RUN/table4_analogy_ac_s0/best.pt --without-analogy RUN/table4_no_analogy_ac_s0/best.pt" \
+    for group in ("table4_analogy", "table4_no_analogy"):
+        assert f"--init RUN/{group}_ac_s0/best.pt --distillation-iterations 0 --actor-critic-iterations 1200 " \
+            "--max-block-density 0.3 " in argv[f"{group}_dense_s0"]
+    assert "RUN/table4_analogy_dense_s0/best.pt --without-analogy RUN/table4_no_analogy_dense_s0/best.pt" \
         in argv["table4_s0"]
     # Seeds: the learned phases and what reads them run per seed; the experts' evaluation once.
     two = expand(plan.pipeline, 2)
@@ -87,7 +90,7 @@ def test_dry_run_prints_the_plan_and_refuses_bad_input(tmp_path):
     assert re.search(r"^  subtask_policy_s0 +to run +hcrl train-subtask --out \S+/run/subtask_policy_s0 "
                      r"--distillation-iterations 3000 ", res.stdout, re.M), res.stdout
     assert re.search(r"^  meta_hard_s0 +waiting for inputs +hcrl train-meta ", res.stdout, re.M)
-    assert lines[-1].startswith("37 runs: 7 to run, 30 waiting for inputs"), lines[-1]
+    assert lines[-1].startswith("39 runs: 7 to run, 32 waiting for inputs"), lines[-1]
     assert not (tmp_path / "run").exists()   # a dry run writes nothing
     for argv, message in ((["--scale", "huge"], "no scale 'huge' (scales: paper, smoke, toy)"),
                           (["--only", "subtask_polcy"], "no phase 'subtask_polcy'"),
@@ -300,7 +303,7 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
     assert res.returncode == 0, res.stdout[-5000:] + res.stderr[-3000:]
     print(f"smoke scale, whole pipeline: {took:.0f} s")
     report = json.loads((run_dir / "report.json").read_text())
-    assert report["totals"]["done"] == report["totals"]["runs"] == 37
+    assert report["totals"]["done"] == report["totals"]["runs"] == 39
     assert {row["set"] for row in report["table1"].values()} == {"seen", "unseen"}
     assert {row["set"] for row in report["table4"].values()} == {"train", "unseen"}
     assert set(report["table2"]) == {"original", "forgiving"}
@@ -321,4 +324,4 @@ def test_the_smoke_scale_runs_every_phase_and_ships(tmp_path):
         str(models / "subtask_controller_no_analogy.pt")
     FlatController.load(models / "flat_controller.pt")
     again = hcrl("reproduce", "--scale", "smoke", "--run-dir", run_dir, timeout=600)
-    assert again.returncode == 0 and " start" not in again.stdout and "(runs: 37 skipped)" in again.stdout
+    assert again.returncode == 0 and " start" not in again.stdout and "(runs: 39 skipped)" in again.stdout
