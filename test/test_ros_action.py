@@ -100,7 +100,12 @@ def test_goals_run_one_episode_each_report_every_step_and_cancel_cleanly(process
         last = feedback[-1]
         assert (last.episode_return, last.instructions_completed, last.current_instruction) == \
             (result.episode_return, 2, 2)
-        assert [f.current_instruction_text for f in feedback[:1]] == ["Visit cow"]
+        # each step names the instruction in force (the first step may already have visited the cow: the map is
+        # the one of whichever episode number the goal got)
+        texts = ["Visit cow", "Pick up milk"]
+        assert all(f.current_instruction_text == texts[f.current_instruction]
+                   for f in feedback if f.current_instruction < 2)
+        assert feedback[0].current_instruction == feedback[0].instructions_completed <= 1
 
         # A list of 50, longer than any split's: the step limit is the env's split's (train: 60 for 4) scaled.
         handle, feedback = send_goal("; ".join(["Visit cow"] * 25 + ["Visit pig"] * 25))

@@ -22,6 +22,10 @@ SERVER_CHECK_PERIOD = 0.5  # seconds between checks that the action server is st
 CANCEL_TIMEOUT = 10.0      # seconds to wait for a canceled goal's result
 FEEDBACK_DRAIN = 2.0       # seconds to wait, after the result, for feedback still in flight
 INVALID = "invalid: "      # the result reason's prefix for a goal that was not run
+# Seconds between finding the server and sending the goal. The server answers only once its reply writer has
+# matched our reply reader (Fast DDS waits 100 ms, then drops the answer: "client will not receive response");
+# that match can trail the one server_is_ready() sees, by more than 100 ms on a loaded machine (a CI run).
+DISCOVERY_SETTLE = 1.0
 
 
 def feedback_line(f) -> str:
@@ -106,6 +110,9 @@ def _send(args, server: str, node, client, executor, stop: dict, action) -> int:
         print(f"hcrl send: no action server {server} after {args.server_timeout:g} s (is the env node running "
               "in this namespace and ROS domain?)", file=sys.stderr)
         return 2
+    settled = time.monotonic() + DISCOVERY_SETTLE
+    while time.monotonic() < settled and stop["signal"] is None:
+        executor.spin_once(timeout_sec=0.05)
     if stop["signal"] is not None:
         return 130
     start = time.monotonic()
