@@ -2,8 +2,8 @@
 
     hcrl send "Visit cow; Pick up all milk" [--max-steps N] [--namespace /hcrl] [--timeout S]
 
-Waits for the action server (--server-timeout), sends the goal, prints one line per step of its episode (the
-action's feedback) and then the result. Ctrl-C (or --timeout) cancels the goal and waits for its result.
+Waits for the action server (--server-timeout) and then DISCOVERY_SETTLE s more, sends the goal, prints one line
+per step of its episode (the action's feedback) and then the result. Ctrl-C (or --timeout) cancels the goal and waits for its result.
 
 Exit status: 0 every instruction done; 1 the episode did not succeed (step limit, aborted, canceled from
 elsewhere), --timeout passed or the server went away; 2 the goal was not run (an invalid instruction list,
