@@ -3,7 +3,8 @@
     hcrl send "Visit cow; Pick up all milk" [--max-steps N] [--namespace /hcrl] [--timeout S]
 
 Waits for the action server (--server-timeout) and then DISCOVERY_SETTLE s more, sends the goal, prints one line
-per step of its episode (the action's feedback) and then the result. Ctrl-C (or --timeout) cancels the goal and waits for its result.
+per step of its episode (the action's feedback) and then the result. Ctrl-C (or --timeout) cancels the goal and
+waits for its result.
 
 Exit status: 0 every instruction done; 1 the episode did not succeed (step limit, aborted, canceled from
 elsewhere), --timeout passed or the server went away; 2 the goal was not run (an invalid instruction list,
@@ -110,9 +111,7 @@ def _send(args, server: str, node, client, executor, stop: dict, action) -> int:
         print(f"hcrl send: no action server {server} after {args.server_timeout:g} s (is the env node running "
               "in this namespace and ROS domain?)", file=sys.stderr)
         return 2
-    settled = time.monotonic() + DISCOVERY_SETTLE
-    while time.monotonic() < settled and stop["signal"] is None:
-        executor.spin_once(timeout_sec=0.05)
+    wait_until(lambda: stop["signal"] is not None, DISCOVERY_SETTLE, 0.05)  # DDS matches in its own threads
     if stop["signal"] is not None:
         return 130
     start = time.monotonic()
