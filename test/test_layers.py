@@ -20,7 +20,9 @@ ALLOWED = {
     "agents": {"world", "protocol"},
     "bags": {"world", "protocol", "batches"},
     "training": {"options", "world", "world3d", "protocol", "batches", "agents", "bags"},
-    "ros": {"options", "world", "world3d", "protocol", "batches", "agents", "bags", "training"},
+    # the round core: what the nodes do with a round, on the protocol dataclasses (no rclpy, no messages)
+    "rounds": {"world", "world3d", "protocol", "batches", "agents"},
+    "ros": {"options", "world", "world3d", "protocol", "batches", "agents", "bags", "training", "rounds"},
     # `hcrl reproduce` drives the commands (it reads their parsers from cli.py); never the nodes
     "pipeline": {"options", "world", "protocol", "batches", "agents", "bags", "training", "cli"},
 }

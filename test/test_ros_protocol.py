@@ -12,7 +12,7 @@ import pytest
 import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
 from hcrl_ros.ros import convert as C
-from hcrl_ros.ros.node_common import classify_answer, classify_next
+from hcrl_ros.rounds.keys import classify_answer, classify_next
 from hcrl_ros.ros.policies import PolicyError, make_meta_policy, make_subtask_policy
 from hcrl_ros.ros.qos import (
     ACTION_TOPIC, INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC,

@@ -18,7 +18,7 @@ import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
 from hcrl_ros.batches import ACTION_BATCH, OBSERVATION_BATCH
 from hcrl_ros.ros import convert as C
-from hcrl_ros.ros.node_common import classify_answer
+from hcrl_ros.rounds.keys import classify_answer
 from hcrl_ros.ros.qos import (
     ACTION_BATCH_TOPIC, OBSERVATION_BATCH_TOPIC, ROUND_QOS, SUBTASK_BATCH_TOPIC, TERMINATION_BATCH_TOPIC,
 )

@@ -36,8 +36,9 @@ import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
 from hcrl_ros.batches import SUBTASK_BATCH, TERMINATION_BATCH
 from hcrl_ros.ros import convert as C
-from hcrl_ros.ros.node_common import RoundAnswers, RoundNode, WorldPolicies, classify_next, run_node
+from hcrl_ros.ros.node_common import RoundAnswers, RoundNode, WorldPolicies, run_node
 from hcrl_ros.ros.params import declare
+from hcrl_ros.rounds.keys import classify_next
 from hcrl_ros.training.precision import PRECISIONS
 from hcrl_ros.ros.policies import META_POLICIES, make_meta_policy
 from hcrl_ros.ros.qos import (

@@ -43,61 +43,9 @@ from hcrl_ros.batches import OBSERVATION_BATCH, BatchShapeError
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.params import declare
 from hcrl_ros.ros.qos import DEFAULT_NAMESPACE, publish_with_retry, wait_until
+from hcrl_ros.rounds.keys import Ignored, classify_answer, classify_next
 
-REJECT_KINDS = ("stale", "duplicate", "out_of_order", "invalid", "mismatched")
 ACK_TIMEOUT = 3.5  # s: one heartbeat period of Fast DDS (3 s) and some
-
-
-def classify_next(key: tuple[int, int], current: tuple[int, int] | None) -> str:
-    """Classify an observation-like key (one that starts a round) against the current round's key.
-    ok: the next step of this episode, or step 0 of a later episode, or anything when there is no current
-    round yet (a node that starts, or restarts, joins at whatever it hears first)."""
-    if current is None:
-        return "ok"
-    if key == current:
-        return "duplicate"
-    if key < current:
-        return "stale"
-    e, s = key
-    if (e == current[0] and s == current[1] + 1) or (e > current[0] and s == 0):
-        return "ok"
-    return "out_of_order"
-
-
-def classify_answer(key: tuple[int, int], current: tuple[int, int] | None, answered: bool,
-                    last: tuple[int, int] | None = None) -> str:
-    """Classify a key that answers the current round (termination, subtask, action): ok only for the
-    current round's key, once; `last` is the key of the answer accepted before (a second copy of it is a
-    duplicate, not merely stale)."""
-    if key == last or (key == current and answered):
-        return "duplicate"
-    if current is None:
-        return "out_of_order"
-    if key == current:
-        return "ok"
-    return "stale" if key < current else "out_of_order"
-
-
-class Rejections:
-    """Counts of ignored messages per (topic, kind); logs the first of each (topic, kind)."""
-
-    def __init__(self, logger):
-        self.logger = logger
-        self.counts: dict[str, int] = defaultdict(int)
-
-    def __call__(self, topic: str, kind: str, detail: str) -> None:
-        name = f"{topic}.{kind}"
-        self.counts[name] += 1
-        if self.counts[name] == 1:
-            what = "rejected" if kind in ("invalid", "mismatched") else f"ignored {kind.replace('_', '-')}"
-            self.logger.warning(f"{what} {topic} message: {detail} "
-                                f"(logged once; later ones are counted in the status line)")
-
-    def total(self) -> int:
-        return sum(self.counts.values())
-
-    def summary(self) -> str:
-        return ", ".join(f"{k}={v}" for k, v in sorted(self.counts.items())) or "none"
 
 
 class LatencyStats:
@@ -226,7 +174,7 @@ class RoundNode(Node):
 
     def __init__(self, name: str, *, namespace: str = DEFAULT_NAMESPACE, **kwargs):
         super().__init__(name, namespace=namespace, **kwargs)
-        self.reject = Rejections(self.get_logger())
+        self.reject = Ignored(self.get_logger().warning)
         self.hop = defaultdict(LatencyStats)      # topic -> age of received messages (publish -> callback)
         self.compute = defaultdict(LatencyStats)  # what -> policy / world compute time
         self.publish_failures = 0
