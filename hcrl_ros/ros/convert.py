@@ -20,15 +20,16 @@ the first-person camera image), a 2D one into its grid.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 import hcrl_msgs.msg as M
 from sensor_msgs.msg import Image
-from hcrl_ros.world.objects import ACTIONS, GRID_SIZE, NUM_CHANNELS, NUM_OBJECTS, OBJECTS, VERBS
+from hcrl_ros.world.objects import GRID_SIZE, NUM_CHANNELS, NUM_OBJECTS, VERBS
 from hcrl_ros.protocol import (
     ID_HEX_DIGITS, InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo, is_hex_id,
+)
+from hcrl_ros.rounds.spec import (  # noqa: F401 (the nodes read them as convert.*)
+    SPEC_2D, SPEC_3D, WORLD_3D, Observation3D, Rejected, WorldSpec, subtask_text, world_spec,
 )
 from hcrl_ros.world.tasks import MAX_LIST_LENGTH, NUM_KINDS, Instruction
 from hcrl_ros.world3d import blocks as B3
@@ -40,52 +41,6 @@ NUM_VERBS = len(VERBS)
 GRID_CELLS = NUM_CHANNELS * GRID_SIZE * GRID_SIZE
 FRAME_ID = "hcrl_grid"
 CAMERA_FRAME_ID = "hcrl_camera"  # the 3D world's first-person image (Observation.camera, camera/image_raw)
-
-
-@dataclass(frozen=True)
-class WorldSpec:
-    """What the ids of a world's round messages name: targets (SubtaskArguments / Termination.target,
-    InstructionList.objects) and actions (Action.action)."""
-    name: str
-    targets: tuple[str, ...]
-    actions: tuple[str, ...]
-
-
-SPEC_2D = WorldSpec("2d", OBJECTS, ACTIONS)
-SPEC_3D = WorldSpec("3d", B3.COLOURS, B3.ACTIONS)
-WORLD_3D = "3d"
-
-
-def subtask_text(verb: int, target: int, spec: WorldSpec = SPEC_2D) -> str:
-    """'[pick_up, milk]' (2D) or '[pick_up, red]' (3D), for logs."""
-    return f"[{VERBS[verb]}, {spec.targets[target]}]"
-
-
-def world_spec(world: str) -> WorldSpec:
-    """The WorldSpec of an Observation's `world` ("" is the 2D world: messages and bags from before the field)."""
-    if world in ("", "original", "forgiving"):
-        return SPEC_2D
-    if world == WORLD_3D:
-        return SPEC_3D
-    shown = world if len(world) <= 40 else f"{world[:40]}... ({len(world)} characters)"
-    raise Rejected(f"observation world {shown!r} unknown (known: original, forgiving, 3d)")
-
-
-@dataclass(frozen=True)
-class Observation3D:
-    """A 3D Observation as the controllers use it: the top-down grid [9, 12, 12] (read-only view of the
-    message), the map (cell codes, world3d/blocks.py) and pose it encodes, and the first-person image
-    [3, 64, 64] uint8 (for an image policy; the experts plan on the map)."""
-    grid: np.ndarray
-    cells: np.ndarray
-    agent: np.ndarray  # (row, column)
-    yaw: int
-    pitch: int
-    camera: np.ndarray
-
-
-class Rejected(ValueError):
-    """A message that a node must not act on; str() is the one-line reason."""
 
 
 def _check_id(what: str, value: int, limit: int, names=None) -> int:

@@ -39,7 +39,7 @@ from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundAnswers, RoundNode, WorldPolicies, run_node
 from hcrl_ros.ros.params import declare
 from hcrl_ros.rounds.keys import classify_next
-from hcrl_ros.training.precision import PRECISIONS
+from hcrl_ros.agents.precision import PRECISIONS
 from hcrl_ros.ros.policies import META_POLICIES, make_meta_policy
 from hcrl_ros.ros.qos import (
     INSTRUCTIONS_TOPIC, LATCHED_READER_QOS, OBSERVATION_BATCH_TOPIC, OBSERVATION_TOPIC, ROUND_QOS,

@@ -40,7 +40,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from hcrl_ros.protocol import InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo, shift_towards
-from hcrl_ros.training.precision import autocast, resolve_precision
+from hcrl_ros.agents.precision import autocast, resolve_precision
 from hcrl_ros.world.experts import (
     NEAR_OPTIMAL_ENEMY_RADIUS, NEAR_OPTIMAL_MIN_STEPS_LEFT, CostToGoCache, events_from_observations,
     scripted_subtasks, subtask_expert,
@@ -334,7 +334,7 @@ class LearnedSubtask:
 
         self.torch = torch
         self.model = model.eval()
-        self.precision = precision  # hcrl_ros/training/precision.py
+        self.precision = precision  # hcrl_ros/agents/precision.py
         self.generator = torch.Generator().manual_seed(seed)
         self._prev, self._obs = torch.zeros((1, 18, 10, 10), dtype=torch.uint8), torch.zeros((1, 18, 10, 10),
                                                                                                dtype=torch.uint8)
@@ -475,7 +475,7 @@ class LearnedMeta:
 
         self.torch = torch
         self.model = model.eval()
-        self.precision = precision  # hcrl_ros/training/precision.py
+        self.precision = precision  # hcrl_ros/agents/precision.py
         self.state = self.memory = self.mask = None
         self._obs = torch.zeros((1, 18, 10, 10), dtype=torch.uint8)  # preallocated input (docs/design.md §4)
         self._termination = torch.zeros(1, dtype=torch.bool)

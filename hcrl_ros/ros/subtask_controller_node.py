@@ -30,7 +30,7 @@ from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundAnswers, RoundNode, WorldPolicies, run_node
 from hcrl_ros.ros.params import declare
 from hcrl_ros.rounds.keys import classify_next
-from hcrl_ros.training.precision import PRECISIONS
+from hcrl_ros.agents.precision import PRECISIONS
 from hcrl_ros.ros.policies import SUBTASK_POLICIES, make_subtask_policy
 from hcrl_ros.ros.qos import (
     ACTION_BATCH_TOPIC, ACTION_TOPIC, OBSERVATION_BATCH_TOPIC, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_BATCH_TOPIC,
