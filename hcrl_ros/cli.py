@@ -21,7 +21,7 @@ from hcrl_ros.options import WORLDS, WORLDS_2D
 # name -> (module with `main(args)`, help line, function that adds the command's arguments)
 COMMANDS: dict[str, tuple[str, str, callable]] = {}
 # Commands that run trained networks without training them: `--precision`, the trainers' rule (auto: bf16 only
-# on a CPU with native bf16; hcrl_ros/agents/precision.py), applied to the whole command.
+# on a CPU with native bf16; hcrl_ros/precision.py), applied to the whole command.
 INFERENCE_COMMANDS = ("eval", "eval-subtask", "table1", "table4", "table2", "figure4", "diagnose-meta", "render",
                       "demo")
 
@@ -44,7 +44,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         if only is None or name == only:
             add_arguments(command_parser)
             if name in INFERENCE_COMMANDS:
-                from hcrl_ros.agents.precision import PRECISIONS
+                from hcrl_ros.precision import PRECISIONS
                 command_parser.add_argument(
                     "--precision", default="auto", choices=PRECISIONS,
                     help="float precision of the networks (default auto: bf16 autocast only where the CPU runs "
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     run = getattr(importlib.import_module(module_name), function or "main")
     try:
         if args.command in INFERENCE_COMMANDS:
-            from hcrl_ros.agents.precision import autocast
+            from hcrl_ros.precision import autocast
             with autocast(args.precision):
                 return int(run(args) or 0)
         return int(run(args) or 0)

@@ -13,16 +13,18 @@ PACKAGE = Path(__file__).resolve().parent.parent / "hcrl_ros"
 # command line, may import anything, each command's module only when it runs).
 ALLOWED = {
     "options": set(),  # the flag generator: dataclass fields -> argparse flags (standard library only)
+    "precision": set(),  # --precision / the nodes' precision parameter (standard library; torch when it runs)
     "world": set(),
     "world3d": {"world"},  # the 3D block world: shares the 2D world's rewards and StepInfo
     "protocol": {"world"},
     "batches": set(),  # the batch messages' arrays (NumPy only)
     "agents": {"world", "protocol"},
     "bags": {"world", "protocol", "batches"},
-    "training": {"options", "world", "world3d", "protocol", "batches", "agents", "bags"},
+    "training": {"options", "precision", "world", "world3d", "protocol", "batches", "agents", "bags"},
     # the round core: what the nodes do with a round, on the protocol dataclasses (no rclpy, no messages)
-    "rounds": {"world", "world3d", "protocol", "batches", "agents"},
-    "ros": {"options", "world", "world3d", "protocol", "batches", "agents", "bags", "training", "rounds"},
+    "rounds": {"precision", "world", "world3d", "protocol", "batches", "agents"},
+    "ros": {"options", "precision", "world", "world3d", "protocol", "batches", "agents", "bags", "training",
+            "rounds"},
     # `hcrl reproduce` drives the commands (it reads their parsers from cli.py); never the nodes
     "pipeline": {"options", "world", "protocol", "batches", "agents", "bags", "training", "cli"},
 }

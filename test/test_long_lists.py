@@ -136,7 +136,7 @@ def test_gym_env_and_picture_of_a_fifty_instruction_list():
 
 def test_learned_meta_node_policy_takes_a_fifty_instruction_list():
     from hcrl_ros.protocol import InstructionList, ObservationInfo, TerminationInfo
-    from hcrl_ros.ros.policies import LearnedMeta
+    from hcrl_ros.rounds.policies import LearnedMeta
 
     world = BatchedWorld(1, WorldConfig(split="test3", num_instructions=(50,)), seed=0)
     world.reset()
@@ -146,6 +146,7 @@ def test_learned_meta_node_policy_takes_a_fifty_instruction_list():
     policy = LearnedMeta(MetaController.load(META))
     info = ObservationInfo(0, 0, 10, int(world.agent[0, 0]), int(world.agent[0, 1]), 0.0, 0.0, False, False, 0, 50,
                            0, ins[0].text)
-    decision = policy.decide(world.obs[0], info, listing, TerminationInfo(0, 0, None, None, 0.0, False))
+    decision, = policy.decide([0], [world.obs[0]], [info], [listing], [TerminationInfo(0, 0, None, None, 0.0, False)],
+                              np.array([True]))
     assert len(decision.pointer_distribution) == 50 and decision.pointer == 0
     assert (decision.verb, decision.target) == (ins[0].kind, ins[0].obj)  # kinds 0..2 are verbs; test3 has no `all`

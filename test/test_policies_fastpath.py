@@ -13,7 +13,7 @@ from hcrl_ros import protocol as P  # noqa: E402
 from hcrl_ros.agents.hierarchical import meta_decision, sample_action, subtask_decision  # noqa: E402
 from hcrl_ros.agents.meta_controller import MetaController  # noqa: E402
 from hcrl_ros.agents.subtask_controller import SubtaskController, SubtaskControllerConfig  # noqa: E402
-from hcrl_ros.ros.policies import LearnedMeta, LearnedSubtask  # noqa: E402
+from hcrl_ros.rounds.policies import LearnedMeta, LearnedSubtask  # noqa: E402
 from hcrl_ros.world.world import BatchedWorld, WorldConfig  # noqa: E402
 
 
@@ -53,8 +53,7 @@ def test_learned_agent_at_batch_one_is_the_batched_agent_step_for_step():
         kinds, objects = world.instructions[0, :n, 0].copy(), world.instructions[0, :n, 1].copy()
         texts = tuple(i.text for i in world.instruction_list(0))
         lst = P.InstructionList(0, "test1", kinds, objects, texts, int(world.max_steps))
-        meta.reset(lst)
-        sub.reset()
+        first = True
         pairs = np.zeros((1, meta_model.config.max_instructions, 2), dtype=np.int64)
         pairs[0, :n, 0], pairs[0, :n, 1] = kinds, objects
         with torch.no_grad():
@@ -69,21 +68,26 @@ def test_learned_agent_at_batch_one_is_the_batched_agent_step_for_step():
             with torch.no_grad():
                 if subtask is not None:
                     out = sub_model((prev_t, obs_t), torch.tensor([subtask[0]]), torch.tensor([subtask[1]]))
-                    p, done = sub.termination(prev, obs, action, subtask)
+                    previous = obs if prev is None else prev
+                    verb, target = np.array([subtask[0]]), np.array([subtask[1]])
+                    p, done = (x[0] for x in sub.termination([previous], [obs], np.array([action]), verb, target))
                     assert p == pytest.approx(float(out.termination_prob[0]), abs=1e-6)
                     assert done == bool(out.termination_logit[0] >= 0)
                     termination = P.TerminationInfo(0, steps, subtask[0], subtask[1], p, done)
-                    sub.prepare(prev, obs, subtask)  # the node's work ahead, for the subtask in force
+                    sub.prepare([previous], [obs], verb, target)  # the node's work ahead, for the subtask in force
                 b = torch.tensor([termination.terminated or not termination.in_force])
                 out_m, decision, state = meta_decision(meta_model, obs_t, b, state, memory, mask, greedy=True)
                 expected = subtask_decision(out_m, decision, state, 0, texts)
-                got = meta.decide(obs, None, lst, termination)
+                got, = meta.decide([0], [obs], [None], [lst], [termination], np.array([first]))
+                first = False
                 assert (got.verb, got.target, got.pointer, got.update) == (
                     expected.verb, expected.target, expected.pointer, expected.update)
                 subtask = (got.verb, got.target)
                 logits = sub_model((prev_t, obs_t), torch.tensor([subtask[0]]), torch.tensor([subtask[1]])).logits
                 expected_action = int(sample_action(logits.float(), generator)[0])
-                action, probability, probs = sub.act(prev, obs, subtask)
+                previous = obs if prev is None else prev
+                action, probability, probs = (x[0] for x in sub.act([previous], [obs], np.array([subtask[0]]),
+                                                                    np.array([subtask[1]])))
                 assert action == expected_action, f"step {steps}"
                 np.testing.assert_allclose(probs, logits.float()[0].softmax(-1).numpy(), rtol=0, atol=1e-6)
             prev = obs

@@ -185,8 +185,7 @@ def test_the_3d_env_refuses_bad_parameters_with_the_reason(ros_context, override
 
 def test_learned_policies_refuse_the_3d_world(tmp_path):
     from hcrl_ros.cli import main
-    from hcrl_ros.ros.node_common import WorldPolicies
-    from hcrl_ros.ros.policies import make_subtask_policy
+    from hcrl_ros.rounds.policies import WorldPolicies, make_subtask_policy
 
     checkpoint = {"checkpoint": "models/subtask_controller.pt"}
     policies = WorldPolicies(lambda world: make_subtask_policy("learned", checkpoint, world))

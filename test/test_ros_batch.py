@@ -165,8 +165,9 @@ def test_subtask_controller_answers_a_batch_and_counts_its_bad_elements(ros_cont
 def test_meta_controller_answers_a_batch_and_counts_its_bad_elements(ros_context, make_node, harness):  # noqa: F811
     from hcrl_ros.ros.meta_controller_node import MetaControllerNode
 
+    # decide_early off: the scripted policy would answer at the observations, before the terminations tested here
     node = MetaControllerNode(context=ros_context, namespace=NS,
-                              parameter_overrides=_overrides(status_period=0.0, max_batch=3))
+                              parameter_overrides=_overrides(status_period=0.0, max_batch=3, decide_early=False))
     h = harness(node)
     env, sc = h.add(make_node("fake_env", namespace=NS)), h.add(make_node("fake_sc", namespace=NS))
     subtasks = []
@@ -179,9 +180,9 @@ def test_meta_controller_answers_a_batch_and_counts_its_bad_elements(ros_context
     world = _batch_world()
     for lst in _lists(world, [0, 1, 2]):
         list_pub.publish(lst)
-    assert h.spin_until(lambda: len(node.candidates) == 3)
+    assert h.spin_until(lambda: len(node.core.candidates) == 3)
     obs_pub.publish(_obs_batch(_observations(world, [0, 1, 2])))
-    assert h.spin_until(lambda: len(node.lanes) == 3)
+    assert h.spin_until(lambda: len(node.core.followed) == 3)
     bad = C.termination_msg(1, 0, None, None, 0.0, False)
     bad.verb = 2  # no subtask in force, yet a verb
     term_pub.publish(TERMINATION_BATCH.pack(M.TerminationBatch(), [

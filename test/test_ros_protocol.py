@@ -13,7 +13,7 @@ import hcrl_msgs.msg as M
 from hcrl_ros import protocol as P
 from hcrl_ros.ros import convert as C
 from hcrl_ros.rounds.keys import classify_answer, classify_next
-from hcrl_ros.ros.policies import PolicyError, make_meta_policy, make_subtask_policy
+from hcrl_ros.rounds.policies import PolicyError, make_meta_policy, make_subtask_policy
 from hcrl_ros.ros.qos import (
     ACTION_TOPIC, INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC, TERMINATION_TOPIC,
     wait_until,
@@ -160,18 +160,18 @@ def test_policy_registry_and_experts_match_the_world_owners_agent():
     il = world.instruction_list(0)
     lst = P.InstructionList(0, "train", np.array([i.kind for i in il]), np.array([i.obj for i in il]),
                             tuple(i.text for i in il), world.max_steps)
-    meta.reset(lst)
     prev = prev_action = None
     for step in range(15):
         obs = world.obs[0].copy()
         info = P.ObservationInfo(0, step, 10, 0, 0, 0.0, 0.0, False, False, int(world.current_instruction[0]), len(lst),
                                  int(world.current_instruction[0]), "")
-        d = meta.decide(obs, info, lst, P.TerminationInfo(0, step, None, None, 0.0, False))
-        action = sub.act(prev, obs, (d.verb, d.target))[0]
+        d, = meta.decide([0], [obs], [info], [lst], [P.TerminationInfo(0, step, None, None, 0.0, False)],
+                         np.array([step == 0]))
+        action = int(sub.act([obs if prev is None else prev], [obs], *_arrays((d.verb, d.target)))[0][0])
         expected = int(agent.act(world)[0])
         assert action == expected and (d.verb, d.target) == tuple(int(x[0]) for x in agent.last_subtask)
         if prev is not None:  # the oracle's termination of the subtask in force
-            p, done = sub.termination(prev, obs, prev_action, (d.verb, d.target))
+            p, done = _one(sub.termination([prev], [obs], np.array([prev_action]), *_arrays((d.verb, d.target))))
             assert p in (0.0, 1.0) and done == (p == 1.0)
         prev, prev_action = obs, action
         _, _, done, _ = world.step(np.array([action]))
@@ -195,9 +195,9 @@ def test_learned_subtask_policy_plugs_into_the_registry(tmp_path):
     world.reset()
     obs = world.obs[0].copy()
     obs.setflags(write=False)  # as a message buffer is
-    action, p, probs = policy.act(None, obs, (0, 0))
+    action, p, probs = _one(policy.act([obs], [obs], *_arrays((0, 0))))
     assert 0 <= action < 13 and len(probs) == 13 and p == pytest.approx(probs[action])  # sampled
-    prob, done = policy.termination(obs, obs, action, (0, 0))
+    prob, done = _one(policy.termination([obs], [obs], np.array([action]), *_arrays((0, 0))))
     assert 0.0 <= prob <= 1.0 and done == (prob >= 0.5)
 
 
@@ -218,12 +218,12 @@ def test_learned_policies_run_under_bf16_autocast():
     for step in range(60):
         obs = world.obs[0].copy()
         if subtask is not None:
-            probability, done = sub.termination(prev, obs, None, subtask)
+            probability, done = _one(sub.termination([prev], [obs], np.array([-1]), *_arrays(subtask)))
             assert 0.0 <= probability <= 1.0 and done == (probability >= 0.5)
             termination = P.TerminationInfo(0, step, subtask[0], subtask[1], probability, done)
-        decision = meta.decide(obs, None, instructions, termination)
+        decision, = meta.decide([0], [obs], [None], [instructions], [termination], np.array([step == 0]))
         subtask = (decision.verb, decision.target)
-        action, p, probs = sub.act(prev, obs, subtask)
+        action, p, probs = _one(sub.act([obs if prev is None else prev], [obs], *_arrays(subtask)))
         assert 0 <= action < 13 and p == pytest.approx(probs[action], rel=1e-5)
         prev = obs
         _, _, done, _ = world.step(np.array([action]))
@@ -266,6 +266,16 @@ class Harness:
     def close(self):
         self.executor.shutdown()
         self.node.destroy_node()
+
+
+def _arrays(subtask) -> tuple[np.ndarray, np.ndarray]:
+    """verb, target [1] of one subtask: a policy's inputs for a batch of one."""
+    return np.array([subtask[0]]), np.array([subtask[1]])
+
+
+def _one(outputs) -> tuple:
+    """The first row of each of a policy's outputs."""
+    return tuple(x[0] for x in outputs)
 
 
 def _overrides(**values):
@@ -448,7 +458,7 @@ def test_subtask_controller_ignores_crafted_messages(ros_context, make_node, har
     sub_pub.publish(bad)
     assert h.spin_until(lambda: node.reject.counts.get("subtask.invalid") == 1)
     sub_pub.publish(C.subtask_msg(4, 1, P.SubtaskDecision(0, 0)))
-    assert h.spin_until(lambda: (4, 1) in node.early)
+    assert h.spin_until(lambda: (4, 1) in node.core.early)
     obs_pub.publish(_obs_msg(world, 4, 1))
     assert h.spin_until(lambda: len(terms) == 1) and terms[0].verb_name == "visit" and terms[0].target_name == "cow"
     assert h.spin_until(lambda: len(actions) == 1) and (actions[0].episode, actions[0].step) == (4, 1)
@@ -562,7 +572,8 @@ def test_meta_controller_uses_only_the_list_its_observations_name(ros_context, m
         return C.instruction_list_msg([instruction], episode, "train", 60, run_id=run_id)
 
     def heard():  # every list the node takes is held, bound or counted
-        return len(node.candidates) + node.reject.total() + (node.list is not None)
+        bound = sum(e.list is not None for e in node.core.followed.by_number.values())
+        return len(node.core.candidates) + node.reject.total() + bound
 
     def send(pub, msg):  # one at a time: a keep_last(1) writer replaces what it has not delivered
         n = heard()
@@ -606,12 +617,13 @@ def test_meta_controller_uses_only_the_list_its_observations_name(ros_context, m
     send(list_pub, lst(transform_cow, 2))
     for i in range(KEEP_LISTS + 4):
         send(spoof_pub, lst(Instruction(i % 5, i), 2, other_run))
-    assert len(node.candidates) == KEEP_LISTS and node.reject.counts["instructions.out_of_order"] == 5
+    assert len(node.core.candidates) == KEEP_LISTS and node.reject.counts["instructions.out_of_order"] == 5
     assert round_(2, 0, digest[0]).instruction_text == "Transform cow"  # (the digest has no episode in it)
     # a new env run (an env restarted): followed from its first observation, with its own list
     new_run = "00112233aabbccdd"
     send(list_pub, lst(visit_pig, 0, new_run))
     d = round_(0, 0, C.instruction_list_from_msg(lst(visit_pig, 0, new_run)).digest, run_id=new_run)
-    assert d.instruction_text == "Visit pig" and node.run_changes == 1 and node.run_id == new_run
+    assert d.instruction_text == "Visit pig" and node.core.followed.run_changes == 1
+    assert node.core.followed.run_id == new_run
     stats = node.stats()
     assert stats["ignored"]["instructions.mismatched"] >= 5 and stats["run_changes"] == 1

@@ -9,7 +9,7 @@ import torch
 
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController
-from hcrl_ros.agents.precision import resolve_precision
+from hcrl_ros.precision import resolve_precision
 from hcrl_ros.training.subtask import SubtaskRunOptions, evaluate_subtask, train_subtask
 
 SMALL = SubtaskTrainingConfig(curriculum_map_sizes=(5,), object_density=(0.1, 0.3))
@@ -551,7 +551,7 @@ def test_termination_in_lists_counts_missed_ends_and_false_alarms():
 
 def test_precision_auto_follows_the_cpu_flags():
     """--precision auto: bf16 only on a CPU with native bf16 (AMX or AVX512_BF16 in /proc/cpuinfo)."""
-    from hcrl_ros.agents.precision import parse_cpuinfo
+    from hcrl_ros.precision import parse_cpuinfo
     amx = parse_cpuinfo("processor\t: 0\nmodel name\t: Intel Xeon Platinum 8481C\nflags\t\t: fpu avx512f amx_bf16 "
                         "amx_tile\n\nprocessor\t: 1\nmodel name\t: other\nflags\t\t: fpu\n")
     assert amx == {"model": "Intel Xeon Platinum 8481C", "native_bf16_flags": ["amx_bf16"]}

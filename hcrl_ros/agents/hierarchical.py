@@ -7,7 +7,7 @@ One environment step (section 3), batched over B episodes:
 The first step of an episode has b_0 = 1 and always updates.
 
 `hierarchical_step` is that step, written once; its three parts (`subtask_termination`, `meta_decision`,
-`subtask_action`) are what the ROS nodes run on either side of the topics (hcrl_ros.ros.policies), and
+`subtask_action`) are what the ROS nodes run on either side of the topics (hcrl_ros.rounds.policies), and
 `subtask_decision` says a step's decision in the protocol's words (hcrl_ros.protocol.SubtaskDecision).
 HierarchicalAgent runs the step over a batched world for evaluation; the meta trainer drives it with teacher
 rows (hcrl_ros.training.meta).

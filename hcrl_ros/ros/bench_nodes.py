@@ -105,19 +105,22 @@ def in_process_rate(rounds: int, seed: int = 0, agent: str = "experts") -> dict:
     while n < rounds:
         if lst is None:
             lst = _instruction_list(world, 0)
-            meta.reset(lst)
-            sub.reset()
-            prev, prev_action, subtask = None, None, None
+            first = True
+            prev, prev_action, subtask = None, -1, None
         obs = world.obs[0].copy()
         info = ObservationInfo(0, int(world.steps[0]), 10, 0, 0, 0.0, 0.0, False, False, int(world.current_instruction[0]),
                                len(lst), int(world.current_instruction[0]), "")
         t0 = time.perf_counter()
-        p, term = sub.termination(prev, obs, prev_action, subtask) if subtask else (0.0, False)
+        p, term = 0.0, False
+        if subtask:
+            p, term = (x[0] for x in sub.termination([prev], [obs], np.array([prev_action]), *_one(subtask)))
         t1 = time.perf_counter()
-        d = meta.decide(obs, info, lst, TerminationInfo(0, info.step, None, None, p, term))
+        d, = meta.decide([0], [obs], [info], [lst], [TerminationInfo(0, info.step, None, None, p, term)],
+                         np.array([first]))
+        first = False
         t2 = time.perf_counter()
         subtask = (d.verb, d.target)
-        action, _, _ = sub.act(prev, obs, subtask)
+        action = int(sub.act([obs if prev is None else prev], [obs], *_one(subtask))[0][0])
         t3 = time.perf_counter()
         _, _, done, _ = world.step(np.array([action]))
         t4 = time.perf_counter()
@@ -136,7 +139,7 @@ def in_process_rate(rounds: int, seed: int = 0, agent: str = "experts") -> dict:
 
 def _in_process_parts(batch: int, seed: int, agent: str):
     """(world, meta policy, subtask policy) as the env and controller nodes make them."""
-    from hcrl_ros.ros.policies import make_meta_policy, make_subtask_policy
+    from hcrl_ros.rounds.policies import make_meta_policy, make_subtask_policy
     from hcrl_ros.ros.worlds import world_config
     from hcrl_ros.world.world import BatchedWorld
 
@@ -155,9 +158,14 @@ def _instruction_list(world, row: int):
                            tuple(i.text for i in il), world.max_steps)
 
 
+def _one(subtask) -> tuple[np.ndarray, np.ndarray]:
+    """verb, target [1] of one subtask."""
+    return np.array([subtask[0]]), np.array([subtask[1]])
+
+
 def in_process_batch_rate(batch: int, rounds: int, seed: int = 0, agent: str = "experts") -> dict:
     """Environment steps/s of a batched round's work in one process without ROS: the batch policies
-    (termination_batch, decide_batch, act_batch) + the world's step at `batch` rows, as the nodes call them.
+    (termination, decide, act) + the world's step at `batch` rows, as the nodes call them.
     The compute floor of `hcrl bench nodes --batch-sizes`: no transport makes the nodes faster than this."""
     from hcrl_ros.protocol import ObservationInfo, TerminationInfo
 
@@ -173,18 +181,18 @@ def in_process_batch_rate(batch: int, rounds: int, seed: int = 0, agent: str = "
     for _ in range(rounds):
         obs = world.obs.copy()
         t0 = time.perf_counter()
-        probability, terminated = sub.termination_batch(prev_obs, obs, prev_action, verb, target)
+        probability, terminated = sub.termination(list(prev_obs), list(obs), prev_action, verb, target)
         t1 = time.perf_counter()
         infos = [ObservationInfo(i, int(world.steps[i]), 10, 0, 0, 0.0, 0.0, False, False,
                                  int(world.current_instruction[i]), len(lists[i]), int(world.current_instruction[i]),
                                  "") for i in rows]
         terminations = [TerminationInfo(i, infos[i].step, None, None, float(probability[i]), bool(terminated[i]))
                         for i in rows]
-        decisions = meta.decide_batch(list(rows), obs, infos, lists, terminations, new)
+        decisions = meta.decide(list(rows), list(obs), infos, lists, terminations, new)
         verb = np.array([d.verb for d in decisions])
         target = np.array([d.target for d in decisions])
         t2 = time.perf_counter()
-        action = sub.act_batch(prev_obs, obs, verb, target)[0]
+        action = sub.act(list(prev_obs), list(obs), verb, target)[0]
         t3 = time.perf_counter()
         _, _, done, info = world.step(np.asarray(action))
         t4 = time.perf_counter()

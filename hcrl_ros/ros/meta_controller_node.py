@@ -17,8 +17,10 @@ Publishes:
                                             the list)
 
 A batched env (docs/design.md §2, "Batched rounds"): observation_batch + termination_batch are answered with one
-subtask_batch for the episodes that hold their observation, termination and list, the policy run once on them
-(it always waits for the termination there).
+subtask_batch for the episodes that hold what their round needs, the policy run once on them.
+
+The rounds themselves (what is kept, what is ignored, when an episode is answered) are the round core's,
+hcrl_ros/rounds/meta.py; this node converts messages to and from it.
 
 Parameters: policy, enemy_aware, checkpoint, match_timeout, startup_match_timeout, observers, max_batch, decide_early,
 status_period;
@@ -27,88 +29,19 @@ MetaControllerNode.__init__, with its default). All are read-only but `status_pe
 """
 from __future__ import annotations
 
-import itertools
-import time
-
-import numpy as np
-
 import hcrl_msgs.msg as M
-from hcrl_ros import protocol as P
-from hcrl_ros.batches import SUBTASK_BATCH, TERMINATION_BATCH
+from hcrl_ros.precision import PRECISIONS
+from hcrl_ros.batches import OBSERVATION_BATCH, SUBTASK_BATCH, TERMINATION_BATCH
 from hcrl_ros.ros import convert as C
-from hcrl_ros.ros.node_common import RoundAnswers, RoundNode, WorldPolicies, run_node
+from hcrl_ros.ros.node_common import RoundNode, run_node
 from hcrl_ros.ros.params import declare
-from hcrl_ros.rounds.keys import classify_next
-from hcrl_ros.agents.precision import PRECISIONS
-from hcrl_ros.ros.policies import META_POLICIES, make_meta_policy
 from hcrl_ros.ros.qos import (
     INSTRUCTIONS_TOPIC, LATCHED_READER_QOS, OBSERVATION_BATCH_TOPIC, OBSERVATION_TOPIC, ROUND_QOS,
     SUBTASK_BATCH_TOPIC, SUBTASK_TOPIC, TERMINATION_BATCH_TOPIC, TERMINATION_TOPIC,
 )
-from hcrl_ros.world.objects import VERBS
-
-KEEP_LISTS = 8     # candidate instruction lists kept, not yet bound to an episode
-KEEP_PENDING = 4   # early terminations kept (by key)
-
-
-def list_key(lst: P.InstructionList) -> tuple[str, int, str]:
-    """What tells instruction lists apart: (run id, episode, digest)."""
-    return lst.run_id, lst.episode, lst.digest
-
-
-class ListCandidates:
-    """Instruction lists heard on `instructions` and not yet bound to an episode, by (run id, episode,
-    digest). The bound is kept against a flood of spoofed lists: what goes first is a list of another run
-    than the observations' (kept at all only for an env that restarts: its first list may come before its
-    first observation), then the list for the furthest episode, then the oldest; the env's real list for the
-    next episode, published just before that episode's first observation, is the last to go."""
-
-    def __init__(self, limit: int = KEEP_LISTS):
-        self.limit = limit
-        self.lists: dict[tuple[str, int, str], tuple[int, P.InstructionList]] = {}  # key -> (arrival, list)
-        self._arrival = itertools.count()
-
-    def __len__(self):
-        return len(self.lists)
-
-    def __contains__(self, key) -> bool:
-        return key in self.lists
-
-    def add(self, lst: P.InstructionList, run_id: str | None, episode: int | None) -> P.InstructionList | None:
-        """Keep `lst` (the observations followed are of `run_id`, in `episode`); the list given up for the
-        bound, if one is (it may be `lst` itself)."""
-        self.lists[list_key(lst)] = (next(self._arrival), lst)
-        if len(self.lists) <= self.limit:
-            return None
-
-        def worth(item):  # higher: keep
-            (run, e, _), (arrival, _) = item
-            ours = run == run_id
-            return ours, -(e - episode) if ours and episode is not None else 0, arrival
-
-        key, (_, dropped) = min(self.lists.items(), key=worth)
-        del self.lists[key]
-        return dropped
-
-    def bind(self, run_id: str, episode: int, digest: str):
-        """At an observation of (run_id, episode) naming `digest`: the episode's list (or None, not heard
-        yet), and [(list, kind, reason)] of the lists that this observation rules out: the same run's lists
-        for earlier episodes (stale), and every other list for this episode or an earlier one (mismatched)."""
-        found, ruled_out = None, []
-        for key, (_, lst) in list(self.lists.items()):
-            run, e, d = key
-            if key == (run_id, episode, digest):
-                found = lst
-            elif e > episode:
-                continue
-            elif run == run_id and e < episode:
-                ruled_out.append((lst, "stale", f"episode {e} (current episode {episode})"))
-            elif run != run_id:
-                ruled_out.append((lst, "mismatched", f"episode {e}: run id {run}, the observations' is {run_id}"))
-            else:
-                ruled_out.append((lst, "mismatched", f"episode {e}: digest {d}, the observations' is {digest}"))
-            del self.lists[key]
-        return found, ruled_out
+from hcrl_ros.rounds.episodes import Seen
+from hcrl_ros.rounds.meta import KEEP_LISTS, MetaRounds
+from hcrl_ros.rounds.policies import META_POLICIES, WorldPolicies, make_meta_policy
 
 
 class MetaControllerNode(RoundNode):
@@ -116,7 +49,7 @@ class MetaControllerNode(RoundNode):
         super().__init__("meta_controller", **kwargs)
         self.policy_name = declare(
             self, "policy", "scripted", "scripted: follows the instruction list (see enemy_aware); learned: a "
-            "trained MetaController (see checkpoint); hcrl_ros/ros/policies.py", choices=sorted(META_POLICIES))
+            "trained MetaController (see checkpoint); hcrl_ros/rounds/policies.py", choices=sorted(META_POLICIES))
         values = {"enemy_aware": declare(self, "enemy_aware", True, "scripted policy: interrupt for a nearby "
                                          "enemy (3D: green block) as the Near-Optimal expert does (false: "
                                          "Shortest-Path)"),
@@ -134,33 +67,20 @@ class MetaControllerNode(RoundNode):
         decide_early = declare(self, "decide_early", True, "a policy that ignores the termination decides and "
                                "publishes as soon as the observation arrives, without waiting for the termination")
         # one policy per world of the observations (Observation.world): the 2D one now, a 3D one when needed
-        self.world_policies = WorldPolicies(lambda world: make_meta_policy(self.policy_name, values, world))
-        self.policy = self.world_policies.get("original")
+        policies = WorldPolicies(lambda world: make_meta_policy(self.policy_name, values, world))
+        self.core = MetaRounds(policies.get, self.reject, self.get_logger(), answer_early=decide_early,
+                               max_batch=max_batch)
 
         self.subtask_pub = self.create_publisher(M.SubtaskArguments, SUBTASK_TOPIC, ROUND_QOS)
-        self.round_publishers = (self.subtask_pub,)
+        self.subtask_batch_pub = self.create_publisher(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, ROUND_QOS)
         self.create_subscription(M.InstructionList, INSTRUCTIONS_TOPIC, self._on_instructions, LATCHED_READER_QOS)
         self.create_subscription(M.Observation, OBSERVATION_TOPIC, self._on_observation, ROUND_QOS)
         self.create_subscription(M.Termination, TERMINATION_TOPIC, self._on_termination, ROUND_QOS)
         # a batched env's rounds (docs/design.md §2, "Batched rounds"): one answer message per batch
-        self.subtask_batch_pub = self.create_publisher(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, ROUND_QOS)
         self.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, self._on_observation_batch, ROUND_QOS)
         self.create_subscription(M.TerminationBatch, TERMINATION_BATCH_TOPIC, self._on_termination_batch, ROUND_QOS)
-        self.batch_pending: dict[tuple[int, int], P.TerminationInfo] = {}  # batch terminations before their round
-        self._answers = RoundAnswers(SUBTASK_BATCH, M.SubtaskArgumentsBatch)
-
-        self.candidates = ListCandidates(KEEP_LISTS * max_batch)
-        self.list: P.InstructionList | None = None  # the current episode's, bound by the observations
-        self.pending: dict[tuple[int, int], P.TerminationInfo] = {}
-        self.current: tuple[int, int] | None = None
-        self.obs = self.info = self.termination = None
-        self.done = self.answered = False
-        self.policy_list: tuple[str, int, str] | None = None  # (run id, episode, digest) the policy was reset for
-        self.last: P.SubtaskDecision | None = None
-        self.episodes = 0
-        self._msg = M.SubtaskArguments()
-        # answer without the termination (only for a policy that ignores it): a hop off the round's critical path
-        self.early = decide_early and not getattr(self.policy, "uses_termination", True)
+        self.batched = False   # whether the observations followed come on the batch topics
+        self._round_msg = None  # the current round's answers as one message (published again on a re-send)
         self.get_logger().info(f"meta controller ready: policy={self.policy_name} "
                                f"enemy_aware={values['enemy_aware']}")
 
@@ -171,234 +91,80 @@ class MetaControllerNode(RoundNode):
         except C.Rejected as err:
             self.reject("instructions", "invalid", f"episode {msg.episode}: {err}")
             return
-        key = list_key(lst)
-        if key in self.candidates or (self.list is not None and key == list_key(self.list)):
-            self.reject("instructions", "duplicate", f"episode {lst.episode} (run {lst.run_id}, digest {lst.digest})")
-            return
-        episode = self.current[0] if self.current is not None else None
-        # not decidable yet: before any observation, for a later episode, or another run's (an env restarting)
-        if lst.run_id != self.run_id or episode is None or lst.episode > episode:
-            dropped = self.candidates.add(lst, self.run_id, episode)
-            if dropped is not None:
-                self.reject("instructions", "out_of_order",
-                            f"episode {dropped.episode} (run {dropped.run_id}): more than {self.candidates.limit} "
-                            f"lists waiting for their episode")
-            lane = self.lanes.get(lst.episode) if lst.run_id == self.run_id else None
-            if lane is not None and lane.list is None and dropped is not lst:  # a batch episode waited for it
-                self._bind_lanes([lane])
-                self._try_answer_batch()
-        elif lst.episode < episode:
-            self.reject("instructions", "stale", f"episode {lst.episode} (current episode {episode})")
-        elif self.list is None and lst.digest == self.info.instructions_digest:
-            self.list = lst
-            self._try_answer()
-        else:
-            self.reject("instructions", "mismatched", f"episode {lst.episode}: digest {lst.digest}, the "
-                                                      f"observations' is {self.info.instructions_digest}")
-
-    def on_new_run(self) -> None:
-        self.pending.clear()  # terminations of the run followed before
-
-    def _resend_answer(self) -> None:
-        if self.answered:
-            self._resend(self.subtask_pub, self._msg)
+        self._publish(self.core.on_instructions(lst))
 
     def _on_observation(self, msg) -> None:
-        grid = self.accept_observation(msg, on_duplicate=self._resend_answer)
-        if grid is None:
-            return
-        key = (msg.episode, msg.step)
-        if self.current is None or key[0] != self.current[0]:
-            self.episodes += 1
-        self.current, self.obs, self.info = key, grid, C.observation_info(msg)
-        if self.list is None or list_key(self.list) != (self.run_id, key[0], self.info.instructions_digest):
-            self.list, ruled_out = self.candidates.bind(self.run_id, key[0], self.info.instructions_digest)
-            for lst, kind, reason in ruled_out:
-                self.reject("instructions", kind, reason)
-        self.done, self.answered = self.info.done, False
-        self.termination = self.pending.pop(key, None)
-        for early in [k for k in self.pending if k < key]:  # kept for a round that never came
-            del self.pending[early]
-            self.reject("termination", "stale", f"episode {early[0]} step {early[1]} (kept early; now {key})")
-        self._try_answer()
-
-    def _on_termination(self, msg) -> None:
-        key = (msg.episode, msg.step)
-        try:
-            term = C.termination_from_msg(msg, self.spec)
-        except C.Rejected as err:
-            self.reject("termination", "invalid", f"episode {key[0]} step {key[1]}: {err}")
-            return
-        if key == self.current:
-            # (answered without it is fine: an early answer does not wait for the termination)
-            if self.termination is not None or self.done or (self.answered and not self.early):
-                self.reject("termination", "duplicate", f"episode {key[0]} step {key[1]}")
-                if self.answered:
-                    self._resend(self.subtask_pub, self._msg)
-                return
-            self.hop["termination"].add(self.age(msg.header.stamp))
-            self.termination = term
-            self._try_answer()
-            return
-        kind = classify_next(key, self.current)
-        if kind == "ok" and self.current is not None and key[0] > self.current[0] + 1:
-            kind = "out_of_order"  # an early termination answers the next observation: (e, s + 1) or (e + 1, 0)
-        if kind == "ok":  # ahead of its observation (topics are not ordered): keep it for that round
-            if key in self.pending:
-                self.reject("termination", "duplicate", f"episode {key[0]} step {key[1]} (early)")
-            elif len(self.pending) >= KEEP_PENDING:
-                self.reject("termination", "out_of_order", f"episode {key[0]} step {key[1]} (too many early)")
-            else:
-                self.hop["termination"].add(self.age(msg.header.stamp))
-                self.pending[key] = term
-            return
-        self.reject("termination", kind, f"episode {key[0]} step {key[1]} (current: {self.current})")
-
-    # ------------------------------------------------------------------ decision
-    def _try_answer(self) -> None:
-        if self.current is None or self.done or self.answered:
-            return
-        if self.termination is None and not self.early:
-            return
-        episode, step = self.current
-        lst = self.list
-        if lst is None:
-            return  # the episode's InstructionList has not arrived yet: answer when it does
-        if self.policy_list != list_key(lst):
-            self.policy.reset(lst)
-            self.policy_list = list_key(lst)
-        t0 = time.perf_counter()
-        d = self.policy.decide(self.obs, self.info, lst, self.termination)
-        self.compute["decide"].add(time.perf_counter() - t0)
-        if not (0 <= d.verb < len(VERBS) and 0 <= d.target < len(self.spec.targets)):
-            self.get_logger().error(f"policy {self.policy_name} gave subtask ({d.verb}, {d.target}) out of range")
-            return
-        self.answered, self.last = True, d
-        self.count_round()
-        self.publish_matched(self.subtask_pub, C.subtask_msg(episode, step, d, stamp=self.stamp(), msg=self._msg,
-                                                             spec=self.spec))
-
-    # ------------------------------------------------------------------ batched rounds
-    def _open_lane(self, lane) -> None:
-        lane.msg = M.SubtaskArguments()  # filled again each round
-        lane.list = lane.obs = lane.info = lane.termination = None
-        lane.answered = False
-        self.episodes += 1
-
-    def _bind_lanes(self, lanes) -> None:
-        """Give episodes of the batch their lists from the candidates (in episode order: binding one rules out
-        the candidates of earlier episodes, which are all bound by then)."""
-        for lane in sorted(lanes, key=lambda lane: lane.episode):
-            if lane.list is None and (self.run_id, lane.episode, lane.digest) in self.candidates:
-                lane.list, ruled_out = self.candidates.bind(self.run_id, lane.episode, lane.digest)
-                for lst, kind, reason in ruled_out:
-                    self.reject("instructions", kind, reason)
-
-    def _resend_batch_answer(self) -> None:
-        if self._answers:
-            self._resend(self.subtask_batch_pub, self._answers.resend)
+        self._observations([msg], "observation", msg.header.stamp)
 
     def _on_observation_batch(self, msg) -> None:
-        accepted = self.accept_observation_batch(msg, on_duplicate=self._resend_batch_answer,
-                                                 open_lane=self._open_lane)
-        if not accepted:
-            return
-        for lane, o, grid in accepted:
-            lane.obs, lane.info, lane.answered = grid, C.observation_info(o), False
-            lane.termination = self.batch_pending.pop(lane.current, None)
-        for lane, o, grid in accepted:  # the terminations kept for rounds that never came
-            for key in [k for k in self.batch_pending if k[0] == lane.episode and k < lane.current]:
-                del self.batch_pending[key]
-                self.reject("termination_batch", "stale", f"episode {key[0]} step {key[1]} (kept early)")
-        for key in [k for k in self.batch_pending if k[0] < self.lanes.max_episode and self.lanes.get(k[0]) is None]:
-            del self.batch_pending[key]
-            self.reject("termination_batch", "stale", f"episode {key[0]} step {key[1]} (kept early; episode over)")
-        self._bind_lanes([lane for lane, _, _ in accepted])
-        self._answers.start()
-        self._try_answer_batch()
+        elements = self.split_batch(OBSERVATION_BATCH, msg, "observation_batch")
+        if elements is not None:
+            self._observations(elements, "observation_batch", msg.header.stamp)
+
+    def _observations(self, elements, topic: str, stamp) -> None:
+        seen = [Seen(C.observation_info(o), o.world, lambda o=o: C.observation_from_msg(o)) for o in elements]
+        reply = self.core.on_observations(seen, topic)
+        if reply.new_round:
+            self.hop[topic].add(self.age(stamp))
+            self.batched, self._round_msg = topic == "observation_batch", None
+        self._publish(reply)
+
+    def _on_termination(self, msg) -> None:
+        self._terminations([msg], "termination", msg.header.stamp)
 
     def _on_termination_batch(self, msg) -> None:
-        topic = "termination_batch"
-        elements = self.split_batch(TERMINATION_BATCH, msg, topic)
-        if elements is None:
-            return
-        for t in elements:
-            key = (t.episode, t.step)
-            try:
-                term = C.termination_from_msg(t, self.spec)
-            except C.Rejected as err:
-                self.reject(topic, "invalid", f"episode {key[0]} step {key[1]}: {err}")
-                continue
-            lane = self.lanes.get(t.episode)
-            if lane is not None and key == lane.current:
-                if lane.termination is not None or lane.answered:
-                    self.reject(topic, "duplicate", f"episode {key[0]} step {key[1]}")
-                    continue
-                lane.termination = term
-                continue
-            # ahead of its observation batch (topics are not ordered): the next round of a known episode, or
-            # step 0 of a later one; kept for it (at most KEEP_PENDING per episode in flight)
-            ahead = (classify_next(key, lane.current) == "ok" and key[0] == lane.current[0] if lane is not None
-                     else t.step == 0 and t.episode > self.lanes.max_episode)
-            if not ahead:
-                if lane is not None:  # an earlier step (stale) or one further ahead (out_of_order)
-                    kind = classify_next(key, lane.current)
-                else:  # an episode that has ended, or a later one's step > 0
-                    kind = "stale" if t.episode <= self.lanes.max_episode else "out_of_order"
-                self.reject(topic, kind, f"episode {key[0]} step {key[1]} "
-                                         f"(current: {lane.current if lane is not None else None})")
-            elif key in self.batch_pending:
-                self.reject(topic, "duplicate", f"episode {key[0]} step {key[1]} (early)")
-            elif len(self.batch_pending) >= KEEP_PENDING * max(1, len(self.lanes)):
-                self.reject(topic, "out_of_order", f"episode {key[0]} step {key[1]} (too many early)")
-            else:
-                self.batch_pending[key] = term
-        self.hop[topic].add(self.age(msg.header.stamp))  # once per batch message
-        self._try_answer_batch()
+        elements = self.split_batch(TERMINATION_BATCH, msg, "termination_batch")
+        if elements is not None:
+            self._terminations(elements, "termination_batch", msg.header.stamp)
 
-    def _try_answer_batch(self) -> None:
-        """Answer, in one message, every episode of the batch that holds its observation, termination and list
-        and has no answer yet (all of them at once, unless some element was late or rejected)."""
-        ready = [lane for lane in self.lanes.by_episode.values()
-                 if lane.obs is not None and not lane.answered and lane.termination is not None
-                 and lane.list is not None]
-        if not ready:
+    def _terminations(self, elements, topic: str, stamp) -> None:
+        terminations = []
+        for t in elements:
+            try:
+                terminations.append(C.termination_from_msg(t, self.core.spec))
+            except C.Rejected as err:
+                self.reject(topic, "invalid", f"episode {t.episode} step {t.step}: {err}")
+        self.hop[topic].add(self.age(stamp))
+        self._publish(self.core.on_terminations(terminations, topic))
+
+    # ------------------------------------------------------------------ answers
+    def _publish(self, reply) -> None:
+        if reply.resend and self._round_msg is not None:
+            self._resend(self.subtask_batch_pub if self.batched else self.subtask_pub, self._round_msg)
+        if not reply.answers:
             return
-        policy = self.policy
-        t0 = time.perf_counter()
-        decisions = policy.decide_batch([lane.slot for lane in ready], np.stack([lane.obs for lane in ready]),
-                                        [lane.info for lane in ready], [lane.list for lane in ready],
-                                        [lane.termination for lane in ready], [lane.new for lane in ready])
-        self.compute["decide_batch"].add(time.perf_counter() - t0)
-        stamp = self.stamp()
-        answers = []
-        for lane, d in zip(ready, decisions):
-            if not (0 <= d.verb < len(VERBS) and 0 <= d.target < len(self.spec.targets)):
-                self.get_logger().error(f"policy {self.policy_name} gave subtask ({d.verb}, {d.target}) out of range")
-                continue
-            lane.answered, lane.new, self.last = True, False, d
-            answers.append(C.subtask_msg(*lane.current, d, msg=lane.msg, spec=self.spec))
-        out = self._answers.add(answers, stamp)
+        spec, stamp = self.core.spec, self.stamp()
         self.count_round()
-        new = [lane.episode for lane in ready if lane.current[1] == 0]
-        self.publish_matched(self.subtask_batch_pub, out, publishers=(self.subtask_batch_pub,),
-                             starts=min(new, default=None))
+        if not self.batched:
+            for a in reply.answers:
+                self._round_msg = C.subtask_msg(*a.key, a.decision, stamp=stamp, spec=spec)
+                self.publish_matched(self.subtask_pub, self._round_msg)
+            return
+        out = SUBTASK_BATCH.pack(M.SubtaskArgumentsBatch(), [C.subtask_msg(*a.key, a.decision, spec=spec)
+                                                             for a in reply.answers])
+        out.header.stamp = stamp
+        # a round's answers may come in several messages (an episode's list came late): a re-send holds all
+        if len(reply.answers) == len(self.core.round_answers):
+            self._round_msg = out
+        else:
+            self._round_msg = SUBTASK_BATCH.pack(M.SubtaskArgumentsBatch(), [
+                C.subtask_msg(*a.key, a.decision, spec=spec) for a in self.core.round_answers])
+            self._round_msg.header.stamp = stamp
+        starts = min((a.key[0] for a in reply.answers if a.key[1] == 0), default=None)
+        self.publish_matched(self.subtask_batch_pub, out, publishers=(self.subtask_batch_pub,), starts=starts)
 
     def status_line(self) -> str:
-        waiting = "-"
-        if self.current is not None and not (self.done or self.answered):
-            waiting = ("instructions" if self.list is None
-                       else "termination" if self.termination is None else "-")
-        sub = C.subtask_text(self.last.verb, self.last.target, self.spec) if self.last else "none"
-        return (f"episode {self.current[0] if self.current else '-'} step {self.current[1] if self.current else '-'}; "
-                f"episodes {self.episodes} rounds {self.rounds}; subtask {sub} "
-                f"(instruction {self.last.pointer if self.last else '-'}); waiting for {waiting}; "
-                f"ignored: {self.reject.summary()}")
+        current = max((e.current for e in self.core.followed.by_number.values()), default=None)
+        at = f"episode {current[0]} step {current[1]}" if current else "episode - step -"
+        return (f"{at}; episodes {self.core.episodes} rounds {self.rounds}; {self.core.last_text()}; "
+                f"waiting for {self.core.waiting_for()}; ignored: {self.reject.summary()}")
 
     def stats(self) -> dict:
         d = super().stats()
-        d.update(rounds=self.rounds, episodes=self.episodes, policy=self.policy_name,
-                 lists_waiting=len(self.candidates))
+        d["compute"]["decide"] = self.core.decide_time.as_dict()
+        d.update(rounds=self.rounds, episodes=self.core.episodes, policy=self.policy_name,
+                 run_id=self.core.followed.run_id, run_changes=self.core.followed.run_changes,
+                 lists_waiting=len(self.core.candidates))
         return d
 
 

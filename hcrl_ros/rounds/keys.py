@@ -1,5 +1,5 @@
 """How a round message's key (episode, step) stands to the round a party is in, and the counts of the messages
-it ignores (docs/design.md §2, "Round protocol").
+it ignores and the time its work takes (docs/design.md §2, "Round protocol").
 
   ok           the message it waits for
   duplicate    the key it already handled (a second copy)
@@ -72,3 +72,21 @@ class Ignored:
 
     def summary(self) -> str:
         return ", ".join(f"{k}={v}" for k, v in sorted(self.counts.items())) or "none"
+
+
+class LatencyStats:
+    """Running mean / max of a duration in seconds, reported in microseconds."""
+    __slots__ = ("n", "total", "max")
+
+    def __init__(self):
+        self.n, self.total, self.max = 0, 0.0, 0.0
+
+    def add(self, seconds: float) -> None:
+        self.n += 1
+        self.total += seconds
+        if seconds > self.max:
+            self.max = seconds
+
+    def as_dict(self) -> dict:
+        return {"n": self.n, "mean_us": round(1e6 * self.total / self.n, 1) if self.n else None,
+                "max_us": round(1e6 * self.max, 1) if self.n else None}

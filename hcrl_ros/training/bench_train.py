@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hcrl_ros.agents.precision import autocast, cpu_description, describe_precision, resolve_precision
+from hcrl_ros.precision import autocast, cpu_description, describe_precision, resolve_precision
 
 TRAINERS = ("subtask_distillation", "subtask_actor_critic", "meta_imitation", "meta_actor_critic", "flat")
 TARGET_RATIO = 0.8  # issue goal: a trainer at >= 0.8 of its bare network's rate

@@ -34,7 +34,7 @@ from hcrl_ros.training.meta import MetaTrainingConfig, instruction_world, teache
 from hcrl_ros.training.optim import (
     RecentEpisodes, RunClock, log_scalars, normalized_gae, open_writer, resume, start_run, update
 )
-from hcrl_ros.agents.precision import autocast
+from hcrl_ros.precision import autocast
 from hcrl_ros.training.run_options import FlatRunOptions
 from hcrl_ros.world.experts import near_optimal_subtasks, subtask_expert
 

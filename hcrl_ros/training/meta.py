@@ -41,7 +41,7 @@ from hcrl_ros.protocol import shift_towards
 from hcrl_ros.training.optim import (
     RecentEpisodes, RunClock, log_scalars, normalized_gae, open_writer, resume, start_run, update
 )
-from hcrl_ros.agents.precision import autocast
+from hcrl_ros.precision import autocast
 from hcrl_ros.training.run_options import MetaRunOptions
 from hcrl_ros.world.experts import near_optimal_subtasks
 from hcrl_ros.world.tasks import get_split

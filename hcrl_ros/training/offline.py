@@ -74,7 +74,7 @@ from hcrl_ros.world.objects import GRID_SIZE, LIST_DONE_REWARD, NUM_ACTIONS, NUM
 from hcrl_ros.world.tasks import SUBTASK_SETS
 from hcrl_ros.world.world import subtask_done
 from hcrl_ros.training.optim import log_scalars, open_writer, start_run, update
-from hcrl_ros.agents.precision import autocast
+from hcrl_ros.precision import autocast
 from hcrl_ros.training.run_options import OFFLINE_TARGETS, OfflineOptions
 
 _OBS_BITS = NUM_CHANNELS * GRID_SIZE * GRID_SIZE  # 1800 binary cells -> 225 bytes packed

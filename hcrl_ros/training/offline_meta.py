@@ -52,7 +52,7 @@ from hcrl_ros.training.meta import (
 )
 from hcrl_ros.training.offline import OfflineError, StepDataset, vtrace_losses
 from hcrl_ros.training.optim import log_scalars
-from hcrl_ros.agents.precision import autocast
+from hcrl_ros.precision import autocast
 from hcrl_ros.training.run_options import OfflineOptions
 from hcrl_ros.world.tasks import MAX_INSTRUCTIONS
 

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from hcrl_ros.agents.checkpoint import load_checkpoint
-from hcrl_ros.agents.precision import describe_precision, resolve_precision
+from hcrl_ros.precision import describe_precision, resolve_precision
 
 GRAD_CLIP_NORM = 40.0  # ours (the paper gives none): a bound for rare spikes, far above typical norms
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from hcrl_ros.options import option
-from hcrl_ros.agents.precision import PRECISIONS
+from hcrl_ros.precision import PRECISIONS
 
 OFFLINE_TARGETS = ("subtask", "meta")
 

@@ -44,7 +44,7 @@ from hcrl_ros.training.evaluation import episode_quota
 from hcrl_ros.training.optim import (
     RecentEpisodes, RunClock, actor_critic_terms, log_scalars, open_writer, start_run, update
 )
-from hcrl_ros.agents.precision import autocast
+from hcrl_ros.precision import autocast
 from hcrl_ros.training.run_options import SubtaskRunOptions
 
 

@@ -27,7 +27,7 @@ from hcrl_ros.agents.subtask_controller import TeacherBank
 from hcrl_ros.training.optim import (
     RecentEpisodes, RunClock, actor_critic_terms, log_scalars, open_writer, resume, start_run, update
 )
-from hcrl_ros.agents.precision import autocast
+from hcrl_ros.precision import autocast
 from hcrl_ros.training.run_options import TeacherRunOptions
 from hcrl_ros.training.subtask import SubtaskRollout, subtask_world
 from hcrl_ros.world.tasks import SEEN_SUBTASKS

@@ -62,7 +62,7 @@ def steps_to_face(cells: np.ndarray, colour: np.ndarray) -> np.ndarray:
 class SubtaskPlanner:
     """Actions for given subtasks from state arrays: the shortest plan to face a block of the subtask's colour,
     then no-op (`Visit`), pick up or transform. Keeps each row's plan while its map and colour stay the same.
-    One implementation for the batched experts and the ROS subtask expert (hcrl_ros/ros/policies.py)."""
+    One implementation for the batched experts and the ROS subtask expert (hcrl_ros/rounds/policies.py)."""
 
     def __init__(self, num_rows: int):
         self._dist = np.full((num_rows, G, G, NUM_YAWS), UNREACHABLE, dtype=np.int32)

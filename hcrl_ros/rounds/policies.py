@@ -2,8 +2,10 @@
 
 A meta-controller policy decides subtask arguments from (observation, instruction list, termination of the
 subtask in force); a subtask-controller policy gives the termination of the subtask in force and an action
-for a subtask. Both see NumPy arrays of batch size 1 and plain values, never messages, so the same objects
-run in-process (tests, benchmarks) and in the nodes.
+for a subtask. Both see NumPy arrays and plain values, never messages, so the same objects run in-process
+(tests, benchmarks) and in the nodes. A meta policy decides for a batch of episodes (one, for the single
+protocol); a subtask policy answers one episode (`termination`, `act`) or a batch (`termination_batch`,
+`act_batch`).
 
 Adding a policy is one function:
 
@@ -40,7 +42,8 @@ from typing import Callable, Protocol
 import numpy as np
 
 from hcrl_ros.protocol import InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo, shift_towards
-from hcrl_ros.agents.precision import autocast, resolve_precision
+from hcrl_ros.precision import autocast, resolve_precision
+from hcrl_ros.rounds.spec import Rejected, world_spec
 from hcrl_ros.world.experts import (
     NEAR_OPTIMAL_ENEMY_RADIUS, NEAR_OPTIMAL_MIN_STEPS_LEFT, CostToGoCache, events_from_observations,
     scripted_subtasks, subtask_expert,
@@ -79,47 +82,34 @@ class MetaPolicy(Protocol):
     # and publish the moment the termination does (the round's critical path then skips the decision).
     uses_termination: bool
 
-    def reset(self, instructions: InstructionList) -> None:
-        """A new episode begins with this instruction list."""
-
-    def decide(self, obs: np.ndarray, info: ObservationInfo, instructions: InstructionList,
-               termination: TerminationInfo) -> SubtaskDecision:
-        """Subtask arguments g_t for observation s_t ([18, 10, 10] uint8), given the termination b_t of the
-        subtask in force g_{t-1}."""
+    def decide(self, slots: list[int], observations: list, infos: list[ObservationInfo],
+               lists: list[InstructionList], terminations: list[TerminationInfo],
+               new: np.ndarray) -> list[SubtaskDecision]:
+        """Subtask arguments g_t for n episodes: slot k's observation s_t ([18, 10, 10] uint8 in 2D, an
+        Observation3D in 3D), given the termination b_t of the subtask in force g_{t-1}. A slot keys what the
+        policy carries across an episode's steps (the round core gives each episode in flight one);
+        new [n] bool marks an episode's first decision (its slot starts afresh)."""
 
 
 class SubtaskPolicy(Protocol):
+    """Answers n episodes at once (one, for the single protocol): one forward pass or one array computation
+    for all. prev_obs / obs: lists of n observations (an episode's first step repeats its observation);
+    verb, target [n] int64 (-1: no subtask in force); prev_action [n] int64 (-1: none)."""
     # True: act() is a pure function of (obs, subtask), so the node may compute the action for the subtask
     # in force while the meta controller decides, and use it if the meta keeps that subtask.
     deterministic: bool
 
-    def reset(self) -> None:
-        """A new episode begins."""
+    def termination(self, prev_obs: list, obs: list, prev_action: np.ndarray, verb: np.ndarray,
+                    target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(probability [n] float64, terminated [n] bool) that each subtask in force is finished in `obs`,
+        reached from `prev_obs` by `prev_action` (rows without a subtask in force: 0, False)."""
 
-    def termination(self, prev_obs: np.ndarray | None, obs: np.ndarray, prev_action: int | None,
-                    subtask: tuple[int, int]) -> tuple[float, bool]:
-        """(probability, terminated) that `subtask` is finished in `obs`, reached from `prev_obs` by
-        `prev_action` (None at an episode's first step)."""
+    def act(self, prev_obs: list, obs: list, verb: np.ndarray,
+            target: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(action [n], its probability [n] float64, the distributions [n, actions] or None)."""
 
-    def act(self, prev_obs: np.ndarray | None, obs: np.ndarray,
-            subtask: tuple[int, int]) -> tuple[int, float, tuple[float, ...]]:
-        """(action, its probability, the full distribution or ()) for `subtask` in `obs` (`prev_obs`: the
-        step before, None at an episode's first step)."""
-
-    # Optional, for a policy that is not deterministic: prepare(prev_obs, obs, subtask) does the pure part of
-    # act() ahead (no random draw), while the meta controller decides.
-
-
-# Batched rounds (the env's batch > 1, docs/design.md §2): the 2D policies also answer n episodes at once,
-# one forward pass (or one array computation) for all of them. Each episode has a *slot* (a small integer the
-# node gives it while the episode runs) that keys what the policy carries across its steps:
-#   meta     decide_batch(slots [n], obs [n, 18, 10, 10], infos, lists, terminations, new [n] bool)
-#                -> [SubtaskDecision] (new: the episode's first decision; its slot starts afresh)
-#   subtask  termination_batch(prev_obs [n], obs [n], prev_action [n] (-1: none), verb [n], target [n]
-#                (-1: no subtask in force)) -> (probability [n], terminated [n] bool)
-#            act_batch(prev_obs [n], obs [n], verb [n], target [n]) -> (action [n], probability [n],
-#                distributions [n, 13] or None)
-# (prev_obs: the previous observations, an episode's first step repeating its observation.)
+    # Optional, for a policy that is not deterministic: prepare(prev_obs, obs, verb, target) does the pure
+    # part of act() ahead (no random draw), while the meta controller decides.
 
 
 META_POLICIES: dict[str, Callable[[PolicyParams], MetaPolicy]] = {}
@@ -156,6 +146,32 @@ def make_subtask_policy(name: str, values: dict | None = None, world: str = "ori
     return _make(SUBTASK_POLICIES, "subtask controller", name, values, world)
 
 
+class WorldPolicies:
+    """A controller's policy for each world of the observations it follows (Observation.world): made by
+    `make(world)` on the first observation of that world (the 2D one at once, so that a bad parameter stops
+    the node at its start); a world it has none for (a learned policy in the 3D world) rejects the observation
+    with the policy's reason."""
+
+    def __init__(self, make: Callable[[str], object]):
+        self.make = make
+        self._made: dict[str, object] = {}
+        self.get("original")
+
+    def get(self, world: str):
+        family = world_spec(world).name
+        if family not in self._made:
+            try:
+                self._made[family] = self.make(world)
+            except ValueError as err:  # PolicyError, or a checkpoint's error
+                if not self._made:
+                    raise  # at start: the node's parameters are wrong
+                self._made[family] = Rejected(str(err))
+        policy = self._made[family]
+        if isinstance(policy, Rejected):
+            raise policy
+        return policy
+
+
 def _no_learned_3d(params: PolicyParams) -> None:
     if params.world == WORLD_3D:
         raise PolicyError(f"policy {params.name!r}: no learned controller of the 3D world exists yet (use the "
@@ -177,41 +193,27 @@ class ScriptedMeta:
     def __init__(self, enemy_radius: int | None, min_steps_left: int = NEAR_OPTIMAL_MIN_STEPS_LEFT):
         self.enemy_radius = enemy_radius
         self.min_steps_left = min_steps_left
-        self._last: tuple[int, int] | None = None
-        self._pointer = 0
-        self._slots: dict[int, tuple] = {}  # decide_batch: slot -> (last subtask, pointer)
+        self._slots: dict[int, tuple] = {}  # slot -> (last subtask, pointer)
 
-    def reset(self, instructions: InstructionList) -> None:
-        self._last, self._pointer = None, 0
-
-    def decide(self, obs, info, instructions, termination) -> SubtaskDecision:
-        pointer = min(info.current_instruction, len(instructions) - 1)
-        subtask = self._subtask(obs, info, instructions, pointer)
-        d, self._last, self._pointer = _scripted_decision(subtask, pointer, instructions, self._last, self._pointer)
-        return d
-
-    def decide_batch(self, slots, obs, infos, lists, terminations, new) -> list[SubtaskDecision]:
-        """`decide` for n episodes (2D world), scripted_subtasks once for all; each slot's last decision kept."""
-        carried = self._slots
+    def decide(self, slots, observations, infos, lists, terminations, new) -> list[SubtaskDecision]:
         pointers = [min(info.current_instruction, len(lst) - 1) for info, lst in zip(infos, lists)]
-        verb, target = scripted_subtasks(
-            obs, np.array([lst.kinds[p] for lst, p in zip(lists, pointers)]),
-            np.array([lst.objects[p] for lst, p in zip(lists, pointers)]), self.enemy_radius,
-            np.array([lst.max_steps - info.step for lst, info in zip(lists, infos)]), self.min_steps_left)
+        subtasks = self._subtasks(slots, observations, infos, lists, pointers)
         out = []
         for k, slot in enumerate(slots):
-            last, pointer = (None, 0) if new[k] else carried[slot]
-            d, last, pointer = _scripted_decision((int(verb[k]), int(target[k])), pointers[k], lists[k], last,
-                                                  pointer)
-            carried[slot] = (last, pointer)
+            last, pointer = (None, 0) if new[k] else self._slots[slot]
+            d, last, pointer = _scripted_decision(subtasks[k], pointers[k], lists[k], last, pointer)
+            self._slots[slot] = (last, pointer)
             out.append(d)
         return out
 
-    def _subtask(self, obs, info, instructions, pointer: int) -> tuple[int, int]:
+    def _subtasks(self, slots, observations, infos, lists, pointers) -> list[tuple[int, int]]:
+        """The subtask of each episode's current instruction, or the enemy to transform first (one
+        scripted_subtasks for all)."""
         verb, target = scripted_subtasks(
-            obs[None], instructions.kinds[pointer:pointer + 1], instructions.objects[pointer:pointer + 1],
-            self.enemy_radius, np.array([instructions.max_steps - info.step]), self.min_steps_left)
-        return int(verb[0]), int(target[0])
+            np.stack(observations), np.array([lst.kinds[p] for lst, p in zip(lists, pointers)]),
+            np.array([lst.objects[p] for lst, p in zip(lists, pointers)]), self.enemy_radius,
+            np.array([lst.max_steps - info.step for lst, info in zip(lists, infos)]), self.min_steps_left)
+        return list(zip(verb.tolist(), target.tolist()))
 
 
 def _scripted_decision(subtask, pointer: int, instructions, last, last_pointer):
@@ -226,18 +228,24 @@ def _scripted_decision(subtask, pointer: int, instructions, last, last_pointer):
 
 class ScriptedMeta3D(ScriptedMeta):
     """The 3D world's: the current instruction's (verb, colour); with `green_aware`, [transform, green] where
-    the Near-Optimal expert interrupts (world3d/experts.py GreenInterrupt), from the observation's map."""
+    the Near-Optimal expert interrupts (world3d/experts.py GreenInterrupt, one per slot: it keeps the slot's
+    planned map), from the observation's map."""
 
     def __init__(self, green_aware: bool):
         super().__init__(None)
-        self.interrupt = GreenInterrupt(1) if green_aware else None
+        self.green_aware = green_aware
+        self._interrupts: dict[int, GreenInterrupt] = {}
 
-    def _subtask(self, obs, info, instructions, pointer: int) -> tuple[int, int]:
-        verb, colour = instructions.kinds[pointer:pointer + 1], instructions.objects[pointer:pointer + 1]
-        if self.interrupt is not None:
-            verb, colour = self.interrupt.choose(obs.cells[None], obs.agent[None], np.array([obs.yaw]),
-                                                 np.array([instructions.max_steps - info.step]), verb, colour)
-        return int(verb[0]), int(colour[0])
+    def _subtasks(self, slots, observations, infos, lists, pointers) -> list[tuple[int, int]]:
+        out = []
+        for slot, obs, info, lst, p in zip(slots, observations, infos, lists, pointers):
+            verb, colour = lst.kinds[p:p + 1], lst.objects[p:p + 1]
+            if self.green_aware:
+                interrupt = self._interrupts.setdefault(slot, GreenInterrupt(1))
+                verb, colour = interrupt.choose(obs.cells[None], obs.agent[None], np.array([obs.yaw]),
+                                                np.array([lst.max_steps - info.step]), verb, colour)
+            out.append((int(verb[0]), int(colour[0])))
+        return out
 
 
 @meta_policy("scripted")
@@ -256,34 +264,20 @@ _ONE = np.ones(1, dtype=np.int64)
 
 class ExpertSubtask:
     """Shortest-path actions for the subtask; the termination oracle (probability 0 or 1). Its cost-to-go maps
-    are cached (an episode's map is fixed and its targets seldom move) and dropped at each episode."""
+    are cached (an episode's map is fixed and its targets seldom move; the cache is exact and bounded)."""
     deterministic = True
 
     def __init__(self):
         self.plan = CostToGoCache()
-        self.batch_plan = CostToGoCache()  # act_batch's: the batch's episodes' maps, row by row
 
-    def reset(self) -> None:
-        self.plan = CostToGoCache()
-
-    def termination(self, prev_obs, obs, prev_action, subtask) -> tuple[float, bool]:
-        if prev_obs is None or prev_action is None:
-            return 0.0, False
-        visited, picked, transformed = events_from_observations(prev_obs[None], obs[None], _ONE * prev_action)
-        done = bool(subtask_done(_ONE * subtask[0], _ONE * subtask[1], visited, picked, transformed)[0])
-        return (1.0 if done else 0.0), done
-
-    def act(self, prev_obs, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
-        action, _ = subtask_expert(obs[None], _ONE * subtask[0], _ONE * subtask[1], self.plan)
-        return int(action[0]), 1.0, ()
-
-    def termination_batch(self, prev_obs, obs, prev_action, verb, target):
-        visited, picked, transformed = events_from_observations(prev_obs, obs, np.maximum(prev_action, 0))
+    def termination(self, prev_obs, obs, prev_action, verb, target):
+        visited, picked, transformed = events_from_observations(np.stack(prev_obs), np.stack(obs),
+                                                                np.maximum(prev_action, 0))
         done = subtask_done(verb, target, visited, picked, transformed) & (prev_action >= 0) & (verb >= 0)
         return done.astype(np.float64), done
 
-    def act_batch(self, prev_obs, obs, verb, target):
-        action, _ = subtask_expert(obs, verb, target, self.batch_plan)
+    def act(self, prev_obs, obs, verb, target):
+        action, _ = subtask_expert(np.stack(obs), verb, target, self.plan)
         return action, np.ones(len(action)), None
 
 
@@ -295,21 +289,20 @@ class ExpertSubtask3D:
     def __init__(self):
         self.planner = SubtaskPlanner(1)
 
-    def reset(self) -> None:
-        pass
+    def termination(self, prev_obs, obs, prev_action, verb, target):
+        done = np.zeros(len(obs), dtype=bool)
+        for k, (p, o) in enumerate(zip(prev_obs, obs)):
+            if prev_action[k] < 0 or verb[k] < 0:
+                continue
+            events = world3d.events_from_states(p.cells[None], p.agent[None], np.array([p.yaw]),
+                                                prev_action[k:k + 1], o.cells[None], o.agent[None], np.array([o.yaw]))
+            done[k] = world3d.subtask_done(verb[k:k + 1], target[k:k + 1], *events)[0]
+        return done.astype(np.float64), done
 
-    def termination(self, prev_obs, obs, prev_action, subtask) -> tuple[float, bool]:
-        if prev_obs is None or prev_action is None:
-            return 0.0, False
-        events = world3d.events_from_states(prev_obs.cells[None], prev_obs.agent[None], np.array([prev_obs.yaw]),
-                                            _ONE * prev_action, obs.cells[None], obs.agent[None], np.array([obs.yaw]))
-        done = bool(world3d.subtask_done(_ONE * subtask[0], _ONE * subtask[1], *events)[0])
-        return (1.0 if done else 0.0), done
-
-    def act(self, prev_obs, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
-        action = self.planner.act(obs.cells[None], obs.agent[None], np.array([obs.yaw]), _ONE * subtask[0],
-                                  _ONE * subtask[1])
-        return int(action[0]), 1.0, ()
+    def act(self, prev_obs, obs, verb, target):
+        action = np.array([self.planner.act(o.cells[None], o.agent[None], np.array([o.yaw]), verb[k:k + 1],
+                                            target[k:k + 1])[0] for k, o in enumerate(obs)], dtype=np.int64)
+        return action, np.ones(len(action)), None
 
 
 @subtask_policy("expert")
@@ -320,13 +313,12 @@ def _expert(params: PolicyParams) -> SubtaskPolicy:
 # ---------------------------------------------------------------- learned subtask controller
 class LearnedSubtask:
     """A trained hcrl_ros.agents.SubtaskController: the subtask controller's half of
-    hcrl_ros.agents.hierarchical's step at batch size 1 (termination b_t = [beta >= 0.5], an action sampled
-    from pi), on the last two observations (an episode's first step repeats its observation, as in
-    training). With a separate termination network the termination runs it alone, and the policy's logits
-    are computed by `prepare` (the node calls it while the meta controller decides) or at the action; they
-    are kept for the last (observations, subtask), so the action for a kept subtask only samples. Inputs go
-    through preallocated tensors, under torch.inference_mode; in float32 both passes run as TorchScript traces
-    (`_traced`)."""
+    hcrl_ros.agents.hierarchical's step (termination b_t = [beta >= 0.5], an action sampled from pi), on the
+    last two observations (an episode's first step repeats its observation, as in training). With a separate
+    termination network the termination runs it alone, and the policy's logits are computed by `prepare` (the
+    node calls it while the meta controller decides) or at the action; they are kept for the last inputs, so
+    the action for a kept subtask only samples. A single episode (n = 1, the single protocol) goes through
+    preallocated tensors and, in float32, TorchScript traces (`_traced`); n > 1 through one eager pass."""
     deterministic = False
 
     def __init__(self, model, seed: int = 0, precision: str = "fp32"):
@@ -334,12 +326,12 @@ class LearnedSubtask:
 
         self.torch = torch
         self.model = model.eval()
-        self.precision = precision  # hcrl_ros/agents/precision.py
+        self.precision = precision  # hcrl_ros/precision.py
         self.generator = torch.Generator().manual_seed(seed)
-        self._prev, self._obs = torch.zeros((1, 18, 10, 10), dtype=torch.uint8), torch.zeros((1, 18, 10, 10),
-                                                                                               dtype=torch.uint8)
+        self._prev, self._obs = (torch.zeros((1, 18, 10, 10), dtype=torch.uint8),
+                                 torch.zeros((1, 18, 10, 10), dtype=torch.uint8))
         self._verb, self._target = torch.zeros(1, dtype=torch.long), torch.zeros(1, dtype=torch.long)
-        self._logits = None  # ((prev_obs, obs, subtask), logits [1, 13] float32) of the last policy pass
+        self._logits = None  # (inputs' identity, logits [n, 13] float32) of the last policy pass
         self._policy_pass, self._termination_pass = model.policy_logits, model.termination_logit
         if resolve_precision(precision) == "fp32":  # a trace would fix bf16 autocast's casts in the graph
             example = (self._prev, self._obs), self._verb, self._target
@@ -347,77 +339,63 @@ class LearnedSubtask:
             if model.config.separate_termination:
                 self._termination_pass = _traced(model, "termination_logit", example)
 
-    def reset(self) -> None:
-        self._logits = None
-
-    def _inputs(self, prev_obs, obs, subtask):
-        """The model's inputs, copied into the preallocated tensors (the grids are read-only message buffers)."""
-        self._prev.numpy()[0] = obs if prev_obs is None else prev_obs
-        self._obs.numpy()[0] = obs
-        self._verb[0], self._target[0] = subtask
-        return (self._prev, self._obs), self._verb, self._target
-
-    def termination(self, prev_obs, obs, prev_action, subtask) -> tuple[float, bool]:
-        torch, model = self.torch, self.model
-        with torch.inference_mode(), autocast(self.precision):
-            inputs = self._inputs(prev_obs, obs, subtask)
-            if model.config.separate_termination:
-                logit = self._termination_pass(*inputs)
-            else:  # one pass gives both: keep its logits for the action
-                out = model(*inputs)
-                logit = out.termination_logit
-                self._logits = ((prev_obs, obs, subtask), out.logits.float())
-            return float(torch.sigmoid(logit.float())[0]), bool(logit[0] >= 0)
-
-    def prepare(self, prev_obs, obs, subtask) -> None:
-        """The policy's logits for `subtask` in `obs`, ahead of act() (a pure computation: no random draw)."""
-        self._policy_logits(prev_obs, obs, subtask)
-
-    def _policy_logits(self, prev_obs, obs, subtask):
-        if self._logits is not None:
-            (p, o, g), logits = self._logits
-            if p is prev_obs and o is obs and g == subtask:
-                return logits
-        with self.torch.inference_mode(), autocast(self.precision):
-            logits = self._policy_pass(*self._inputs(prev_obs, obs, subtask)).float()
-        self._logits = ((prev_obs, obs, subtask), logits)
-        return logits
-
-    def _batch_inputs(self, prev_obs, obs, verb, target):
+    def _inputs(self, prev_obs, obs, verb, target):
+        """The model's inputs: for one episode copied into the preallocated tensors (the grids are read-only
+        message buffers), for n stacked; rows without a subtask in force ask for subtask 0 (masked after)."""
         torch = self.torch
-        return ((torch.from_numpy(np.ascontiguousarray(prev_obs)), torch.from_numpy(np.ascontiguousarray(obs))),
+        if len(obs) == 1:
+            self._prev.numpy()[0], self._obs.numpy()[0] = prev_obs[0], obs[0]
+            self._verb[0], self._target[0] = max(int(verb[0]), 0), max(int(target[0]), 0)
+            return (self._prev, self._obs), self._verb, self._target
+        return ((torch.from_numpy(np.stack(prev_obs)), torch.from_numpy(np.stack(obs))),
                 torch.from_numpy(np.maximum(verb, 0)), torch.from_numpy(np.maximum(target, 0)))
 
-    def termination_batch(self, prev_obs, obs, prev_action, verb, target):
-        """One pass of the termination for n episodes (rows without a subtask in force: 0, not terminated)."""
-        torch = self.torch
-        with torch.inference_mode(), autocast(self.precision):
-            logit = self.model.termination_logit(*self._batch_inputs(prev_obs, obs, verb, target)).float()
-        in_force = torch.from_numpy(verb >= 0)
-        probability = torch.where(in_force, torch.sigmoid(logit), torch.zeros_like(logit))
-        return probability.numpy().astype(np.float64), (in_force & (logit >= 0)).numpy()
+    @staticmethod
+    def _identity(prev_obs, obs, verb, target) -> tuple:
+        return tuple(map(id, prev_obs)), tuple(map(id, obs)), tuple(verb.tolist()), tuple(target.tolist())
 
-    def act_batch(self, prev_obs, obs, verb, target):
-        """One policy pass for n episodes, actions sampled (as `act`)."""
+    def termination(self, prev_obs, obs, prev_action, verb, target):
+        torch, model = self.torch, self.model
+        in_force = verb >= 0
+        if not in_force.any():
+            return np.zeros(len(obs)), np.zeros(len(obs), dtype=bool)
+        with torch.inference_mode(), autocast(self.precision):
+            inputs = self._inputs(prev_obs, obs, verb, target)
+            if len(obs) == 1 and model.config.separate_termination:
+                logit = self._termination_pass(*inputs)
+            elif len(obs) == 1:  # one pass gives both: keep its logits for the action
+                out = model(*inputs)
+                logit = out.termination_logit
+                self._logits = (self._identity(prev_obs, obs, verb, target), out.logits.float())
+            else:
+                logit = model.termination_logit(*inputs)
+            logit = logit.float()
+            probability = torch.sigmoid(logit).numpy().astype(np.float64)
+        return np.where(in_force, probability, 0.0), in_force & (logit >= 0).numpy()
+
+    def prepare(self, prev_obs, obs, verb, target) -> None:
+        """The policy's logits for the subtasks in `obs`, ahead of act() (a pure computation: no random draw)."""
+        self._policy_logits(prev_obs, obs, verb, target)
+
+    def _policy_logits(self, prev_obs, obs, verb, target):
+        identity = self._identity(prev_obs, obs, verb, target)
+        if self._logits is not None and self._logits[0] == identity:
+            return self._logits[1]
+        policy_pass = self._policy_pass if len(obs) == 1 else self.model.policy_logits
+        with self.torch.inference_mode(), autocast(self.precision):
+            logits = policy_pass(*self._inputs(prev_obs, obs, verb, target)).float()
+        self._logits = (identity, logits)
+        return logits
+
+    def act(self, prev_obs, obs, verb, target):
         from hcrl_ros.agents.hierarchical import sample_action
 
-        torch = self.torch
-        with torch.inference_mode(), autocast(self.precision):
-            logits = self.model.policy_logits(*self._batch_inputs(prev_obs, obs, verb, target)).float()
-        with torch.inference_mode():
+        logits = self._policy_logits(prev_obs, obs, verb, target)
+        with self.torch.inference_mode():
             action = sample_action(logits, self.generator)
             probs = logits.softmax(-1)
             chosen = probs.gather(1, action[:, None])[:, 0]
         return action.numpy(), chosen.numpy().astype(np.float64), probs.numpy()
-
-    def act(self, prev_obs, obs, subtask) -> tuple[int, float, tuple[float, ...]]:
-        from hcrl_ros.agents.hierarchical import sample_action
-
-        logits = self._policy_logits(prev_obs, obs, subtask)
-        with self.torch.inference_mode():
-            action = int(sample_action(logits, self.generator)[0])
-            probs = logits[0].softmax(-1).tolist()
-        return action, probs[action], tuple(probs)
 
 
 def _traced(model, method: str, example):
@@ -465,9 +443,9 @@ def _learned_subtask(params: PolicyParams) -> SubtaskPolicy:
 # ---------------------------------------------------------------- learned meta controller
 class LearnedMeta:
     """A trained hcrl_ros.agents.MetaController (greedy decisions): the meta controller's half of
-    hcrl_ros.agents.hierarchical's step at batch size 1, memory from the instruction list, pointer and update
-    decision carried across steps, the subtask controller's termination as b_t (1 where no subtask is in
-    force: an episode's first step)."""
+    hcrl_ros.agents.hierarchical's step, memory from the instruction list, pointer and update decision carried
+    across steps per slot, the subtask controller's termination as b_t (1 where no subtask is in force: an
+    episode's first step)."""
     uses_termination = True
 
     def __init__(self, model, precision: str = "fp32"):
@@ -475,36 +453,12 @@ class LearnedMeta:
 
         self.torch = torch
         self.model = model.eval()
-        self.precision = precision  # hcrl_ros/agents/precision.py
-        self.state = self.memory = self.mask = None
-        self._obs = torch.zeros((1, 18, 10, 10), dtype=torch.uint8)  # preallocated input (docs/design.md §4)
-        self._termination = torch.zeros(1, dtype=torch.bool)
+        self.precision = precision  # hcrl_ros/precision.py
+        self._slot_memory = None  # [slots, width, word_dim], with _slot_mask and _slot_state: see _grow_slots
 
-    def reset(self, instructions: InstructionList) -> None:
-        torch = self.torch
-        pairs = np.zeros((1, max(self.model.config.max_instructions, len(instructions)), 2), dtype=np.int64)
-        pairs[0, : len(instructions), 0] = instructions.kinds
-        pairs[0, : len(instructions), 1] = instructions.objects
-        with torch.inference_mode(), autocast(self.precision):
-            self.memory, self.mask = self.model.encode_instructions(pairs, np.array([len(instructions)]))
-        self.state = self.model.initial_state(1, pairs.shape[1])
-
-    def decide(self, obs, info, instructions, termination) -> SubtaskDecision:
-        from hcrl_ros.agents.hierarchical import meta_decision, subtask_decision
-
-        torch = self.torch
-        if self.state is None:
-            self.reset(instructions)
-        self._termination[0] = termination.terminated or not termination.in_force
-        self._obs.numpy()[0] = obs
-        with torch.inference_mode(), autocast(self.precision):
-            out, decision, self.state = meta_decision(self.model, self._obs, self._termination,
-                                                      self.state, self.memory, self.mask, greedy=True)
-        return subtask_decision(out, decision, self.state, 0, instructions.texts)
-
-    def decide_batch(self, slots, obs, infos, lists, terminations, new) -> list[SubtaskDecision]:
-        """`decide` for n episodes in one pass: each slot's memory, mask and MetaState rows kept between calls
-        (a new episode's rows encoded from its list), gathered for the pass and written back."""
+    def decide(self, slots, observations, infos, lists, terminations, new) -> list[SubtaskDecision]:
+        """One pass for n episodes: each slot's memory, mask and MetaState rows kept between calls (a new
+        episode's rows encoded from its list), gathered for the pass and written back."""
         from hcrl_ros.agents.hierarchical import meta_decision, subtask_decision
 
         torch, model = self.torch, self.model
@@ -523,7 +477,8 @@ class LearnedMeta:
                 self._slot_state = model.reset_rows(self._slot_state, rows)
             state = type(self._slot_state)(*(x[slots_t] for x in self._slot_state))
             termination = torch.tensor([t.terminated or not t.in_force for t in terminations])
-            out, decision, nxt = meta_decision(model, torch.from_numpy(np.ascontiguousarray(obs)), termination, state,
+            obs = torch.from_numpy(np.stack(observations))
+            out, decision, nxt = meta_decision(model, obs, termination, state,
                                                self._slot_memory[slots_t], self._slot_mask[slots_t], greedy=True)
             for whole, part in zip(self._slot_state, nxt):
                 whole[slots_t] = part.to(whole.dtype)
@@ -532,7 +487,7 @@ class LearnedMeta:
     def _grow_slots(self, count: int, width: int) -> None:
         """Room for `count` slots of memory `width` wide (widened with empty slots, which the mask hides)."""
         torch, model = self.torch, self.model
-        have = getattr(self, "_slot_memory", None)
+        have = self._slot_memory
         if have is not None and have.shape[0] >= count and have.shape[1] >= width:
             return
         n, w = max(count, 0 if have is None else have.shape[0]), max(width, 0 if have is None else have.shape[1])

@@ -1,0 +1,160 @@
+"""The episodes a controller follows: one at a time from a single env, B at a time from a batched one
+(docs/design.md §2, "Batched rounds"). The single protocol is a batch of one: the same rules decide which
+observation starts an episode's next round, which episode it joins, and when an episode is over.
+
+Every observation carries the run id its env drew at start. A controller follows the run of the observations:
+one with a run id other than the run followed so far (an env restarted) starts afresh, as a controller that has
+just started does (it joins at that observation, at whatever step it is).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from hcrl_ros.protocol import ID_HEX_DIGITS, ObservationInfo, is_hex_id
+from hcrl_ros.rounds.keys import Ignored, Key, classify_next
+from hcrl_ros.rounds.spec import Rejected
+
+
+@dataclass
+class Seen:
+    """An observation as a node hands it to the core: its scalar fields, and `decode()`, which gives what the
+    policy reads (a grid, an Observation3D) or raises Rejected. Decoded only once the key is accepted."""
+    info: ObservationInfo
+    world: str
+    decode: Callable[[], Any]
+
+    @property
+    def key(self) -> Key:
+        return (self.info.episode, self.info.step)
+
+
+@dataclass
+class Episode:
+    """A controller's state of one episode it follows; each controller's core adds its own fields."""
+    number: int
+    slot: int                     # the policy's row for it while it runs (the lowest free one)
+    current: Key | None = None    # the round it is in
+    digest: str = ""              # its instruction list's (the observations name it)
+    joined_late: bool = False     # first heard after its step 0: what earlier steps carried is unknown
+    new: bool = True              # no round of it handled yet
+
+
+class Followed:
+    """The episodes of the env run followed, by episode number, with the rules of which observation starts a
+    round (`accept`). `make(number, slot)` makes a controller's Episode; `world_of(seen)` is called for each
+    accepted observation (it sets the policy of its world, or raises Rejected); `log(text)` says which run
+    is followed when that changes."""
+
+    def __init__(self, ignored: Ignored, make: Callable[[int, int], Episode], on_new_run: Callable[[], None],
+                 log: Callable[[str], None]):
+        self.ignored, self.make, self.on_new_run, self.log = ignored, make, on_new_run, log
+        self.by_number: dict[int, Episode] = {}
+        self.run_id: str | None = None
+        self.run_changes = 0   # times the observations' run id changed (an env restarted)
+        self.max_episode = -1  # the highest episode seen in this run (the env numbers them in order)
+        self._free: list[int] = []
+        self._slots = 0
+
+    def __len__(self):
+        return len(self.by_number)
+
+    def get(self, number: int) -> Episode | None:
+        return self.by_number.get(number)
+
+    def _open(self, number: int, step: int) -> Episode:
+        if self._free:
+            slot = self._free.pop()
+        else:
+            slot, self._slots = self._slots, self._slots + 1
+        episode = self.by_number[number] = self.make(number, slot)
+        episode.joined_late = step > 0
+        self.max_episode = max(self.max_episode, number)
+        return episode
+
+    def close(self, number: int) -> None:
+        episode = self.by_number.pop(number, None)
+        if episode is not None:
+            self._free.append(episode.slot)
+            self._free.sort(reverse=True)
+
+    def _follow(self, run_id: str, key: Key) -> None:
+        """Observations of another env run (a restarted env): forget the run followed so far."""
+        was = f" (was run {self.run_id})" if self.run_id is not None else ""
+        self.log(f"following env run {run_id} from episode {key[0]} step {key[1]}{was}")
+        self.run_changes += self.run_id is not None
+        self.run_id = run_id
+        self.by_number.clear()
+        self._free, self._slots, self.max_episode = [], 0, -1
+        self.on_new_run()
+
+    def _check(self, seen: Seen, episode: Episode | None, world_of) -> tuple[str, Any]:
+        """('ok', what the policy reads) for an observation that starts its episode's next round, else
+        (kind, detail)."""
+        key, info = seen.key, seen.info
+        at = f"episode {key[0]} step {key[1]}"
+        for what, value in (("run_id", info.run_id), ("instructions_digest", info.instructions_digest)):
+            if not is_hex_id(value):
+                return "invalid", f"{at}: observation {what} {value[:40]!r} is not {ID_HEX_DIGITS} lowercase hex digits"
+        if info.run_id != self.run_id:
+            kind = "ok"  # joining a run (the first observation heard, or an env restarted)
+        elif episode is not None:
+            kind = classify_next(key, episode.current)
+            if kind == "ok" and info.instructions_digest != episode.digest:  # an episode keeps its list
+                return "mismatched", f"{at}: digest {info.instructions_digest}, the episode's is {episode.digest}"
+        elif key[1] == 0 and key[0] > self.max_episode:
+            kind = "ok"
+        else:
+            kind = "stale" if key[0] <= self.max_episode else "out_of_order"
+        if kind != "ok":
+            return kind, f"{at} (current: {episode.current if episode is not None else None})"
+        try:
+            world_of(seen)
+            return "ok", seen.decode()
+        except Rejected as err:
+            return "invalid", f"{at}: {err}"
+
+    def accept(self, seen_list: list[Seen], topic: str,
+               world_of: Callable[[Seen], None]) -> tuple[list[tuple], list[Episode], bool]:
+        """(accepted, closed, copies): [(episode, info, what the policy reads)] of the observations that start
+        their episode's next round (the Episode opened for a new episode, its `current` set); the episodes that ended (a terminal observation, or no
+        longer shown by an accepted message: aborted by the env); and whether the message only held copies of
+        rounds already accepted (the env re-sent it: a peer may have missed our answers). Terminal
+        observations (done) start no round."""
+        accepted, shown, copies = [], set(), False
+        for seen in seen_list:
+            if seen.info.done:
+                continue
+            key, info = seen.key, seen.info
+            episode = self.by_number.get(key[0]) if info.run_id == self.run_id else None
+            kind, value = self._check(seen, episode, world_of)
+            shown.add(key[0])
+            if kind != "ok":
+                self.ignored(topic, kind, value)
+                copies |= kind == "duplicate"
+                continue
+            if info.run_id != self.run_id:
+                self._follow(info.run_id, key)
+                accepted, shown = [], {key[0]}
+            if episode is None:
+                episode = self._open(key[0], key[1])
+            else:
+                episode.new = False
+            episode.current, episode.digest = key, info.instructions_digest
+            accepted.append((episode, info, value))
+        closed = self._close_ended(seen_list, shown, bool(accepted))
+        return accepted, closed, copies and not accepted
+
+    def _close_ended(self, seen_list: list[Seen], shown: set, any_accepted: bool) -> list[Episode]:
+        closed = []
+        for seen in seen_list:
+            episode = self.by_number.get(seen.key[0]) if seen.info.run_id == self.run_id else None
+            if seen.info.done and episode is not None and classify_next(seen.key, episode.current) == "ok":
+                shown.discard(seen.key[0])
+                closed.append(episode)
+        if any_accepted:  # episodes an accepted message no longer shows: aborted by the env
+            closed += [e for number, e in self.by_number.items() if number not in shown and e not in closed]
+        for episode in closed:
+            self.close(episode.number)
+        return closed
+
