@@ -1,8 +1,11 @@
-"""The `hcrl` command line: every command's --help works, every `hcrl ...` line of README.md parses, the
+"""The `hcrl` command line: every command's --help works, every `hcrl ...` command of README.md, docs/ros.md,
+docs/training.md, docs/reproduction.md and models/README.md parses, the
 trainers' flags are generated from their options dataclasses (same defaults, nothing unread), and building
 a parser imports nothing heavy."""
 import argparse
+import contextlib
 import dataclasses
+import io
 import re
 import shlex
 import subprocess
@@ -21,13 +24,22 @@ TRAINERS = {"train-subtask": run_options.SubtaskRunOptions, "train-teachers": ru
             "train-offline": run_options.OfflineOptions}
 
 
-def readme_commands() -> list[list[str]]:
-    """Each `hcrl ...` command in README.md's code blocks and in the model card's inline code (the commands
-    that made each shipped file), as argv without the leading `hcrl`."""
-    text = (ROOT / "README.md").read_text()
-    lines = [line for block in re.findall(r"```[a-z]*\n(.*?)```", text, flags=re.S) for line in block.splitlines()]
-    lines += [span for span in re.findall(r"`(hcrl [^`]+)`", (ROOT / "models" / "README.md").read_text())
-              if len(span.split()) > 2]  # `hcrl ship` alone names a command; it is not a command line
+# The pages whose commands are checked: every `hcrl ...` line of their code blocks and every inline `hcrl ...`
+# span of three words or more. docs/design.md and docs/experiments.md are left out: they record commands as they
+# were run, flags since removed included.
+PAGES = ("README.md", "docs/ros.md", "docs/training.md", "docs/reproduction.md", "models/README.md")
+CODE_BLOCK = re.compile(r"```[a-z]*\n(.*?)```", flags=re.S)
+
+
+def commands_in(text: str, inline: bool | None = None) -> list[list[str]]:
+    """Each `hcrl ...` command of a Markdown page, as argv without the leading `hcrl`: the lines of its code
+    blocks (a line ending in a backslash continues on the next), then its inline code spans (only the one or
+    the other with `inline` False or True)."""
+    lines = [] if inline else \
+        [line for block in CODE_BLOCK.findall(text) for line in block.replace("\\\n", " ").splitlines()]
+    lines += [] if inline is False else \
+        [span for span in re.findall(r"`(hcrl [^`]+)`", CODE_BLOCK.sub("", text))
+         if len(span.split()) > 2]  # `hcrl ship` alone names a command; it is not a command line
     commands = []
     for line in lines:
         # commands separated by ';' outside quotes (`hcrl send "Visit cow; Pick up all milk"` is one)
@@ -41,6 +53,52 @@ def readme_commands() -> list[list[str]]:
                 parts[-1].append(word)
         commands += [words[1:] for words in parts if len(words) >= 2 and words[0] == "hcrl"]
     return commands
+
+
+def page_commands() -> list[tuple[str, bool, list[str]]]:
+    """(page, inline, argv) of every command the pages show."""
+    return [(page, inline, argv) for page in PAGES for inline in (False, True)
+            for argv in commands_in((ROOT / page).read_text(), inline)]
+
+
+def readme_commands() -> list[list[str]]:
+    return [argv for page, _, argv in page_commands() if page == "README.md"]
+
+
+def _option_strings(parser: argparse.ArgumentParser) -> set[str]:
+    """Every option string of a parser and of its subcommands' parsers, at any depth."""
+    found = set()
+    for action in parser._actions:
+        found.update(action.option_strings)
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                found |= _option_strings(child)
+    return found
+
+
+# What an inline span may leave out: it names a command and a flag in prose (`hcrl render --bag`).
+INCOMPLETE = re.compile(r"expected one argument|the following arguments are required")
+
+
+def command_problems(argv: list[str], inline: bool = False) -> list[str]:
+    """What is wrong with `hcrl ARGV` as a page shows it (nothing is run): an unknown command, a flag the
+    command does not have (spelt in full: argparse would take an abbreviation), an argument its parser
+    refuses or leaves over (a value or argument left out, in an inline span)."""
+    name = argv[0]
+    if name not in COMMANDS:
+        return [f"unknown command hcrl {name}"]
+    parser = build_parser(only=name)
+    known = _option_strings(parser)
+    problems = [f"unknown flag {word.split('=')[0]}" for word in argv[1:]
+                if word.startswith("--") and word.split("=")[0] not in known]
+    stderr = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(stderr):
+            _, unknown = parser.parse_known_args(argv)
+    except SystemExit:
+        error = stderr.getvalue().strip().splitlines()[-1]
+        return problems + ([] if inline and INCOMPLETE.search(error) else [f"refused: {error}"])
+    return problems + [f"not accepted: {word}" for word in unknown]
 
 
 @pytest.mark.parametrize("name", sorted(COMMANDS))
@@ -62,19 +120,49 @@ def test_help_descriptions_are_whole_sentences(argv, capsys):
 
 def test_readme_has_hcrl_commands():
     names = {argv[0] for argv in readme_commands()}
-    assert {"run", "eval", "train-subtask", "train-meta", "train-flat", "train-offline"} <= names, names
+    assert {"run", "eval", "train-subtask", "train-meta", "train-offline", "reproduce"} <= names, names
 
 
-@pytest.mark.parametrize("argv", readme_commands(), ids=lambda argv: " ".join(argv)[:80])
-def test_readme_command_parses(argv, capsys):
-    """The README's command is known, its --help works, and every flag it uses is accepted."""
-    name = argv[0]
-    assert name in COMMANDS, f"README: unknown command hcrl {name}"
+@pytest.mark.parametrize("page", PAGES)
+def test_every_page_shows_commands(page):
+    assert len(commands_in((ROOT / page).read_text())) >= 3, f"{page}: no hcrl commands found (moved? renamed?)"
+
+
+def test_the_pages_together_show_every_trainer():
+    names = {argv[0] for _, _, argv in page_commands()}
+    assert {"run", "eval", "train-subtask", "train-meta", "train-flat", "train-offline", "reproduce", "ship",
+            "table1", "table2", "table3", "table4"} <= names, names
+
+
+@pytest.mark.parametrize("page,inline,argv", page_commands(),
+                         ids=lambda x: x if isinstance(x, str) else "" if isinstance(x, bool) else " ".join(x)[:80])
+def test_page_command_parses(page, inline, argv, capsys):
+    """The page's command is known, its --help works, and every flag it uses is one the command has."""
+    assert command_problems(argv, inline) == [], f"{page}: hcrl {' '.join(argv)}"
     with pytest.raises(SystemExit) as exit_:
-        main([name, "--help"])
+        main([argv[0], "--help"])
     assert exit_.value.code == 0
-    _, unknown = build_parser(only=name).parse_known_args(argv)
-    assert unknown == [], f"hcrl {' '.join(argv)}: not accepted: {unknown}"
+
+
+def test_a_wrong_command_in_a_page_is_caught():
+    """The check can fail: a misspelt, abbreviated or unknown flag, a bad value, a stray argument, an unknown
+    command, in a code block (continued lines too) or inline."""
+    page = ("Run `hcrl eval --agent flat --no-such-flag 3` first.\n\n"
+            "```bash\nhcrl run --episodes 3 \\\n    --splitt test1   # a comment\nhcrl run --epis 3\n"
+            "hcrl run --episodes three\nhcrl bag info out/bag --fast\nhcrl trian-meta --out x\n"
+            "hcrl send \"Visit cow; Pick up all milk\" --timeout 60; hcrl bag info out/bag\n```\n")
+    commands = commands_in(page)
+    assert commands == [["run", "--episodes", "3", "--splitt", "test1"], ["run", "--epis", "3"],
+                        ["run", "--episodes", "three"], ["bag", "info", "out/bag", "--fast"],
+                        ["trian-meta", "--out", "x"], ["send", "Visit cow; Pick up all milk", "--timeout", "60"],
+                        ["bag", "info", "out/bag"], ["eval", "--agent", "flat", "--no-such-flag", "3"]]
+    problems = [command_problems(argv) for argv in commands]
+    assert [bool(p) for p in problems] == [True, True, True, True, True, False, False, True], problems
+    assert problems[0][0] == "unknown flag --splitt" and problems[1][0] == "unknown flag --epis"
+    assert problems[2][0].startswith("refused:") and problems[4] == ["unknown command hcrl trian-meta"]
+    # inline, a flag without its value names the flag; a wrong flag is still wrong
+    assert command_problems(["render", "--bag"], inline=True) == []
+    assert command_problems(["render", "--bag"]) != [] and command_problems(["render", "--bagg"], inline=True) != []
 
 
 @pytest.mark.parametrize("command", sorted(TRAINERS))
