@@ -1,7 +1,7 @@
 """The `hcrl` command line: every command's --help works, every `hcrl ...` command of README.md, docs/ros.md,
-docs/training.md, docs/reproduction.md and models/README.md parses, the
-trainers' flags are generated from their options dataclasses (same defaults, nothing unread), and building
-a parser imports nothing heavy."""
+docs/training.md, docs/reproduction.md and models/README.md parses (flags spelt in full), the trainers' flags
+are generated from their options dataclasses (same defaults, nothing unread), and building a parser imports
+nothing heavy."""
 import argparse
 import contextlib
 import dataclasses
