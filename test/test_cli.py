@@ -38,7 +38,7 @@ def commands_in(text: str, inline: bool | None = None) -> list[list[str]]:
     lines = [] if inline else \
         [line for block in CODE_BLOCK.findall(text) for line in block.replace("\\\n", " ").splitlines()]
     lines += [] if inline is False else \
-        [span for span in re.findall(r"`(hcrl [^`]+)`", CODE_BLOCK.sub("", text))
+        [span for span in re.findall(r"`(hcrl\s[^`]+)`", CODE_BLOCK.sub("", text))
          if len(span.split()) > 2]  # `hcrl ship` alone names a command; it is not a command line
     commands = []
     for line in lines:
@@ -147,7 +147,7 @@ def test_page_command_parses(page, inline, argv, capsys):
 def test_a_wrong_command_in_a_page_is_caught():
     """The check can fail: a misspelt, abbreviated or unknown flag, a bad value, a stray argument, an unknown
     command, in a code block (continued lines too) or inline."""
-    page = ("Run `hcrl eval --agent flat --no-such-flag 3` first.\n\n"
+    page = ("Run `hcrl eval --agent flat\n--no-such-flag 3` first.\n\n"
             "```bash\nhcrl run --episodes 3 \\\n    --splitt test1   # a comment\nhcrl run --epis 3\n"
             "hcrl run --episodes three\nhcrl bag info out/bag --fast\nhcrl trian-meta --out x\n"
             "hcrl send \"Visit cow; Pick up all milk\" --timeout 60; hcrl bag info out/bag\n```\n")
