@@ -4,6 +4,8 @@
 message grouping of a batched run (which elements travel together) depends on timing, so elements are compared.
 
     python test/wire.py BAG_A BAG_B        # exit 1 and the first differences when they do not hold the same
+    python test/wire.py --fingerprint BAG  # {key: digest of its contents} as JSON: a reference to commit
+    python test/wire.py BAG REFERENCE.json # a bag against such a reference (test/test_wire.py)
 """
 from __future__ import annotations
 
@@ -65,7 +67,24 @@ def differences(a: dict, b: dict, most: int = 10) -> list[str]:
     return out
 
 
+def fingerprint(found: dict[str, list]) -> dict[str, str]:
+    """{key: the first 16 hex digits of the SHA-256 of its contents' JSON}: small enough to commit."""
+    return {key: hashlib.sha256(json.dumps(contents, sort_keys=True).encode()).hexdigest()[:16]
+            for key, contents in sorted(found.items())}
+
+
+def load(path) -> dict:
+    """A bag's elements, or a reference's fingerprint (a .json file), comparable with the other's kind."""
+    return json.loads(Path(path).read_text()) if str(path).endswith(".json") else elements(path)
+
+
 if __name__ == "__main__":
-    diff = differences(elements(sys.argv[1]), elements(sys.argv[2]))
+    if sys.argv[1] == "--fingerprint":
+        print(json.dumps(fingerprint(elements(sys.argv[2])), indent=0, sort_keys=True))
+        raise SystemExit(0)
+    a, b = load(sys.argv[1]), load(sys.argv[2])
+    if str(sys.argv[2]).endswith(".json"):
+        a = fingerprint(a)
+    diff = differences(a, b)
     print("\n".join(diff) or "same elements")
     raise SystemExit(1 if diff else 0)
