@@ -39,7 +39,7 @@ BENCHMARKS: dict[str, str] = {
     "world": "hcrl_ros.bench:bench_world",
     "nodes": "hcrl_ros.ros.bench_nodes:bench_nodes",  # lock-step rounds/s through the ROS nodes
     "recorder": "hcrl_ros.ros.recorder_node:bench",   # messages/s the recorder node writes, lost ones
-    "train": "hcrl_ros.training.bench_train:bench_train",  # each trainer's samples/s per precision vs its network
+    "train": "hcrl_ros.commands.bench_train:bench_train",  # each trainer's samples/s per precision vs its network
 }
 
 TARGET_STEPS_PER_S = 2_000_000  # at B = 1024 on one core (the target)

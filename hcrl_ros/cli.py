@@ -122,19 +122,19 @@ def add_eval_arguments(parser):
     parser.add_argument("--no-progress", action="store_true", help="no progress output on stderr")
 
 
-@command("train-subtask", "hcrl_ros.training.subtask_commands:train",
+@command("train-subtask", "hcrl_ros.commands.subtask_commands:train",
          "train the subtask controller: distillation then actor-critic on the 30 seen subtasks (Table 1)")
 def add_train_subtask_arguments(parser):
     _add_options(parser, "SubtaskRunOptions")
 
 
-@command("train-teachers", "hcrl_ros.training.subtask_commands:train_teachers",
+@command("train-teachers", "hcrl_ros.commands.subtask_commands:train_teachers",
          "train the paper's distillation teachers: one actor-critic network per seen subtask (appendix F)")
 def add_train_teachers_arguments(parser):
     _add_options(parser, "TeacherRunOptions")
 
 
-@command("combine-subtask", "hcrl_ros.training.subtask_commands:combine",
+@command("combine-subtask", "hcrl_ros.commands.subtask_commands:combine",
          "one subtask controller from two: the actions of one, the termination signal of the other "
          "(or the average of several)")
 def add_combine_subtask_arguments(parser):
@@ -147,7 +147,7 @@ def add_combine_subtask_arguments(parser):
                         help="validation episodes recorded in the file (0: none)")
 
 
-@command("eval-subtask", "hcrl_ros.training.subtask_commands:evaluate",
+@command("eval-subtask", "hcrl_ros.commands.subtask_commands:evaluate",
          "evaluate a subtask controller checkpoint: reward, success, termination accuracy beside Table 1")
 def add_eval_subtask_arguments(parser):
     parser.add_argument("--checkpoint", required=True)
@@ -166,7 +166,7 @@ def add_eval_subtask_arguments(parser):
     parser.add_argument("--json", action="store_true")
 
 
-@command("table1", "hcrl_ros.training.subtask_commands:table1",
+@command("table1", "hcrl_ros.commands.subtask_commands:table1",
          "Table 1: evaluate the subtask controller with and without analogy on seen and unseen subtasks")
 def add_table1_arguments(parser):
     parser.add_argument("--with-analogy", default="models/subtask_controller.pt", help="checkpoint (w/ analogy)")
@@ -180,7 +180,7 @@ def add_table1_arguments(parser):
     parser.add_argument("--json", action="store_true")
 
 
-@command("table4", "hcrl_ros.training.subtask_commands:table4",
+@command("table4", "hcrl_ros.commands.subtask_commands:table4",
          "Table 4 (appendix B): the `interact` controllers with and without analogy on their Train and Unseen "
          "subtasks")
 def add_table4_arguments(parser):
@@ -193,7 +193,7 @@ def add_table4_arguments(parser):
     parser.add_argument("--json", action="store_true")
 
 
-@command("render", "hcrl_ros.training.render_commands",
+@command("render", "hcrl_ros.commands.render_commands",
          "play one episode with a batch-1 world (or draw one recorded in a bag: --bag) and write an animated GIF")
 def add_render_arguments(parser):
     parser.add_argument("--bag", default=None, metavar="DIR",
@@ -255,7 +255,7 @@ def add_bench_arguments(parser):
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-@command("demo", "hcrl_ros.training.render_commands",
+@command("demo", "hcrl_ros.commands.render_commands",
          "the Near-Optimal expert on a Test #1 instruction list: final frame, figures, and a GIF in out/")
 def add_demo_arguments(parser):
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
@@ -305,13 +305,13 @@ def add_send_arguments(parser):
     add_arguments(parser)
 
 
-@command("train-meta", "hcrl_ros.training.meta_commands:train",
+@command("train-meta", "hcrl_ros.commands.meta_commands:train",
          "train the meta controller on a frozen subtask controller (imitation warm start, then actor-critic)")
 def add_train_meta_arguments(parser):
     _add_options(parser, "MetaRunOptions")
 
 
-@command("train-flat", "hcrl_ros.training.meta_commands:train_flat",
+@command("train-flat", "hcrl_ros.commands.meta_commands:train_flat",
          "train the flat baseline (pre-training on single instructions, memory fine-tuning, then actor-critic)")
 def add_train_flat_arguments(parser):
     _add_options(parser, "FlatRunOptions")
@@ -337,7 +337,7 @@ def add_diagnose_meta_arguments(parser):
     parser.add_argument("--seed", type=int, default=0)
 
 
-@command("table2", "hcrl_ros.training.meta_commands:table2",
+@command("table2", "hcrl_ros.commands.meta_commands:table2",
          "Table 2: the experts and each given hierarchical or flat checkpoint on every split, beside the paper")
 def add_table2_arguments(parser):
     parser.add_argument("--checkpoint", action="append", metavar="ROW=PATH",
@@ -351,7 +351,7 @@ def add_table2_arguments(parser):
     parser.add_argument("--no-progress", action="store_true")
 
 
-@command("table3", "hcrl_ros.training.table3:main",
+@command("table3", "hcrl_ros.commands.table3:main",
          "Table 3: the 3D block world's Shortest-Path and Near-Optimal experts on its splits, beside the paper")
 def add_table3_arguments(parser):
     parser.add_argument("--episodes", type=int, default=1000, help="episodes a cell (default 1000)")
@@ -359,7 +359,7 @@ def add_table3_arguments(parser):
     parser.add_argument("--json", action="store_true")
 
 
-@command("figure4", "hcrl_ros.training.meta_commands:figure4",
+@command("figure4", "hcrl_ros.commands.meta_commands:figure4",
          "Figure 4: reward, success, steps and instructions done against list length (seen and unseen), as PNG")
 def add_figure4_arguments(parser):
     parser.add_argument("--checkpoint", default="models/meta_controller_ac.pt")
@@ -372,7 +372,7 @@ def add_figure4_arguments(parser):
     parser.add_argument("--no-progress", action="store_true")
 
 
-@command("figure7", "hcrl_ros.training.figure7:main",
+@command("figure7", "hcrl_ros.commands.figure7:main",
          "Figure 7 (appendix A): the subtask controller's value for every agent position on a map, for seen and "
          "unseen subtasks, as PNG")
 def add_figure7_arguments(parser):

@@ -22,6 +22,8 @@ ALLOWED = {
     "training": {"options", "world", "world3d", "protocol", "batches", "agents", "bags"},
     # the round core: what the nodes do with a round, on the protocol dataclasses (no rclpy, no messages)
     "rounds": {"world", "world3d", "protocol", "batches", "agents"},
+    # the commands and reports over the trainers (`hcrl train-*`, the tables and figures, render, bench train)
+    "commands": {"options", "world", "world3d", "protocol", "batches", "agents", "bags", "training"},
     "ros": {"options", "world", "world3d", "protocol", "batches", "agents", "bags", "training", "rounds"},
     # `hcrl reproduce` drives the commands (it reads their parsers from cli.py); never the nodes
     "pipeline": {"options", "world", "protocol", "batches", "agents", "bags", "training", "cli"},

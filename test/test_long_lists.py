@@ -15,7 +15,7 @@ import torch
 from hcrl_ros.agents.meta_controller import MetaController, baseline_slots
 from hcrl_ros.training import paper_results as paper
 from hcrl_ros.training.evaluation import evaluate, format_table
-from hcrl_ros.training.meta_commands import mean_band, near_optimal_gaps, wilson_interval
+from hcrl_ros.commands.meta_commands import mean_band, near_optimal_gaps, wilson_interval
 from hcrl_ros.world.objects import AGENT_CHANNEL, BLOCK_CHANNEL, FIRST_OBJECT_CHANNEL, OBJECT_ID
 from hcrl_ros.world.tasks import MAX_LIST_LENGTH, get_split, parse_instruction_list
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
@@ -90,7 +90,7 @@ def test_wilson_interval_and_mean_band():
 
 
 def test_figure7_value_maps_of_the_shipped_subtask_controller(tmp_path):
-    from hcrl_ros.training.figure7 import main, map_without_enemy
+    from hcrl_ros.commands.figure7 import main, map_without_enemy
 
     out = tmp_path / "f7.png"
     assert main(Namespace(checkpoint=str(SUBTASK), subtasks="Visit cow; Pick up cow", seed=0, out=str(out))) == 0

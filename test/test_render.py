@@ -11,7 +11,7 @@ from PIL import Image
 
 from hcrl_ros.training.evaluation import make_agent
 from hcrl_ros.world import render
-from hcrl_ros.training import render_commands
+from hcrl_ros.commands import render_commands
 from hcrl_ros.world.tasks import parse_instruction_list
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
 

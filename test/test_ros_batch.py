@@ -78,7 +78,7 @@ def test_batched_nodes_give_the_in_process_batched_episodes_and_their_bag_splits
                                                               for s in range(ref["steps"])}, topic
     # `hcrl render --bag` draws one of them from its observations, `hcrl bag info` counts them
     from hcrl_ros.bags import bag_report
-    from hcrl_ros.training.render_commands import bag_episode
+    from hcrl_ros.commands.render_commands import bag_episode
 
     frames, _ = bag_episode(str(bag), 3)
     assert len(frames) == expected[3]["steps"] + 1

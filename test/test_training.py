@@ -587,7 +587,7 @@ def test_run_clock_keeps_the_first_iteration_and_evaluations_out_of_the_rate(mon
 def test_bench_train_times_a_trainer_beside_its_bare_network():
     """`hcrl bench train` on one tiny cell: the trainer's steady samples/s, its bare network's, their ratio."""
     import argparse
-    from hcrl_ros.training.bench_train import bench_train
+    from hcrl_ros.commands.bench_train import bench_train
     result = bench_train(argparse.Namespace(trainers="subtask_distillation", precisions="auto", batch=8,
                                             iterations=3, json=True))
     (cell,) = result["cells"]

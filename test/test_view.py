@@ -20,7 +20,7 @@ import pytest
 from PIL import Image as PILImage
 
 from hcrl_ros import bags as B
-from hcrl_ros.training.render_commands import bag_episode
+from hcrl_ros.commands.render_commands import bag_episode
 from hcrl_ros.world import render
 from hcrl_ros.world.tasks import Instruction
 

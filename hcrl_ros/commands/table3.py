@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 
-from ..world3d.experts import evaluate
-from . import paper_results
+from hcrl_ros.training import paper_results
+from hcrl_ros.world3d.experts import evaluate
 
 # Table 3's columns as the 3D world's splits.
 COLUMN_SPLITS: dict[str, str] = dict(zip(paper_results.TABLE3_COLUMNS, ("train", "test1", "test2")))
