@@ -4,9 +4,8 @@ baseline) beside the paper's tables, run the ROS system, record, inspect and rep
 A command's code is imported only when that command is used (run, or asked for its `--help`), so `hcrl
 --help` and `hcrl eval` never load rclpy and the trainers' `--help` never loads torch.
 
-To add a command: decorate an `add_<name>_arguments(parser)` function below with
-`@command(name, "package.module[:function]", help)`; the function named (default `main`) takes the parsed
-arguments and returns the exit status. A trainer's flags are generated from its options dataclass
+To add a command: its name, code and help line in hcrl_ros/command_table.py, and a function below that adds
+its arguments, decorated with `@arguments(name)`. A trainer's flags are generated from its options dataclass
 (`hcrl_ros/training/run_options.py`, by `hcrl_ros.options`): declare a knob there, once.
 """
 from __future__ import annotations
@@ -16,21 +15,28 @@ import importlib
 import os
 import sys
 
+from hcrl_ros.command_table import COMMANDS, INFERENCE_COMMANDS
 from hcrl_ros.options import WORLDS, WORLDS_2D
 
-# name -> (module with `main(args)`, help line, function that adds the command's arguments)
-COMMANDS: dict[str, tuple[str, str, callable]] = {}
-# Commands that run trained networks without training them: `--precision`, the trainers' rule (auto: bf16 only
-# on a CPU with native bf16; hcrl_ros/agents/precision.py), applied to the whole command.
-INFERENCE_COMMANDS = ("eval", "eval-subtask", "table1", "table4", "table2", "figure4", "diagnose-meta", "render",
-                      "demo")
+# name -> the function that adds the command's arguments to its parser
+ARGUMENTS: dict[str, callable] = {}
 
 
-def command(name: str, module: str, help: str):
+def arguments(name: str):
     def register(add_arguments):
-        COMMANDS[name] = (module, help, add_arguments)
+        ARGUMENTS[name] = add_arguments
         return add_arguments
     return register
+
+
+def _add_command_arguments(name: str, parser: argparse.ArgumentParser) -> None:
+    ARGUMENTS[name](parser)
+    if name in INFERENCE_COMMANDS:
+        from hcrl_ros.agents.precision import PRECISIONS
+        parser.add_argument(
+            "--precision", default="auto", choices=PRECISIONS,
+            help="float precision of the networks (default auto: bf16 autocast only where the CPU runs "
+                 "bf16 natively, else fp32; docs/design.md §6)")
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
@@ -39,17 +45,24 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     # The docstring's first paragraph, however it is wrapped (its first line alone ended mid-sentence).
     parser = argparse.ArgumentParser(prog="hcrl", description=" ".join(__doc__.split("\n\n")[0].split()))
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, (_, help_text, add_arguments) in COMMANDS.items():
+    for name, (_, help_text) in COMMANDS.items():
         command_parser = sub.add_parser(name, help=help_text, description=help_text)
         if only is None or name == only:
-            add_arguments(command_parser)
-            if name in INFERENCE_COMMANDS:
-                from hcrl_ros.agents.precision import PRECISIONS
-                command_parser.add_argument(
-                    "--precision", default="auto", choices=PRECISIONS,
-                    help="float precision of the networks (default auto: bf16 autocast only where the CPU runs "
-                         "bf16 natively, else fp32; docs/design.md §6)")
+            _add_command_arguments(name, command_parser)
     return parser
+
+
+def command_parser(name: str) -> argparse.ArgumentParser:
+    """The parser of `hcrl NAME` alone, as `hcrl NAME` parses and prints its --help."""
+    help_text = COMMANDS[name][1]
+    parser = argparse.ArgumentParser(prog=f"hcrl {name}", description=help_text)
+    _add_command_arguments(name, parser)
+    return parser
+
+
+def command_flags(name: str) -> dict[str, bool]:
+    """{flag: takes a value} of `hcrl NAME` (command_table.COMMAND_FLAGS names this function)."""
+    return {flag: action.nargs != 0 for action in command_parser(name)._actions for flag in action.option_strings}
 
 
 def _command_in(argv: list[str]) -> str | None:
@@ -88,11 +101,10 @@ def _add_options(parser, options_class: str, only=None):
 
 
 # ---------------------------------------------------------------------------------------------- commands
-# (each engineer adds the block for their command below, one decorated function per command)
+# (one decorated function per command of hcrl_ros/command_table.py, in its order)
 
 
-@command("eval", "hcrl_ros.training.evaluation",
-         "evaluate an agent on a task split: reward, success, steps, instructions done, beside the paper's Table 2")
+@arguments("eval")
 def add_eval_arguments(parser):
     parser.add_argument("--agent", default="near-optimal",
                         help="agent name or a comma list: random, shortest-path, near-optimal (learned agents, "
@@ -122,21 +134,17 @@ def add_eval_arguments(parser):
     parser.add_argument("--no-progress", action="store_true", help="no progress output on stderr")
 
 
-@command("train-subtask", "hcrl_ros.commands.subtask_commands:train",
-         "train the subtask controller: distillation then actor-critic on the 30 seen subtasks (Table 1)")
+@arguments("train-subtask")
 def add_train_subtask_arguments(parser):
     _add_options(parser, "SubtaskRunOptions")
 
 
-@command("train-teachers", "hcrl_ros.commands.subtask_commands:train_teachers",
-         "train the paper's distillation teachers: one actor-critic network per seen subtask (appendix F)")
+@arguments("train-teachers")
 def add_train_teachers_arguments(parser):
     _add_options(parser, "TeacherRunOptions")
 
 
-@command("combine-subtask", "hcrl_ros.commands.subtask_commands:combine",
-         "one subtask controller from two: the actions of one, the termination signal of the other "
-         "(or the average of several)")
+@arguments("combine-subtask")
 def add_combine_subtask_arguments(parser):
     parser.add_argument("--actions", required=True, help="controller whose policy and value are kept (stride 1)")
     parser.add_argument("--termination", required=True, nargs="+", metavar="CHECKPOINT",
@@ -147,8 +155,7 @@ def add_combine_subtask_arguments(parser):
                         help="validation episodes recorded in the file (0: none)")
 
 
-@command("eval-subtask", "hcrl_ros.commands.subtask_commands:evaluate",
-         "evaluate a subtask controller checkpoint: reward, success, termination accuracy beside Table 1")
+@arguments("eval-subtask")
 def add_eval_subtask_arguments(parser):
     parser.add_argument("--checkpoint", required=True)
     parser.add_argument("--set", default="seen", choices=("seen", "unseen", "validation", "all", "table4_train",
@@ -166,8 +173,7 @@ def add_eval_subtask_arguments(parser):
     parser.add_argument("--json", action="store_true")
 
 
-@command("table1", "hcrl_ros.commands.subtask_commands:table1",
-         "Table 1: evaluate the subtask controller with and without analogy on seen and unseen subtasks")
+@arguments("table1")
 def add_table1_arguments(parser):
     parser.add_argument("--with-analogy", default="models/subtask_controller.pt", help="checkpoint (w/ analogy)")
     parser.add_argument("--without-analogy", default="models/subtask_controller_no_analogy.pt",
@@ -180,9 +186,7 @@ def add_table1_arguments(parser):
     parser.add_argument("--json", action="store_true")
 
 
-@command("table4", "hcrl_ros.commands.subtask_commands:table4",
-         "Table 4 (appendix B): the `interact` controllers with and without analogy on their Train and Unseen "
-         "subtasks")
+@arguments("table4")
 def add_table4_arguments(parser):
     parser.add_argument("--with-analogy", default="models/subtask_controller_table4.pt",
                         help="checkpoint (w/ analogy; hcrl train-subtask --table4)")
@@ -193,8 +197,7 @@ def add_table4_arguments(parser):
     parser.add_argument("--json", action="store_true")
 
 
-@command("render", "hcrl_ros.commands.render_commands",
-         "play one episode with a batch-1 world (or draw one recorded in a bag: --bag) and write an animated GIF")
+@arguments("render")
 def add_render_arguments(parser):
     parser.add_argument("--bag", default=None, metavar="DIR",
                         help="draw a recorded episode of this bag (directory or .mcap) from its observations "
@@ -218,8 +221,7 @@ def add_render_arguments(parser):
     parser.add_argument("--fps", type=float, default=4.0, help="frames per second (default 4)")
 
 
-@command("bench", "hcrl_ros.bench",
-         "throughput benchmarks with same-run baselines (targets: world, nodes, recorder, train)")
+@arguments("bench")
 def add_bench_arguments(parser):
     parser.add_argument("target", help="what to measure: world (batched world steps/s), nodes (lock-step rounds/s "
                                        "through the ROS nodes), recorder (messages/s the recorder node writes), "
@@ -255,70 +257,59 @@ def add_bench_arguments(parser):
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-@command("demo", "hcrl_ros.commands.render_commands",
-         "the Near-Optimal expert on a Test #1 instruction list: final frame, figures, and a GIF in out/")
+@arguments("demo")
 def add_demo_arguments(parser):
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     parser.add_argument("--out", default="out/demo.gif", help="GIF to write (default out/demo.gif)")
     parser.add_argument("--fps", type=float, default=6.0, help="frames per second (default 6)")
 
 
-@command("bag", "hcrl_ros.bags.cli", "bag tools: info (episodes, steps, success, topics), repair")
+@arguments("bag")
 def add_bag_arguments(parser):
     from hcrl_ros.bags.cli import add_arguments  # no rclpy, no torch
 
     add_arguments(parser)
 
 
-@command("replay", "hcrl_ros.ros.replay",
-         "republish a bag with its recorded QoS and timing (--rate X, --fast), optionally in another namespace, "
-         "--loop until Ctrl-C, with the recorded time on /clock (--clock HZ)")
+@arguments("replay")
 def add_replay_arguments(parser):
     from hcrl_ros.ros.replay import add_arguments
 
     add_arguments(parser)
 
 
-@command("run", "hcrl_ros.ros.run",
-         "run the ROS system (env, meta controller, subtask controller, recorder with --bag) for N episodes")
+@arguments("run")
 def add_run_arguments(parser):
     from hcrl_ros.ros.run import add_arguments  # no rclpy import: run.py imports it only when running
 
     add_arguments(parser)
 
 
-@command("soak", "hcrl_ros.ros.soak",
-         "soak test: N episodes through the nodes and the recorder, each kind of node killed and restarted once, "
-         "then every recorded episode checked with rosbags")
+@arguments("soak")
 def add_soak_arguments(parser):
     from hcrl_ros.ros.soak import add_arguments  # no rclpy import: soak.py imports it only when running
 
     add_arguments(parser)
 
 
-@command("send", "hcrl_ros.ros.send",
-         "give the agent a task: one episode with an instruction list through the env node's action, "
-         "feedback every step")
+@arguments("send")
 def add_send_arguments(parser):
     from hcrl_ros.ros.send import add_arguments  # no rclpy import: send.py imports it only when running
 
     add_arguments(parser)
 
 
-@command("train-meta", "hcrl_ros.commands.meta_commands:train",
-         "train the meta controller on a frozen subtask controller (imitation warm start, then actor-critic)")
+@arguments("train-meta")
 def add_train_meta_arguments(parser):
     _add_options(parser, "MetaRunOptions")
 
 
-@command("train-flat", "hcrl_ros.commands.meta_commands:train_flat",
-         "train the flat baseline (pre-training on single instructions, memory fine-tuning, then actor-critic)")
+@arguments("train-flat")
 def add_train_flat_arguments(parser):
     _add_options(parser, "FlatRunOptions")
 
 
-@command("ship", "hcrl_ros.training.ship:main",
-         "copy a training checkpoint for models/: float16 weights, no optimizer state, training record kept")
+@arguments("ship")
 def add_ship_arguments(parser):
     parser.add_argument("--checkpoint", required=True, help="a subtask, meta or flat controller checkpoint")
     parser.add_argument("--out", required=True)
@@ -326,8 +317,7 @@ def add_ship_arguments(parser):
                         help="meta controller: the subtask controller it runs with, as recorded in the file")
 
 
-@command("diagnose-meta", "hcrl_ros.training.meta_diagnosis:main",
-         "where a meta controller's episodes first go wrong against the scripted one (ahead, behind, enemy, ...)")
+@arguments("diagnose-meta")
 def add_diagnose_meta_arguments(parser):
     parser.add_argument("--checkpoint", required=True, help="meta controller checkpoint")
     parser.add_argument("--subtask-checkpoint", default=None, help="default: the one recorded in the checkpoint")
@@ -337,8 +327,7 @@ def add_diagnose_meta_arguments(parser):
     parser.add_argument("--seed", type=int, default=0)
 
 
-@command("table2", "hcrl_ros.commands.meta_commands:table2",
-         "Table 2: the experts and each given hierarchical or flat checkpoint on every split, beside the paper")
+@arguments("table2")
 def add_table2_arguments(parser):
     parser.add_argument("--checkpoint", action="append", metavar="ROW=PATH",
                         help="a meta (or flat) controller checkpoint and its Table 2 row, e.g. "
@@ -351,16 +340,14 @@ def add_table2_arguments(parser):
     parser.add_argument("--no-progress", action="store_true")
 
 
-@command("table3", "hcrl_ros.commands.table3:main",
-         "Table 3: the 3D block world's Shortest-Path and Near-Optimal experts on its splits, beside the paper")
+@arguments("table3")
 def add_table3_arguments(parser):
     parser.add_argument("--episodes", type=int, default=1000, help="episodes a cell (default 1000)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true")
 
 
-@command("figure4", "hcrl_ros.commands.meta_commands:figure4",
-         "Figure 4: reward, success, steps and instructions done against list length (seen and unseen), as PNG")
+@arguments("figure4")
 def add_figure4_arguments(parser):
     parser.add_argument("--checkpoint", default="models/meta_controller_ac.pt")
     parser.add_argument("--lengths", default="1,5,10,15,20,30,40,50",
@@ -372,9 +359,7 @@ def add_figure4_arguments(parser):
     parser.add_argument("--no-progress", action="store_true")
 
 
-@command("figure7", "hcrl_ros.commands.figure7:main",
-         "Figure 7 (appendix A): the subtask controller's value for every agent position on a map, for seen and "
-         "unseen subtasks, as PNG")
+@arguments("figure7")
 def add_figure7_arguments(parser):
     parser.add_argument("--checkpoint", default="models/subtask_controller.pt", help="a subtask controller")
     parser.add_argument("--subtasks", default=None,
@@ -384,9 +369,7 @@ def add_figure7_arguments(parser):
     parser.add_argument("--out", default="out/figure7.png")
 
 
-@command("train-offline", "hcrl_ros.training.offline:main",
-         "train from recorded bags: the subtask controller by distillation of the recorded actions, then "
-         "off-policy actor-critic (V-trace) on the recorded rewards")
+@arguments("train-offline")
 def add_train_offline_arguments(parser):
     parser.add_argument("--bags", nargs="+", required=True, metavar="BAG",
                         help="bag directories or .mcap files (read as a stream; broken episodes are skipped)")
@@ -394,9 +377,7 @@ def add_train_offline_arguments(parser):
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
 
 
-@command("reproduce", "hcrl_ros.pipeline.reproduce",
-         "the declared pipeline (pipelines/reproduce.toml) from nothing to every shipped model and table: "
-         "resumable, skips what is done, several seeds, a report; on Ray with --workers / --ray-address")
+@arguments("reproduce")
 def add_reproduce_arguments(parser):
     from hcrl_ros.pipeline.reproduce import add_arguments  # standard library only until it runs
 

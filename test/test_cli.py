@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from hcrl_ros.cli import COMMANDS, build_parser, main
+from hcrl_ros.cli import ARGUMENTS, build_parser, command_flags, command_parser, main
+from hcrl_ros.command_table import COMMANDS
 from hcrl_ros.options import add_arguments, cli_fields, flag_of, from_args
 from hcrl_ros.training import run_options
 
@@ -49,6 +50,22 @@ def test_every_command_has_a_help(name, capsys):
         main([name, "--help"])
     assert exit_.value.code == 0
     assert "usage: hcrl " + name in capsys.readouterr().out
+
+
+def test_each_command_of_the_table_has_its_arguments_in_its_order():
+    assert list(ARGUMENTS) == list(COMMANDS)
+
+
+@pytest.mark.parametrize("name", ["eval", "train-meta", "reproduce"])
+def test_a_command_s_own_parser_is_the_one_hcrl_runs(name, capsys):
+    """What the pipeline checks a phase's flags against (command_flags) is what `hcrl NAME` accepts."""
+    with pytest.raises(SystemExit):
+        main([name, "--help"])
+    assert command_parser(name).format_help() == capsys.readouterr().out
+    flags = command_flags(name)
+    assert flags["--help"] is False and all(flag.startswith("-") for flag in flags)
+    if name == "train-meta":
+        assert flags["--seed"] is True
 
 
 @pytest.mark.parametrize("argv", [[], ["bag", "repair"]], ids=["hcrl", "hcrl bag repair"])
@@ -111,8 +128,7 @@ def test_generated_flags_follow_the_fields():
 
 
 def test_removed_flags_are_gone():
-    helps = {name: build_parser(only=name)._subparsers._group_actions[0].choices[name].format_help()
-             for name in ("train-subtask", "train-meta")}
+    helps = {name: command_parser(name).format_help() for name in ("train-subtask", "train-meta")}
     for flag in ("--termination-list-objects-cap", "--curriculum-success", "--imitation-world"):
         assert not any(flag in text for text in helps.values()), flag
 

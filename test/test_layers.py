@@ -1,5 +1,6 @@
-"""The layers import one way (docs/design.md §1): world -> protocol -> agents / bags -> training -> ros, and
-nothing below ros/ needs rclpy or the message package."""
+"""The layers import one way (docs/design.md §1): world -> protocol -> agents / bags -> training -> commands /
+ros, no two modules of hcrl_ros import each other (directly or round a circle), and nothing below ros/ needs
+rclpy or the message package."""
 from __future__ import annotations
 
 import ast
@@ -13,6 +14,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "hcrl_ros"
 # command line, may import anything, each command's module only when it runs).
 ALLOWED = {
     "options": set(),  # the flag generator: dataclass fields -> argparse flags (standard library only)
+    "command_table": set(),  # the commands' names, code and help lines (no imports at all)
     "world": set(),
     "world3d": {"world"},  # the 3D block world: shares the 2D world's rewards and StepInfo
     "protocol": {"world"},
@@ -25,9 +27,14 @@ ALLOWED = {
     # the commands and reports over the trainers (`hcrl train-*`, the tables and figures, render, bench train)
     "commands": {"options", "world", "world3d", "protocol", "batches", "agents", "bags", "training"},
     "ros": {"options", "world", "world3d", "protocol", "batches", "agents", "bags", "training", "rounds"},
-    # `hcrl reproduce` drives the commands (it reads their parsers from cli.py); never the nodes
-    "pipeline": {"options", "world", "protocol", "batches", "agents", "bags", "training", "cli"},
+    # `hcrl reproduce` drives the commands as subprocesses (their flags through the command table); never the
+    # nodes
+    "pipeline": {"options", "command_table", "world", "protocol", "batches", "agents", "bags", "training"},
 }
+
+# The one import circle allowed for now: offline_meta builds on offline, and offline's `main` imports
+# offline_meta for `--target meta`; the two are being split so that the circle goes.
+ALLOWED_CIRCLES = [{"hcrl_ros.training.offline", "hcrl_ros.training.offline_meta"}]
 
 
 def _layer(path: Path) -> str:
@@ -35,36 +42,87 @@ def _layer(path: Path) -> str:
     return rel.parts[0] if len(rel.parts) > 1 else rel.stem
 
 
-def _imported_layers(path: Path) -> set[tuple[str, int]]:
-    """(layer, line) of every hcrl_ros import in the file, lazy ones inside functions included."""
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(PACKAGE.parent).with_suffix("")
+    return ".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)
+
+
+MODULES = {_module_name(path): path for path in PACKAGE.rglob("*.py")}
+
+
+def _imported_modules(path: Path) -> list[tuple[str, int]]:
+    """(dotted name, line) of every import in the file, lazy ones inside functions included: the module each
+    one loads (`from hcrl_ros.training import paper_results` the submodule, `from hcrl_ros.bags import
+    iter_episodes` the package)."""
     rel = path.relative_to(PACKAGE)
-    found = set()
+    found = []
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
-            names = [a.name for a in node.names]
+            found += [(a.name, node.lineno) for a in node.names]
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = ["hcrl_ros", *rel.parts[:-1]][: len(rel.parts) - node.level + 1]
-                names = [".".join(base + ([node.module] if node.module else []))]
+                module = ".".join(base + ([node.module] if node.module else []))
             else:
-                names = [node.module or ""]
-        else:
-            continue
-        for name in names:
-            parts = name.split(".")
-            if parts[0] == "hcrl_ros" and len(parts) > 1:
-                found.add((parts[1], node.lineno))
+                module = node.module or ""
+            found += [(f"{module}.{a.name}" if f"{module}.{a.name}" in MODULES else module, node.lineno)
+                      for a in node.names]
     return found
 
 
+def _imported_layers(path: Path) -> set[tuple[str, int]]:
+    """(layer, line) of every hcrl_ros import in the file, lazy ones inside functions included."""
+    found = set()
+    for name, line in _imported_modules(path):
+        parts = name.split(".")
+        if parts[0] == "hcrl_ros" and len(parts) > 1:
+            found.add((parts[1], line))
+    return found
+
+
+def _import_graph() -> dict[str, dict[str, int]]:
+    """{module of hcrl_ros: {module of hcrl_ros it imports: the first line}}. The parent packages that a
+    submodule's import runs first are no edges: Python imports a package's submodules while the package
+    itself is still being imported without harm."""
+    graph = {}
+    for name, path in MODULES.items():
+        imports = graph.setdefault(name, {})
+        for imported, line in _imported_modules(path):
+            if imported in MODULES and imported != name:
+                imports.setdefault(imported, line)
+    return graph
+
+
+def _circles(graph: dict[str, dict[str, int]]) -> list[set[str]]:
+    """The sets of modules that import each other round a circle (strongly connected, more than one)."""
+    order, low, stack, on_stack, circles = {}, {}, [], set(), []
+
+    def visit(module):
+        order[module] = low[module] = len(order)
+        stack.append(module)
+        on_stack.add(module)
+        for imported in graph[module]:
+            if imported not in order:
+                visit(imported)
+                low[module] = min(low[module], low[imported])
+            elif imported in on_stack:
+                low[module] = min(low[module], order[imported])
+        if low[module] == order[module]:
+            members = set()
+            while module not in members:
+                members.add(stack.pop())
+            on_stack.difference_update(members)
+            if len(members) > 1:
+                circles.append(members)
+
+    for module in sorted(graph):
+        if module not in order:
+            visit(module)
+    return circles
+
+
 def _modules_below_ros() -> list[str]:
-    names = []
-    for path in sorted(PACKAGE.rglob("*.py")):
-        if _layer(path) == "ros":
-            continue
-        rel = path.relative_to(PACKAGE.parent).with_suffix("")
-        names.append(".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts))
-    return names
+    return sorted(name for name, path in MODULES.items() if _layer(path) != "ros")
 
 
 def test_each_layer_imports_only_the_layers_below_it():
@@ -77,6 +135,25 @@ def test_each_layer_imports_only_the_layers_below_it():
             if imported != layer and imported not in ALLOWED[layer]:
                 wrong.append(f"{path.relative_to(PACKAGE.parent)}:{line} imports hcrl_ros.{imported}")
     assert not wrong, "imports against the layer order:\n" + "\n".join(wrong)
+
+
+def test_no_import_circle():
+    graph = _import_graph()
+    assert "hcrl_ros.training.paper_results" in graph["hcrl_ros.training.evaluation"]  # `from . import x`
+    assert "hcrl_ros.pipeline.reproduce" in graph["hcrl_ros.cli"]  # an import inside a function
+    wrong = []
+    for members in _circles(graph):
+        if members in ALLOWED_CIRCLES:
+            continue
+        edges = [f"  {a.replace('.', '/')}.py:{line} imports {b}" for a in sorted(members)
+                 for b, line in sorted(graph[a].items()) if b in members]
+        wrong.append(", ".join(sorted(members)) + ":\n" + "\n".join(edges))
+    assert not wrong, "modules that import each other (lazy imports included):\n" + "\n".join(wrong)
+
+
+def test_the_circle_check_finds_circles_and_only_those():
+    assert _circles({"a": {"b": 1}, "b": {"c": 3}, "c": {"a": 7}, "d": {"a": 2}}) == [{"a", "b", "c"}]
+    assert _circles({"a": {"b": 1, "c": 2}, "b": {"c": 1}, "c": {}}) == []
 
 
 def test_every_module_below_ros_imports_without_rclpy():

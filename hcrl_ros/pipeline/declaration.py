@@ -8,10 +8,13 @@ imports torch, so planning (`--dry-run`) and skipping finished phases stay fast.
 from __future__ import annotations
 
 import functools
+import importlib
 import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from hcrl_ros.command_table import COMMAND_FLAGS, COMMANDS
 
 DEFAULT_PIPELINE = Path(__file__).resolve().parents[2] / "pipelines" / "reproduce.toml"
 RUN = "RUN"  # how the run directory is written in digests and records (moving a run keeps its digests)
@@ -88,12 +91,12 @@ class Run:
 
 @functools.lru_cache(maxsize=None)
 def accepted_flags(command: str) -> dict[str, bool]:
-    """{flag: takes a value} of `hcrl COMMAND` (its argparse parser; building it imports no torch)."""
-    from hcrl_ros.cli import COMMANDS, build_parser
+    """{flag: takes a value} of `hcrl COMMAND`, from the function the command table names (cli.py's, whose
+    parsers import no torch); named, not imported, so the command line may import the pipeline."""
     if command not in COMMANDS:
         raise PipelineError(f"unknown command hcrl {command} (known: {', '.join(sorted(COMMANDS))})")
-    sub = build_parser(only=command)._subparsers._group_actions[0].choices[command]
-    return {flag: action.nargs != 0 for action in sub._actions for flag in action.option_strings}
+    module, _, function = COMMAND_FLAGS.partition(":")
+    return getattr(importlib.import_module(module), function)(command)
 
 
 def _check_keys(where: str, table: dict, allowed: set[str]) -> None:
