@@ -42,9 +42,9 @@ BENCHMARKS: dict[str, str] = {
     "train": "hcrl_ros.commands.bench_train:bench_train",  # each trainer's samples/s per precision vs its network
 }
 
-TARGET_STEPS_PER_S = 2_000_000  # at B = 1024 on one core (the issue's target)
+TARGET_STEPS_PER_S = 2_000_000  # the 2D world's goal: steps/s at B = 1024 on one core
 MINIGRID_ENV_ID = "MiniGrid-DoorKey-8x8-v0"  # what users compare single-episode grid worlds with
-TARGET_FRAMES_PER_S_3D = 5_000   # 3D world, B >= 256, one core (issue 21)
+TARGET_FRAMES_PER_S_3D = 5_000   # the 3D world's goal: frames/s at B >= 256 on one core
 
 
 REPEATS = 5  # each cell is timed in this many slices; the best slice is reported (shared, noisy machines)

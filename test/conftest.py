@@ -33,6 +33,8 @@ from pathlib import Path
 
 import pytest
 
+from hcrl_ros.processes import die_with_parent
+
 # ---------------------------------------------------------------- isolation (at import time, on purpose)
 _domain = os.environ.get("HCRL_TEST_DOMAIN_ID")
 _worker = os.environ.get("PYTEST_XDIST_WORKER")   # gw0, gw1, ... under pytest-xdist (-n N): one session each
@@ -108,15 +110,6 @@ def make_node(ros_context):
 
 
 # ---------------------------------------------------------------- managed subprocesses
-def _die_with_parent():  # runs in the child between fork and exec
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except Exception:
-        pass
-
-
 class ManagedProcess:
     """A subprocess in its own process group (session), its stdout+stderr in a log file.
 
@@ -134,7 +127,7 @@ class ManagedProcess:
         self._log = open(self.log_path, "wb")
         self.popen = subprocess.Popen(
             self.cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
-            env=full_env, cwd=cwd or REPO_ROOT, start_new_session=True, preexec_fn=_die_with_parent,
+            env=full_env, cwd=cwd or REPO_ROOT, start_new_session=True, preexec_fn=die_with_parent,
         )
         self.pid = self.popen.pid
         self.pgid = self.pid  # start_new_session: the child leads a new session and process group

@@ -1,4 +1,4 @@
-"""Fuzzed inputs for every node (issue 22, item 6): the env, meta controller, subtask controller and recorder run
+"""Fuzzed inputs for every node: the env, meta controller, subtask controller and recorder run
 as processes (scripted policies) while a node of this process publishes, after every real observation it hears,
 a batch of bad messages drawn by hypothesis on every input topic: out-of-range ids and enums, wrong array sizes,
 NaN / inf probabilities, huge strings, malformed and spoofed run ids and digests, stale, replayed (duplicated)

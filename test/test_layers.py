@@ -15,6 +15,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "hcrl_ros"
 ALLOWED = {
     "options": set(),  # the flag generator: dataclass fields -> argparse flags (standard library only)
     "command_table": set(),  # the commands' names, code and help lines (no imports at all)
+    "processes": set(),  # stop signals and children that die with their parent (standard library only)
     "world": set(),
     "world3d": {"world"},  # the 3D block world: shares the 2D world's rewards and StepInfo
     "protocol": {"world"},
@@ -26,10 +27,12 @@ ALLOWED = {
     "rounds": {"world", "world3d", "protocol", "batches", "agents"},
     # the commands and reports over the trainers (`hcrl train-*`, the tables and figures, render, bench train)
     "commands": {"options", "world", "world3d", "protocol", "batches", "agents", "bags", "training"},
-    "ros": {"options", "world", "world3d", "protocol", "batches", "agents", "bags", "training", "rounds"},
+    "ros": {"options", "processes", "world", "world3d", "protocol", "batches", "agents", "bags", "training",
+            "rounds"},
     # `hcrl reproduce` drives the commands as subprocesses (their flags through the command table); never the
     # nodes
-    "pipeline": {"options", "command_table", "world", "protocol", "batches", "agents", "bags", "training"},
+    "pipeline": {"options", "command_table", "processes", "world", "protocol", "batches", "agents", "bags",
+                 "training"},
 }
 
 # The one import circle allowed for now: offline_meta builds on offline, and offline's `main` imports

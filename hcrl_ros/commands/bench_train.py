@@ -22,7 +22,7 @@ import torch
 from hcrl_ros.agents.precision import autocast, cpu_description, describe_precision, resolve_precision
 
 TRAINERS = ("subtask_distillation", "subtask_actor_critic", "meta_imitation", "meta_actor_critic", "flat")
-TARGET_RATIO = 0.8  # issue goal: a trainer at >= 0.8 of its bare network's rate
+TARGET_RATIO = 0.8  # the goal: a trainer at >= 0.8 of its bare network's rate
 
 
 def _train(trainer: str, precision: str, batch: int, iterations: int, out: str) -> Path:

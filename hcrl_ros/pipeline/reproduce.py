@@ -14,6 +14,7 @@ from hcrl_ros.pipeline.declaration import DEFAULT_PIPELINE, Pipeline, PipelineEr
 from hcrl_ros.pipeline.report import write_report
 from hcrl_ros.pipeline.runner import LocalExecutor, Plan, RayExecutor, RunLock, check_inputs_reachable, execute, \
     print_plan, select
+from hcrl_ros.processes import StopSignals
 
 
 def ship(pipeline: Pipeline, plan: Plan, models: Path, say=print) -> dict:
@@ -45,9 +46,8 @@ def _phases(text: str | None) -> list[str] | None:
 
 
 def main(args) -> int:
-    def stop(signum, frame):   # SIGTERM: end like Ctrl-C (the running phase is told, and recorded)
-        raise KeyboardInterrupt
-    signal.signal(signal.SIGTERM, stop)
+    # SIGTERM ends like Ctrl-C: the running phase is told, and recorded
+    StopSignals(signals=(signal.SIGTERM,), raise_interrupt=True).install()
     try:
         pipeline = load_pipeline(args.pipeline)
         if args.only and args.start:

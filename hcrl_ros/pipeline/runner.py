@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hcrl_ros.pipeline.declaration import RUN, Pipeline, PipelineError, Run, expand, producers, resolve
+from hcrl_ros.processes import die_with_parent
 
 PHASE_RECORD = "phase.json"
 LOG = "log.txt"
@@ -119,14 +120,6 @@ class Task:
         return [sys.executable, "-m", "hcrl_ros.cli", self.command, *argv]
 
 
-def _die_with_parent():  # in the child, between fork and exec: no trainer outlives a killed runner
-    try:
-        import ctypes
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except Exception:
-        pass
-
-
 def _close_cut_off_attempts(record: dict, directory: Path) -> None:
     """Attempts still 'running' in a record were cut off with their runner: their wall-clock is estimated
     up to the log's last write, their CPU time is not known."""
@@ -181,8 +174,9 @@ def run_task(task: Task) -> dict:
         log.flush()
         out = open(directory / task.stdout, "wb") if task.stdout else log
         try:
+            # no trainer outlives a killed runner
             child = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=log, cwd=task.cwd, env=env,
-                                     preexec_fn=_die_with_parent)
+                                     preexec_fn=die_with_parent)
             try:
                 _, status, usage = os.wait4(child.pid, 0)
             except KeyboardInterrupt:

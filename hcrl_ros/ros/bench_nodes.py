@@ -1,8 +1,8 @@
 """`hcrl bench nodes`: lock-step rounds/s through the three nodes, recorder on and off, with the expert
 policies (scripted Near-Optimal meta controller, subtask expert) and with the shipped learned agent
 (`--agents`), each beside an in-process baseline (the same world and policies in one loop, no ROS) measured
-in the same run; the ratio of the two is the nodes' cost (issue 22: >= 0.85, and >= 1,000 rounds/s with the
-experts).
+in the same run; the ratio of the two is the nodes' cost (the goals: >= 0.85, and >= 1,000 rounds/s with
+the experts).
 
 Each configuration starts the env, meta controller and subtask controller (and the recorder) as processes,
 as `hcrl run` does, with the env on a fixed instruction-list-free train split; this process listens to the
@@ -38,9 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-GOAL_ROUNDS_PER_S = 1000  # with the experts (issue 22)
+GOAL_ROUNDS_PER_S = 1000  # with the experts
 GOAL_RATIO = 0.85          # of the in-process rate, with the experts and with the learned agent
-GOAL_BATCH_RATIO = 30      # environment steps/s at batch 64 over batch 1, in one run (issue 22)
+GOAL_BATCH_RATIO = 30      # environment steps/s at batch 64 over batch 1, in one run
 AGENTS = ("experts", "learned")
 
 
@@ -382,7 +382,7 @@ def ping_pong(count: int = 500, namespace: str = "/hcrl_bench_pp") -> dict:
 
 def bench_batches(batches: list[int], agents: list[str], rounds: int, recorder: bool, json_out: bool) -> dict:
     """`hcrl bench nodes --batch-sizes 1,64`: environment steps/s through the nodes at each batch size, one after the
-    other in this run, for each agent, and the ratio of the largest batch's to batch 1's (issue 22: >= 30 x).
+    other in this run, for each agent, and the ratio of the largest batch's to batch 1's (the goal: >= 30 x).
     Beside it, what bounds that ratio in the same run: the largest batch's rounds in one process without ROS
     (`in_process_batch_rate`) plus three one-way hops (`ping_pong`) a round."""
     load_before = os.getloadavg()[0]

@@ -469,20 +469,6 @@ class RoundNode(Node):
         return round(1e6 * (c1 - c0) / (r1 - r0), 1)
 
 
-class _StopFlag:
-    """Set by SIGINT / SIGTERM (our handlers, not rclpy's: the node logs its final statistics and destroys
-    itself while the context is still valid, then shuts rclpy down)."""
-
-    def __init__(self):
-        self.signal = None
-
-    def __call__(self, signum, frame):
-        self.signal = signum
-
-    def __bool__(self):
-        return self.signal is not None
-
-
 def spin(node: RoundNode, executor, stop=None, poll: float = 0.05) -> None:
     """Drive `executor` until the node's context shuts down or `stop` becomes true, calling node.tick()
     between events."""
@@ -501,14 +487,15 @@ def run_node(make_node, args=None) -> int:
     """Console-script main: init rclpy (with ROS args from argv), build the node (a startup error such as a
     bad parameter value exits with code 2 and one clear line), spin until SIGINT/SIGTERM, publish the last
     messages (node.on_stop()), log final statistics, clean up."""
-    import signal
-
     from rclpy.exceptions import ParameterException
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    stop = _StopFlag()
-    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    from hcrl_ros.processes import StopSignals
+
+    # Our handlers, not rclpy's: the node logs its final statistics and destroys itself while the context is
+    # still valid, then shuts rclpy down.
+    stop = StopSignals().install()
     rclpy.init(args=sys.argv if args is None else args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
@@ -528,5 +515,4 @@ def run_node(make_node, args=None) -> int:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        stop.restore()

@@ -50,6 +50,7 @@ from rclpy.signals import SignalHandlerOptions
 from hcrl_ros.bags import BagWriter, inspect_bag, message_definition, qos_to_dict
 from hcrl_ros.bags.format import DEFAULT_CHUNK_SIZE, DEFAULT_FLUSH_PERIOD, DEFAULT_METADATA_PERIOD
 from hcrl_ros.bags.writer import COMPRESSIONS
+from hcrl_ros.processes import StopSignals
 from hcrl_ros.ros import qos as Q
 from hcrl_ros.ros.params import declare
 
@@ -241,15 +242,10 @@ def run(node: RecorderNode, executor, should_stop, give_up=lambda: False, poll: 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv if argv is None else argv
-    signals = []
-
-    def on_signal(signum, frame):
-        signals.append(signum)
-
-    # Our own handlers: the bag must be finished before rclpy shuts the context down.
+    # Our own handlers: the bag must be finished before rclpy shuts the context down. The first signal starts
+    # the drain, a second one ends it.
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = StopSignals().install()
     context = rclpy.get_default_context()
     node = None
     try:
@@ -261,9 +257,9 @@ def main(argv: list[str] | None = None) -> int:
         executor = make_executor(context)
         executor.add_node(node)
         print(f"recorder: recording to {node.bag_path}", flush=True)
-        drained = run(node, executor, lambda: bool(signals), lambda: len(signals) > 1)
+        drained = run(node, executor, lambda: bool(stop), lambda: stop.count > 1)
         why = (f"nothing more for {node.drain_quiet:g} s" if drained["quiet"] else
-               "a second signal" if len(signals) > 1 else f"drain_timeout={node.drain_timeout:g} s")
+               "a second signal" if stop.count > 1 else f"drain_timeout={node.drain_timeout:g} s")
         print(f"recorder: took {drained['messages']} messages after the stop signal, in {drained['seconds']:.2f} s "
               f"(until {why})", flush=True)
         report = node.close()
@@ -280,11 +276,12 @@ def main(argv: list[str] | None = None) -> int:
             node.destroy_node()
         if context.ok():
             rclpy.shutdown(context=context)
+        stop.restore()
 
 
 # ---------------------------------------------------------------------------------------------- benchmark
 BENCH_MODES = ("acked", "flood")
-# Issue 22: the acked run's recorded rate with nothing lost. A batched env node publishes 4 messages per episode
+# The recorder's goal: the acked run's recorded rate, with nothing lost. A batched env node publishes 4 messages per episode
 # step (observation, termination, subtask, action: docs/design.md §2), so this is 5,000 episode-steps/s recorded.
 TARGET_ACKED_MSG_S = 20_000
 

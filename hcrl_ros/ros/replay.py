@@ -26,12 +26,12 @@
 from __future__ import annotations
 
 import math
-import signal
 import sys
 import threading
 import time
 
 from hcrl_ros.bags import BagReader, inspect_bag
+from hcrl_ros.processes import StopSignals
 from hcrl_ros.ros.qos import qos_profile_from_dict
 
 _COMPAT_KEYS = ("reliability", "durability", "deadline", "liveliness", "liveliness_lease_duration")
@@ -140,10 +140,10 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, loop: bool = Fals
            wait_timeout: float = 10.0, window: int = 50, ack_timeout: float = 5.0, stop=None, context=None,
            log=None) -> dict:
     """Republish `bag` (a bag directory or .mcap), once or, with `loop`, again and again until `stop` (a
-    threading.Event) is set; `stop` also ends a single pass early. clock_hz > 0: /clock at that rate
-    (PlaybackClock). Needs an initialised rclpy context (default: the global one). Returns {'published':
-    {topic: n}, 'seconds', 'passes', 'interrupted', 'clock_messages', 'unmatched': [...], 'problems': [...],
-    ...}.
+    threading.Event, or StopSignals) is set; `stop` also ends a single pass early. clock_hz > 0: /clock at
+    that rate (PlaybackClock). Needs an initialised rclpy context (default: the global one). Returns
+    {'published': {topic: n}, 'seconds', 'passes', 'interrupted', 'clock_messages', 'unmatched': [...],
+    'problems': [...], ...}.
 
     Acknowledgements (Fast DDS, measured here): a reliable writer asks for acknowledgements with a
     heartbeat every 3 s, or at once when its keep_last history is full (and, in ASYNCHRONOUS publication
@@ -350,8 +350,7 @@ def main(args) -> int:
 
     # Our handlers (not rclpy's, which would shut the context down under the publishers): Ctrl-C ends the
     # replay after the message being published, and the result is still printed.
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda signum, frame: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    stop = StopSignals().install()
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     try:
         result = replay(args.bag, rate=args.rate, fast=args.fast, loop=args.loop, clock_hz=args.clock,
@@ -360,8 +359,7 @@ def main(args) -> int:
     finally:
         if rclpy.ok():
             rclpy.shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        stop.restore()
     if args.json:
         print(json.dumps(result, indent=2))
     else:

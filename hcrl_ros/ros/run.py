@@ -37,18 +37,10 @@ from pathlib import Path
 import numpy as np
 
 from hcrl_ros.options import WORLDS
+from hcrl_ros.processes import StopSignals, die_with_parent
 
 STOP_TIMEOUT = 10.0  # the env may wait 3.5 s for acknowledgements of its last messages (node_common)
 RECORDER_STOP_TIMEOUT = 20.0
-
-
-def _die_with_parent():  # in the child, between fork and exec
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except Exception:
-        pass
 
 
 def _ros_value(value) -> str:
@@ -76,7 +68,7 @@ class NodeProcess:
         self.log_path = log_dir / f"{log_name or name}.log"
         self._log = open(self.log_path, "wb")
         self.popen = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
-                                      start_new_session=True, preexec_fn=_die_with_parent)
+                                      start_new_session=True, preexec_fn=die_with_parent)
 
     def running(self) -> bool:
         return self.popen.poll() is None
@@ -257,12 +249,7 @@ def main(args) -> int:
             print(f"hcrl run: bag directory {bag} exists and is not empty", file=sys.stderr)
             return 2
 
-    stop = {"signal": None}
-
-    def on_signal(signum, frame):
-        stop["signal"] = signum
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    stop = StopSignals().install()
     keep_discovery_local()
     monitor = Monitor(namespace)
     observers = 1 if bag else 0  # passive subscribers of every round topic
@@ -319,7 +306,7 @@ def main(args) -> int:
             print(f"hcrl run: {len(procs)} nodes in {namespace} (ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}, "
                   f"discovery {discovery}; pids: {pids}), logs in {log_dir}", file=sys.stderr, flush=True)
         while len(monitor.summaries) < args.episodes:
-            if stop["signal"] is not None:
+            if stop:
                 break
             monitor.spin_once(0.05)
             report_progress()
@@ -345,8 +332,7 @@ def main(args) -> int:
                 d.update(trajectories.get(e, {"actions": None, "rewards": None, "digest": None}))
             episodes.append(d)
         monitor.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        stop.restore()
 
     elapsed = time.monotonic() - start
     rate = None
@@ -355,7 +341,7 @@ def main(args) -> int:
         dt = stamp_seconds(done[-1].header.stamp) - stamp_seconds(done[0].header.stamp)
         if dt > 0:
             rate = sum(int(m.steps) for m in done[1:]) / dt
-    interrupted = stop["signal"] is not None
+    interrupted = bool(stop)
     finished = [d for d in episodes if not d["aborted"]]
     result = {
         "namespace": namespace,
