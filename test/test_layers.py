@@ -84,9 +84,9 @@ def _imported_layers(path: Path) -> set[tuple[str, int]]:
 
 
 def _import_graph() -> dict[str, dict[str, int]]:
-    """{module of hcrl_ros: {module of hcrl_ros it imports: the first line}}. The parent packages that a
-    submodule's import runs first are no edges: Python imports a package's submodules while the package
-    itself is still being imported without harm."""
+    """{module of hcrl_ros: {module of hcrl_ros it imports: the first line}}. The parent packages that
+    importing a submodule runs first are no edges: a package may import its own submodules, and those may
+    import each other, while the package is still being imported."""
     graph = {}
     for name, path in MODULES.items():
         imports = graph.setdefault(name, {})
@@ -148,7 +148,7 @@ def test_no_import_circle():
     for members in _circles(graph):
         if members in ALLOWED_CIRCLES:
             continue
-        edges = [f"  {a.replace('.', '/')}.py:{line} imports {b}" for a in sorted(members)
+        edges = [f"  {MODULES[a].relative_to(PACKAGE.parent)}:{line} imports {b}" for a in sorted(members)
                  for b, line in sorted(graph[a].items()) if b in members]
         wrong.append(", ".join(sorted(members)) + ":\n" + "\n".join(edges))
     assert not wrong, "modules that import each other (lazy imports included):\n" + "\n".join(wrong)
