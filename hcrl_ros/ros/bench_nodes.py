@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-GOAL_ROUNDS_PER_S = 1000  # with the experts
+GOAL_ROUNDS_PER_S = 1000  # rounds/s through the nodes, with the experts
 GOAL_RATIO = 0.85          # of the in-process rate, with the experts and with the learned agent
 GOAL_BATCH_RATIO = 30      # environment steps/s at batch 64 over batch 1, in one run
 AGENTS = ("experts", "learned")

@@ -281,8 +281,9 @@ def main(argv: list[str] | None = None) -> int:
 
 # ---------------------------------------------------------------------------------------------- benchmark
 BENCH_MODES = ("acked", "flood")
-# The recorder's goal: the acked run's recorded rate, with nothing lost. A batched env node publishes 4 messages per episode
-# step (observation, termination, subtask, action: docs/design.md §2), so this is 5,000 episode-steps/s recorded.
+# The recorder's goal: the acked run's recorded rate, with nothing lost. A batched env node publishes 4 messages
+# per episode step (observation, termination, subtask, action: docs/design.md §2), so this is 5,000 episode-steps/s
+# recorded.
 TARGET_ACKED_MSG_S = 20_000
 
 
