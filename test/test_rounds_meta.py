@@ -174,7 +174,7 @@ def test_early_terminations_are_bounded_and_dropped_when_their_round_passes(worl
     core.on_terminations([termination(1, 0)], "termination")  # the next episode's first: kept too
     # episode 1 starts without episode 0's step 1 (the env aborted episode 0): its early termination is stale
     reply = core.on_observations([seen(world, 1, 0, the_list(1).digest)], "observation")
-    assert core.early == {} and core.ignored.counts["termination.stale"] == 1
+    assert len(core.early) == 0 and core.ignored.counts["termination.stale"] == 1
     assert core.followed.get(1).termination is not None and core.followed.get(0) is None
 
 

@@ -28,6 +28,7 @@ from hcrl_ros.world.objects import GRID_SIZE, NUM_CHANNELS, NUM_OBJECTS, VERBS
 from hcrl_ros.protocol import (
     ID_HEX_DIGITS, InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo, is_hex_id,
 )
+from hcrl_ros.rounds.episodes import Seen
 from hcrl_ros.rounds.spec import (  # noqa: F401 (the nodes read them as convert.*)
     SPEC_2D, SPEC_3D, WORLD_3D, Observation3D, Rejected, WorldSpec, subtask_text, world_spec,
 )
@@ -224,6 +225,11 @@ def _check_observation_fields(msg, grid: np.ndarray, check_map: bool = True) -> 
     for name in ("reward", "episode_return"):
         if not np.isfinite(getattr(msg, name)):
             raise Rejected(f"observation {name} {getattr(msg, name)} is not finite")
+
+
+def seen(elements) -> list[Seen]:
+    """Observations (or an ObservationBatch's elements) as the round core takes them: decoded once accepted."""
+    return [Seen(observation_info(o), o.world, lambda o=o: observation_from_msg(o)) for o in elements]
 
 
 def observation_info(msg) -> ObservationInfo:

@@ -39,7 +39,6 @@ from hcrl_ros.ros.qos import (
     INSTRUCTIONS_TOPIC, LATCHED_READER_QOS, OBSERVATION_BATCH_TOPIC, OBSERVATION_TOPIC, ROUND_QOS,
     SUBTASK_BATCH_TOPIC, SUBTASK_TOPIC, TERMINATION_BATCH_TOPIC, TERMINATION_TOPIC,
 )
-from hcrl_ros.rounds.episodes import Seen
 from hcrl_ros.rounds.meta import KEEP_LISTS, MetaRounds
 from hcrl_ros.rounds.policies import META_POLICIES, WorldPolicies, make_meta_policy
 
@@ -74,11 +73,10 @@ class MetaControllerNode(RoundNode):
         self.subtask_pub = self.create_publisher(M.SubtaskArguments, SUBTASK_TOPIC, ROUND_QOS)
         self.subtask_batch_pub = self.create_publisher(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, ROUND_QOS)
         self.create_subscription(M.InstructionList, INSTRUCTIONS_TOPIC, self._on_instructions, LATCHED_READER_QOS)
-        self.create_subscription(M.Observation, OBSERVATION_TOPIC, self._on_observation, ROUND_QOS)
-        self.create_subscription(M.Termination, TERMINATION_TOPIC, self._on_termination, ROUND_QOS)
-        # a batched env's rounds (docs/design.md §2, "Batched rounds"): one answer message per batch
-        self.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, self._on_observation_batch, ROUND_QOS)
-        self.create_subscription(M.TerminationBatch, TERMINATION_BATCH_TOPIC, self._on_termination_batch, ROUND_QOS)
+        self.subscribe_rounds(M.Observation, OBSERVATION_TOPIC, M.ObservationBatch, OBSERVATION_BATCH_TOPIC,
+                              OBSERVATION_BATCH, self._observations)
+        self.subscribe_rounds(M.Termination, TERMINATION_TOPIC, M.TerminationBatch, TERMINATION_BATCH_TOPIC,
+                              TERMINATION_BATCH, self._terminations)
         self.batched = False   # whether the observations followed come on the batch topics
         self._round_msg = None  # the current round's answers as one message (published again on a re-send)
         self.get_logger().info(f"meta controller ready: policy={self.policy_name} "
@@ -93,29 +91,12 @@ class MetaControllerNode(RoundNode):
             return
         self._publish(self.core.on_instructions(lst))
 
-    def _on_observation(self, msg) -> None:
-        self._observations([msg], "observation", msg.header.stamp)
-
-    def _on_observation_batch(self, msg) -> None:
-        elements = self.split_batch(OBSERVATION_BATCH, msg, "observation_batch")
-        if elements is not None:
-            self._observations(elements, "observation_batch", msg.header.stamp)
-
     def _observations(self, elements, topic: str, stamp) -> None:
-        seen = [Seen(C.observation_info(o), o.world, lambda o=o: C.observation_from_msg(o)) for o in elements]
-        reply = self.core.on_observations(seen, topic)
+        reply = self.core.on_observations(C.seen(elements), topic)
         if reply.new_round:
             self.hop[topic].add(self.age(stamp))
             self.batched, self._round_msg = topic == "observation_batch", None
         self._publish(reply)
-
-    def _on_termination(self, msg) -> None:
-        self._terminations([msg], "termination", msg.header.stamp)
-
-    def _on_termination_batch(self, msg) -> None:
-        elements = self.split_batch(TERMINATION_BATCH, msg, "termination_batch")
-        if elements is not None:
-            self._terminations(elements, "termination_batch", msg.header.stamp)
 
     def _terminations(self, elements, topic: str, stamp) -> None:
         terminations = []

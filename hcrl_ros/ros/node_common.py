@@ -27,7 +27,7 @@ from rclpy.node import Node
 from hcrl_ros.batches import BatchShapeError
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.params import declare
-from hcrl_ros.ros.qos import DEFAULT_NAMESPACE, publish_with_retry, wait_until
+from hcrl_ros.ros.qos import DEFAULT_NAMESPACE, ROUND_QOS, publish_with_retry, wait_until
 from hcrl_ros.rounds.keys import Ignored, LatencyStats, classify_answer
 
 ACK_TIMEOUT = 3.5  # s: one heartbeat period of Fast DDS (3 s) and some
@@ -111,6 +111,18 @@ class RoundNode(Node):
         return self.publish(pub, msg)
 
     # -- receiving
+    def subscribe_rounds(self, message_type, topic: str, batch_type, batch_topic: str, layout, handle) -> None:
+        """Subscribe a round topic and its batched twin (docs/design.md §2, "Batched rounds") with one handler:
+        `handle(elements, topic, stamp)` gets a message as a list of one, a batch message as its elements (a
+        malformed batch is counted invalid and dropped)."""
+        def on_batch(msg):
+            elements = self.split_batch(layout, msg, batch_topic)
+            if elements is not None:
+                handle(elements, batch_topic, msg.header.stamp)
+
+        self.create_subscription(message_type, topic, lambda msg: handle([msg], topic, msg.header.stamp), ROUND_QOS)
+        self.create_subscription(batch_type, batch_topic, on_batch, ROUND_QOS)
+
     def split_batch(self, layout, msg, topic: str) -> list | None:
         """The elements of a batch message (hcrl_ros.batches), or None: its arrays disagree, and it is refused
         whole (counted invalid on `topic`)."""

@@ -33,7 +33,6 @@ from hcrl_ros.ros.qos import (
     ACTION_BATCH_TOPIC, ACTION_TOPIC, OBSERVATION_BATCH_TOPIC, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_BATCH_TOPIC,
     SUBTASK_TOPIC, TERMINATION_BATCH_TOPIC, TERMINATION_TOPIC,
 )
-from hcrl_ros.rounds.episodes import Seen
 from hcrl_ros.rounds.policies import SUBTASK_POLICIES, WorldPolicies, make_subtask_policy
 from hcrl_ros.rounds.subtask import SubtaskRounds
 
@@ -62,41 +61,24 @@ class SubtaskControllerNode(RoundNode):
 
         self.termination_pub = self.create_publisher(M.Termination, TERMINATION_TOPIC, ROUND_QOS)
         self.action_pub = self.create_publisher(M.Action, ACTION_TOPIC, ROUND_QOS)
-        self.create_subscription(M.Observation, OBSERVATION_TOPIC, self._on_observation, ROUND_QOS)
-        self.create_subscription(M.SubtaskArguments, SUBTASK_TOPIC, self._on_subtask, ROUND_QOS)
         # a batched env's rounds (docs/design.md §2, "Batched rounds"): one answer message per batch
         self.termination_batch_pub = self.create_publisher(M.TerminationBatch, TERMINATION_BATCH_TOPIC, ROUND_QOS)
         self.action_batch_pub = self.create_publisher(M.ActionBatch, ACTION_BATCH_TOPIC, ROUND_QOS)
-        self.create_subscription(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, self._on_observation_batch, ROUND_QOS)
-        self.create_subscription(M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC, self._on_subtask_batch, ROUND_QOS)
+        self.subscribe_rounds(M.Observation, OBSERVATION_TOPIC, M.ObservationBatch, OBSERVATION_BATCH_TOPIC,
+                              OBSERVATION_BATCH, self._observations)
+        self.subscribe_rounds(M.SubtaskArguments, SUBTASK_TOPIC, M.SubtaskArgumentsBatch, SUBTASK_BATCH_TOPIC,
+                              SUBTASK_BATCH, self._subtasks)
         self.batched = False  # whether the observations followed come on the batch topics
         self._round_msgs: dict[str, object] = {}  # the current round's answers by kind, as sent (re-sent on a copy)
         self.get_logger().info(f"subtask controller ready: policy={self.policy_name}")
 
     # ------------------------------------------------------------------ inputs
-    def _on_observation(self, msg) -> None:
-        self._observations([msg], "observation", msg.header.stamp)
-
-    def _on_observation_batch(self, msg) -> None:
-        elements = self.split_batch(OBSERVATION_BATCH, msg, "observation_batch")
-        if elements is not None:
-            self._observations(elements, "observation_batch", msg.header.stamp)
-
     def _observations(self, elements, topic: str, stamp) -> None:
-        seen = [Seen(C.observation_info(o), o.world, lambda o=o: C.observation_from_msg(o)) for o in elements]
-        reply = self.core.on_observations(seen, topic)
+        reply = self.core.on_observations(C.seen(elements), topic)
         if reply.new_round:
             self.hop[topic].add(self.age(stamp))
             self.batched, self._round_msgs = topic == "observation_batch", {}
         self._publish(reply)
-
-    def _on_subtask(self, msg) -> None:
-        self._subtasks([msg], "subtask", msg.header.stamp)
-
-    def _on_subtask_batch(self, msg) -> None:
-        elements = self.split_batch(SUBTASK_BATCH, msg, "subtask_batch")
-        if elements is not None:
-            self._subtasks(elements, "subtask_batch", msg.header.stamp)
 
     def _subtasks(self, elements, topic: str, stamp) -> None:
         subtasks = []

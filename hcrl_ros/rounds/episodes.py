@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from hcrl_ros.protocol import ID_HEX_DIGITS, ObservationInfo, is_hex_id
-from hcrl_ros.rounds.keys import Ignored, Key, classify_next
+from hcrl_ros.rounds.keys import Ignored, Key, classify_next, is_next_round
 from hcrl_ros.rounds.spec import Rejected
 
 
@@ -117,14 +117,12 @@ class Followed:
     def accept(self, seen_list: list[Seen], topic: str,
                world_of: Callable[[Seen], None]) -> tuple[list[tuple], list[Episode], bool]:
         """(accepted, closed, copies): [(episode, info, what the policy reads)] of the observations that start
-        their episode's next round (the Episode opened for a new episode, its `current` set); the episodes that ended (a terminal observation, or no
-        longer shown by an accepted message: aborted by the env); and whether the message only held copies of
-        rounds already accepted (the env re-sent it: a peer may have missed our answers). Terminal
-        observations (done) start no round."""
-        accepted, shown, copies = [], set(), False
+        their episode's next round (the Episode opened for a new episode, its `current` set); the episodes that
+        ended (a terminal observation, which starts no round, or no longer shown by an accepted message:
+        aborted by the env); and whether the message only held copies of rounds already accepted (the env
+        re-sent it: a peer may have missed our answers)."""
+        accepted, ended, shown, copies = [], [], set(), False
         for seen in seen_list:
-            if seen.info.done:
-                continue
             key, info = seen.key, seen.info
             episode = self.by_number.get(key[0]) if info.run_id == self.run_id else None
             kind, value = self._check(seen, episode, world_of)
@@ -133,28 +131,68 @@ class Followed:
                 self.ignored(topic, kind, value)
                 copies |= kind == "duplicate"
                 continue
+            if info.done:  # (of another run: nothing to close, and no round to join)
+                if episode is not None:
+                    ended.append(episode)
+                continue
             if info.run_id != self.run_id:
                 self._follow(info.run_id, key)
-                accepted, shown = [], {key[0]}
+                accepted, ended, shown = [], [], {key[0]}
             if episode is None:
                 episode = self._open(key[0], key[1])
             else:
                 episode.new = False
             episode.current, episode.digest = key, info.instructions_digest
             accepted.append((episode, info, value))
-        closed = self._close_ended(seen_list, shown, bool(accepted))
-        return accepted, closed, copies and not accepted
-
-    def _close_ended(self, seen_list: list[Seen], shown: set, any_accepted: bool) -> list[Episode]:
-        closed = []
-        for seen in seen_list:
-            episode = self.by_number.get(seen.key[0]) if seen.info.run_id == self.run_id else None
-            if seen.info.done and episode is not None and classify_next(seen.key, episode.current) == "ok":
-                shown.discard(seen.key[0])
-                closed.append(episode)
-        if any_accepted:  # episodes an accepted message no longer shows: aborted by the env
-            closed += [e for number, e in self.by_number.items() if number not in shown and e not in closed]
-        for episode in closed:
+        if accepted:  # episodes an accepted message no longer shows: aborted by the env
+            ended += [e for number, e in self.by_number.items() if number not in shown and e not in ended]
+        for episode in ended:
             self.close(episode.number)
-        return closed
+        return accepted, ended, copies and not accepted
 
+
+class EarlyAnswers:
+    """Answers that came before the observation of their round (topics are not ordered: a termination before
+    the meta controller's s_t, a subtask before the subtask controller's), kept by key for that round: at most
+    `per_episode` for each episode in flight; one whose round passes (its episode went on or ended) is dropped
+    as stale."""
+
+    def __init__(self, followed: Followed, ignored: Ignored, per_episode: int):
+        self.followed, self.ignored, self.per_episode = followed, ignored, per_episode
+        self.kept: dict[Key, Any] = {}
+
+    def __contains__(self, key: Key) -> bool:
+        return key in self.kept
+
+    def __len__(self):
+        return len(self.kept)
+
+    def pop(self, key: Key, default=None):
+        return self.kept.pop(key, default)
+
+    def clear(self) -> None:
+        self.kept.clear()
+
+    def is_early(self, key: Key) -> bool:
+        """Whether `key` is the round right after its episode's current one, or step 0 of a later episode."""
+        episode = self.followed.get(key[0])
+        if episode is not None:
+            return is_next_round(key, episode.current)
+        return key[1] == 0 and key[0] > self.followed.max_episode
+
+    def keep(self, key: Key, value, topic: str) -> None:
+        if key in self.kept:
+            self.ignored(topic, "duplicate", f"episode {key[0]} step {key[1]} (early)")
+        elif len(self.kept) >= self.per_episode * max(1, len(self.followed)):
+            self.ignored(topic, "out_of_order", f"episode {key[0]} step {key[1]} (too many early)")
+        else:
+            self.kept[key] = value
+
+    def drop_passed(self, topic: str) -> None:
+        """Drop what was kept for rounds that never came."""
+        followed = self.followed
+        for key in list(self.kept):
+            episode = followed.get(key[0])
+            if (episode is not None and key < episode.current) or (episode is None and key[0] < followed.max_episode):
+                del self.kept[key]
+                self.ignored(topic, "stale", f"episode {key[0]} step {key[1]} (kept early; round passed)")

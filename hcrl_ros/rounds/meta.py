@@ -20,8 +20,8 @@ from typing import Any, Callable, NamedTuple
 import numpy as np
 
 from hcrl_ros.protocol import InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo
-from hcrl_ros.rounds.episodes import Episode, Followed, Seen
-from hcrl_ros.rounds.keys import Ignored, Key, LatencyStats, is_next_round
+from hcrl_ros.rounds.episodes import EarlyAnswers, Episode, Followed, Seen
+from hcrl_ros.rounds.keys import Ignored, Key, LatencyStats
 from hcrl_ros.rounds.spec import SPEC_2D, subtask_text, world_spec
 from hcrl_ros.world.objects import VERBS
 
@@ -127,7 +127,7 @@ class MetaRounds:
         self.answer_early = answer_early and not self.policy.uses_termination
         self.followed = Followed(ignored, MetaEpisode, self._on_new_run, logger.info)
         self.candidates = ListCandidates(KEEP_LISTS * max_batch)
-        self.early: dict[Key, TerminationInfo] = {}  # terminations that came before their round
+        self.early = EarlyAnswers(self.followed, ignored, KEEP_EARLY)  # terminations before their round
         self.round_answers: list[Answer] = []        # answers since the last accepted observations (re-sent)
         self.decide_time = LatencyStats()            # per decision pass
         self.episodes = self.rounds = 0
@@ -178,17 +178,8 @@ class MetaRounds:
                 episode.list, ruled_out = self.candidates.bind(self.followed.run_id, episode.number, episode.digest)
                 for lst, kind, reason in ruled_out:
                     self.ignored("instructions", kind, reason)
-        self._drop_early_past(topic.replace("observation", "termination"))
+        self.early.drop_passed(topic.replace("observation", "termination"))
         return Reply(self._answer([episode for episode, _, _ in accepted]), new_round=True)
-
-    def _drop_early_past(self, topic: str) -> None:
-        """Terminations kept for rounds that never came (their episode went on, or ended)."""
-        followed = self.followed
-        for key in list(self.early):
-            episode = followed.get(key[0])
-            if (episode is not None and key < episode.current) or (episode is None and key[0] < followed.max_episode):
-                del self.early[key]
-                self.ignored(topic, "stale", f"episode {key[0]} step {key[1]} (kept early; round passed)")
 
     def on_terminations(self, terminations: list[TerminationInfo], topic: str) -> Reply:
         """A Termination (a list of one) or a TerminationBatch's elements: each kept for its round."""
@@ -204,22 +195,13 @@ class MetaRounds:
                 else:  # (answered already is fine: an early answer does not wait for the termination)
                     episode.termination = t
                     touched.append(episode)
-            elif is_next_round(key, current) or (episode is None and t.step == 0 and t.episode > followed.max_episode):
-                self._keep_early(key, t, topic)
+            elif self.early.is_early(key):
+                self.early.keep(key, t, topic)
             else:
                 kind = ("stale" if current is not None and key < current else
                         "stale" if episode is None and t.episode <= followed.max_episode else "out_of_order")
                 self.ignored(topic, kind, f"episode {key[0]} step {key[1]} (current: {current})")
         return Reply(self._answer(touched), resend=resend)
-
-    def _keep_early(self, key: Key, t: TerminationInfo, topic: str) -> None:
-        """A termination ahead of its observation (topics are not ordered): kept for that round."""
-        if key in self.early:
-            self.ignored(topic, "duplicate", f"episode {key[0]} step {key[1]} (early)")
-        elif len(self.early) >= KEEP_EARLY * max(1, len(self.followed)):
-            self.ignored(topic, "out_of_order", f"episode {key[0]} step {key[1]} (too many early)")
-        else:
-            self.early[key] = t
 
     # ------------------------------------------------------------------ decisions
     def _ready(self, episode: MetaEpisode) -> bool:

@@ -20,8 +20,8 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-from hcrl_ros.rounds.episodes import Episode, Followed, Seen
-from hcrl_ros.rounds.keys import Ignored, Key, LatencyStats, classify_answer, is_next_round
+from hcrl_ros.rounds.episodes import EarlyAnswers, Episode, Followed, Seen
+from hcrl_ros.rounds.keys import Ignored, Key, LatencyStats, classify_answer
 from hcrl_ros.rounds.spec import SPEC_2D, world_spec
 
 KEEP_EARLY = 4  # subtasks kept per episode in flight that came before their observation
@@ -75,7 +75,7 @@ class SubtaskRounds:
         self.spec = SPEC_2D  # the world of the observations followed: what the answers' ids name
         self.compute_ahead = compute_ahead
         self.followed = Followed(ignored, SubtaskEpisode, self._on_new_run, logger.info)
-        self.early: dict[Key, tuple[int, int]] = {}  # subtasks that came before their round
+        self.early = EarlyAnswers(self.followed, ignored, KEEP_EARLY)  # subtasks before their round
         self.round_actions: list[ActionAnswer] = []  # this round's, for a re-send
         self.round_terminations: list[TerminationAnswer] = []
         self.time = {name: LatencyStats() for name in ("termination", "action", "action_ahead")}
@@ -105,21 +105,12 @@ class SubtaskRounds:
                 episode.previous_action = -1 if episode.action is None else episode.action
             episode.observation, episode.action, episode.ahead = observation, None, None
             episode.silent = episode.new and episode.joined_late
-        self._drop_early_past(topic.replace("observation", "subtask"))
+        self.early.drop_passed(topic.replace("observation", "subtask"))
         live = [episode for episode, _, _ in accepted if not episode.silent]
         self.round_terminations = self._terminations(live)
         self.round_actions = self._act([(e, self.early.pop(e.current)) for e in live if e.current in self.early])
         self._work_ahead([e for e in live if e.action is None and e.subtask is not None])
         return Reply(self.round_terminations, self.round_actions, new_round=True)
-
-    def _drop_early_past(self, topic: str) -> None:
-        """Subtasks kept for rounds that never came (their episode went on, or ended)."""
-        followed = self.followed
-        for key in list(self.early):
-            episode = followed.get(key[0])
-            if (episode is not None and key < episode.current) or (episode is None and key[0] < followed.max_episode):
-                del self.early[key]
-                self.ignored(topic, "stale", f"episode {key[0]} step {key[1]} (kept early; round passed)")
 
     def on_subtasks(self, subtasks: list[tuple[Key, tuple[int, int]]], topic: str) -> Reply:
         """SubtaskArguments (a list of one) or a SubtaskArgumentsBatch's elements, as (key, (verb, target)):
@@ -128,8 +119,8 @@ class SubtaskRounds:
         for key, subtask in subtasks:
             episode = followed.get(key[0])
             current = episode.current if episode is not None else None
-            if is_next_round(key, current) or (episode is None and key[1] == 0 and key[0] > followed.max_episode):
-                self._keep_early(key, subtask, topic)
+            if self.early.is_early(key):
+                self.early.keep(key, subtask, topic)
                 continue
             answered = episode is not None and (episode.action is not None or any(e is episode for e, _ in ready))
             kind = classify_answer(key, current, answered=answered)
@@ -143,14 +134,6 @@ class SubtaskRounds:
         actions = self._act(ready)
         self.round_actions += actions
         return Reply([], actions, resend=resend and not actions)
-
-    def _keep_early(self, key: Key, subtask: tuple[int, int], topic: str) -> None:
-        if key in self.early:
-            self.ignored(topic, "duplicate", f"episode {key[0]} step {key[1]} (early)")
-        elif len(self.early) >= KEEP_EARLY * max(1, len(self.followed)):
-            self.ignored(topic, "out_of_order", f"episode {key[0]} step {key[1]} (too many early)")
-        else:
-            self.early[key] = subtask
 
     # ------------------------------------------------------------------ answers
     @staticmethod
