@@ -188,7 +188,7 @@ def test_training_and_reading_need_no_rclpy(process, tmp_path_factory):
 
 # ------------------------------------------------------------------------------------------------- learning
 def test_vtrace_on_policy_is_gae_lambda_1_and_truncates():
-    from hcrl_ros.training.offline import vtrace
+    from hcrl_ros.training.offline_core import vtrace
     from hcrl_ros.training.optim import gae
 
     g = torch.Generator().manual_seed(0)
@@ -218,7 +218,8 @@ def test_short_offline_run_improves_imitation_and_success(process, tmp_path_fact
     from hcrl_ros.agents.checkpoint import save_checkpoint
     from hcrl_ros.agents.config import SubtaskControllerConfig
     from hcrl_ros.agents.subtask_controller import SubtaskController
-    from hcrl_ros.training.offline import OfflineOptions, SubtaskDataset, imitation_loss, train_offline
+    from hcrl_ros.training.offline import OfflineOptions, train_offline
+    from hcrl_ros.training.offline_subtask import SubtaskDataset, imitation_loss
     from hcrl_ros.training.subtask import evaluate_subtask
 
     expert_bag(process, tmp_path_factory)
@@ -304,7 +305,7 @@ def test_meta_target_learns_the_recorded_decisions_and_resumes(process, tmp_path
     assert model.config == tiny.config
     after = decision_agreement(model, ds)
     assert after["loss"] < 0.5 * before["loss"], (before, after)
-    assert after["goal_accuracy"] > 0.6, after          # chance: 1 in 45 subtasks
+    assert after["subtask_accuracy"] > 0.6, after          # chance: 1 in 45 subtasks
     assert after["update_accuracy"] > max(before["update_accuracy"], 0.85), (before, after)
     second = train_offline(None, OfflineOptions(iterations=150, ac_iterations=3, **opts), dataset=ds)
     assert second["iterations"] == 153 and np.isfinite(second["last"]["value"])

@@ -38,7 +38,8 @@ def test_batched_nodes_give_the_in_process_batched_episodes_and_their_bag_splits
     from rosbags.highlevel import AnyReader
 
     from hcrl_ros.bags import EpisodeReader
-    from hcrl_ros.training.offline import SubtaskDataset, read_dataset
+    from hcrl_ros.training.offline_core import read_dataset
+    from hcrl_ros.training.offline_subtask import SubtaskDataset
 
     episodes, batch, seed = 10, 4, 2
     bag = tmp_path / "bag"

@@ -564,10 +564,10 @@ def test_precision_auto_follows_the_cpu_flags():
 
 def test_run_clock_keeps_the_first_iteration_and_evaluations_out_of_the_rate(monkeypatch):
     """RunClock's samples/s: iterations 2.. over their own time, an evaluation inside that window subtracted."""
-    from hcrl_ros.training import optim
+    from hcrl_ros.training import run_loop
     now = [100.0]
-    monkeypatch.setattr(optim.time, "perf_counter", lambda: now[0])
-    clock = optim.RunClock()
+    monkeypatch.setattr(run_loop.time, "perf_counter", lambda: now[0])
+    clock = run_loop.RunClock()
     now[0] += 5.0                     # first iteration: 5 s of lazy start
     clock.iteration_done(64)
     for _ in range(4):                # then 4 iterations of 0.5 s, 64 rows each

@@ -32,15 +32,14 @@ import torch
 import torch.nn.functional as F
 
 from hcrl_ros.agents.analogy import AnalogyRegularizer
-from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
+from hcrl_ros.agents.checkpoint import load_checkpoint
 from hcrl_ros.agents.config import AnalogyConfig, _DictMixin
 from hcrl_ros.agents.hierarchical import HierarchicalAgent, ScriptedMetaAgent, hierarchical_step
 from hcrl_ros.agents.meta_controller import MetaController, MetaControllerConfig, MetaDecision, MetaOutput, MetaState
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.protocol import shift_towards
-from hcrl_ros.training.optim import (
-    RecentEpisodes, RunClock, log_scalars, normalized_gae, open_writer, resume, start_run, update
-)
+from hcrl_ros.training.optim import normalized_gae, update
+from hcrl_ros.training.run_loop import RecentEpisodes, RunLoop, start_run
 from hcrl_ros.agents.precision import autocast
 from hcrl_ros.training.run_options import MetaRunOptions
 from hcrl_ros.world.experts import near_optimal_subtasks
@@ -93,34 +92,34 @@ def decision_imitation_loss(out: MetaOutput, label: MetaDecision, scheme: str):
     """Imitation of a teacher's (or a recording's) decisions: BCE of the update decision (not in the scheme
     `none`, which updates every step), cross-entropy of the pointer shift at every step and of the subtask
     arguments where the label updates (soft: at every step).
-    Returns (loss, {"update", "shift", "goal"} detached parts)."""
+    Returns (loss, {"update", "shift", "subtask"} detached parts)."""
     upd = label.update.float()
     loss_update = F.binary_cross_entropy(out.update_probability.float().clamp(1e-6, 1 - 1e-6), upd)
     loss_shift = F.cross_entropy(out.shift_logits.float(), label.shift)
-    ce_goal = (F.cross_entropy(out.verb_logits.float(), label.verb, reduction="none")
+    ce_subtask = (F.cross_entropy(out.verb_logits.float(), label.verb, reduction="none")
                + F.cross_entropy(out.target_logits.float(), label.target, reduction="none"))
     # soft: g_t is drawn with probability c at every step, so the subtask is asked for at every step
-    loss_goal = ce_goal.mean() if scheme == "soft" else (ce_goal * upd).sum() / upd.sum().clamp(min=1)
-    loss = loss_goal + loss_shift + (loss_update if scheme != "none" else 0.0)
-    return loss, {"update": loss_update.item(), "shift": loss_shift.item(), "goal": loss_goal.item()}
+    loss_subtask = ce_subtask.mean() if scheme == "soft" else (ce_subtask * upd).sum() / upd.sum().clamp(min=1)
+    loss = loss_subtask + loss_shift + (loss_update if scheme != "none" else 0.0)
+    return loss, {"update": loss_update.item(), "shift": loss_shift.item(), "subtask": loss_subtask.item()}
 
 
 def decision_log_probability(out: MetaOutput, decision: MetaDecision, scheme: str):
     """log pi of a step's decisions as the policy gradient of Eq. 11 counts them, and the entropy of the
     subtask arguments, both [B]. Hard: the update decision, plus the shift and the arguments where it updated;
     soft: the arguments; none: the shift and the arguments."""
-    logp_goal = (-F.cross_entropy(out.verb_logits.float(), decision.verb, reduction="none")
+    logp_subtask = (-F.cross_entropy(out.verb_logits.float(), decision.verb, reduction="none")
                  - F.cross_entropy(out.target_logits.float(), decision.target, reduction="none"))
     logp_shift = -F.cross_entropy(out.shift_logits.float(), decision.shift, reduction="none")
     entropy = (torch.distributions.Categorical(logits=out.verb_logits.float()).entropy()
                + torch.distributions.Categorical(logits=out.target_logits.float()).entropy())
     if scheme == "soft":
-        return logp_goal, entropy
+        return logp_subtask, entropy
     if scheme == "hard":
         c = decision.update.float()
         prob = out.update_probability.float().clamp(1e-6, 1 - 1e-6)
-        return c * (logp_goal + logp_shift) + c * torch.log(prob) + (1 - c) * torch.log(1 - prob), entropy
-    return logp_goal + logp_shift, entropy
+        return c * (logp_subtask + logp_shift) + c * torch.log(prob) + (1 - c) * torch.log(1 - prob), entropy
+    return logp_subtask + logp_shift, entropy
 
 
 class _Driver:
@@ -216,29 +215,27 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
     for p in subtask.parameters():
         p.requires_grad_(False)
     out = start_run(options)
-    model_cfg = MetaControllerConfig(update_scheme=options.update_scheme)
-    meta = MetaController(model_cfg)
+    meta = MetaController(MetaControllerConfig(update_scheme=options.update_scheme))
     if options.init_checkpoint:
         load_checkpoint(options.init_checkpoint, MetaController.checkpoint_kind).load_into(meta, check_config=False)
     regularizer = AnalogyRegularizer(cfg.analogy, seed=options.seed) if options.analogy else None
-    total = options.imitation_iterations + options.actor_critic_iterations
 
     def lr_at(iteration):
         return cfg.lr_imitation if iteration < options.imitation_iterations else cfg.lr_finetune
 
+    run = RunLoop(options, out, options.imitation_iterations + options.actor_critic_iterations)
     # One RMSprop for both phases, only its learning rate changed at the switch: a fresh one's first steps
     # (zero squared-gradient averages) are ~6x the learning rate on every parameter.
-    optimizer = torch.optim.RMSprop(meta.parameters(), lr=lr_at(0), alpha=cfg.rmsprop_alpha, eps=cfg.rmsprop_eps)
-
-    latest = out / "latest.pt"
-    iteration, best_score, env_steps, extra = resume(latest, meta, optimizer)
-    if (extra.get("select_split", "train"), extra.get("select_metric", "success")) != \
-            (options.select_split, options.select_metric):
-        best_score = -float("inf")  # a score on another split, or of another metric, does not compare
-    if regularizer is not None and iteration == 0 and options.init_checkpoint is None and options.analogy_pretrain_steps:
+    optimizer = run.resume(meta, lambda _: torch.optim.RMSprop(meta.parameters(), lr=lr_at(0), alpha=cfg.rmsprop_alpha,
+                                                               eps=cfg.rmsprop_eps))
+    selection = {"select_split": options.select_split, "select_metric": options.select_metric}
+    if (run.resumed.get("select_split", "train"), run.resumed.get("select_metric", "success")) != \
+            tuple(selection.values()):
+        run.best_score = -float("inf")  # a score on another split, or of another metric, does not compare
+    fresh = run.iteration == 0 and options.init_checkpoint is None
+    if regularizer is not None and fresh and options.analogy_pretrain_steps:
         regularizer.pretrain(meta.embed, [meta.verb_embedding, meta.object_embedding], options.analogy_pretrain_steps)
     (out / "run.json").write_text(json.dumps({"train_config": cfg.to_dict(), "options": asdict(options)}, indent=2))
-    writer = open_writer(options, out)
 
     def make_driver(it):
         imitation = it < options.imitation_iterations
@@ -248,91 +245,96 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
                                   max_objects_per_type=options.max_objects_per_type)
         return _Driver(world, meta, subtask, options.seed + it, options.precision)
 
-    driver = make_driver(iteration)
-    rng = np.random.default_rng(options.seed + iteration)
-    clock = RunClock()
+    driver = make_driver(run.iteration)
+    rng = np.random.default_rng(options.seed + run.iteration)
     recent = RecentEpisodes(500)
-    while iteration < total:
+
+    def evaluate(iteration):
+        split = options.select_split
+        res = evaluate_meta(meta, subtask, split, options.eval_episodes, seed=4242)
+        print(f"  {split} split ({get_split(split).max_instructions} instructions, original world): "
+              f"reward {res['reward']:.2f} success {res['success']:.3f}", flush=True)
+        run.log({f"eval/{split}_success": res["success"], f"eval/{split}_reward": res["reward"]})
+        return res[options.select_metric], {"eval": res, "eval_split": split}
+
+    record = {"precision": options.precision, "subtask_checkpoint": options.subtask_checkpoint}
+    for iteration in run.iterations(evaluate, record, latest_record=selection):
         imitation = iteration < options.imitation_iterations
         if optimizer.param_groups[0]["lr"] != lr_at(iteration):   # the switch to actor-critic
             optimizer.param_groups[0]["lr"] = lr_at(iteration)
             driver = make_driver(iteration)
         share = teacher_share(iteration, cfg.teacher_drive_iterations) if imitation else 0.0
-        B = driver.world.num_envs
-        teacher_rows = rng.random(B) < share
+        teacher_rows = rng.random(driver.world.num_envs) < share
         steps = options.rollout_steps if imitation else options.actor_critic_rollout_steps
         records = [driver.step(teacher_rows, with_teacher=imitation) for _ in range(steps)]
-        T = len(records)
-        env_steps += T * B
+        batch = _MetaBatch.of(meta, records)
+        if imitation:
+            policy_loss = loss = _imitation_loss(meta, batch, records, options, cfg)
+        else:
+            warming = iteration - options.imitation_iterations < cfg.value_warmup_iterations
+            policy_loss, loss = _actor_critic_loss(meta, batch, records, driver, options, cfg, warming)
+        am_terms = update(meta, optimizer, loss, regularizer)
+        recent.take(driver)
+        run.iteration_done(len(records) * driver.world.num_envs, lambda: (
+            f"[{'imitation' if imitation else 'a2c'}] it {run.iteration}/{run.total} env_steps {run.samples} "
+            f"loss {policy_loss.item():.3f} train_success {recent.success:.3f} return {recent.mean_return:.2f}",
+            {"loss/policy": policy_loss.item(), "train/success": recent.success, "train/return": recent.mean_return,
+             **{f"analogy/{k}": v for k, v in am_terms.items()}}))
+    return out / "best.pt"
+
+
+@dataclass
+class _MetaBatch:
+    """A rollout's T steps of B rows, stacked to [T*B, ...]: the meta controller's inputs and its decisions."""
+    obs: torch.Tensor
+    termination: torch.Tensor
+    state: MetaState
+    memory: torch.Tensor
+    mask: torch.Tensor
+    decision: MetaDecision
+
+    @classmethod
+    def of(cls, meta: MetaController, records) -> "_MetaBatch":
         state = _stack_states(records)
         memory, mask = _memory(meta, records)
-        obs = torch.cat([r["obs"] for r in records])
-        term = torch.cat([r["termination"] for r in records])
-        decision = MetaDecision(*(torch.cat([r["decision"][i] for r in records]) for i in range(4)))
-        if imitation:
-            label = MetaDecision(*(torch.cat([r["label"][i] for r in records]) for i in range(4)))
-            with autocast(options.precision):
-                out_ = meta(obs, term, state, memory, mask, shift=label.shift)
-            policy_loss, _ = decision_imitation_loss(out_, label, options.update_scheme)
-            if options.update_scheme == "soft":
-                # Algorithm 2 is differentiable in c and l: the blended pointer is asked to sit on the instruction
-                policy_loss = policy_loss + cfg.soft_pointer_weight * _soft_pointer_loss(out_, state, records)
-            value_loss = torch.zeros(())
-            loss = policy_loss
-        else:
-            reward = torch.stack([r["reward"] for r in records])
-            done = torch.stack([r["done"] for r in records])
-            values = torch.stack([r["value"] for r in records])
-            with torch.no_grad():
-                last = meta(torch.from_numpy(driver.world.obs), torch.ones(B), driver.agent.state,
-                            driver.agent.memory, driver.agent.mask).value.float()
-            adv, returns = normalized_gae(reward, values.float(), done, last, cfg.gamma, cfg.gae_lambda)
-            with autocast(options.precision):
-                out_ = meta(obs, term, state, memory, mask, shift=decision.shift)
-            logp, entropy = decision_log_probability(out_, decision, options.update_scheme)
-            pg = -(logp * adv).mean()
-            if options.update_scheme == "hard":
-                pg = pg + cfg.update_penalty * out_.update_probability.float().clamp(1e-6, 1 - 1e-6).mean()
-            entropy = entropy.mean()
-            value_loss = 0.5 * (out_.value.float() - returns).pow(2).mean()
-            policy_loss = pg
-            warming = iteration - options.imitation_iterations < cfg.value_warmup_iterations
-            loss = value_loss if warming else pg + value_loss - cfg.entropy_weight * entropy
-        am_terms = update(meta, optimizer, loss, regularizer)
-        iteration += 1
-        clock.iteration_done(T * B)
+        return cls(torch.cat([r["obs"] for r in records]), torch.cat([r["termination"] for r in records]), state,
+                   memory, mask, MetaDecision(*(torch.cat([r["decision"][i] for r in records]) for i in range(4))))
 
-        recent.take(driver)
-        if iteration % 10 == 0 and options.log:
-            rate = clock.samples_per_s()
-            succ, ret = recent.success, recent.mean_return
-            print(f"[{'imitation' if imitation else 'a2c'}] it {iteration}/{total} env_steps {env_steps} "
-                  f"loss {policy_loss.item():.3f} train_success {succ:.3f} return {ret:.2f} {rate:.0f} steps/s",
-                  flush=True)
-            log_scalars(writer, iteration, {"loss/policy": policy_loss.item(), "train/success": succ,
-                                            "train/return": ret, **{f"analogy/{k}": v for k, v in am_terms.items()}})
-        if iteration % options.eval_every == 0 or iteration == total:
-            split = options.select_split
-            with clock.evaluation():
-                res = evaluate_meta(meta, subtask, split, options.eval_episodes, seed=4242)
-            print(f"  {split} split ({get_split(split).max_instructions} instructions, original world): "
-                  f"reward {res['reward']:.2f} success {res['success']:.3f}", flush=True)
-            log_scalars(writer, iteration, {f"eval/{split}_success": res["success"], f"eval/{split}_reward": res["reward"]})
-            if res[options.select_metric] > best_score:
-                best_score = res[options.select_metric]
-                save_checkpoint(out / "best.pt", meta, model_cfg, {"iteration": iteration, "eval": res,
-                                "eval_split": split, "env_steps": env_steps, "precision": options.precision,
-                                "subtask_checkpoint": options.subtask_checkpoint})
-        if iteration % options.checkpoint_every == 0 or iteration == total:
-            save_checkpoint(latest, meta, model_cfg, {
-                "iteration": iteration, "best_score": best_score, "select_split": options.select_split,
-                "select_metric": options.select_metric,
-                "env_steps": env_steps, "precision": options.precision,
-                "subtask_checkpoint": options.subtask_checkpoint, "optimizer": optimizer.state_dict()})
-    if writer:
-        writer.close()
-    clock.write(out)
-    return out / "best.pt"
+    def forward(self, meta: MetaController, shift: torch.Tensor, precision: str) -> MetaOutput:
+        with autocast(precision):
+            return meta(self.obs, self.termination, self.state, self.memory, self.mask, shift=shift)
+
+
+def _imitation_loss(meta, batch: _MetaBatch, records, options: MetaRunOptions, cfg: MetaTrainingConfig):
+    """DAgger: the decisions' imitation loss against the teacher's labels (soft: and its blended pointer's)."""
+    label = MetaDecision(*(torch.cat([r["label"][i] for r in records]) for i in range(4)))
+    out = batch.forward(meta, label.shift, options.precision)
+    loss, _ = decision_imitation_loss(out, label, options.update_scheme)
+    if options.update_scheme == "soft":
+        # Algorithm 2 is differentiable in c and l: the blended pointer is asked to sit on the instruction
+        loss = loss + cfg.soft_pointer_weight * _soft_pointer_loss(out, batch.state, records)
+    return loss
+
+
+def _actor_critic_loss(meta, batch: _MetaBatch, records, driver: _Driver, options: MetaRunOptions,
+                       cfg: MetaTrainingConfig, warming: bool):
+    """Eq. 11 with GAE on the rollout: (the policy-gradient loss, the loss to minimise: the baseline's alone
+    while `warming`)."""
+    reward = torch.stack([r["reward"] for r in records])
+    done = torch.stack([r["done"] for r in records])
+    values = torch.stack([r["value"] for r in records])
+    with torch.no_grad():
+        last = meta(torch.from_numpy(driver.world.obs), torch.ones(driver.world.num_envs), driver.agent.state,
+                    driver.agent.memory, driver.agent.mask).value.float()
+    adv, returns = normalized_gae(reward, values.float(), done, last, cfg.gamma, cfg.gae_lambda)
+    out = batch.forward(meta, batch.decision.shift, options.precision)
+    logp, entropy = decision_log_probability(out, batch.decision, options.update_scheme)
+    pg = -(logp * adv).mean()
+    if options.update_scheme == "hard":
+        pg = pg + cfg.update_penalty * out.update_probability.float().clamp(1e-6, 1 - 1e-6).mean()
+    entropy = entropy.mean()
+    value_loss = 0.5 * (out.value.float() - returns).pow(2).mean()
+    return pg, value_loss if warming else pg + value_loss - cfg.entropy_weight * entropy
 
 
 def evaluate_meta(meta, subtask, split="train", episodes=500, seed=0, forgiving=False, greedy=True,

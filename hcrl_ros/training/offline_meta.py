@@ -1,5 +1,5 @@
 """The offline trainer's meta controller target (`hcrl train-offline --target meta`): the hard meta controller
-learned from recorded bags, over a frozen subtask controller, with the machinery of hcrl_ros.training.offline.
+learned from recorded bags, over a frozen subtask controller, with the machinery of hcrl_ros.training.offline_core.
 
     hcrl run --episodes 1500 --split train --bag bags/expert          # scripted meta + subtask expert
     hcrl train-offline --bags bags/expert --target meta --out runs/offline_meta --iterations 3000
@@ -21,7 +21,7 @@ recorded g_t, learned where the label updates.
 Phase 1, distillation (--iterations): the online imitation's loss (training.meta.decision_imitation_loss):
 BCE of the update decision, cross-entropy of the shift and of the subtask arguments where it updates.
 
-Phase 2, off-policy actor-critic (--ac-iterations): V-trace (training.offline.vtrace_losses) on windows of
+Phase 2, off-policy actor-critic (--ac-iterations): V-trace (training.offline_core.vtrace_losses) on windows of
 --horizon steps inside an episode, on the recorded rewards (the list's, as online), terminal at the episode's
 end; log pi of a step's decisions as the online hard scheme counts them (training.meta.
 decision_log_probability) plus its update penalty, the entropy of the arguments, the baseline fitted alone for
@@ -50,8 +50,8 @@ from hcrl_ros.bags import Episode
 from hcrl_ros.training.meta import (
     MetaTrainingConfig, decision_imitation_loss, decision_log_probability, evaluate_meta
 )
-from hcrl_ros.training.offline import OfflineError, StepDataset, vtrace_losses
-from hcrl_ros.training.optim import log_scalars
+from hcrl_ros.training.offline_core import OfflineError, StepDataset, vtrace_losses
+from hcrl_ros.training.run_loop import log_scalars
 from hcrl_ros.agents.precision import autocast
 from hcrl_ros.training.run_options import OfflineOptions
 from hcrl_ros.world.tasks import MAX_INSTRUCTIONS
@@ -153,17 +153,17 @@ def decision_agreement(model: MetaController, ds: MetaDataset, count: int = 2000
     i = rng.choice(ds.num_steps, min(count, ds.num_steps), replace=False)
     out, label = meta_forward(model, ds, i), ds.labels(i)
     loss, _ = decision_imitation_loss(out, label, model.config.update_scheme)
-    goal = (out.verb_logits.argmax(-1) == label.verb) & (out.target_logits.argmax(-1) == label.target)
+    subtask = (out.verb_logits.argmax(-1) == label.verb) & (out.target_logits.argmax(-1) == label.target)
     update = (out.update_probability >= 0.5) == label.update
     ended = torch.from_numpy((ds.termination[i] > 0) & ds.started[i])
     return {"loss": float(loss), "update_accuracy": float(update.float().mean()),
             "update_accuracy_at_termination": float(update[ended].float().mean()),
             "shift_accuracy": float((out.shift_logits.argmax(-1) == label.shift).float().mean()),
-            "goal_accuracy": float(goal[label.update].float().mean())}
+            "subtask_accuracy": float(subtask[label.update].float().mean())}
 
 
 class MetaTarget:
-    """--target meta (the module docstring); the interface of training.offline.SubtaskTarget."""
+    """--target meta (the module docstring); the interface of training.offline_subtask.SubtaskTarget."""
     model_class = MetaController
 
     def __init__(self, options: OfflineOptions, train_cfg: MetaTrainingConfig | None = None):

@@ -30,6 +30,7 @@ class RunOptions:
                                     "runs bf16 natively (AMX / AVX512_BF16), else fp32 (docs/design.md §6)",
                             choices=PRECISIONS)
     log: bool = option(True, "no periodic status line and no TensorBoard (RUN/tb)")
+    log_every: int = option(20, "iterations between status lines")
 
 
 @dataclass(kw_only=True)
@@ -93,6 +94,17 @@ class SubtaskRunOptions(ConvTrunkOptions, RunOptions):
         False, "appendix B / Table 4's task set: a fourth verb `interact` (pick up for group A, transform for group "
                "B), seen on half of each group's objects; analogy only within each group")
 
+    def __post_init__(self):
+        if not 0.0 <= self.termination_list_share < 1.0:
+            raise ValueError(f"termination_list_share must be in [0, 1), got {self.termination_list_share}")
+        if self.termination_list_share and not self.termination_only:
+            raise ValueError("termination_list_share applies to termination_only runs (the policy is frozen there)")
+        if not 0.0 <= self.actor_critic_list_share < 1.0:
+            raise ValueError(f"actor_critic_list_share must be in [0, 1), got {self.actor_critic_list_share}")
+        if self.actor_critic_list_share and (self.termination_only or self.table4):
+            raise ValueError("actor_critic_list_share trains the policy on the 3-verb train split's lists: not with "
+                             "termination_only or table4")
+
 
 @dataclass(kw_only=True)
 class TeacherRunOptions(RunOptions):
@@ -128,6 +140,7 @@ class MetaRunOptions(RunOptions):
            "the paper; the 400-iteration ablation files were trained with 2; evaluation worlds keep 2)")
     eval_every: int = 100
     eval_episodes: int = 500
+    log_every: int = 10
     select_split: str = option(
         "validation", "split whose evaluation (--select-metric) picks best.pt (the ablation files were picked on "
                       "train)",
@@ -166,6 +179,7 @@ class FlatRunOptions(ConvTrunkOptions, RunOptions):
     eval_every: int = 100
     eval_episodes: int = 500
     checkpoint_every: int = 50
+    log_every: int = 10
 
     def __post_init__(self):
         if self.imitation_world not in ("original", "forgiving"):
@@ -213,4 +227,4 @@ class OfflineOptions(RunOptions):
     eval_every: int = option(500, "iterations between validations (the one that picks best.pt; 0: never)")
     eval_episodes: int = 300
     checkpoint_every: int = 250
-    log_every: int = option(50, "iterations between status lines")
+    log_every: int = 50

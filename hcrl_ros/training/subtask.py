@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 
 from hcrl_ros.agents.analogy import AnalogyRegularizer
-from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
+from hcrl_ros.agents.checkpoint import load_checkpoint
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
 from hcrl_ros.agents.subtask_controller import SubtaskController, TeacherBank
 from hcrl_ros.world.experts import blocked_moves, detour_states, near_optimal_subtasks, subtask_expert
@@ -41,9 +41,8 @@ from hcrl_ros.world.tasks import (
 )
 from hcrl_ros.world.world import AskedSubtaskWorld, BatchedWorld, WorldConfig
 from hcrl_ros.training.evaluation import episode_quota
-from hcrl_ros.training.optim import (
-    RecentEpisodes, RunClock, actor_critic_terms, log_scalars, open_writer, start_run, update
-)
+from hcrl_ros.training.optim import actor_critic_terms, update
+from hcrl_ros.training.run_loop import RecentEpisodes, RunLoop, log_scalars, start_run
 from hcrl_ros.agents.precision import autocast
 from hcrl_ros.training.run_options import SubtaskRunOptions
 
@@ -242,53 +241,105 @@ def _termination_loss(model, batch_logits, terms, positive_weight: float = 1.0):
     return total / count
 
 
-def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
-                  options: SubtaskRunOptions = SubtaskRunOptions()) -> Path:
-    """Run (or resume) both phases; returns the path of the best checkpoint."""
-    out = start_run(options)
-    if options.max_block_density is not None:
-        if not train_cfg.block_density[0] <= options.max_block_density <= 0.5:  # denser maps are rarely connected
-            raise ValueError(f"max_block_density must be in [{train_cfg.block_density[0]}, 0.5], got "
-                             f"{options.max_block_density}")
-        train_cfg = dataclasses.replace(train_cfg,
-                                        block_density=(train_cfg.block_density[0], options.max_block_density))
-    origin = {}  # where the weights started, kept in best.pt and latest.pt
+def _with_max_block_density(train_cfg: SubtaskTrainingConfig, max_block_density: float | None):
+    """`train_cfg` with its training worlds' share of blocks drawn up to `max_block_density` (None: as it is)."""
+    if max_block_density is None:
+        return train_cfg
+    if not train_cfg.block_density[0] <= max_block_density <= 0.5:  # denser maps are rarely connected
+        raise ValueError(f"max_block_density must be in [{train_cfg.block_density[0]}, 0.5], got {max_block_density}")
+    return dataclasses.replace(train_cfg, block_density=(train_cfg.block_density[0], max_block_density))
+
+
+def _initial_model(options: SubtaskRunOptions) -> tuple[SubtaskController, dict]:
+    """The controller a run starts from (--init, or a new one of the options' shape), and where its weights
+    came from (kept in best.pt and latest.pt)."""
+    origin = {}
     if options.init_checkpoint:
         model = SubtaskController.load(options.init_checkpoint)
-        model_cfg = model.config
         record = load_checkpoint(options.init_checkpoint, SubtaskController.checkpoint_kind).extra
         origin = {"init_checkpoint": str(options.init_checkpoint),
                   "init_record": {k: v for k, v in record.items() if k != "optimizer"}}
     else:
-        model_cfg = SubtaskControllerConfig(architecture=options.architecture, pool_stride=options.pool_stride,
-                                            conv1_activation=options.conv1_activation,
-                                            separate_termination=options.separate_termination,
-                                            **({"num_verbs": TABLE4_NUM_VERBS} if options.table4 else {}))
-        model = SubtaskController(model_cfg)
-    if options.table4 and options.init_checkpoint and model_cfg.num_verbs == NUM_VERBS:
+        model = SubtaskController(SubtaskControllerConfig(
+            architecture=options.architecture, pool_stride=options.pool_stride,
+            conv1_activation=options.conv1_activation, separate_termination=options.separate_termination,
+            **({"num_verbs": TABLE4_NUM_VERBS} if options.table4 else {})))
+    if options.table4 and options.init_checkpoint and model.config.num_verbs == NUM_VERBS:
         # A 3-verb controller (e.g. Table 1's) gets an `interact` row, starting at the mean of the two
         # verbs it stands for; the weights it learned for the original subtasks carry over.
         model = SubtaskController.with_verbs(model, [(PICK_UP, TRANSFORM)])
-        model_cfg = model.config
         origin["widened_to_verbs"] = TABLE4_NUM_VERBS
-    if options.table4 and model_cfg.num_verbs != TABLE4_NUM_VERBS:
+    if options.table4 and model.config.num_verbs != TABLE4_NUM_VERBS:
         raise ValueError(f"table4 needs a controller of {TABLE4_NUM_VERBS} verbs, the initial one has "
-                         f"{model_cfg.num_verbs}")
-    if options.termination_only and not model_cfg.separate_termination:
+                         f"{model.config.num_verbs}")
+    if options.termination_only and not model.config.separate_termination:
         raise ValueError("termination_only needs a controller with a separate termination network")
-    if not 0.0 <= options.termination_list_share < 1.0:
-        raise ValueError(f"termination_list_share must be in [0, 1), got {options.termination_list_share}")
-    if options.termination_list_share and not options.termination_only:
-        raise ValueError("termination_list_share applies to termination_only runs (the policy is frozen there)")
-    if not 0.0 <= options.actor_critic_list_share < 1.0:
-        raise ValueError(f"actor_critic_list_share must be in [0, 1), got {options.actor_critic_list_share}")
-    if options.actor_critic_list_share and (options.termination_only or options.table4):
-        raise ValueError("actor_critic_list_share trains the policy on the 3-verb train split's lists: not with "
-                         "termination_only or table4")
+    return model, origin
+
+
+def _rollouts(train_cfg: SubtaskTrainingConfig, options: SubtaskRunOptions, model: SubtaskController,
+              iteration: int, train_set: str, origin: dict):
+    """What a run (resumed at `iteration`) acts in: (its single-subtask episodes, led by the teacher bank of
+    `options.teacher_checkpoint` where there is one (recorded in `origin`), a termination-only run's list rows,
+    actor-critic's list rows), the last two None without their share of the rows."""
+    seed = options.seed * 1000 + iteration
+    generator = torch.Generator().manual_seed(seed)
+    list_envs = int(round(options.num_envs * options.termination_list_share))
+    ac_list_envs = int(round(options.num_envs * options.actor_critic_list_share))
+    world = subtask_world(train_cfg, options.num_envs - list_envs - ac_list_envs, seed=seed, subtasks=train_set)
+    list_world = WorldConfig(split="train", max_objects_per_type=0)  # no cap, as the meta controller's worlds
+    lists = _ListRollout(BatchedWorld(list_envs, list_world, seed=seed + 1), model, generator,
+                         options.precision) if list_envs else None
+    ac_lists = SubtaskRollout(ListSubtasks(BatchedWorld(ac_list_envs, list_world, seed=seed + 2)), model, generator,
+                              options.precision) if ac_list_envs else None
+    teacher = None
+    if options.teacher_checkpoint:
+        teacher = TeacherBank.load(options.teacher_checkpoint).eval()
+        for p in teacher.parameters():
+            p.requires_grad_(False)
+        origin["teacher_checkpoint"] = str(options.teacher_checkpoint)
+    return SubtaskRollout(world, model, generator, options.precision, teacher), lists, ac_lists
+
+
+def _subtask_losses(model, batch, terms, distilling: bool, options: SubtaskRunOptions,
+                    train_cfg: SubtaskTrainingConfig):
+    """The losses on a rollout batch (its differentiable outputs): (policy, value, entropy (None in
+    distillation), termination)."""
+    out = batch["output"]
+    with autocast(options.precision):
+        term_loss = _termination_loss(model, out.termination_logit.float(), terms, options.termination_positive_weight)
+    logp_all = torch.log_softmax(out.logits.float(), -1)
+    if distilling:
+        teacher = batch["teacher"].reshape(-1, batch["teacher"].shape[-1])
+        # No value loss here (Eq. 8 has none): on the shared trunk it slowed distillation several-fold.
+        return -(teacher * logp_all).sum(-1).mean(), torch.zeros(()), None, term_loss  # KL(teacher || student) + c
+    return (*actor_critic_terms(logp_all, out.value.float(), batch, train_cfg), term_loss)
+
+
+def _with_list_rows(model, ac_lists: SubtaskRollout, steps: int, options: SubtaskRunOptions,
+                    train_cfg: SubtaskTrainingConfig, single: tuple):
+    """Actor-critic's `single` (policy, value, entropy, termination) losses of the single-subtask rows, each
+    blended with the list rows' own (a rollout of `steps` of theirs) by their share of the rows."""
+    list_batch, list_terms = ac_lists.collect(steps, with_teacher=False, differentiable=True)
+    list_out = list_batch["output"]
+    list_ac = actor_critic_terms(torch.log_softmax(list_out.logits.float(), -1), list_out.value.float(), list_batch,
+                                 train_cfg)
+    with autocast(options.precision):
+        list_term_loss = _termination_loss(model, list_out.termination_logit.float(), list_terms,
+                                           options.termination_positive_weight)
+    w = ac_lists.world.num_envs / options.num_envs
+    return tuple((1 - w) * a + w * b for a, b in zip(single, (*list_ac, list_term_loss)))
+
+
+def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
+                  options: SubtaskRunOptions = SubtaskRunOptions()) -> Path:
+    """Run (or resume) both phases; returns the path of the best checkpoint."""
+    out = start_run(options)
+    train_cfg = _with_max_block_density(train_cfg, options.max_block_density)
+    model, origin = _initial_model(options)
     # What is trained: everything, or the termination network alone (its embedding the only one regularized).
     trained = model.termination_network if options.termination_only else model
     embeddings = model.embeddings()[-1:] if options.termination_only else model.embeddings()
-    embed_fns = [embed for embed, _ in embeddings]
     n_distill = options.distillation_iterations if options.distillation_iterations is not None \
         else train_cfg.distillation_iterations
     n_ac = options.actor_critic_iterations if options.actor_critic_iterations is not None \
@@ -297,6 +348,8 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     analogy_set = dict(subtasks=TABLE4_SUBTASK_SETS["table4_all"], allow=same_interact_group) if options.table4 else {}
     regularizer = AnalogyRegularizer(train_cfg.analogy, seed=options.seed, **analogy_set) if options.analogy else None
     train_set, validation_set = ("table4_train", "table4_train") if options.table4 else ("seen", "validation")
+    lr_distillation = options.lr or train_cfg.lr_distillation
+    lr_actor_critic = options.lr or train_cfg.lr_actor_critic
 
     def make_optimizer(lr):
         if options.optimizer == "adam":
@@ -304,56 +357,27 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         return torch.optim.RMSprop(trained.parameters(), lr=lr, alpha=train_cfg.rmsprop_alpha,
                                    eps=train_cfg.rmsprop_eps)
 
-    iteration, best_score, env_steps = 0, -math.inf, 0
-    lr_distillation = options.lr or train_cfg.lr_distillation
-    lr_actor_critic = options.lr or train_cfg.lr_actor_critic
-    optimizer = make_optimizer(lr_distillation)
-    latest = out / "latest.pt"
-    if latest.exists():
-        ckpt = load_checkpoint(latest, SubtaskController.checkpoint_kind)
-        ckpt.load_into(model)
-        iteration = int(ckpt.extra["iteration"])
-        best_score = float(ckpt.extra["best_score"])
-        env_steps = int(ckpt.extra["env_steps"])
-        if iteration >= n_distill:
-            optimizer = make_optimizer(lr_actor_critic)
-        optimizer.load_state_dict(ckpt.extra["optimizer"])
-        print(f"resumed {latest} at iteration {iteration}", flush=True)
-
-    if regularizer is not None and iteration == 0 and options.analogy_pretrain_steps and not options.init_checkpoint:
+    run = RunLoop(options, out, n_distill + n_ac)
+    optimizer = run.resume(model, lambda it: make_optimizer(lr_distillation if it < n_distill else lr_actor_critic))
+    fresh = run.iteration == 0 and not options.init_checkpoint
+    if regularizer is not None and fresh and options.analogy_pretrain_steps:
         for embed, parameters in embeddings:
             terms = regularizer.pretrain(embed, parameters, options.analogy_pretrain_steps)
             print(f"analogy pre-training of the subtask embedding: {terms}", flush=True)
-
-    generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
-    list_envs = int(round(options.num_envs * options.termination_list_share))
-    ac_list_envs = int(round(options.num_envs * options.actor_critic_list_share))
-    world = subtask_world(train_cfg, options.num_envs - list_envs - ac_list_envs,
-                          seed=options.seed * 1000 + iteration, subtasks=train_set)
-    list_world = WorldConfig(split="train", max_objects_per_type=0)  # no cap, as the meta controller's worlds
-    lists = _ListRollout(BatchedWorld(list_envs, list_world, seed=options.seed * 1000 + iteration + 1),
-                         model, generator, options.precision) if list_envs else None
-    ac_lists = SubtaskRollout(
-        ListSubtasks(BatchedWorld(ac_list_envs, list_world, seed=options.seed * 1000 + iteration + 2)),
-        model, generator, options.precision) if ac_list_envs else None
-    teacher = None
-    if options.teacher_checkpoint:
-        teacher = TeacherBank.load(options.teacher_checkpoint).eval()
-        for p in teacher.parameters():
-            p.requires_grad_(False)
-        origin["teacher_checkpoint"] = str(options.teacher_checkpoint)
-    rollout = SubtaskRollout(world, model, generator, options.precision, teacher)
-    writer = open_writer(options, out)
-    meta = {"train_config": train_cfg.to_dict(), "options": asdict(options)}
-    (out / "run.json").write_text(json.dumps(meta, indent=2))
-
-    total = n_distill + n_ac
-    clock = RunClock()
+    rollout, lists, ac_lists = _rollouts(train_cfg, options, model, run.iteration, train_set, origin)
+    (out / "run.json").write_text(json.dumps({"train_config": train_cfg.to_dict(), "options": asdict(options)},
+                                             indent=2))
     recent = RecentEpisodes(500)
-    while iteration < total:
+
+    def evaluate(iteration):
+        res, score = validate(model, options.eval_episodes, run.writer, iteration, subtask_set=validation_set)
+        return score, {"validation": res}
+
+    record = {"precision": options.precision, "analogy": options.analogy, "table4": options.table4, **origin}
+    for iteration in run.iterations(evaluate, record):
         distilling = iteration < n_distill
         if iteration == n_distill and not distilling and optimizer.param_groups[0]["lr"] != lr_actor_critic:
-            optimizer = make_optimizer(lr_actor_critic)
+            optimizer = run.optimizer = make_optimizer(lr_actor_critic)
         mix = options.teacher_action_prob * max(0.0, 1.0 - iteration / max(options.teacher_action_iterations, 1))
         if options.termination_only:
             mix = 0.0  # the policy alone: its own states are the ones to recognise the end of
@@ -361,75 +385,32 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
         # The acting forward passes are the ones differentiated: the weights do not change during a rollout.
         batch, terms = rollout.collect(steps, with_teacher=distilling, teacher_action_prob=mix if distilling else 0.0,
                                        differentiable=True, bootstrap=not distilling)
-        T, B = batch["action"].shape
-        env_steps += T * B
+        samples = batch["action"].numel()
         if lists is not None:
             terms = _concat_terms(terms, lists.collect())
-            env_steps += list_envs
-        flat = lambda x: x.reshape(T * B, *x.shape[2:])  # noqa: E731  [T, B, ...] -> [T*B, ...]
-        out_ = batch["output"]
-        with autocast(options.precision):
-            term_loss = _termination_loss(model, out_.termination_logit.float(), terms,
-                                          options.termination_positive_weight)
-        logp_all = torch.log_softmax(out_.logits.float(), -1)
+            samples += lists.lists.num_envs
+        policy_loss, value_loss, entropy, term_loss = _subtask_losses(model, batch, terms, distilling, options,
+                                                                       train_cfg)
         if distilling:
-            teacher = flat(batch["teacher"])
-            policy_loss = -(teacher * logp_all).sum(-1).mean()  # KL(teacher || student) + const
-            # No value loss here (Eq. 8 has none): on the shared trunk it slowed distillation several-fold.
-            value_loss = torch.zeros(())
             loss = policy_loss
         else:
-            policy_loss, value_loss, entropy = actor_critic_terms(logp_all, out_.value.float(), batch, train_cfg)
             if ac_lists is not None:
-                # The list rows' terms, weighted by their share of the rows.
-                list_batch, list_terms = ac_lists.collect(steps, with_teacher=False, differentiable=True)
-                list_out = list_batch["output"]
-                list_ac = actor_critic_terms(torch.log_softmax(list_out.logits.float(), -1), list_out.value.float(),
-                                             list_batch, train_cfg)
-                with autocast(options.precision):
-                    list_term_loss = _termination_loss(model, list_out.termination_logit.float(), list_terms,
-                                                       options.termination_positive_weight)
-                w = ac_list_envs / options.num_envs
-                policy_loss, value_loss, entropy = ((1 - w) * a + w * b for a, b in
-                                                    zip((policy_loss, value_loss, entropy), list_ac))
-                term_loss = (1 - w) * term_loss + w * list_term_loss
-                env_steps += steps * ac_list_envs
+                policy_loss, value_loss, entropy, term_loss = _with_list_rows(
+                    model, ac_lists, steps, options, train_cfg, (policy_loss, value_loss, entropy, term_loss))
+                samples += steps * ac_lists.world.num_envs
             loss = policy_loss + value_loss - train_cfg.entropy_at(iteration - n_distill) * entropy
         if options.termination_only:
             loss = 0.0  # the policy's losses stay diagnostics
-        loss = loss + train_cfg.termination_weight * term_loss
-        am_terms = update(trained, optimizer, loss, regularizer, embed_fns)
-        iteration += 1
-        clock.iteration_done(T * B + (list_envs if lists is not None else 0)
-                             + (steps * ac_list_envs if ac_lists is not None and not distilling else 0))
-
+        am_terms = update(trained, optimizer, loss + train_cfg.termination_weight * term_loss, regularizer,
+                          [embed for embed, _ in embeddings])
         recent.take(rollout)
-        if iteration % 20 == 0 and options.log:
-            rate = clock.samples_per_s()
-            succ = recent.success
-            print(f"[{'distill' if distilling else 'a2c'}] it {iteration}/{total} env_steps {env_steps} "
-                  f"policy {policy_loss.item():.3f} term {term_loss.item():.4f} "
-                  f"am {float(am_terms.get('am', 0.0)):.3f} train_success {succ:.3f} {rate:.0f} samples/s",
-                  flush=True)
-            log_scalars(writer, iteration, {
-                "loss/policy": policy_loss.item(), "loss/termination": term_loss.item(), "loss/value": value_loss.item(),
-                "train/success": succ, "train/samples_per_s": rate, **{f"analogy/{k}": v for k, v in am_terms.items()}})
-        if iteration % options.eval_every == 0 or iteration == total:
-            with clock.evaluation():
-                res, score = validate(model, options.eval_episodes, writer, iteration, subtask_set=validation_set)
-            if score > best_score:
-                best_score = score
-                save_checkpoint(out / "best.pt", model, model_cfg, {
-                    "iteration": iteration, "validation": res, "env_steps": env_steps, "precision": options.precision,
-                    "analogy": options.analogy, "table4": options.table4, **origin})
-        if iteration % options.checkpoint_every == 0 or iteration == total:
-            save_checkpoint(latest, model, model_cfg, {
-                "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
-                "precision": options.precision, "analogy": options.analogy, "table4": options.table4, **origin,
-                "optimizer": optimizer.state_dict()})
-    if writer:
-        writer.close()
-    clock.write(out)
+        run.iteration_done(samples, lambda: (
+            f"[{'distill' if distilling else 'a2c'}] it {run.iteration}/{run.total} env_steps {run.samples} "
+            f"policy {policy_loss.item():.3f} term {term_loss.item():.4f} "
+            f"am {float(am_terms.get('am', 0.0)):.3f} train_success {recent.success:.3f}",
+            {"loss/policy": policy_loss.item(), "loss/termination": term_loss.item(),
+             "loss/value": value_loss.item(), "train/success": recent.success,
+             **{f"analogy/{k}": v for k, v in am_terms.items()}}))
     return out / "best.pt"
 
 

@@ -21,12 +21,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from hcrl_ros.agents.checkpoint import save_checkpoint
 from hcrl_ros.agents.config import SubtaskTrainingConfig, TeacherConfig
 from hcrl_ros.agents.subtask_controller import TeacherBank
-from hcrl_ros.training.optim import (
-    RecentEpisodes, RunClock, actor_critic_terms, log_scalars, open_writer, resume, start_run, update
-)
+from hcrl_ros.training.optim import actor_critic_terms, update
+from hcrl_ros.training.run_loop import RecentEpisodes, RunLoop, start_run
 from hcrl_ros.agents.precision import autocast
 from hcrl_ros.training.run_options import TeacherRunOptions
 from hcrl_ros.training.subtask import SubtaskRollout, subtask_world
@@ -37,64 +35,45 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                    options: TeacherRunOptions = TeacherRunOptions()) -> Path:
     """Run (or resume) actor-critic for the bank of teachers; returns the path of the best checkpoint."""
     out = start_run(options)
-    model_cfg = TeacherConfig()
-    bank = TeacherBank(model_cfg, options.subtasks or SEEN_SUBTASKS)
-    extra = {"subtasks": [list(s) for s in bank.subtasks]}
-    optimizer = torch.optim.RMSprop(bank.parameters(), lr=train_cfg.lr_teacher, alpha=train_cfg.rmsprop_alpha,
-                                    eps=train_cfg.rmsprop_eps)
-    latest = out / "latest.pt"
-    iteration, best_score, env_steps, stored = resume(latest, bank, optimizer)
-    if stored and stored.get("subtasks") != extra["subtasks"]:
-        raise ValueError(f"{latest} holds teachers for other subtasks ({stored.get('subtasks')}) than asked for")
+    bank = TeacherBank(TeacherConfig(), options.subtasks or SEEN_SUBTASKS)
+    subtasks = [list(s) for s in bank.subtasks]
+    run = RunLoop(options, out, options.iterations)
+    optimizer = run.resume(bank, lambda _: torch.optim.RMSprop(
+        bank.parameters(), lr=train_cfg.lr_teacher, alpha=train_cfg.rmsprop_alpha, eps=train_cfg.rmsprop_eps))
+    if run.resumed and run.resumed.get("subtasks") != subtasks:
+        raise ValueError(f"{run.latest} holds teachers for other subtasks ({run.resumed.get('subtasks')}) than "
+                         "asked for")
     (out / "run.json").write_text(json.dumps({"train_config": train_cfg.to_dict(), "options": asdict(options)},
                                              indent=2))
-    generator = torch.Generator().manual_seed(options.seed * 1000 + iteration)
-    world = subtask_world(train_cfg, options.num_envs, seed=options.seed * 1000 + iteration, subtasks=bank.subtasks)
+    generator = torch.Generator().manual_seed(options.seed * 1000 + run.iteration)
+    world = subtask_world(train_cfg, options.num_envs, seed=options.seed * 1000 + run.iteration,
+                          subtasks=bank.subtasks)
     rollout = SubtaskRollout(world, bank, generator, options.precision)
-    writer = open_writer(options, out)
-    clock = RunClock()
     recent = RecentEpisodes(1000)
-    while iteration < options.iterations:
+
+    def evaluate(iteration):
+        res = evaluate_teachers(bank, options.eval_episodes)
+        print(f"  its subtasks: success {res['success']:.3f} reward {res['reward']:.3f} "
+              f"(worst subtask {res['worst_success']:.3f})", flush=True)
+        run.log({f"eval/{k}": res[k] for k in ("success", "reward", "worst_success")})
+        return res["success"], {"eval": res}
+
+    for iteration in run.iterations(evaluate, {"subtasks": subtasks, "precision": options.precision}):
         batch, _ = rollout.collect(options.rollout_steps, with_teacher=False)
         T, B = batch["action"].shape
-        env_steps += T * B
         flat = lambda x: x.reshape(T * B, *x.shape[2:])  # noqa: E731  [T, B, ...] -> [T*B, ...]
         with autocast(options.precision):
             out_ = bank((flat(batch["prev"]), flat(batch["obs"])), flat(batch["verb"]), flat(batch["target"]))
         logp_all = torch.log_softmax(out_.logits.float(), -1)                   # [T*B, 13]
         policy_loss, value_loss, entropy = actor_critic_terms(logp_all, out_.value.float(), batch, train_cfg)
         update(bank, optimizer, policy_loss + value_loss - train_cfg.entropy_at(iteration) * entropy)
-        iteration += 1
-        clock.iteration_done(T * B)
-
         recent.take(rollout)
-        if iteration % 20 == 0 and options.log:
-            rate = clock.samples_per_s()
-            succ, ret = recent.success, recent.mean_return
-            print(f"[teachers] it {iteration}/{options.iterations} env_steps {env_steps} policy "
-                  f"{policy_loss.item():.3f} value {value_loss.item():.3f} entropy {entropy.item():.2f} "
-                  f"train_success {succ:.3f} return {ret:.2f} {rate:.0f} samples/s", flush=True)
-            log_scalars(writer, iteration, {"loss/policy": policy_loss.item(), "loss/value": value_loss.item(),
-                                            "train/entropy": entropy.item(), "train/success": succ,
-                                            "train/return": ret, "train/samples_per_s": rate})
-        if iteration % options.eval_every == 0 or iteration == options.iterations:
-            with clock.evaluation():
-                res = evaluate_teachers(bank, options.eval_episodes)
-            print(f"  its subtasks: success {res['success']:.3f} reward {res['reward']:.3f} "
-                  f"(worst subtask {res['worst_success']:.3f})", flush=True)
-            log_scalars(writer, iteration, {f"eval/{k}": res[k] for k in ("success", "reward", "worst_success")})
-            if res["success"] > best_score:
-                best_score = res["success"]
-                save_checkpoint(out / "best.pt", bank, model_cfg, {
-                    **extra, "iteration": iteration, "eval": res, "env_steps": env_steps,
-                    "precision": options.precision})
-        if iteration % options.checkpoint_every == 0 or iteration == options.iterations:
-            save_checkpoint(latest, bank, model_cfg, {
-                **extra, "iteration": iteration, "best_score": best_score, "env_steps": env_steps,
-                "precision": options.precision, "optimizer": optimizer.state_dict()})
-    if writer:
-        writer.close()
-    clock.write(out)
+        run.iteration_done(T * B, lambda: (
+            f"[teachers] it {run.iteration}/{run.total} env_steps {run.samples} policy {policy_loss.item():.3f} "
+            f"value {value_loss.item():.3f} entropy {entropy.item():.2f} train_success {recent.success:.3f} "
+            f"return {recent.mean_return:.2f}",
+            {"loss/policy": policy_loss.item(), "loss/value": value_loss.item(), "train/entropy": entropy.item(),
+             "train/success": recent.success, "train/return": recent.mean_return}))
     return out / "best.pt"
 
 
