@@ -584,6 +584,56 @@ def test_run_clock_keeps_the_first_iteration_and_evaluations_out_of_the_rate(mon
     assert clock.as_dict()["eval_s"] == 10.0
 
 
+def test_run_loop_keeps_its_cadence_the_best_score_and_resumes(tmp_path, capsys):
+    """RunLoop on a toy model: a status line every log_every iterations, an evaluation every eval_every and at
+    the end keeping best.pt at the best score, latest.pt every checkpoint_every and at the end; a second run
+    resumes from latest.pt (weights, optimizer, iteration, best score, samples) and goes on to its total."""
+    from dataclasses import dataclass
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    from hcrl_ros.training.run_loop import RunLoop
+
+    @dataclass
+    class Options:
+        log: bool = True
+        log_every: int = 2
+        eval_every: int = 3
+        checkpoint_every: int = 4
+
+    class Toy(torch.nn.Linear):
+        checkpoint_kind = "toy"
+        config = {"features": 1}
+
+    scores = {3: 0.5, 6: 0.9, 7: 0.1, 9: 0.2, 10: 0.3}
+
+    def train(total):
+        torch.manual_seed(0)
+        model = Toy(1, 1)
+        run = RunLoop(Options(), tmp_path, total)
+        optimizer = run.resume(model, lambda _: torch.optim.SGD(model.parameters(), lr=0.1))
+        for iteration in run.iterations(lambda it: (scores[it], {"score": scores[it]}), {"note": "kept"}):
+            loss = model(torch.ones(1, 1)).pow(2).sum()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            run.iteration_done(8, lambda: (f"it {run.iteration}", {"loss": loss.item()}))
+        return model
+
+    first = train(7)
+    printed = capsys.readouterr().out
+    assert [line.split(" ")[1] for line in printed.splitlines()] == ["2", "4", "6"]
+    latest = load_checkpoint(tmp_path / "latest.pt", "toy").extra
+    assert (latest["iteration"], latest["env_steps"], latest["best_score"], latest["note"]) == (7, 56, 0.9, "kept")
+    best = load_checkpoint(tmp_path / "best.pt", "toy").extra
+    assert (best["iteration"], best["score"]) == (6, 0.9)
+    resumed = train(10)
+    assert "resumed" in capsys.readouterr().out
+    assert torch.equal(load_checkpoint(tmp_path / "latest.pt", "toy").state_dict["weight"], resumed.weight.detach())
+    assert not torch.equal(first.weight, resumed.weight)
+    assert load_checkpoint(tmp_path / "latest.pt", "toy").extra["env_steps"] == 80
+    assert load_checkpoint(tmp_path / "best.pt", "toy").extra["iteration"] == 6   # 0.2, 0.3 < 0.9
+    assert json.loads((tmp_path / "timing.json").read_text())["iterations"] == 3
+
+
 def test_bench_train_times_a_trainer_beside_its_bare_network():
     """`hcrl bench train` on one tiny cell: the trainer's steady samples/s, its bare network's, their ratio."""
     import argparse

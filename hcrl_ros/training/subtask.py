@@ -348,8 +348,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     analogy_set = dict(subtasks=TABLE4_SUBTASK_SETS["table4_all"], allow=same_interact_group) if options.table4 else {}
     regularizer = AnalogyRegularizer(train_cfg.analogy, seed=options.seed, **analogy_set) if options.analogy else None
     train_set, validation_set = ("table4_train", "table4_train") if options.table4 else ("seen", "validation")
-    lr_distillation = options.lr or train_cfg.lr_distillation
-    lr_actor_critic = options.lr or train_cfg.lr_actor_critic
+    lr_distillation, lr_actor_critic = options.lr or train_cfg.lr_distillation, options.lr or train_cfg.lr_actor_critic
 
     def make_optimizer(lr):
         if options.optimizer == "adam":
@@ -376,7 +375,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     record = {"precision": options.precision, "analogy": options.analogy, "table4": options.table4, **origin}
     for iteration in run.iterations(evaluate, record):
         distilling = iteration < n_distill
-        if iteration == n_distill and not distilling and optimizer.param_groups[0]["lr"] != lr_actor_critic:
+        if iteration == n_distill and optimizer.param_groups[0]["lr"] != lr_actor_critic:
             optimizer = run.optimizer = make_optimizer(lr_actor_critic)
         mix = options.teacher_action_prob * max(0.0, 1.0 - iteration / max(options.teacher_action_iterations, 1))
         if options.termination_only:
@@ -494,13 +493,8 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
     summary = {"set": subtask_set, "episodes": len(arr), "reward": float(arr[:, 0].mean()),
                "success": float(arr[:, 1].mean()), "accuracy": float(arr[:, 2].mean())}
     if action_quality:
-        blocked, detour = np.concatenate(blocked_mass), np.concatenate(detour)
-        summary["action_quality"] = {"optimal_mass": float(np.concatenate(optimal_mass).mean()),
-                                     "blocked_mass": float(blocked.mean()),
-                                     "detour_share": float(detour.mean()),
-                                     "detour_blocked_mass": float(blocked[detour].mean()) if detour.any() else 0.0,
-                                     "other_blocked_mass": float(blocked[~detour].mean()) if not detour.all() else 0.0,
-                                     **_success_by_detour(arr)}
+        summary["action_quality"] = _action_quality(np.concatenate(optimal_mass), np.concatenate(blocked_mass),
+                                                    np.concatenate(detour), arr)
     if per_subtask:
         summary["per_subtask"] = []
         for v, o in sorted({(int(v), int(o)) for v, o in arr[:, 5:7]}):
@@ -510,6 +504,16 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
                 "success": float(sub[:, 1].mean()), "accuracy": float(sub[:, 2].mean()),
                 "false_alarm": float(sub[:, 3].mean()), "missed_end": float(sub[:, 4].mean())})
     return summary
+
+
+def _action_quality(optimal: np.ndarray, blocked: np.ndarray, detour: np.ndarray, arr: np.ndarray) -> dict:
+    """evaluate_subtask's "action_quality" from each step's mass on optimal and on blocked moves and whether
+    it was a detour state, and its episodes `arr`."""
+    return {"optimal_mass": float(optimal.mean()), "blocked_mass": float(blocked.mean()),
+            "detour_share": float(detour.mean()),
+            "detour_blocked_mass": float(blocked[detour].mean()) if detour.any() else 0.0,
+            "other_blocked_mass": float(blocked[~detour].mean()) if not detour.all() else 0.0,
+            **_success_by_detour(arr)}
 
 
 def _success_by_detour(arr: np.ndarray) -> dict:
