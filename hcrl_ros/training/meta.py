@@ -230,7 +230,7 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
                                                                eps=cfg.rmsprop_eps))
     selection = {"select_split": options.select_split, "select_metric": options.select_metric}
     if (run.resumed.get("select_split", "train"), run.resumed.get("select_metric", "success")) != \
-            tuple(selection.values()):
+            (options.select_split, options.select_metric):
         run.best_score = -float("inf")  # a score on another split, or of another metric, does not compare
     fresh = run.iteration == 0 and options.init_checkpoint is None
     if regularizer is not None and fresh and options.analogy_pretrain_steps:

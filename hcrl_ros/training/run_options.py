@@ -22,7 +22,7 @@ class RunOptions:
     """What every trainer's run has. Each trainer sets the defaults that have no common value."""
     out_dir: str = option(help="run directory (resumes from its latest.pt)", flag="--out")
     seed: int = option(0, "seed")
-    eval_every: int = option(help="iterations between evaluations (the one that picks best.pt)")
+    eval_every: int = option(help="iterations between evaluations (the one that picks best.pt; 0: never)")
     eval_episodes: int = option(help="episodes per evaluation")
     checkpoint_every: int = option(help="iterations between resumable checkpoints (latest.pt)")
     threads: int = option(1, "torch threads")
