@@ -36,11 +36,6 @@ ALLOWED = {
                  "training"},
 }
 
-# The one import circle allowed for now: offline_meta builds on offline, and offline's `main` imports
-# offline_meta for `--target meta`; the two are being split so that the circle goes.
-ALLOWED_CIRCLES = [{"hcrl_ros.training.offline", "hcrl_ros.training.offline_meta"}]
-
-
 def _layer(path: Path) -> str:
     rel = path.relative_to(PACKAGE)
     return rel.parts[0] if len(rel.parts) > 1 else rel.stem
@@ -147,8 +142,6 @@ def test_no_import_circle():
     assert "hcrl_ros.pipeline.reproduce" in graph["hcrl_ros.cli"]  # an import inside a function
     wrong = []
     for members in _circles(graph):
-        if members in ALLOWED_CIRCLES:
-            continue
         edges = [f"  {MODULES[a].relative_to(PACKAGE.parent)}:{line} imports {b}" for a in sorted(members)
                  for b, line in sorted(graph[a].items()) if b in members]
         wrong.append(", ".join(sorted(members)) + ":\n" + "\n".join(edges))
