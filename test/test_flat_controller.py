@@ -31,9 +31,9 @@ def test_shapes_and_the_pointer_moves_by_the_shift_and_stays_one_hot(model):
     state = model.initial_state(memory)
     assert torch.equal(state.retrieved, memory[:, 0])     # r_{-1}: the first instruction
     obs = torch.from_numpy(world.obs)
-    shift = torch.tensor([0, 1, 2, 2, 1, 0])               # -1, 0, +1, ...
+    shift_index = torch.tensor([0, 1, 2, 2, 1, 0])               # -1, 0, +1, ...
     with torch.no_grad():
-        out = model((obs, obs), state, memory, mask, shift=shift)
+        out = model((obs, obs), state, memory, mask, shift_index=shift_index)
     assert out.action_logits.shape == (B, 13) and out.shift_logits.shape == (B, 3) and out.value.shape == (B,)
     # From slot 0 a -1 shift stays at slot 0 (mass past the end stays at that end).
     assert out.pointer.argmax(1).tolist() == [0, 0, 1, 1, 0, 0]
@@ -101,10 +101,10 @@ def _expert_cross_entropy(model, config) -> float:
     agent = FlatAgent(model, world, greedy=False, seed=0)
     total = 0.0
     for _ in range(8):
-        labels, shift = expert_labels(world, agent.state.pointer)
+        labels, shift_index = expert_labels(world, agent.state.pointer)
         with torch.no_grad():
             out = model((torch.from_numpy(agent.prev_obs), torch.from_numpy(world.obs)), agent.state,
-                        agent.memory, agent.mask, shift=shift)
+                        agent.memory, agent.mask, shift_index=shift_index)
         total += -(labels * F.log_softmax(out.action_logits.float(), -1)).sum(1).mean().item() / 8
         _, _, done, _ = world.step(agent.act())
         agent.reset(np.flatnonzero(done))

@@ -291,14 +291,14 @@ def test_meta_target_learns_the_recorded_decisions_and_resumes(process, tmp_path
     recorded = np.concatenate([e.update for e in episodes])
     assert (ds.update >= recorded).all() and ds.relabelled == int((ds.update & ~recorded).sum())
     assert (ds.mu == 1.0).all()                        # deterministic decisions: rho = min(1, pi)
-    assert set(np.unique(ds.shift)) <= {1, 2}          # it only stays or moves forward
+    assert set(np.unique(ds.shift_index)) <= {1, 2}          # it only stays or moves forward
 
     torch.manual_seed(0)
     tiny = MetaController(MetaControllerConfig(**TINY_META))
     save_checkpoint(tmp_path / "init.pt", tiny, tiny.config)
     before = decision_agreement(tiny, ds)
     out = tmp_path / "run"
-    opts = dict(target="meta", out_dir=str(out), batch_size=128, lr=3e-3, eval_every=0, checkpoint_every=10**9,
+    opts = dict(controller="meta", out_dir=str(out), batch_size=128, lr=3e-3, eval_every=0, checkpoint_every=10**9,
                 log=False, init=str(tmp_path / "init.pt"))
     result = train_offline(None, OfflineOptions(iterations=150, **opts), dataset=ds)
     model = MetaController.load(result["latest"])
@@ -326,7 +326,7 @@ def test_meta_target_bad_input(process, tmp_path_factory, tmp_path, capsys):
         return [(m.topic, m.data)]
 
     stripped = rewrite(bag, tmp_path / "no_subtasks", without_subtasks)
-    base = ["train-offline", "--target", "meta", "--iterations", "1", "--eval-every", "0", "--no-log"]
+    base = ["train-offline", "--controller", "meta", "--iterations", "1", "--eval-every", "0", "--no-log"]
     assert main(base + ["--bags", str(stripped), "--out", str(tmp_path / "a")]) == 2
     said = capsys.readouterr().out
     assert "needs every step's SubtaskArguments" in said and "missing_subtask 3" in said, said

@@ -669,7 +669,7 @@ def test_soft_imitation_labels_are_the_teachers_own_and_the_pointer_loss_reaches
         label = driver.teacher()
         driver.agent.state = kept
         moved = started & (world.current_instruction != before)
-        assert torch.equal(label.shift, torch.from_numpy(np.where(moved, 2, 1)))   # SHIFTS index: stay 1, forward 2
+        assert torch.equal(label.shift_index, torch.from_numpy(np.where(moved, 2, 1)))  # stay 1, forward 2
         assert bool(label.update[torch.from_numpy(moved)].all())
         moved_rows += int(moved.sum())
     assert moved_rows > 0

@@ -104,11 +104,11 @@ class FlatController(InstructionMemory, PredictedConvTrunk):
         h = self._trunk(x, z, cfg)                                                  # [B, 256]
         return h, self.shift_head(h)
 
-    def read_and_act(self, h, state: FlatState, shift: torch.Tensor, memory, mask):
+    def read_and_act(self, h, state: FlatState, shift_index: torch.Tensor, memory, mask):
         """Apply `shift` [B] (index into SHIFTS), read, score actions: (p_t, r_t, action_logits, value).
         The pointer stops at the list's last instruction (so one instruction is never left: pre-training's
         fixed r), where Eq. 7 alone would walk it into the empty slots of the padded memory."""
-        pointer = shift_pointer(state.pointer, F.one_hot(shift, len(SHIFTS)).float())
+        pointer = shift_pointer(state.pointer, F.one_hot(shift_index, len(SHIFTS)).float())
         last = F.one_hot((mask.sum(1).long() - 1).clamp(min=0), mask.shape[1]).float()     # [B, L]
         pointer = pointer * mask + last * (pointer * (1 - mask)).sum(1, keepdim=True)
         read = torch.einsum("bl,bld->bd", pointer, memory).float()     # float32 also under autocast: it is state
@@ -120,10 +120,10 @@ class FlatController(InstructionMemory, PredictedConvTrunk):
             value = self.value_head(torch.cat([slots, hidden.detach()], 1)).squeeze(1)
             return pointer, read, self.action_head(hidden), value
 
-    def forward(self, obs_pair, state: FlatState, memory, mask, shift: torch.Tensor) -> FlatOutput:
+    def forward(self, obs_pair, state: FlatState, memory, mask, shift_index: torch.Tensor) -> FlatOutput:
         """All scores of one step with the pointer moved by the given `shift` [B]."""
         h, shift_logits = self.context(obs_pair, state)
-        pointer, read, action_logits, value = self.read_and_act(h, state, shift, memory, mask)
+        pointer, read, action_logits, value = self.read_and_act(h, state, shift_index, memory, mask)
         return FlatOutput(shift_logits.float(), action_logits, value, pointer, read)
 
     def decide(self, obs_pair, state: FlatState, memory, mask, greedy: bool = False,
@@ -132,17 +132,17 @@ class FlatController(InstructionMemory, PredictedConvTrunk):
         h, shift_logits = self.context(obs_pair, state)
         shift_logits = shift_logits.float()
         if forced_shift is not None:
-            shift = forced_shift
+            shift_index = forced_shift
         elif greedy:
-            shift = shift_logits.argmax(-1)
+            shift_index = shift_logits.argmax(-1)
         else:
-            shift = torch.multinomial(shift_logits.softmax(-1), 1, generator=generator).squeeze(1)
-        pointer, read, action_logits, value = self.read_and_act(h, state, shift, memory, mask)
+            shift_index = torch.multinomial(shift_logits.softmax(-1), 1, generator=generator).squeeze(1)
+        pointer, read, action_logits, value = self.read_and_act(h, state, shift_index, memory, mask)
         # Actions are sampled even when `greedy` (as the subtask controller's): argmax actions of a policy
         # unsure between two moves can oscillate for ever.
         action = torch.multinomial(action_logits.softmax(-1), 1, generator=generator).squeeze(1)
         out = FlatOutput(shift_logits, action_logits, value, pointer, read)
-        return out, shift, action, FlatState(pointer.detach(), read.detach())
+        return out, shift_index, action, FlatState(pointer.detach(), read.detach())
 
     @classmethod
     def load(cls, path, map_location="cpu") -> "FlatController":
@@ -183,7 +183,7 @@ class FlatAgent:
         slot = int(self.state.pointer[row].argmax())
         num = int(self.world.num_instructions[row])
         text = self.world.instruction_list(row)[slot].text if slot < num else "(past the list)"
-        shift = "" if self.last_shift is None else f"  shift {SHIFTS[int(self.last_shift[row])]:+d}"
+        shift_index = "" if self.last_shift is None else f"  shift {SHIFTS[int(self.last_shift[row])]:+d}"
         return [f"pointer: {slot + 1} {text}{shift}"]
 
 

@@ -104,7 +104,7 @@ def subtask_decision(step_out: MetaOutput, decision: MetaDecision, state: MetaSt
     n = len(texts)
     return SubtaskDecision(
         verb=int(state.verb[row]), target=int(state.target[row]), pointer=slot, update=bool(decision.update[row]),
-        update_probability=float(step_out.update_probability[row]), shift=SHIFTS[int(decision.shift[row])],
+        update_probability=float(step_out.update_probability[row]), shift=SHIFTS[int(decision.shift_index[row])],
         instruction_text=texts[slot] if slot < n else "", pointer_distribution=tuple(float(x) for x in pointer[:n]))
 
 

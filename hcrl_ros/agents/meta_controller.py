@@ -109,7 +109,7 @@ class MetaOutput(NamedTuple):
 
 class MetaDecision(NamedTuple):
     update: torch.Tensor     # [B] bool c_t (hard/none) or the Bernoulli draw that picked g_t (soft)
-    shift: torch.Tensor      # [B] long index into SHIFTS
+    shift_index: torch.Tensor  # [B] long index into SHIFTS (SHIFTS[shift_index] is the move)
     verb: torch.Tensor       # [B] long
     target: torch.Tensor     # [B] long
 
@@ -226,13 +226,13 @@ class MetaController(InstructionMemory):
         value = self.value_head(torch.cat([slots, goal.detach()], 1)).squeeze(1)
         return candidate, read, self.verb_head(goal), self.obj_head(goal), value
 
-    def forward(self, obs, termination, state: MetaState, memory, mask, shift=None) -> MetaOutput:
+    def forward(self, obs, termination, state: MetaState, memory, mask, shift_index=None) -> MetaOutput:
         """All scores of one step. `shift` [B] (index into SHIFTS) forms p~ in the hard scheme; without it
         (and always in the soft scheme) p~ = l * p with the predicted shift distribution."""
         h, update_probability, shift_logits = self.context(obs, termination, state)
         probs = shift_logits.softmax(-1)
-        if shift is not None and self.config.update_scheme != "soft":
-            probs = F.one_hot(shift, len(SHIFTS)).float()
+        if shift_index is not None and self.config.update_scheme != "soft":
+            probs = F.one_hot(shift_index, len(SHIFTS)).float()
         candidate, _, verb_logits, target_logits, value = self.read_and_choose(h, state, probs, memory, mask)
         return MetaOutput(update_probability, shift_logits, verb_logits, target_logits, value, candidate)
 
@@ -245,12 +245,12 @@ class MetaController(InstructionMemory):
         h, update_probability, shift_logits = self.context(obs, termination, state)
         shift_dist = shift_logits.softmax(-1)
         if forced is not None:
-            shift = forced.shift
+            shift_index = forced.shift_index
         elif greedy:
-            shift = shift_logits.argmax(-1)
+            shift_index = shift_logits.argmax(-1)
         else:
-            shift = torch.multinomial(shift_dist, 1, generator=generator).squeeze(1)
-        probs = shift_dist if scheme == "soft" else F.one_hot(shift, len(SHIFTS)).float()
+            shift_index = torch.multinomial(shift_dist, 1, generator=generator).squeeze(1)
+        probs = shift_dist if scheme == "soft" else F.one_hot(shift_index, len(SHIFTS)).float()
         candidate, read, verb_logits, target_logits, value = self.read_and_choose(h, state, probs, memory, mask)
         out = MetaOutput(update_probability, shift_logits, verb_logits, target_logits, value, candidate)
         if forced is not None:
@@ -279,7 +279,7 @@ class MetaController(InstructionMemory):
         verb = torch.where(update, verb, state.verb)
         target = torch.where(update, target, state.target)
         nxt = MetaState(pointer.detach(), retrieved.detach(), verb, target, torch.ones(B, dtype=torch.bool))
-        return out, MetaDecision(update, shift, verb, target), nxt
+        return out, MetaDecision(update, shift_index, verb, target), nxt
 
     def reset_rows(self, state: MetaState, rows: torch.Tensor) -> MetaState:
         """Start new episodes in `rows` (bool [B] or indices)."""

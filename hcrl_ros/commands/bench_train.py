@@ -77,18 +77,18 @@ def _bare_step(trainer: str, checkpoint: Path, batch: int, seed: int = 0):
             from hcrl_ros.agents.flat_controller import FlatController
             model = FlatController.load(checkpoint)
         instructions, lengths = torch.from_numpy(world.instructions), torch.from_numpy(world.num_instructions)
-        shift = torch.ones(batch, dtype=torch.long)
+        shift_index = torch.ones(batch, dtype=torch.long)
         if trainer.startswith("meta"):
             state, termination = model.initial_state(batch), torch.zeros(batch)
 
             def forward():
                 memory, mask = model.encode_instructions(instructions, lengths)
-                out = model(obs, termination, state, memory, mask, shift=shift)
+                out = model(obs, termination, state, memory, mask, shift_index=shift_index)
                 return sum(t.float().mean() for t in out[:5])
         else:
             def forward():
                 memory, mask = model.encode_instructions(instructions, lengths)
-                out = model((obs, obs), model.initial_state(memory), memory, mask, shift)
+                out = model((obs, obs), model.initial_state(memory), memory, mask, shift_index)
                 return out.shift_logits.mean() + out.action_logits.float().mean() + out.value.float().mean()
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
     return forward, optimizer

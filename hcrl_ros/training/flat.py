@@ -42,8 +42,8 @@ def expert_labels(world, pointer: torch.Tensor):
     the shift index [B] that moves `pointer` [B, L] towards the world's current instruction)."""
     verb, target = near_optimal_subtasks(world)
     optimal = torch.from_numpy(subtask_expert(world.obs, verb, target)[1]).float()
-    shift = shift_towards(pointer.argmax(1).numpy(), world.current_instruction) + 1   # index into SHIFTS
-    return optimal / optimal.sum(1, keepdim=True), torch.from_numpy(shift)
+    shift_index = shift_towards(pointer.argmax(1).numpy(), world.current_instruction) + 1   # index into SHIFTS
+    return optimal / optimal.sum(1, keepdim=True), torch.from_numpy(shift_index)
 
 
 def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunOptions = FlatRunOptions()) -> Path:
@@ -120,14 +120,14 @@ def _rollout(model: FlatController, agent: FlatAgent, teacher_rows: torch.Tensor
         if imitating:
             step["teacher_actions"], step["teacher_shift"] = expert_labels(world, agent.state.pointer)
         with torch.no_grad(), autocast(options.precision):
-            out, shift, action, nxt = model.decide((step["prev"], step["obs"]), agent.state, agent.memory,
+            out, shift_index, action, nxt = model.decide((step["prev"], step["obs"]), agent.state, agent.memory,
                                                    agent.mask, generator=agent.generator)
             if teacher_rows.any():
                 forced = model.decide((step["prev"], step["obs"]), agent.state, agent.memory, agent.mask,
                                       generator=agent.generator, forced_shift=step["teacher_shift"])[3]
                 expert_action = step["teacher_actions"].argmax(1)
                 action = torch.where(teacher_rows, expert_action, action)
-                shift = torch.where(teacher_rows, step["teacher_shift"], shift)
+                shift_index = torch.where(teacher_rows, step["teacher_shift"], shift_index)
                 nxt = type(nxt)(*(torch.where(teacher_rows[:, None], f, x) for f, x in zip(forced, nxt)))
         agent.state = nxt
         agent.prev_obs = obs.copy()
@@ -136,8 +136,8 @@ def _rollout(model: FlatController, agent: FlatAgent, teacher_rows: torch.Tensor
             rows = np.flatnonzero(done)
             agent.reset(rows)
             recent.add(zip(info.episode_return[rows].tolist(), info.success[rows].tolist()))
-        step.update(action=action, shift=shift, reward=torch.from_numpy(reward), done=torch.from_numpy(done),
-                    value=out.value.float())
+        step.update(action=action, shift_index=shift_index, reward=torch.from_numpy(reward),
+                    done=torch.from_numpy(done), value=out.value.float())
         steps.append(step)
     model.train()
     return steps
@@ -152,12 +152,12 @@ def _losses(model: FlatController, agent: FlatAgent, steps: list[dict], imitatin
     state = type(steps[0]["state"])(*(torch.cat([s["state"][i] for s in steps]) for i in range(2)))
     memory, mask = model.encode_instructions(np.concatenate([s["instructions"][0] for s in steps]),
                                              np.concatenate([s["instructions"][1] for s in steps]))
-    shift = cat("teacher_shift") if imitating else cat("shift")
+    shift_index = cat("teacher_shift") if imitating else cat("shift_index")
     with autocast(options.precision):
-        out = model((cat("prev"), cat("obs")), state, memory, mask, shift=shift)
+        out = model((cat("prev"), cat("obs")), state, memory, mask, shift_index=shift_index)
     logp = torch.log_softmax(out.action_logits.float(), -1)                     # [T*B, 13]
     if imitating:
-        loss = -(cat("teacher_actions") * logp).sum(1).mean() + F.cross_entropy(out.shift_logits, shift)
+        loss = -(cat("teacher_actions") * logp).sum(1).mean() + F.cross_entropy(out.shift_logits, shift_index)
         return loss, loss
     reward, done = torch.stack([s["reward"] for s in steps]), torch.stack([s["done"] for s in steps])
     values = torch.stack([s["value"] for s in steps])
@@ -167,7 +167,7 @@ def _losses(model: FlatController, agent: FlatAgent, steps: list[dict], imitatin
         last = model.read_and_act(h, agent.state, shift_logits.argmax(-1), agent.memory, agent.mask)[3]
     adv, returns = normalized_gae(reward, values, done, last.float(), cfg.gamma, cfg.gae_lambda)
     logp_taken = (logp.gather(1, cat("action")[:, None]).squeeze(1)
-                  - F.cross_entropy(out.shift_logits, shift, reduction="none"))
+                  - F.cross_entropy(out.shift_logits, shift_index, reduction="none"))
     entropy = -(logp.exp() * logp).sum(1).mean()
     policy_loss = -(logp_taken * adv).mean()
     value_loss = 0.5 * (out.value.float() - returns).pow(2).mean()

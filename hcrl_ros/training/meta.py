@@ -95,7 +95,7 @@ def decision_imitation_loss(out: MetaOutput, label: MetaDecision, scheme: str):
     Returns (loss, {"update", "shift", "subtask"} detached parts)."""
     upd = label.update.float()
     loss_update = F.binary_cross_entropy(out.update_probability.float().clamp(1e-6, 1 - 1e-6), upd)
-    loss_shift = F.cross_entropy(out.shift_logits.float(), label.shift)
+    loss_shift = F.cross_entropy(out.shift_logits.float(), label.shift_index)
     ce_subtask = (F.cross_entropy(out.verb_logits.float(), label.verb, reduction="none")
                + F.cross_entropy(out.target_logits.float(), label.target, reduction="none"))
     # soft: g_t is drawn with probability c at every step, so the subtask is asked for at every step
@@ -110,7 +110,7 @@ def decision_log_probability(out: MetaOutput, decision: MetaDecision, scheme: st
     soft: the arguments; none: the shift and the arguments."""
     logp_subtask = (-F.cross_entropy(out.verb_logits.float(), decision.verb, reduction="none")
                  - F.cross_entropy(out.target_logits.float(), decision.target, reduction="none"))
-    logp_shift = -F.cross_entropy(out.shift_logits.float(), decision.shift, reduction="none")
+    logp_shift = -F.cross_entropy(out.shift_logits.float(), decision.shift_index, reduction="none")
     entropy = (torch.distributions.Categorical(logits=out.verb_logits.float()).entropy()
                + torch.distributions.Categorical(logits=out.target_logits.float()).entropy())
     if scheme == "soft":
@@ -145,14 +145,14 @@ class _Driver:
         if self.meta.config.update_scheme == "soft":
             last_instruction, last_verb, last_target = self._last_teacher
             moved = started & (w.current_instruction != last_instruction)
-            shift = np.where(moved, 2, 1)
+            shift_index = np.where(moved, 2, 1)
             changed = (moved | (verb_t != last_verb) | (target_t != last_target) | ~started
                        | (verb_t != st.verb.numpy()) | (target_t != st.target.numpy()))
             self._last_teacher = (w.current_instruction.copy(), verb_t, target_t)
         else:
-            shift = shift_towards(st.pointer.argmax(1).numpy(), w.current_instruction) + 1   # index into SHIFTS
-            changed = (verb_t != st.verb.numpy()) | (target_t != st.target.numpy()) | (shift != 1) | ~started
-        return MetaDecision(torch.from_numpy(changed), torch.from_numpy(shift), torch.from_numpy(verb_t),
+            shift_index = shift_towards(st.pointer.argmax(1).numpy(), w.current_instruction) + 1   # index into SHIFTS
+            changed = (verb_t != st.verb.numpy()) | (target_t != st.target.numpy()) | (shift_index != 1) | ~started
+        return MetaDecision(torch.from_numpy(changed), torch.from_numpy(shift_index), torch.from_numpy(verb_t),
                             torch.from_numpy(target_t))
 
     @torch.no_grad()
@@ -300,15 +300,15 @@ class _MetaBatch:
         return cls(torch.cat([r["obs"] for r in records]), torch.cat([r["termination"] for r in records]), state,
                    memory, mask, MetaDecision(*(torch.cat([r["decision"][i] for r in records]) for i in range(4))))
 
-    def forward(self, meta: MetaController, shift: torch.Tensor, precision: str) -> MetaOutput:
+    def forward(self, meta: MetaController, shift_index: torch.Tensor, precision: str) -> MetaOutput:
         with autocast(precision):
-            return meta(self.obs, self.termination, self.state, self.memory, self.mask, shift=shift)
+            return meta(self.obs, self.termination, self.state, self.memory, self.mask, shift_index=shift_index)
 
 
 def _imitation_loss(meta, batch: _MetaBatch, records, options: MetaRunOptions, cfg: MetaTrainingConfig):
     """DAgger: the decisions' imitation loss against the teacher's labels (soft: and its blended pointer's)."""
     label = MetaDecision(*(torch.cat([r["label"][i] for r in records]) for i in range(4)))
-    out = batch.forward(meta, label.shift, options.precision)
+    out = batch.forward(meta, label.shift_index, options.precision)
     loss, _ = decision_imitation_loss(out, label, options.update_scheme)
     if options.update_scheme == "soft":
         # Algorithm 2 is differentiable in c and l: the blended pointer is asked to sit on the instruction
@@ -327,7 +327,7 @@ def _actor_critic_loss(meta, batch: _MetaBatch, records, driver: _Driver, option
         last = meta(torch.from_numpy(driver.world.obs), torch.ones(driver.world.num_envs), driver.agent.state,
                     driver.agent.memory, driver.agent.mask).value.float()
     adv, returns = normalized_gae(reward, values.float(), done, last, cfg.gamma, cfg.gae_lambda)
-    out = batch.forward(meta, batch.decision.shift, options.precision)
+    out = batch.forward(meta, batch.decision.shift_index, options.precision)
     logp, entropy = decision_log_probability(out, batch.decision, options.update_scheme)
     pg = -(logp * adv).mean()
     if options.update_scheme == "hard":

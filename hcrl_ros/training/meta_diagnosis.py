@@ -23,6 +23,7 @@ import torch
 from hcrl_ros.agents.hierarchical import HierarchicalAgent
 from hcrl_ros.agents.meta_controller import MetaController
 from hcrl_ros.agents.subtask_controller import SubtaskController
+from hcrl_ros.protocol import SHIFTS
 from hcrl_ros.training.evaluation import episode_quota
 from hcrl_ros.world.experts import near_optimal_subtasks
 from hcrl_ros.world.objects import ENEMY, FIRST_OBJECT_CHANNEL, TRANSFORM
@@ -59,7 +60,7 @@ def first_errors(meta: MetaController, subtask: SubtaskController, split: str = 
             elif pointer[i] < world.current_instruction[i]:
                 done_kind, done_obj = (int(x) for x in world.instructions[i, world.current_instruction[i] - 1, :2])
                 left = world.obs[i, FIRST_OBJECT_CHANNEL + done_obj].any()
-                took = f"shift {int(decision.shift[i]) - 1:+d}" if decision.update[i] else "no update"
+                took = f"shift {SHIFTS[int(decision.shift_index[i])]:+d}" if decision.update[i] else "no update"
                 first[i] = (f"behind: b_t = 1, {took}{', more of its object left' if left else ''}"
                             if termination[i] else
                             f"behind: b_t = 0 (termination missed), {Instruction(done_kind, done_obj)}")

@@ -1,12 +1,12 @@
 """The offline trainer: learning a controller from recorded bags (`hcrl train-offline`), the subtask
-controller (--target subtask, offline_subtask.py) or the meta controller (--target meta, offline_meta.py).
+controller (--controller subtask, offline_subtask.py) or the meta controller (--controller meta, offline_meta.py).
 
     hcrl run --episodes 1000 --split train --bag bags/expert       # record the experts through the nodes
-    hcrl train-offline --bags bags/expert --target subtask --out runs/offline --iterations 3000
+    hcrl train-offline --bags bags/expert --controller subtask --out runs/offline --iterations 3000
     hcrl eval-subtask --checkpoint runs/offline/best.pt --set seen
 
 Input: episodes rebuilt exactly from the bags (offline_core.read_dataset, streamed; broken episodes skipped and
-counted by reason), packed into the target's dataset, the only thing held in memory.
+counted by reason), packed into the learner's dataset, the only thing held in memory.
 
 Habits shared with the online trainer (hcrl_ros.training.subtask, whose helpers are reused): one torch thread,
 the run's precision (--precision), Adam, gradient clipping at 40, a one-line status every --log-every iterations,
@@ -16,8 +16,8 @@ continues.
 
 The run is here (train_offline: reading, a fresh, --init or resumed model, the analogy regularizer (a fresh
 model's embedding pre-trained to it first, --analogy-pretrain-steps, as online), Adam per phase, and the
-training/run_loop.py run); what the targets share is offline_core.py. A target (offline_subtask.SubtaskTarget,
-offline_meta.MetaTarget) says what its dataset, model, losses and validation are.
+training/run_loop.py run); what the learners share is offline_core.py. A learner (offline_subtask.SubtaskLearner,
+offline_meta.MetaLearner) says what its dataset, model, losses and validation are.
 """
 from __future__ import annotations
 
@@ -33,32 +33,32 @@ from hcrl_ros.agents.analogy import AnalogyRegularizer
 from hcrl_ros.agents.checkpoint import CheckpointError, save_checkpoint
 from hcrl_ros.options import from_args
 from hcrl_ros.training.offline_core import OfflineError, StepDataset, read_dataset
-from hcrl_ros.training.offline_meta import MetaTarget
-from hcrl_ros.training.offline_subtask import SubtaskTarget
+from hcrl_ros.training.offline_meta import MetaLearner
+from hcrl_ros.training.offline_subtask import SubtaskLearner
 from hcrl_ros.training.optim import update
 from hcrl_ros.training.run_loop import RunLoop, start_run
-from hcrl_ros.training.run_options import OFFLINE_TARGETS, OfflineOptions
+from hcrl_ros.training.run_options import OFFLINE_CONTROLLERS, OfflineOptions
 
 
 # ---------------------------------------------------------------------------------------------- the run
-def make_target(options: OfflineOptions, train_cfg=None):
-    """The target of `options.target` (its checkpoints, e.g. the meta target's frozen subtask controller, are
+def make_learner(options: OfflineOptions, train_cfg=None):
+    """The learner of `options.controller` (its checkpoints, e.g. the meta learner's frozen subtask controller, are
     loaded here, so a bad one fails before the bags are read)."""
-    if options.target == "subtask":
-        return SubtaskTarget(options, train_cfg)
-    if options.target == "meta":
-        return MetaTarget(options, train_cfg)
-    raise OfflineError(f"unknown target {options.target!r} (known: {', '.join(OFFLINE_TARGETS)})")
+    if options.controller == "subtask":
+        return SubtaskLearner(options, train_cfg)
+    if options.controller == "meta":
+        return MetaLearner(options, train_cfg)
+    raise OfflineError(f"unknown controller {options.controller!r} (known: {', '.join(OFFLINE_CONTROLLERS)})")
 
 
 def _tag(stat: str) -> str:
     return f"train/{stat}" if stat.endswith("accuracy") else f"loss/{stat}"
 
 
-def _read(bags, target, options: OfflineOptions, say):
-    """The target's dataset of the bags, the reading's report and its seconds; refuses a dataset with no steps."""
+def _read(bags, learner, options: OfflineOptions, say):
+    """The learner's dataset of the bags, the reading's report and its seconds; refuses a dataset with no steps."""
     t0 = time.time()
-    dataset, report = read_dataset(bags, target.new_dataset(), options.max_episodes,
+    dataset, report = read_dataset(bags, learner.new_dataset(), options.max_episodes,
                                    progress_every=10.0 if options.log else 0.0)
     read_s = time.time() - t0
     say(f"[offline] read {report.line()} in {read_s:.1f} s ({report.messages / max(read_s, 1e-9):.0f} msg/s)",
@@ -73,56 +73,56 @@ def _read(bags, target, options: OfflineOptions, say):
 
 def train_offline(bags, options: OfflineOptions = OfflineOptions(), train_cfg=None,
                   dataset: StepDataset | None = None) -> dict:
-    """Read the bags (unless `dataset` is given), train the target, return a summary dict (paths, figures,
-    report). `train_cfg`: the target's hyperparameters (SubtaskTrainingConfig, or MetaTrainingConfig for
-    --target meta; default: theirs)."""
-    target = make_target(options, train_cfg)
+    """Read the bags (unless `dataset` is given), train the learner, return a summary dict (paths, figures,
+    report). `train_cfg`: the learner's hyperparameters (SubtaskTrainingConfig, or MetaTrainingConfig for
+    --controller meta; default: theirs)."""
+    learner = make_learner(options, train_cfg)
     out = start_run(options)
     say = print if options.log else (lambda *a, **k: None)
-    dataset, report, read_s = (dataset, None, 0.0) if dataset is not None else _read(bags, target, options, say)
+    dataset, report, read_s = (dataset, None, 0.0) if dataset is not None else _read(bags, learner, options, say)
     if dataset.num_steps == 0:
-        raise OfflineError(target.empty(dataset) + (f"; read: {report.line()}" if report else ""))
-    say(f"[offline] {options.target} dataset: {target.describe(dataset)}, {dataset.nbytes() / 2**20:.1f} MiB",
+        raise OfflineError(learner.empty(dataset) + (f"; read: {report.line()}" if report else ""))
+    say(f"[offline] {options.controller} dataset: {learner.describe(dataset)}, {dataset.nbytes() / 2**20:.1f} MiB",
         flush=True)
 
     n_distill = int(options.iterations)
     run = RunLoop(options, out, n_distill + int(options.ac_iterations), count="samples", status_at_end=True)
     # A latest.pt in OUT resumes, its own shape (and wins over --init).
-    saved = run.saved(target.model_class.checkpoint_kind)
-    model = target.model_class(target.model_class.config_class.from_dict(saved.config)) if saved \
-        else target.new_model()
+    saved = run.saved(learner.model_class.checkpoint_kind)
+    model = learner.model_class(learner.model_class.config_class.from_dict(saved.config)) if saved \
+        else learner.new_model()
     optimizer = run.resume(model, lambda it: torch.optim.Adam(
-        model.parameters(), lr=target.lr_distill if it < n_distill else target.lr_ac))
-    target.check_model(model)
-    regularizer = (AnalogyRegularizer(target.analogy_config, seed=options.seed + run.iteration) if options.analogy
+        model.parameters(), lr=learner.lr_distill if it < n_distill else learner.lr_ac))
+    learner.check_model(model)
+    regularizer = (AnalogyRegularizer(learner.analogy_config, seed=options.seed + run.iteration) if options.analogy
                    else None)
-    embeddings = target.embeddings(model)
+    embeddings = learner.embeddings(model)
     if regularizer is not None and run.iteration == 0 and options.analogy_pretrain_steps and not options.init:
         for embed, parameters in embeddings:
             terms = regularizer.pretrain(embed, parameters, options.analogy_pretrain_steps)
             say(f"[offline] analogy pre-training of the subtask embedding: {terms}", flush=True)
     rng = np.random.default_rng(options.seed * 1000 + run.iteration)
     bag_names = [str(b) for b in bags] if bags else []
-    run_info = {"options": asdict(options), "bags": bag_names or None, "train_config": target.cfg.to_dict(),
-                "reading": report.as_dict() if report else None, "dataset": target.record(dataset)}
+    run_info = {"options": asdict(options), "bags": bag_names or None, "train_config": learner.cfg.to_dict(),
+                "reading": report.as_dict() if report else None, "dataset": learner.record(dataset)}
     (out / "run.json").write_text(json.dumps(run_info, indent=2))
     history: list[dict] = []
     stats: dict = {}
 
     def evaluate(iteration):
-        res, score, kept = target.validate(model, options.eval_episodes, run.writer, iteration, say)
+        res, score, kept = learner.validate(model, options.eval_episodes, run.writer, iteration, say)
         history.append({"iteration": iteration, **kept})
         return score, {"validation": res, "bags": bag_names}
 
-    record = {"precision": options.precision, "analogy": options.analogy, "offline": True, **target.checkpoint_extra}
+    record = {"precision": options.precision, "analogy": options.analogy, "offline": True, **learner.checkpoint_extra}
     for iteration in run.iterations(evaluate, record):
         distilling = iteration < n_distill
-        if iteration == n_distill and optimizer.param_groups[0]["lr"] != target.lr_ac:
-            optimizer = run.optimizer = torch.optim.Adam(model.parameters(), lr=target.lr_ac)
+        if iteration == n_distill and optimizer.param_groups[0]["lr"] != learner.lr_ac:
+            optimizer = run.optimizer = torch.optim.Adam(model.parameters(), lr=learner.lr_ac)
         if distilling:
-            loss, stats, samples = target.distill(model, dataset, rng, int(options.batch_size))
+            loss, stats, samples = learner.distill(model, dataset, rng, int(options.batch_size))
         else:
-            loss, stats, samples = target.actor_critic(model, dataset, rng, int(options.batch_size),
+            loss, stats, samples = learner.actor_critic(model, dataset, rng, int(options.batch_size),
                                                        max(1, int(options.horizon)), iteration - n_distill)
         am_terms = update(model, optimizer, loss, regularizer, [embed for embed, _ in embeddings])
         stats["am"] = float(am_terms.get("am", 0.0))
@@ -162,4 +162,4 @@ def main(args) -> int:
     return 0
 
 
-__all__ = ["OfflineOptions", "make_target", "train_offline"]
+__all__ = ["OfflineOptions", "make_learner", "train_offline"]

@@ -1,4 +1,4 @@
-"""What the offline trainer's targets (offline_subtask.py, offline_meta.py) share: packing recorded steps
+"""What the offline trainer's learners (offline_subtask.py, offline_meta.py) share: packing recorded steps
 (StepDataset: observations bit-packed, 225 bytes each, stored once per episode; per-step index arrays; windows
 inside a segment), streaming bags into a dataset (read_dataset: episodes rebuilt exactly from the bags by
 `hcrl_ros.bags.EpisodeReader`, broken ones skipped and counted by reason), and V-trace with its losses (vtrace,

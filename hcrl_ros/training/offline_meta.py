@@ -1,8 +1,8 @@
-"""The offline trainer's meta controller target (`hcrl train-offline --target meta`): the hard meta controller
+"""The offline trainer's meta controller learner (`hcrl train-offline --controller meta`): the hard meta controller
 learned from recorded bags, over a frozen subtask controller, with the machinery of hcrl_ros.training.offline_core.
 
     hcrl run --episodes 1500 --split train --bag bags/expert          # scripted meta + subtask expert
-    hcrl train-offline --bags bags/expert --target meta --out runs/offline_meta --iterations 3000
+    hcrl train-offline --bags bags/expert --controller meta --out runs/offline_meta --iterations 3000
     hcrl table2 --checkpoint offline=runs/offline_meta/best.pt --episodes 500
 
 Every step t of a recorded episode is one sample of the meta controller's decision at s_t: its inputs are the
@@ -68,7 +68,7 @@ class MetaDataset(StepDataset):
     target), mu (behaviour probability of the update label), reward (recorded), seg_end (the episode's last
     step)."""
     FIELDS = ("cur", "episode", "termination", "prev_slot", "prev_verb", "prev_target", "started", "update",
-              "shift", "verb", "target", "mu", "reward", "seg_end", "instructions", "num_instructions")
+              "shift_index", "verb", "target", "mu", "reward", "seg_end", "instructions", "num_instructions")
     DTYPES = {"termination": np.float32, "started": bool, "update": bool, "mu": np.float32, "reward": np.float32}
     SHAPES = {"instructions": (MAX_INSTRUCTIONS, 2)}
 
@@ -110,8 +110,8 @@ class MetaDataset(StepDataset):
         parts = {"cur": cur, "episode": np.full(T, len(self._parts["num_instructions"])),
                  "termination": ep.terminated | (ep.termination_subtask[:, 0] < 0),
                  "prev_slot": prev_slot, "prev_verb": prev_g[:, 0], "prev_target": prev_g[:, 1], "started": started,
-                 "update": update, "shift": np.clip(ptr - prev_slot, -1, 1) + 1, "verb": g[:, 0], "target": g[:, 1],
-                 "mu": mu, "reward": ep.rewards, "seg_end": np.full(T, base_step + T - 1),
+                 "update": update, "shift_index": np.clip(ptr - prev_slot, -1, 1) + 1, "verb": g[:, 0],
+                 "target": g[:, 1], "mu": mu, "reward": ep.rewards, "seg_end": np.full(T, base_step + T - 1),
                  "instructions": pairs, "num_instructions": np.array([n])}
         for name, value in parts.items():
             self._parts[name].append(value)
@@ -130,7 +130,7 @@ class MetaDataset(StepDataset):
                          torch.from_numpy(self.prev_target[i]), started)
 
     def labels(self, i: np.ndarray) -> MetaDecision:
-        return MetaDecision(torch.from_numpy(self.update[i]), torch.from_numpy(self.shift[i]),
+        return MetaDecision(torch.from_numpy(self.update[i]), torch.from_numpy(self.shift_index[i]),
                             torch.from_numpy(self.verb[i]), torch.from_numpy(self.target[i]))
 
 
@@ -141,7 +141,7 @@ def meta_forward(model: MetaController, ds: MetaDataset, i: np.ndarray, precisio
                                              torch.from_numpy(ds.num_instructions[e]))
     with autocast(precision):
         return model(ds.observations(ds.cur[i]), torch.from_numpy(ds.termination[i]), ds.state(i, memory), memory,
-                     mask, shift=torch.from_numpy(ds.shift[i]))
+                     mask, shift_index=torch.from_numpy(ds.shift_index[i]))
 
 
 @torch.no_grad()
@@ -158,12 +158,12 @@ def decision_agreement(model: MetaController, ds: MetaDataset, count: int = 2000
     ended = torch.from_numpy((ds.termination[i] > 0) & ds.started[i])
     return {"loss": float(loss), "update_accuracy": float(update.float().mean()),
             "update_accuracy_at_termination": float(update[ended].float().mean()),
-            "shift_accuracy": float((out.shift_logits.argmax(-1) == label.shift).float().mean()),
+            "shift_accuracy": float((out.shift_logits.argmax(-1) == label.shift_index).float().mean()),
             "subtask_accuracy": float(subtask[label.update].float().mean())}
 
 
-class MetaTarget:
-    """--target meta (the module docstring); the interface of training.offline_subtask.SubtaskTarget."""
+class MetaLearner:
+    """--controller meta (the module docstring); the interface of training.offline_subtask.SubtaskLearner."""
     model_class = MetaController
 
     def __init__(self, options: OfflineOptions, train_cfg: MetaTrainingConfig | None = None):
@@ -186,7 +186,7 @@ class MetaTarget:
     def check_model(self, model: MetaController) -> None:
         cfg = model.config
         if cfg.update_scheme == "soft":
-            raise OfflineError("--target meta trains the hard scheme (or none): a soft pointer cannot be rebuilt "
+            raise OfflineError("--controller meta trains the hard scheme (or none): a soft pointer cannot be rebuilt "
                                "from the recorded argmax pointers")
         if cfg.max_instructions != MAX_INSTRUCTIONS:
             raise OfflineError(f"the meta controller has {cfg.max_instructions} memory slots, the dataset "
@@ -202,7 +202,7 @@ class MetaTarget:
 
     def empty(self, ds: MetaDataset) -> str:
         return (f"no usable steps in the bags ({ds.episodes} episodes read, {ds.recorded_steps} steps; the meta "
-                f"target needs every step's SubtaskArguments and Termination)")
+                f"learner needs every step's SubtaskArguments and Termination)")
 
     def record(self, ds: MetaDataset) -> dict:
         return {"episodes": ds.episodes, "steps": ds.num_steps, "updates": ds.updates, "relabelled": ds.relabelled,
@@ -252,4 +252,4 @@ class MetaTarget:
         return res, res["success"] + 1e-3 * res["reward"], {k: res[k] for k in ("success", "reward")}
 
 
-__all__ = ["MetaDataset", "MetaTarget", "decision_agreement", "meta_forward"]
+__all__ = ["MetaDataset", "MetaLearner", "decision_agreement", "meta_forward"]

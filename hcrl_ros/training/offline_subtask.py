@@ -1,4 +1,4 @@
-"""--target subtask of the offline trainer (training/offline.py): the subtask controller learned from
+"""--controller subtask of the offline trainer (training/offline.py): the subtask controller learned from
 recorded bags.
 
 Every step t of a recorded episode gives one sample of the subtask controller: the last two observations
@@ -165,14 +165,14 @@ class SubtaskDataset(StepDataset):
         return wanted
 
 
-# ---------------------------------------------------------------------------------------------- subtask target
+# ---------------------------------------------------------------------------------------------- subtask learner
 def _pair(ds: SubtaskDataset, prev: np.ndarray, cur: np.ndarray):
     return ds.observations(prev), ds.observations(cur)
 
 
-class SubtaskTarget:
-    """--target subtask: the SubtaskController, distilled from the recorded actions and trained by V-trace on
-    the subtask rewards of its segments (the module docstring). The interface every target has:
+class SubtaskLearner:
+    """--controller subtask: the SubtaskController, distilled from the recorded actions and trained by V-trace on
+    the subtask rewards of its segments (the module docstring). The interface every learner has:
     `new_dataset()`, `new_model()`, `check_model(model)`, `embeddings(model)`, `distill(...)` and
     `actor_critic(...)` -> (loss, stats, samples), `validate(...)`, `describe(dataset)`, `empty(dataset)`,
     `record(dataset)`, `lr_distill` / `lr_ac` and `checkpoint_extra`."""

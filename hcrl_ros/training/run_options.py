@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from hcrl_ros.options import option
 from hcrl_ros.precision import PRECISIONS
 
-OFFLINE_TARGETS = ("subtask", "meta")
+OFFLINE_CONTROLLERS = ("subtask", "meta")
 
 
 @dataclass(kw_only=True)
@@ -202,19 +202,19 @@ class FlatRunOptions(ConvTrunkOptions, RunOptions):
 class OfflineOptions(RunOptions):
     """`hcrl train-offline`: the subtask or the meta controller from recorded bags (distillation, then V-trace)."""
     out_dir: str = "runs/offline"
-    target: str = option("subtask", "what to train: the subtask controller, or the (hard) meta controller over "
-                                    "the frozen --subtask-checkpoint", choices=OFFLINE_TARGETS)
+    controller: str = option("subtask", "what to train: the subtask controller, or the (hard) meta controller over "
+                                    "the frozen --subtask-checkpoint", choices=OFFLINE_CONTROLLERS)
     subtask_checkpoint: str = option("models/subtask_controller.pt",
-                                     "--target meta: the frozen subtask controller (validation; recorded in the "
+                                     "--controller meta: the frozen subtask controller (validation; recorded in the "
                                      "checkpoints for hcrl eval)")
     iterations: int = option(2000, "distillation iterations")
     ac_iterations: int = option(0, "V-trace actor-critic iterations after distillation")
     batch_size: int = option(512, "samples per iteration (actor-critic: batch-size // horizon windows)")
     horizon: int = option(8, "actor-critic window length (steps)")
-    init: str | None = option(None, "start from this checkpoint (of the target's controller)", metavar="CHECKPOINT")
-    subtasks: str = option("seen", "--target subtask: use the steps of these subtasks: seen, all, or another "
+    init: str | None = option(None, "start from this checkpoint (of that controller)", metavar="CHECKPOINT")
+    subtasks: str = option("seen", "--controller subtask: use the steps of these subtasks: seen, all, or another "
                                    "subtask set")
-    labels: str = option("recomputed", "--target subtask: termination labels: recomputed by the world's rules, "
+    labels: str = option("recomputed", "--controller subtask: termination labels: recomputed by the world's rules, "
                                        "or as recorded", choices=("recomputed", "recorded"))
     max_episodes: int | None = option(None, "read at most this many episodes")
     analogy: bool = option(True, "train without the analogy-making regularizer")
