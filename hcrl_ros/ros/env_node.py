@@ -14,7 +14,7 @@ Publishes (relative names, under the node's namespace, default /hcrl):
                                               64 x 64, frame_id hcrl_camera, the observation's stamp)
 Subscribes:
   action           hcrl_msgs/Action           the answer to the current observation, (episode, step) keyed
-With batch B > 1 (hcrl_ros/ros/env_batch.py), observation_batch (ObservationBatch) and action_batch
+With batch B > 1 (docs/design.md §2, "Batched rounds"), observation_batch (ObservationBatch) and action_batch
 (ActionBatch) replace observation and action: B episodes a round, each with its own list and summary.
 Serves the action:
   execute_instructions  hcrl_msgs/ExecuteInstructions  give the agent a task (`hcrl send`, `ros2 action
@@ -63,17 +63,20 @@ from hcrl_msgs.action import ExecuteInstructions
 from sensor_msgs.msg import Image
 from hcrl_ros import protocol as P
 from hcrl_ros.options import WORLDS
+from hcrl_ros.batches import ACTION_BATCH, OBSERVATION_BATCH
 from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.node_common import RoundNode, run_node
 from hcrl_ros.ros.params import declare
 from hcrl_ros.ros.qos import (
-    ACTION_FEEDBACK_QOS, ACTION_TOPIC, CAMERA_IMAGE_TOPIC, CAMERA_QOS, EPISODE_SUMMARY_TOPIC,
-    EXECUTE_INSTRUCTIONS_ACTION, INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_TOPIC, ROUND_QOS, SUBTASK_TOPIC,
-    SUBTASK_BATCH_TOPIC, SUMMARY_QOS, TERMINATION_BATCH_TOPIC, TERMINATION_TOPIC, latched_qos,
+    ACTION_BATCH_TOPIC, ACTION_FEEDBACK_QOS, ACTION_TOPIC, CAMERA_IMAGE_TOPIC, CAMERA_QOS, EPISODE_SUMMARY_TOPIC,
+    EXECUTE_INSTRUCTIONS_ACTION, INSTRUCTIONS_TOPIC, LATCHED_QOS, OBSERVATION_BATCH_TOPIC, OBSERVATION_TOPIC,
+    ROUND_QOS, SUBTASK_BATCH_TOPIC, SUBTASK_TOPIC, SUMMARY_QOS, TERMINATION_BATCH_TOPIC, TERMINATION_TOPIC,
+    latched_qos,
 )
-from hcrl_ros.ros.env_batch import BatchRounds
+from hcrl_ros.rounds.env import EnvRounds, Summary
 from hcrl_ros.ros.view import ViewPublisher
 from hcrl_ros.ros.worlds import world_adapter
+from hcrl_ros.world.objects import GRID_SIZE, NUM_CHANNELS
 from hcrl_ros.world.tasks import MAX_LIST_LENGTH, SPLITS
 from hcrl_ros.world.world import WorldConfig
 
@@ -160,21 +163,26 @@ class EnvNode(RoundNode):
             config = self._config(instructions)
         except ValueError as err:
             raise ValueError(f"env: bad parameters: {err}") from None
-        self.world = (self.adapter.new_world(config, self.seed) if self.batch == 1
-                      else self.adapter.new_world(config, self.seed, batch=self.batch))
-        self.world.reset()
+        world = (self.adapter.new_world(config, self.seed) if self.batch == 1
+                 else self.adapter.new_world(config, self.seed, batch=self.batch))
+        world.reset()
+        self.run_id = P.new_run_id()
+        self.core = EnvRounds(world, self.adapter, run_id=self.run_id, first_episode=self.first_episode,
+                              max_episodes=self.max_episodes, announce=self.announce_list, ignored=self.reject)
         self._pending_config: WorldConfig | None = None
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.instructions_pub = self.create_publisher(M.InstructionList, INSTRUCTIONS_TOPIC,
                                                       LATCHED_QOS if self.batch == 1 else latched_qos(self.batch))
         self.summary_pub = self.create_publisher(M.EpisodeSummary, EPISODE_SUMMARY_TOPIC, SUMMARY_QOS)
-        self.batch_rounds = BatchRounds(self, self.batch) if self.batch > 1 else None
-        if self.batch_rounds is None:
+        if self.batch == 1:
             self.obs_pub = self.create_publisher(M.Observation, OBSERVATION_TOPIC, ROUND_QOS)
-            self.action_sub = self.create_subscription(M.Action, ACTION_TOPIC, self._on_action, ROUND_QOS)
+            self.action_sub = self.create_subscription(
+                M.Action, ACTION_TOPIC, lambda msg: self._on_actions([msg], msg.header.stamp), ROUND_QOS)
         else:  # the batch topics only (the peers' checks below read these)
-            self.obs_pub, self.action_sub = self.batch_rounds.obs_pub, self.batch_rounds.action_sub
+            self.obs_pub = self.create_publisher(M.ObservationBatch, OBSERVATION_BATCH_TOPIC, ROUND_QOS)
+            self.action_sub = self.create_subscription(M.ActionBatch, ACTION_BATCH_TOPIC, self._on_action_batch,
+                                                       ROUND_QOS)
         self._action_from_msg = functools.partial(C.action_from_msg, spec=self.adapter.spec)
         self.camera_pub = (self.create_publisher(Image, CAMERA_IMAGE_TOPIC, CAMERA_QOS) if self.adapter.camera
                            else None)
@@ -189,24 +197,16 @@ class EnvNode(RoundNode):
         self.view = (ViewPublisher(self, image_rate, self.adapter.draw) if image_rate > 0 and self.batch == 1
                      else None)
 
-        self.episode = self.first_episode  # episode number (counts resets of this node's world)
-        self.current: tuple[int, int] | None = None  # (episode, step) of the observation awaiting an action
-        self.answered = False
-        self.last_key: tuple[int, int] | None = None  # key of the last action applied
         self.deadline = 0.0
         self._resend_at = float("inf")
         self.phase = "waiting_peers"  # -> running -> (waiting_peers after an abort) ... -> done
         self._wait_since = time.monotonic()
         self._wait_logged = False
-        self.finished_episodes = 0
-        self.aborted_episodes = 0
         self._published_at = 0.0
-        self._obs_msg = M.Observation()
+        self._obs_msg = M.ObservationBatch() if self.batch > 1 else M.Observation()
+        # a batch's Observation elements, filled again each round (a message's construction costs more than its filling)
+        self._row_msgs = [self._new_observation() for _ in range(self.batch)] if self.batch > 1 else []
         self._obs_msg.world = self.world_name
-        self._episode_instructions = []
-        self._episode_digest = ""
-        self._map_size = 0
-        self.run_id = P.new_run_id()
         self.get_logger().info(
             f"env ready: split={self.split} seed={self.seed} episodes={self.max_episodes or 'unlimited'} "
             f"batch={self.batch} "
@@ -259,33 +259,41 @@ class EnvNode(RoundNode):
                    for topic in (self._action_topic, self._subtask_topic, self._termination_topic))
 
     # ------------------------------------------------------------------ episodes
-    def _episode_info(self) -> P.ObservationInfo:
-        w = self.world
-        current, n = int(w.current_instruction[0]), int(w.num_instructions[0])
-        instr = self._episode_instructions
-        return P.ObservationInfo(
-            episode=self.episode, step=int(w.steps[0]), map_size=self._map_size, agent_row=int(w.agent[0, 0]),
-            agent_col=int(w.agent[0, 1]), reward=0.0, episode_return=float(w.episode_return[0]), done=False,
-            success=False, instructions_completed=current, num_instructions=n, current_instruction=current,
-            current_instruction_text=instr[current].text if current < n else "", run_id=self.run_id,
-            instructions_digest=self._episode_digest)
+    @property
+    def world(self):
+        return self.core.world
+
+    @world.setter
+    def world(self, world) -> None:  # a new list's world, a goal's, and the split's again after it
+        self.core.world = world
+
+    @property
+    def episode(self) -> int:
+        """The single protocol's episode in progress, or the next one."""
+        row = self.core.rows[0]
+        return row.episode if row.episode >= 0 else self.core.next_episode
 
     def _start_episode(self) -> None:
-        if self.batch_rounds is not None:
-            self.batch_rounds.start()
+        """The first round, or the first after a wait for peers: every row starts an episode (the single
+        protocol: on a new list's or a goal's world when one waits)."""
+        if self.batch > 1:
+            if self.core.started:  # (the world was reset when it was made)
+                self.world.reset()
+            for i in range(self.batch):
+                if self.core.may_start():
+                    self.core.start_row(i)
+            self.phase = "running"
+            self._publish_batch([])
             return
         if self._pending_config is not None:
             self.world = self.adapter.new_world(self._pending_config, self.seed + self.episode)
             self.world.reset()
             self._pending_config = None
         self._begin_goal_episode()
-        w = self.world
         self._traj_actions, self._traj_rewards = [], []
-        self._episode_instructions = w.instruction_list(0)
-        self._episode_digest = self.announce_list(self._episode_instructions, self.episode)
-        self._map_size = self.adapter.map_size(w)
+        self.core.start_row(0)
         self.phase = "running"
-        self._publish_observation(self.adapter.state(w), self._episode_info())
+        self._publish_observation(self.adapter.state(self.world), self.core.info(0))
         self.get_logger().debug(f"episode {self.episode} started")
 
     def announce_list(self, instructions, episode: int) -> str:
@@ -306,43 +314,46 @@ class EnvNode(RoundNode):
         waited = self.deadline - self._published_at
         return f"{'action_timeout' if waited <= self.action_timeout else 'peer_timeout'}={waited:g} s"
 
-    def _publish_observation(self, state, info: P.ObservationInfo) -> None:
-        msg = self.adapter.observation_msg(state, info, self.stamp(), self._obs_msg)
-        self.current = (info.episode, info.step)
-        self.answered = info.done
+    def _round_published(self) -> None:
         self._published_at = time.monotonic()
         self.deadline = self._published_at + self.action_wait()
         self._resend_at = self._published_at + self.resend_period if self.resend_period > 0 else float("inf")
+
+    def _publish_observation(self, state, info: P.ObservationInfo) -> None:
+        msg = self.adapter.observation_msg(state, info, self.stamp(), self._obs_msg)
+        self._round_published()
         self.publish(self.obs_pub, msg)
         if self.camera_pub is not None:  # the observation's own image, for image tools
             self.publish(self.camera_pub, msg.camera)
         if self.view is not None:  # drawn while the controllers compute their answers
-            self.view.offer(msg, self._episode_instructions, self.world.max_steps)
+            self.view.offer(msg, self.core.rows[0].instructions, self.world.max_steps)
 
-    def _end_episode(self, *, steps, episode_return, success, completed, num, aborted=False, reason="") -> None:
+    def _publish_summary(self, summary: Summary) -> None:
+        self.publish(self.summary_pub, C.summary_msg(
+            episode=summary.episode, steps=summary.steps, episode_return=summary.episode_return,
+            success=summary.success, aborted=summary.aborted, abort_reason=summary.abort_reason,
+            instructions_completed=summary.instructions_completed, num_instructions=summary.num_instructions,
+            split=self.split, seed=self.seed, stamp=self.stamp()))
+
+    def _end_episode(self, terminal: P.ObservationInfo | None = None, reason: str = "") -> None:
+        """The single protocol's episode ends, at its terminal observation or aborted (`reason`); the next one
+        starts when the peers are there."""
+        summary = self.core.end_row(0, terminal, reason)
         if self.trajectory_log:
             import json
 
             with open(self.trajectory_log, "a") as f:
-                f.write(json.dumps({"episode": self.episode, "actions": self._traj_actions,
-                                    "rewards": self._traj_rewards, "steps": steps,
-                                    "episode_return": episode_return, "success": success,
-                                    "aborted": aborted}) + "\n")
-        self.publish(self.summary_pub, C.summary_msg(
-            episode=self.episode, steps=steps, episode_return=episode_return, success=success, aborted=aborted,
-            abort_reason=reason, instructions_completed=completed, num_instructions=num, split=self.split,
-            seed=self.seed, stamp=self.stamp()))
-        self._end_goal_episode(steps=steps, episode_return=episode_return, success=success, completed=completed,
-                               num=num, aborted=aborted, reason=reason)
-        self.finished_episodes += 1
-        self.aborted_episodes += aborted
-        self.episode += 1
-        self.current, self.answered = None, False
-        if self.max_episodes and self.finished_episodes >= self.max_episodes:
+                f.write(json.dumps({"episode": summary.episode, "actions": self._traj_actions,
+                                    "rewards": self._traj_rewards, "steps": summary.steps,
+                                    "episode_return": summary.episode_return, "success": summary.success,
+                                    "aborted": summary.aborted}) + "\n")
+        self._publish_summary(summary)
+        self._end_goal_episode(summary)
+        if self.max_episodes and self.core.finished >= self.max_episodes:
             self.phase = "done"
-            self.get_logger().info(f"finished {self.finished_episodes} episodes; idle until shut down (goals are "
+            self.get_logger().info(f"finished {self.core.finished} episodes; idle until shut down (goals are "
                                    "still served)")
-        elif not aborted and self._peers_matched():
+        elif not summary.aborted and self._peers_matched():
             self._start_episode()
         else:
             self._enter_waiting()
@@ -353,49 +364,120 @@ class EnvNode(RoundNode):
         self._wait_logged = False
 
     def abort(self, reason: str) -> None:
-        w = self.world
-        self.get_logger().warning(f"episode {self.episode} aborted at step {int(w.steps[0])}: {reason}")
-        self._end_episode(steps=int(w.steps[0]), episode_return=float(w.episode_return[0]), success=False,
-                          completed=int(w.current_instruction[0]), num=int(w.num_instructions[0]),
-                          aborted=True, reason=reason)
+        """The single protocol's episode in progress is aborted; its world draws the next one."""
+        world, row = self.world, self.core.rows[0]
+        self.get_logger().warning(f"episode {row.episode} aborted at step {row.step}: {reason}")
+        self._end_episode(reason=reason)
         if self.phase != "done":
-            w.reset()  # the next episode (the world draws it)
+            world.reset()  # (a goal's world, when the goal's episode was aborted: the split's goes on)
 
     # ------------------------------------------------------------------ rounds
-    def _on_action(self, msg) -> None:
-        action = self.accept_answer("action", msg, self._action_from_msg, answered=self.answered,
-                                    last_key=self.last_key)
-        if action is None:
+    def _on_action_batch(self, msg) -> None:
+        actions = self.split_batch(ACTION_BATCH, msg, "action")
+        if actions is not None:
+            self._on_actions(actions, msg.header.stamp)
+
+    def _on_actions(self, actions, stamp) -> None:
+        """Action messages (the single protocol's, one) or an ActionBatch's elements: the world is stepped
+        once every episode in flight has its action."""
+        self.core.take_actions(actions, "action", self._action_from_msg)
+        self.hop["action"].add(self.age(stamp))
+        if self.phase != "running":
             return
-        self.compute["round"].add(time.monotonic() - self._published_at)
-        self.answered, self.last_key = True, (msg.episode, msg.step)
+        if self.batch > 1 and self.core.any_answered():  # the controllers are there: action_timeout counts
+            self.deadline = min(self.deadline, self._published_at + self.action_timeout)
+        if self.core.answered():
+            self.compute["round"].add(time.monotonic() - self._published_at)
+            self._step_batch() if self.batch > 1 else self._step()
+
+    def _step(self) -> None:
+        """The single protocol's step: the next observation, or the terminal one and the episode's end."""
+        action = self.core.rows[0].action
         self.count_round()
         t0 = time.perf_counter()
-        _, reward, done, info = self.world.step(np.array([action]))
+        _, reward, done, info = self.core.step()
         self.compute["world_step"].add(time.perf_counter() - t0)
         if self.trajectory_log:
             self._traj_actions.append(action)
             self._traj_rewards.append(float(reward[0]))
         if done[0]:
-            state, (agent_row, agent_col) = self.adapter.terminal_state(self.world, info)
-            completed, num = int(info.instructions_completed[0]), int(info.num_instructions[0])
-            instr = self._episode_instructions
-            terminal = P.ObservationInfo(
-                episode=self.episode, step=int(info.steps[0]), map_size=self._map_size,
-                agent_row=agent_row, agent_col=agent_col, reward=float(reward[0]),
-                episode_return=float(info.episode_return[0]), done=True, success=bool(info.success[0]),
-                instructions_completed=completed, num_instructions=num, current_instruction=completed,
-                current_instruction_text=instr[completed].text if completed < num else "", run_id=self.run_id,
-                instructions_digest=self._episode_digest)
+            state, terminal = self.core.terminal(0, reward, info)
             self._publish_observation(state, terminal)
             self._publish_goal_feedback(terminal)
-            self._end_episode(steps=terminal.step, episode_return=terminal.episode_return,
-                              success=terminal.success, completed=completed, num=num)
+            self._end_episode(terminal)
         else:
-            info1 = self._episode_info()
-            info1.reward = float(reward[0])
-            self._publish_observation(self.adapter.state(self.world), info1)
-            self._publish_goal_feedback(info1)
+            observed = self.core.info(0, float(reward[0]))
+            self._publish_observation(self.adapter.state(self.world), observed)
+            self._publish_goal_feedback(observed)
+
+    # ------------------------------------------------------------------ batched rounds
+    def _new_observation(self) -> M.Observation:
+        msg = M.Observation()
+        msg.world = self.world_name
+        return msg
+
+    def _publish_batch(self, finished: list, rewards=None) -> None:
+        """One ObservationBatch: every episode in flight, and the terminal observations of those that just ended
+        (`finished`). With none in flight, the run is done."""
+        msg, stamp = self._obs_msg, self.stamp()
+        msg.header.stamp, msg.header.frame_id = stamp, C.FRAME_ID
+        live = self.core.live()
+        obs = [C.observation_msg(self.adapter.state(self.world, i),
+                                 self.core.info(i, float(rewards[i]) if rewards is not None else 0.0),
+                                 stamp=stamp, msg=self._row_msgs[i]) for i in live]
+        OBSERVATION_BATCH.pack(msg, obs + finished, run_id=self.run_id, world=self.world_name, channels=NUM_CHANNELS,
+                               height=GRID_SIZE, width=GRID_SIZE)
+        self._round_published()
+        self.publish(self.obs_pub, msg)
+        if not live:  # the last episodes' terminal observations
+            self.phase = "done"
+            self.get_logger().info(f"finished {self.core.finished} episodes; idle until shut down")
+
+    def _step_batch(self, aborted=()) -> None:
+        """Step the world with the actions that came; rows in `aborted` (their episode aborted already) are
+        reset after the step instead. A row whose episode ends starts the next one (the world has reset it)."""
+        core, w = self.core, self.world
+        self.count_round()
+        t0 = time.perf_counter()
+        live, reward, done, info = core.step()
+        self.compute["world_step"].add(time.perf_counter() - t0)
+        finished, summaries, stamp = [], [], self.stamp()
+        for i in live:
+            if not done[i]:
+                continue
+            state, terminal = core.terminal(i, reward, info)
+            finished.append(C.observation_msg(state, terminal, stamp=stamp, msg=self._new_observation()))
+            summaries.append(core.end_row(i, terminal))
+            if core.may_start():
+                core.start_row(i)
+        if aborted:
+            w.reset_rows(np.asarray(aborted, dtype=np.int64))
+            for i in aborted:
+                if core.may_start():
+                    core.start_row(i)
+        rewards = np.where(done, 0.0, reward)  # a first observation's reward is 0
+        rewards[list(aborted)] = 0.0
+        self._publish_batch(finished, rewards)
+        for summary in summaries:  # after the batch: no answer waits for them (a publish cost ~15% of the env's time)
+            self._publish_summary(summary)
+
+    def _abort_late(self, reason: str) -> None:
+        """action_timeout passed: the episodes without an action are aborted (each its own summary) and their
+        rows start their next episodes; the others are stepped. Every one unanswered: the env waits for its
+        peers again."""
+        late = self.core.unanswered()
+        everyone = len(late) == len(self.core.live())
+        for i in late:
+            row = self.core.rows[i]
+            self.get_logger().warning(f"episode {row.episode} aborted at step {row.step}: {reason}",
+                                      throttle_duration_sec=1.0)
+            self._publish_summary(self.core.end_row(i, reason=reason))
+        if not everyone:
+            self._step_batch(aborted=late)
+        elif self.core.may_start():
+            self._enter_waiting()
+        else:
+            self.phase = "done"
 
     # ------------------------------------------------------------------ goals (execute_instructions action)
     def _start_action_server(self) -> None:
@@ -446,7 +528,7 @@ class EnvNode(RoundNode):
             self._goal = None
             self._finish_goal(goal.handle, ExecuteInstructions.Result(
                 reason=CANCELED, num_instructions=len(goal.config.instructions)))
-            if self.max_episodes and self.finished_episodes >= self.max_episodes:
+            if self.max_episodes and self.core.finished >= self.max_episodes:
                 self.phase = "done"  # it left the idle state for this goal only
         else:
             self.abort(CANCELED)
@@ -474,20 +556,21 @@ class EnvNode(RoundNode):
             self.publish_failures += 1
             self.get_logger().error(f"failed to publish goal feedback: {err}")
 
-    def _end_goal_episode(self, *, steps, episode_return, success, completed, num, aborted, reason) -> None:
+    def _end_goal_episode(self, summary: Summary) -> None:
         """Called as an episode ends (its summary published): the goal it ran finishes, with its result."""
         goal = self._goal
-        if goal is None or goal.episode != self.episode:
+        if goal is None or goal.episode != summary.episode:
             return
         self._goal = None
         self.world, self._world_between_goals = self._world_between_goals, None
-        if aborted:
-            outcome = CANCELED if reason == CANCELED else f"aborted: {reason}"
+        if summary.aborted:
+            outcome = CANCELED if summary.abort_reason == CANCELED else f"aborted: {summary.abort_reason}"
         else:
-            outcome = "success" if success else "step_limit"
+            outcome = "success" if summary.success else "step_limit"
         self._finish_goal(goal.handle, ExecuteInstructions.Result(
-            success=success, episode_return=episode_return, steps=steps, instructions_completed=completed,
-            num_instructions=num, episode=self.episode, reason=outcome))
+            success=summary.success, episode_return=summary.episode_return, steps=summary.steps,
+            instructions_completed=summary.instructions_completed, num_instructions=summary.num_instructions,
+            episode=summary.episode, reason=outcome))
 
     def _finish_goal(self, handle: ServerGoalHandle, result) -> None:
         self.get_logger().info(f"goal {handle.request.instructions!r} finished: {result.reason}")
@@ -510,8 +593,9 @@ class EnvNode(RoundNode):
         # An episode cut by SIGINT / SIGTERM is closed like any other (readers of a bag count it as aborted),
         # and its summary and last observation must reach the recorder before this process is gone.
         if self.phase == "running":
-            if self.batch_rounds is not None:
-                self.batch_rounds.abort_all("shutdown")
+            if self.batch > 1:
+                for i in self.core.live():
+                    self._publish_summary(self.core.end_row(i, reason="shutdown"))
                 self.phase = "done"
             else:
                 self.abort("shutdown")
@@ -519,59 +603,65 @@ class EnvNode(RoundNode):
 
     def tick(self) -> None:
         self._serve_cancel_request()
-        if self.phase == "running" and self.batch_rounds is not None:
-            rounds, now = self.batch_rounds, time.monotonic()
-            if rounds.unanswered() and now > self.deadline:
-                rounds.abort_unanswered(f"no action within {self._action_wait_name()}")
-            elif rounds.unanswered() and now > self._resend_at:
-                self._resend_at = now + self.resend_period
-                if self.resent == 0:
-                    self.get_logger().warning(f"batch not answered after {self.resend_period:g} s: observations "
-                                              "re-sent (logged once; counted in the stats)")
-                rounds.resend()
-        elif self.phase == "running":
-            now = time.monotonic()
-            if not self.answered and now > self.deadline:
-                self.abort(f"no action for episode {self.current[0]} step {self.current[1]} "
-                           f"within {self._action_wait_name()}")
-            elif not self.answered and now > self._resend_at:
-                self._resend_at = now + self.resend_period
-                if self.resent == 0:
-                    self.get_logger().warning(
-                        f"no action for episode {self.current[0]} step {self.current[1]} after "
-                        f"{self.resend_period:g} s: observation re-sent (logged once; counted in the stats)")
-                self._resend(self.obs_pub, self._obs_msg)
+        if self.phase == "running":
+            self._watch_round()
         elif self.phase == "waiting_peers":
-            if self._peers_matched() and self._peers_in_graph() and (
-                    self.view is None or self.view.matched(self.min_subscribers - 2)):
-                if self._wait_logged:
-                    self.get_logger().info("peers matched; starting")
-                self._start_episode()
-            elif not self._wait_logged and time.monotonic() - self._wait_since > self.peer_timeout:
-                self._wait_logged = True
-                self.get_logger().error(
-                    f"still waiting for peers after {self.peer_timeout:g} s: observation has "
-                    f"{self.obs_pub.get_subscription_count()}/{self.min_subscribers} subscribers, action "
-                    f"{self.action_sub.get_publisher_count()} publishers, episode_summary "
-                    f"{self.summary_pub.get_subscription_count()}/{self.summary_subscribers} subscribers; is a "
-                    "controller missing?")
+            self._watch_peers()
         super().tick()
 
+    def _watch_round(self) -> None:
+        """An unanswered round: re-sent after resend_period, its late episodes aborted after the deadline."""
+        late, now = self.core.unanswered(), time.monotonic()
+        if not late:
+            return
+        row = self.core.rows[late[0]]
+        what = f"episode {row.episode} step {row.step}" if self.batch == 1 else "batch"
+        if now > self.deadline:
+            if self.batch > 1:
+                self._abort_late(f"no action within {self._action_wait_name()}")
+            else:
+                self.abort(f"no action for {what} within {self._action_wait_name()}")
+        elif now > self._resend_at:
+            self._resend_at = now + self.resend_period
+            if self.resent == 0:
+                self.get_logger().warning(
+                    f"no action for {what} after {self.resend_period:g} s: "
+                    f"{'observation' if self.batch == 1 else 'observations'} re-sent (logged once; counted in "
+                    "the stats)")
+            self._resend(self.obs_pub, self._obs_msg)
+
+    def _watch_peers(self) -> None:
+        if self._peers_matched() and self._peers_in_graph() and (
+                self.view is None or self.view.matched(self.min_subscribers - 2)):
+            if self._wait_logged:
+                self.get_logger().info("peers matched; starting")
+            self._start_episode()
+        elif not self._wait_logged and time.monotonic() - self._wait_since > self.peer_timeout:
+            self._wait_logged = True
+            self.get_logger().error(
+                f"still waiting for peers after {self.peer_timeout:g} s: observation has "
+                f"{self.obs_pub.get_subscription_count()}/{self.min_subscribers} subscribers, action "
+                f"{self.action_sub.get_publisher_count()} publishers, episode_summary "
+                f"{self.summary_pub.get_subscription_count()}/{self.summary_subscribers} subscribers; is a "
+                "controller missing?")
+
     def status_line(self) -> str:
-        if self.batch_rounds is not None:
-            return (f"batch {self.batch}: {self.batch_rounds.current_text()} ({self.phase}); episodes done "
-                    f"{self.finished_episodes} (aborted {self.aborted_episodes}); rounds {self.rounds}, steps "
-                    f"{self.batch_rounds.steps}; round mean {self.compute['round'].as_dict()['mean_us']} us; "
-                    f"ignored: {self.reject.summary()}")
-        return (f"episode {self.episode} step {self.current[1] if self.current else '-'} ({self.phase}); "
-                f"episodes done {self.finished_episodes} (aborted {self.aborted_episodes}); rounds {self.rounds}; "
-                f"round mean {self.compute['round'].as_dict()['mean_us']} us; ignored: {self.reject.summary()}")
+        core = self.core
+        if self.batch > 1:
+            live = len(core.live())
+            at = f"batch {self.batch}: {f'{live} episodes in flight' if live else 'none in flight'}"
+        else:
+            row = core.rows[0]
+            at = f"episode {self.episode} step {row.step if row.episode >= 0 else '-'}"
+        return (f"{at} ({self.phase}); episodes done {core.finished} (aborted {core.aborted}); rounds "
+                f"{self.rounds}{f', steps {core.steps}' if self.batch > 1 else ''}; round mean "
+                f"{self.compute['round'].as_dict()['mean_us']} us; ignored: {self.reject.summary()}")
 
     def stats(self) -> dict:
         d = super().stats()
-        d.update(episodes=self.finished_episodes, aborted=self.aborted_episodes, rounds=self.rounds)
-        if self.batch_rounds is not None:
-            d.update(batch=self.batch, steps=self.batch_rounds.steps)
+        d.update(episodes=self.core.finished, aborted=self.core.aborted, rounds=self.rounds, run_id=self.run_id)
+        if self.batch > 1:
+            d.update(batch=self.batch, steps=self.core.steps)
         return d
 
     def destroy_node(self) -> None:

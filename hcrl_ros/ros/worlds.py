@@ -45,8 +45,8 @@ class GridWorld:
     def new_world(self, config: WorldConfig, seed: int, pool_size: int | None = None, batch: int = 1) -> BatchedWorld:
         return BatchedWorld(batch, config, seed, pool_size=pool_size)
 
-    def map_size(self, world) -> int:
-        return int(world.map_size[0])
+    def map_size(self, world, row: int = 0) -> int:
+        return int(world.map_size[row])
 
     def state(self, world, row: int = 0):
         return world.obs[row]
@@ -96,16 +96,16 @@ class BlockWorld:
 
         return BatchedWorld3D(1, config, seed, pool_size=pool_size)
 
-    def map_size(self, world) -> int:
+    def map_size(self, world, row: int = 0) -> int:
         return world.cells.shape[1]
 
-    def state(self, world) -> State3D:
-        return State3D(world.cells[0], world.agent[0], int(world.yaw[0]), int(world.pitch[0]), world.obs[0])
+    def state(self, world, row: int = 0) -> State3D:
+        return State3D(world.cells[row], world.agent[row], int(world.yaw[row]), int(world.pitch[row]), world.obs[row])
 
-    def terminal_state(self, world, info):
-        agent = world.terminal_agent[0]
-        state = State3D(world.terminal_cells[0], agent, int(world.terminal_yaw[0]), int(world.terminal_pitch[0]),
-                        info.terminal_observation[0])
+    def terminal_state(self, world, info, row: int = 0):
+        agent = world.terminal_agent[row]
+        state = State3D(world.terminal_cells[row], agent, int(world.terminal_yaw[row]),
+                        int(world.terminal_pitch[row]), info.terminal_observation[row])
         return state, (int(agent[0]), int(agent[1]))
 
     def observation_msg(self, state: State3D, info, stamp, msg):
