@@ -29,6 +29,7 @@ import math
 import sys
 import threading
 import time
+from dataclasses import dataclass
 
 from hcrl_ros.bags import BagReader, inspect_bag
 from hcrl_ros.processes import StopSignals
@@ -135,6 +136,151 @@ def _selected(topic: str, old_ns: str | None, wanted: list[str] | None) -> bool:
     return any(w in (topic, rel, topic.rsplit("/", 1)[-1]) for w in wanted)
 
 
+@dataclass
+class _Outlet:
+    """One replayed topic: its publisher, the name it goes out under, and how --fast paces it."""
+    publisher: object
+    target: str
+    reliable: bool
+    window: int  # --fast: messages between acknowledgement waits
+    published: int = 0
+    unacked: int = 0
+
+
+def _create_outlets(node, chosen: dict, old_ns: str | None, namespace: str | None, fast: bool, window: int,
+                    log) -> dict[str, _Outlet]:
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+    from hcrl_ros.ros import qos as Q
+    from hcrl_ros.ros.recorder_node import message_class
+
+    table_depth = {name.rsplit('/', 1)[-1]: profile.depth for name, (_, profile) in Q.RECORDED_TOPICS.items()}
+    outlets = {}
+    for name, info in chosen.items():
+        target = remap_topic(name, old_ns, namespace)
+        depth = table_depth.get(name.rsplit("/", 1)[-1], 10)
+        profile = adapted_qos(info.offered_qos_profiles, depth)
+        if fast and profile.durability != DurabilityPolicy.TRANSIENT_LOCAL:
+            profile.depth = window  # (a latched topic keeps its depth: that is what late joiners get)
+        # A keep_last(d) writer overwrites unacknowledged samples: never more than d in flight. Waiting
+        # exactly when the history is full is also what makes Fast DDS send its heartbeat at once.
+        outlets[name] = _Outlet(publisher=node.create_publisher(message_class(info.type), target, profile),
+                                target=target, reliable=profile.reliability == ReliabilityPolicy.RELIABLE,
+                                window=max(1, profile.depth))
+        log(f"replay: {name} -> {target} ({info.type}, {info.message_count} msgs, "
+            f"{Q.qos_summary(profile)})")
+    return outlets
+
+
+def _wait_for_subscribers(outlets: dict[str, _Outlet], wait_subscribers: int, wait_timeout: float, stop,
+                          log) -> list[str]:
+    """Wait until every outlet has `wait_subscribers` subscriptions (see the module's docstring); returns the
+    topics left without."""
+    unmatched = []
+    if wait_subscribers > 0 and outlets:
+        deadline = time.monotonic() + wait_timeout
+        graced = False
+        while True:
+            missing = [n for n, o in outlets.items() if o.publisher.get_subscription_count() < wait_subscribers]
+            if not missing or stop.is_set():
+                break
+            now = time.monotonic()
+            if not graced and len(missing) < len(outlets):
+                graced = True
+                deadline = min(deadline, now + 1.0)
+            if now >= deadline:
+                unmatched = [outlets[n].target for n in missing]
+                log(f"replay: warning: fewer than {wait_subscribers} subscriber(s) on {unmatched}; "
+                    "going on")
+                break
+            time.sleep(0.01)
+        if not unmatched:
+            stop.wait(MATCH_SETTLE_S)
+    return unmatched
+
+
+class _Player:
+    """Plays passes of a bag over the outlets, at the recorded timing x rate or --fast, and counts what the
+    result of replay() reports."""
+
+    def __init__(self, outlets: dict[str, _Outlet], clock: PlaybackClock | None, *, rate: float, fast: bool,
+                 ack_timeout: float, stop):
+        from rclpy.duration import Duration
+
+        self.outlets, self.clock, self.rate, self.fast, self.stop = outlets, clock, rate, fast, stop
+        self.ack_timeout = Duration(seconds=ack_timeout)
+        self.failures = 0
+        self.max_lag = 0.0
+        self.slow_acks = 0
+        self.started = None
+        self.passes = 0
+        self.problems = []
+
+    def play_pass(self, reader) -> bool:
+        """Publish what `reader` reads until its end or `stop`; False when it had no message for an outlet."""
+        first_log = t0 = None
+        for m in reader:
+            outlet = self.outlets.get(m.topic)
+            if outlet is None:
+                continue
+            if first_log is None:  # each pass is timed from its first message
+                first_log, t0 = m.log_time, time.monotonic()
+                self.started = self.started or t0
+                if self.clock is not None:
+                    self.clock.set(first_log, None if self.fast else self.rate)
+            if not self.fast:
+                self._wait_until(t0 + (m.log_time - first_log) / 1e9 / self.rate)
+            if self.stop.is_set():
+                break
+            self._publish(outlet, m.data)
+            if self.clock is not None and self.fast:
+                self.clock.set(m.log_time)
+            last_log = m.log_time
+            if self.fast and outlet.reliable:
+                self._wait_for_full_window(outlet)
+        else:
+            self.passes += first_log is not None
+            if self.clock is not None and first_log is not None:
+                self.clock.set(last_log)  # the bag's time ends here, while the next pass opens
+        self.problems += [p for p in reader.problems if p not in self.problems]
+        return first_log is not None
+
+    def _wait_until(self, due: float) -> None:
+        wait = due - time.monotonic()
+        if wait > 0:
+            self.stop.wait(wait)
+        else:
+            self.max_lag = max(self.max_lag, -wait)
+
+    def _publish(self, outlet: _Outlet, data) -> None:
+        from rclpy._rclpy_pybind11 import RCLError
+
+        give_up = time.monotonic() + 5.0
+        while True:
+            try:
+                outlet.publisher.publish(data)
+                outlet.published += 1
+                return
+            except RCLError:
+                if time.monotonic() > give_up:
+                    self.failures += 1
+                    return
+                time.sleep(0.001)
+
+    def _wait_for_full_window(self, outlet: _Outlet) -> None:
+        outlet.unacked += 1
+        if outlet.unacked >= outlet.window:
+            outlet.unacked = 0
+            if not outlet.publisher.wait_for_all_acked(self.ack_timeout):
+                self.slow_acks += 1
+
+    def wait_for_last_acks(self) -> None:
+        """The last messages reach the readers before we go."""
+        for outlet in self.outlets.values():
+            if outlet.reliable and not outlet.publisher.wait_for_all_acked(self.ack_timeout):
+                self.slow_acks += 1
+
+
 def replay(bag: str, *, rate: float = 1.0, fast: bool = False, loop: bool = False, clock_hz: float = 0.0,
            topics: list[str] | None = None, namespace: str | None = None, wait_subscribers: int = 1,
            wait_timeout: float = 10.0, window: int = 50, ack_timeout: float = 5.0, stop=None, context=None,
@@ -151,13 +297,9 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, loop: bool = Fals
     when it is full (~6 ms a wait; 20,000 Observations to the recorder in 2.6 s, none lost), and main()
     sets RMW_FASTRTPS_PUBLICATION_MODE=ASYNCHRONOUS unless it is set. The final wait, for the last
     partial window, can still take up to the 3 s heartbeat period."""
-    from rclpy.duration import Duration
     from rclpy.node import Node
-    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
-    from rclpy._rclpy_pybind11 import RCLError
 
     from hcrl_ros.ros import qos as Q
-    from hcrl_ros.ros.recorder_node import message_class
 
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     if not fast and not rate > 0:
@@ -174,130 +316,43 @@ def replay(bag: str, *, rate: float = 1.0, fast: bool = False, loop: bool = Fals
         raise SystemExit(f"replay: none of {topics} in the bag (topics: {sorted(summary.topics)})")
     node_ns = _normalise_ns(namespace) if namespace else (old_ns or "/")
     node = Node("replay", namespace=node_ns, context=context)
-    table_depth = {name.rsplit('/', 1)[-1]: profile.depth for name, (_, profile) in Q.RECORDED_TOPICS.items()}
-    publishers, remapped, reliable, windows = {}, {}, {}, {}
     clock = None
     try:
-        for name, info in chosen.items():
-            target = remap_topic(name, old_ns, namespace)
-            depth = table_depth.get(name.rsplit("/", 1)[-1], 10)
-            profile = adapted_qos(info.offered_qos_profiles, depth)
-            if fast and profile.durability != DurabilityPolicy.TRANSIENT_LOCAL:
-                profile.depth = window  # (a latched topic keeps its depth: that is what late joiners get)
-            # A keep_last(d) writer overwrites unacknowledged samples: never more than d in flight. Waiting
-            # exactly when the history is full is also what makes Fast DDS send its heartbeat at once.
-            windows[name] = max(1, profile.depth)
-            publishers[name] = node.create_publisher(message_class(info.type), target, profile)
-            remapped[name] = target
-            reliable[name] = profile.reliability == ReliabilityPolicy.RELIABLE
-            log(f"replay: {name} -> {target} ({info.type}, {info.message_count} msgs, "
-                f"{Q.qos_summary(profile)})")
+        outlets = _create_outlets(node, chosen, old_ns, namespace, fast, window, log)
         if clock_hz > 0:
             clock = PlaybackClock(node, clock_hz)
             log(f"replay: {Q.CLOCK_TOPIC} at {clock_hz:g} Hz ({Q.qos_summary(Q.CLOCK_QOS)})")
-
-        unmatched = []
         wait_started = time.monotonic()
-        if wait_subscribers > 0 and publishers:
-            deadline = time.monotonic() + wait_timeout
-            graced = False
-            while True:
-                missing = [n for n, p in publishers.items() if p.get_subscription_count() < wait_subscribers]
-                if not missing or stop.is_set():
-                    break
-                now = time.monotonic()
-                if not graced and len(missing) < len(publishers):
-                    graced = True
-                    deadline = min(deadline, now + 1.0)
-                if now >= deadline:
-                    unmatched = [remapped[n] for n in missing]
-                    log(f"replay: warning: fewer than {wait_subscribers} subscriber(s) on {unmatched}; "
-                        "going on")
-                    break
-                time.sleep(0.01)
-            if not unmatched:
-                stop.wait(MATCH_SETTLE_S)
-
+        unmatched = _wait_for_subscribers(outlets, wait_subscribers, wait_timeout, stop, log)
         waited = time.monotonic() - wait_started
-        published = {name: 0 for name in publishers}
-        failures = 0
-        max_lag = 0.0
-        unacked = {name: 0 for name in publishers}
-        slow_acks = 0
-        started = None
-        passes = 0
-        problems = []
+
+        player = _Player(outlets, clock, rate=rate, fast=fast, ack_timeout=ack_timeout, stop=stop)
         files = BagReader(bag).files  # (found once: a pass that reads metadata.yaml again starts later)
         while not stop.is_set():
-            first_log = t0 = None
-            reader = BagReader(files, topics=list(chosen), decode=False, on_damage="ignore")
-            for m in reader:
-                pub = publishers.get(m.topic)
-                if pub is None:
-                    continue
-                if first_log is None:  # each pass is timed from its first message
-                    first_log, t0 = m.log_time, time.monotonic()
-                    started = started or t0
-                    if clock is not None:
-                        clock.set(first_log, None if fast else rate)
-                if not fast:
-                    due = t0 + (m.log_time - first_log) / 1e9 / rate
-                    wait = due - time.monotonic()
-                    if wait > 0:
-                        stop.wait(wait)
-                    else:
-                        max_lag = max(max_lag, -wait)
-                if stop.is_set():
-                    break
-                give_up = time.monotonic() + 5.0
-                while True:
-                    try:
-                        pub.publish(m.data)
-                        published[m.topic] += 1
-                        break
-                    except RCLError:
-                        if time.monotonic() > give_up:
-                            failures += 1
-                            break
-                        time.sleep(0.001)
-                if clock is not None and fast:
-                    clock.set(m.log_time)
-                last_log = m.log_time
-                if fast and reliable[m.topic]:
-                    unacked[m.topic] += 1
-                    if unacked[m.topic] >= windows[m.topic]:
-                        unacked[m.topic] = 0
-                        if not pub.wait_for_all_acked(Duration(seconds=ack_timeout)):
-                            slow_acks += 1
-            else:
-                passes += first_log is not None
-                if clock is not None and first_log is not None:
-                    clock.set(last_log)  # the bag's time ends here, while the next pass opens
-            problems += [p for p in reader.problems if p not in problems]
-            if not loop or first_log is None:
+            played = player.play_pass(BagReader(files, topics=list(chosen), decode=False, on_damage="ignore"))
+            if not loop or not played:
                 break
         interrupted = stop.is_set()
         if clock is not None:
             clock.stop()
-        seconds = (time.monotonic() - started) if started is not None else 0.0
+        seconds = (time.monotonic() - player.started) if player.started is not None else 0.0
         acked_started = time.monotonic()
-        for name, p in publishers.items():  # the last messages reach the readers before we go (unless Ctrl-C)
-            if reliable[name] and not interrupted and not p.wait_for_all_acked(Duration(seconds=ack_timeout)):
-                slow_acks += 1
+        if not interrupted:  # (Ctrl-C: go at once)
+            player.wait_for_last_acks()
         final_ack = time.monotonic() - acked_started
-        for problem in problems:
+        for problem in player.problems:
             log(f"replay: warning: {problem}")
-        result = {
-            "bag": str(bag), "published": {remapped[n]: c for n, c in published.items()},
+        published = {name: outlet.published for name, outlet in outlets.items()}
+        return {
+            "bag": str(bag), "published": {outlets[n].target: c for n, c in published.items()},
             "messages": sum(published.values()), "seconds": seconds, "waited_for_subscribers_s": waited,
             "recorded_seconds": summary.duration_ns / 1e9, "rate": None if fast else rate, "fast": fast,
-            "loop": loop, "passes": passes, "interrupted": interrupted,
+            "loop": loop, "passes": player.passes, "interrupted": interrupted,
             "clock_hz": clock_hz or None, "clock_messages": clock.published if clock is not None else 0,
-            "max_lag_s": max_lag, "publish_failures": failures, "ack_timeouts": slow_acks,
+            "max_lag_s": player.max_lag, "publish_failures": player.failures, "ack_timeouts": player.slow_acks,
             "final_ack_s": final_ack, "unmatched": unmatched,
-            "problems": summary.problems + [p for p in problems if p not in summary.problems],
+            "problems": summary.problems + [p for p in player.problems if p not in summary.problems],
         }
-        return result
     finally:
         if clock is not None:
             clock.stop()
