@@ -220,45 +220,30 @@ def _summary_line(d: dict) -> str:
             f"{d['instructions_completed']}/{d['num_instructions']} instructions")
 
 
-def main(args) -> int:
-    from hcrl_ros.ros.convert import stamp_seconds, summary_to_dict
-
+def _argument_error(args) -> str | None:
+    """What is wrong with the command line's numbers and combinations (None: nothing)."""
     if args.episodes < 1:
-        print("hcrl run: --episodes must be at least 1", file=sys.stderr)
-        return 2
+        return "--episodes must be at least 1"
     if args.world == "3d" and (args.learned or "learned" in (args.meta_policy, args.subtask_policy)):
-        print("hcrl run: no learned controller of the 3D world exists yet (--world 3d runs the scripted meta "
-              "controller and the subtask expert)", file=sys.stderr)
-        return 2
+        return ("no learned controller of the 3D world exists yet (--world 3d runs the scripted meta "
+                "controller and the subtask expert)")
     if args.batch < 1:
-        print("hcrl run: --batch must be at least 1", file=sys.stderr)
-        return 2
+        return "--batch must be at least 1"
     if args.batch > 1 and (args.world == "3d" or args.trajectory):
-        print("hcrl run: --batch > 1 runs the 2D worlds only, without --trajectory", file=sys.stderr)
-        return 2
+        return "--batch > 1 runs the 2D worlds only, without --trajectory"
     if args.image_rate < 0:
-        print("hcrl run: --image-rate must be >= 0 (0: no view/image)", file=sys.stderr)
-        return 2
-    namespace = "/" + args.namespace.strip("/")
-    log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="hcrl-run-"))
-    log_dir.mkdir(parents=True, exist_ok=True)
-    bag = None
-    if args.bag:
-        bag = Path(args.bag).resolve()
-        if bag.exists() and any(bag.iterdir()):
-            print(f"hcrl run: bag directory {bag} exists and is not empty", file=sys.stderr)
-            return 2
+        return "--image-rate must be >= 0 (0: no view/image)"
+    return None
 
-    stop = StopSignals().install()
-    keep_discovery_local()
-    monitor = Monitor(namespace)
+
+def _node_specs(args, bag: Path | None, trajectory_log: Path) -> list[tuple[str, str, dict]]:
+    """(name, module, parameters) of each node to start, in starting order; fills in args' policies and
+    checkpoints left to their defaults."""
     observers = 1 if bag else 0  # passive subscribers of every round topic
     env_params = {"world": args.world, "split": args.split, "seed": args.seed, "episodes": args.episodes,
                   "action_timeout": args.action_timeout, "observers": observers, "image_rate": args.image_rate,
-                  "batch": args.batch, "summary_subscribers": 1 + observers}  # the monitor below (+ the recorder)
-    trajectory_log = log_dir / "trajectory.jsonl"
+                  "batch": args.batch, "summary_subscribers": 1 + observers}  # the monitor (+ the recorder)
     if args.trajectory:
-        trajectory_log.unlink(missing_ok=True)
         env_params["trajectory_log"] = str(trajectory_log)
     if args.instructions:
         env_params["instructions"] = args.instructions
@@ -280,67 +265,139 @@ def main(args) -> int:
     if args.subtask_checkpoint:
         sub_params["checkpoint"] = args.subtask_checkpoint
     specs = [("recorder", "recorder_node", {"bag_path": str(bag)})] if bag else []
-    specs += [("meta_controller", "meta_controller_node", meta_params),
-              ("subtask_controller", "subtask_controller_node", sub_params),
-              ("env", "env_node", env_params)]
+    return specs + [("meta_controller", "meta_controller_node", meta_params),
+                    ("subtask_controller", "subtask_controller_node", sub_params),
+                    ("env", "env_node", env_params)]
+
+
+def _print_started(procs: list[NodeProcess], namespace: str, log_dir: Path) -> None:
+    pids = ", ".join(f"{p.name} {p.popen.pid}" for p in procs)
+    discovery = (os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE")
+                 or f"ROS_LOCALHOST_ONLY={os.environ.get('ROS_LOCALHOST_ONLY', '')}")
+    print(f"hcrl run: {len(procs)} nodes in {namespace} (ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}, "
+          f"discovery {discovery}; pids: {pids}), logs in {log_dir}", file=sys.stderr, flush=True)
+
+
+class _ProgressReport:
+    """Called after each spin: prints the summary line of each episode that has ended since (to stderr; with
+    --json only when --progress asks for it)."""
+
+    def __init__(self, monitor: Monitor, args):
+        self.monitor, self.args = monitor, args
+        self.reported = 0
+
+    def __call__(self) -> None:
+        from hcrl_ros.ros.convert import summary_to_dict
+
+        monitor = self.monitor
+        while self.reported < min(len(monitor.order), self.args.episodes):
+            d = summary_to_dict(monitor.summaries[monitor.order[self.reported]])
+            if not self.args.json or self.args.progress:
+                print(f"hcrl run: {_summary_line(d)}", file=sys.stderr, flush=True)
+            self.reported += 1
+
+
+def _wait_for_episodes(monitor: Monitor, procs: list[NodeProcess], args, stop, start: float, log_dir: Path,
+                       report_progress: _ProgressReport) -> str | None:
+    """Spin the monitor until the episodes are done or `stop`; returns why the run failed (None: it did not)."""
+    while len(monitor.summaries) < args.episodes:
+        if stop:
+            break
+        monitor.spin_once(0.05)
+        report_progress()
+        dead = [p for p in procs if not p.running()]
+        if dead:
+            p = dead[0]
+            return f"{p.name} node exited with code {p.popen.returncode}:\n{p.tail()}"
+        if args.timeout and time.monotonic() - start > args.timeout:
+            return (f"timed out after {args.timeout:g} s with {len(monitor.summaries)}/{args.episodes} "
+                    f"episode summaries (logs in {log_dir})")
+    return None
+
+
+def _received_episodes(monitor: Monitor, args, trajectory_log: Path) -> tuple[list[dict], list]:
+    """The first --episodes summaries the monitor received: as dicts (with their trajectories under
+    --trajectory), and as the messages."""
+    from hcrl_ros.ros.convert import summary_to_dict
+
+    trajectories = read_trajectories(trajectory_log) if args.trajectory else {}
+    episodes, messages = [], []
+    for e in monitor.order[: args.episodes]:
+        messages.append(monitor.summaries[e])
+        d = summary_to_dict(monitor.summaries[e])
+        if args.trajectory:
+            d.update(trajectories.get(e, {"actions": None, "rewards": None, "digest": None}))
+        episodes.append(d)
+    return episodes, messages
+
+
+def _rounds_per_s(summaries: list) -> float | None:
+    """Rounds between the first and the last summary, by the env's own clock."""
+    from hcrl_ros.ros.convert import stamp_seconds
+
+    if len(summaries) >= 2:
+        dt = stamp_seconds(summaries[-1].header.stamp) - stamp_seconds(summaries[0].header.stamp)
+        if dt > 0:
+            return sum(int(m.steps) for m in summaries[1:]) / dt
+    return None
+
+
+def _print_table(result: dict, rate: float | None, elapsed: float) -> None:
+    episodes = result["episodes"]
+    print(f"{'episode':>7} {'return':>8} {'success':>7} {'steps':>5} {'instructions':>12} {'aborted':>7}")
+    for d in episodes:
+        print(f"{d['episode']:>7} {d['episode_return']:>8.2f} {'yes' if d['success'] else 'no':>7} "
+              f"{d['steps']:>5} {str(d['instructions_completed']) + '/' + str(d['num_instructions']):>12} "
+              f"{(d['abort_reason'] or 'yes') if d['aborted'] else 'no':>7}")
+    if any(not d["aborted"] for d in episodes):
+        print(f"{len(episodes)} episodes: mean return {result['mean_return']:+.2f}, success "
+              f"{100 * result['success_rate']:.0f}%, aborted {result['aborted_episodes']}"
+              + (f", {result['rounds_per_s']:.0f} {'rounds' if result['batch'] == 1 else 'env steps'}/s" if rate
+                 else "") + f", {elapsed:.1f} s")
+    print(f"bag: {result['bag']}" if result["bag"] else "bag: none (use --bag DIR to record)")
+    print(f"logs: {result['log_dir']}")
+
+
+def main(args) -> int:
+    error = _argument_error(args)
+    if error:
+        print(f"hcrl run: {error}", file=sys.stderr)
+        return 2
+    namespace = "/" + args.namespace.strip("/")
+    log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="hcrl-run-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    bag = Path(args.bag).resolve() if args.bag else None
+    if bag and bag.exists() and any(bag.iterdir()):
+        print(f"hcrl run: bag directory {bag} exists and is not empty", file=sys.stderr)
+        return 2
+
+    stop = StopSignals().install()
+    keep_discovery_local()
+    monitor = Monitor(namespace)
+    trajectory_log = log_dir / "trajectory.jsonl"
+    if args.trajectory:
+        trajectory_log.unlink(missing_ok=True)
+    specs = _node_specs(args, bag, trajectory_log)
     procs: list[NodeProcess] = []
     start = time.monotonic()
     failure = None
-    reported = 0
-
-    def report_progress():
-        nonlocal reported
-        while reported < min(len(monitor.order), args.episodes):
-            d = summary_to_dict(monitor.summaries[monitor.order[reported]])
-            if not args.json or args.progress:
-                print(f"hcrl run: {_summary_line(d)}", file=sys.stderr, flush=True)
-            reported += 1
-
+    report_progress = _ProgressReport(monitor, args)
     try:
         for name, module, params in specs:
             procs.append(NodeProcess(name, node_command(module, namespace, params), log_dir))
         if not args.json or args.progress:
-            pids = ", ".join(f"{p.name} {p.popen.pid}" for p in procs)
-            discovery = (os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE")
-                         or f"ROS_LOCALHOST_ONLY={os.environ.get('ROS_LOCALHOST_ONLY', '')}")
-            print(f"hcrl run: {len(procs)} nodes in {namespace} (ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}, "
-                  f"discovery {discovery}; pids: {pids}), logs in {log_dir}", file=sys.stderr, flush=True)
-        while len(monitor.summaries) < args.episodes:
-            if stop:
-                break
-            monitor.spin_once(0.05)
-            report_progress()
-            dead = [p for p in procs if not p.running()]
-            if dead:
-                p = dead[0]
-                failure = f"{p.name} node exited with code {p.popen.returncode}:\n{p.tail()}"
-                break
-            if args.timeout and time.monotonic() - start > args.timeout:
-                failure = (f"timed out after {args.timeout:g} s with {len(monitor.summaries)}/{args.episodes} "
-                           f"episode summaries (logs in {log_dir})")
-                break
+            _print_started(procs, namespace, log_dir)
+        failure = _wait_for_episodes(monitor, procs, args, stop, start, log_dir, report_progress)
     finally:
         codes = stop_system(procs, args.stop_timeout)
         monitor.drain()  # the summaries of the last spin, and the env's of an interrupted episode
         report_progress()
-        monitor_data = (dict(monitor.summaries), list(monitor.order))
-        trajectories = read_trajectories(trajectory_log) if args.trajectory else {}
-        episodes = []
-        for e in monitor_data[1][: args.episodes]:
-            d = summary_to_dict(monitor_data[0][e])
-            if args.trajectory:
-                d.update(trajectories.get(e, {"actions": None, "rewards": None, "digest": None}))
-            episodes.append(d)
+        episodes, summaries = _received_episodes(monitor, args, trajectory_log)
         monitor.close()
         stop.restore()
 
     elapsed = time.monotonic() - start
-    rate = None
-    done = [monitor_data[0][e] for e in monitor_data[1][: args.episodes]]
-    if len(done) >= 2:  # rounds between the first and the last summary, by the env's own clock
-        dt = stamp_seconds(done[-1].header.stamp) - stamp_seconds(done[0].header.stamp)
-        if dt > 0:
-            rate = sum(int(m.steps) for m in done[1:]) / dt
+    rate = _rounds_per_s(summaries)
     interrupted = bool(stop)
     finished = [d for d in episodes if not d["aborted"]]
     result = {
@@ -364,18 +421,7 @@ def main(args) -> int:
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"{'episode':>7} {'return':>8} {'success':>7} {'steps':>5} {'instructions':>12} {'aborted':>7}")
-        for d in episodes:
-            print(f"{d['episode']:>7} {d['episode_return']:>8.2f} {'yes' if d['success'] else 'no':>7} "
-                  f"{d['steps']:>5} {str(d['instructions_completed']) + '/' + str(d['num_instructions']):>12} "
-                  f"{(d['abort_reason'] or 'yes') if d['aborted'] else 'no':>7}")
-        if finished:
-            print(f"{len(episodes)} episodes: mean return {result['mean_return']:+.2f}, success "
-                  f"{100 * result['success_rate']:.0f}%, aborted {result['aborted_episodes']}"
-                  + (f", {result['rounds_per_s']:.0f} {'rounds' if args.batch == 1 else 'env steps'}/s" if rate
-                     else "") + f", {elapsed:.1f} s")
-        print(f"bag: {bag}" if bag else "bag: none (use --bag DIR to record)")
-        print(f"logs: {log_dir}")
+        _print_table(result, rate, elapsed)
     if failure:
         print(f"hcrl run: {failure}", file=sys.stderr)
         return 1
