@@ -231,18 +231,118 @@ def _endpoint_topics(monitor: Monitor, node_name: str) -> list[str]:
                    + node.get_subscriptions_info_by_topic(t))]
 
 
-def main(args) -> int:
+def _kill_schedule(args) -> list[tuple[int, str]]:
+    """(summaries seen, node) of each kill, from the --kill-at fractions of the episodes."""
+    return [(max(1, int(f * args.episodes)), name) for f, name in zip(args.kill_at, KILL_ORDER)]
+
+
+def _argument_error(args, kills: list[tuple[int, str]]) -> str | None:
     if args.episodes < 1:
-        print("hcrl soak: --episodes must be at least 1", file=sys.stderr)
-        return 2
+        return "--episodes must be at least 1"
     if len(args.kill_at) not in (0, len(KILL_ORDER)) or sorted(args.kill_at) != args.kill_at \
             or any(not 0 < f < 1 for f in args.kill_at):
-        print(f"hcrl soak: --kill-at takes {len(KILL_ORDER)} increasing fractions in (0, 1) (for "
-              f"{', '.join(KILL_ORDER)}), or none", file=sys.stderr)
-        return 2
-    kills = [(max(1, int(f * args.episodes)), name) for f, name in zip(args.kill_at, KILL_ORDER)]
+        return (f"--kill-at takes {len(KILL_ORDER)} increasing fractions in (0, 1) (for "
+                f"{', '.join(KILL_ORDER)}), or none")
     if len({k for k, _ in kills}) != len(kills) or any(k >= args.episodes - 1 for k, _ in kills):
-        print("hcrl soak: too few episodes for a kill at each of --kill-at", file=sys.stderr)
+        return "too few episodes for a kill at each of --kill-at"
+    return None
+
+
+def _node_params(args, first_segment: Path) -> dict[str, dict]:
+    params = {
+        # the env's first round waits for the recorder (observers) and for this monitor's summary subscription:
+        # a monitor matched late gets the latched summaries all at once, after the kills were due
+        "env": {"split": args.split, "seed": args.seed, "episodes": args.episodes, "observers": 1,
+                "summary_subscribers": 2,
+                "action_timeout": args.action_timeout, "image_rate": 0.0, "status_period": 0.0},
+        "meta_controller": {"policy": "scripted", "observers": 1, "status_period": 0.0},
+        "subtask_controller": {"policy": "expert", "observers": 1, "status_period": 0.0},
+        "recorder": {"bag_path": str(first_segment)},
+    }
+    if args.num_instructions:
+        params["env"]["num_instructions"] = args.num_instructions
+    return params
+
+
+def _run_with_kills(monitor: Monitor, procs: dict, params: dict, kills: list, windows: list[dict],
+                    segments: list[Path], log_dir: Path, namespace: str, args, stop: dict, start: float,
+                    say) -> str | None:
+    """Spin the monitor until the last episode's summary or a signal, killing and restarting a node at each
+    of `kills` (taken off the list as they are done; their windows appended to `windows`); returns why the run
+    failed (None: it did not)."""
+    next_report = time.time() + 30
+    while args.episodes - 1 not in monitor.summaries and stop["signal"] is None:
+        monitor.spin_once(0.05)
+        # a kill waits for the last one's window to be over (with the next window's lead): windows that
+        # overlap would share the episodes they hit (a fast machine: ~12 episodes/s, restarts of 2-4 s)
+        settled = not windows or time.time() > windows[-1]["end"] + KILL_MARGIN + FLUSH_PERIOD
+        if kills and len(monitor.summaries) >= kills[0][0] and settled:
+            _, name = kills.pop(0)
+            windows.append(_kill_and_restart(name, procs, params, monitor, segments, log_dir, namespace, args))
+            say(f"{name} killed after {windows[-1]['after_summaries']} summaries, served again after "
+                f"{windows[-1]['end'] - windows[-1]['killed_at']:.1f} s")
+        dead = [p for p in procs.values() if not p.running()]
+        if dead:
+            return f"{dead[0].name} node exited with code {dead[0].popen.returncode}:\n{dead[0].tail()}"
+        if args.timeout and time.time() - start > args.timeout:
+            return f"timed out after {args.timeout:g} s with {len(monitor.summaries)} summaries"
+        if time.time() > next_report:
+            next_report += 30
+            say(f"{len(monitor.summaries)}/{args.episodes} summaries, {time.time() - start:.0f} s")
+    if kills and stop["signal"] is None:
+        return (f"the run ended before the kill of {', '.join(n for _, n in kills)} (each waits for the "
+                f"last one's window to be over): more --episodes")
+    return None
+
+
+def _episode_spans(received: dict[int, float], start: float, episodes: int) -> dict[int, tuple[float, float]]:
+    """An episode runs from the previous summary (or the start) to its own; one without a summary never ends."""
+    spans, previous_end = {}, start
+    for e in range(episodes):
+        spans[e] = (previous_end, received.get(e, float("inf")))
+        previous_end = received.get(e, previous_end)
+    return spans
+
+
+def _check_recording(segments: list[Path], windows: list[dict], received: dict[int, float],
+                     spans: dict[int, tuple[float, float]], episodes: int) -> dict:
+    """Complete the killed recorders' bags, end their windows at the next bag's first receipts, and check
+    every bag (check_bags)."""
+    from hcrl_ros.bags import repair_bag
+
+    for s in segments[:-1]:  # a killed recorder's bag: its readable messages as a complete bag
+        repair_bag(s)
+    recorder_kills = [w for w in windows if w["node"] == "recorder"]
+    for w, later in zip(recorder_kills, segments[1:]):
+        w["end"] = max(w["end"], first_receipts(later))
+    # interrupted (or failed): the episodes up to the last summary are checked
+    expected = episodes if episodes - 1 in received else max(received, default=-1) + 1
+    return check_bags(segments, expected, spans, windows)
+
+
+def _print_report(result: dict, figures: dict, run_seconds: float, log_dir: Path) -> None:
+    print(f"episodes {figures['episodes']} (recorded {figures['recorded_episodes']}): complete "
+          f"{figures['complete']}, aborted {figures['aborted']}, steps {figures['steps']}, messages "
+          f"{figures['messages']}")
+    print("hit by kills: " + (", ".join(f"{k} {v}" for k, v in sorted(figures["hit_by_kills"].items()))
+                              or "none"))
+    print(f"lost {figures['lost']}, duplicated {figures['duplicated']} (re-sent copies {figures['resent']}, "
+          f"latched history copies in a later bag {figures['latched_copies']}), "
+          f"aborted without a kill {figures['aborted_without_kill']}")
+    print(f"wall-clock {run_seconds:.1f} s, {result['episodes_per_s']:.2f} episodes/s "
+          f"(check {result['check_s']} s)")
+    for w in result["kills"]:
+        print(f"kill {w['node']}: at {w['killed_at']} s, served again at {w['end']} s")
+    if figures["problems"]:
+        print("problems: " + json.dumps(figures["problems"]))
+    print(f"bags: {', '.join(result['bags'])}; logs: {log_dir}")
+
+
+def main(args) -> int:
+    kills = _kill_schedule(args)
+    error = _argument_error(args, kills)
+    if error:
+        print(f"hcrl soak: {error}", file=sys.stderr)
         return 2
     namespace = "/" + args.namespace.strip("/")
     log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="hcrl-soak-"))
@@ -263,18 +363,7 @@ def main(args) -> int:
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     keep_discovery_local()
     monitor = Monitor(namespace)
-    params = {
-        # the env's first round waits for the recorder (observers) and for this monitor's summary subscription:
-        # a monitor matched late gets the latched summaries all at once, after the kills were due
-        "env": {"split": args.split, "seed": args.seed, "episodes": args.episodes, "observers": 1,
-                "summary_subscribers": 2,
-                "action_timeout": args.action_timeout, "image_rate": 0.0, "status_period": 0.0},
-        "meta_controller": {"policy": "scripted", "observers": 1, "status_period": 0.0},
-        "subtask_controller": {"policy": "expert", "observers": 1, "status_period": 0.0},
-        "recorder": {"bag_path": str(segments[0])},
-    }
-    if args.num_instructions:
-        params["env"]["num_instructions"] = args.num_instructions
+    params = _node_params(args, segments[0])
     procs: dict[str, NodeProcess] = {}
     windows: list[dict] = []
     failure = None
@@ -284,30 +373,8 @@ def main(args) -> int:
             procs[name] = NodeProcess(name, node_command(MODULES[name], namespace, params[name]), log_dir)
         say(f"{args.episodes} episodes in {namespace}, kills at episodes "
             f"{', '.join(f'{k} ({n})' for k, n in kills) or 'none'}; bags in {bag_root}, logs in {log_dir}")
-        next_report = time.time() + 30
-        while args.episodes - 1 not in monitor.summaries and stop["signal"] is None:
-            monitor.spin_once(0.05)
-            # a kill waits for the last one's window to be over (with the next window's lead): windows that
-            # overlap would share the episodes they hit (a fast machine: ~12 episodes/s, restarts of 2-4 s)
-            settled = not windows or time.time() > windows[-1]["end"] + KILL_MARGIN + FLUSH_PERIOD
-            if kills and len(monitor.summaries) >= kills[0][0] and settled:
-                _, name = kills.pop(0)
-                windows.append(_kill_and_restart(name, procs, params, monitor, segments, log_dir, namespace, args))
-                say(f"{name} killed after {windows[-1]['after_summaries']} summaries, served again after "
-                    f"{windows[-1]['end'] - windows[-1]['killed_at']:.1f} s")
-            dead = [p for p in procs.values() if not p.running()]
-            if dead:
-                failure = f"{dead[0].name} node exited with code {dead[0].popen.returncode}:\n{dead[0].tail()}"
-                break
-            if args.timeout and time.time() - start > args.timeout:
-                failure = f"timed out after {args.timeout:g} s with {len(monitor.summaries)} summaries"
-                break
-            if time.time() > next_report:
-                next_report += 30
-                say(f"{len(monitor.summaries)}/{args.episodes} summaries, {time.time() - start:.0f} s")
-        if kills and failure is None and stop["signal"] is None:
-            failure = (f"the run ended before the kill of {', '.join(n for _, n in kills)} (each waits for the "
-                       f"last one's window to be over): more --episodes")
+        failure = _run_with_kills(monitor, procs, params, kills, windows, segments, log_dir, namespace, args, stop,
+                                  start, say)
     except RuntimeError as err:  # a restarted node never came back, or the env had nothing left to run
         failure = str(err)
     finally:
@@ -321,23 +388,10 @@ def main(args) -> int:
             signal.signal(sig, handler)
     run_seconds = time.time() - start
 
-    # an episode runs from the previous summary (or the start) to its own; one without a summary never ends
-    spans, previous_end = {}, start
-    for e in range(args.episodes):
-        spans[e] = (previous_end, received.get(e, float("inf")))
-        previous_end = received.get(e, previous_end)
+    spans = _episode_spans(received, start, args.episodes)
     check_start = time.time()
     repaired = [str(s) for s in segments[:-1]]
-    from hcrl_ros.bags import repair_bag
-
-    for s in segments[:-1]:  # a killed recorder's bag: its readable messages as a complete bag
-        repair_bag(s)
-    recorder_kills = [w for w in windows if w["node"] == "recorder"]
-    for w, later in zip(recorder_kills, segments[1:]):
-        w["end"] = max(w["end"], first_receipts(later))
-    # interrupted (or failed): the episodes up to the last summary are checked
-    expected = args.episodes if args.episodes - 1 in received else max(received, default=-1) + 1
-    figures = check_bags(segments, expected, spans, windows)
+    figures = _check_recording(segments, windows, received, spans, args.episodes)
     restarted_env = next((w for w in windows if w["node"] == "env"), None)
     served_after_env_restart = sum(1 for e in received if restarted_env and e >= restarted_env["first_episode"])
     result = {**figures, "summaries": len(received), "wall_clock_s": round(run_seconds, 1),
@@ -351,21 +405,7 @@ def main(args) -> int:
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"episodes {figures['episodes']} (recorded {figures['recorded_episodes']}): complete "
-              f"{figures['complete']}, aborted {figures['aborted']}, steps {figures['steps']}, messages "
-              f"{figures['messages']}")
-        print("hit by kills: " + (", ".join(f"{k} {v}" for k, v in sorted(figures["hit_by_kills"].items()))
-                                  or "none"))
-        print(f"lost {figures['lost']}, duplicated {figures['duplicated']} (re-sent copies {figures['resent']}, "
-              f"latched history copies in a later bag {figures['latched_copies']}), "
-              f"aborted without a kill {figures['aborted_without_kill']}")
-        print(f"wall-clock {run_seconds:.1f} s, {result['episodes_per_s']:.2f} episodes/s "
-              f"(check {result['check_s']} s)")
-        for w in result["kills"]:
-            print(f"kill {w['node']}: at {w['killed_at']} s, served again at {w['end']} s")
-        if figures["problems"]:
-            print("problems: " + json.dumps(figures["problems"]))
-        print(f"bags: {', '.join(result['bags'])}; logs: {log_dir}")
+        _print_report(result, figures, run_seconds, log_dir)
     if failure:
         print(f"hcrl soak: {failure}", file=sys.stderr)
     if stop["signal"] is not None:
