@@ -514,34 +514,39 @@ def _missing(table: dict, upto: int) -> list[int]:
     return [s for s in range(upto) if s not in table]
 
 
-def _build(source: str, ep: RecordedEpisode, at_end: bool) -> Episode:
-    number, summary = ep.episode, ep.summary
+def _terminal_step(ep: RecordedEpisode, at_end: bool) -> int:
+    """The step of the episode's done observation; _Broken when the episode was aborted, has no round messages,
+    is a 3D one, or has no done observation in the bag."""
+    summary = ep.summary
     if summary is not None and summary.aborted:
         raise _Broken("aborted", f"aborted at step {int(summary.steps)}: {summary.abort_reason or 'no reason given'}")
     if not (ep.observations or ep.terminations or ep.subtasks or ep.actions):
         raise _Broken("not_recorded", "no round messages (latched summary / instruction list only)")
     if any(getattr(m, "world", "") == "3d" for m in ep.observations.values()):
         raise _Broken("world_3d", "3D episodes are not trainable offline yet")
-    T = ep.done_step
-    if T is None:
+    if ep.done_step is None:
         if at_end:
             seen = max(ep.observations) if ep.observations else -1
             raise _Broken("incomplete_at_end", f"the bag ends during the episode (last observation step {seen})")
         if summary is not None and int(summary.steps) not in ep.observations:
             raise _Broken("missing_observation", f"no observation at step {int(summary.steps)} (the terminal one)")
         raise _Broken("missing_observation", "no terminal observation (done) in the bag")
+    return ep.done_step
 
-    def gap(role: str, table: dict, upto: int, name: str):
+
+def _check_every_step(ep: RecordedEpisode, T: int, at_end: bool) -> None:
+    """An observation of each step 0..T, and a subtask, action and termination of each step before T."""
+    for table, upto, name in ((ep.observations, T + 1, "observation"), (ep.subtasks, T, "subtask"),
+                              (ep.actions, T, "action"), (ep.terminations, T, "termination")):
         missing = _missing(table, upto)
         if missing:
-            reason = "incomplete_at_end" if at_end and role == "obs" else f"missing_{name}"
+            reason = "incomplete_at_end" if at_end and table is ep.observations else f"missing_{name}"
             raise _Broken(reason, f"no {name} at step(s) {', '.join(map(str, missing[:5]))}"
                                   + (" ..." if len(missing) > 5 else ""))
 
-    gap("obs", ep.observations, T + 1, "observation")
-    gap("sub", ep.subtasks, T, "subtask")
-    gap("act", ep.actions, T, "action")
-    gap("term", ep.terminations, T, "termination")
+
+def _instruction_list(ep: RecordedEpisode):
+    """The InstructionList the episode's observations are bound to (one env run, one digest)."""
     if len(ep.bindings) > 1:
         raise _Broken("inconsistent", "observations of different env runs or instruction digests: "
                                       + ", ".join(f"run {r!r} digest {d!r}" for r, d in sorted(ep.bindings)))
@@ -550,12 +555,12 @@ def _build(source: str, ep: RecordedEpisode, at_end: bool) -> Episode:
         (run_id, digest), = ep.bindings
         raise _Broken("missing_instructions", f"no InstructionList of run {run_id!r} with digest {digest!r}"
                                               + (f" ({others} other list(s) of the episode)" if others else ""))
-    beyond = [s for table in (ep.observations, ep.terminations, ep.subtasks, ep.actions) for s in table
-              if s > T or (table is not ep.observations and s == T)]
-    if beyond:
-        raise _Broken("inconsistent", f"messages after the terminal step {T} (step {min(beyond)})")
+    return instr
 
-    obs_msgs = [ep.observations[s] for s in range(T + 1)]
+
+def _valid_arrays(ep: RecordedEpisode, obs_msgs: list, instr, T: int):
+    """(grids, instruction kinds, instruction objects, subtasks, actions) as arrays, their shapes and ids
+    checked; _Broken("invalid") otherwise."""
     try:
         grids = np.empty((T + 1, _GRID_BYTES), dtype=np.uint8)
         for s, m in enumerate(obs_msgs):
@@ -579,7 +584,12 @@ def _build(source: str, ep: RecordedEpisode, at_end: bool) -> Episode:
             raise ValueError("an action id out of range")
     except ValueError as exc:
         raise _Broken("invalid", str(exc)) from None
+    return grids, kinds, objects, subtasks, actions
 
+
+def _consistent_outcome(obs_msgs: list, summary, T: int) -> tuple[np.ndarray, float, bool]:
+    """(rewards, return, success) of the observations, which the rewards' sum, the done flags and the summary
+    must agree with; _Broken("inconsistent") otherwise."""
     rewards = np.array([float(obs_msgs[s + 1].reward) for s in range(T)], dtype=np.float32)
     final = obs_msgs[T]
     episode_return = float(final.episode_return)
@@ -594,6 +604,11 @@ def _build(source: str, ep: RecordedEpisode, at_end: bool) -> Episode:
             raise _Broken("inconsistent", f"summary (steps {int(summary.steps)}, success {bool(summary.success)}, "
                                           f"return {float(summary.episode_return):.3f}) disagrees with the "
                                           f"observations (steps {T}, success {success}, return {episode_return:.3f})")
+    return rewards, episode_return, success
+
+
+def _action_distributions(ep: RecordedEpisode, T: int) -> np.ndarray | None:
+    """The recorded action distributions (NaN rows where a step has none), or None when no step has one."""
     probs = [list(ep.actions[s].probabilities) for s in range(T)]
     dists = None
     if any(len(p) for p in probs):
@@ -601,6 +616,22 @@ def _build(source: str, ep: RecordedEpisode, at_end: bool) -> Episode:
         for s, p in enumerate(probs):
             if len(p) == NUM_ACTIONS:
                 dists[s] = p
+    return dists
+
+
+def _build(source: str, ep: RecordedEpisode, at_end: bool) -> Episode:
+    number, summary = ep.episode, ep.summary
+    T = _terminal_step(ep, at_end)
+    _check_every_step(ep, T, at_end)
+    instr = _instruction_list(ep)
+    beyond = [s for table in (ep.observations, ep.terminations, ep.subtasks, ep.actions) for s in table
+              if s > T or (table is not ep.observations and s == T)]
+    if beyond:
+        raise _Broken("inconsistent", f"messages after the terminal step {T} (step {min(beyond)})")
+
+    obs_msgs = [ep.observations[s] for s in range(T + 1)]
+    grids, kinds, objects, subtasks, actions = _valid_arrays(ep, obs_msgs, instr, T)
+    rewards, episode_return, success = _consistent_outcome(obs_msgs, summary, T)
     term_sub = np.array([(int(ep.terminations[s].verb), int(ep.terminations[s].target)) if ep.terminations[s].in_force else (-1, -1)
                          for s in range(T)], dtype=np.int64).reshape(T, 2)
     return Episode(
@@ -616,7 +647,7 @@ def _build(source: str, ep: RecordedEpisode, at_end: bool) -> Episode:
         update_probability=np.array([float(ep.subtasks[s].update_probability) for s in range(T)], dtype=np.float32),
         actions=actions,
         action_probability=np.array([float(ep.actions[s].probability) for s in range(T)], dtype=np.float32),
-        action_probabilities=dists, termination_subtask=term_sub,
+        action_probabilities=_action_distributions(ep, T), termination_subtask=term_sub,
         termination_probability=np.array([float(ep.terminations[s].probability) for s in range(T)], dtype=np.float32),
         terminated=np.array([bool(ep.terminations[s].terminated) for s in range(T)], dtype=bool),
         has_summary=summary is not None,
