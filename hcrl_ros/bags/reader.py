@@ -63,6 +63,32 @@ def _topic_matches(topic: str, wanted: set[str] | None) -> bool:
     return topic in wanted or topic.rsplit("/", 1)[-1] in wanted
 
 
+class _FileRead:
+    """What reading one .mcap file has met so far: its schemas, channels and decoders, and how far it got."""
+
+    def __init__(self, path: Path, decode: bool):
+        self.path, self.name = path, str(path)
+        self.factory = None
+        if decode:
+            from mcap_ros2.decoder import DecoderFactory
+            self.factory = DecoderFactory()  # caches by schema id: one per file
+        self.decoders: dict[int, Any] = {}
+        self.schemas: dict[int, Any] = {}
+        self.channels: dict[int, Any] = {}
+        self.count = 0  # messages yielded
+        self.last_log = None
+        self.order_warned = False
+        self.saw_footer = self.saw_data_end = False
+
+    def damage(self, offset: int, size: int) -> str:
+        """What a record that does not read at `offset` says about the file."""
+        if self.saw_data_end:
+            return "its summary section is damaged (all messages were read)"
+        if offset >= size:
+            return "it ends without a summary section (the recorder did not finish: killed?)"
+        return f"it is damaged or truncated at byte ~{offset} of {size}"
+
+
 class BagReader:
     """Streaming, damage-tolerant reader over one or many bags (directories) or bare .mcap files.
 
@@ -93,13 +119,14 @@ class BagReader:
         self.topics: dict[str, TopicInfo] = {}
         self.complete: dict[str, bool] = {}  # file -> summary and footer read intact
 
-    def _problem(self, text: str) -> None:
+    def _problem(self, text: str, stacklevel: int = 3) -> None:
+        # stacklevel: the warning points at the code that iterates the reader, whichever method met the damage
         self.problems.append(text)
         if self.on_damage == "raise":
             raise BagDamageError(text)
         if self.on_damage == "warn":
             log.warning("%s", text)
-            warnings.warn(text, BagDamageWarning, stacklevel=3)
+            warnings.warn(text, BagDamageWarning, stacklevel=stacklevel)
 
     def iter_file(self, path: Path) -> Iterator[BagMessage]:
         """The messages of one .mcap file, in stored order, up to the first damage."""
@@ -112,19 +139,8 @@ class BagReader:
         except OSError as exc:
             self._problem(f"{path}: cannot open: {exc}")
             return
-        decoders: dict[int, Any] = {}
-        factory = None
-        if self.decode:
-            from mcap_ros2.decoder import DecoderFactory
-            factory = DecoderFactory()  # caches by schema id: one per file
-        schemas: dict[int, Schema] = {}
-        channels: dict[int, Channel] = {}
-        count = 0
-        last_log = None
-        order_warned = False
-        saw_footer = saw_data_end = False
-        file_str = str(path)
-        self.complete[file_str] = False
+        file = _FileRead(path, self.decode)
+        self.complete[file.name] = False
         with stream:
             if size == 0:
                 self._problem(f"{path}: empty file (the recorder was stopped before writing anything)")
@@ -137,68 +153,72 @@ class BagReader:
                 except StopIteration:
                     break
                 except Exception as exc:  # truncated or damaged: keep what was read
-                    if saw_data_end:
-                        what = "its summary section is damaged (all messages were read)"
-                    elif offset >= size:
-                        what = "it ends without a summary section (the recorder did not finish: killed?)"
-                    else:
-                        what = f"it is damaged or truncated at byte ~{offset} of {size}"
                     detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-                    self._problem(f"{path}: {what}; read {count} messages up to there ({detail})")
+                    self._problem(f"{path}: {file.damage(offset, size)}; read {file.count} messages up to there "
+                                  f"({detail})")
                     return
                 if isinstance(record, Message):
-                    channel = channels.get(record.channel_id)
-                    if channel is None:
-                        self._problem(f"{path}: message on unknown channel {record.channel_id}; skipped")
-                        continue
-                    schema = schemas.get(channel.schema_id)
-                    if not _topic_matches(channel.topic, self.wanted) or (
-                            self.types is not None and (schema is None or schema.name not in self.types)):
-                        continue
-                    if self.start is not None and record.log_time < self.start:
-                        continue
-                    if self.end is not None and record.log_time >= self.end:
-                        continue
-                    if last_log is not None and record.log_time < last_log and not order_warned:
-                        order_warned = True
-                        log.warning("%s: messages not stored in log-time order; order across files is "
-                                    "approximate", path)
-                    last_log = record.log_time if last_log is None else max(last_log, record.log_time)
-                    decoded = None
-                    if factory is not None:
-                        decoder = decoders.get(channel.id)
-                        if decoder is None:
-                            try:
-                                decoder = factory.decoder_for(channel.message_encoding, schema)
-                            except Exception as exc:
-                                decoder = None
-                                self._problem(f"{path}: cannot decode {channel.topic}: {exc}")
-                            decoders[channel.id] = decoder or (lambda data: None)
-                            decoder = decoders[channel.id]
-                        try:
-                            decoded = decoder(record.data)
-                        except Exception as exc:
-                            self._problem(f"{path}: message {count} on {channel.topic} does not decode: {exc}")
-                            continue
-                    count += 1
-                    self.topics[channel.topic].message_count += 1
-                    yield BagMessage(channel.topic, schema.name if schema else "", record.log_time,
-                                     record.publish_time, record.sequence, bytes(record.data), decoded,
-                                     file_str)
+                    message = self._message(file, record)
+                    if message is not None:
+                        yield message
                 elif isinstance(record, Schema):
-                    schemas[record.id] = record
+                    file.schemas[record.id] = record
                 elif isinstance(record, Channel):
-                    if record.id not in channels:
-                        channels[record.id] = record
-                        self._note_channel(record, schemas.get(record.schema_id))
+                    if record.id not in file.channels:
+                        file.channels[record.id] = record
+                        self._note_channel(record, file.schemas.get(record.schema_id))
                 elif isinstance(record, DataEnd):
-                    saw_data_end = True
+                    file.saw_data_end = True
                 elif isinstance(record, Footer):
-                    saw_footer = True
+                    file.saw_footer = True
                 elif isinstance(record, Chunk):  # emit_chunks is off; never here
                     pass
-        if saw_footer:
-            self.complete[file_str] = True
+        if file.saw_footer:
+            self.complete[file.name] = True
+
+    def _selected(self, topic: str, schema, log_time: int) -> bool:
+        if not _topic_matches(topic, self.wanted) or (
+                self.types is not None and (schema is None or schema.name not in self.types)):
+            return False
+        if self.start is not None and log_time < self.start:
+            return False
+        return self.end is None or log_time < self.end
+
+    def _message(self, file: _FileRead, record) -> BagMessage | None:
+        """The BagMessage of a Message record of `file`, decoded unless decode=False; None: skipped."""
+        channel = file.channels.get(record.channel_id)
+        if channel is None:
+            self._problem(f"{file.path}: message on unknown channel {record.channel_id}; skipped", stacklevel=4)
+            return None
+        schema = file.schemas.get(channel.schema_id)
+        if not self._selected(channel.topic, schema, record.log_time):
+            return None
+        if file.last_log is not None and record.log_time < file.last_log and not file.order_warned:
+            file.order_warned = True
+            log.warning("%s: messages not stored in log-time order; order across files is "
+                        "approximate", file.path)
+        file.last_log = record.log_time if file.last_log is None else max(file.last_log, record.log_time)
+        decoded = None
+        if file.factory is not None:
+            decoder = file.decoders.get(channel.id)
+            if decoder is None:
+                try:
+                    decoder = file.factory.decoder_for(channel.message_encoding, schema)
+                except Exception as exc:
+                    decoder = None
+                    self._problem(f"{file.path}: cannot decode {channel.topic}: {exc}", stacklevel=4)
+                file.decoders[channel.id] = decoder or (lambda data: None)
+                decoder = file.decoders[channel.id]
+            try:
+                decoded = decoder(record.data)
+            except Exception as exc:
+                self._problem(f"{file.path}: message {file.count} on {channel.topic} does not decode: {exc}",
+                              stacklevel=4)
+                return None
+        file.count += 1
+        self.topics[channel.topic].message_count += 1
+        return BagMessage(channel.topic, schema.name if schema else "", record.log_time,
+                          record.publish_time, record.sequence, bytes(record.data), decoded, file.name)
 
     def _note_channel(self, channel, schema) -> None:
         if channel.topic in self.topics:
