@@ -116,9 +116,18 @@ def load_pipeline(path: str | Path = DEFAULT_PIPELINE) -> Pipeline:
     except tomllib.TOMLDecodeError as e:
         raise PipelineError(f"{path}: not valid TOML: {e}") from None
     _check_keys(str(path), data, {"phase", "ship", "scale"})
+    phases, flags = _read_phases(path, data.get("phase", []))
+    pipeline = Pipeline(path, tuple(phases), (), {})
+    ship = _read_ship(path, data.get("ship", []), pipeline)
+    scales = _read_scales(path, data.get("scale", {}), pipeline, flags)
+    return Pipeline(path, tuple(phases), tuple(ship), scales)
+
+
+def _read_phases(path: Path, tables: list[dict]) -> tuple[list[Phase], dict[str, dict[str, bool]]]:
+    """The [[phase]] tables as Phases, each checked against the earlier ones, and {command: accepted_flags}."""
     phases: list[Phase] = []
     flags: dict[str, dict[str, bool]] = {}
-    for i, table in enumerate(data.get("phase", [])):
+    for i, table in enumerate(tables):
         where = f"{path}: phase {table.get('name', f'#{i + 1}')!r}"
         _check_keys(where, table, _PHASE_KEYS)
         try:
@@ -128,48 +137,61 @@ def load_pipeline(path: str | Path = DEFAULT_PIPELINE) -> Pipeline:
                           stdout=table.get("stdout"), report=dict(table.get("report", {})))
         except KeyError as e:
             raise PipelineError(f"{where}: missing key {e.args[0]!r}") from None
-        if not _NAME.match(phase.name) or phase.name == "out":
-            raise PipelineError(f"{where}: a phase name is lower-case snake_case (and not 'out')")
-        if any(p.name == phase.name for p in phases):
-            raise PipelineError(f"{where}: declared twice")
-        if phase.command not in flags:
-            try:
-                flags[phase.command] = accepted_flags(phase.command)
-            except PipelineError as e:
-                raise PipelineError(f"{where}: {e}") from None
-        if phase.replicas < 1:
-            raise PipelineError(f"{where}: replicas must be >= 1, got {phase.replicas}")
-        if phase.learned and "--seed" in phase.args:
-            raise PipelineError(f"{where}: a learned phase gets its --seed from the pipeline; drop it from args")
-        if phase.learned and "--seed" not in flags[phase.command]:
-            raise PipelineError(f"{where}: hcrl {phase.command} takes no --seed, so it cannot be learned")
-        if phase.stdout is not None and phase.stdout not in phase.outputs:
-            raise PipelineError(f"{where}: its stdout file {phase.stdout!r} must be among its outputs")
-        for arg in phase.args:
-            if arg.startswith("--") and arg.split("=")[0] not in flags[phase.command]:
-                raise PipelineError(f"{where}: hcrl {phase.command} has no flag {arg}")
-        earlier = {p.name: p for p in phases}
-        for arg in phase.args:
-            for name in _REFERENCE.findall(arg):
-                if name == "out":
-                    continue
-                if name not in earlier:
-                    raise PipelineError(f"{where}: {arg!r} names {name!r}, which is no earlier phase")
-                ref = earlier[name]
-                suffix = arg.split("{" + name + "}", 1)[1]
-                if not suffix.startswith("/") or suffix[1:] not in ref.outputs:
-                    raise PipelineError(f"{where}: {arg!r}: {name!r} declares the outputs {list(ref.outputs)}")
-                if ref.replicas > 1 and not arg.startswith("{"):
-                    raise PipelineError(f"{where}: {arg!r}: a phase with replicas can only be named as a whole "
-                                        "argument (it stands for one file per replica)")
-                if ref.per_seed and not phase.per_seed:
-                    raise PipelineError(f"{where}: runs once for all seeds, so it cannot use {name!r} (per seed)")
+        _check_phase(where, phase, phases, flags)
+        _check_references(where, phase, {p.name: p for p in phases})
         phases.append(phase)
     if not phases:
         raise PipelineError(f"{path}: declares no [[phase]]")
-    pipeline = Pipeline(path, tuple(phases), (), {})
+    return phases, flags
+
+
+def _check_phase(where: str, phase: Phase, earlier: list[Phase], flags: dict[str, dict[str, bool]]) -> None:
+    """Its name, replicas, seed, stdout and flags; `flags` caches each command's accepted_flags."""
+    if not _NAME.match(phase.name) or phase.name == "out":
+        raise PipelineError(f"{where}: a phase name is lower-case snake_case (and not 'out')")
+    if any(p.name == phase.name for p in earlier):
+        raise PipelineError(f"{where}: declared twice")
+    if phase.command not in flags:
+        try:
+            flags[phase.command] = accepted_flags(phase.command)
+        except PipelineError as e:
+            raise PipelineError(f"{where}: {e}") from None
+    if phase.replicas < 1:
+        raise PipelineError(f"{where}: replicas must be >= 1, got {phase.replicas}")
+    if phase.learned and "--seed" in phase.args:
+        raise PipelineError(f"{where}: a learned phase gets its --seed from the pipeline; drop it from args")
+    if phase.learned and "--seed" not in flags[phase.command]:
+        raise PipelineError(f"{where}: hcrl {phase.command} takes no --seed, so it cannot be learned")
+    if phase.stdout is not None and phase.stdout not in phase.outputs:
+        raise PipelineError(f"{where}: its stdout file {phase.stdout!r} must be among its outputs")
+    for arg in phase.args:
+        if arg.startswith("--") and arg.split("=")[0] not in flags[phase.command]:
+            raise PipelineError(f"{where}: hcrl {phase.command} has no flag {arg}")
+
+
+def _check_references(where: str, phase: Phase, earlier: dict[str, Phase]) -> None:
+    """Each {name} in its arguments is a declared output of an earlier phase that the phase can use."""
+    for arg in phase.args:
+        for name in _REFERENCE.findall(arg):
+            if name == "out":
+                continue
+            if name not in earlier:
+                raise PipelineError(f"{where}: {arg!r} names {name!r}, which is no earlier phase")
+            ref = earlier[name]
+            suffix = arg.split("{" + name + "}", 1)[1]
+            if not suffix.startswith("/") or suffix[1:] not in ref.outputs:
+                raise PipelineError(f"{where}: {arg!r}: {name!r} declares the outputs {list(ref.outputs)}")
+            if ref.replicas > 1 and not arg.startswith("{"):
+                raise PipelineError(f"{where}: {arg!r}: a phase with replicas can only be named as a whole "
+                                    "argument (it stands for one file per replica)")
+            if ref.per_seed and not phase.per_seed:
+                raise PipelineError(f"{where}: runs once for all seeds, so it cannot use {name!r} (per seed)")
+
+
+def _read_ship(path: Path, tables: list[dict], pipeline: Pipeline) -> list[ShipEntry]:
+    """The [[ship]] entries, each one declared output of one run, their subtask controllers shipped too."""
     ship = []
-    for i, table in enumerate(data.get("ship", [])):
+    for i, table in enumerate(tables):
         where = f"{path}: ship entry {table.get('file', f'#{i + 1}')!r}"
         _check_keys(where, table, _SHIP_KEYS)
         if "file" not in table or "from" not in table:
@@ -185,14 +207,20 @@ def load_pipeline(path: str | Path = DEFAULT_PIPELINE) -> Pipeline:
     for s in ship:
         if s.subtask is not None and s.subtask not in shipped:
             raise PipelineError(f"{path}: ship entry {s.file!r}: its subtask {s.subtask!r} is not shipped")
+    return ship
+
+
+def _read_scales(path: Path, tables: dict, pipeline: Pipeline,
+                 flags: dict[str, dict[str, bool]]) -> dict[str, dict[str, dict]]:
+    """The [scale.*] overrides, each flag one that its phases take, a switch set to true or false."""
     scales = {}
-    for scale, overrides in data.get("scale", {}).items():
+    for scale, overrides in tables.items():
         scales[scale] = {}
         for target, values in overrides.items():
             where = f"{path}: [scale.{scale}.{target}]"
             if not isinstance(values, dict):
                 raise PipelineError(f"{where}: expected a table of flag = value")
-            targets = [p for p in phases if target == "all" or (target == "learned" and p.learned)] \
+            targets = [p for p in pipeline.phases if target == "all" or (target == "learned" and p.learned)] \
                 if target in GROUPS else [pipeline.phase(target)]
             for flag, value in values.items():
                 takes = [flags[p.command].get("--" + flag) for p in targets]
@@ -203,7 +231,7 @@ def load_pipeline(path: str | Path = DEFAULT_PIPELINE) -> Pipeline:
                     kind = "a value" if any(takes) else "true or false (a switch)"
                     raise PipelineError(f"{where}: --{flag} takes {kind}, got {value!r}")
             scales[scale][target] = dict(values)
-    return Pipeline(path, tuple(phases), tuple(ship), scales)
+    return scales
 
 
 def _override(args: list[str], flag: str, value) -> list[str]:
