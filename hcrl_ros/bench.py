@@ -173,6 +173,21 @@ def measure_reference_render(split: str, images: int, seed: int = 0) -> dict:
     return {"split": split, "images": images, "frames_per_s": images / elapsed, "seconds": round(elapsed, 4)}
 
 
+# What the results of both world benchmarks say about how the world was stepped, and how and where it was timed.
+_WORLD_STEPPING = {
+    "actions": "uniformly random",
+    "resets": "included (finished episodes reset inside step from the world's pool of generated episodes)",
+}
+
+
+def _timing_conditions() -> dict:
+    return {
+        "timing": f"best of {REPEATS} slices per cell (median also given)",
+        "threads": {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
+        "numpy": np.__version__, "python": platform.python_version(), "machine": platform.machine(),
+    }
+
+
 def bench_world3d(args: argparse.Namespace) -> dict:
     batches = [int(b) for b in str(args.batch_sizes or "256").split(",")]
     splits = [s.strip() for s in str(args.splits).split(",")]
@@ -190,13 +205,10 @@ def bench_world3d(args: argparse.Namespace) -> dict:
             rows.append(r)
     at_target = [r for r in rows if r["batch"] >= 256]
     result = {
-        "benchmark": "world", "world": "3d", "actions": "uniformly random",
-        "resets": "included (finished episodes reset inside step from the world's pool of generated episodes)",
+        "benchmark": "world", "world": "3d", **_WORLD_STEPPING,
         "image": "3x64x64 RGB uint8, fast renderer (per-pose ray classes)",
         "baselines": "the reference ray caster on 16 states of the split, and the 2D world at the same B, same run",
-        "timing": f"best of {REPEATS} slices per cell (median also given)",
-        "threads": {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
-        "numpy": np.__version__, "python": platform.python_version(), "machine": platform.machine(),
+        **_timing_conditions(),
         "target_frames_per_s": TARGET_FRAMES_PER_S_3D,
         "meets_target": {f"{r['split']}@{r['batch']}": r["frames_per_s"] >= TARGET_FRAMES_PER_S_3D for r in at_target}
         or None,
@@ -239,12 +251,9 @@ def bench_world(args: argparse.Namespace) -> dict:
     result = {
         "benchmark": "world",
         "world": world,
-        "actions": "uniformly random",
-        "resets": "included (finished episodes reset inside step from the world's pool of generated episodes)",
+        **_WORLD_STEPPING,
         "baseline": "16 separate BatchedWorld(1) objects stepped in a Python loop, same run",
-        "timing": f"best of {REPEATS} slices per cell (median also given)",
-        "threads": {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
-        "numpy": np.__version__, "python": platform.python_version(), "machine": platform.machine(),
+        **_timing_conditions(),
         "target_steps_per_s_at_1024": TARGET_STEPS_PER_S,
         "meets_target": {r["split"]: r["steps_per_s"] >= TARGET_STEPS_PER_S for r in at_target} or None,
         "python_loop": loops,
