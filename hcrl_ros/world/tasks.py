@@ -49,32 +49,45 @@ class Instruction:
         return self.text
 
 
-def parse_instruction(text: str) -> Instruction:
-    """'Pick up all milk' -> Instruction(pick_up_all, milk). Case and extra spaces are ignored."""
+def split_instruction(text: str, heads: tuple[str, ...], noun: str, known) -> tuple[int, str]:
+    """(index of the head in `heads`, e.g. 'Pick up all', that `text` starts with; the one word after it, one of
+    `known` `noun`s): the two parts of an instruction of either world. Case and extra spaces are ignored."""
     words = text.lower().replace("_", " ").split()
     if not words:
         raise ValueError("empty instruction")
-    for kind in sorted(range(NUM_KINDS), key=lambda k: -len(KIND_TEXT[k].split())):
-        head = KIND_TEXT[kind].lower().split()
+    # the longest heads first: "Pick up all X" is not "Pick up" with the object "all X"
+    for i in sorted(range(len(heads)), key=lambda k: -len(heads[k].split())):
+        head = heads[i].lower().split()
         if words[: len(head)] == head:
             rest = words[len(head):]
             if len(rest) != 1:
                 raise ValueError(
-                    f"instruction {text!r}: expected one object after {KIND_TEXT[kind]!r}, got {' '.join(rest)!r}")
-            if rest[0] not in OBJECT_ID:
-                raise ValueError(f"instruction {text!r}: unknown object {rest[0]!r} (known: {', '.join(OBJECTS)})")
-            return Instruction(kind, OBJECT_ID[rest[0]])
+                    f"instruction {text!r}: expected one {noun} after {heads[i]!r}, got {' '.join(rest)!r}")
+            if rest[0] not in known:
+                raise ValueError(f"instruction {text!r}: unknown {noun} {rest[0]!r} (known: {', '.join(known)})")
+            return i, rest[0]
     raise ValueError(f"instruction {text!r}: unknown verb {words[0]!r} "
-                     f"(expected one of: {', '.join(KIND_TEXT)})")
+                     f"(expected one of: {', '.join(heads)})")
 
 
-def parse_instruction_list(text: str) -> list[Instruction]:
-    """Instructions separated by ';' or newlines, e.g. 'Visit cow; Pick up all milk'."""
+def split_instruction_list(text: str) -> list[str]:
+    """The instructions of a list, separated by ';' or newlines."""
     parts = [p.strip() for p in text.replace("\n", ";").split(";")]
     parts = [p for p in parts if p]
     if not parts:
         raise ValueError("empty instruction list")
-    return [parse_instruction(p) for p in parts]
+    return parts
+
+
+def parse_instruction(text: str) -> Instruction:
+    """'Pick up all milk' -> Instruction(pick_up_all, milk). Case and extra spaces are ignored."""
+    kind, obj = split_instruction(text, KIND_TEXT, "object", OBJECTS)
+    return Instruction(kind, OBJECT_ID[obj])
+
+
+def parse_instruction_list(text: str) -> list[Instruction]:
+    """Instructions separated by ';' or newlines, e.g. 'Visit cow; Pick up all milk'."""
+    return [parse_instruction(p) for p in split_instruction_list(text)]
 
 
 # ---------------------------------------------------------------- Table 6: subtasks

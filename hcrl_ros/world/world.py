@@ -86,6 +86,17 @@ def check_action_batch(actions, num_envs: int, num_actions: int) -> np.ndarray:
     return a.astype(np.int64, copy=False)
 
 
+def start_episode_counters(world, rows: np.ndarray, ep) -> None:
+    """What a batched world (2D or 3D) sets for each of `rows` starting an episode of `ep`: its instruction
+    list, none of it done, no step taken, no return yet, the row's next episode id."""
+    world.instructions[rows] = ep.instructions
+    world.num_instructions[rows] = ep.num_instructions
+    world.current_instruction[rows] = 0
+    world.steps[rows] = 0
+    world.episode_return[rows] = 0.0
+    world.episode_id[rows] += 1
+
+
 @dataclass(frozen=True)
 class WorldConfig:
     """What episodes look like. Exactly one task source: `instructions` (a fixed list), `subtasks`
@@ -277,13 +288,8 @@ class BatchedWorld:
         self.block[rows] = ep.block
         self.water[rows] = ep.water
         self.agent[rows] = ep.agent
-        self.instructions[rows] = ep.instructions
-        self.num_instructions[rows] = ep.num_instructions
         self.map_size[rows] = ep.map_size
-        self.current_instruction[rows] = 0
-        self.steps[rows] = 0
-        self.episode_return[rows] = 0.0
-        self.episode_id[rows] += 1
+        start_episode_counters(self, rows, ep)
         one_hot = ep.objects[:, None] == _OBJECT_IDS  # [k, 15, G, G]
         self.counts[rows] = one_hot.sum((2, 3))
         enemy = np.argwhere(ep.objects == ENEMY)  # [k, 3] (row in ep, r, c); at most one per row

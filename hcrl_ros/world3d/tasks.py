@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..world.objects import NUM_VERBS, VERBS
+from ..world.tasks import split_instruction, split_instruction_list
 from .blocks import COLOUR_ID, COLOURS, TARGET_COLOURS
 
 VERB_TEXT: tuple[str, ...] = ("Visit", "Pick up", "Transform")
@@ -49,29 +50,13 @@ class Instruction3D:
 
 def parse_instruction(text: str) -> Instruction3D:
     """'Pick up red' -> Instruction3D(pick_up, red). Case and extra spaces are ignored."""
-    words = text.lower().replace("_", " ").split()
-    if not words:
-        raise ValueError("empty instruction")
-    for verb, head in enumerate(VERB_TEXT):
-        head = head.lower().split()
-        if words[: len(head)] == head:
-            rest = words[len(head):]
-            if len(rest) != 1:
-                raise ValueError(f"instruction {text!r}: expected one colour after {VERB_TEXT[verb]!r}, "
-                                 f"got {' '.join(rest)!r}")
-            targets = [COLOURS[c] for c in TARGET_COLOURS]
-            if rest[0] not in targets:
-                raise ValueError(f"instruction {text!r}: unknown colour {rest[0]!r} (known: {', '.join(targets)})")
-            return Instruction3D(verb, COLOUR_ID[rest[0]])
-    raise ValueError(f"instruction {text!r}: unknown verb {words[0]!r} (expected one of: {', '.join(VERB_TEXT)})")
+    verb, colour = split_instruction(text, VERB_TEXT, "colour", [COLOURS[c] for c in TARGET_COLOURS])
+    return Instruction3D(verb, COLOUR_ID[colour])
 
 
 def parse_instruction_list(text: str) -> list[Instruction3D]:
     """Instructions separated by ';' or newlines, e.g. 'Visit red; Transform blue'."""
-    parts = [p.strip() for p in text.replace("\n", ";").split(";") if p.strip()]
-    if not parts:
-        raise ValueError("empty instruction list")
-    return [parse_instruction(p) for p in parts]
+    return [parse_instruction(p) for p in split_instruction_list(text)]
 
 
 ALL_INSTRUCTIONS: tuple[Instruction3D, ...] = tuple(

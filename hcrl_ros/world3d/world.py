@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..world.world import StepInfo, check_action_batch, load_rows
+from ..world.world import StepInfo, check_action_batch, load_rows, start_episode_counters
 from . import generation
 from .blocks import (
     BLACK, EMPTY, ENEMY_TRANSFORM_REWARD, FIRST_BLOCK, GREEN, GREEN_APPEAR_PROB, GREEN_LIFETIME, GRID_SIZE,
@@ -216,12 +216,7 @@ class BatchedWorld3D:
         self.agent[rows] = ep.agent
         self.yaw[rows] = ep.yaw
         self.pitch[rows] = 0
-        self.instructions[rows] = ep.instructions
-        self.num_instructions[rows] = ep.num_instructions
-        self.current_instruction[rows] = 0
-        self.steps[rows] = 0
-        self.episode_return[rows] = 0.0
-        self.episode_id[rows] += 1
+        start_episode_counters(self, rows, ep)
         green = np.argwhere(ep.cells == FIRST_BLOCK + GREEN)  # (row in ep, r, c); at most one per row
         self.green_age[rows] = -1
         self.green_age[rows[green[:, 0]]] = 0
