@@ -97,6 +97,35 @@ def start_episode_counters(world, rows: np.ndarray, ep) -> None:
     world.episode_id[rows] += 1
 
 
+class EpisodePool:
+    """Episodes generated `size` at a time and handed out in order: what a world's resets draw from (a block at
+    a time is what makes resetting a few rows cheap)."""
+
+    def __init__(self, size: int, concatenate):
+        self.size = size
+        self._concatenate = concatenate
+        self._episodes = None
+        self._next = 0
+
+    def draw(self, k: int, generate):
+        """The next `k` episodes; `generate(size)` makes more when the pool runs out (the world's method: the
+        pool holds no reference back to its world)."""
+        parts = []
+        while k:
+            if self._episodes is None or self._next >= len(self._episodes):
+                self._episodes = generate(self.size)
+                self._next = 0
+            take = min(k, len(self._episodes) - self._next)
+            parts.append(self._episodes.take(slice(self._next, self._next + take)))
+            self._next += take
+            k -= take
+        return parts[0] if len(parts) == 1 else self._concatenate(parts)
+
+
+def _concatenate_episodes(parts: list[generation.Episodes]) -> generation.Episodes:
+    return generation.Episodes(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in vars(parts[0])})
+
+
 @dataclass(frozen=True)
 class WorldConfig:
     """What episodes look like. Exactly one task source: `instructions` (a fixed list), `subtasks`
@@ -205,9 +234,7 @@ class BatchedWorld:
         self.config = config
         self.rng = np.random.default_rng(seed)
         self.max_steps = config.step_limit
-        self._pool_size = pool_size or max(64, min(4 * B, 8192))
-        self._pool: generation.Episodes | None = None
-        self._pool_next = 0
+        self._pool = EpisodePool(pool_size or max(64, min(4 * B, 8192)), _concatenate_episodes)
         self.obs = np.zeros((B, NUM_CHANNELS, G, G), dtype=np.uint8)
         self._terminal_obs = np.zeros_like(self.obs)
         self.objects = np.full((B, G, G), -1, dtype=np.int8)
@@ -235,25 +262,14 @@ class BatchedWorld:
         self._counts_flat = self.counts.reshape(-1)
 
     # ------------------------------------------------------------------ episodes
-    def _draw(self, k: int) -> generation.Episodes:
-        parts, need = [], k
-        while need:
-            if self._pool is None or self._pool_next >= len(self._pool):
-                c = self.config
-                split = None if (c.subtasks is not None or c.instructions is not None) else get_split(c.split)
-                self._pool = generation.generate(
-                    self.rng, self._pool_size, split=split, lengths=c.lengths, subtasks=c.subtask_array,
-                    fixed_list=c.instructions, map_sizes=c.map_sizes, block_density=c.block_density,
-                    water_density=c.water_density, object_density=c.object_density,
-                    max_per_type=c.max_objects_per_type, slots=c.list_slots)
-                self._pool_next = 0
-            take = min(need, len(self._pool) - self._pool_next)
-            parts.append(self._pool.take(slice(self._pool_next, self._pool_next + take)))
-            self._pool_next += take
-            need -= take
-        if len(parts) == 1:
-            return parts[0]
-        return generation.Episodes(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in vars(parts[0])})
+    def _generate(self, n: int) -> generation.Episodes:
+        c = self.config
+        split = None if (c.subtasks is not None or c.instructions is not None) else get_split(c.split)
+        return generation.generate(
+            self.rng, n, split=split, lengths=c.lengths, subtasks=c.subtask_array,
+            fixed_list=c.instructions, map_sizes=c.map_sizes, block_density=c.block_density,
+            water_density=c.water_density, object_density=c.object_density,
+            max_per_type=c.max_objects_per_type, slots=c.list_slots)
 
     def reset(self) -> np.ndarray:
         """Start a fresh episode in every row; returns the observation buffer [B, 18, G, G] uint8."""
@@ -283,7 +299,7 @@ class BatchedWorld:
         return self.obs
 
     def _reset_rows(self, rows: np.ndarray, ep: generation.Episodes | None = None):
-        ep = self._draw(len(rows)) if ep is None else ep
+        ep = self._pool.draw(len(rows), self._generate) if ep is None else ep
         self.objects[rows] = ep.objects
         self.block[rows] = ep.block
         self.water[rows] = ep.water

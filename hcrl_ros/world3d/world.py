@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..world.world import StepInfo, check_action_batch, load_rows, start_episode_counters
+from ..world.world import EpisodePool, StepInfo, check_action_batch, load_rows, start_episode_counters
 from . import generation
 from .blocks import (
     BLACK, EMPTY, ENEMY_TRANSFORM_REWARD, FIRST_BLOCK, GREEN, GREEN_APPEAR_PROB, GREEN_LIFETIME, GRID_SIZE,
@@ -154,9 +154,7 @@ class BatchedWorld3D:
         self.rng = np.random.default_rng(seed)
         self.max_steps = config.step_limit
         self.renderer = renderer or BatchRenderer()
-        self._pool_size = pool_size or max(64, min(4 * B, 8192))
-        self._pool: generation.Episodes3D | None = None
-        self._pool_next = 0
+        self._pool = EpisodePool(pool_size or max(64, min(4 * B, 8192)), generation.Episodes3D.concatenate)
         self.cells = np.zeros((B, G, G), dtype=np.int8)
         self.agent = np.zeros((B, 2), dtype=np.int64)
         self.yaw = np.zeros(B, dtype=np.int64)
@@ -180,21 +178,12 @@ class BatchedWorld3D:
             [(i.verb, i.colour) for i in config.instructions], dtype=np.int64)
 
     # ------------------------------------------------------------------ episodes
-    def _draw(self, k: int) -> generation.Episodes3D:
-        parts = []
-        while k:
-            if self._pool is None or self._pool_next >= len(self._pool):
-                c = self.config
-                self._pool = generation.generate(
-                    self.rng, self._pool_size, split=get_split(c.split), lengths=c.lengths, fixed_list=self._fixed,
-                    wall_density=c.wall_density, block_density=c.block_density,
-                    max_blocks_per_colour=c.max_blocks_per_colour)
-                self._pool_next = 0
-            take = min(k, len(self._pool) - self._pool_next)
-            parts.append(self._pool.take(slice(self._pool_next, self._pool_next + take)))
-            self._pool_next += take
-            k -= take
-        return parts[0] if len(parts) == 1 else generation.Episodes3D.concatenate(parts)
+    def _generate(self, n: int) -> generation.Episodes3D:
+        c = self.config
+        return generation.generate(
+            self.rng, n, split=get_split(c.split), lengths=c.lengths, fixed_list=self._fixed,
+            wall_density=c.wall_density, block_density=c.block_density,
+            max_blocks_per_colour=c.max_blocks_per_colour)
 
     def reset(self) -> np.ndarray:
         """Start a fresh episode in every row; returns the observation buffer [B, 3, 64, 64] uint8."""
@@ -211,7 +200,7 @@ class BatchedWorld3D:
         return self.obs
 
     def _reset_rows(self, rows: np.ndarray, ep: generation.Episodes3D | None = None):
-        ep = self._draw(len(rows)) if ep is None else ep
+        ep = self._pool.draw(len(rows), self._generate) if ep is None else ep
         self.cells[rows] = ep.cells
         self.agent[rows] = ep.agent
         self.yaw[rows] = ep.yaw
