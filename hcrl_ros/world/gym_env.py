@@ -140,11 +140,7 @@ class InstructionGridEnv(gym.Env):
             self._final = None
         self._ended = bool(done[0])
         out = self._texts(texts, n, current_instruction)
-        out.update(success=bool(info.success[0]), timeout=bool(info.timeout[0]), steps=int(info.steps[0]),
-                   episode_return=float(info.episode_return[0]),
-                   instructions_completed=int(info.instructions_completed[0]),
-                   num_instructions=int(info.num_instructions[0]), visited=int(info.visited[0]),
-                   picked=int(info.picked[0]), transformed=int(info.transformed[0]), episode_id=episode_id)
+        out.update(info.scalars(0), episode_id=episode_id)
         obs = self._observation(grid, table, n, current_instruction)
         return obs, float(reward[0]), bool(info.success[0]), bool(info.timeout[0]), out
 

@@ -214,6 +214,14 @@ class StepInfo:
     def subtask_done(self, verb: np.ndarray, obj: np.ndarray) -> np.ndarray:
         return subtask_done(verb, obj, self.visited, self.picked, self.transformed)
 
+    def scalars(self, row: int) -> dict[str, bool | int | float]:
+        """The facts of episode `row` as Python scalars (a Gymnasium env's `info`), the observation left out."""
+        return dict(success=bool(self.success[row]), timeout=bool(self.timeout[row]), steps=int(self.steps[row]),
+                    episode_return=float(self.episode_return[row]),
+                    instructions_completed=int(self.instructions_completed[row]),
+                    num_instructions=int(self.num_instructions[row]), visited=int(self.visited[row]),
+                    picked=int(self.picked[row]), transformed=int(self.transformed[row]))
+
 
 def subtask_done(verb, obj, visited, picked, transformed) -> np.ndarray:
     """bool [B]: did the last step accomplish subtask (verb, obj)? This is the termination oracle. [interact, X]

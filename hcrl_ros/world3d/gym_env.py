@@ -97,10 +97,7 @@ class InstructionBlocks3DEnv(gym.Env):
         image = info.terminal_observation[0] if done[0] else w.obs[0]
         self._ended = bool(done[0])
         out = self._texts(table, n, current)
-        out.update(success=bool(info.success[0]), timeout=bool(info.timeout[0]), steps=int(info.steps[0]),
-                   episode_return=float(info.episode_return[0]), instructions_completed=current,
-                   num_instructions=int(info.num_instructions[0]), visited=int(info.visited[0]),
-                   picked=int(info.picked[0]), transformed=int(info.transformed[0]), episode_id=episode_id)
+        out.update(info.scalars(0), episode_id=episode_id)
         return (self._observation(image, table, n, current), float(reward[0]), bool(info.success[0]),
                 bool(info.timeout[0]), out)
 
