@@ -211,6 +211,18 @@ def read_trajectories(path: Path) -> dict[int, dict]:
     return out
 
 
+def make_log_dir(given: str | None, prefix: str) -> Path:
+    """The --log-dir given (made if need be), or a new temporary directory whose name starts with `prefix`."""
+    log_dir = Path(given) if given else Path(tempfile.mkdtemp(prefix=prefix))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    return log_dir
+
+
+def holds_files(directory: Path) -> bool:
+    """Whether `directory` exists and is not empty (a bag directory never takes a second recording)."""
+    return directory.exists() and any(directory.iterdir())
+
+
 def _summary_line(d: dict) -> str:
     if d["aborted"]:
         state = f"ABORTED ({d['abort_reason']})"
@@ -364,10 +376,9 @@ def main(args) -> int:
         print(f"hcrl run: {error}", file=sys.stderr)
         return 2
     namespace = "/" + args.namespace.strip("/")
-    log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="hcrl-run-"))
-    log_dir.mkdir(parents=True, exist_ok=True)
+    log_dir = make_log_dir(args.log_dir, "hcrl-run-")
     bag = Path(args.bag).resolve() if args.bag else None
-    if bag and bag.exists() and any(bag.iterdir()):
+    if bag and holds_files(bag):
         print(f"hcrl run: bag directory {bag} exists and is not empty", file=sys.stderr)
         return 2
 

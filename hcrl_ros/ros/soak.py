@@ -34,13 +34,14 @@ import hashlib
 import json
 import signal
 import sys
-import tempfile
 import time
 from collections import Counter, defaultdict
 from pathlib import Path
 from types import SimpleNamespace
 
-from hcrl_ros.ros.run import STOP_TIMEOUT, Monitor, NodeProcess, keep_discovery_local, node_command, stop_system
+from hcrl_ros.ros.run import (
+    STOP_TIMEOUT, Monitor, NodeProcess, holds_files, keep_discovery_local, make_log_dir, node_command, stop_system,
+)
 
 KILL_ORDER = ("env", "meta_controller", "subtask_controller", "recorder")
 MODULES = {"env": "env_node", "meta_controller": "meta_controller_node",
@@ -345,10 +346,9 @@ def main(args) -> int:
         print(f"hcrl soak: {error}", file=sys.stderr)
         return 2
     namespace = "/" + args.namespace.strip("/")
-    log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="hcrl-soak-"))
-    log_dir.mkdir(parents=True, exist_ok=True)
+    log_dir = make_log_dir(args.log_dir, "hcrl-soak-")
     bag_root = Path(args.bag).resolve() if args.bag else log_dir / "bags"
-    if bag_root.exists() and any(bag_root.iterdir()):
+    if holds_files(bag_root):
         print(f"hcrl soak: bag directory {bag_root} exists and is not empty", file=sys.stderr)
         return 2
     bag_root.mkdir(parents=True, exist_ok=True)
