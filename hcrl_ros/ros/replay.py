@@ -149,6 +149,7 @@ class _Outlet:
 
 def _create_outlets(node, chosen: dict, old_ns: str | None, namespace: str | None, fast: bool, window: int,
                     log) -> dict[str, _Outlet]:
+    """A publisher for each chosen topic, under its name in `namespace`, with the QoS adapted from the offers."""
     from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
     from hcrl_ros.ros import qos as Q
