@@ -86,6 +86,46 @@ def check_action_batch(actions, num_envs: int, num_actions: int) -> np.ndarray:
     return a.astype(np.int64, copy=False)
 
 
+def start_episode_counters(world, rows: np.ndarray, ep) -> None:
+    """What a batched world (2D or 3D) sets for each of `rows` starting an episode of `ep`: its instruction
+    list, none of it done, no step taken, no return yet, the row's next episode id."""
+    world.instructions[rows] = ep.instructions
+    world.num_instructions[rows] = ep.num_instructions
+    world.current_instruction[rows] = 0
+    world.steps[rows] = 0
+    world.episode_return[rows] = 0.0
+    world.episode_id[rows] += 1
+
+
+class EpisodePool:
+    """Episodes generated `size` at a time and handed out in order: what a world's resets draw from (a block at
+    a time is what makes resetting a few rows cheap)."""
+
+    def __init__(self, size: int, concatenate):
+        self.size = size
+        self._concatenate = concatenate
+        self._episodes = None
+        self._next = 0
+
+    def draw(self, k: int, generate):
+        """The next `k` episodes; `generate(size)` makes more when the pool runs out (the world's method: the
+        pool holds no reference back to its world)."""
+        parts = []
+        while k:
+            if self._episodes is None or self._next >= len(self._episodes):
+                self._episodes = generate(self.size)
+                self._next = 0
+            take = min(k, len(self._episodes) - self._next)
+            parts.append(self._episodes.take(slice(self._next, self._next + take)))
+            self._next += take
+            k -= take
+        return parts[0] if len(parts) == 1 else self._concatenate(parts)
+
+
+def _concatenate_episodes(parts: list[generation.Episodes]) -> generation.Episodes:
+    return generation.Episodes(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in vars(parts[0])})
+
+
 @dataclass(frozen=True)
 class WorldConfig:
     """What episodes look like. Exactly one task source: `instructions` (a fixed list), `subtasks`
@@ -174,6 +214,14 @@ class StepInfo:
     def subtask_done(self, verb: np.ndarray, obj: np.ndarray) -> np.ndarray:
         return subtask_done(verb, obj, self.visited, self.picked, self.transformed)
 
+    def scalars(self, row: int) -> dict[str, bool | int | float]:
+        """The facts of episode `row` as Python scalars (a Gymnasium env's `info`), the observation left out."""
+        return dict(success=bool(self.success[row]), timeout=bool(self.timeout[row]), steps=int(self.steps[row]),
+                    episode_return=float(self.episode_return[row]),
+                    instructions_completed=int(self.instructions_completed[row]),
+                    num_instructions=int(self.num_instructions[row]), visited=int(self.visited[row]),
+                    picked=int(self.picked[row]), transformed=int(self.transformed[row]))
+
 
 def subtask_done(verb, obj, visited, picked, transformed) -> np.ndarray:
     """bool [B]: did the last step accomplish subtask (verb, obj)? This is the termination oracle. [interact, X]
@@ -194,9 +242,7 @@ class BatchedWorld:
         self.config = config
         self.rng = np.random.default_rng(seed)
         self.max_steps = config.step_limit
-        self._pool_size = pool_size or max(64, min(4 * B, 8192))
-        self._pool: generation.Episodes | None = None
-        self._pool_next = 0
+        self._pool = EpisodePool(pool_size or max(64, min(4 * B, 8192)), _concatenate_episodes)
         self.obs = np.zeros((B, NUM_CHANNELS, G, G), dtype=np.uint8)
         self._terminal_obs = np.zeros_like(self.obs)
         self.objects = np.full((B, G, G), -1, dtype=np.int8)
@@ -224,25 +270,14 @@ class BatchedWorld:
         self._counts_flat = self.counts.reshape(-1)
 
     # ------------------------------------------------------------------ episodes
-    def _draw(self, k: int) -> generation.Episodes:
-        parts, need = [], k
-        while need:
-            if self._pool is None or self._pool_next >= len(self._pool):
-                c = self.config
-                split = None if (c.subtasks is not None or c.instructions is not None) else get_split(c.split)
-                self._pool = generation.generate(
-                    self.rng, self._pool_size, split=split, lengths=c.lengths, subtasks=c.subtask_array,
-                    fixed_list=c.instructions, map_sizes=c.map_sizes, block_density=c.block_density,
-                    water_density=c.water_density, object_density=c.object_density,
-                    max_per_type=c.max_objects_per_type, slots=c.list_slots)
-                self._pool_next = 0
-            take = min(need, len(self._pool) - self._pool_next)
-            parts.append(self._pool.take(slice(self._pool_next, self._pool_next + take)))
-            self._pool_next += take
-            need -= take
-        if len(parts) == 1:
-            return parts[0]
-        return generation.Episodes(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in vars(parts[0])})
+    def _generate(self, n: int) -> generation.Episodes:
+        c = self.config
+        split = None if (c.subtasks is not None or c.instructions is not None) else get_split(c.split)
+        return generation.generate(
+            self.rng, n, split=split, lengths=c.lengths, subtasks=c.subtask_array,
+            fixed_list=c.instructions, map_sizes=c.map_sizes, block_density=c.block_density,
+            water_density=c.water_density, object_density=c.object_density,
+            max_per_type=c.max_objects_per_type, slots=c.list_slots)
 
     def reset(self) -> np.ndarray:
         """Start a fresh episode in every row; returns the observation buffer [B, 18, G, G] uint8."""
@@ -272,18 +307,13 @@ class BatchedWorld:
         return self.obs
 
     def _reset_rows(self, rows: np.ndarray, ep: generation.Episodes | None = None):
-        ep = self._draw(len(rows)) if ep is None else ep
+        ep = self._pool.draw(len(rows), self._generate) if ep is None else ep
         self.objects[rows] = ep.objects
         self.block[rows] = ep.block
         self.water[rows] = ep.water
         self.agent[rows] = ep.agent
-        self.instructions[rows] = ep.instructions
-        self.num_instructions[rows] = ep.num_instructions
         self.map_size[rows] = ep.map_size
-        self.current_instruction[rows] = 0
-        self.steps[rows] = 0
-        self.episode_return[rows] = 0.0
-        self.episode_id[rows] += 1
+        start_episode_counters(self, rows, ep)
         one_hot = ep.objects[:, None] == _OBJECT_IDS  # [k, 15, G, G]
         self.counts[rows] = one_hot.sum((2, 3))
         enemy = np.argwhere(ep.objects == ENEMY)  # [k, 3] (row in ep, r, c); at most one per row
