@@ -109,6 +109,44 @@ class AcceptedGoal:
 class EnvNode(RoundNode):
     def __init__(self, **kwargs):
         super().__init__("env", **kwargs)
+        instructions = self._declare_parameters()
+        self._traj_actions: list[int] = []
+        self._traj_rewards: list[float] = []
+        try:
+            config = self._config(instructions)
+        except ValueError as err:
+            raise ValueError(f"env: bad parameters: {err}") from None
+        world = (self.adapter.new_world(config, self.seed) if self.batch == 1
+                 else self.adapter.new_world(config, self.seed, batch=self.batch))
+        world.reset()
+        self.run_id = P.new_run_id()
+        self.core = EnvRounds(world, self.adapter, run_id=self.run_id, first_episode=self.first_episode,
+                              max_episodes=self.max_episodes, announce=self.announce_list, ignored=self.reject)
+        self._pending_config: WorldConfig | None = None
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._make_endpoints()
+
+        self.deadline = 0.0
+        self._resend_at = float("inf")
+        self.phase = "waiting_peers"  # -> running -> (waiting_peers after an abort) ... -> done
+        self._wait_since = time.monotonic()
+        self._wait_logged = False
+        self._published_at = 0.0
+        self._obs_msg = M.ObservationBatch() if self.batch > 1 else M.Observation()
+        # a batch's Observation elements, filled again each round (a message's construction costs more than its filling)
+        self._row_msgs = [self._new_observation() for _ in range(self.batch)] if self.batch > 1 else []
+        self._obs_msg.world = self.world_name
+        self.get_logger().info(
+            f"env ready: split={self.split} seed={self.seed} episodes={self.max_episodes or 'unlimited'} "
+            f"batch={self.batch} "
+            f"world={self.world_name} step_limit={self.world.max_steps} "
+            f"instructions={'; '.join(map(str, config.instructions)) if config.instructions else '(drawn)'}; "
+            f"run_id={self.run_id}; waiting for {self.min_subscribers} observation subscribers, an action and a "
+            f"subtask publisher")
+
+    def _declare_parameters(self) -> str:
+        """Declare the node's parameters (each with its default, range and meaning); the `instructions` one's
+        value."""
         self.world_name = declare(self, "world", "original", "original or forgiving: the 2D grid world (forgiving: "
                                   "missing targets are placed again); 3d: the 3D block world (docs/design.md §8)",
                                   choices=WORLDS)
@@ -157,21 +195,13 @@ class EnvNode(RoundNode):
         if self.batch > 1 and (self.adapter.camera or self.trajectory_log):
             raise ValueError(f"env: batch {self.batch} > 1 runs the 2D worlds only, without trajectory_log "
                              f"(world={self.world_name!r}, trajectory_log={self.trajectory_log!r})")
-        self._traj_actions: list[int] = []
-        self._traj_rewards: list[float] = []
-        try:
-            config = self._config(instructions)
-        except ValueError as err:
-            raise ValueError(f"env: bad parameters: {err}") from None
-        world = (self.adapter.new_world(config, self.seed) if self.batch == 1
-                 else self.adapter.new_world(config, self.seed, batch=self.batch))
-        world.reset()
-        self.run_id = P.new_run_id()
-        self.core = EnvRounds(world, self.adapter, run_id=self.run_id, first_episode=self.first_episode,
-                              max_episodes=self.max_episodes, announce=self.announce_list, ignored=self.reject)
-        self._pending_config: WorldConfig | None = None
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.image_rate = declare(self, "image_rate", 10.0, "most view/image pictures per second (0: off; no view "
+                                  "at batch > 1)", minimum=0.0)
+        return instructions
 
+    def _make_endpoints(self) -> None:
+        """The publishers and subscriptions of the protocol the `batch` parameter picks, the camera, the view
+        and the execute_instructions action server."""
         self.instructions_pub = self.create_publisher(M.InstructionList, INSTRUCTIONS_TOPIC,
                                                       LATCHED_QOS if self.batch == 1 else latched_qos(self.batch))
         self.summary_pub = self.create_publisher(M.EpisodeSummary, EPISODE_SUMMARY_TOPIC, SUMMARY_QOS)
@@ -192,28 +222,8 @@ class EnvNode(RoundNode):
         self._subtask_topic = self.resolve_topic_name(SUBTASK_TOPIC if self.batch == 1 else SUBTASK_BATCH_TOPIC)
         self._termination_topic = self.resolve_topic_name(TERMINATION_TOPIC if self.batch == 1
                                                           else TERMINATION_BATCH_TOPIC)
-        image_rate = declare(self, "image_rate", 10.0, "most view/image pictures per second (0: off; no view "
-                             "at batch > 1)", minimum=0.0)
-        self.view = (ViewPublisher(self, image_rate, self.adapter.draw) if image_rate > 0 and self.batch == 1
-                     else None)
-
-        self.deadline = 0.0
-        self._resend_at = float("inf")
-        self.phase = "waiting_peers"  # -> running -> (waiting_peers after an abort) ... -> done
-        self._wait_since = time.monotonic()
-        self._wait_logged = False
-        self._published_at = 0.0
-        self._obs_msg = M.ObservationBatch() if self.batch > 1 else M.Observation()
-        # a batch's Observation elements, filled again each round (a message's construction costs more than its filling)
-        self._row_msgs = [self._new_observation() for _ in range(self.batch)] if self.batch > 1 else []
-        self._obs_msg.world = self.world_name
-        self.get_logger().info(
-            f"env ready: split={self.split} seed={self.seed} episodes={self.max_episodes or 'unlimited'} "
-            f"batch={self.batch} "
-            f"world={self.world_name} step_limit={self.world.max_steps} "
-            f"instructions={'; '.join(map(str, config.instructions)) if config.instructions else '(drawn)'}; "
-            f"run_id={self.run_id}; waiting for {self.min_subscribers} observation subscribers, an action and a "
-            f"subtask publisher")
+        self.view = (ViewPublisher(self, self.image_rate, self.adapter.draw)
+                     if self.image_rate > 0 and self.batch == 1 else None)
 
     # ------------------------------------------------------------------ parameters
     def _config(self, instructions: str, max_steps: int = 0) -> WorldConfig:

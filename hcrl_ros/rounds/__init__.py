@@ -7,6 +7,7 @@ subtask g_t, the subtask controller with the action a_t. Every piece here works 
 (hcrl_ros/ros/) declare parameters, make endpoints, convert messages and call these; tests drive them in-process.
 
     keys.py      how a message's (episode, step) stands to the round a party is in; the ignored-message counts
+    env.py       the env's rounds: the rows of one world (one, or B batched), their episodes, infos and summaries
     episodes.py  the episodes a controller follows (one, or a batched env's many), joined and closed
     meta.py      the meta controller's rounds: instruction lists bound to episodes, terminations, decisions
     subtask.py   the subtask controller's rounds: terminations, subtasks, actions

@@ -266,6 +266,68 @@ def episode_quota(episodes: int, rows: int) -> np.ndarray:
     return quota
 
 
+def _ready_agent(agent, world: BatchedWorld, agent_seed: int, checkpoint, agent_name, agent_options):
+    """(agent, its name, its paper row) for evaluate's `agent` (a registered name, an agent, or a factory), on
+    `world`, which it resets."""
+    if isinstance(agent, str):
+        name = agent_name or agent
+        paper_row = agent_spec(agent).paper_row
+        world.reset()
+        return make_agent(agent, world, agent_seed, checkpoint, **(agent_options or {})), name, paper_row
+    name = agent_name or getattr(agent, "name", type(agent).__name__)
+    paper_row = paper_results.AGENT_ROWS.get(name)
+    world.reset()
+    if not isinstance(agent, Agent) and callable(agent):
+        agent = agent(world, agent_seed)
+    return agent, name, paper_row
+
+
+class _Tally:
+    """An evaluation's per-episode figures, filled as episodes end: row k's `quota[k]` episodes in order, at
+    `offset[k]` on, and the running counts of the episode each row is in."""
+
+    def __init__(self, episodes: int, quota: np.ndarray):
+        B = len(quota)
+        self.quota, self.offset = quota, np.concatenate([[0], np.cumsum(quota)[:-1]])
+        self.count = np.zeros(B, dtype=np.int64)
+        self.returns = np.zeros(episodes)
+        self.successes = np.zeros(episodes, dtype=bool)
+        self.steps, self.completed, self.num, self.water, self.enemies, self.blocked = (
+            np.zeros(episodes, dtype=np.int64) for _ in range(6))
+        self.row_water, self.row_enemies, self.row_blocked = (np.zeros(B, dtype=np.int64) for _ in range(3))
+
+    def running(self) -> bool:
+        return bool((self.count < self.quota).any())
+
+    def before_step(self, obs: np.ndarray, actions, rows: np.ndarray) -> None:
+        move = np.asarray(actions, dtype=np.int64) - FIRST_MOVE        # [B] the four moves are 0-3
+        is_move = (move >= 0) & (move < 4)
+        self.row_blocked += is_move & blocked_moves(obs)[rows, np.where(is_move, move, 0)]  # a wasted step
+
+    def after_step(self, reward, done, info) -> tuple[np.ndarray | None, int]:
+        """(the rows whose episode ended, or None; how many ended episodes were within their row's quota)."""
+        # the step's reward less its other parts is the water penalty's (docs/design.md §3)
+        enemy = info.transformed == ENEMY
+        rest = reward - STEP_PENALTY - ENEMY_TRANSFORM_REWARD * enemy - LIST_DONE_REWARD * (done & info.success)
+        self.row_water += np.rint(rest / WATER_PENALTY).astype(np.int64)
+        self.row_enemies += enemy
+        if not done.any():
+            return None, 0
+        ended = np.flatnonzero(done)
+        d = ended[self.count[ended] < self.quota[ended]]
+        slot = self.offset[d] + self.count[d]
+        self.water[slot], self.enemies[slot], self.blocked[slot] = self.row_water[d], self.row_enemies[d], \
+            self.row_blocked[d]
+        self.row_water[ended] = self.row_enemies[ended] = self.row_blocked[ended] = 0
+        self.returns[slot] = info.episode_return[d]
+        self.successes[slot] = info.success[d]
+        self.steps[slot] = info.steps[d]
+        self.completed[slot] = info.instructions_completed[d]
+        self.num[slot] = info.num_instructions[d]
+        self.count[d] += 1
+        return ended, len(d)
+
+
 def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", episodes: int = 1000, seed: int = 0,
              *, forgiving: bool = False, num_instructions: int | Sequence[int] | None = None,
              max_batch: int = DEFAULT_MAX_BATCH, config: WorldConfig | None = None, checkpoint: str | None = None,
@@ -290,63 +352,24 @@ def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", ep
 
     B = min(episodes, max_batch)
     world = BatchedWorld(B, config, seed=world_seed)
-    paper_row = None
-    if isinstance(agent, str):
-        name = agent_name or agent
-        paper_row = agent_spec(agent).paper_row
-        world.reset()
-        agent = make_agent(agent, world, agent_seed, checkpoint, **(agent_options or {}))
-    else:
-        name = agent_name or getattr(agent, "name", type(agent).__name__)
-        paper_row = paper_results.AGENT_ROWS.get(name)
-        world.reset()
-        if not isinstance(agent, Agent) and callable(agent):
-            agent = agent(world, agent_seed)
+    agent, name, paper_row = _ready_agent(agent, world, agent_seed, checkpoint, agent_name, agent_options)
     rows = np.arange(B)
     reset_agent(agent, rows)
 
-    quota = episode_quota(episodes, B)
-    offset = np.concatenate([[0], np.cumsum(quota)[:-1]])
-    count = np.zeros(B, dtype=np.int64)
-    returns = np.zeros(episodes)
-    successes = np.zeros(episodes, dtype=bool)
-    steps = np.zeros(episodes, dtype=np.int64)
-    completed = np.zeros(episodes, dtype=np.int64)
-    num = np.zeros(episodes, dtype=np.int64)
-    water, enemies, blocked = (np.zeros(episodes, dtype=np.int64) for _ in range(3))
-    row_water, row_enemies, row_blocked = (np.zeros(B, dtype=np.int64) for _ in range(3))
-
+    tally = _Tally(episodes, episode_quota(episodes, B))
     bar = _Progress(episodes, f"eval {name} {split} ({world_name})", progress)
     start = time.perf_counter()
     calls = 0
     try:
-        while (count < quota).any():
+        while tally.running():
             actions = agent.act(world)
-            move = np.asarray(actions, dtype=np.int64) - FIRST_MOVE        # [B] the four moves are 0-3
-            is_move = (move >= 0) & (move < 4)
-            row_blocked += is_move & blocked_moves(world.obs)[rows, np.where(is_move, move, 0)]  # a wasted step
+            tally.before_step(world.obs, actions, rows)
             _, reward, done, info = world.step(actions)
             calls += 1
-            # the step's reward less its other parts is the water penalty's (docs/design.md §3)
-            enemy = info.transformed == ENEMY
-            rest = reward - STEP_PENALTY - ENEMY_TRANSFORM_REWARD * enemy - LIST_DONE_REWARD * (done & info.success)
-            row_water += np.rint(rest / WATER_PENALTY).astype(np.int64)
-            row_enemies += enemy
-            if not done.any():
-                continue
-            ended = np.flatnonzero(done)
-            d = ended[count[ended] < quota[ended]]
-            slot = offset[d] + count[d]
-            water[slot], enemies[slot], blocked[slot] = row_water[d], row_enemies[d], row_blocked[d]
-            row_water[ended] = row_enemies[ended] = row_blocked[ended] = 0
-            returns[slot] = info.episode_return[d]
-            successes[slot] = info.success[d]
-            steps[slot] = info.steps[d]
-            completed[slot] = info.instructions_completed[d]
-            num[slot] = info.num_instructions[d]
-            count[d] += 1
-            bar.update(len(d))
-            reset_agent(agent, ended)
+            ended, recorded = tally.after_step(reward, done, info)
+            if ended is not None:
+                bar.update(recorded)
+                reset_agent(agent, ended)
     finally:
         bar.close()
     wall = time.perf_counter() - start
@@ -358,8 +381,9 @@ def evaluate(agent: Agent | str | Callable[..., Agent], split: str = "test1", ep
             paper = paper_results.table2(paper_row, world_name, split)
     return EvalResult(agent=name, split=split, world=world_name, episodes=episodes, seed=seed, batch_size=B,
                       num_instructions=lengths, max_steps=world.max_steps, wall_s=wall, env_steps=calls * B,
-                      returns=returns, successes=successes, episode_steps=steps, completed=completed, lengths=num,
-                      water_steps=water, enemies_transformed=enemies, blocked_steps=blocked, paper=paper,
+                      returns=tally.returns, successes=tally.successes, episode_steps=tally.steps,
+                      completed=tally.completed, lengths=tally.num, water_steps=tally.water,
+                      enemies_transformed=tally.enemies, blocked_steps=tally.blocked, paper=paper,
                       paper_row=paper_row)
 
 
