@@ -412,10 +412,9 @@ def test_env_node_refuses_a_malformed_instruction_list_and_keeps_serving(ros_con
     assert list(lists[1].texts) == ["Transform pig", "Visit cow"]
 
 
-def test_subtask_controller_ignores_crafted_messages(ros_context, make_node, harness):
-    from hcrl_ros.ros.subtask_controller_node import SubtaskControllerNode
-
-    node = SubtaskControllerNode(context=ros_context, namespace=NS, parameter_overrides=_overrides(status_period=0.0))
+def _subtask_rig(node, make_node, harness):
+    """A subtask controller node between a fake env and a fake meta controller, matched: (harness, observation
+    and subtask publishers, terminations and actions received)."""
     h = harness(node)
     env, meta = h.add(make_node("fake_env", namespace=NS)), h.add(make_node("fake_meta", namespace=NS))
     terms, actions = [], []
@@ -426,6 +425,50 @@ def test_subtask_controller_ignores_crafted_messages(ros_context, make_node, har
     assert wait_until(lambda: obs_pub.get_subscription_count() and sub_pub.get_subscription_count()
                       and node.action_pub.get_subscription_count() and node.termination_pub.get_subscription_count(),
                       10)
+    return h, obs_pub, sub_pub, terms, actions
+
+
+def test_a_subtask_controller_restarted_between_its_two_answers_does_not_contradict_its_predecessor(
+        ros_context, make_node, harness):
+    """The first controller answers step 1's termination (visit pig in force) and stops before its action (it
+    is no longer spun: killed, as far as its peers can tell). Its successor hears the env's re-sent step-1
+    observation and the meta controller's re-sent subtask: it says nothing on that round (it cannot know the
+    subtask in force), then answers the next episode from its first step."""
+    from hcrl_ros.ros.subtask_controller_node import SubtaskControllerNode
+
+    world = BatchedWorld(1, WorldConfig(instructions=(Instruction(0, 2), Instruction(2, 0))), 2)
+    world.reset()
+    first = SubtaskControllerNode(context=ros_context, namespace=NS, parameter_overrides=_overrides(status_period=0.0))
+    h, obs_pub, sub_pub, terms, actions = _subtask_rig(first, make_node, harness)
+    obs_pub.publish(_obs_msg(world, 0, 0))
+    assert h.spin_until(lambda: len(terms) == 1)
+    sub_pub.publish(C.subtask_msg(0, 0, P.SubtaskDecision(0, 2)))  # visit pig
+    assert h.spin_until(lambda: len(actions) == 1)
+    world.step(np.array([actions[0].action]))
+    obs_pub.publish(_obs_msg(world, 0, 1))
+    assert h.spin_until(lambda: len(terms) == 2) and (terms[1].step, terms[1].in_force) == (1, True)
+    h.executor.remove_node(first)  # killed before its action of step 1
+
+    successor = SubtaskControllerNode(context=ros_context, namespace=NS,
+                                      parameter_overrides=_overrides(status_period=0.0))
+    h2, obs_pub2, sub_pub2, terms2, actions2 = _subtask_rig(successor, make_node, harness)
+    obs_pub2.publish(_obs_msg(world, 0, 1))  # the env's re-send
+    sub_pub2.publish(C.subtask_msg(0, 1, P.SubtaskDecision(0, 2)))  # the meta controller's re-send
+    h2.spin_for(0.5)
+    assert terms2 == [] and actions2 == [], "the successor answered its predecessor's round"
+    world.reset()
+    obs_pub2.publish(_obs_msg(world, 1, 0))  # the env aborted episode 0: the next one is answered
+    assert h2.spin_until(lambda: len(terms2) == 1) and (terms2[0].episode, terms2[0].in_force) == (1, False)
+    sub_pub2.publish(C.subtask_msg(1, 0, P.SubtaskDecision(0, 2)))
+    assert h2.spin_until(lambda: len(actions2) == 1) and actions2[0].episode == 1
+    assert successor.reject.total() == 0
+
+
+def test_subtask_controller_ignores_crafted_messages(ros_context, make_node, harness):
+    from hcrl_ros.ros.subtask_controller_node import SubtaskControllerNode
+
+    node = SubtaskControllerNode(context=ros_context, namespace=NS, parameter_overrides=_overrides(status_period=0.0))
+    h, obs_pub, sub_pub, terms, actions = _subtask_rig(node, make_node, harness)
     world = BatchedWorld(1, WorldConfig(split="train"), 2)
     world.reset()
     obs_pub.publish(_obs_msg(world, 4, 0))

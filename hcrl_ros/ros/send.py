@@ -15,9 +15,10 @@ rclpy is imported only when the command runs (`hcrl --help` stays light).
 from __future__ import annotations
 
 import os
-import signal
 import sys
 import time
+
+from hcrl_ros.processes import StopSignals
 
 SERVER_CHECK_PERIOD = 0.5  # seconds between checks that the action server is still there
 CANCEL_TIMEOUT = 10.0      # seconds to wait for a canceled goal's result
@@ -55,12 +56,7 @@ def main(args) -> int:
         return 2
     namespace = "/" + args.namespace.strip("/")
     server = resolve_topic(EXECUTE_INSTRUCTIONS_ACTION, namespace)
-    stop = {"signal": None}
-
-    def on_signal(signum, frame):
-        stop["signal"] = signum
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    stop = StopSignals().install()
     context = Context()
     rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
     node = Node(f"send_{os.getpid()}", namespace=namespace, context=context)
@@ -75,8 +71,7 @@ def main(args) -> int:
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        stop.restore()
 
 
 def send_goal_with_feedback(node, client, action, goal, on_feedback):
@@ -102,17 +97,17 @@ def send_goal_with_feedback(node, client, action, goal, on_feedback):
     return client.send_goal_async(goal, goal_uuid=goal_uuid), sub
 
 
-def _send(args, server: str, node, client, executor, stop: dict, action) -> int:
+def _send(args, server: str, node, client, executor, stop: StopSignals, action) -> int:
     from action_msgs.msg import GoalStatus
 
     from hcrl_ros.ros.qos import wait_until
 
-    if not wait_until(lambda: client.server_is_ready() or stop["signal"] is not None, args.server_timeout, 0.05):
+    if not wait_until(lambda: client.server_is_ready() or stop, args.server_timeout, 0.05):
         print(f"hcrl send: no action server {server} after {args.server_timeout:g} s (is the env node running "
               "in this namespace and ROS domain?)", file=sys.stderr)
         return 2
-    wait_until(lambda: stop["signal"] is not None, DISCOVERY_SETTLE, 0.05)  # DDS matches in its own threads
-    if stop["signal"] is not None:
+    wait_until(lambda: stop, DISCOVERY_SETTLE, 0.05)  # DDS matches in its own threads
+    if stop:
         return 130
     start = time.monotonic()
     last_step = {"step": -1}
@@ -138,15 +133,14 @@ def _send(args, server: str, node, client, executor, stop: dict, action) -> int:
     while not result.done():
         executor.spin_once(timeout_sec=0.05)
         now = time.monotonic()
-        if canceled_because is None and (stop["signal"] is not None
-                                          or (args.timeout and now - start > args.timeout)):
-            canceled_because = "interrupted" if stop["signal"] is not None else f"timed out after {args.timeout:g} s"
+        if canceled_because is None and (stop or (args.timeout and now - start > args.timeout)):
+            canceled_because = "interrupted" if stop else f"timed out after {args.timeout:g} s"
             print(f"hcrl send: {canceled_because}; canceling the goal", file=sys.stderr, flush=True)
             handle.cancel_goal_async()
             cancel_deadline = now + CANCEL_TIMEOUT
         if now > cancel_deadline:
             print(f"hcrl send: no result {CANCEL_TIMEOUT:g} s after the cancel request", file=sys.stderr)
-            return 130 if stop["signal"] is not None else 1
+            return 130 if stop else 1
         if now > next_check:
             next_check = now + SERVER_CHECK_PERIOD
             if not client.server_is_ready():

@@ -39,6 +39,7 @@ from collections import Counter, defaultdict
 from pathlib import Path
 from types import SimpleNamespace
 
+from hcrl_ros.processes import StopSignals
 from hcrl_ros.ros.run import (
     STOP_TIMEOUT, Monitor, NodeProcess, holds_files, keep_discovery_local, make_log_dir, node_command, stop_system,
 )
@@ -266,13 +267,13 @@ def _node_params(args, first_segment: Path) -> dict[str, dict]:
 
 
 def _run_with_kills(monitor: Monitor, procs: dict, params: dict, kills: list, windows: list[dict],
-                    segments: list[Path], log_dir: Path, namespace: str, args, stop: dict, start: float,
+                    segments: list[Path], log_dir: Path, namespace: str, args, stop: StopSignals, start: float,
                     say) -> str | None:
     """Spin the monitor until the last episode's summary or a signal, killing and restarting a node at each
     of `kills` (taken off the list as they are done; their windows appended to `windows`); returns why the run
     failed (None: it did not)."""
     next_report = time.time() + 30
-    while args.episodes - 1 not in monitor.summaries and stop["signal"] is None:
+    while args.episodes - 1 not in monitor.summaries and not stop:
         monitor.spin_once(0.05)
         # a kill waits for the last one's window to be over (with the next window's lead): windows that
         # overlap would share the episodes they hit (a fast machine: ~12 episodes/s, restarts of 2-4 s)
@@ -290,7 +291,7 @@ def _run_with_kills(monitor: Monitor, procs: dict, params: dict, kills: list, wi
         if time.time() > next_report:
             next_report += 30
             say(f"{len(monitor.summaries)}/{args.episodes} summaries, {time.time() - start:.0f} s")
-    if kills and stop["signal"] is None:
+    if kills and not stop:
         return (f"the run ended before the kill of {', '.join(n for _, n in kills)} (each waits for the "
                 f"last one's window to be over): more --episodes")
     return None
@@ -358,9 +359,7 @@ def main(args) -> int:
         if not args.json or args.progress:
             print(f"hcrl soak: {text}", file=sys.stderr, flush=True)
 
-    stop = {"signal": None}
-    previous = {sig: signal.signal(sig, lambda signum, frame: stop.update(signal=signum))
-                for sig in (signal.SIGINT, signal.SIGTERM)}
+    stop = StopSignals().install()
     keep_discovery_local()
     monitor = Monitor(namespace)
     params = _node_params(args, segments[0])
@@ -384,8 +383,7 @@ def main(args) -> int:
         monitor.drain()
         received = dict(monitor.received_at)
         monitor.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        stop.restore()
     run_seconds = time.time() - start
 
     spans = _episode_spans(received, start, args.episodes)
@@ -400,7 +398,7 @@ def main(args) -> int:
                          for k, v in w.items()} for w in windows[:-1]],
               "served_after_env_restart": served_after_env_restart, "bags": [str(s) for s in segments],
               "repaired": repaired, "log_dir": str(log_dir), "exit_codes": codes, "error": failure}
-    ok = (failure is None and stop["signal"] is None and not figures["lost"] and not figures["duplicated"]
+    ok = (failure is None and not stop and not figures["lost"] and not figures["duplicated"]
           and not figures["aborted_without_kill"] and (restarted_env is None or served_after_env_restart > 0))
     if args.json:
         print(json.dumps(result))
@@ -408,7 +406,7 @@ def main(args) -> int:
         _print_report(result, figures, run_seconds, log_dir)
     if failure:
         print(f"hcrl soak: {failure}", file=sys.stderr)
-    if stop["signal"] is not None:
+    if stop:
         return 130
     return 0 if ok else 1
 
