@@ -171,6 +171,8 @@ def test_early_terminations_are_bounded_and_dropped_when_their_round_passes(worl
     for step in range(1, KEEP_EARLY + 3):  # at most one is the next round; the others are out of order
         core.on_terminations([termination(0, step)], "termination")
     assert len(core.early) == 1 and core.ignored.counts["termination.out_of_order"] == KEEP_EARLY + 1
+    core.on_terminations([termination(5, 0)], "termination")  # an episode that cannot start next: counted
+    assert core.ignored.counts["termination.out_of_order"] == KEEP_EARLY + 2
     core.on_terminations([termination(1, 0)], "termination")  # the next episode's first: kept too
     # episode 1 starts without episode 0's step 1 (the env aborted episode 0): its early termination is stale
     reply = core.on_observations([seen(world, 1, 0, the_list(1).digest)], "observation")

@@ -53,6 +53,7 @@ class Followed:
         self.run_id: str | None = None
         self.run_changes = 0   # times the observations' run id changed (an env restarted)
         self.max_episode = -1  # the highest episode seen in this run (the env numbers them in order)
+        self.widest = 0        # the most episodes followed at once (the env's batch)
         self._free: list[int] = []
         self._slots = 0
 
@@ -70,6 +71,7 @@ class Followed:
         episode = self.by_number[number] = self.make(number, slot)
         episode.joined_late = step > 0
         self.max_episode = max(self.max_episode, number)
+        self.widest = max(self.widest, len(self.by_number))
         return episode
 
     def close(self, number: int) -> None:
@@ -155,10 +157,10 @@ class EarlyAnswers:
     """Answers that came before the observation of their round (topics are not ordered: a termination before
     the meta controller's s_t, a subtask before the subtask controller's), kept by key for that round: at most
     `per_episode` for each episode in flight; one whose round passes (its episode went on or ended) is dropped
-    as stale."""
+    as stale. `rows`: the largest env batch expected (its first round's episodes may be answered early too)."""
 
-    def __init__(self, followed: Followed, ignored: Ignored, per_episode: int):
-        self.followed, self.ignored, self.per_episode = followed, ignored, per_episode
+    def __init__(self, followed: Followed, ignored: Ignored, per_episode: int, rows: int = 1):
+        self.followed, self.ignored, self.per_episode, self.rows = followed, ignored, per_episode, rows
         self.kept: dict[Key, Any] = {}
 
     def __contains__(self, key: Key) -> bool:
@@ -174,11 +176,14 @@ class EarlyAnswers:
         self.kept.clear()
 
     def is_early(self, key: Key) -> bool:
-        """Whether `key` is the round right after its episode's current one, or step 0 of a later episode."""
-        episode = self.followed.get(key[0])
+        """Whether `key` is the round right after its episode's current one, or step 0 of an episode that may
+        start next (the env numbers episodes as they start, at most one a row: `rows` of the largest batch
+        expected, or seen)."""
+        episode, followed = self.followed.get(key[0]), self.followed
         if episode is not None:
             return is_next_round(key, episode.current)
-        return key[1] == 0 and key[0] > self.followed.max_episode
+        rows = max(self.rows, followed.widest)
+        return key[1] == 0 and followed.max_episode < key[0] <= followed.max_episode + rows
 
     def keep(self, key: Key, value, topic: str) -> None:
         if key in self.kept:

@@ -127,7 +127,7 @@ class MetaRounds:
         self.answer_early = answer_early and not self.policy.uses_termination
         self.followed = Followed(ignored, MetaEpisode, self._on_new_run, logger.info)
         self.candidates = ListCandidates(KEEP_LISTS * max_batch)
-        self.early = EarlyAnswers(self.followed, ignored, KEEP_EARLY)  # terminations before their round
+        self.early = EarlyAnswers(self.followed, ignored, KEEP_EARLY, max_batch)  # terminations before their round
         self.round_answers: list[Answer] = []        # answers since the last accepted observations (re-sent)
         self.decide_time = LatencyStats()            # per decision pass
         self.episodes = self.rounds = 0
