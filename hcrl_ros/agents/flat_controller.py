@@ -31,6 +31,7 @@ from hcrl_ros.world.tasks import MAX_INSTRUCTIONS
 
 from .config import ConvTrunkConfig
 from .meta_controller import InstructionMemory, baseline_slots, shift_pointer
+from .placement import draw
 from .subtask_controller import PredictedConvTrunk, stack_observations
 
 
@@ -86,7 +87,7 @@ class FlatController(InstructionMemory, PredictedConvTrunk):
 
     def initial_state(self, memory: torch.Tensor) -> FlatState:
         """Pointer on the first instruction, r_{-1} = that instruction. memory [B, L, D]."""
-        pointer = torch.zeros(memory.shape[0], memory.shape[1])
+        pointer = torch.zeros(memory.shape[0], memory.shape[1], device=memory.device)
         pointer[:, 0] = 1.0
         return FlatState(pointer, memory[:, 0].clone())
 
@@ -100,6 +101,7 @@ class FlatController(InstructionMemory, PredictedConvTrunk):
         """(h [B, 256], shift_logits [B, 3]) from the last two observations and r_{t-1}."""
         cfg = self.config
         x = stack_observations(obs_pair, cfg.in_channels, channels_last=True)      # [B, 36, G, G]
+        x = x.to(state.retrieved.device)
         z = self.instruction_mlp(state.retrieved)                                   # [B, 256]
         h = self._trunk(x, z, cfg)                                                  # [B, 256]
         return h, self.shift_head(h)
@@ -136,11 +138,11 @@ class FlatController(InstructionMemory, PredictedConvTrunk):
         elif greedy:
             shift_index = shift_logits.argmax(-1)
         else:
-            shift_index = torch.multinomial(shift_logits.softmax(-1), 1, generator=generator).squeeze(1)
+            shift_index = draw(shift_logits.softmax(-1), generator)
         pointer, read, action_logits, value = self.read_and_act(h, state, shift_index, memory, mask)
         # Actions are sampled even when `greedy` (as the subtask controller's): argmax actions of a policy
         # unsure between two moves can oscillate for ever.
-        action = torch.multinomial(action_logits.softmax(-1), 1, generator=generator).squeeze(1)
+        action = draw(action_logits.softmax(-1), generator)
         out = FlatOutput(shift_logits, action_logits, value, pointer, read)
         return out, shift_index, action, FlatState(pointer.detach(), read.detach())
 
@@ -172,12 +174,12 @@ class FlatAgent:
 
     @torch.no_grad()
     def act(self, world=None) -> np.ndarray:
-        obs = self.world.obs
+        obs, device = self.world.obs, self.memory.device
         _, self.last_shift, action, self.state = self.model.decide(
-            (torch.from_numpy(self.prev_obs), torch.from_numpy(obs)), self.state, self.memory, self.mask,
-            greedy=self.greedy, generator=self.generator)
+            (torch.from_numpy(self.prev_obs).to(device), torch.from_numpy(obs).to(device)), self.state, self.memory,
+            self.mask, greedy=self.greedy, generator=self.generator)
         self.prev_obs = obs.copy()
-        return action.numpy()
+        return action.cpu().numpy()
 
     def render_text(self, row: int) -> list[str]:
         slot = int(self.state.pointer[row].argmax())

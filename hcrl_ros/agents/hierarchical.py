@@ -25,6 +25,7 @@ from hcrl_ros.world.experts import near_optimal_subtasks
 from hcrl_ros.world.objects import OBJECTS, VERBS
 
 from .meta_controller import MetaController, MetaDecision, MetaOutput, MetaState
+from .placement import device_of, draw
 from .subtask_controller import SubtaskController, SubtaskOutput
 
 
@@ -74,7 +75,7 @@ def subtask_action_logits(subtask: SubtaskController, obs_pair, before: SubtaskO
 def sample_action(logits: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
     """a_t ~ pi [B]. Always sampled, as in the subtask controller's training: argmax actions of a policy that
     is unsure between two moves can oscillate forever (seen: 43% vs 92% success)."""
-    return torch.multinomial(logits.softmax(-1), 1, generator=generator).squeeze(1)
+    return draw(logits.softmax(-1), generator)
 
 
 def hierarchical_step(meta: MetaController, subtask: SubtaskController, prev_obs, obs, state: MetaState, memory,
@@ -116,6 +117,7 @@ class HierarchicalAgent:
         self.meta, self.subtask, self.greedy = meta.eval(), subtask.eval(), greedy
         self.world = world
         self.generator = torch.Generator().manual_seed(seed)
+        self.device = device_of(meta)
         self.state = meta.initial_state(world.num_envs, world.instructions.shape[1])
         self.prev_obs = world.obs.copy()
         with torch.no_grad():
@@ -133,12 +135,13 @@ class HierarchicalAgent:
 
     @torch.no_grad()
     def act(self, world=None) -> np.ndarray:
-        obs = self.world.obs
-        self.last = hierarchical_step(self.meta, self.subtask, torch.from_numpy(self.prev_obs), torch.from_numpy(obs),
-                                      self.state, self.memory, self.mask, greedy=self.greedy, generator=self.generator)
+        obs, device = self.world.obs, self.device
+        self.last = hierarchical_step(self.meta, self.subtask, torch.from_numpy(self.prev_obs).to(device),
+                                      torch.from_numpy(obs).to(device), self.state, self.memory, self.mask,
+                                      greedy=self.greedy, generator=self.generator)
         self.state = self.last.state
         self.prev_obs = obs.copy()
-        return self.last.action.numpy()
+        return self.last.action.cpu().numpy()
 
     def render_text(self, row: int) -> list[str]:
         """The last step's communication for a rendering: subtask, pointer, update decision, termination."""
@@ -169,9 +172,9 @@ class ScriptedMetaAgent:
 
     @torch.no_grad()
     def act(self, world=None) -> np.ndarray:
-        w = self.world
+        w, device = self.world, device_of(self.subtask)
         verb, target = near_optimal_subtasks(w)
-        logits = self.subtask((torch.from_numpy(self.prev_obs), torch.from_numpy(w.obs)),
+        logits = self.subtask((torch.from_numpy(self.prev_obs).to(device), torch.from_numpy(w.obs).to(device)),
                               torch.from_numpy(verb), torch.from_numpy(target)).logits.float()
         self.prev_obs = w.obs.copy()
-        return sample_action(logits, self.generator).numpy()
+        return sample_action(logits, self.generator).cpu().numpy()

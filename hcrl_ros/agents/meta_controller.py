@@ -32,6 +32,7 @@ from hcrl_ros.world.tasks import ALL_INSTRUCTIONS, INSTRUCTION_KINDS, KIND_TEXT,
 
 from .config import _DictMixin
 from .layers import FactorizedPredictedLinear, PredictedConv2d
+from .placement import draw, draw_uniform
 
 UPDATE_SCHEMES = ("hard", "soft", "none")
 
@@ -151,15 +152,18 @@ class InstructionMemory(nn.Module):
     def encode_instructions(self, instructions: torch.Tensor, num_instructions: torch.Tensor):
         """Instruction memory from (kind, object) ids [B, L, 2] and list lengths [B] ->
         (memory [B, L, word_dim] bag-of-words sentence embeddings, mask [B, L] float: slot holds one)."""
-        instructions = torch.as_tensor(instructions, dtype=torch.long)
+        device = self.instruction_words.device
+        instructions = torch.as_tensor(instructions, dtype=torch.long, device=device)
         L = instructions.shape[1]
         words = self.instruction_words[instructions[..., 0], instructions[..., 1]]     # [B, L, MAX_WORDS]
         memory = self.word_embedding(words).sum(2)                                    # [B, L, D]
-        mask = (torch.arange(L)[None, :] < torch.as_tensor(num_instructions)[:, None]).float()
+        mask = (torch.arange(L, device=device)[None, :]
+                < torch.as_tensor(num_instructions, device=device)[:, None]).float()
         return memory * mask[..., None], mask
 
     def embed_sentence(self, text: str) -> torch.Tensor:
-        return self.word_embedding(torch.tensor(sentence_word_ids(text))).sum(0)
+        words = torch.tensor(sentence_word_ids(text), device=self.instruction_words.device)
+        return self.word_embedding(words).sum(0)
 
 
 class MetaController(InstructionMemory):
@@ -195,19 +199,22 @@ class MetaController(InstructionMemory):
     def initial_state(self, batch: int, slots: int | None = None) -> MetaState:
         """Pointer on the first of `slots` memory slots (the instruction memory's width; default
         config.max_instructions)."""
-        cfg = self.config
-        pointer = torch.zeros(batch, slots or cfg.max_instructions)
+        cfg, device = self.config, self.verb_embedding.device
+        pointer = torch.zeros(batch, slots or cfg.max_instructions, device=device)
         pointer[:, 0] = 1.0
-        return MetaState(pointer, torch.zeros(batch, cfg.word_dim), torch.zeros(batch, dtype=torch.long),
-                         torch.zeros(batch, dtype=torch.long), torch.zeros(batch, dtype=torch.bool))
+        return MetaState(pointer, torch.zeros(batch, cfg.word_dim, device=device),
+                         torch.zeros(batch, dtype=torch.long, device=device),
+                         torch.zeros(batch, dtype=torch.long, device=device),
+                         torch.zeros(batch, dtype=torch.bool, device=device))
 
     # ------------------------------------------------------------------ one step
     def context(self, obs, termination, state: MetaState):
         """h_t and the two decisions computed from it: (h [B, 256], update_probability [B], shift_logits [B, 3]).
         obs [B, 18, G, G]; termination b_t [B] (0/1)."""
-        x = torch.as_tensor(obs).float()
+        device = self.verb_embedding.device
+        x = torch.as_tensor(obs, device=device).float()
         prev_g = self.embed(state.verb, state.target) * state.started[:, None].float()
-        b = torch.as_tensor(termination).float()[:, None]
+        b = torch.as_tensor(termination, device=device).float()[:, None]
         joint = F.relu(self.joint(torch.cat([state.retrieved, prev_g, b], 1)))
         h = F.relu(self.conv1(x, joint))                                   # [B, 3, G, G]
         h = F.max_pool2d(h, self.config.pool).flatten(1)                   # [B, 75]
@@ -249,7 +256,7 @@ class MetaController(InstructionMemory):
         elif greedy:
             shift_index = shift_logits.argmax(-1)
         else:
-            shift_index = torch.multinomial(shift_dist, 1, generator=generator).squeeze(1)
+            shift_index = draw(shift_dist, generator)
         probs = shift_dist if scheme == "soft" else F.one_hot(shift_index, len(SHIFTS)).float()
         candidate, read, verb_logits, target_logits, value = self.read_and_choose(h, state, probs, memory, mask)
         out = MetaOutput(update_probability, shift_logits, verb_logits, target_logits, value, candidate)
@@ -257,16 +264,16 @@ class MetaController(InstructionMemory):
             update, verb, target = forced.update, forced.verb, forced.target
         else:
             if scheme == "none":
-                update = torch.ones(B, dtype=torch.bool)
+                update = torch.ones(B, dtype=torch.bool, device=update_probability.device)
             elif greedy:
                 update = update_probability >= 0.5
             else:
-                update = torch.rand(B, generator=generator) < update_probability
+                update = draw_uniform(B, generator, update_probability.device) < update_probability
             if greedy:
                 verb, target = verb_logits.argmax(-1), target_logits.argmax(-1)
             else:
-                verb = torch.multinomial(verb_logits.softmax(-1), 1, generator=generator).squeeze(1)
-                target = torch.multinomial(target_logits.softmax(-1), 1, generator=generator).squeeze(1)
+                verb = draw(verb_logits.softmax(-1), generator)
+                target = draw(target_logits.softmax(-1), generator)
         update = update | ~state.started
         if scheme == "soft":
             c = update_probability[:, None]
@@ -278,14 +285,15 @@ class MetaController(InstructionMemory):
             retrieved = u * read + (1 - u) * state.retrieved
         verb = torch.where(update, verb, state.verb)
         target = torch.where(update, target, state.target)
-        nxt = MetaState(pointer.detach(), retrieved.detach(), verb, target, torch.ones(B, dtype=torch.bool))
+        nxt = MetaState(pointer.detach(), retrieved.detach(), verb, target,
+                        torch.ones(B, dtype=torch.bool, device=update.device))
         return out, MetaDecision(update, shift_index, verb, target), nxt
 
     def reset_rows(self, state: MetaState, rows: torch.Tensor) -> MetaState:
         """Start new episodes in `rows` (bool [B] or indices)."""
         fresh = self.initial_state(len(state.verb), state.pointer.shape[1])
-        pick = torch.zeros(len(state.verb), dtype=torch.bool)
-        pick[rows] = True
+        pick = torch.zeros(len(state.verb), dtype=torch.bool, device=state.verb.device)
+        pick[torch.as_tensor(rows, device=pick.device)] = True
         return MetaState(*(torch.where(pick.view(-1, *([1] * (a.dim() - 1))), f, a) for a, f in zip(state, fresh)))
 
     @classmethod

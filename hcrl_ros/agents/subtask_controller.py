@@ -379,4 +379,4 @@ class TeacherBank(nn.Module):
             raise CheckpointError(f"{path}: teacher bank checkpoint has no 'subtasks' in extra")
         bank = cls(TeacherConfig.from_dict(ckpt.config), [tuple(s) for s in subtasks])
         ckpt.load_into(bank)
-        return bank
+        return bank.to(map_location) if isinstance(map_location, (str, torch.device)) else bank
