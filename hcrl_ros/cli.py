@@ -37,6 +37,26 @@ def _add_command_arguments(name: str, parser: argparse.ArgumentParser) -> None:
             "--precision", default="auto", choices=PRECISIONS,
             help="float precision of the networks (default auto: bf16 autocast only where the CPU runs "
                  "bf16 natively, else fp32; docs/design.md §6)")
+        _add_options(parser, "RunOptions", only=("device",))
+
+
+def _refused_device(args) -> str | None:
+    """Why the command's --device (with its --precision) cannot be used on this machine (one line), or None.
+    An inference command's device and precision are kept resolved in `args` (e.g. 'cuda:0' and 'fp32' for
+    auto: the bf16 autocast is the CPU's); a trainer resolves and prints its own. An evaluation of the experts
+    alone (no --checkpoint; `hcrl demo`) runs no network: its device is left alone, and torch unloaded."""
+    if getattr(args, "device", None) is None or args.command == "demo" or getattr(args, "checkpoint", "") is None:
+        return None
+    from hcrl_ros.device import resolve_device
+    from hcrl_ros.precision import resolve_precision
+    try:
+        device, _ = resolve_device(args.device)
+        precision = resolve_precision(args.precision, device.type)
+    except ValueError as err:
+        return str(err)
+    if args.command in INFERENCE_COMMANDS:
+        args.device, args.precision = str(device), precision
+    return None
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
@@ -79,6 +99,10 @@ def main(argv: list[str] | None = None) -> int:
     # default of one per core, `hcrl eval` ran 5.6x slower on a 2-core machine (spin-waiting threads).
     # Trainers set their own count (--threads); results do not depend on it.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    refused = _refused_device(args)
+    if refused:
+        print(f"hcrl {args.command}: {refused}", file=sys.stderr)
+        return 2
     module_name, _, function = COMMANDS[args.command][0].partition(":")
     run = getattr(importlib.import_module(module_name), function or "main")
     try:

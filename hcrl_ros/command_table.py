@@ -68,7 +68,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 # Commands that run trained networks without training them: `--precision`, the trainers' rule (auto: bf16 only
-# on a CPU with native bf16; hcrl_ros/precision.py), applied to the whole command.
+# on a CPU with native bf16; hcrl_ros/precision.py), applied to the whole command, and `--device`, where the
+# networks run (the trainers' RunOptions field; hcrl_ros/device.py).
 INFERENCE_COMMANDS = ("eval", "eval-subtask", "table1", "table4", "table2", "figure4", "diagnose-meta", "render",
                       "demo")
 

@@ -45,21 +45,30 @@ def native_bf16() -> bool:
     return bool(cpu_description()["native_bf16_flags"])
 
 
-def resolve_precision(choice: str) -> str:
-    """'fp32' or 'bf16' for a --precision value ('auto': bf16 only on a CPU with native bf16)."""
+def resolve_precision(choice: str, device_type: str = "cpu") -> str:
+    """'fp32' or 'bf16' for a --precision value ('auto': bf16 only on a CPU with native bf16) for networks on a
+    device of `device_type`. The bf16 autocast is the CPU's: networks elsewhere run fp32, and asking for bf16
+    there is a ValueError."""
     if choice not in PRECISIONS:
         raise ValueError(f"precision {choice!r}: expected one of {', '.join(PRECISIONS)}")
+    if device_type != "cpu":
+        if choice == "bf16":
+            raise ValueError(f"precision 'bf16' is the CPU's bf16 autocast; on {device_type} the networks run fp32 "
+                             "(--precision fp32 or auto)")
+        return "fp32"
     if choice == "auto":
         return "bf16" if native_bf16() else "fp32"
     return choice
 
 
-def describe_precision(choice: str) -> str:
-    """One line for a run's first status line: what runs and why, e.g.
+def describe_precision(choice: str, device_type: str = "cpu") -> str:
+    """One line for a run's first status lines: what runs and why, e.g.
     'precision fp32 (auto: AMD EPYC 7B13 has no native bf16)'."""
-    chosen, cpu = resolve_precision(choice), cpu_description()
+    chosen, cpu = resolve_precision(choice, device_type), cpu_description()
     if choice != "auto":
         return f"precision {chosen} (asked for)"
+    if device_type != "cpu":
+        return f"precision {chosen} (auto: the networks are on {device_type}, the bf16 autocast is the CPU's)"
     why = (f"has {'/'.join(cpu['native_bf16_flags'])}" if cpu["native_bf16_flags"] else "has no native bf16")
     return f"precision {chosen} (auto: {cpu['model']} {why})"
 

@@ -15,6 +15,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "hcrl_ros"
 ALLOWED = {
     "options": set(),  # the flag generator: dataclass fields -> argparse flags (standard library only)
     "precision": set(),  # --precision / the nodes' precision parameter (standard library; torch when it runs)
+    "device": set(),  # --device: where the networks run (standard library; torch when a device is resolved)
     "command_table": set(),  # the commands' names, code and help lines (no imports at all)
     "processes": set(),  # stop signals and children that die with their parent (standard library only)
     "world": set(),
@@ -23,12 +24,13 @@ ALLOWED = {
     "batches": set(),  # the batch messages' arrays (NumPy only)
     "agents": {"world", "protocol"},
     "bags": {"world", "protocol", "batches"},
-    "training": {"options", "precision", "world", "world3d", "protocol", "batches", "agents", "bags"},
+    "training": {"options", "precision", "device", "world", "world3d", "protocol", "batches", "agents", "bags"},
     # the round core: what the nodes do with a round, on the protocol dataclasses (no rclpy, no messages)
-    "rounds": {"precision", "world", "world3d", "protocol", "batches", "agents"},
+    "rounds": {"precision", "device", "world", "world3d", "protocol", "batches", "agents"},
     # the commands and reports over the trainers (`hcrl train-*`, the tables and figures, render, bench train)
-    "commands": {"options", "precision", "world", "world3d", "protocol", "batches", "agents", "bags", "training"},
-    "ros": {"options", "precision", "processes", "world", "world3d", "protocol", "batches", "agents", "bags",
+    "commands": {"options", "precision", "device", "world", "world3d", "protocol", "batches", "agents", "bags",
+                 "training"},
+    "ros": {"options", "precision", "device", "processes", "world", "world3d", "protocol", "batches", "agents", "bags",
             "training", "rounds"},
     # `hcrl reproduce` drives the commands as subprocesses (their flags through the command table); never the
     # nodes

@@ -594,6 +594,7 @@ def test_run_loop_keeps_its_cadence_the_best_score_and_resumes(tmp_path, capsys)
 
     @dataclass
     class Options:
+        device: str = "cpu"
         log: bool = True
         log_every: int = 2
         eval_every: int = 3

@@ -28,7 +28,8 @@ TARGET_RATIO = 0.8  # the goal: a trainer at >= 0.8 of its bare network's rate
 def _train(trainer: str, precision: str, batch: int, iterations: int, out: str) -> Path:
     """Run `trainer` for `iterations` iterations of `batch` rows each; returns its latest.pt."""
     from hcrl_ros.training.run_options import FlatRunOptions, MetaRunOptions, SubtaskRunOptions
-    quiet = dict(out_dir=out, precision=precision, log=False, eval_every=10**9, eval_episodes=4,
+    # On the CPU, as the bare network it is compared with (the precisions are the CPU's).
+    quiet = dict(out_dir=out, precision=precision, device="cpu", log=False, eval_every=10**9, eval_episodes=4,
                  checkpoint_every=10**9)
     if trainer.startswith("subtask"):
         from hcrl_ros.agents.config import SubtaskTrainingConfig

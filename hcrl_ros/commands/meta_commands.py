@@ -10,7 +10,7 @@ import numpy as np
 
 from hcrl_ros.options import from_args
 from hcrl_ros.training import paper_results
-from hcrl_ros.training.evaluation import evaluate, format_table
+from hcrl_ros.training.evaluation import evaluate, format_table, learned_agent_options
 from hcrl_ros.training.run_options import FlatRunOptions, MetaRunOptions
 
 SPLITS = ("train", "test1", "test2", "test3", "test4")
@@ -69,7 +69,7 @@ def table2(args) -> int:
                 agent = _agent_of(path) if path else name
                 res = evaluate(agent, split=split, episodes=args.episodes, seed=args.seed,
                                forgiving=world == "forgiving", checkpoint=path, agent_name=name,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, agent_options=learned_agent_options(agent, args))
                 if path:  # NAME is the Table 2 row, e.g. "Hierarchical-TA-Analogy (hard)" or "Flat"
                     res.paper = paper_results.table2(name, world, split)
                     res.paper_row = name
@@ -136,7 +136,8 @@ def figure4(args) -> int:
                 curves[label] = {k: figure4_point(evaluate(
                     agent, split=split, episodes=args.episodes, seed=args.seed, num_instructions=k,
                     checkpoint=args.checkpoint if agent == "hierarchical" else None,
-                    progress=not args.no_progress)) for k in lengths}
+                    progress=not args.no_progress, agent_options=learned_agent_options(agent, args)))
+                    for k in lengths}
     except ValueError as e:
         print(f"hcrl figure4: {e}", file=sys.stderr)
         return 2

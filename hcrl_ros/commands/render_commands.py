@@ -20,7 +20,7 @@ from PIL import Image
 
 from hcrl_ros.bags import inspect_bag, iter_episodes
 from hcrl_ros.bags.episodes import BATCH_TYPES, OBSERVATION_TYPES
-from hcrl_ros.training.evaluation import make_agent
+from hcrl_ros.training.evaluation import agent_spec, make_agent
 from hcrl_ros.world.render import ansi_of, observation_frame, play_episode, render_frame, save_gif
 from hcrl_ros.world.tasks import Instruction, parse_instruction_list
 from hcrl_ros.world.world import BatchedWorld, WorldConfig
@@ -29,8 +29,9 @@ from hcrl_ros.world3d.tasks import Instruction3D
 
 def record_episode(agent_name: str = "near-optimal", split: str = "test1", seed: int = 0, *, forgiving=False,
                    num_instructions=None, instructions: str | None = None, checkpoint: str | None = None,
-                   max_steps: int | None = None):
-    """Make a batch-1 world and agent (registry names of `hcrl eval`) and play one episode."""
+                   max_steps: int | None = None, device: str = "cpu"):
+    """Make a batch-1 world and agent (registry names of `hcrl eval`; a learned one's networks on `device`) and
+    play one episode."""
     fixed = tuple(parse_instruction_list(instructions)) if instructions else None
     lengths = None if num_instructions is None else (int(num_instructions),)
     config = WorldConfig(split=split, num_instructions=None if fixed else lengths, instructions=fixed,
@@ -38,7 +39,8 @@ def record_episode(agent_name: str = "near-optimal", split: str = "test1", seed:
     world_seed, agent_seed = (int(s) for s in np.random.SeedSequence(seed).generate_state(2))
     world = BatchedWorld(1, config, seed=world_seed)
     world.reset()
-    agent = make_agent(agent_name, world, agent_seed, checkpoint)
+    options = {"device": device} if agent_spec(agent_name).needs_checkpoint else {}
+    agent = make_agent(agent_name, world, agent_seed, checkpoint, **options)
     return play_episode(agent, world, max_steps=max_steps, reset=False) + (world,)
 
 
@@ -146,7 +148,7 @@ def main(args: argparse.Namespace) -> int:
             frames, summary, last, _ = record_episode(
                 args.agent, args.split, args.seed, forgiving=args.world == "forgiving",
                 num_instructions=args.num_instructions, instructions=args.instructions, checkpoint=args.checkpoint,
-                max_steps=args.max_steps)
+                max_steps=args.max_steps, device=args.device)
     except (ValueError, FileNotFoundError) as e:
         print(f"hcrl render: {e}", file=sys.stderr)
         return 2

@@ -60,7 +60,7 @@ def _evaluate_in_lists(model, args) -> int:
 
 
 def evaluate(args) -> int:
-    model = SubtaskController.load(args.checkpoint)
+    model = SubtaskController.load(args.checkpoint, map_location=args.device)
     if getattr(args, "lists", None):
         return _evaluate_in_lists(model, args)
     res = evaluate_subtask(model, args.set, args.episodes, seed=args.seed, per_subtask=args.per_subtask,
@@ -129,7 +129,7 @@ def table1(args) -> int:
                                                              analogy=analogy))
     rows = []
     for analogy in (False, True):
-        model = SubtaskController.load(paths[analogy])
+        model = SubtaskController.load(paths[analogy], map_location=args.device)
         for subtask_set in ("seen", "unseen"):
             res = evaluate_subtask(model, subtask_set, args.episodes, seed=args.seed)
             res.update(agent="w/ Analogy" if analogy else "w/o Analogy", checkpoint=str(paths[analogy]),
@@ -155,7 +155,7 @@ def table4(args) -> int:
     from hcrl_ros.world.tasks import TABLE4_NUM_VERBS
     rows = []
     for agent, path in (("w/o Analogy", Path(args.without_analogy)), ("w/ Analogy", Path(args.with_analogy))):
-        model = SubtaskController.load(path)
+        model = SubtaskController.load(path, map_location=args.device)
         if model.config.num_verbs != TABLE4_NUM_VERBS:
             raise SystemExit(f"hcrl table4: {path} has {model.config.num_verbs} verbs, a Table 4 controller "
                              f"{TABLE4_NUM_VERBS} (train one with `hcrl train-subtask --table4`)")

@@ -18,6 +18,7 @@ gives the same numbers every run; the world and the agent draw from two streams 
 
 Learned agents plug in through `register_agent(name, build, ...)`; `build(world, seed, checkpoint, **options)`
 returns the agent, and may be given as a 'module:function' string so that registering imports nothing heavy.
+A learned agent's builder takes `device` (where its networks run: `hcrl eval --device`).
 """
 from __future__ import annotations
 
@@ -489,6 +490,17 @@ def _main_3d(args: argparse.Namespace) -> int:
     return 0
 
 
+def learned_agent_options(agent: str, args: argparse.Namespace) -> dict | None:
+    """The builder's options of a learned agent from an evaluation command's flags (its --device, and
+    hierarchical's --subtask-checkpoint); None for the experts."""
+    if not agent_spec(agent).needs_checkpoint:
+        return None
+    options = {"device": args.device}
+    if getattr(args, "subtask_checkpoint", None):
+        options["subtask_checkpoint"] = args.subtask_checkpoint
+    return options
+
+
 def main(args: argparse.Namespace) -> int:
     if args.world == "3d":
         return _main_3d(args)
@@ -515,9 +527,7 @@ def main(args: argparse.Namespace) -> int:
                     r = evaluate(agent, split, args.episodes, args.seed, forgiving=world == "forgiving",
                                  num_instructions=lengths, max_batch=args.batch_size,
                                  checkpoint=args.checkpoint if agent_spec(agent).needs_checkpoint else None,
-                                 progress=not args.no_progress,
-                                 agent_options={"subtask_checkpoint": args.subtask_checkpoint}
-                                 if args.subtask_checkpoint else None)
+                                 progress=not args.no_progress, agent_options=learned_agent_options(agent, args))
                 except ValueError as e:
                     print(f"hcrl eval: {e}", file=sys.stderr)
                     return 2

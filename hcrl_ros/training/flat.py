@@ -42,7 +42,7 @@ def expert_labels(world, pointer: torch.Tensor):
     the shift index [B] that moves `pointer` [B, L] towards the world's current instruction)."""
     verb, target = near_optimal_subtasks(world)
     optimal = torch.from_numpy(subtask_expert(world.obs, verb, target)[1]).float()
-    shift_index = shift_towards(pointer.argmax(1).numpy(), world.current_instruction) + 1   # index into SHIFTS
+    shift_index = shift_towards(pointer.argmax(1).cpu().numpy(), world.current_instruction) + 1   # into SHIFTS
     return optimal / optimal.sum(1, keepdim=True), torch.from_numpy(shift_index)
 
 
@@ -55,6 +55,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
     else:
         model = FlatController(FlatControllerConfig(pool_stride=options.pool_stride,
                                                     conv1_activation=options.conv1_activation))
+    model.to(options.device)
 
     def lr_at(iteration):
         return cfg.lr_finetune if options.phase(iteration) == "actor_critic" else (options.lr or cfg.lr_imitation)
@@ -94,7 +95,7 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
         imitating = phase != "actor_critic"
         share = (teacher_share(iteration, cfg.teacher_drive_iterations, options.teacher_share_floor)
                  if imitating else 0.0)
-        teacher_rows = torch.from_numpy(rng.random(options.num_envs) < share)
+        teacher_rows = torch.from_numpy(rng.random(options.num_envs) < share).to(options.device)
         steps = _rollout(model, agent, teacher_rows, imitating, options, recent)
         warming = iteration - options.pretrain_iterations - options.imitation_iterations < cfg.value_warmup_iterations
         policy_loss, loss = _losses(model, agent, steps, imitating, warming, options, cfg)
@@ -109,16 +110,18 @@ def train_flat(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: FlatRunO
 def _rollout(model: FlatController, agent: FlatAgent, teacher_rows: torch.Tensor, imitating: bool,
              options: FlatRunOptions, recent: RecentEpisodes) -> list[dict]:
     """`options.rollout_steps` steps of every row, the expert acting on `teacher_rows`; each step's inputs,
-    decisions, reward and (imitating) the expert's labels. Finished episodes go to `recent`."""
-    world = agent.world
+    decisions, reward and (imitating) the expert's labels, on the model's device. Finished episodes go to
+    `recent`."""
+    world, device = agent.world, agent.memory.device
     steps = []
     model.eval()
     for _ in range(options.rollout_steps):
         obs = world.obs
-        step = {"prev": torch.from_numpy(agent.prev_obs), "obs": torch.from_numpy(obs.copy()),
+        step = {"prev": torch.from_numpy(agent.prev_obs).to(device), "obs": torch.from_numpy(obs.copy()).to(device),
                 "state": agent.state, "instructions": (world.instructions.copy(), world.num_instructions.copy())}
         if imitating:
-            step["teacher_actions"], step["teacher_shift"] = expert_labels(world, agent.state.pointer)
+            step["teacher_actions"], step["teacher_shift"] = (
+                label.to(device) for label in expert_labels(world, agent.state.pointer))
         with torch.no_grad(), autocast(options.precision):
             out, shift_index, action, nxt = model.decide((step["prev"], step["obs"]), agent.state, agent.memory,
                                                    agent.mask, generator=agent.generator)
@@ -131,13 +134,13 @@ def _rollout(model: FlatController, agent: FlatAgent, teacher_rows: torch.Tensor
                 nxt = type(nxt)(*(torch.where(teacher_rows[:, None], f, x) for f, x in zip(forced, nxt)))
         agent.state = nxt
         agent.prev_obs = obs.copy()
-        _, reward, done, info = world.step(action.numpy())
+        _, reward, done, info = world.step(action.cpu().numpy())
         if done.any():
             rows = np.flatnonzero(done)
             agent.reset(rows)
             recent.add(zip(info.episode_return[rows].tolist(), info.success[rows].tolist()))
-        step.update(action=action, shift_index=shift_index, reward=torch.from_numpy(reward),
-                    done=torch.from_numpy(done), value=out.value.float())
+        step.update(action=action, shift_index=shift_index, reward=torch.from_numpy(reward).to(device),
+                    done=torch.from_numpy(done).to(device), value=out.value.float())
         steps.append(step)
     model.train()
     return steps
@@ -180,6 +183,6 @@ def evaluate_flat(model: FlatController, split="train", episodes=500, seed=0, fo
                        split, episodes, seed, forgiving)
 
 
-def build_flat_agent(world, seed, checkpoint, greedy: bool = True):
-    """`hcrl eval --agent flat --checkpoint FLAT.pt`."""
-    return FlatAgent(FlatController.load(checkpoint), world, greedy=greedy, seed=seed)
+def build_flat_agent(world, seed, checkpoint, greedy: bool = True, device: str = "cpu"):
+    """`hcrl eval --agent flat --checkpoint FLAT.pt` (on `device`)."""
+    return FlatAgent(FlatController.load(checkpoint, map_location=device), world, greedy=greedy, seed=seed)

@@ -141,42 +141,45 @@ class _Driver:
         labels computed from its argmax keep it diffuse (docs/experiments.md §5)."""
         w, st = self.world, self.agent.state
         verb_t, target_t = near_optimal_subtasks(w)
-        started = st.started.numpy()
+        started = st.started.cpu().numpy()
         if self.meta.config.update_scheme == "soft":
             last_instruction, last_verb, last_target = self._last_teacher
             moved = started & (w.current_instruction != last_instruction)
             shift_index = np.where(moved, 2, 1)
             changed = (moved | (verb_t != last_verb) | (target_t != last_target) | ~started
-                       | (verb_t != st.verb.numpy()) | (target_t != st.target.numpy()))
+                       | (verb_t != st.verb.cpu().numpy()) | (target_t != st.target.cpu().numpy()))
             self._last_teacher = (w.current_instruction.copy(), verb_t, target_t)
         else:
-            shift_index = shift_towards(st.pointer.argmax(1).numpy(), w.current_instruction) + 1   # index into SHIFTS
-            changed = (verb_t != st.verb.numpy()) | (target_t != st.target.numpy()) | (shift_index != 1) | ~started
+            shift_index = shift_towards(st.pointer.argmax(1).cpu().numpy(), w.current_instruction) + 1  # into SHIFTS
+            changed = ((verb_t != st.verb.cpu().numpy()) | (target_t != st.target.cpu().numpy()) | (shift_index != 1)
+                       | ~started)
         return MetaDecision(torch.from_numpy(changed), torch.from_numpy(shift_index), torch.from_numpy(verb_t),
                             torch.from_numpy(target_t))
 
     @torch.no_grad()
     def step(self, teacher_rows: np.ndarray | None, with_teacher: bool):
-        """One env step. Returns the inputs of the meta decision, the decision taken, teacher labels, reward, done."""
-        a, w = self.agent, self.world
+        """One env step. Returns the inputs of the meta decision, the decision taken, teacher labels, reward, done,
+        on the networks' device."""
+        a, w, device = self.agent, self.world, self.agent.device
         obs = w.obs
-        label = self.teacher() if with_teacher else None
-        teacher = None if teacher_rows is None or label is None else (torch.from_numpy(teacher_rows), label)
-        step = hierarchical_step(self.meta, self.subtask, torch.from_numpy(a.prev_obs), torch.from_numpy(obs), a.state,
+        label = MetaDecision(*(x.to(device) for x in self.teacher())) if with_teacher else None
+        teacher = None if teacher_rows is None or label is None else (torch.from_numpy(teacher_rows).to(device), label)
+        obs_now = torch.from_numpy(obs.copy()).to(device)
+        step = hierarchical_step(self.meta, self.subtask, torch.from_numpy(a.prev_obs).to(device), obs_now, a.state,
                                  a.memory, a.mask, greedy=False, generator=self.generator, teacher=teacher,
                                  subtask_precision=lambda: autocast(self.precision))
-        record = {"obs": torch.from_numpy(obs.copy()), "termination": step.termination.float(), "state": a.state,
+        record = {"obs": obs_now, "termination": step.termination.float(), "state": a.state,
                   "memory_rows": (w.instructions.copy(), w.num_instructions.copy()), "label": label,
-                  "instruction": torch.from_numpy(w.current_instruction.copy())}
+                  "instruction": torch.from_numpy(w.current_instruction.copy()).to(device)}
         a.state = step.state
         a.prev_obs = obs.copy()
-        _, reward, done, info = w.step(step.action.numpy())
+        _, reward, done, info = w.step(step.action.cpu().numpy())
         if done.any():
             rows = np.flatnonzero(done)
             a.reset(rows)
             self.finished += list(zip(info.episode_return[rows].tolist(), info.success[rows].tolist()))
-        record.update(decision=step.decision, reward=torch.from_numpy(reward), done=torch.from_numpy(done),
-                      value=step.out.value.detach())
+        record.update(decision=step.decision, reward=torch.from_numpy(reward).to(device),
+                      done=torch.from_numpy(done).to(device), value=step.out.value.detach())
         return record
 
 
@@ -215,9 +218,11 @@ def train_meta(cfg: MetaTrainingConfig = MetaTrainingConfig(), options: MetaRunO
     for p in subtask.parameters():
         p.requires_grad_(False)
     out = start_run(options)
+    subtask.to(options.device)
     meta = MetaController(MetaControllerConfig(update_scheme=options.update_scheme))
     if options.init_checkpoint:
         load_checkpoint(options.init_checkpoint, MetaController.checkpoint_kind).load_into(meta, check_config=False)
+    meta.to(options.device)
     regularizer = AnalogyRegularizer(cfg.analogy, seed=options.seed) if options.analogy else None
 
     def lr_at(iteration):
@@ -352,15 +357,17 @@ def subtask_checkpoint_of(meta_checkpoint, override: str | None = None) -> str:
             or "models/subtask_controller.pt")
 
 
-def build_hierarchical_agent(world, seed, checkpoint, subtask_checkpoint: str | None = None, greedy: bool = True):
+def build_hierarchical_agent(world, seed, checkpoint, subtask_checkpoint: str | None = None, greedy: bool = True,
+                             device: str = "cpu"):
     """`hcrl eval --agent hierarchical --checkpoint META.pt`: the meta controller of the checkpoint on top of
-    the subtask controller it was trained with (recorded in the checkpoint), or `subtask_checkpoint`."""
-    meta = MetaController.load(checkpoint)
-    subtask = SubtaskController.load(subtask_checkpoint_of(checkpoint, subtask_checkpoint))
+    the subtask controller it was trained with (recorded in the checkpoint), or `subtask_checkpoint`, both on
+    `device`."""
+    meta = MetaController.load(checkpoint, map_location=device)
+    subtask = SubtaskController.load(subtask_checkpoint_of(checkpoint, subtask_checkpoint), map_location=device)
     return HierarchicalAgent(meta, subtask, world, greedy=greedy, seed=seed)
 
 
-def build_scripted_meta_agent(world, seed, checkpoint):
+def build_scripted_meta_agent(world, seed, checkpoint, device: str = "cpu"):
     """`hcrl eval --agent near-optimal-meta --checkpoint SUBTASK.pt`: the scripted Near-Optimal meta
-    controller over that subtask controller, the ceiling of a learned meta controller over it."""
-    return ScriptedMetaAgent(SubtaskController.load(checkpoint), world, seed=seed)
+    controller over that subtask controller (on `device`), the ceiling of a learned meta controller over it."""
+    return ScriptedMetaAgent(SubtaskController.load(checkpoint, map_location=device), world, seed=seed)

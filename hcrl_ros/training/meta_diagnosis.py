@@ -51,9 +51,10 @@ def first_errors(meta: MetaController, subtask: SubtaskController, split: str = 
     while (counted < quota).any():
         verb_t, target_t = near_optimal_subtasks(world)
         action = agent.act(world)
-        decision, termination = agent.last.decision, agent.last.termination.numpy()
-        verb, targets = agent.state.verb.numpy(), agent.state.target.numpy()
-        pointer = agent.state.pointer.argmax(1).numpy()
+        decision = type(agent.last.decision)(*(x.cpu() for x in agent.last.decision))
+        termination = agent.last.termination.cpu().numpy()
+        verb, targets = agent.state.verb.cpu().numpy(), agent.state.target.cpu().numpy()
+        pointer = agent.state.pointer.argmax(1).cpu().numpy()
         for i in np.flatnonzero([f is None for f in first]):
             if pointer[i] > world.current_instruction[i]:
                 first[i] = f"ahead (b_t = {int(termination[i])})"
@@ -98,10 +99,10 @@ def format_counts(counts: collections.Counter) -> str:
 def main(args) -> int:
     from hcrl_ros.training.meta import subtask_checkpoint_of
     torch.set_num_threads(1)
-    meta = MetaController.load(args.checkpoint)
+    meta = MetaController.load(args.checkpoint, map_location=args.device)
     path = subtask_checkpoint_of(args.checkpoint, args.subtask_checkpoint)
-    counts = first_errors(meta, SubtaskController.load(path), args.split, args.episodes, args.seed,
-                          forgiving=args.world == "forgiving")
+    subtask = SubtaskController.load(path, map_location=args.device)
+    counts = first_errors(meta, subtask, args.split, args.episodes, args.seed, forgiving=args.world == "forgiving")
     print(f"{args.checkpoint} over {path}, {args.split}, {args.world} world, {args.episodes} episodes (greedy)")
     print(format_counts(counts))
     return 0

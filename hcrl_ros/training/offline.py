@@ -91,6 +91,7 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(), train_cfg=No
     saved = run.saved(learner.model_class.checkpoint_kind)
     model = learner.model_class(learner.model_class.config_class.from_dict(saved.config)) if saved \
         else learner.new_model()
+    model.to(options.device)
     optimizer = run.resume(model, lambda it: torch.optim.Adam(
         model.parameters(), lr=learner.lr_distill if it < n_distill else learner.lr_ac))
     learner.check_model(model)
@@ -133,7 +134,8 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(), train_cfg=No
              **{f"analogy/{k}": v for k, v in am_terms.items()}}))
     if not (out / "best.pt").exists() or not options.eval_every:
         save_checkpoint(out / "best.pt", model, model.config, {"iteration": run.iteration, "samples": run.samples,
-                                                               "bags": bag_names, **record})
+                                                               "device": options.device, "bags": bag_names,
+                                                               **record})
     timing = run.clock.as_dict()
     return {"best": str(out / "best.pt"), "latest": str(run.latest), "iterations": run.iteration,
             "train_seconds": round(timing["wall_s"], 1), "read_seconds": round(read_s, 1),

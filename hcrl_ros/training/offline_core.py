@@ -84,6 +84,20 @@ class StepDataset:
 
 
 
+class OnDevice:
+    """A batch's arrays as tensors on the model's device: `t(array)` (torch.from_numpy, then one copy there; none
+    on the CPU) and `t.of(tensor)`."""
+
+    def __init__(self, device: torch.device):
+        self.device = device
+
+    def __call__(self, array: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(array).to(self.device)
+
+    def of(self, tensor: torch.Tensor) -> torch.Tensor:
+        return tensor.to(self.device)
+
+
 def read_dataset(bags, dataset: StepDataset, max_episodes: int | None = None, on_damage: str = "warn",
                  progress_every: float = 0.0) -> tuple[StepDataset, EpisodeReport]:
     """Stream the bags' episodes into `dataset` (finalized); with progress_every > 0, a status line that often (s)."""

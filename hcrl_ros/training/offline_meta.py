@@ -45,12 +45,13 @@ import torch
 import torch.nn.functional as F
 
 from hcrl_ros.agents.meta_controller import MetaController, MetaControllerConfig, MetaDecision, MetaState
+from hcrl_ros.agents.placement import device_of
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.bags import Episode
 from hcrl_ros.training.meta import (
     MetaTrainingConfig, decision_imitation_loss, decision_log_probability, evaluate_meta
 )
-from hcrl_ros.training.offline_core import OfflineError, StepDataset, vtrace_losses
+from hcrl_ros.training.offline_core import OfflineError, OnDevice, StepDataset, vtrace_losses
 from hcrl_ros.training.run_loop import log_scalars
 from hcrl_ros.precision import autocast
 from hcrl_ros.training.run_options import OfflineOptions
@@ -122,26 +123,25 @@ class MetaDataset(StepDataset):
 
     def state(self, i: np.ndarray, memory: torch.Tensor) -> MetaState:
         """The meta controller's state before deciding at steps i, from the recorded decisions (`memory`:
-        the steps' instruction memory, [len(i), L, D])."""
-        pointer = F.one_hot(torch.from_numpy(self.prev_slot[i]), memory.shape[1]).float()
-        started = torch.from_numpy(self.started[i])
+        the steps' instruction memory, [len(i), L, D], on the model's device, where the state goes)."""
+        t = OnDevice(memory.device)
+        pointer = F.one_hot(t(self.prev_slot[i]), memory.shape[1]).float()
+        started = t(self.started[i])
         retrieved = (torch.einsum("bl,bld->bd", pointer, memory) * started[:, None].float()).detach()
-        return MetaState(pointer, retrieved, torch.from_numpy(self.prev_verb[i]),
-                         torch.from_numpy(self.prev_target[i]), started)
+        return MetaState(pointer, retrieved, t(self.prev_verb[i]), t(self.prev_target[i]), started)
 
-    def labels(self, i: np.ndarray) -> MetaDecision:
-        return MetaDecision(torch.from_numpy(self.update[i]), torch.from_numpy(self.shift_index[i]),
-                            torch.from_numpy(self.verb[i]), torch.from_numpy(self.target[i]))
+    def labels(self, i: np.ndarray, device: torch.device) -> MetaDecision:
+        t = OnDevice(device)
+        return MetaDecision(t(self.update[i]), t(self.shift_index[i]), t(self.verb[i]), t(self.target[i]))
 
 
 def meta_forward(model: MetaController, ds: MetaDataset, i: np.ndarray, precision: str = "fp32"):
     """The meta controller's scores at steps i, teacher-forced (state and shift from the recording)."""
-    e = ds.episode[i]
-    memory, mask = model.encode_instructions(torch.from_numpy(ds.instructions[e]),
-                                             torch.from_numpy(ds.num_instructions[e]))
+    e, t = ds.episode[i], OnDevice(device_of(model))
+    memory, mask = model.encode_instructions(t(ds.instructions[e]), t(ds.num_instructions[e]))
     with autocast(precision):
-        return model(ds.observations(ds.cur[i]), torch.from_numpy(ds.termination[i]), ds.state(i, memory), memory,
-                     mask, shift_index=torch.from_numpy(ds.shift_index[i]))
+        return model(t.of(ds.observations(ds.cur[i])), t(ds.termination[i]), ds.state(i, memory), memory, mask,
+                     shift_index=t(ds.shift_index[i]))
 
 
 @torch.no_grad()
@@ -151,11 +151,11 @@ def decision_agreement(model: MetaController, ds: MetaDataset, count: int = 2000
     instruction's object), the shift, and the subtask arguments (both) where the label updates."""
     rng = np.random.default_rng(seed)
     i = rng.choice(ds.num_steps, min(count, ds.num_steps), replace=False)
-    out, label = meta_forward(model, ds, i), ds.labels(i)
+    out, label = meta_forward(model, ds, i), ds.labels(i, device_of(model))
     loss, _ = decision_imitation_loss(out, label, model.config.update_scheme)
     subtask = (out.verb_logits.argmax(-1) == label.verb) & (out.target_logits.argmax(-1) == label.target)
     update = (out.update_probability >= 0.5) == label.update
-    ended = torch.from_numpy((ds.termination[i] > 0) & ds.started[i])
+    ended = torch.from_numpy((ds.termination[i] > 0) & ds.started[i]).to(update.device)
     return {"loss": float(loss), "update_accuracy": float(update.float().mean()),
             "update_accuracy_at_termination": float(update[ended].float().mean()),
             "shift_accuracy": float((out.shift_logits.argmax(-1) == label.shift_index).float().mean()),
@@ -210,7 +210,7 @@ class MetaLearner:
 
     def distill(self, model, ds: MetaDataset, rng, B: int):
         i = rng.integers(0, ds.num_steps, B)
-        out, label = meta_forward(model, ds, i, self.options.precision), ds.labels(i)
+        out, label = meta_forward(model, ds, i, self.options.precision), ds.labels(i, device_of(model))
         loss, parts = decision_imitation_loss(out, label, model.config.update_scheme)
         accuracy = ((out.update_probability >= 0.5) == label.update).float().mean()
         return loss, {"imitation": loss.item(), **parts, "update_accuracy": accuracy.item()}, B
@@ -220,17 +220,18 @@ class MetaLearner:
         idx, mask_np, last = ds.windows(starts, H)
         flat = idx.reshape(-1)
         shape = idx.shape
-        out, label = meta_forward(model, ds, flat, self.options.precision), ds.labels(flat)
+        t = OnDevice(device_of(model))
+        out, label = meta_forward(model, ds, flat, self.options.precision), ds.labels(flat, t.device)
         terminal = last == ds.seg_end[last]                          # the episode ended there
         with torch.no_grad():
             boot = meta_forward(model, ds, np.where(terminal, last, last + 1), self.options.precision).value.float()
-        boot = boot * torch.from_numpy(~terminal).float()
+        boot = boot * t(~terminal).float()
         scheme = model.config.update_scheme
         logp, entropy = decision_log_probability(out, label, scheme)
-        mu = torch.from_numpy(ds.mu[flat]).clamp_min(1e-6).reshape(shape)
+        mu = t(ds.mu[flat]).clamp_min(1e-6).reshape(shape)
         policy_loss, value_loss, mean = vtrace_losses(
-            logp.reshape(shape), mu.log(), torch.from_numpy(ds.reward[flat]).reshape(shape),
-            out.value.float().reshape(shape), boot, torch.from_numpy(mask_np), self.cfg.gamma,
+            logp.reshape(shape), mu.log(), t(ds.reward[flat]).reshape(shape),
+            out.value.float().reshape(shape), boot, t(mask_np), self.cfg.gamma,
             self.options.rho_bar, self.options.c_bar)
         if scheme == "hard":
             policy_loss = policy_loss + self.cfg.update_penalty * mean(
@@ -243,8 +244,9 @@ class MetaLearner:
             int(mask_np.sum())
 
     def validate(self, model, episodes: int, writer, iteration: int, log):
-        """Greedy success on the validation split's lists over the frozen subtask controller."""
-        res = evaluate_meta(model, self.subtask, "validation", episodes, seed=VALIDATION_SEED)
+        """Greedy success on the validation split's lists over the frozen subtask controller (moved to the
+        model's device the first time)."""
+        res = evaluate_meta(model, self.subtask.to(device_of(model)), "validation", episodes, seed=VALIDATION_SEED)
         model.train()
         log(f"  validation lists: success {res['success']:.3f} reward {res['reward']:.2f} instructions done "
             f"{res['instructions_completed']:.2f}", flush=True)

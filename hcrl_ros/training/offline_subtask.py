@@ -36,10 +36,11 @@ import torch
 import torch.nn.functional as F
 
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
+from hcrl_ros.agents.placement import device_of
 from hcrl_ros.agents.subtask_controller import SubtaskController
 from hcrl_ros.precision import autocast
 from hcrl_ros.bags import Episode
-from hcrl_ros.training.offline_core import OfflineError, StepDataset, vtrace_losses
+from hcrl_ros.training.offline_core import OfflineError, OnDevice, StepDataset, vtrace_losses
 from hcrl_ros.training.run_options import OfflineOptions
 from hcrl_ros.training.subtask import validate
 from hcrl_ros.world.objects import LIST_DONE_REWARD, NUM_ACTIONS, NUM_OBJECTS, NUM_VERBS
@@ -166,8 +167,8 @@ class SubtaskDataset(StepDataset):
 
 
 # ---------------------------------------------------------------------------------------------- subtask learner
-def _pair(ds: SubtaskDataset, prev: np.ndarray, cur: np.ndarray):
-    return ds.observations(prev), ds.observations(cur)
+def _pair(ds: SubtaskDataset, prev: np.ndarray, cur: np.ndarray, device: torch.device):
+    return ds.observations(prev).to(device), ds.observations(cur).to(device)
 
 
 class SubtaskLearner:
@@ -214,6 +215,7 @@ class SubtaskLearner:
 
     def _termination_loss(self, model, ds, rng, term_logits, labels, extra_count):
         """BCE over the policy batch's own labels (recomputed mode) and `extra_count` extra samples."""
+        t = OnDevice(device_of(model))
         total = term_logits.new_zeros(())
         count = 0
         if ds.labels == "recomputed":
@@ -221,10 +223,10 @@ class SubtaskLearner:
             count = labels.numel()
         if extra_count and ds.num_term:
             j = rng.integers(0, ds.num_term, extra_count)
-            out = model(_pair(ds, ds.term_prev[j], ds.term_cur[j]),
-                        torch.from_numpy(ds.term_verb[j]), torch.from_numpy(ds.term_obj[j]))
+            out = model(_pair(ds, ds.term_prev[j], ds.term_cur[j], t.device),
+                        t(ds.term_verb[j]), t(ds.term_obj[j]))
             total = total + F.binary_cross_entropy_with_logits(
-                out.termination_logit.float(), torch.from_numpy(ds.term_label[j]).float(), reduction="sum")
+                out.termination_logit.float(), t(ds.term_label[j]).float(), reduction="sum")
             count += extra_count
         return total / max(count, 1)
 
@@ -232,40 +234,42 @@ class SubtaskLearner:
         return B if ds.labels == "recorded" else max(1, int(round(B * ds.num_term / max(ds.num_steps, 1))))
 
     def distill(self, model, ds: SubtaskDataset, rng, B: int):
+        t = OnDevice(device_of(model))
         i = rng.integers(0, ds.num_steps, B)
         with autocast(self.options.precision):
-            out = model(_pair(ds, ds.prev[i], ds.cur[i]), torch.from_numpy(ds.verb[i]), torch.from_numpy(ds.target[i]))
+            out = model(_pair(ds, ds.prev[i], ds.cur[i], t.device), t(ds.verb[i]), t(ds.target[i]))
             term = self._termination_loss(model, ds, rng, out.termination_logit.float(),
-                                          torch.from_numpy(ds.label[i]).float(), self._extra_count(ds, B))
+                                          t(ds.label[i]).float(), self._extra_count(ds, B))
         logp = torch.log_softmax(out.logits.float(), -1)
-        ce = -(ds.action_distributions(i) * logp).sum(-1).mean()       # cross-entropy (KL to the recorded + const)
-        accuracy = (logp.argmax(-1) == torch.from_numpy(ds.action[i])).float().mean()
+        ce = -(t.of(ds.action_distributions(i)) * logp).sum(-1).mean()   # cross-entropy (KL to the recorded + const)
+        accuracy = (logp.argmax(-1) == t(ds.action[i])).float().mean()
         return (ce + self.cfg.termination_weight * term,
                 {"ce": ce.item(), "termination": term.item(), "accuracy": accuracy.item()}, B)
 
     def actor_critic(self, model, ds: SubtaskDataset, rng, B: int, H: int, ac_iteration: int):
+        t = OnDevice(device_of(model))
         starts = rng.integers(0, ds.num_steps, max(1, B // H))
         idx, mask_np, last = ds.windows(starts, H)
         flat = idx.reshape(-1)
         with autocast(self.options.precision):
-            out = model(_pair(ds, ds.prev[flat], ds.cur[flat]), torch.from_numpy(ds.verb[flat]),
-                        torch.from_numpy(ds.target[flat]))
-            mflat = torch.from_numpy(mask_np.reshape(-1))
+            out = model(_pair(ds, ds.prev[flat], ds.cur[flat], t.device), t(ds.verb[flat]),
+                        t(ds.target[flat]))
+            mflat = t(mask_np.reshape(-1))
             term = self._termination_loss(model, ds, rng, out.termination_logit.float()[mflat],
-                                          torch.from_numpy(ds.label[flat]).float()[mflat], self._extra_count(ds, B))
+                                          t(ds.label[flat]).float()[mflat], self._extra_count(ds, B))
             with torch.no_grad():
-                boot = model(_pair(ds, ds.cur[last], ds.next[last]), torch.from_numpy(ds.verb[last]),
-                             torch.from_numpy(ds.target[last])).value.float()
+                boot = model(_pair(ds, ds.cur[last], ds.next[last], t.device), t(ds.verb[last]),
+                             t(ds.target[last])).value.float()
         terminal = ds.seg_terminal[last] & (last == ds.seg_end[last])
-        boot = boot * torch.from_numpy(~terminal).float()
+        boot = boot * t(~terminal).float()
         shape = idx.shape
         logp_all = torch.log_softmax(out.logits.float(), -1)
-        a = torch.from_numpy(ds.action[flat])
+        a = t(ds.action[flat])
         logp = logp_all.gather(1, a[:, None]).squeeze(1).reshape(shape)
-        mu = torch.from_numpy(ds.mu[flat]).clamp_min(1e-6).reshape(shape)
-        mask = torch.from_numpy(mask_np)
+        mu = t(ds.mu[flat]).clamp_min(1e-6).reshape(shape)
+        mask = t(mask_np)
         policy_loss, value_loss, mean = vtrace_losses(
-            logp, mu.log(), torch.from_numpy(ds.reward[flat]).reshape(shape), out.value.float().reshape(shape),
+            logp, mu.log(), t(ds.reward[flat]).reshape(shape), out.value.float().reshape(shape),
             boot, mask, self.cfg.gamma, self.options.rho_bar, self.options.c_bar)
         entropy = mean(-(logp_all.exp() * logp_all).sum(-1).reshape(shape))
         accuracy = mean((logp_all.argmax(-1).reshape(shape) == a.reshape(shape)).float())
@@ -286,11 +290,11 @@ def imitation_loss(model: SubtaskController, dataset: SubtaskDataset, count: int
     """Cross-entropy to the recorded actions and argmax accuracy on `count` fixed samples of the dataset."""
     rng = np.random.default_rng(seed)
     i = rng.choice(dataset.num_steps, min(count, dataset.num_steps), replace=False)
-    out = model(_pair(dataset, dataset.prev[i], dataset.cur[i]), torch.from_numpy(dataset.verb[i]),
-                torch.from_numpy(dataset.target[i]))
+    t = OnDevice(device_of(model))
+    out = model(_pair(dataset, dataset.prev[i], dataset.cur[i], t.device), t(dataset.verb[i]), t(dataset.target[i]))
     logp = torch.log_softmax(out.logits.float(), -1)
-    ce = float(-(dataset.action_distributions(i) * logp).sum(-1).mean())
-    acc = float((logp.argmax(-1) == torch.from_numpy(dataset.action[i])).float().mean())
+    ce = float(-(t.of(dataset.action_distributions(i)) * logp).sum(-1).mean())
+    acc = float((logp.argmax(-1) == t(dataset.action[i])).float().mean())
     return {"cross_entropy": ce, "accuracy": acc}
 
 

@@ -1,5 +1,5 @@
 """The run every trainer carries out around its own rollout, loss and update, written once: the run's start
-(precision, threads, seed, directory), resuming from RUN/latest.pt, the status line, TensorBoard (RUN/tb),
+(device, precision, threads, seed, directory), resuming from RUN/latest.pt, the status line, TensorBoard (RUN/tb),
 the periodic evaluation that keeps RUN/best.pt, RUN/latest.pt, and the run's timing (RUN/timing.json).
 
     out = start_run(options)
@@ -24,15 +24,21 @@ import numpy as np
 import torch
 
 from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
+from hcrl_ros.device import describe_device, resolve_device
 from hcrl_ros.precision import describe_precision, resolve_precision
 
 
 def start_run(options) -> Path:
-    """What every trainer does first (the RunOptions skeleton): its precision (`auto` resolved to what this CPU
-    runs fastest, printed, and kept in `options` so that run.json and the checkpoints record it), its torch
-    threads, the run directory (where latest.pt resumes from), the seed. Returns the run directory."""
-    print(describe_precision(options.precision), flush=True)
-    options.precision = resolve_precision(options.precision)
+    """What every trainer does first (the RunOptions skeleton): its device and its precision (`auto` resolved,
+    printed with the reason, and kept in `options` as a name, e.g. 'cuda:0', so that run.json and the
+    checkpoints record it and the trainer moves its networks there), its torch threads, the run directory
+    (where latest.pt resumes from), the seed. Returns the run directory. A ValueError (DeviceError) for a
+    device this machine does not have, or bf16 asked for off the CPU, before anything is written."""
+    device, reason = resolve_device(options.device)
+    chosen = resolve_precision(options.precision, device.type)
+    print(describe_device(device, reason), flush=True)
+    print(describe_precision(options.precision, device.type), flush=True)
+    options.device, options.precision = str(device), chosen
     torch.set_num_threads(options.threads)
     out = Path(options.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -46,7 +52,8 @@ class RunLoop:
     its scalars go to TensorBoard (neither with --no-log); every `options.eval_every` iterations and at the end
     (never with 0) the trainer's evaluation runs and RUN/best.pt keeps the best score; RUN/latest.pt is written
     every `options.checkpoint_every` iterations and at the end. `samples` counts what the run trained on, kept
-    in the checkpoints as `count` (environment steps online, recorded samples offline)."""
+    in the checkpoints as `count` (environment steps online, recorded samples offline), beside the device the
+    run trained on (`options.device`, as start_run resolved it)."""
 
     def __init__(self, options, out: Path, total: int, *, count: str = "env_steps", status_at_end: bool = False):
         self.options, self.out, self.total = options, Path(out), total
@@ -116,7 +123,8 @@ class RunLoop:
 
     def _save(self, name: str, entries: dict) -> None:
         save_checkpoint(self.out / name, self.model, self.model.config, {
-            "iteration": self.iteration, self.count: self.samples, **self._record, **entries})
+            "iteration": self.iteration, self.count: self.samples, "device": self.options.device, **self._record,
+            **entries})
 
     def close(self) -> None:
         if self.writer is not None:

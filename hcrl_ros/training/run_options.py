@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from hcrl_ros.device import DEVICES
 from hcrl_ros.options import option
 from hcrl_ros.precision import PRECISIONS
 
@@ -29,6 +30,7 @@ class RunOptions:
     precision: str = option("auto", "float precision of the networks: auto = bf16 autocast only where the CPU "
                                     "runs bf16 natively (AMX / AVX512_BF16), else fp32 (docs/design.md §6)",
                             choices=PRECISIONS)
+    device: str = option("auto", f"where the networks run: {DEVICES}")
     log: bool = option(True, "no periodic status line and no TensorBoard (RUN/tb)")
     log_every: int = option(20, "iterations between status lines")
 

@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from hcrl_ros.agents.analogy import AnalogyRegularizer
 from hcrl_ros.agents.checkpoint import load_checkpoint
 from hcrl_ros.agents.config import SubtaskControllerConfig, SubtaskTrainingConfig
+from hcrl_ros.agents.placement import device_of, draw
 from hcrl_ros.agents.subtask_controller import SubtaskController, TeacherBank
 from hcrl_ros.world.experts import blocked_moves, detour_states, near_optimal_subtasks, subtask_expert
 from hcrl_ros.world.objects import FIRST_MOVE, LIST_DONE_REWARD, NUM_OBJECTS, NUM_VERBS, PICK_UP, TRANSFORM
@@ -58,27 +59,28 @@ def subtask_world(cfg: SubtaskTrainingConfig, num_envs: int, seed: int, subtasks
 
 
 class SubtaskRollout:
-    """The student acting in a batch of subtask episodes; yields training batches of `steps` steps."""
+    """The student acting in a batch of subtask episodes; yields training batches of `steps` steps, on the
+    model's device (each step's observations go there once; its actions are drawn, and stepped, on the CPU)."""
 
     def __init__(self, world: BatchedWorld, model, generator: torch.Generator, precision: str, teacher=None):
         """`model`: the network that acts (a SubtaskController, or a TeacherBank being trained); `teacher`:
-        a TeacherBank to distil from, or None for the subtask expert."""
+        a TeacherBank to distil from (on the model's device), or None for the subtask expert."""
         self.world, self.model, self.generator, self.teacher = world, model, generator, teacher
-        self.precision = precision
+        self.precision, self.device = precision, device_of(model)
         self.obs = world.reset().copy()
         self.prev = self.obs.copy()
         self.finished: list[tuple[float, bool]] = []  # (return, success) of episodes ended since last read
 
-    def _teacher(self, verb, target) -> tuple[torch.Tensor, torch.Tensor]:
-        """The teacher in the current states: (action distribution [B, 13], the action it takes [B]). The
-        subtask expert: uniform over its optimal actions, and its own pick; a teacher bank: its policy, and
-        a sample of it."""
+    def _teacher(self, obs_pair, verb, target) -> tuple[torch.Tensor, torch.Tensor]:
+        """The teacher in the current states (`obs_pair` on the device): (action distribution [B, 13], the
+        action it takes [B]), on the CPU. The subtask expert: uniform over its optimal actions, and its own
+        pick; a teacher bank: its policy, and a sample of it."""
         if self.teacher is None:
             action, optimal = subtask_expert(self.obs, verb.numpy(), target.numpy())
             return torch.from_numpy(optimal / optimal.sum(1, keepdims=True)).float(), torch.from_numpy(action)
         with torch.no_grad(), autocast(self.precision):
-            logits = self.teacher((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, target).logits
-        probs = torch.softmax(logits.float(), -1)
+            logits = self.teacher(obs_pair, verb, target).logits
+        probs = torch.softmax(logits.float(), -1).cpu()
         return probs, torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
 
     def collect(self, steps: int, with_teacher: bool, teacher_action_prob: float = 0.0, *,
@@ -88,7 +90,7 @@ class SubtaskRollout:
         SubtaskOutput over the T*B states, T-major) is what the update differentiates, instead of running
         the network on the same states again. `bootstrap`: the value of the state after the last step
         (batch["last_value"], for GAE; distillation needs none)."""
-        w = self.world
+        w, device = self.world, self.device
         batch = {k: [] for k in ("prev", "obs", "verb", "target", "action", "teacher", "reward", "done",
                                  "value", "logp")}
         # Terminal states (for the termination loss only); every state in `batch` is non-terminal (label 0).
@@ -96,14 +98,15 @@ class SubtaskRollout:
         outputs = []
         for _ in range(steps):
             verb, target = (torch.as_tensor(x) for x in w.current_subtask())
+            obs_pair = (torch.from_numpy(self.prev).to(device), torch.from_numpy(self.obs).to(device))
             with torch.set_grad_enabled(differentiable), autocast(self.precision):
-                out = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), verb, target)
+                out = self.model(obs_pair, verb, target)
             if differentiable:
                 outputs.append(out)
-            probs = torch.softmax(out.logits.detach().float(), -1)
+            probs = torch.softmax(out.logits.detach().float(), -1).cpu()
             action = torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
             if with_teacher:
-                teacher_probs, teacher_action = self._teacher(verb, target)
+                teacher_probs, teacher_action = self._teacher(obs_pair, verb, target)
                 batch["teacher"].append(teacher_probs)
                 if teacher_action_prob > 0:
                     # Early in distillation the student's own (collapsed) policy explores badly: act with
@@ -112,12 +115,12 @@ class SubtaskRollout:
                     explore = torch.randint(0, probs.shape[1], action.shape, generator=self.generator)
                     action = torch.where(u < teacher_action_prob, teacher_action,
                                          torch.where(u < 2 * teacher_action_prob, explore, action))
-            batch["prev"].append(torch.from_numpy(self.prev))
-            batch["obs"].append(torch.from_numpy(self.obs))
+            batch["prev"].append(obs_pair[0])
+            batch["obs"].append(obs_pair[1])
             batch["verb"].append(verb)
             batch["target"].append(target)
             batch["action"].append(action)
-            batch["value"].append(out.value.detach().float())
+            batch["value"].append(out.value.detach().float().cpu())
             batch["logp"].append(torch.log(probs.gather(1, action[:, None]).squeeze(1) + 1e-12))
             next_obs, reward, done, info = w.step(action.numpy())
             batch["reward"].append(torch.from_numpy(reward))
@@ -135,15 +138,15 @@ class SubtaskRollout:
             restarted = info.list_done if isinstance(info, ListSubtaskInfo) else done
             self.prev = np.where(restarted[:, None, None, None], next_obs, self.obs)
             self.obs = next_obs.copy()
-        stacked = {k: torch.stack(v) for k, v in batch.items() if v}          # [T, B, ...]
+        stacked = {k: torch.stack(v).to(device) for k, v in batch.items() if v}          # [T, B, ...]
         if bootstrap:
             verb, target = (torch.as_tensor(x) for x in w.current_subtask())
             with torch.no_grad(), autocast(self.precision):
-                stacked["last_value"] = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)),
-                                                   verb, target).value.float()
+                stacked["last_value"] = self.model((torch.from_numpy(self.prev).to(device),
+                                                    torch.from_numpy(self.obs).to(device)), verb, target).value.float()
         if differentiable:
             stacked["output"] = type(outputs[0])(*(torch.cat(parts) for parts in zip(*outputs)))  # [T*B, ...]
-        terms = {k: torch.cat(v) for k, v in term.items()} if term["label"] else None  # [N, ...]
+        terms = {k: torch.cat(v).to(device) for k, v in term.items()} if term["label"] else None  # [N, ...]
         return stacked, terms
 
 
@@ -204,24 +207,28 @@ class _ListRollout:
 
     def __init__(self, world: BatchedWorld, model: SubtaskController, generator: torch.Generator, precision: str):
         self.lists, self.model, self.generator, self.precision = ListSubtasks(world), model, generator, precision
+        self.device = device_of(model)
         self.obs = self.lists.reset().copy()
         self.prev = self.obs.copy()
         self.done = np.zeros(world.num_envs, dtype=bool)  # [B] which list episodes the last step ended
 
     def collect(self) -> dict[str, torch.Tensor]:
+        """The step's examples, on the model's device."""
         verb, target = self.lists.current_subtask()
+        device = self.device
         with torch.no_grad(), autocast(self.precision):
-            logits = self.model((torch.from_numpy(self.prev), torch.from_numpy(self.obs)), torch.from_numpy(verb),
-                                torch.from_numpy(target)).logits
-        action = torch.multinomial(logits.float().softmax(-1), 1, generator=self.generator).squeeze(1)
+            logits = self.model((torch.from_numpy(self.prev).to(device), torch.from_numpy(self.obs).to(device)),
+                                torch.from_numpy(verb), torch.from_numpy(target)).logits
+        action = draw(logits.float().softmax(-1), self.generator).cpu()
         before = self.obs.copy()
         next_obs, _, _, info = self.lists.step(action.numpy())
         self.prev = np.where(info.list_done[:, None, None, None], next_obs, before)
         self.obs = next_obs.copy()
         self.done = info.list_done
-        return {"prev": torch.from_numpy(before), "obs": torch.from_numpy(info.terminal_observation),
-                "verb": torch.from_numpy(verb), "target": torch.from_numpy(target),
-                "label": torch.from_numpy(info.success).float()}
+        examples = {"prev": torch.from_numpy(before), "obs": torch.from_numpy(info.terminal_observation),
+                    "verb": torch.from_numpy(verb), "target": torch.from_numpy(target),
+                    "label": torch.from_numpy(info.success).float()}
+        return {k: v.to(device) for k, v in examples.items()}
 
 
 def _concat_terms(terms: dict | None, more: dict) -> dict:
@@ -294,7 +301,7 @@ def _rollouts(train_cfg: SubtaskTrainingConfig, options: SubtaskRunOptions, mode
                               options.precision) if ac_list_envs else None
     teacher = None
     if options.teacher_checkpoint:
-        teacher = TeacherBank.load(options.teacher_checkpoint).eval()
+        teacher = TeacherBank.load(options.teacher_checkpoint, map_location=options.device).eval()
         for p in teacher.parameters():
             p.requires_grad_(False)
         origin["teacher_checkpoint"] = str(options.teacher_checkpoint)
@@ -337,6 +344,7 @@ def train_subtask(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
     out = start_run(options)
     train_cfg = _with_max_block_density(train_cfg, options.max_block_density)
     model, origin = _initial_model(options)
+    model.to(options.device)
     # What is trained: everything, or the termination network alone (its embedding the only one regularized).
     trained = model.termination_network if options.termination_only else model
     embeddings = model.embeddings()[-1:] if options.termination_only else model.embeddings()
@@ -450,6 +458,7 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
     per_row = math.ceil(episodes / num_envs)
     world = subtask_world(train_cfg, num_envs, seed, subtasks=subtask_set, map_sizes=map_sizes)
     generator = torch.Generator().manual_seed(seed)
+    device = device_of(model)
     obs = world.reset().copy()
     prev = obs.copy()
     no_false_alarm = np.ones(num_envs, dtype=bool)
@@ -461,24 +470,25 @@ def evaluate_subtask(model: SubtaskController, subtask_set: str = "seen", episod
     detour: list[np.ndarray] = []         # per step [num_envs] bool: detour_states
     while (done_count < per_row).any():
         verb, target = (torch.as_tensor(x) for x in world.current_subtask())
-        out = model((torch.from_numpy(prev), torch.from_numpy(obs)), verb, target)
-        no_false_alarm &= (out.termination_logit.numpy() < 0)     # no non-terminal state is called terminal
+        out = model((torch.from_numpy(prev).to(device), torch.from_numpy(obs).to(device)), verb, target)
+        logits = out.logits.float().cpu()
+        no_false_alarm &= (out.termination_logit.cpu().numpy() < 0)     # no non-terminal state is called terminal
         if action_quality:
-            probs = out.logits.float().softmax(-1).numpy()
+            probs = logits.softmax(-1).numpy()
             optimal_mass.append((probs * subtask_expert(obs, verb.numpy(), target.numpy())[1]).sum(1))
             blocked_mass.append((probs[:, FIRST_MOVE:FIRST_MOVE + 4] * blocked_moves(obs)).sum(1))
             detour.append(detour_states(obs, verb.numpy(), target.numpy()))
             met_detour |= detour[-1]
         if greedy:
-            action = out.logits.argmax(-1).numpy()
+            action = logits.argmax(-1).numpy()
         else:
-            action = torch.multinomial(out.logits.float().softmax(-1), 1, generator=generator).squeeze(1).numpy()
+            action = torch.multinomial(logits.softmax(-1), 1, generator=generator).squeeze(1).numpy()
         next_obs, reward, done, info = world.step(action)
         if done.any():
             rows = np.flatnonzero(done)
-            final = model((torch.from_numpy(obs[rows]), torch.from_numpy(info.terminal_observation[rows])),
-                          verb[rows], target[rows])
-            says_done = final.termination_logit.numpy() >= 0
+            final = model((torch.from_numpy(obs[rows]).to(device),
+                           torch.from_numpy(info.terminal_observation[rows]).to(device)), verb[rows], target[rows])
+            says_done = final.termination_logit.cpu().numpy() >= 0
             for i, r in enumerate(rows):
                 if done_count[r] < per_row:
                     success = bool(info.success[r])
@@ -542,7 +552,8 @@ def termination_in_lists(model: SubtaskController, split: str = "test4", episode
     tally = np.zeros((NUM_VERBS, NUM_OBJECTS, len(columns)), dtype=np.int64)   # [verb, object, column]
     while (counted < quota).any():
         ex = rollout.collect()
-        says = (model.termination_logit((ex["prev"], ex["obs"]), ex["verb"], ex["target"]) >= 0).numpy()
+        says = (model.termination_logit((ex["prev"], ex["obs"]), ex["verb"], ex["target"]) >= 0).cpu().numpy()
+        ex = {k: v.cpu() for k, v in ex.items()}
         label = ex["label"].numpy() > 0
         rows = counted < quota
         np.add.at(tally, (ex["verb"].numpy()[rows], ex["target"].numpy()[rows]),

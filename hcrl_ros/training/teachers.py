@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from hcrl_ros.agents.config import SubtaskTrainingConfig, TeacherConfig
+from hcrl_ros.agents.placement import device_of
 from hcrl_ros.agents.subtask_controller import TeacherBank
 from hcrl_ros.training.optim import actor_critic_terms, update
 from hcrl_ros.training.run_loop import RecentEpisodes, RunLoop, start_run
@@ -35,7 +36,7 @@ def train_teachers(train_cfg: SubtaskTrainingConfig = SubtaskTrainingConfig(),
                    options: TeacherRunOptions = TeacherRunOptions()) -> Path:
     """Run (or resume) actor-critic for the bank of teachers; returns the path of the best checkpoint."""
     out = start_run(options)
-    bank = TeacherBank(TeacherConfig(), options.subtasks or SEEN_SUBTASKS)
+    bank = TeacherBank(TeacherConfig(), options.subtasks or SEEN_SUBTASKS).to(options.device)
     subtasks = [list(s) for s in bank.subtasks]
     run = RunLoop(options, out, options.iterations)
     optimizer = run.resume(bank, lambda _: torch.optim.RMSprop(
@@ -89,9 +90,11 @@ def evaluate_teachers(bank: TeacherBank, episodes: int = 600, seed: int = 777, m
     subtask = np.stack(world.current_subtask(), 1)              # [episodes, 2] (verb, object)
     reward = np.full(episodes, math.nan)
     success = np.zeros(episodes, dtype=bool)
+    device = device_of(bank)
     while np.isnan(reward).any():
         verb, target = (torch.as_tensor(x) for x in world.current_subtask())
-        logits = bank((torch.from_numpy(prev), torch.from_numpy(obs)), verb, target).logits.float()
+        logits = bank((torch.from_numpy(prev).to(device), torch.from_numpy(obs).to(device)), verb,
+                      target).logits.float().cpu()
         action = torch.multinomial(F.softmax(logits, -1), 1, generator=generator).squeeze(1).numpy()
         next_obs, _, done, info = world.step(action)
         first = done & np.isnan(reward)

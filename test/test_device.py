@@ -1,0 +1,180 @@
+"""`--device`: where the networks run. Its names and their refusal (hcrl_ros/device.py), every trainer on
+`--device cpu` recording it in run.json and its checkpoints, the evaluation commands' flag, `--device cuda`
+refused with exit status 2 where torch sees no CUDA, and checkpoints loaded onto another device."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from hcrl_ros.agents.config import SubtaskTrainingConfig
+from hcrl_ros.cli import command_flags, main
+from hcrl_ros.command_table import INFERENCE_COMMANDS
+from hcrl_ros.device import DeviceError, resolve_device
+
+SMALL = SubtaskTrainingConfig(curriculum_map_sizes=(5,), object_density=(0.1, 0.3))
+TRAINERS = ("train-subtask", "train-teachers", "train-meta", "train-flat", "train-offline")
+no_cuda = pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+
+
+@no_cuda
+def test_auto_is_the_cpu_without_cuda_and_says_why():
+    assert resolve_device("auto") == (torch.device("cpu"), "auto: no CUDA device visible to torch, using the CPU")
+    assert resolve_device("cpu") == (torch.device("cpu"), "asked for")
+
+
+@no_cuda
+@pytest.mark.parametrize("name", ["cuda", "cuda:0", "CUDA:1"])
+def test_cuda_is_refused_without_cuda(name):
+    with pytest.raises(DeviceError, match="no CUDA device visible to torch on this machine"):
+        resolve_device(name)
+
+
+@pytest.mark.parametrize("name", ["gpu", "cuda:", "cuda:x", "cpu:1", "auto:0", "", "cuda:0:1"])
+def test_a_name_that_is_no_device_is_refused(name):
+    with pytest.raises(DeviceError, match=r"expected auto \(CUDA when torch sees it, else the CPU\), cpu, cuda"):
+        resolve_device(name)
+
+
+def test_cuda_devices_as_torch_counts_them(monkeypatch):
+    """Two CUDA devices (as torch would report them): auto and cuda pick the first, cuda:1 the second, cuda:2
+    is beyond the count."""
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda i=0: f"Card {i}")
+    assert resolve_device("auto") == (torch.device("cuda", 0),
+                                      "auto: 2 CUDA device(s) visible to torch, using cuda:0 (Card 0)")
+    assert resolve_device("cuda") == (torch.device("cuda", 0), "asked for (Card 0)")
+    assert resolve_device("cuda:1") == (torch.device("cuda", 1), "asked for (Card 1)")
+    with pytest.raises(DeviceError, match=r"torch sees 2 CUDA device\(s\) \(cuda:0 to cuda:1\)"):
+        resolve_device("cuda:2")
+
+
+@pytest.mark.parametrize("name", [*TRAINERS, *INFERENCE_COMMANDS])
+def test_every_trainer_and_evaluation_command_takes_device(name):
+    assert command_flags(name)["--device"] is True
+
+
+@no_cuda
+@pytest.mark.parametrize("argv", [
+    ["train-subtask", "--device", "cuda"],
+    ["train-offline", "--bags", "nowhere", "--device", "cuda:1"],
+    ["eval", "--agent", "hierarchical", "--checkpoint", "models/meta_controller.pt", "--device", "cuda"],
+    ["eval-subtask", "--checkpoint", "models/subtask_controller.pt", "--device", "cuda"],
+])
+def test_cuda_without_cuda_is_one_line_on_stderr_and_exit_2(argv, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    if argv[0].startswith("train"):
+        argv = [*argv, "--out", str(tmp_path / "run")]
+    assert main(argv) == 2
+    said = capsys.readouterr()
+    assert said.out == "" and said.err.count("\n") == 1, said
+    assert said.err.startswith(f"hcrl {argv[0]}: device {argv[argv.index('--device') + 1]!r}: no CUDA device "
+                               "visible to torch on this machine"), said.err
+    assert not (tmp_path / "run").exists()
+
+
+@no_cuda
+def test_an_evaluation_of_the_experts_alone_runs_no_network_and_leaves_the_device(capsys):
+    assert main(["eval", "--agent", "near-optimal", "--episodes", "2", "--json", "--no-progress",
+                 "--device", "cuda"]) == 0
+    assert json.loads(capsys.readouterr().out)["episodes"] == 2
+
+
+def test_a_malformed_device_is_exit_2(capsys):
+    assert main(["train-meta", "--device", "gpu"]) == 2
+    assert "hcrl train-meta: device 'gpu': expected auto" in capsys.readouterr().err
+
+
+def _first_lines_and_records(capsys, run):
+    """The run's first printed line, run.json's device, and the device every checkpoint of the run records."""
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    first = capsys.readouterr().out.splitlines()[0]
+    options = json.loads((run / "run.json").read_text())["options"]
+    recorded = {p.name: load_checkpoint(p, None).extra["device"] for p in sorted(run.glob("*.pt"))}
+    return first, options["device"], recorded
+
+
+@no_cuda
+@pytest.mark.parametrize("device", ["cpu", "auto"])
+def test_subtask_trainer_on_the_cpu_records_the_device(device, tmp_path, capsys):
+    from hcrl_ros.training.run_options import SubtaskRunOptions
+    from hcrl_ros.training.subtask import train_subtask
+    train_subtask(SMALL, SubtaskRunOptions(
+        out_dir=str(tmp_path / "run"), device=device, distillation_iterations=2, actor_critic_iterations=2,
+        num_envs=16, eval_every=4, eval_episodes=4, checkpoint_every=2, pool_stride=2, analogy_pretrain_steps=0,
+        log=False))
+    first, recorded, checkpoints = _first_lines_and_records(capsys, tmp_path / "run")
+    why = "asked for" if device == "cpu" else "auto: no CUDA device visible to torch, using the CPU"
+    assert first == f"device cpu ({why})"
+    assert recorded == "cpu" and checkpoints == {"best.pt": "cpu", "latest.pt": "cpu"}
+
+
+def test_teachers_meta_and_flat_trainers_on_the_cpu_device(tmp_path, capsys):
+    from hcrl_ros.training.flat import train_flat
+    from hcrl_ros.training.meta import MetaTrainingConfig, train_meta
+    from hcrl_ros.training.run_options import FlatRunOptions, MetaRunOptions, TeacherRunOptions
+    from hcrl_ros.training.teachers import train_teachers
+    from hcrl_ros.world.tasks import SEEN_SUBTASKS
+
+    train_teachers(SMALL, TeacherRunOptions(
+        out_dir=str(tmp_path / "teachers"), device="cpu", subtasks=tuple(SEEN_SUBTASKS[:2]), iterations=2,
+        num_envs=16, eval_every=2, eval_episodes=4, checkpoint_every=2, log=False))
+    assert _first_lines_and_records(capsys, tmp_path / "teachers") == (
+        "device cpu (asked for)", "cpu", {"best.pt": "cpu", "latest.pt": "cpu"})
+    cfg = MetaTrainingConfig(value_warmup_iterations=1, teacher_drive_iterations=2)
+    train_meta(cfg, MetaRunOptions(
+        out_dir=str(tmp_path / "meta"), device="cpu", imitation_iterations=2, num_envs=8, actor_critic_iterations=2,
+        actor_critic_num_envs=8, actor_critic_rollout_steps=2, eval_every=4, eval_episodes=2, checkpoint_every=2,
+        analogy=False, log=False))
+    assert _first_lines_and_records(capsys, tmp_path / "meta") == (
+        "device cpu (asked for)", "cpu", {"best.pt": "cpu", "latest.pt": "cpu"})
+    train_flat(MetaTrainingConfig(curriculum_map_sizes=(5,), teacher_drive_iterations=2), FlatRunOptions(
+        out_dir=str(tmp_path / "flat"), device="cpu", pretrain_iterations=1, imitation_iterations=1,
+        actor_critic_iterations=1, num_envs=8, eval_every=3, eval_episodes=2, checkpoint_every=3, pool_stride=2,
+        log=False))
+    assert _first_lines_and_records(capsys, tmp_path / "flat") == (
+        "device cpu (asked for)", "cpu", {"best.pt": "cpu", "latest.pt": "cpu"})
+
+
+def test_a_checkpoint_loads_onto_a_device_of_its_map_location(tmp_path):
+    """Saved from a model on one device (here the CPU, the only one), loaded with map_location onto another:
+    the tensors are where map_location puts them, and a loaded model moved with .to() gives the same outputs."""
+    from hcrl_ros.agents.checkpoint import load_checkpoint, save_checkpoint
+    from hcrl_ros.agents.meta_controller import MetaController
+    from hcrl_ros.agents.subtask_controller import SubtaskController
+    from hcrl_ros.world.world import BatchedWorld, WorldConfig
+
+    torch.manual_seed(0)
+    model = SubtaskController().to("cpu")
+    save_checkpoint(tmp_path / "subtask.pt", model)
+    target = torch.device("cpu")
+    ckpt = load_checkpoint(tmp_path / "subtask.pt", "subtask_controller", map_location=target)
+    assert {t.device for t in ckpt.state_dict.values()} == {target}
+    loaded = SubtaskController.load(tmp_path / "subtask.pt", map_location=target)
+    assert {p.device for p in loaded.parameters()} == {target}
+    obs = torch.from_numpy(BatchedWorld(4, WorldConfig(split="train"), seed=0).reset().copy())
+    verb, target_object = torch.tensor([0, 1, 2, 0]), torch.tensor([3, 4, 5, 6])
+    with torch.no_grad():
+        assert torch.equal(model((obs, obs), verb, target_object).logits,
+                           loaded.to(target)((obs.to(target), obs.to(target)), verb, target_object).logits)
+    # A model built elsewhere takes the weights of a file mapped to any device (load_state_dict copies across).
+    meta = MetaController()
+    save_checkpoint(tmp_path / "meta.pt", meta)
+    elsewhere = MetaController().to(target)
+    load_checkpoint(tmp_path / "meta.pt", "meta_controller", elsewhere, map_location="cpu")
+    assert all(torch.equal(a, b) for a, b in zip(meta.state_dict().values(), elsewhere.state_dict().values()))
+
+
+@no_cuda
+def test_eval_on_the_cpu_device_gives_the_figures_of_the_default(capsys):
+    """`hcrl eval --device cpu` and `auto` (the CPU here) give the same figures: the networks run where they did."""
+    argv = ["eval", "--agent", "hierarchical", "--checkpoint", "models/meta_controller.pt", "--episodes", "6",
+            "--seed", "3", "--json", "--no-progress"]
+    results = []
+    for device in ("cpu", "auto"):
+        assert main([*argv, "--device", device]) == 0
+        result = json.loads(capsys.readouterr().out)
+        results.append({k: result[k] for k in ("reward", "success", "steps")})
+    assert results[0] == results[1]
