@@ -7,13 +7,18 @@ draws are what they always were; on a GPU, a draw of a whole batch is one transf
 """
 from __future__ import annotations
 
+import itertools
+
 import torch
 from torch import nn
 
 
 def device_of(module: nn.Module) -> torch.device:
-    """Where a network's weights are, and so where its inputs go."""
-    return next(module.parameters()).device
+    """Where a network's weights are, and so where its inputs go (the CPU for a module without any, such as a
+    scripted stand-in)."""
+    for tensor in itertools.chain(module.parameters(), module.buffers()):
+        return tensor.device
+    return torch.device("cpu")
 
 
 def draw(probs: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
