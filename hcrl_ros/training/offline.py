@@ -9,10 +9,10 @@ Input: episodes rebuilt exactly from the bags (offline_core.read_dataset, stream
 counted by reason), packed into the learner's dataset, the only thing held in memory.
 
 Habits shared with the online trainer (hcrl_ros.training.subtask, whose helpers are reused): one torch thread,
-the run's precision (--precision), Adam, gradient clipping at 40, a one-line status every --log-every iterations,
-TensorBoard under OUT/tb, validation (the 6 validation subtasks) every --eval-every iterations keeping OUT/best.pt,
-and a resumable OUT/latest.pt (model, optimizer, iteration) from which a second run with the same --out
-continues.
+the run's device and precision (--device, --precision), Adam, gradient clipping at 40, a one-line status every
+--log-every iterations, TensorBoard under OUT/tb, validation (the 6 validation subtasks) every --eval-every
+iterations keeping OUT/best.pt, and a resumable OUT/latest.pt (model, optimizer, iteration) from which a second
+run with the same --out continues.
 
 The run is here (train_offline: reading, a fresh, --init or resumed model, the analogy regularizer (a fresh
 model's embedding pre-trained to it first, --analogy-pretrain-steps, as online), Adam per phase, and the
