@@ -1,6 +1,7 @@
 """`--device`: where the networks run. Its names and their refusal (hcrl_ros/device.py), every trainer on
-`--device cpu` recording it in run.json and its checkpoints, the evaluation commands' flag, `--device cuda`
-refused with exit status 2 where torch sees no CUDA, and checkpoints loaded onto another device."""
+the device recording it in run.json and its checkpoints, the evaluation commands on it, `--device cuda`
+refused with exit status 2 where torch sees no CUDA, and checkpoints loaded onto another device. The runs on
+a device take the CPU here, and CUDA too on a machine that has it (skipped elsewhere)."""
 from __future__ import annotations
 
 import json
@@ -87,55 +88,80 @@ def test_a_malformed_device_is_exit_2(capsys):
     assert "hcrl train-meta: device 'gpu': expected auto" in capsys.readouterr().err
 
 
-def _first_lines_and_records(capsys, run):
-    """The run's first printed line, run.json's device, and the device every checkpoint of the run records."""
+def _check_run(capsys, run, device: str) -> None:
+    """The run's first printed line names the device `device` resolves to (and why); run.json and every
+    checkpoint of the run record it; the checkpoints load on the CPU whatever device wrote them."""
     from hcrl_ros.agents.checkpoint import load_checkpoint
-    first = capsys.readouterr().out.splitlines()[0]
-    options = json.loads((run / "run.json").read_text())["options"]
-    recorded = {p.name: load_checkpoint(p, None).extra["device"] for p in sorted(run.glob("*.pt"))}
-    return first, options["device"], recorded
+    from hcrl_ros.device import describe_device
+    resolved, reason = resolve_device(device)
+    assert capsys.readouterr().out.splitlines()[0] == describe_device(resolved, reason)
+    assert json.loads((run / "run.json").read_text())["options"]["device"] == str(resolved)
+    for name in ("best.pt", "latest.pt"):
+        ckpt = load_checkpoint(run / name, None, map_location="cpu")
+        assert ckpt.extra["device"] == str(resolved), name
+        assert {t.device for t in ckpt.state_dict.values()} == {torch.device("cpu")}
 
 
-@no_cuda
-@pytest.mark.parametrize("device", ["cpu", "auto"])
-def test_subtask_trainer_on_the_cpu_records_the_device(device, tmp_path, capsys):
+# Each trainer on the CPU here; on a machine with CUDA, on it too (and `auto` means it).
+ON_DEVICES = ["cpu", "auto", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(),
+                                                                         reason="no CUDA device"))]
+
+
+@pytest.mark.parametrize("device", ON_DEVICES)
+def test_subtask_trainer_runs_on_the_device_and_records_it(device, tmp_path, capsys):
+    """Distillation, then actor-critic with a share of instruction-list rows."""
     from hcrl_ros.training.run_options import SubtaskRunOptions
     from hcrl_ros.training.subtask import train_subtask
     train_subtask(SMALL, SubtaskRunOptions(
         out_dir=str(tmp_path / "run"), device=device, distillation_iterations=2, actor_critic_iterations=2,
         num_envs=16, eval_every=4, eval_episodes=4, checkpoint_every=2, pool_stride=2, analogy_pretrain_steps=0,
-        log=False))
-    first, recorded, checkpoints = _first_lines_and_records(capsys, tmp_path / "run")
-    why = "asked for" if device == "cpu" else "auto: no CUDA device visible to torch, using the CPU"
-    assert first == f"device cpu ({why})"
-    assert recorded == "cpu" and checkpoints == {"best.pt": "cpu", "latest.pt": "cpu"}
+        actor_critic_list_share=0.25, log=False))
+    _check_run(capsys, tmp_path / "run", device)
 
 
-def test_teachers_meta_and_flat_trainers_on_the_cpu_device(tmp_path, capsys):
-    from hcrl_ros.training.flat import train_flat
-    from hcrl_ros.training.meta import MetaTrainingConfig, train_meta
-    from hcrl_ros.training.run_options import FlatRunOptions, MetaRunOptions, TeacherRunOptions
+@no_cuda
+def test_auto_is_the_cpu_in_the_run_s_first_line(tmp_path, capsys):
+    from hcrl_ros.training.run_options import TeacherRunOptions
     from hcrl_ros.training.teachers import train_teachers
     from hcrl_ros.world.tasks import SEEN_SUBTASKS
+    train_teachers(SMALL, TeacherRunOptions(
+        out_dir=str(tmp_path / "teachers"), subtasks=tuple(SEEN_SUBTASKS[:2]), iterations=1, num_envs=8,
+        eval_every=0, checkpoint_every=1, log=False))
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first == "device cpu (auto: no CUDA device visible to torch, using the CPU)"
+
+
+@pytest.mark.parametrize("device", ON_DEVICES[::2])
+def test_teachers_meta_and_flat_trainers_run_on_the_device_and_record_it(device, tmp_path, capsys):
+    """The teachers (then a student distilled from them), the meta controller (hard and soft: imitation, then
+    actor-critic) and the flat baseline (its three phases)."""
+    from hcrl_ros.training.flat import train_flat
+    from hcrl_ros.training.meta import MetaTrainingConfig, train_meta
+    from hcrl_ros.training.run_options import FlatRunOptions, MetaRunOptions, SubtaskRunOptions, TeacherRunOptions
+    from hcrl_ros.training.subtask import train_subtask
+    from hcrl_ros.training.teachers import train_teachers
 
     train_teachers(SMALL, TeacherRunOptions(
-        out_dir=str(tmp_path / "teachers"), device="cpu", subtasks=tuple(SEEN_SUBTASKS[:2]), iterations=2,
-        num_envs=16, eval_every=2, eval_episodes=4, checkpoint_every=2, log=False))
-    assert _first_lines_and_records(capsys, tmp_path / "teachers") == (
-        "device cpu (asked for)", "cpu", {"best.pt": "cpu", "latest.pt": "cpu"})
+        out_dir=str(tmp_path / "teachers"), device=device, iterations=2, num_envs=32, eval_every=2, eval_episodes=4,
+        checkpoint_every=2, log=False))
+    _check_run(capsys, tmp_path / "teachers", device)
+    train_subtask(SMALL, SubtaskRunOptions(
+        out_dir=str(tmp_path / "student"), device=device, distillation_iterations=2, actor_critic_iterations=0,
+        num_envs=16, eval_every=2, eval_episodes=4, checkpoint_every=2, pool_stride=2, analogy_pretrain_steps=0,
+        teacher_checkpoint=str(tmp_path / "teachers" / "latest.pt"), log=False))
+    _check_run(capsys, tmp_path / "student", device)
     cfg = MetaTrainingConfig(value_warmup_iterations=1, teacher_drive_iterations=2)
-    train_meta(cfg, MetaRunOptions(
-        out_dir=str(tmp_path / "meta"), device="cpu", imitation_iterations=2, num_envs=8, actor_critic_iterations=2,
-        actor_critic_num_envs=8, actor_critic_rollout_steps=2, eval_every=4, eval_episodes=2, checkpoint_every=2,
-        analogy=False, log=False))
-    assert _first_lines_and_records(capsys, tmp_path / "meta") == (
-        "device cpu (asked for)", "cpu", {"best.pt": "cpu", "latest.pt": "cpu"})
+    for scheme in ("hard", "soft"):
+        train_meta(cfg, MetaRunOptions(
+            out_dir=str(tmp_path / scheme), device=device, update_scheme=scheme, imitation_iterations=2, num_envs=8,
+            actor_critic_iterations=2, actor_critic_num_envs=8, actor_critic_rollout_steps=2, eval_every=4,
+            eval_episodes=2, checkpoint_every=2, analogy_pretrain_steps=5, log=False))
+        _check_run(capsys, tmp_path / scheme, device)
     train_flat(MetaTrainingConfig(curriculum_map_sizes=(5,), teacher_drive_iterations=2), FlatRunOptions(
-        out_dir=str(tmp_path / "flat"), device="cpu", pretrain_iterations=1, imitation_iterations=1,
+        out_dir=str(tmp_path / "flat"), device=device, pretrain_iterations=1, imitation_iterations=1,
         actor_critic_iterations=1, num_envs=8, eval_every=3, eval_episodes=2, checkpoint_every=3, pool_stride=2,
         log=False))
-    assert _first_lines_and_records(capsys, tmp_path / "flat") == (
-        "device cpu (asked for)", "cpu", {"best.pt": "cpu", "latest.pt": "cpu"})
+    _check_run(capsys, tmp_path / "flat", device)
 
 
 def test_a_checkpoint_loads_onto_a_device_of_its_map_location(tmp_path):
@@ -178,3 +204,21 @@ def test_eval_on_the_cpu_device_gives_the_figures_of_the_default(capsys):
         result = json.loads(capsys.readouterr().out)
         results.append({k: result[k] for k in ("reward", "success", "steps")})
     assert results[0] == results[1]
+
+
+@pytest.mark.parametrize("device", ON_DEVICES[::2])
+def test_the_evaluation_commands_run_their_networks_on_the_device(device, tmp_path, capsys):
+    for argv in (["eval", "--agent", "hierarchical", "--checkpoint", "models/meta_controller.pt", "--episodes", "6",
+                  "--json", "--no-progress"],
+                 ["eval", "--agent", "flat", "--checkpoint", "models/flat_controller.pt", "--episodes", "4", "--json",
+                  "--no-progress"],
+                 ["eval", "--agent", "near-optimal-meta", "--checkpoint", "models/subtask_controller.pt",
+                  "--episodes", "4", "--json", "--no-progress"],
+                 ["eval-subtask", "--checkpoint", "models/subtask_controller.pt", "--episodes", "20", "--json"]):
+        assert main([*argv, "--seed", "3", "--device", device]) == 0, argv
+        assert 0 <= json.loads(capsys.readouterr().out)["success"] <= 1, argv
+    assert main(["diagnose-meta", "--checkpoint", "models/meta_controller.pt", "--episodes", "4",
+                 "--device", device]) == 0
+    assert main(["render", "--agent", "hierarchical", "--checkpoint", "models/meta_controller.pt", "--max-steps",
+                 "3", "--out", str(tmp_path / "episode.gif"), "--device", device]) == 0
+    assert (tmp_path / "episode.gif").exists()

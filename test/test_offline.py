@@ -267,21 +267,27 @@ def test_vtrace_phase_resumes_and_recorded_labels(process, tmp_path_factory, tmp
     assert load_checkpoint(out / "latest.pt", "subtask_controller").extra["iteration"] == 6
 
 
-def test_offline_runs_on_the_cpu_device_and_record_it(process, tmp_path_factory, tmp_path, capsys):
-    """`--device cpu` for both learners: the run's first line says so; run.json, latest.pt and best.pt (the
-    one written at the end without validation) record it."""
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="no CUDA device"))])
+def test_offline_runs_on_the_device_and_record_it(device, process, tmp_path_factory, tmp_path, capsys):
+    """`--device` for both learners (distillation, then V-trace; the meta learner validated over its subtask
+    controller, the subtask learner not): the run's first line names the device; run.json, latest.pt and
+    best.pt (the meta learner's from its validation, the subtask learner's written at the end) record it."""
     from hcrl_ros.agents.checkpoint import load_checkpoint
     from hcrl_ros.training.offline import OfflineOptions, train_offline
 
     bag = expert_bag(process, tmp_path_factory)
-    for controller in ("subtask", "meta"):
+    for controller, eval_every in (("subtask", 0), ("meta", 2)):
         out = tmp_path / controller
-        train_offline([bag], OfflineOptions(out_dir=str(out), controller=controller, device="cpu", iterations=1,
-                                            ac_iterations=1, batch_size=32, horizon=4, eval_every=0,
-                                            checkpoint_every=2, log=False, max_episodes=3, analogy_pretrain_steps=0))
-        assert capsys.readouterr().out.splitlines()[0] == "device cpu (asked for)"
-        assert json.loads((out / "run.json").read_text())["options"]["device"] == "cpu"
-        assert [load_checkpoint(out / name, None).extra["device"] for name in ("latest.pt", "best.pt")] == ["cpu"] * 2
+        train_offline([bag], OfflineOptions(out_dir=str(out), controller=controller, device=device, iterations=1,
+                                            ac_iterations=1, batch_size=32, horizon=4, eval_every=eval_every,
+                                            eval_episodes=2, checkpoint_every=2, log=False, max_episodes=3,
+                                            analogy_pretrain_steps=0))
+        resolved = "cpu" if device == "cpu" else "cuda:0"
+        assert capsys.readouterr().out.splitlines()[0].startswith(f"device {resolved} (asked for")
+        assert json.loads((out / "run.json").read_text())["options"]["device"] == resolved
+        assert [load_checkpoint(out / name, None).extra["device"] for name in ("latest.pt", "best.pt")] == \
+            [resolved] * 2
 
 
 # ------------------------------------------------------------------------------------------- meta target
