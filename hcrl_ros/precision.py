@@ -5,7 +5,8 @@ emulates it and training is 2-4x slower than float32 (docs/design.md §6). `auto
 /proc/cpuinfo; any other system counts as without) and picks bf16 only with native support. Standard library
 only at import (torch is imported when an autocast is made), so option parsing and `--help` stay light.
 Trainers, evaluation commands (`hcrl eval ... --precision`) and the controller nodes (`precision` parameter)
-follow the same rule.
+follow the same rule. Networks off the CPU (`--device cuda`, hcrl_ros/device.py) run fp32: the bf16 autocast is
+the CPU's.
 """
 from __future__ import annotations
 

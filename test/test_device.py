@@ -222,3 +222,18 @@ def test_the_evaluation_commands_run_their_networks_on_the_device(device, tmp_pa
     assert main(["render", "--agent", "hierarchical", "--checkpoint", "models/meta_controller.pt", "--max-steps",
                  "3", "--out", str(tmp_path / "episode.gif"), "--device", device]) == 0
     assert (tmp_path / "episode.gif").exists()
+
+
+def test_off_the_cpu_the_networks_run_fp32_and_bf16_is_refused(monkeypatch, capsys):
+    """The bf16 autocast is the CPU's: on CUDA (as torch would report one) auto is fp32, and bf16 is refused
+    with exit status 2 before anything runs."""
+    from hcrl_ros.precision import describe_precision, resolve_precision
+    assert resolve_precision("auto", "cuda") == resolve_precision("fp32", "cuda") == "fp32"
+    assert describe_precision("auto", "cuda") == \
+        "precision fp32 (auto: the networks are on cuda, the bf16 autocast is the CPU's)"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda i=0: "Card")
+    assert main(["train-subtask", "--device", "cuda", "--precision", "bf16"]) == 2
+    assert capsys.readouterr().err == ("hcrl train-subtask: precision 'bf16' is the CPU's bf16 autocast; on cuda "
+                                       "the networks run fp32 (--precision fp32 or auto)\n")
