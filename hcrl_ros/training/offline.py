@@ -9,10 +9,10 @@ Input: episodes rebuilt exactly from the bags (offline_core.read_dataset, stream
 counted by reason), packed into the learner's dataset, the only thing held in memory.
 
 Habits shared with the online trainer (hcrl_ros.training.subtask, whose helpers are reused): one torch thread,
-the run's precision (--precision), Adam, gradient clipping at 40, a one-line status every --log-every iterations,
-TensorBoard under OUT/tb, validation (the 6 validation subtasks) every --eval-every iterations keeping OUT/best.pt,
-and a resumable OUT/latest.pt (model, optimizer, iteration) from which a second run with the same --out
-continues.
+the run's device and precision (--device, --precision), Adam, gradient clipping at 40, a one-line status every
+--log-every iterations, TensorBoard under OUT/tb, validation (the 6 validation subtasks) every --eval-every
+iterations keeping OUT/best.pt, and a resumable OUT/latest.pt (model, optimizer, iteration) from which a second
+run with the same --out continues.
 
 The run is here (train_offline: reading, a fresh, --init or resumed model, the analogy regularizer (a fresh
 model's embedding pre-trained to it first, --analogy-pretrain-steps, as online), Adam per phase, and the
@@ -91,6 +91,7 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(), train_cfg=No
     saved = run.saved(learner.model_class.checkpoint_kind)
     model = learner.model_class(learner.model_class.config_class.from_dict(saved.config)) if saved \
         else learner.new_model()
+    model.to(options.device)
     optimizer = run.resume(model, lambda it: torch.optim.Adam(
         model.parameters(), lr=learner.lr_distill if it < n_distill else learner.lr_ac))
     learner.check_model(model)
@@ -133,7 +134,8 @@ def train_offline(bags, options: OfflineOptions = OfflineOptions(), train_cfg=No
              **{f"analogy/{k}": v for k, v in am_terms.items()}}))
     if not (out / "best.pt").exists() or not options.eval_every:
         save_checkpoint(out / "best.pt", model, model.config, {"iteration": run.iteration, "samples": run.samples,
-                                                               "bags": bag_names, **record})
+                                                               "device": options.device, "bags": bag_names,
+                                                               **record})
     timing = run.clock.as_dict()
     return {"best": str(out / "best.pt"), "latest": str(run.latest), "iterations": run.iteration,
             "train_seconds": round(timing["wall_s"], 1), "read_seconds": round(read_s, 1),
