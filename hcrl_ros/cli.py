@@ -278,6 +278,9 @@ def add_bench_arguments(parser):
     parser.add_argument("--batch", type=int, default=256, help="train: rows per update (default 256)")
     parser.add_argument("--iterations", type=int, default=6,
                         help="train: iterations per trainer cell, the first not timed (default 6)")
+    parser.add_argument("--threads", default="",
+                        help="train: also compare torch threads per trainer, e.g. 1,2,all, with as many one-thread "
+                             "trainers side by side as the machine has cores: samples/s per machine (default: off)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 

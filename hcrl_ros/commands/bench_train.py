@@ -7,11 +7,17 @@ steps. The bare network is the same model (loaded from that run's latest.pt) doi
 on `--batch` rows of real observations and nothing else, timed in the same run and precision; the ratio
 trainer / bare is what the rest of the trainer costs (world stepping, experts, the frozen subtask controller,
 the analogy regulariser, logging). One torch thread (the trainers' default).
+
+`--threads 1,2,all` also times each trainer (precision auto) at each torch thread count, and as many
+one-thread trainers side by side as the machine has cores (separate processes, started together): samples/s
+per machine, to choose how a machine is best used (the trainers' --threads default follows it).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -25,12 +31,12 @@ TRAINERS = ("subtask_distillation", "subtask_actor_critic", "meta_imitation", "m
 TARGET_RATIO = 0.8  # the goal: a trainer at >= 0.8 of its bare network's rate
 
 
-def _train(trainer: str, precision: str, batch: int, iterations: int, out: str) -> Path:
+def _train(trainer: str, precision: str, batch: int, iterations: int, out: str, threads: int = 1) -> Path:
     """Run `trainer` for `iterations` iterations of `batch` rows each; returns its latest.pt."""
     from hcrl_ros.training.run_options import FlatRunOptions, MetaRunOptions, SubtaskRunOptions
     # On the CPU, as the bare network it is compared with (the precisions are the CPU's).
     quiet = dict(out_dir=out, precision=precision, device="cpu", log=False, eval_every=10**9, eval_episodes=4,
-                 checkpoint_every=10**9)
+                 checkpoint_every=10**9, threads=threads)
     if trainer.startswith("subtask"):
         from hcrl_ros.agents.config import SubtaskTrainingConfig
         from hcrl_ros.training.subtask import train_subtask
@@ -110,6 +116,39 @@ def _bare_rate(trainer: str, checkpoint: Path, precision: str, batch: int, repea
     return batch / float(np.median(times))
 
 
+def _trainer_rate(trainer: str, precision: str, batch: int, iterations: int, threads: int) -> float:
+    """The steady samples/s of `trainer` run with `threads` torch threads (its RUN/timing.json)."""
+    with tempfile.TemporaryDirectory(prefix="hcrl-bench-threads-") as out:
+        _train(trainer, precision, batch, iterations, out, threads)
+        return json.loads((Path(out) / "timing.json").read_text())["samples_per_s"]
+
+
+def _side_by_side_rate(trainer: str, precision: str, batch: int, iterations: int, count: int) -> float:
+    """samples/s of `count` one-thread trainers run together in separate processes, summed."""
+    with multiprocessing.get_context("spawn").Pool(count) as pool:
+        rates = pool.starmap(_trainer_rate, [(trainer, precision, batch, iterations, 1)] * count)
+    return float(sum(rates))
+
+
+def bench_threads(trainers, batch: int, iterations: int, threads_list: str, say) -> list[dict]:
+    """Per trainer: samples/s at each torch thread count, and of one-thread trainers side by side, one a core."""
+    cores = os.cpu_count() or 1
+    counts = sorted({cores if t.strip() == "all" else int(t) for t in threads_list.split(",") if t.strip()})
+    precision = resolve_precision("auto")
+    say(f"threads, {precision}, {cores} cores: samples/s per machine")
+    say(f"{'trainer':<22} " + " ".join(f"{f'{t} thread' + 's' * (t > 1):>12}" for t in counts)
+        + f" {f'{cores} x 1 thread':>14}  best")
+    cells = []
+    for trainer in trainers:
+        rates = {f"threads_{t}": _trainer_rate(trainer, precision, batch, iterations, t) for t in counts}
+        rates[f"side_by_side_{cores}"] = _side_by_side_rate(trainer, precision, batch, iterations, cores)
+        best = max(rates, key=rates.get)
+        cells.append({"trainer": trainer, "precision": precision, **rates, "best": best})
+        say(f"{trainer:<22} " + " ".join(f"{rates[f'threads_{t}']:>12.0f}" for t in counts)
+            + f" {rates[f'side_by_side_{cores}']:>14.0f}  {best}")
+    return cells
+
+
 def bench_train(args: argparse.Namespace) -> dict:
     torch.set_num_threads(1)
     trainers = TRAINERS if args.trainers == "all" else tuple(t.strip() for t in args.trainers.split(","))
@@ -150,4 +189,7 @@ def bench_train(args: argparse.Namespace) -> dict:
         below = [c for c in result["cells"] if c["precision"] == result["auto"] and c["ratio"] < TARGET_RATIO]
         print(f"trainers below {TARGET_RATIO} of their bare network in {result['auto']}: "
               f"{', '.join(c['trainer'] for c in below) or 'none'}")
+    if args.threads:
+        result["threads"] = bench_threads(trainers, args.batch, args.iterations, args.threads,
+                                          (lambda text: None) if args.json else lambda text: print(text, flush=True))
     return result
