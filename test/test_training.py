@@ -2,6 +2,7 @@
 measurably improve on a small world. The long learning checks (`-m slow`) train further and assert more."""
 import dataclasses
 import json
+import os
 
 import numpy as np
 import pytest
@@ -640,11 +641,15 @@ def test_bench_train_times_a_trainer_beside_its_bare_network():
     import argparse
     from hcrl_ros.commands.bench_train import bench_train
     result = bench_train(argparse.Namespace(trainers="subtask_distillation", precisions="auto", batch=8,
-                                            iterations=3, json=True))
+                                            iterations=3, json=True, threads="1"))
     (cell,) = result["cells"]
     assert cell["precision"] == resolve_precision("auto") == result["auto"]
     assert cell["samples_per_s"] > 0 and cell["bare_samples_per_s"] > 0
     assert cell["ratio"] == cell["samples_per_s"] / cell["bare_samples_per_s"]
+    (threads,) = result["threads"]  # one thread, and one-thread trainers side by side, one a core
+    cores = os.cpu_count() or 1
+    assert threads["threads_1"] > 0 and threads[f"side_by_side_{cores}"] > 0
+    assert threads["best"] in ("threads_1", f"side_by_side_{cores}")
 
 
 def test_soft_imitation_labels_are_the_teachers_own_and_the_pointer_loss_reaches_the_gate():
