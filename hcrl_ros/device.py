@@ -18,12 +18,22 @@ class DeviceError(ValueError):
     """A --device that names no device, or one this machine does not have."""
 
 
+def check_device_name(name) -> str | None:
+    """What is wrong with `name` as a device's name (None: nothing), without asking torch what it sees: a node
+    parameter's check (whether the device is there is found when its policy is made)."""
+    match = _NAME.fullmatch(name.strip().lower()) if isinstance(name, str) else None
+    if match is None or (match[2] is not None and match[1] != "cuda"):
+        return f"expected {DEVICES}"
+    return None
+
+
 def resolve_device(name: str):
     """(torch.device, why it was chosen) for a --device value, e.g. (device('cpu'), 'auto: no CUDA device
     visible to torch, using the CPU'). DeviceError for a malformed name or a CUDA device torch cannot see."""
-    match = _NAME.fullmatch(name.strip().lower()) if isinstance(name, str) else None
-    if match is None or (match[2] is not None and match[1] != "cuda"):
-        raise DeviceError(f"device {name!r}: expected {DEVICES}")
+    wrong = check_device_name(name)
+    if wrong:
+        raise DeviceError(f"device {name!r}: {wrong}")
+    match = _NAME.fullmatch(name.strip().lower())
     import torch
     kind, index = match[1], match[2]
     count = torch.cuda.device_count() if torch.cuda.is_available() else 0

@@ -201,6 +201,20 @@ def test_learned_subtask_policy_plugs_into_the_registry(tmp_path):
     assert 0.0 <= prob <= 1.0 and done == (prob >= 0.5)
 
 
+def test_learned_policies_run_on_the_device_asked_for():
+    """device:=cpu runs the shipped controllers on the CPU; a CUDA device this machine lacks, or a name that is
+    none, is refused when the policy is made (the node's start), with the reason."""
+    torch = pytest.importorskip("torch")
+    for make, checkpoint in ((make_subtask_policy, "models/subtask_controller.pt"),
+                             (make_meta_policy, "models/meta_controller.pt")):
+        assert make("learned", {"checkpoint": checkpoint, "device": "cpu"}).device == torch.device("cpu")
+        if not torch.cuda.is_available():
+            with pytest.raises(PolicyError, match="no CUDA device visible to torch"):
+                make("learned", {"checkpoint": checkpoint, "device": "cuda"})
+        with pytest.raises(PolicyError, match="expected auto"):
+            make("learned", {"checkpoint": checkpoint, "device": "gpu"})
+
+
 def test_learned_policies_run_under_bf16_autocast():
     """precision:=bf16 (what auto picks on a CPU with native bf16): the shipped controllers run under bf16
     autocast and still give valid decisions, terminations and actions, and finish an episode's first lists."""

@@ -22,7 +22,7 @@ subtask_batch for the episodes that hold what their round needs, the policy run 
 The rounds themselves (what is kept, what is ignored, when an episode is answered) are the round core's,
 hcrl_ros/rounds/meta.py; this node converts messages to and from it.
 
-Parameters: policy, enemy_aware, checkpoint, match_timeout, startup_match_timeout, observers, max_batch, decide_early,
+Parameters: policy, enemy_aware, checkpoint, precision, device, match_timeout, startup_match_timeout, observers, max_batch, decide_early,
 status_period;
 `ros2 param describe /hcrl/meta_controller NAME` gives each one's type, range and meaning (declared in
 MetaControllerNode.__init__, with its default). All are read-only but `status_period`.
@@ -30,6 +30,7 @@ MetaControllerNode.__init__, with its default). All are read-only but `status_pe
 from __future__ import annotations
 
 import hcrl_msgs.msg as M
+from hcrl_ros.device import DEVICES, check_device_name as _device_name
 from hcrl_ros.precision import PRECISIONS
 from hcrl_ros.batches import OBSERVATION_BATCH, SUBTASK_BATCH, TERMINATION_BATCH
 from hcrl_ros.ros import convert as C
@@ -56,7 +57,9 @@ class MetaControllerNode(RoundNode):
                                         "checkpoint file, e.g. models/meta_controller_ac.pt"),
                   "precision": declare(self, "precision", "auto", "policy learned: float precision of its "
                                        "network (auto: bf16 only where the CPU runs it natively, else fp32)",
-                                       choices=PRECISIONS)}
+                                       choices=PRECISIONS),
+                  "device": declare(self, "device", "auto", f"policy learned: where its network runs: {DEVICES}",
+                                    check=_device_name)}
         self.declare_match_timeouts()
         max_batch = declare(self, "max_batch", 1, "the largest env batch served well: instruction lists not yet "
                             f"bound to an episode are kept, {KEEP_LISTS} per episode of a batch this large "

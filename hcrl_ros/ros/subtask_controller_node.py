@@ -17,13 +17,14 @@ subtask_batch with one action_batch, each element as above, the policy run once 
 The rounds themselves (what is kept, what is ignored, the work ahead, a restarted controller's silence) are
 the round core's, hcrl_ros/rounds/subtask.py; this node converts messages to and from it.
 
-Parameters: policy, checkpoint, match_timeout, startup_match_timeout, observers, compute_ahead, status_period;
+Parameters: policy, checkpoint, precision, device, match_timeout, startup_match_timeout, observers, compute_ahead, status_period;
 `ros2 param describe /hcrl/subtask_controller NAME` gives each one's type, range and meaning (declared in
 SubtaskControllerNode.__init__, with its default). All are read-only but `status_period`.
 """
 from __future__ import annotations
 
 import hcrl_msgs.msg as M
+from hcrl_ros.device import DEVICES, check_device_name as _device_name
 from hcrl_ros.precision import PRECISIONS
 from hcrl_ros.batches import ACTION_BATCH, OBSERVATION_BATCH, SUBTASK_BATCH, TERMINATION_BATCH
 from hcrl_ros.ros import convert as C
@@ -54,7 +55,9 @@ class SubtaskControllerNode(RoundNode):
                                 "it keeps it")
         precision = declare(self, "precision", "auto", "policy learned: float precision of its network (auto: "
                             "bf16 only where the CPU runs it natively, else fp32)", choices=PRECISIONS)
-        values = {"checkpoint": checkpoint, "precision": precision}
+        device = declare(self, "device", "auto", f"policy learned: where its network runs: {DEVICES}",
+                         check=_device_name)
+        values = {"checkpoint": checkpoint, "precision": precision, "device": device}
         # one policy per world of the observations (Observation.world): the 2D one now, a 3D one when needed
         policies = WorldPolicies(lambda world: make_subtask_policy(self.policy_name, values, world))
         self.core = SubtaskRounds(policies.get, self.reject, self.get_logger(), compute_ahead=compute_ahead)

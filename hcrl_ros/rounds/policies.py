@@ -42,6 +42,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from hcrl_ros.protocol import InstructionList, ObservationInfo, SubtaskDecision, TerminationInfo, shift_towards
+from hcrl_ros.device import resolve_device
 from hcrl_ros.precision import autocast, resolve_precision
 from hcrl_ros.rounds.spec import Rejected, world_spec
 from hcrl_ros.world.experts import (
@@ -324,17 +325,21 @@ class LearnedSubtask:
     def __init__(self, model, seed: int = 0, precision: str = "fp32"):
         import torch
 
+        from hcrl_ros.agents.placement import device_of
+
         self.torch = torch
         self.model = model.eval()
+        self.device = device_of(model)
         self.precision = precision  # hcrl_ros/precision.py
-        self.generator = torch.Generator().manual_seed(seed)
+        self.generator = torch.Generator().manual_seed(seed)  # a CPU stream: draws are made on the CPU
         self._prev, self._obs = (torch.zeros((1, 18, 10, 10), dtype=torch.uint8),
                                  torch.zeros((1, 18, 10, 10), dtype=torch.uint8))
         self._verb, self._target = torch.zeros(1, dtype=torch.long), torch.zeros(1, dtype=torch.long)
         self._logits = None  # (inputs' identity, logits [n, 13] float32) of the last policy pass
         self._policy_pass, self._termination_pass = model.policy_logits, model.termination_logit
-        if resolve_precision(precision) == "fp32":  # a trace would fix bf16 autocast's casts in the graph
-            example = (self._prev, self._obs), self._verb, self._target
+        if resolve_precision(precision, self.device.type) == "fp32":  # a trace would fix bf16 casts in the graph
+            example = tuple(x.to(self.device) for x in (self._prev, self._obs)), self._verb.to(self.device), \
+                self._target.to(self.device)
             self._policy_pass = _traced(model, "policy_logits", example)
             if model.config.separate_termination:
                 self._termination_pass = _traced(model, "termination_logit", example)
@@ -342,13 +347,16 @@ class LearnedSubtask:
     def _inputs(self, prev_obs, obs, verb, target):
         """The model's inputs: for one episode copied into the preallocated tensors (the grids are read-only
         message buffers), for n stacked; rows without a subtask in force ask for subtask 0 (masked after)."""
-        torch = self.torch
+        torch, device = self.torch, self.device
         if len(obs) == 1:
             self._prev.numpy()[0], self._obs.numpy()[0] = prev_obs[0], obs[0]
             self._verb[0], self._target[0] = max(int(verb[0]), 0), max(int(target[0]), 0)
-            return (self._prev, self._obs), self._verb, self._target
-        return ((torch.from_numpy(np.stack(prev_obs)), torch.from_numpy(np.stack(obs))),
-                torch.from_numpy(np.maximum(verb, 0)), torch.from_numpy(np.maximum(target, 0)))
+            inputs = self._prev, self._obs, self._verb, self._target
+        else:
+            inputs = (torch.from_numpy(np.stack(prev_obs)), torch.from_numpy(np.stack(obs)),
+                      torch.from_numpy(np.maximum(verb, 0)), torch.from_numpy(np.maximum(target, 0)))
+        prev, current, verb, target = (x.to(device) for x in inputs)  # (on the CPU: the tensors themselves)
+        return (prev, current), verb, target
 
     @staticmethod
     def _identity(prev_obs, obs, verb, target) -> tuple:
@@ -369,7 +377,7 @@ class LearnedSubtask:
                 self._logits = (self._identity(prev_obs, obs, verb, target), out.logits.float())
             else:
                 logit = model.termination_logit(*inputs)
-            logit = logit.float()
+            logit = logit.float().cpu()
             probability = torch.sigmoid(logit).numpy().astype(np.float64)
         return np.where(in_force, probability, 0.0), in_force & (logit >= 0).numpy()
 
@@ -390,12 +398,22 @@ class LearnedSubtask:
     def act(self, prev_obs, obs, verb, target):
         from hcrl_ros.agents.hierarchical import sample_action
 
-        logits = self._policy_logits(prev_obs, obs, verb, target)
+        logits = self._policy_logits(prev_obs, obs, verb, target).cpu()
         with self.torch.inference_mode():
             action = sample_action(logits, self.generator)
             probs = logits.softmax(-1)
             chosen = probs.gather(1, action[:, None])[:, 0]
         return action.numpy(), chosen.numpy().astype(np.float64), probs.numpy()
+
+
+def _device_and_precision(params: PolicyParams):
+    """(torch.device, precision) of a learned policy's `device` and `precision` parameters (the precision rule
+    follows the device: hcrl_ros/precision.py); PolicyError with the reason when either cannot be had."""
+    try:
+        device, _ = resolve_device(params.get("device", "auto"))
+        return device, resolve_precision(params.get("precision", "auto"), device.type)
+    except ValueError as err:  # DeviceError, or bf16 asked for where it does not apply
+        raise PolicyError(f"policy {params.name!r}: {err}") from None
 
 
 def _traced(model, method: str, example):
@@ -433,9 +451,10 @@ def _learned_subtask(params: PolicyParams) -> SubtaskPolicy:
     from hcrl_ros.agents.subtask_controller import SubtaskController
 
     torch.set_num_threads(1)  # docs/design.md §6: one thread per process
+    device, precision = _device_and_precision(params)
     try:
-        return LearnedSubtask(SubtaskController.load(path), seed=int(params.get("seed", 0)),
-                              precision=params.get("precision", "auto"))
+        return LearnedSubtask(SubtaskController.load(path, map_location=device).to(device),
+                              seed=int(params.get("seed", 0)), precision=precision)
     except ValueError as err:  # CheckpointError names the file and what is wrong with it
         raise PolicyError(f"policy 'learned': {err}") from None
 
@@ -451,9 +470,12 @@ class LearnedMeta:
     def __init__(self, model, precision: str = "fp32"):
         import torch
 
+        from hcrl_ros.agents.placement import device_of
+
         self.torch = torch
         self.model = model.eval()
         self.precision = precision  # hcrl_ros/precision.py
+        self.device = device_of(model)
         self._slot_memory = None  # [slots, width, word_dim], with _slot_mask and _slot_state: see _grow_slots
 
     def decide(self, slots, observations, infos, lists, terminations, new) -> list[SubtaskDecision]:
@@ -462,7 +484,8 @@ class LearnedMeta:
         from hcrl_ros.agents.hierarchical import meta_decision, subtask_decision
 
         torch, model = self.torch, self.model
-        slots_t = torch.as_tensor(np.asarray(slots, dtype=np.int64))
+        device = self.device
+        slots_t = torch.as_tensor(np.asarray(slots, dtype=np.int64), device=device)
         width = max([model.config.max_instructions] + [len(lst) for lst in lists])
         self._grow_slots(int(max(slots)) + 1, width)
         with torch.inference_mode(), autocast(self.precision):
@@ -476,8 +499,8 @@ class LearnedMeta:
                 self._slot_memory[rows], self._slot_mask[rows] = memory.float(), mask
                 self._slot_state = model.reset_rows(self._slot_state, rows)
             state = type(self._slot_state)(*(x[slots_t] for x in self._slot_state))
-            termination = torch.tensor([t.terminated or not t.in_force for t in terminations])
-            obs = torch.from_numpy(np.stack(observations))
+            termination = torch.tensor([t.terminated or not t.in_force for t in terminations], device=device)
+            obs = torch.from_numpy(np.stack(observations)).to(device)
             out, decision, nxt = meta_decision(model, obs, termination, state,
                                                self._slot_memory[slots_t], self._slot_mask[slots_t], greedy=True)
             for whole, part in zip(self._slot_state, nxt):
@@ -491,7 +514,8 @@ class LearnedMeta:
         if have is not None and have.shape[0] >= count and have.shape[1] >= width:
             return
         n, w = max(count, 0 if have is None else have.shape[0]), max(width, 0 if have is None else have.shape[1])
-        memory, mask = torch.zeros(n, w, model.config.word_dim), torch.zeros(n, w)
+        device = self.device
+        memory, mask = torch.zeros(n, w, model.config.word_dim, device=device), torch.zeros(n, w, device=device)
         state = model.initial_state(n, w)
         if have is not None:
             m, k = have.shape[:2]
@@ -513,7 +537,8 @@ def _learned_meta(params: PolicyParams) -> MetaPolicy:
     from hcrl_ros.agents.meta_controller import MetaController
 
     torch.set_num_threads(1)
+    device, precision = _device_and_precision(params)
     try:
-        return LearnedMeta(MetaController.load(path), precision=params.get("precision", "auto"))
+        return LearnedMeta(MetaController.load(path, map_location=device).to(device), precision=precision)
     except ValueError as err:
         raise PolicyError(f"policy 'learned': {err}") from None
