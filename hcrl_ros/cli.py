@@ -51,7 +51,7 @@ def _refused_device(args) -> str | None:
     from hcrl_ros.precision import resolve_precision
     try:
         device, _ = resolve_device(args.device)
-        precision = resolve_precision(args.precision, device.type)
+        precision = resolve_precision(getattr(args, "precision", "auto"), device.type)
     except ValueError as err:
         return str(err)
     if args.command in INFERENCE_COMMANDS:
@@ -278,6 +278,12 @@ def add_bench_arguments(parser):
     parser.add_argument("--batch", type=int, default=256, help="train: rows per update (default 256)")
     parser.add_argument("--iterations", type=int, default=6,
                         help="train: iterations per trainer cell, the first not timed (default 6)")
+    parser.add_argument("--device", default="cpu",
+                        help="train: with --check, the device (auto, cuda, cuda:N) each trainer also runs on, beside "
+                             "the CPU (default cpu: the CPU alone)")
+    parser.add_argument("--check", action="store_true",
+                        help="train: a device check: each trainer a few iterations on --device and on the CPU from "
+                             "one seed, samples/s on each and how far apart the trained weights are")
     parser.add_argument("--threads", default="",
                         help="train: also compare torch threads per trainer, e.g. 1,2,all, with as many one-thread "
                              "trainers side by side as the machine has cores: samples/s per machine (default: off)")

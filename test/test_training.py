@@ -641,7 +641,7 @@ def test_bench_train_times_a_trainer_beside_its_bare_network():
     import argparse
     from hcrl_ros.commands.bench_train import bench_train
     result = bench_train(argparse.Namespace(trainers="subtask_distillation", precisions="auto", batch=8,
-                                            iterations=3, json=True, threads="1"))
+                                            iterations=3, json=True, threads="1", check=False, device="cpu"))
     (cell,) = result["cells"]
     assert cell["precision"] == resolve_precision("auto") == result["auto"]
     assert cell["samples_per_s"] > 0 and cell["bare_samples_per_s"] > 0
@@ -650,6 +650,18 @@ def test_bench_train_times_a_trainer_beside_its_bare_network():
     cores = os.cpu_count() or 1
     assert threads["threads_1"] > 0 and threads[f"side_by_side_{cores}"] > 0
     assert threads["best"] in ("threads_1", f"side_by_side_{cores}")
+
+
+def test_the_device_check_runs_a_trainer_on_the_device_and_on_the_cpu():
+    """`hcrl bench train --check` (scripts/device_check) on one tiny trainer, the CPU as its device: the same seed
+    gives the same trained weights twice (on a GPU, how far apart they come out is the figure)."""
+    import argparse
+    from hcrl_ros.commands.bench_train import bench_train
+    result = bench_train(argparse.Namespace(trainers="meta_imitation", precisions="auto", batch=8, iterations=2,
+                                            json=True, threads="", check=True, device="cpu"))
+    (cell,) = result["device_check"]
+    assert cell["device"] == "cpu" and cell["samples_per_s"] > 0 and cell["cpu_samples_per_s"] > 0
+    assert cell["weights_apart"] == 0.0
 
 
 def test_soft_imitation_labels_are_the_teachers_own_and_the_pointer_loss_reaches_the_gate():

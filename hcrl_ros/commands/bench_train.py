@@ -8,6 +8,10 @@ on `--batch` rows of real observations and nothing else, timed in the same run a
 trainer / bare is what the rest of the trainer costs (world stepping, experts, the frozen subtask controller,
 the analogy regulariser, logging). One torch thread (the trainers' default).
 
+`--check --device cuda` is a device check anyone with a GPU can run (plain Python and PyTorch, no ROS): each
+trainer a few iterations on that device and on the CPU from one seed, samples/s on each and how far apart the
+trained weights come out.
+
 `--threads 1,2,all` also times each trainer (precision auto) at each torch thread count, and as many
 one-thread trainers side by side as the machine has cores (separate processes, started together): samples/s
 per machine, to choose how a machine is best used (the trainers' --threads default follows it).
@@ -31,11 +35,12 @@ TRAINERS = ("subtask_distillation", "subtask_actor_critic", "meta_imitation", "m
 TARGET_RATIO = 0.8  # the goal: a trainer at >= 0.8 of its bare network's rate
 
 
-def _train(trainer: str, precision: str, batch: int, iterations: int, out: str, threads: int = 1) -> Path:
-    """Run `trainer` for `iterations` iterations of `batch` rows each; returns its latest.pt."""
+def _train(trainer: str, precision: str, batch: int, iterations: int, out: str, threads: int = 1,
+           device: str = "cpu") -> Path:
+    """Run `trainer` for `iterations` iterations of `batch` rows each; returns its latest.pt. On the CPU by
+    default, as the bare network it is compared with (the precisions are the CPU's)."""
     from hcrl_ros.training.run_options import FlatRunOptions, MetaRunOptions, SubtaskRunOptions
-    # On the CPU, as the bare network it is compared with (the precisions are the CPU's).
-    quiet = dict(out_dir=out, precision=precision, device="cpu", log=False, eval_every=10**9, eval_episodes=4,
+    quiet = dict(out_dir=out, precision=precision, device=device, log=False, eval_every=10**9, eval_episodes=4,
                  checkpoint_every=10**9, threads=threads)
     if trainer.startswith("subtask"):
         from hcrl_ros.agents.config import SubtaskTrainingConfig
@@ -149,12 +154,53 @@ def bench_threads(trainers, batch: int, iterations: int, threads_list: str, say)
     return cells
 
 
+def _weights_apart(a: dict, b: dict) -> float:
+    """The largest difference between two state dicts' floating-point tensors, relative to the largest
+    magnitude of b's tensor (0.0: the same weights)."""
+    worst = 0.0
+    for name, x in a.items():
+        if x.is_floating_point():
+            y = b[name].float()
+            worst = max(worst, float((x.float() - y).abs().max() / y.abs().max().clamp_min(1e-12)))
+    return worst
+
+
+def device_check(trainers, device: str, batch: int, iterations: int, say) -> list[dict]:
+    """Each trainer `iterations` iterations on `device` and on the CPU from the same seed: samples/s on each and
+    how far apart the trained weights are (the seeded draws are the CPU's on both, so apart only by the
+    devices' arithmetic, and the rollouts that differences in it change)."""
+    from hcrl_ros.agents.checkpoint import load_checkpoint
+    from hcrl_ros.device import describe_device, resolve_device
+
+    chosen, reason = resolve_device(device)
+    say(f"device check: {describe_device(chosen, reason)} beside the CPU; fp32, batch {batch}, {iterations} "
+        f"iterations a trainer")
+    say(f"{'trainer':<22} {f'{chosen} samples/s':>20} {'cpu samples/s':>15} {'ratio':>6} {'weights apart':>14}")
+    cells = []
+    for trainer in trainers:
+        runs = []  # (samples/s, trained weights) on the device, then on the CPU
+        for where in (str(chosen), "cpu"):
+            with tempfile.TemporaryDirectory(prefix="hcrl-device-check-") as out:
+                latest = _train(trainer, "fp32", batch, iterations, out, device=where)
+                rate = json.loads((Path(out) / "timing.json").read_text())["samples_per_s"]
+                runs.append((rate, load_checkpoint(latest, None, map_location="cpu").state_dict))
+        (rate, weights), (cpu_rate, cpu_weights) = runs
+        cell = {"trainer": trainer, "device": str(chosen), "samples_per_s": rate, "cpu_samples_per_s": cpu_rate,
+                "weights_apart": _weights_apart(weights, cpu_weights)}
+        cells.append(cell)
+        say(f"{trainer:<22} {rate:>20.0f} {cpu_rate:>15.0f} {rate / cpu_rate:>6.2f} {cell['weights_apart']:>14.2e}")
+    return cells
+
+
 def bench_train(args: argparse.Namespace) -> dict:
     torch.set_num_threads(1)
     trainers = TRAINERS if args.trainers == "all" else tuple(t.strip() for t in args.trainers.split(","))
     unknown = [t for t in trainers if t not in TRAINERS]
     if unknown:
         raise SystemExit(f"hcrl bench train: unknown trainer(s) {', '.join(unknown)} (known: {', '.join(TRAINERS)})")
+    say = (lambda text: None) if args.json else lambda text: print(text, flush=True)
+    if getattr(args, "check", False):
+        return {"device_check": device_check(trainers, args.device, args.batch, args.iterations, say)}
     precisions = tuple(resolve_precision(p.strip()) for p in args.precisions.split(","))
     cpu = cpu_description()
     result = {"cpu": cpu, "auto": resolve_precision("auto"), "batch": args.batch, "iterations": args.iterations,
@@ -190,6 +236,5 @@ def bench_train(args: argparse.Namespace) -> dict:
         print(f"trainers below {TARGET_RATIO} of their bare network in {result['auto']}: "
               f"{', '.join(c['trainer'] for c in below) or 'none'}")
     if args.threads:
-        result["threads"] = bench_threads(trainers, args.batch, args.iterations, args.threads,
-                                          (lambda text: None) if args.json else lambda text: print(text, flush=True))
+        result["threads"] = bench_threads(trainers, args.batch, args.iterations, args.threads, say)
     return result
