@@ -2,7 +2,7 @@
 
 At import (before any test module can import rclpy) this sets, in os.environ, so that subprocess nodes
 inherit them:
-  ROS_DOMAIN_ID                    random in 1..100 per session (HCRL_TEST_DOMAIN_ID overrides), so parallel
+  ROS_DOMAIN_ID                    random in 1..101 per session (HCRL_TEST_DOMAIN_ID overrides), so parallel
                                    test runs on one machine never hear each other; under pytest-xdist (pytest.ini:
                                    -n 2) each worker is a session, and the workers of one run get distinct ids
                                    (one draw from the run's id, plus the worker's index)

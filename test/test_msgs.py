@@ -260,7 +260,7 @@ def test_qos_profiles_are_explicit():
 
 # ---------------------------------------------------------------- session isolation and the process fixture
 def test_ros_isolation_environment(ros_domain_id):
-    assert 1 <= ros_domain_id <= 100
+    assert 1 <= ros_domain_id <= 101  # (conftest.py: valid ids on every platform)
     assert os.environ["ROS_DOMAIN_ID"] == str(ros_domain_id)
     assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
     assert os.environ["OMP_NUM_THREADS"]

@@ -174,11 +174,16 @@ class ParameterClient:
         return False
 
     def call(self, kind: str, **fields):
+        """The service's answer. Asked again when none comes: Fast DDS drops a reply whose writer has not yet
+        matched this client's reader ("client will not receive response"), which on a loaded machine can
+        trail service_is_ready(); every call here may be repeated."""
         client = self.clients[kind]
-        future = client.call_async(client.srv_type.Request(**fields))
-        self.executor.spin_until_future_complete(future, timeout_sec=30.0)
-        assert future.done(), f"no answer from {kind}"
-        return future.result()
+        for _ in range(3):
+            future = client.call_async(client.srv_type.Request(**fields))
+            self.executor.spin_until_future_complete(future, timeout_sec=10.0)
+            if future.done():
+                return future.result()
+        raise AssertionError(f"no answer from {kind} in 3 tries of 10 s")
 
     def set(self, name: str, value: ParameterValue):
         from rcl_interfaces.msg import Parameter as ParameterMsg
