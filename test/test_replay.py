@@ -129,7 +129,9 @@ def test_hcrl_replay_keeps_the_timing_scaled_by_rate_into_the_recorder(process, 
     match = re.search(r"replayed (\d+) messages in ([0-9.]+) s", rep.output())
     assert match and int(match.group(1)) == len(messages), rep.output()
     assert span / 2 - 0.05 <= float(match.group(2)) <= span / 2 + 1.0, (match.group(2), span)
-    assert wait_until(lambda: (B.read_metadata(out) or {}).get("message_count") == len(messages), 20)
+    # a sync point only (the recorder rewrites its metadata every metadata_period, later on a loaded machine):
+    # what it holds is checked on the closed bag below
+    wait_until(lambda: (B.read_metadata(out) or {}).get("message_count") == len(messages), 20)
     rec.interrupt()
     assert rec.wait(20) == 0, rec.output()
 
