@@ -22,8 +22,8 @@ subtask_batch for the episodes that hold what their round needs, the policy run 
 The rounds themselves (what is kept, what is ignored, when an episode is answered) are the round core's,
 hcrl_ros/rounds/meta.py; this node converts messages to and from it.
 
-Parameters: policy, enemy_aware, checkpoint, precision, device, match_timeout, startup_match_timeout, observers, max_batch, decide_early,
-status_period;
+Parameters: policy, enemy_aware, checkpoint, precision, device, match_timeout, startup_match_timeout, observers,
+max_batch, decide_early, status_period;
 `ros2 param describe /hcrl/meta_controller NAME` gives each one's type, range and meaning (declared in
 MetaControllerNode.__init__, with its default). All are read-only but `status_period`.
 """
@@ -138,10 +138,8 @@ class MetaControllerNode(RoundNode):
         self.publish_matched(self.subtask_batch_pub, out, publishers=(self.subtask_batch_pub,), starts=starts)
 
     def status_line(self) -> str:
-        current = max((e.current for e in self.core.followed.by_number.values()), default=None)
-        at = f"episode {current[0]} step {current[1]}" if current else "episode - step -"
-        return (f"{at}; episodes {self.core.episodes} rounds {self.rounds}; {self.core.last_text()}; "
-                f"waiting for {self.core.waiting_for()}; ignored: {self.reject.summary()}")
+        return (f"{self.core.followed.where()}; episodes {self.core.episodes} rounds {self.rounds}; "
+                f"{self.core.last_text()}; waiting for {self.core.waiting_for()}; ignored: {self.reject.summary()}")
 
     def stats(self) -> dict:
         d = super().stats()

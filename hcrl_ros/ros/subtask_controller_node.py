@@ -17,7 +17,8 @@ subtask_batch with one action_batch, each element as above, the policy run once 
 The rounds themselves (what is kept, what is ignored, the work ahead, a restarted controller's silence) are
 the round core's, hcrl_ros/rounds/subtask.py; this node converts messages to and from it.
 
-Parameters: policy, checkpoint, precision, device, match_timeout, startup_match_timeout, observers, compute_ahead, status_period;
+Parameters: policy, checkpoint, precision, device, match_timeout, startup_match_timeout, observers, compute_ahead,
+status_period;
 `ros2 param describe /hcrl/subtask_controller NAME` gives each one's type, range and meaning (declared in
 SubtaskControllerNode.__init__, with its default). All are read-only but `status_period`.
 """
@@ -126,7 +127,8 @@ class SubtaskControllerNode(RoundNode):
             # a round's actions may come in several messages (an element rejected, then sent again): a re-send holds all
             every = [C.action_msg(*a.key, a.action, a.probability, a.distribution, spec=self.core.spec)
                      for a in self.core.round_actions]
-            self._round_msgs["action"] = out if len(every) == len(actions) else ACTION_BATCH.pack(M.ActionBatch(), every)
+            self._round_msgs["action"] = (out if len(every) == len(actions)
+                                          else ACTION_BATCH.pack(M.ActionBatch(), every))
             self._round_msgs["action"].header.stamp = stamp
             self.publish_matched(self.action_batch_pub, out, publishers=both, starts=starts)
         if terminations:
@@ -135,13 +137,12 @@ class SubtaskControllerNode(RoundNode):
             self.publish_matched(self.termination_batch_pub, out, publishers=both, starts=starts)
 
     def status_line(self) -> str:
-        current = max((e.current for e in self.core.followed.by_number.values()), default=None)
-        at = f"episode {current[0]} step {current[1]}" if current else "episode - step -"
         last = self.core.last
         sub = C.subtask_text(*last[0], self.core.spec) if last else "none"
         act = self.core.spec.actions[last[1]] if last else "-"
-        return (f"{at}; episodes {self.core.episodes} rounds {self.rounds}; subtask {sub} action {act}; "
-                f"computed ahead {self.core.ahead_hits}/{self.rounds}; ignored: {self.reject.summary()}")
+        return (f"{self.core.followed.where()}; episodes {self.core.episodes} rounds {self.rounds}; "
+                f"subtask {sub} action {act}; computed ahead {self.core.ahead_hits}/{self.rounds}; "
+                f"ignored: {self.reject.summary()}")
 
     def stats(self) -> dict:
         d = super().stats()

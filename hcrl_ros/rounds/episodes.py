@@ -63,6 +63,11 @@ class Followed:
     def get(self, number: int) -> Episode | None:
         return self.by_number.get(number)
 
+    def where(self) -> str:
+        """'episode E step S' of the latest round in flight (a status line's), or 'episode - step -'."""
+        current = max((e.current for e in self.by_number.values()), default=None)
+        return f"episode {current[0]} step {current[1]}" if current else "episode - step -"
+
     def _open(self, number: int, step: int) -> Episode:
         if self._free:
             slot = self._free.pop()
@@ -117,12 +122,12 @@ class Followed:
             return "invalid", f"{at}: {err}"
 
     def accept(self, seen_list: list[Seen], topic: str,
-               world_of: Callable[[Seen], None]) -> tuple[list[tuple], list[Episode], bool]:
-        """(accepted, closed, copies): [(episode, info, what the policy reads)] of the observations that start
-        their episode's next round (the Episode opened for a new episode, its `current` set); the episodes that
-        ended (a terminal observation, which starts no round, or no longer shown by an accepted message:
-        aborted by the env); and whether the message only held copies of rounds already accepted (the env
-        re-sent it: a peer may have missed our answers)."""
+               world_of: Callable[[Seen], None]) -> tuple[list[tuple], bool]:
+        """(accepted, copies): [(episode, info, what the policy reads)] of the observations that start their
+        episode's next round (the Episode opened for a new episode, its `current` set), and whether the message
+        only held copies of rounds already accepted (the env re-sent it: a peer may have missed our answers).
+        The episodes that ended are closed: at a terminal observation (which starts no round), or when an
+        accepted message no longer shows them (aborted by the env)."""
         accepted, ended, shown, copies = [], [], set(), False
         for seen in seen_list:
             key, info = seen.key, seen.info
@@ -150,7 +155,7 @@ class Followed:
             ended += [e for number, e in self.by_number.items() if number not in shown and e not in ended]
         for episode in ended:
             self.close(episode.number)
-        return accepted, ended, copies and not accepted
+        return accepted, copies and not accepted
 
 
 class EarlyAnswers:

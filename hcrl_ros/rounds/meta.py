@@ -130,7 +130,7 @@ class MetaRounds:
         self.early = EarlyAnswers(self.followed, ignored, KEEP_EARLY, max_batch)  # terminations before their round
         self.round_answers: list[Answer] = []        # answers since the last accepted observations (re-sent)
         self.decide_time = LatencyStats()            # per decision pass
-        self.episodes = self.rounds = 0
+        self.episodes = 0
         self.last: SubtaskDecision | None = None
 
     def _on_new_run(self) -> None:
@@ -166,7 +166,7 @@ class MetaRounds:
     def on_observations(self, seen: list[Seen], topic: str) -> Reply:
         """An Observation (a list of one) or an ObservationBatch's elements, each starting its episode's next
         round or ignored."""
-        accepted, _, copies = self.followed.accept(seen, topic, self._world_of)
+        accepted, copies = self.followed.accept(seen, topic, self._world_of)
         if not accepted:
             return Reply([], resend=copies and bool(self.round_answers))
         self.round_answers = []
@@ -229,7 +229,6 @@ class MetaRounds:
                 continue
             episode.answered, self.last = True, d
             answers.append(Answer(episode.current, d))
-        self.rounds += 1
         self.round_answers += answers
         return answers
 

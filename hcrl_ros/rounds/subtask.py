@@ -93,7 +93,7 @@ class SubtaskRounds:
     def on_observations(self, seen: list[Seen], topic: str) -> Reply:
         """An Observation (a list of one) or an ObservationBatch's elements: each answered with the
         termination of the subtask in force (and the action, for a subtask that came first)."""
-        accepted, _, copies = self.followed.accept(seen, topic, self._world_of)
+        accepted, copies = self.followed.accept(seen, topic, self._world_of)
         if not accepted:
             return Reply([], [], resend=copies and bool(self.round_terminations or self.round_actions))
         for episode, _, observation in accepted:
