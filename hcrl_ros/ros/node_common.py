@@ -25,10 +25,9 @@ from rclpy._rclpy_pybind11 import RCLError
 from rclpy.node import Node
 
 from hcrl_ros.batches import BatchShapeError
-from hcrl_ros.ros import convert as C
 from hcrl_ros.ros.params import declare
 from hcrl_ros.ros.qos import DEFAULT_NAMESPACE, ROUND_QOS, publish_with_retry, wait_until
-from hcrl_ros.rounds.keys import Ignored, LatencyStats, classify_answer
+from hcrl_ros.rounds.keys import Ignored, LatencyStats
 
 ACK_TIMEOUT = 3.5  # s: one heartbeat period of Fast DDS (3 s) and some
 
@@ -131,26 +130,6 @@ class RoundNode(Node):
         except BatchShapeError as err:
             self.reject(topic, "invalid", str(err))
             return None
-
-    def accept_answer(self, topic: str, msg, convert, *, answered: bool, last_key=None, state: str = "",
-                      on_duplicate=None):
-        """`convert(msg)` if `msg` answers the node's current round `self.current` (see classify_answer); else
-        None, the message rejected and counted (`state`: extra words for the log) and `on_duplicate(key)`
-        called for a copy."""
-        key, current = (msg.episode, msg.step), self.current
-        kind = classify_answer(key, current, answered, last_key)
-        if kind != "ok":
-            self.reject(topic, kind, f"episode {key[0]} step {key[1]} (current: {current}{state})")
-            if kind == "duplicate" and on_duplicate is not None:
-                on_duplicate(key)
-            return None
-        try:
-            value = convert(msg)
-        except C.Rejected as err:
-            self.reject(topic, "invalid", f"episode {key[0]} step {key[1]}: {err}")
-            return None
-        self.hop[topic].add(self.age(msg.header.stamp))
-        return value
 
     def stamp(self):
         return self._round_clock.now().to_msg()
