@@ -16,6 +16,7 @@ import numpy as np
 
 from hcrl_ros.protocol import ObservationInfo
 from hcrl_ros.rounds.keys import Ignored, Key, classify_answer
+from hcrl_ros.rounds.spec import Rejected
 
 
 @dataclass
@@ -129,8 +130,6 @@ class EnvRounds:
     def take_actions(self, actions: list, topic: str, convert: Callable) -> None:
         """Action messages (or an ActionBatch's elements), each kept for its episode's current step when it
         answers it (`convert(msg)`: its action id, or raises Rejected); the others are counted."""
-        from hcrl_ros.rounds.spec import Rejected
-
         for a in actions:
             key = (a.episode, a.step)
             i = self.by_episode.get(a.episode)
@@ -150,7 +149,7 @@ class EnvRounds:
 
     def answered(self) -> bool:
         """Whether every episode in flight has its action."""
-        return all(self.rows[i].action is not None for i in self.live())
+        return not self.unanswered()
 
     def any_answered(self) -> bool:
         return any(row.action is not None for row in self.rows)
